@@ -1,0 +1,181 @@
+"""Options of each scene kind and :func:`generate`, the library entry point behind ``prob3d-make-scene``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+from prob3d_plugins.scenes import kinds
+from prob3d_plugins.scenes.errors import SceneError
+from prob3d_plugins.scenes.writer import FORMAT_VERSION, WriteStats, write_datasets
+
+MIN_RESOLUTION, MAX_RESOLUTION = 16, 2048
+MAX_VIEWS = 5000
+
+
+@dataclass
+class SceneOptions:
+    """Options shared by every scene kind."""
+
+    out: Path = Path("scene")
+    """Output folder. Written atomically; must be empty, absent, or hold the same dataset (see --overwrite)."""
+    mesh: str = "bunny"
+    """Main object: a short name of a pymeshlab sample mesh (bunny, bunny-hires, airplane, airplane-plain, cow,
+    bone, cube) or a path to any mesh file trimesh reads."""
+    resolution: int = 128
+    """Image width and height in pixels (16 to 2048)."""
+    seed: int = 0
+    """Random seed; the same seed and options give identical files."""
+    num_train: int = 40
+    """Views of the training capture (per instance for collections)."""
+    num_eval: int = 20
+    """Views of the evaluation capture (per instance for collections)."""
+    fov: float = 50.0
+    """Horizontal field of view in degrees."""
+    rerun: Optional[Path] = None
+    """Also write a rerun recording (.rrd) of cameras, images, depth and back-projected points to this file."""
+    overwrite: bool = False
+    """Replace an output folder that holds a different dataset (only once the new one is complete)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    kind = "static"
+
+    def specs(self) -> list[kinds.DatasetSpec]:
+        """The datasets to write."""
+        return kinds.static_scene(self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed)
+
+    def validate(self) -> None:
+        """Range checks, each failing with a one-line :class:`SceneError`."""
+        if not MIN_RESOLUTION <= self.resolution <= MAX_RESOLUTION:
+            raise SceneError(f"--resolution must be in [{MIN_RESOLUTION}, {MAX_RESOLUTION}], got {self.resolution}")
+        for flag, value in (("--num-train", self.num_train), ("--num-eval", self.num_eval)):
+            if not 1 <= value <= MAX_VIEWS:
+                raise SceneError(f"{flag} must be in [1, {MAX_VIEWS}], got {value}")
+        if not 5.0 <= self.fov <= 150.0:
+            raise SceneError(f"--fov must be in [5, 150] degrees, got {self.fov}")
+
+    def manifest(self) -> dict:
+        """What identifies this dataset: the generator version and every option that changes the files."""
+        params = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+        for k in ("out", "rerun", "overwrite", "progress"):
+            params.pop(k)
+        return {"generator": "prob3d-make-scene", "format_version": FORMAT_VERSION, "kind": self.kind, "params": params}
+
+
+@dataclass
+class StaticOptions(SceneOptions):
+    """Static room scene with two captures: a partial hand-held training arc and a different evaluation path
+    (higher, closer, the far side). Layout: nerfstudio-data (use ``--eval-mode filename``)."""
+
+    kind = "static"
+
+
+@dataclass
+class DynamicOptions(SceneOptions):
+    """An object moving over time in front of a static background, time in [0, 1]. Layout: D-NeRF (``dnerf-data``)."""
+
+    num_train: int = 50
+    """Training frames, one time each."""
+    fov: float = 40.0
+    """Horizontal field of view in degrees."""
+
+    kind = "dynamic"
+
+    def specs(self) -> list[kinds.DatasetSpec]:
+        return kinds.dynamic_scene(self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed)
+
+
+@dataclass
+class AppearanceOptions(SceneOptions):
+    """The static scene with per-image exposure, white balance and tint (Phototourism-like). Layout: nerfstudio-data."""
+
+    strength: float = 1.0
+    """Scale of the photometric changes (0 gives the static scene)."""
+
+    kind = "appearance"
+
+    def specs(self) -> list[kinds.DatasetSpec]:
+        return kinds.appearance_scene(self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.strength)
+
+
+@dataclass
+class ObjectRemovalOptions(SceneOptions):
+    """The static scene with per-frame foreground masks and renders of the same cameras without the object."""
+
+    kind = "object-removal"
+
+    def specs(self) -> list[kinds.DatasetSpec]:
+        return kinds.object_removal_scene(self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed)
+
+
+@dataclass
+class CollectionOptions(SceneOptions):
+    """SRN-style collection: instances x views, one Blender folder per instance plus ``collection.json``."""
+
+    meshes: tuple[str, ...] = kinds.COLLECTION_MESHES
+    """Mesh pool the instances are drawn from (short names or paths); ``--mesh`` is ignored."""
+    num_instances: int = 8
+    """Number of object instances."""
+    num_heldout: int = 2
+    """The last instances are held out (never to be trained on by a multi-scene model)."""
+    num_train: int = 24
+    """Training views per instance."""
+    num_eval: int = 8
+    """Evaluation views per instance."""
+    resolution: int = 64
+    """Image width and height in pixels."""
+    fov: float = 35.0
+    """Horizontal field of view in degrees."""
+    mesh: str = field(default="", repr=False)
+    """Unused by collections (see --meshes)."""
+
+    kind = "collection"
+
+    def validate(self) -> None:
+        super().validate()
+        if not 1 <= self.num_instances <= 100_000:
+            raise SceneError(f"--num-instances must be in [1, 100000], got {self.num_instances}")
+        if not 0 <= self.num_heldout < self.num_instances:
+            raise SceneError(f"--num-heldout must be in [0, num_instances), got {self.num_heldout}")
+        if not self.meshes:
+            raise SceneError("--meshes must name at least one mesh")
+
+    def specs(self) -> list[kinds.DatasetSpec]:
+        return kinds.collection_scene(
+            tuple(self.meshes), self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.num_instances, self.num_heldout
+        )
+
+
+AnyOptions = Union[StaticOptions, DynamicOptions, AppearanceOptions, ObjectRemovalOptions, CollectionOptions]
+
+KINDS: dict[str, type[SceneOptions]] = {
+    "static": StaticOptions,
+    "dynamic": DynamicOptions,
+    "appearance": AppearanceOptions,
+    "object-removal": ObjectRemovalOptions,
+    "collection": CollectionOptions,
+}
+
+
+def generate(options: SceneOptions) -> WriteStats:
+    """Validate the options, build the scene and write the dataset (atomically). Raises :class:`SceneError`."""
+    options.validate()
+    manifest = options.manifest()
+    out = Path(options.out)
+    from prob3d_plugins.scenes.writer import check_output
+
+    if check_output(out, manifest, options.overwrite):  # cheap exit before loading meshes
+        return WriteStats(out, 0, 0, 0.0, skipped=True)
+    specs = options.specs()
+    extra = None
+    if isinstance(options, CollectionOptions):
+        extra = {
+            "collection.json": {
+                "instances": [{"path": s.subdir, **s.meta} for s in specs],
+                "layout": "blender",
+                "views_per_instance": {"train": options.num_train, "eval": options.num_eval},
+            }
+        }
+    return write_datasets(out, specs, manifest, overwrite=options.overwrite, rerun_path=options.rerun, extra_root_files=extra, progress=options.progress)

@@ -1,0 +1,250 @@
+"""The scene kinds of ``prob3d-make-scene``: what is in each scene, how the cameras move, which layout is written.
+
+Every kind turns its options into a list of :class:`FrameSpec` (camera, posed objects, time, appearance) per dataset;
+:mod:`prob3d_plugins.scenes.writer` renders and writes them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+import numpy as np
+
+from prob3d_plugins.scenes.cameras import Camera, handheld_arc, make_camera, sphere_views
+from prob3d_plugins.scenes.meshes import Material, SceneObject, load_mesh_object, primitive, similarity
+
+Split = Literal["train", "eval"]
+
+
+@dataclass
+class FrameSpec:
+    """Everything needed to render one frame."""
+
+    name: str
+    """Image basename without extension, e.g. ``frame_train_00003``."""
+    split: Split
+    """Which capture/split the frame belongs to."""
+    camera: Camera
+    """The camera."""
+    objects: list[SceneObject]
+    """The posed objects of this frame."""
+    time: Optional[float] = None
+    """Normalised time in [0, 1] (dynamic scenes)."""
+    appearance: Optional[dict] = None
+    """Per-image photometric change: ``exposure`` (scalar gain), ``white_balance`` (RGB gains), ``tint`` (RGB offset)."""
+
+
+@dataclass
+class DatasetSpec:
+    """One dataset folder to write: its frames and its layout."""
+
+    layout: Literal["nerfstudio", "blender"]
+    """``nerfstudio``: one ``transforms.json`` (nerfstudio-data, eval-mode filename); ``blender``:
+    ``transforms_{train,val,test}.json`` (blender-data / dnerf-data)."""
+    frames: list[FrameSpec]
+    """All frames, training capture first."""
+    subdir: str = ""
+    """Sub-folder of the output (collection instances); empty for the root."""
+    background_without_foreground: bool = False
+    """Also render every frame with the foreground objects removed (object-removal ground truth)."""
+    rgba: bool = False
+    """Write RGBA images whose alpha marks the hit pixels (Blender/SRN style)."""
+    meta: dict = field(default_factory=dict)
+    """Extra metadata stored in the transforms file under ``prob3d``."""
+
+
+def frame_name(split: Split, index: int) -> str:
+    """nerfstudio's ``eval_mode=filename`` needs "train" or "eval" in every basename."""
+    return f"frame_{split}_{index:05d}"
+
+
+# --- shared scene pieces -------------------------------------------------------------------------------------------
+
+ROOM_HALF = 2.2
+"""Half size of the static scenes' floor; the back walls stand at x = -ROOM_HALF and y = -ROOM_HALF."""
+TARGET = np.array([0.0, 0.0, 0.45])
+"""Where the static scenes' cameras look."""
+
+
+def room(rng: np.random.Generator) -> list[SceneObject]:
+    """Background of the static scenes: a checker floor, two back walls, and three props."""
+    floor = primitive(
+        "plane",
+        "floor",
+        (2 * ROOM_HALF, 2 * ROOM_HALF, 0),
+        Material(kind="checker", color=np.array([0.85, 0.83, 0.78]), color2=np.array([0.33, 0.38, 0.48]), scale=0.4),
+    )
+    wall_mat = Material(kind="procedural", color=np.array([0.75, 0.7, 0.6]), color2=np.array([0.2, 0.5, 0.6]), scale=0.9)
+    wall_x = primitive("box", "wall_x", (0.06, 2 * ROOM_HALF, 1.6), wall_mat, similarity((-ROOM_HALF - 0.03, 0, 0)))
+    wall_y = primitive("box", "wall_y", (2 * ROOM_HALF, 0.06, 1.6), wall_mat, similarity((0, -ROOM_HALF - 0.03, 0)))
+    jitter = rng.uniform(-0.1, 0.1, (3, 2))
+    box = primitive(
+        "box",
+        "box",
+        (0.45, 0.45, 0.45),
+        Material(kind="procedural", color=np.array([0.8, 0.3, 0.25]), color2=np.array([0.9, 0.8, 0.2]), scale=0.3),
+        similarity((1.0 + jitter[0, 0], -1.0 + jitter[0, 1], 0), yaw=0.4),
+    )
+    ball = primitive(
+        "sphere",
+        "sphere",
+        0.5,
+        Material(kind="procedural", color=np.array([0.25, 0.55, 0.85]), color2=np.array([0.9, 0.9, 0.9]), scale=0.25),
+        similarity((-0.9 + jitter[1, 0], 1.0 + jitter[1, 1], 0)),
+    )
+    cyl = primitive(
+        "cylinder",
+        "cylinder",
+        (0.35, 0.35, 0.7),
+        Material(kind="procedural", color=np.array([0.3, 0.7, 0.35]), color2=np.array([0.2, 0.2, 0.6]), scale=0.3),
+        similarity((-1.1 + jitter[2, 0], -1.2 + jitter[2, 1], 0)),
+    )
+    return [floor, wall_x, wall_y, box, ball, cyl]
+
+
+def two_captures(num_train: int, num_eval: int, rng: np.random.Generator, resolution: int, fov: float) -> tuple[list[Camera], list[Camera]]:
+    """The Nerfbusters protocol's two videos.
+
+    Training capture: a partial hand-held arc (azimuth -20..120 deg, elevation ~22 deg, radius 3).
+    Evaluation capture: a clearly different path: higher (45 deg), closer (radius 2), swinging to the far side
+    (azimuth 70..230 deg), so part of what it sees was never seen in training.
+    """
+    train = handheld_arc(num_train, rng, (-20.0, 120.0), 22.0, 3.0, TARGET)
+    evals = handheld_arc(num_eval, rng, (70.0, 230.0), 45.0, 2.0, TARGET, wobble=0.5)
+    return [make_camera(c, resolution, fov) for c in train], [make_camera(c, resolution, fov) for c in evals]
+
+
+def main_object(mesh: str, height: float = 1.0) -> SceneObject:
+    """The scene's main (foreground) object, standing at the origin."""
+    return load_mesh_object(mesh, name="object", height=height)
+
+
+# --- kinds ---------------------------------------------------------------------------------------------------------
+
+
+def static_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int) -> list[DatasetSpec]:
+    """A static room with the main object, captured by two different videos (training and evaluation)."""
+    rng = np.random.default_rng(seed)
+    objects = [main_object(mesh)] + room(rng)
+    train, evals = two_captures(num_train, num_eval, rng, resolution, fov)
+    frames = [FrameSpec(frame_name("train", i), "train", c, objects) for i, c in enumerate(train)]
+    frames += [FrameSpec(frame_name("eval", i), "eval", c, objects) for i, c in enumerate(evals)]
+    return [DatasetSpec("nerfstudio", frames)]
+
+
+def appearance_scene(
+    mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int, strength: float = 1.0
+) -> list[DatasetSpec]:
+    """The static scene with a per-image exposure, white balance and tint (Phototourism-like).
+
+    Image = clip(render * exposure * white_balance + tint). ``strength`` scales all three changes.
+    """
+    (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
+    rng = np.random.default_rng(seed + 1)
+    for frame in spec.frames:
+        wb = 1.0 + strength * rng.uniform(-0.2, 0.2, 3)
+        frame.appearance = {
+            "exposure": float(2.0 ** (strength * rng.uniform(-0.8, 0.8))),
+            "white_balance": (wb / wb.mean()).tolist(),
+            "tint": (strength * rng.uniform(-0.04, 0.04, 3)).tolist(),
+        }
+    return [spec]
+
+
+def object_removal_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int) -> list[DatasetSpec]:
+    """The static scene, plus per-frame renders of the same cameras without the foreground object."""
+    (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
+    spec.background_without_foreground = True
+    return [spec]
+
+
+def dynamic_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int) -> list[DatasetSpec]:
+    """D-NeRF style: an object hopping around a circle, spinning and pulsing in size, over a static floor and box.
+
+    Each training frame has its own time t = i / (N - 1) and its own random camera on the upper hemisphere
+    (radius 4, the Blender/D-NeRF convention); evaluation frames have random times and cameras.
+    """
+    rng = np.random.default_rng(seed)
+    floor = primitive(
+        "plane", "floor", (2.4, 2.4, 0), Material(kind="checker", color=np.array([0.85, 0.83, 0.78]), color2=np.array([0.33, 0.38, 0.48]), scale=0.3)
+    )
+    block = primitive(
+        "box",
+        "box",
+        (0.4, 0.4, 0.4),
+        Material(kind="procedural", color=np.array([0.8, 0.3, 0.25]), color2=np.array([0.9, 0.8, 0.2]), scale=0.3),
+        similarity((-0.7, 0.7, 0), yaw=0.3),
+    )
+    mover = main_object(mesh, height=0.6)
+
+    def objects_at(t: float) -> list[SceneObject]:
+        angle = 2 * np.pi * 0.75 * t
+        pose = similarity(
+            (0.5 * np.cos(angle), 0.5 * np.sin(angle), 0.2 * abs(np.sin(2 * np.pi * t))),
+            yaw=2 * np.pi * t,
+            scale=1.0 + 0.15 * np.sin(2 * np.pi * t),
+        )
+        return [mover.placed(pose), floor, block]
+
+    target = np.array([0.0, 0.0, 0.2])
+    train_c = sphere_views(num_train, rng, 4.0, target, min_elevation_deg=15.0)
+    eval_c = sphere_views(num_eval, rng, 4.0, target, min_elevation_deg=15.0)
+    train_t = np.linspace(0.0, 1.0, num_train) if num_train > 1 else np.zeros(1)
+    eval_t = np.sort(rng.uniform(0.0, 1.0, num_eval))
+    frames = [
+        FrameSpec(frame_name("train", i), "train", make_camera(c, resolution, fov), objects_at(float(t)), time=float(t))
+        for i, (c, t) in enumerate(zip(train_c, train_t))
+    ]
+    frames += [
+        FrameSpec(frame_name("eval", i), "eval", make_camera(c, resolution, fov), objects_at(float(t)), time=float(t))
+        for i, (c, t) in enumerate(zip(eval_c, eval_t))
+    ]
+    return [DatasetSpec("blender", frames, rgba=True, meta={"motion": "circle hop + spin + pulse"})]
+
+
+COLLECTION_MESHES = ("cow", "bunny", "airplane", "bone")
+"""Default mesh pool of the collection kind."""
+
+
+def collection_scene(
+    meshes: tuple[str, ...],
+    resolution: int,
+    num_train: int,
+    num_eval: int,
+    fov: float,
+    seed: int,
+    num_instances: int,
+    num_heldout: int,
+) -> list[DatasetSpec]:
+    """SRN style: ``num_instances`` objects (mesh, scale, yaw, colour and pattern variations), each in its own Blender
+    folder with ``num_train`` + ``num_eval`` views on a sphere of radius 3 around it. The last ``num_heldout``
+    instances are marked held out (never to be trained on by a multi-scene model)."""
+    rng = np.random.default_rng(seed)
+    loaded = {m: load_mesh_object(m, name=m) for m in dict.fromkeys(meshes)}
+    specs = []
+    for k in range(num_instances):
+        name = meshes[int(rng.integers(len(meshes)))]
+        base = loaded[name]
+        height = float(rng.uniform(0.7, 1.0))
+        hue = rng.uniform(0.2, 1.0, 3)
+        material = Material(
+            kind=base.material.kind,
+            color=hue,
+            color2=rng.uniform(0.1, 0.9, 3),
+            scale=float(rng.uniform(0.2, 0.45)),
+            texture=base.material.texture,
+            uv=base.material.uv,
+            vertex_colors=base.material.vertex_colors,
+            tint=np.ones(3) if base.material.kind == "procedural" else 0.5 + 0.5 * hue / hue.max(),
+        )
+        obj = SceneObject(name, base.mesh, material, similarity((0, 0, -height / 2), yaw=float(rng.uniform(0, 2 * np.pi)), scale=height), True)
+        cams = sphere_views(num_train + num_eval, rng, 3.0, np.zeros(3), min_elevation_deg=-10.0)
+        frames = [
+            FrameSpec(frame_name("train" if i < num_train else "eval", i if i < num_train else i - num_train), "train" if i < num_train else "eval", make_camera(c, resolution, fov), [obj])
+            for i, c in enumerate(cams)
+        ]
+        split = "heldout" if k >= num_instances - num_heldout else "train"
+        meta = {"instance": k, "mesh": name, "height": height, "color": hue.tolist(), "split": split}
+        specs.append(DatasetSpec("blender", frames, subdir=f"instance_{k:05d}", rgba=True, meta=meta))
+    return specs

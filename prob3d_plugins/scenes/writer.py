@@ -1,0 +1,271 @@
+"""Render :class:`DatasetSpec` lists and write them in layouts that nerfstudio's own parsers read.
+
+Files per frame (``NAME`` = ``frame_train_XXXXX`` or ``frame_eval_XXXXX``):
+
+- image: ``images/NAME.png`` (nerfstudio layout, RGB) or ``train|test/NAME.png`` (Blender layout, RGBA);
+- depth: ``depths/NAME.npy``, float32 (H, W) **z-depth** in scene units (the transforms' units), 0 where no surface;
+- normals: ``normals/NAME.npy``, float32 (H, W, 3) world-space unit normals, 0 where no surface;
+- foreground mask: ``masks/NAME.png``, uint8 0/255, under the frame key ``foreground_mask_path`` (nerfstudio's
+  own ``mask_path`` means "only sample here", so we deliberately do not use it);
+- object removal only: ``backgrounds/NAME.png`` and ``background_depths/NAME.npy`` (the same camera without the
+  foreground objects), under ``background_file_path`` / ``background_depth_file_path``.
+
+With nerfstudio-data, read depth with ``--depth-unit-scale-factor 1`` (its default 1e-3 assumes millimetres); the
+parser then rescales it together with the poses. A dataset is written to a temporary sibling folder and moved into
+place only when complete; ``prob3d_scene.json`` at the root records the generator's options so that a rerun with the
+same options is a no-op and a different dataset is never silently overwritten.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+from PIL import Image
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from prob3d_plugins.scenes.errors import SceneError
+from prob3d_plugins.scenes.kinds import DatasetSpec, FrameSpec
+from prob3d_plugins.scenes.render import RenderOutput, render
+
+MANIFEST = "prob3d_scene.json"
+FORMAT_VERSION = 1
+DEPTH_CONVENTION = {
+    "depth": "z-depth along the camera's optical axis, float32 .npy, scene units (same as transform_matrix), 0 = no surface",
+    "normals": "world-space unit normals facing the camera, float32 .npy (H, W, 3), 0 = no surface",
+    "camera": "transform_matrix is camera-to-world with OpenGL axes (nerfstudio/Blender convention)",
+}
+
+
+@dataclass
+class WriteStats:
+    """What a write did."""
+
+    out: Path
+    """The dataset folder."""
+    frames: int
+    """Frames rendered (0 if the dataset was already up to date)."""
+    rays: int
+    """Primary rays cast."""
+    seconds: float
+    """Rendering wall time."""
+    skipped: bool = False
+    """True when the folder already held this exact dataset."""
+
+
+def check_output(out: Path, manifest: dict, overwrite: bool) -> bool:
+    """Decide what to do with an existing output folder. Returns True when it already holds this dataset."""
+    if not out.exists():
+        return False
+    if not out.is_dir():
+        raise SceneError(f"output path {out} exists and is not a folder")
+    if not any(out.iterdir()):
+        return False
+    existing = out / MANIFEST
+    if existing.is_file():
+        try:
+            old = json.loads(existing.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+        if old == manifest:
+            return True
+        if not overwrite:
+            kind = old.get("kind") if isinstance(old, dict) else "unknown"
+            raise SceneError(f"{out} already holds a different dataset (kind={kind}); pass --overwrite or choose another --out")
+        return False
+    if not overwrite:
+        raise SceneError(f"{out} is not empty and holds no prob3d dataset; choose another --out (or --overwrite)")
+    return False
+
+
+def write_datasets(
+    out: Path,
+    specs: Sequence[DatasetSpec],
+    manifest: dict,
+    overwrite: bool = False,
+    rerun_path: Optional[Path] = None,
+    extra_root_files: Optional[dict[str, Any]] = None,
+    progress: bool = True,
+) -> WriteStats:
+    """Render every frame of ``specs`` and write them under ``out`` atomically (see the module docstring)."""
+    import time
+
+    out = Path(out)
+    if check_output(out, manifest, overwrite):
+        return WriteStats(out, 0, 0, 0.0, skipped=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    recorder = RerunLog(rerun_path) if rerun_path is not None else None
+    total = sum(len(s.frames) for s in specs)
+    rays = 0
+    start = time.perf_counter()
+    try:
+        with Progress(
+            TextColumn("[bold]rendering"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), disable=not progress
+        ) as bar:
+            task = bar.add_task("frames", total=total)
+            for spec in specs:
+                root = tmp / spec.subdir if spec.subdir else tmp
+                root.mkdir(parents=True, exist_ok=True)
+                records = []
+                for frame in spec.frames:
+                    records.append(_write_frame(root, spec, frame, recorder))
+                    rays += frame.camera.width * frame.camera.height * (2 if spec.background_without_foreground else 1)
+                    bar.advance(task)
+                _write_transforms(root, spec, records)
+        seconds = time.perf_counter() - start
+        for name, content in (extra_root_files or {}).items():
+            (tmp / name).write_text(json.dumps(content, indent=2))
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+        if recorder is not None:
+            recorder.close()
+        _move_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return WriteStats(out, total, rays, seconds)
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    """Replace ``out`` by the complete ``tmp`` folder; an old dataset is removed only after the swap."""
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        out.rename(old)
+    tmp.rename(out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _apply_appearance(rgb: np.ndarray, appearance: Optional[dict]) -> np.ndarray:
+    """Image = clip(render * exposure * white_balance + tint)."""
+    if not appearance:
+        return rgb
+    gain = appearance["exposure"] * np.asarray(appearance["white_balance"], np.float32)
+    return np.clip(rgb * gain + np.asarray(appearance["tint"], np.float32), 0.0, 1.0)
+
+
+def _save_png(path: Path, array: np.ndarray) -> None:
+    """Save a float image in [0, 1] (or a bool mask) as an 8-bit PNG."""
+    if array.dtype == bool:
+        data = array.astype(np.uint8) * 255
+    else:
+        data = np.round(np.clip(array, 0, 1) * 255).astype(np.uint8)
+    Image.fromarray(data).save(path)
+
+
+def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Optional[RerunLog]) -> dict:
+    """Render one frame, write its files and return its transforms entry."""
+    background = (1.0, 1.0, 1.0)
+    result = render(frame.objects, frame.camera, background=background)
+    rgb = _apply_appearance(result.rgb, frame.appearance)
+    if spec.layout == "blender":
+        image_rel = f"{'train' if frame.split == 'train' else 'test'}/{frame.name}.png"
+    else:
+        image_rel = f"images/{frame.name}.png"
+    paths = {
+        "image": image_rel,
+        "depth": f"depths/{frame.name}.npy",
+        "normal": f"normals/{frame.name}.npy",
+        "mask": f"masks/{frame.name}.png",
+    }
+    for rel in paths.values():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+    image = np.concatenate([rgb, result.alpha[..., None].astype(np.float32)], axis=-1) if spec.rgba else rgb
+    _save_png(root / paths["image"], image)
+    np.save(root / paths["depth"], result.depth)
+    np.save(root / paths["normal"], result.normal)
+    _save_png(root / paths["mask"], result.mask_of(frame.objects))
+    entry: dict[str, Any] = {
+        "file_path": paths["image"] if spec.layout == "nerfstudio" else "./" + paths["image"][: -len(".png")],
+        "transform_matrix": frame.camera.c2w.tolist(),
+        "depth_file_path": paths["depth"],
+        "normal_file_path": paths["normal"],
+        "foreground_mask_path": paths["mask"],
+        "split": frame.split,
+    }
+    if spec.layout == "nerfstudio":
+        entry.update(frame.camera.to_json())
+    if frame.time is not None:
+        entry["time"] = frame.time
+    if frame.appearance is not None:
+        entry["appearance"] = frame.appearance
+    if spec.background_without_foreground:
+        bg = render([o for o in frame.objects if not o.foreground], frame.camera, background=background)
+        for key, rel in (("background_file_path", f"backgrounds/{frame.name}.png"), ("background_depth_file_path", f"background_depths/{frame.name}.npy")):
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            entry[key] = rel
+        _save_png(root / entry["background_file_path"], bg.rgb)
+        np.save(root / entry["background_depth_file_path"], bg.depth)
+    if recorder is not None:
+        recorder.log_frame(spec.subdir, frame, rgb, result)
+    return entry
+
+
+def _write_transforms(root: Path, spec: DatasetSpec, records: list[dict]) -> None:
+    """Write ``transforms.json`` (nerfstudio layout) or ``transforms_{train,val,test}.json`` (Blender layout)."""
+    meta = {"prob3d": {**DEPTH_CONVENTION, **spec.meta}}
+    if spec.layout == "nerfstudio":
+        cam = spec.frames[0].camera
+        doc = {"camera_model": "OPENCV", **cam.to_json(), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, **meta, "frames": records}
+        (root / "transforms.json").write_text(json.dumps(doc, indent=2))
+        return
+    cam = spec.frames[0].camera
+    camera_angle_x = float(2 * np.arctan(0.5 * cam.width / cam.fx))
+    train = [r for r in records if r["split"] == "train"]
+    test = [r for r in records if r["split"] == "eval"]
+    for split, frames in (("train", train), ("val", test), ("test", test)):
+        doc = {"camera_angle_x": camera_angle_x, **meta, "frames": frames}
+        (root / f"transforms_{split}.json").write_text(json.dumps(doc, indent=2))
+
+
+class RerunLog:
+    """A rerun recording of cameras, images, depth and the back-projected point cloud, saved to an ``.rrd`` file."""
+
+    def __init__(self, path: Path, point_stride: int = 4) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.path = Path(path)
+        self.stride = point_stride
+        self.rec = rr.RecordingStream("prob3d_scene")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec.save(str(self.path))
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.index = 0
+
+    def log_frame(self, group: str, frame: FrameSpec, rgb: np.ndarray, result: RenderOutput) -> None:
+        """Log one frame's camera, image, depth and coloured points."""
+        rr = self.rr
+        cam = frame.camera
+        base = f"world/{group + '/' if group else ''}{frame.split}/{frame.name}"
+        self.rec.set_time("frame", sequence=self.index)
+        self.index += 1
+        self.rec.log(base, rr.Transform3D(translation=cam.c2w[:3, 3], mat3x3=cam.c2w[:3, :3]), static=True)
+        self.rec.log(
+            base + "/image",
+            rr.Pinhole(focal_length=[cam.fx, cam.fy], principal_point=[cam.cx, cam.cy], width=cam.width, height=cam.height, camera_xyz=rr.ViewCoordinates.RUB),
+            static=True,
+        )
+        self.rec.log(base + "/image/rgb", rr.Image((np.clip(rgb, 0, 1) * 255).astype(np.uint8)), static=True)
+        self.rec.log(base + "/image/depth", rr.DepthImage(result.depth, meter=1.0), static=True)
+        sl = (slice(None, None, self.stride), slice(None, None, self.stride))
+        hit = result.alpha[sl].reshape(-1)
+        depth = np.zeros_like(result.depth)
+        depth[sl] = result.depth[sl]
+        points = cam.backproject(depth).reshape(cam.height, cam.width, 3)[sl].reshape(-1, 3)[hit]
+        colors = (rgb[sl].reshape(-1, 3)[hit] * 255).astype(np.uint8)
+        self.rec.log(f"world/points/{group + '/' if group else ''}{frame.name}", rr.Points3D(points, colors=colors, radii=0.005))
+
+    def close(self) -> None:
+        """Flush and close the recording file."""
+        self.rec.flush()
+        self.rec.disconnect()
