@@ -218,7 +218,7 @@ def collection_scene(
     num_heldout: int,
 ) -> list[DatasetSpec]:
     """SRN style: ``num_instances`` objects (mesh, scale, yaw, colour and pattern variations), each in its own Blender
-    folder with ``num_train`` + ``num_eval`` views on a sphere of radius 3 around it. The last ``num_heldout``
+    folder with ``num_train`` + ``num_eval`` views on a sphere of radius 2.6 around it. The last ``num_heldout``
     instances are marked held out (never to be trained on by a multi-scene model)."""
     rng = np.random.default_rng(seed)
     loaded = {m: load_mesh_object(m, name=m) for m in dict.fromkeys(meshes)}
@@ -239,7 +239,7 @@ def collection_scene(
             tint=np.ones(3) if base.material.kind == "procedural" else 0.5 + 0.5 * hue / hue.max(),
         )
         obj = SceneObject(name, base.mesh, material, similarity((0, 0, -height / 2), yaw=float(rng.uniform(0, 2 * np.pi)), scale=height), True)
-        cams = sphere_views(num_train + num_eval, rng, 3.0, np.zeros(3), min_elevation_deg=-10.0)
+        cams = sphere_views(num_train + num_eval, rng, 2.6, np.zeros(3), min_elevation_deg=-10.0)
         frames = [
             FrameSpec(frame_name("train" if i < num_train else "eval", i if i < num_train else i - num_train), "train" if i < num_train else "eval", make_camera(c, resolution, fov), [obj])
             for i, c in enumerate(cams)
