@@ -21,13 +21,37 @@ RES = 48
 
 
 def _camera(entry: dict) -> Camera:
-    return Camera(np.array(entry["transform_matrix"]), entry["fl_x"], entry["fl_y"], entry["cx"], entry["cy"], entry["w"], entry["h"])
+    return Camera(
+        np.array(entry["transform_matrix"]),
+        entry["fl_x"],
+        entry["fl_y"],
+        entry["cx"],
+        entry["cy"],
+        entry["w"],
+        entry["h"],
+    )
 
 
 @pytest.fixture(scope="module")
 def static_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("scenes") / "static"
-    assert main(["static", "--out", str(out), "--resolution", str(RES), "--num-train", "6", "--num-eval", "3", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "static",
+                "--out",
+                str(out),
+                "--resolution",
+                str(RES),
+                "--num-train",
+                "6",
+                "--num-eval",
+                "3",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -117,7 +141,11 @@ def test_render_matches_mask_definition():
 
 
 def _digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_deterministic_for_a_seed(tmp_path):
@@ -128,13 +156,31 @@ def test_deterministic_for_a_seed(tmp_path):
     a, b, c = _digest(tmp_path / "a"), _digest(tmp_path / "b"), _digest(tmp_path / "c")
     assert a == b
     assert a["transforms.json"] != c["transforms.json"]
-    exposures = {f["appearance"]["exposure"] for f in json.loads((tmp_path / "a" / "transforms.json").read_text())["frames"]}
+    exposures = {
+        f["appearance"]["exposure"] for f in json.loads((tmp_path / "a" / "transforms.json").read_text())["frames"]
+    }
     assert len(exposures) == 5
 
 
 def test_object_removal_background(tmp_path):
     out = tmp_path / "removal"
-    assert main(["object-removal", "--out", str(out), "--resolution", "32", "--num-train", "3", "--num-eval", "1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "object-removal",
+                "--out",
+                str(out),
+                "--resolution",
+                "32",
+                "--num-train",
+                "3",
+                "--num-eval",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     for f in json.loads((out / "transforms.json").read_text())["frames"]:
         mask = np.array(Image.open(out / f["foreground_mask_path"])) > 0
         full = np.asarray(Image.open(out / f["file_path"]))
@@ -179,7 +225,12 @@ def test_dnerf_parser_reads_dynamic(tmp_path):
     from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRFDataParserConfig
 
     out = tmp_path / "dyn"
-    assert main(["dynamic", "--out", str(out), "--resolution", "24", "--num-train", "5", "--num-eval", "2", "--no-progress"]) == 0
+    assert (
+        main(
+            ["dynamic", "--out", str(out), "--resolution", "24", "--num-train", "5", "--num-eval", "2", "--no-progress"]
+        )
+        == 0
+    )
     outputs = DNeRFDataParserConfig(data=out).setup().get_dataparser_outputs("train")
     times = outputs.cameras.times.reshape(-1).numpy()
     np.testing.assert_allclose(times, np.linspace(0, 1, 5), atol=1e-6)
@@ -196,7 +247,19 @@ def test_blender_parser_reads_collection(tmp_path):
     from nerfstudio.data.dataparsers.blender_dataparser import BlenderDataParserConfig
 
     out = tmp_path / "col"
-    args = ["collection", "--out", str(out), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4", "--num-eval", "2"]
+    args = [
+        "collection",
+        "--out",
+        str(out),
+        "--num-instances",
+        "3",
+        "--num-heldout",
+        "1",
+        "--num-train",
+        "4",
+        "--num-eval",
+        "2",
+    ]
     assert main(args + ["--resolution", "24", "--no-progress"]) == 0
     meta = json.loads((out / "collection.json").read_text())
     assert [i["split"] for i in meta["instances"]] == ["train", "train", "heldout"]
@@ -207,7 +270,25 @@ def test_blender_parser_reads_collection(tmp_path):
 
 def test_rerun_recording(tmp_path):
     rrd = tmp_path / "scene.rrd"
-    assert main(["static", "--out", str(tmp_path / "s"), "--resolution", "16", "--num-train", "2", "--num-eval", "1", "--rerun", str(rrd), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "static",
+                "--out",
+                str(tmp_path / "s"),
+                "--resolution",
+                "16",
+                "--num-train",
+                "2",
+                "--num-eval",
+                "1",
+                "--rerun",
+                str(rrd),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     data = rrd.read_bytes()
     assert len(data) > 1000 and data[:3] == b"RRF"
 

@@ -74,7 +74,9 @@ class Camera:
         return {"fl_x": self.fx, "fl_y": self.fy, "cx": self.cx, "cy": self.cy, "w": self.width, "h": self.height}
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]), roll: float = 0.0) -> np.ndarray:
+def look_at(
+    eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]), roll: float = 0.0
+) -> np.ndarray:
     """Camera-to-world (OpenGL axes) of a camera at ``eye`` looking at ``target``, rolled by ``roll`` radians."""
     eye = np.asarray(eye, np.float64)
     forward = np.asarray(target, np.float64) - eye
@@ -126,7 +128,7 @@ def handheld_arc(
     eyes = spherical(az, el, r, target)
     aims = target + wobble * rng.normal(0, 0.05 * radius, (n, 3))
     rolls = wobble * np.deg2rad(rng.normal(0, 2.0, n))
-    return [look_at(e, a, roll=ro) for e, a, ro in zip(eyes, aims, rolls)]
+    return [look_at(e, a, roll=ro) for e, a, ro in zip(eyes, aims, rolls, strict=True)]
 
 
 def sphere_views(

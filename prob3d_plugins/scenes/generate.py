@@ -97,7 +97,9 @@ class AppearanceOptions(SceneOptions):
     kind = "appearance"
 
     def specs(self) -> list[kinds.DatasetSpec]:
-        return kinds.appearance_scene(self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.strength)
+        return kinds.appearance_scene(
+            self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.strength
+        )
 
 
 @dataclass
@@ -107,7 +109,9 @@ class ObjectRemovalOptions(SceneOptions):
     kind = "object-removal"
 
     def specs(self) -> list[kinds.DatasetSpec]:
-        return kinds.object_removal_scene(self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed)
+        return kinds.object_removal_scene(
+            self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed
+        )
 
 
 @dataclass
@@ -144,7 +148,14 @@ class CollectionOptions(SceneOptions):
 
     def specs(self) -> list[kinds.DatasetSpec]:
         return kinds.collection_scene(
-            tuple(self.meshes), self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.num_instances, self.num_heldout
+            tuple(self.meshes),
+            self.resolution,
+            self.num_train,
+            self.num_eval,
+            self.fov,
+            self.seed,
+            self.num_instances,
+            self.num_heldout,
         )
 
 
@@ -178,4 +189,12 @@ def generate(options: SceneOptions) -> WriteStats:
                 "views_per_instance": {"train": options.num_train, "eval": options.num_eval},
             }
         }
-    return write_datasets(out, specs, manifest, overwrite=options.overwrite, rerun_path=options.rerun, extra_root_files=extra, progress=options.progress)
+    return write_datasets(
+        out,
+        specs,
+        manifest,
+        overwrite=options.overwrite,
+        rerun_path=options.rerun,
+        extra_root_files=extra,
+        progress=options.progress,
+    )

@@ -75,7 +75,9 @@ def room(rng: np.random.Generator) -> list[SceneObject]:
         (2 * ROOM_HALF, 2 * ROOM_HALF, 0),
         Material(kind="checker", color=np.array([0.85, 0.83, 0.78]), color2=np.array([0.33, 0.38, 0.48]), scale=0.4),
     )
-    wall_mat = Material(kind="procedural", color=np.array([0.75, 0.7, 0.6]), color2=np.array([0.2, 0.5, 0.6]), scale=0.9)
+    wall_mat = Material(
+        kind="procedural", color=np.array([0.75, 0.7, 0.6]), color2=np.array([0.2, 0.5, 0.6]), scale=0.9
+    )
     wall_x = primitive("box", "wall_x", (0.06, 2 * ROOM_HALF, 1.6), wall_mat, similarity((-ROOM_HALF - 0.03, 0, 0)))
     wall_y = primitive("box", "wall_y", (2 * ROOM_HALF, 0.06, 1.6), wall_mat, similarity((0, -ROOM_HALF - 0.03, 0)))
     jitter = rng.uniform(-0.1, 0.1, (3, 2))
@@ -103,7 +105,9 @@ def room(rng: np.random.Generator) -> list[SceneObject]:
     return [floor, wall_x, wall_y, box, ball, cyl]
 
 
-def two_captures(num_train: int, num_eval: int, rng: np.random.Generator, resolution: int, fov: float) -> tuple[list[Camera], list[Camera]]:
+def two_captures(
+    num_train: int, num_eval: int, rng: np.random.Generator, resolution: int, fov: float
+) -> tuple[list[Camera], list[Camera]]:
     """The Nerfbusters protocol's two videos.
 
     Training capture: a partial hand-held arc (azimuth -20..120 deg, elevation ~22 deg, radius 3).
@@ -152,14 +156,18 @@ def appearance_scene(
     return [spec]
 
 
-def object_removal_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int) -> list[DatasetSpec]:
+def object_removal_scene(
+    mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int
+) -> list[DatasetSpec]:
     """The static scene, plus per-frame renders of the same cameras without the foreground object."""
     (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
     spec.background_without_foreground = True
     return [spec]
 
 
-def dynamic_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int) -> list[DatasetSpec]:
+def dynamic_scene(
+    mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int
+) -> list[DatasetSpec]:
     """D-NeRF style: an object hopping around a circle, spinning and pulsing in size, over a static floor and box.
 
     Each training frame has its own time t = i / (N - 1) and its own random camera on the upper hemisphere
@@ -167,7 +175,10 @@ def dynamic_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov
     """
     rng = np.random.default_rng(seed)
     floor = primitive(
-        "plane", "floor", (2.4, 2.4, 0), Material(kind="checker", color=np.array([0.85, 0.83, 0.78]), color2=np.array([0.33, 0.38, 0.48]), scale=0.3)
+        "plane",
+        "floor",
+        (2.4, 2.4, 0),
+        Material(kind="checker", color=np.array([0.85, 0.83, 0.78]), color2=np.array([0.33, 0.38, 0.48]), scale=0.3),
     )
     block = primitive(
         "box",
@@ -194,11 +205,11 @@ def dynamic_scene(mesh: str, resolution: int, num_train: int, num_eval: int, fov
     eval_t = np.sort(rng.uniform(0.0, 1.0, num_eval))
     frames = [
         FrameSpec(frame_name("train", i), "train", make_camera(c, resolution, fov), objects_at(float(t)), time=float(t))
-        for i, (c, t) in enumerate(zip(train_c, train_t))
+        for i, (c, t) in enumerate(zip(train_c, train_t, strict=True))
     ]
     frames += [
         FrameSpec(frame_name("eval", i), "eval", make_camera(c, resolution, fov), objects_at(float(t)), time=float(t))
-        for i, (c, t) in enumerate(zip(eval_c, eval_t))
+        for i, (c, t) in enumerate(zip(eval_c, eval_t, strict=True))
     ]
     return [DatasetSpec("blender", frames, rgba=True, meta={"motion": "circle hop + spin + pulse"})]
 
@@ -238,10 +249,21 @@ def collection_scene(
             vertex_colors=base.material.vertex_colors,
             tint=np.ones(3) if base.material.kind == "procedural" else 0.5 + 0.5 * hue / hue.max(),
         )
-        obj = SceneObject(name, base.mesh, material, similarity((0, 0, -height / 2), yaw=float(rng.uniform(0, 2 * np.pi)), scale=height), True)
+        obj = SceneObject(
+            name,
+            base.mesh,
+            material,
+            similarity((0, 0, -height / 2), yaw=float(rng.uniform(0, 2 * np.pi)), scale=height),
+            True,
+        )
         cams = sphere_views(num_train + num_eval, rng, 2.6, np.zeros(3), min_elevation_deg=-10.0)
         frames = [
-            FrameSpec(frame_name("train" if i < num_train else "eval", i if i < num_train else i - num_train), "train" if i < num_train else "eval", make_camera(c, resolution, fov), [obj])
+            FrameSpec(
+                frame_name("train" if i < num_train else "eval", i if i < num_train else i - num_train),
+                "train" if i < num_train else "eval",
+                make_camera(c, resolution, fov),
+                [obj],
+            )
             for i, c in enumerate(cams)
         ]
         split = "heldout" if k >= num_instances - num_heldout else "train"

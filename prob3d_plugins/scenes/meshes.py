@@ -76,7 +76,9 @@ class Material:
             w = 2 * np.pi / self.scale
             p = local_points
             pattern = np.sin(w * p[:, 0]) * np.sin(w * p[:, 1] + 1.0) * np.sin(w * p[:, 2] + 2.0)
-            out = self.color[None] * (0.7 + 0.3 * pattern[:, None]) + 0.15 * (self.color2[None] - 0.3) * pattern[:, None]
+            out = (
+                self.color[None] * (0.7 + 0.3 * pattern[:, None]) + 0.15 * (self.color2[None] - 0.3) * pattern[:, None]
+            )
         else:
             out = np.broadcast_to(self.color[None], (len(faces), 3))
         return np.clip(out * self.tint[None], 0.0, 1.0)
@@ -220,14 +222,21 @@ def primitive(
     elif kind == "plane":
         ex = np.broadcast_to(np.asarray(size, np.float64), (3,))
         mesh = trimesh.Trimesh(
-            vertices=[[-ex[0] / 2, -ex[1] / 2, 0], [ex[0] / 2, -ex[1] / 2, 0], [ex[0] / 2, ex[1] / 2, 0], [-ex[0] / 2, ex[1] / 2, 0]],
+            vertices=[
+                [-ex[0] / 2, -ex[1] / 2, 0],
+                [ex[0] / 2, -ex[1] / 2, 0],
+                [ex[0] / 2, ex[1] / 2, 0],
+                [-ex[0] / 2, ex[1] / 2, 0],
+            ],
             faces=[[0, 1, 2], [0, 2, 3]],
             process=False,
         )
     else:
         raise SceneError(f"unknown primitive {kind!r}")
     mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    return SceneObject(name=name, mesh=mesh, material=material, pose=np.eye(4) if pose is None else pose, foreground=foreground)
+    return SceneObject(
+        name=name, mesh=mesh, material=material, pose=np.eye(4) if pose is None else pose, foreground=foreground
+    )
 
 
 def similarity(translation=(0.0, 0.0, 0.0), yaw: float = 0.0, scale: float = 1.0, axis=(0.0, 0.0, 1.0)) -> np.ndarray:

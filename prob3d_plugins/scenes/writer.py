@@ -76,7 +76,9 @@ def check_output(out: Path, manifest: dict, overwrite: bool) -> bool:
             return True
         if not overwrite:
             kind = old.get("kind") if isinstance(old, dict) else "unknown"
-            raise SceneError(f"{out} already holds a different dataset (kind={kind}); pass --overwrite or choose another --out")
+            raise SceneError(
+                f"{out} already holds a different dataset (kind={kind}); pass --overwrite or choose another --out"
+            )
         return False
     if not overwrite:
         raise SceneError(f"{out} is not empty and holds no prob3d dataset; choose another --out (or --overwrite)")
@@ -109,7 +111,11 @@ def write_datasets(
     start = time.perf_counter()
     try:
         with Progress(
-            TextColumn("[bold]rendering"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), disable=not progress
+            TextColumn("[bold]rendering"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            disable=not progress,
         ) as bar:
             task = bar.add_task("frames", total=total)
             for spec in specs:
@@ -200,7 +206,10 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
         entry["appearance"] = frame.appearance
     if spec.background_without_foreground:
         bg = render([o for o in frame.objects if not o.foreground], frame.camera, background=background)
-        for key, rel in (("background_file_path", f"backgrounds/{frame.name}.png"), ("background_depth_file_path", f"background_depths/{frame.name}.npy")):
+        for key, rel in (
+            ("background_file_path", f"backgrounds/{frame.name}.png"),
+            ("background_depth_file_path", f"background_depths/{frame.name}.npy"),
+        ):
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             entry[key] = rel
         _save_png(root / entry["background_file_path"], bg.rgb)
@@ -215,7 +224,16 @@ def _write_transforms(root: Path, spec: DatasetSpec, records: list[dict]) -> Non
     meta = {"prob3d": {**DEPTH_CONVENTION, **spec.meta}}
     if spec.layout == "nerfstudio":
         cam = spec.frames[0].camera
-        doc = {"camera_model": "OPENCV", **cam.to_json(), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, **meta, "frames": records}
+        doc = {
+            "camera_model": "OPENCV",
+            **cam.to_json(),
+            "k1": 0.0,
+            "k2": 0.0,
+            "p1": 0.0,
+            "p2": 0.0,
+            **meta,
+            "frames": records,
+        }
         (root / "transforms.json").write_text(json.dumps(doc, indent=2))
         return
     cam = spec.frames[0].camera
@@ -252,7 +270,13 @@ class RerunLog:
         self.rec.log(base, rr.Transform3D(translation=cam.c2w[:3, 3], mat3x3=cam.c2w[:3, :3]), static=True)
         self.rec.log(
             base + "/image",
-            rr.Pinhole(focal_length=[cam.fx, cam.fy], principal_point=[cam.cx, cam.cy], width=cam.width, height=cam.height, camera_xyz=rr.ViewCoordinates.RUB),
+            rr.Pinhole(
+                focal_length=[cam.fx, cam.fy],
+                principal_point=[cam.cx, cam.cy],
+                width=cam.width,
+                height=cam.height,
+                camera_xyz=rr.ViewCoordinates.RUB,
+            ),
             static=True,
         )
         self.rec.log(base + "/image/rgb", rr.Image((np.clip(rgb, 0, 1) * 255).astype(np.uint8)), static=True)
@@ -263,7 +287,9 @@ class RerunLog:
         depth[sl] = result.depth[sl]
         points = cam.backproject(depth).reshape(cam.height, cam.width, 3)[sl].reshape(-1, 3)[hit]
         colors = (rgb[sl].reshape(-1, 3)[hit] * 255).astype(np.uint8)
-        self.rec.log(f"world/points/{group + '/' if group else ''}{frame.name}", rr.Points3D(points, colors=colors, radii=0.005))
+        self.rec.log(
+            f"world/points/{group + '/' if group else ''}{frame.name}", rr.Points3D(points, colors=colors, radii=0.005)
+        )
 
     def close(self) -> None:
         """Flush and close the recording file."""

@@ -1,0 +1,15 @@
+"""DataParser specifications of prob3d, discovered by nerfstudio through the ``nerfstudio.dataparser_configs`` entry
+point group. Kept apart from the method configs (importing method configs during dataparser discovery is circular).
+Importing this module applies :mod:`prob3d_plugins.compat`."""
+
+from nerfstudio.plugins.registry_dataparser import DataParserSpecification
+
+from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+
+compat.apply()
+
+prob3d_scene_dataparser = DataParserSpecification(
+    config=Prob3dSceneDataParserConfig(),
+    description="prob3d-make-scene output (nerfstudio-data, eval by filename, exact depth/normals/masks)",
+)
