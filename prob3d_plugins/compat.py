@@ -4,10 +4,14 @@ How the fixes are applied
 -------------------------
 Every prob3d entry-point module runs ``from prob3d_plugins import compat; compat.apply()`` when it is imported.
 nerfstudio imports those modules from ``discover_methods()`` / ``discover_dataparsers()``, i.e. while
-``nerfstudio.configs.method_configs`` is being imported, so the fixes are in place before ``ns-train``,
-``ns-eval``, ``ns-render`` or the viewer parse their command line. ``apply()`` is idempotent: calling it again
-only re-scans for modules and configs that appeared since the last call. Call it yourself when you use
-nerfstudio as a library without going through the plugin registry.
+nerfstudio itself is still being imported (dataparser discovery starts inside
+``nerfstudio.data.datamanagers.base_datamanager``), so the fixes are in place before ``ns-train``, ``ns-eval``,
+``ns-render`` or the viewer parse their command line. Because of that, ``apply()`` never imports a nerfstudio
+module that may be half-initialised: it patches what is already defined and defers the rest (the
+``VanillaPipeline`` patch is made when the first LPIPS placeholder is built, which happens inside
+``VanillaPipeline.__init__``; ``MachineConfig`` instances created later go through the wrapped ``__init__``).
+``apply()`` is idempotent: calling it again only re-scans for modules and configs that appeared since the last
+call. Call it yourself when you use nerfstudio as a library without going through the plugin registry.
 
 The fixes
 ---------
@@ -32,9 +36,11 @@ The fixes
 ``device``
     ``MachineConfig.device_type`` defaults to ``"cuda"``, so ``ns-train <method>`` fails on a machine without
     CUDA. With the fix, a ``MachineConfig`` whose device is ``"cuda"`` becomes ``"cpu"`` (with one printed note)
-    when ``torch.cuda.is_available()`` is false; the configs already registered in
-    ``nerfstudio.configs.method_configs`` are updated too, which is what tyro uses as the CLI defaults.
-    With CUDA available nothing changes.
+    when ``torch.cuda.is_available()`` is false (checked at construction); the configs already registered in
+    ``nerfstudio.configs.method_configs`` are updated too, which is what tyro uses as the CLI defaults (so
+    ``ns-train nerfacto --help`` shows ``cpu``). An explicit ``--machine.device-type cuda`` is also turned into
+    ``cpu`` on such a machine. Configs loaded from a ``config.yml`` (``--load-config``) bypass ``__init__`` and are
+    not changed. With CUDA available nothing changes.
 
 Turning fixes off
 -----------------
@@ -193,6 +199,7 @@ _LPIPS_FALLBACK_URLS = {
 _LPIPS_NAME = "LearnedPerceptualImagePatchSimilarity"
 _REAL_LPIPS: type | None = None
 _WARNED_LPIPS: set = set()
+_LPIPS_ACTIVE = False
 
 
 class LPIPSUnavailableWarning(UserWarning):
@@ -302,6 +309,8 @@ def offline_lpips(*args: Any, **kwargs: Any) -> nn.Module:
     if lpips_available(net_type):
         return _real_lpips_class()(*args, **kwargs)
     _warn_lpips_missing(net_type)
+    if _LPIPS_ACTIVE:
+        _patch_pipeline_metrics()
     return LPIPSPlaceholder(*args, **kwargs)
 
 
@@ -337,23 +346,45 @@ def _rebind_lpips_names() -> None:
             setattr(module, _LPIPS_NAME, offline_lpips)
 
 
-def _fix_lpips() -> None:
-    try:
-        import torchmetrics.image.lpip  # noqa: F401
-    except ImportError:  # torchmetrics/torchvision missing: nothing to fix
-        return
-    _real_lpips_class()
-    _rebind_lpips_names()
-    from nerfstudio.pipelines.base_pipeline import VanillaPipeline
+def _loaded_attr(modname: str, attr: str) -> Any:
+    """Return ``attr`` of module ``modname`` if that module is imported and defines it (never imports anything).
 
+    ``apply()`` runs while nerfstudio is importing itself (plugin discovery starts inside
+    ``nerfstudio.data.datamanagers.base_datamanager``), so modules such as ``nerfstudio.pipelines.base_pipeline``
+    may be absent or half-initialised at that moment; importing them from here would be a circular import.
+    """
+    module = sys.modules.get(modname)
+    return getattr(module, attr, None) if module is not None else None
+
+
+def _patch_pipeline_metrics() -> bool:
+    """Make ``VanillaPipeline``'s evaluation methods drop LPIPS entries; returns whether the class was there."""
+    pipeline_cls = _loaded_attr("nerfstudio.pipelines.base_pipeline", "VanillaPipeline")
+    if not isinstance(pipeline_cls, type):
+        return False
     for name, returns_tuple in (
         ("get_eval_image_metrics_and_images", True),
         ("get_average_image_metrics", False),
         ("get_average_eval_image_metrics", False),
     ):
-        method = vars(VanillaPipeline).get(name)
+        method = vars(pipeline_cls).get(name)
         if method is not None and not getattr(method, _MARK, False):
-            setattr(VanillaPipeline, name, _wrap_dropping_lpips(method, returns_tuple))
+            setattr(pipeline_cls, name, _wrap_dropping_lpips(method, returns_tuple))
+    return True
+
+
+def _fix_lpips() -> None:
+    global _LPIPS_ACTIVE
+    try:
+        import torchmetrics.image.lpip  # noqa: F401  (torchmetrics never imports nerfstudio: safe at any time)
+    except ImportError:  # torchmetrics/torchvision missing: nothing to fix
+        return
+    _real_lpips_class()
+    _rebind_lpips_names()
+    _LPIPS_ACTIVE = True
+    # If VanillaPipeline is not defined yet, the patch happens when the first placeholder is built, which is inside
+    # VanillaPipeline.__init__ (model setup), so before any pipeline can report metrics.
+    _patch_pipeline_metrics()
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -375,18 +406,25 @@ def _cpu_fallback(machine: Any) -> None:
     machine.device_type = "cpu"
     if not _NOTED_CPU:
         _NOTED_CPU = True
-        from nerfstudio.utils.rich_utils import CONSOLE
-
-        CONSOLE.print(
-            f"[yellow]prob3d compat: CUDA is not available, using machine.device_type='cpu' "
-            f"(set {DISABLE_ENV_VAR}=device to keep 'cuda').[/yellow]"
+        note = (
+            "prob3d compat: CUDA is not available, using machine.device_type='cpu' "
+            f"(set {DISABLE_ENV_VAR}=device to keep 'cuda')."
         )
+        console = _loaded_attr("nerfstudio.utils.rich_utils", "CONSOLE")
+        if console is not None:
+            console.print(f"[yellow]{note}[/yellow]")
+        else:
+            warnings.warn(note, stacklevel=3)
 
 
 def _fix_device() -> None:
-    from nerfstudio.configs.base_config import MachineConfig
+    machine_cls = _loaded_attr("nerfstudio.configs.base_config", "MachineConfig")
+    if machine_cls is None and "nerfstudio.configs.base_config" not in sys.modules:
+        from nerfstudio.configs.base_config import MachineConfig as machine_cls
+    if not isinstance(machine_cls, type):  # half-initialised right now: the next apply() call patches it
+        return
 
-    init = MachineConfig.__init__
+    init = machine_cls.__init__
     if not getattr(init, _MARK, False):
 
         @functools.wraps(init)
@@ -395,14 +433,14 @@ def _fix_device() -> None:
             _cpu_fallback(self)
 
         setattr(__init__, _MARK, True)
-        MachineConfig.__init__ = __init__  # type: ignore[method-assign]
+        machine_cls.__init__ = __init__  # type: ignore[method-assign]
 
-    # Configs registered before apply() ran (tyro uses them as the CLI defaults); the module may be half-imported.
-    module = sys.modules.get("nerfstudio.configs.method_configs")
+    # Configs created before the wrapper existed (tyro uses them as the CLI defaults). The module may be
+    # half-initialised (or not imported) now; configs it creates later go through the wrapped __init__.
     for attr in ("method_configs", "all_methods"):
-        registry = getattr(module, attr, None) if module is not None else None
+        registry = _loaded_attr("nerfstudio.configs.method_configs", attr)
         if isinstance(registry, dict):
             for config in list(registry.values()):
                 machine = getattr(config, "machine", None)
-                if isinstance(machine, MachineConfig):
+                if isinstance(machine, machine_cls):
                     _cpu_fallback(machine)

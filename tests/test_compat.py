@@ -1,0 +1,518 @@
+"""Tests of :mod:`prob3d_plugins.compat` (CPU only, no network)."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import pickle
+import pickletools
+import socket
+import subprocess
+import sys
+import urllib.request
+import warnings
+import zipfile
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Iterator
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+from nerfstudio.configs.base_config import LocalWriterConfig, LoggingConfig, MachineConfig
+from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
+from nerfstudio.data.dataparsers.blender_dataparser import BlenderDataParserConfig
+from nerfstudio.data.scene_box import SceneBox
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.models.nerfacto import NerfactoModelConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+
+from prob3d_plugins import compat
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
+
+compat.apply()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# helpers and fixtures
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _block_network(mp: pytest.MonkeyPatch) -> list:
+    attempts: list = []
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        attempts.append(args)
+        raise OSError("network access blocked by test")
+
+    mp.setattr(socket.socket, "connect", refuse)
+    mp.setattr(socket, "create_connection", refuse)
+    mp.setattr(urllib.request, "urlopen", refuse)
+    mp.setattr(torch.hub, "urlopen", refuse)  # torch.hub binds urlopen at import
+    mp.setattr(torch.hub, "download_url_to_file", refuse)
+    return attempts
+
+
+@pytest.fixture
+def offline(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> SimpleNamespace:
+    """No network, an empty TORCH_HOME, and a fresh once-per-process LPIPS warning."""
+    attempts = _block_network(monkeypatch)
+    home = tmp_path / "torch_home"
+    monkeypatch.setenv("TORCH_HOME", str(home))
+    monkeypatch.setattr(compat, "_WARNED_LPIPS", set())
+    return SimpleNamespace(attempts=attempts, checkpoints=home / "hub" / "checkpoints")
+
+
+def _make_blender_scene(root: Path, size: int = 16) -> Path:
+    rng = np.random.default_rng(0)
+    (root / "imgs").mkdir(parents=True)
+    for split in ("train", "val", "test"):
+        frames = []
+        for i in range(2):
+            angle = 2 * np.pi * i / 2 + 0.3
+            pos = np.array([3 * np.cos(angle), 3 * np.sin(angle), 0.5])
+            z = pos / np.linalg.norm(pos)
+            x = np.cross([0.0, 0.0, 1.0], z)
+            x /= np.linalg.norm(x)
+            c2w = np.eye(4)
+            c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, np.cross(z, x), z, pos
+            img = (rng.random((size, size, 4)) * 255).astype(np.uint8)
+            img[..., 3] = 255
+            name = f"imgs/{split}_{i}"
+            imageio.imwrite(root / f"{name}.png", img)
+            frames.append({"file_path": f"./{name}", "transform_matrix": c2w.tolist()})
+        (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.8, "frames": frames}))
+    return root
+
+
+def _tiny_nerfacto(**overrides: Any) -> NerfactoModelConfig:
+    kwargs: dict = dict(
+        implementation="torch",
+        eval_num_rays_per_chunk=512,
+        num_proposal_samples_per_ray=(8, 8),
+        num_nerf_samples_per_ray=8,
+        hidden_dim=16,
+        hidden_dim_color=16,
+        num_levels=4,
+        log2_hashmap_size=10,
+    )
+    kwargs.update(overrides)
+    return NerfactoModelConfig(**kwargs)
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+    """Train nerfstudio's nerfacto for 2 iterations on CPU, offline, and return its config and checkpoint."""
+    from nerfstudio.scripts.train import train_loop
+
+    root = tmp_path_factory.mktemp("nerfacto_run")
+    data = _make_blender_scene(root / "data")
+    with pytest.MonkeyPatch.context() as mp:
+        _block_network(mp)
+        mp.setenv("TORCH_HOME", str(root / "torch_home"))
+        sched = {"optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15)}
+        config = TrainerConfig(
+            method_name="nerfacto",
+            experiment_name="exp",
+            output_dir=root / "outputs",
+            max_num_iterations=2,
+            steps_per_save=1000,
+            steps_per_eval_batch=1000,
+            steps_per_eval_image=1000,
+            steps_per_eval_all_images=100000,
+            mixed_precision=True,
+            vis="tensorboard",
+            machine=MachineConfig(device_type="cpu"),
+            logging=LoggingConfig(local_writer=LocalWriterConfig(enable=False)),
+            pipeline=VanillaPipelineConfig(
+                datamanager=VanillaDataManagerConfig(
+                    dataparser=BlenderDataParserConfig(data=data),
+                    train_num_rays_per_batch=64,
+                    eval_num_rays_per_batch=64,
+                ),
+                model=_tiny_nerfacto(),
+            ),
+            optimizers={
+                name: {**sched, "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=100)}
+                for name in ("proposal_networks", "fields", "camera_opt")
+            },
+        )
+        config.set_timestamp()
+        config.save_config()  # as ns-train does before training
+        train_loop(local_rank=0, world_size=0, config=config)
+    run_dir = config.get_base_dir()
+    (ckpt,) = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
+    return SimpleNamespace(config=run_dir / "config.yml", ckpt=ckpt, root=root)
+
+
+@contextlib.contextmanager
+def _without_allowlist() -> Iterator[None]:
+    saved = torch.serialization.get_safe_globals()
+    torch.serialization.clear_safe_globals()
+    try:
+        yield
+    finally:
+        torch.serialization.clear_safe_globals()
+        torch.serialization.add_safe_globals(saved)
+
+
+def _pickle_globals(ckpt: Path) -> set:
+    with zipfile.ZipFile(ckpt) as zf:
+        data = zf.read(next(n for n in zf.namelist() if n.endswith("data.pkl")))
+    ops = list(pickletools.genops(data))
+    names = set()
+    for i, (op, arg, _) in enumerate(ops):
+        if op.name == "GLOBAL":
+            names.add(arg.replace(" ", "."))
+        elif op.name == "STACK_GLOBAL":
+            names.add(f"{ops[i - 2][1]}.{ops[i - 1][1]}")
+    return names
+
+
+def _np1_scalar(*args: Any) -> None:  # pickled under this name, then renamed to numpy 1's name in the bytes
+    raise AssertionError("never called")
+
+
+class _Numpy1Scalar:
+    """Pickles like a numpy-1 float64 scalar (``numpy.core.multiarray.scalar``) once the bytes are renamed."""
+
+    def __init__(self, value: float) -> None:
+        self.value = np.float64(value)
+
+    def __reduce__(self) -> tuple:
+        return (_np1_scalar, (self.value.dtype, self.value.tobytes()))
+
+
+@pytest.fixture(scope="session")
+def both_names_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A legacy-format checkpoint holding numpy scalars under both the numpy-2 and the numpy-1 global names."""
+    path = tmp_path_factory.mktemp("ckpt") / "both_names.ckpt"
+    state = {
+        "step": 3,
+        "schedulers": {"fields": {"_last_lr": [np.float64(0.25)]}},
+        "optimizers": {"fields": {"param_groups": [{"lr": _Numpy1Scalar(0.75)}]}},
+        "w": torch.arange(4.0),
+    }
+    torch.save(state, path, _use_new_zipfile_serialization=False)  # protocol-2 GLOBAL opcodes, plain bytes
+    placeholder = f"{_np1_scalar.__module__}\n{_np1_scalar.__qualname__}\n".encode()
+    raw = path.read_bytes()
+    assert raw.count(placeholder) == 1
+    path.write_bytes(raw.replace(placeholder, b"numpy.core.multiarray\nscalar\n"))
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# (a) torch_load
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def test_real_checkpoint_needs_exactly_the_allowlisted_numpy_globals(trained_run: SimpleNamespace) -> None:
+    numpy_globals = {g for g in _pickle_globals(trained_run.ckpt) if g.startswith("numpy")}
+    assert numpy_globals == {"numpy._core.multiarray.scalar", "numpy.dtype"}
+    allowed = {name for entry in compat.torch_load_safe_globals() if isinstance(entry, tuple) for name in entry[1:]}
+    assert numpy_globals - {"numpy.dtype"} <= allowed
+    assert np.dtypes.Float64DType in compat.torch_load_safe_globals()  # BUILD of the float64 dtype needs it
+
+
+def test_real_checkpoint_loads_only_with_the_fix(trained_run: SimpleNamespace) -> None:
+    with _without_allowlist(), pytest.raises(pickle.UnpicklingError, match=r"numpy\._core\.multiarray\.scalar"):
+        torch.load(trained_run.ckpt, map_location="cpu")
+    compat.apply()
+    state = torch.load(trained_run.ckpt, map_location="cpu")
+    assert state["step"] == 1
+    assert set(state) == {"step", "pipeline", "optimizers", "schedulers", "scalers"}
+    last_lr = state["schedulers"]["fields"]["_last_lr"][0]
+    assert isinstance(last_lr, np.float64) and 0 < last_lr < 1e-2
+    assert any(k.startswith("_model.field") for k in state["pipeline"])
+
+
+def test_numpy1_and_numpy2_scalar_names_both_load(both_names_ckpt: Path) -> None:
+    raw = both_names_ckpt.read_bytes()
+    assert b"numpy._core.multiarray\nscalar" in raw and b"numpy.core.multiarray\nscalar" in raw
+    with _without_allowlist(), pytest.raises(pickle.UnpicklingError, match="numpy"):
+        torch.load(both_names_ckpt, map_location="cpu")
+    state = torch.load(both_names_ckpt, map_location="cpu")
+    new, old = state["schedulers"]["fields"]["_last_lr"][0], state["optimizers"]["fields"]["param_groups"][0]["lr"]
+    assert type(new) is np.float64 and new == 0.25
+    assert type(old) is np.float64 and old == 0.75
+    assert torch.equal(state["w"], torch.arange(4.0))
+
+
+class _Evil:
+    def __reduce__(self) -> tuple:
+        return (os.getcwd, ())
+
+
+def test_weights_only_is_still_enforced(tmp_path: Path) -> None:
+    path = tmp_path / "evil.ckpt"
+    torch.save({"step": 1, "x": _Evil()}, path)
+    with pytest.raises(pickle.UnpicklingError, match="getcwd"):
+        torch.load(path, map_location="cpu")
+
+
+def test_eval_setup_loads_real_checkpoint_and_drops_lpips(trained_run: SimpleNamespace, offline: Any) -> None:
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    def in_process_datamanager(config: TrainerConfig) -> TrainerConfig:
+        # eval_setup swaps in the registered nerfacto's ParallelDataManager (worker processes): keep it in-process
+        config.pipeline.datamanager._target = VanillaDataManager
+        return config
+
+    # eval_setup -> eval_load_checkpoint -> torch.load(path, map_location="cpu"), as in ns-eval / ns-render
+    config, pipeline, ckpt_path, step = eval_setup(trained_run.config, update_config_callback=in_process_datamanager)
+    assert ckpt_path == trained_run.ckpt and step == 1
+    assert isinstance(pipeline.model.lpips, compat.LPIPSPlaceholder)
+    reference = torch.load(trained_run.ckpt, map_location="cpu")["pipeline"]
+    for key, value in pipeline.state_dict().items():
+        if key in reference and key.startswith("_model.field"):
+            assert torch.equal(value, reference[key]), key
+
+    metrics, images = pipeline.get_eval_image_metrics_and_images(step=step)
+    assert "psnr" in metrics and "img" in images and not any("lpips" in k for k in metrics)
+    averaged = pipeline.get_average_eval_image_metrics(step=step, get_std=True)
+    assert math.isfinite(averaged["psnr"]) and "psnr_std" in averaged
+    assert not any("lpips" in k for k in averaged)
+    assert offline.attempts == []
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# (b) lpips
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _fake_eval_pipeline(model: Any, size: int = 64) -> SimpleNamespace:
+    """The attributes VanillaPipeline.get_eval_image_metrics_and_images uses, around a real model."""
+    gen = torch.Generator().manual_seed(0)
+    rand = lambda *shape: torch.rand(*shape, generator=gen)  # noqa: E731
+    outputs = {"rgb": rand(size, size, 3), "accumulation": rand(size, size, 1), "depth": rand(size, size, 1)}
+    outputs.update({f"prop_depth_{i}": rand(size, size, 1) for i in range(2)})
+    batch = {"image": rand(size, size, 3)}
+    camera = SimpleNamespace(height=torch.tensor([[size]]), width=torch.tensor([[size]]), size=1)
+    model.get_outputs_for_camera = lambda camera: outputs
+    return SimpleNamespace(
+        model=model,
+        datamanager=SimpleNamespace(next_eval_image=lambda step: (camera, batch)),
+        eval=lambda: None,
+        train=lambda: None,
+        outputs=outputs,
+        batch=batch,
+    )
+
+
+def test_nerfacto_builds_offline_with_one_warning_and_no_lpips_metric(offline: Any) -> None:
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        models = [NerfactoModelConfig(implementation="torch").setup(scene_box=scene_box, num_train_data=2)]
+        models.append(_tiny_nerfacto().setup(scene_box=scene_box, num_train_data=2))
+    lpips_warnings = [w for w in caught if issubclass(w.category, compat.LPIPSUnavailableWarning)]
+    assert len(lpips_warnings) == 1
+    message = str(lpips_warnings[0].message)
+    assert ALEXNET_FILE in message and str(offline.checkpoints) in message
+    assert f"https://download.pytorch.org/models/{ALEXNET_FILE}" in message
+    assert offline.attempts == [] and not offline.checkpoints.exists()
+    assert not compat.lpips_available()
+
+    model = models[1]
+    assert isinstance(model.lpips, compat.LPIPSPlaceholder)
+    fake = _fake_eval_pipeline(model)
+    raw_metrics, _ = model.get_image_metrics_and_images(fake.outputs, fake.batch)
+    assert math.isnan(raw_metrics["lpips"]) and math.isfinite(raw_metrics["psnr"])
+    metrics, _ = VanillaPipeline.get_eval_image_metrics_and_images(fake, step=0)  # type: ignore[arg-type]
+    assert "lpips" not in metrics and {"psnr", "ssim", "num_rays"} <= set(metrics)
+
+
+def _write_fake_alexnet(path: Path) -> None:
+    """Random AlexNet features; the classifier (unused by LPIPS) as stride-0 zeros to keep the file small."""
+    import torchvision
+
+    with torch.device("meta"):
+        shapes = {k: v.shape for k, v in torchvision.models.alexnet().state_dict().items()}
+    gen = torch.Generator().manual_seed(0)
+    state = {
+        k: torch.randn(shape, generator=gen) * 0.05 if k.startswith("features") else torch.zeros(1).expand(shape)
+        for k, shape in shapes.items()
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, path)
+
+
+def test_real_lpips_when_weights_are_cached(offline: Any) -> None:
+    from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+    weights = offline.checkpoints / ALEXNET_FILE
+    assert compat.lpips_weights_path("alex") == weights
+    _write_fake_alexnet(weights)
+    assert hashlib.sha256(weights.read_bytes()).hexdigest()[:8] != "7be5be79"  # torchvision does not re-check it
+    assert compat.lpips_available("alex") and not compat.lpips_available("vgg")
+
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = _tiny_nerfacto().setup(scene_box=scene_box, num_train_data=2)
+    assert not any(issubclass(w.category, compat.LPIPSUnavailableWarning) for w in caught)
+    real_cls = compat._real_lpips_class()
+    assert LearnedPerceptualImagePatchSimilarity is compat.offline_lpips and real_cls is not compat.offline_lpips
+    assert isinstance(model.lpips, real_cls)
+
+    fake = _fake_eval_pipeline(model)
+    metrics, _ = VanillaPipeline.get_eval_image_metrics_and_images(fake, step=0)  # type: ignore[arg-type]
+    assert math.isfinite(metrics["lpips"]) and metrics["lpips"] > 0
+    same = model.lpips(fake.batch["image"].permute(2, 0, 1)[None], fake.batch["image"].permute(2, 0, 1)[None])
+    assert abs(float(same)) < 1e-6
+    assert offline.attempts == []
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# (c) device
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def test_machine_config_falls_back_to_cpu_only_without_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert MachineConfig().device_type == compat.default_device_type()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert MachineConfig().device_type == "cpu" and compat.default_device_type() == "cpu"
+    assert MachineConfig(device_type="cuda").device_type == "cpu"
+    assert MachineConfig(device_type="mps").device_type == "mps"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert MachineConfig().device_type == "cuda" and compat.default_device_type() == "cuda"
+
+
+def test_registered_method_configs_and_cli_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    import tyro
+    from nerfstudio.configs import method_configs as mc
+
+    expected = compat.default_device_type()
+    assert {cfg.machine.device_type for cfg in mc.method_configs.values()} == {expected}
+    assert mc.all_methods["nerfacto"].machine.device_type == expected
+    cli_config = tyro.cli(mc.AnnotatedBaseConfigUnion, args=["nerfacto"])
+    assert cli_config.machine.device_type == expected
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    stale = TrainerConfig(method_name="stale")
+    stale.machine.device_type = "cuda"  # as if registered before the MachineConfig wrapper existed
+    monkeypatch.setitem(mc.method_configs, "prob3d-test-stale", stale)
+    compat.apply()
+    assert stale.machine.device_type == "cpu"
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# switches and idempotency
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        ("", set()),
+        ("0", set()),
+        ("all", {"torch_load", "lpips", "device"}),
+        ("1", {"torch_load", "lpips", "device"}),
+        ("lpips", {"lpips"}),
+        (" torch_load , device ", {"torch_load", "device"}),
+    ],
+)
+def test_disable_env_var_parsing(monkeypatch: pytest.MonkeyPatch, value: str, expected: set) -> None:
+    monkeypatch.setenv(compat.DISABLE_ENV_VAR, value)
+    assert compat.disabled_fixes() == expected
+
+
+@pytest.mark.parametrize("name", compat.FIX_NAMES)
+def test_env_var_skips_each_fix(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    called: list = []
+    for fix in compat.FIX_NAMES:
+        monkeypatch.setattr(compat, f"_fix_{fix}", lambda fix=fix: called.append(fix))
+    monkeypatch.setenv(compat.DISABLE_ENV_VAR, name)
+    result = compat.apply()
+    assert result == {fix: fix != name for fix in compat.FIX_NAMES}
+    assert sorted(called) == sorted(set(compat.FIX_NAMES) - {name})
+
+
+_PROBE = r"""
+import json, pickle, sys, torch
+from prob3d_plugins import compat
+compat.apply()  # before nerfstudio is imported: the pipeline patch must be deferred
+from nerfstudio.configs.base_config import MachineConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline
+import torchmetrics.image.lpip as lpip
+compat.offline_lpips(normalize=True)
+out = {"device": MachineConfig().device_type,
+       "lpips": lpip.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips,
+       "pipeline": getattr(VanillaPipeline.get_average_eval_image_metrics, "_prob3d_compat_patched", False)}
+for key, path in (("ckpt", sys.argv[1]), ("both_names", sys.argv[2])):
+    try:
+        torch.load(path, map_location="cpu")
+        out[key] = "ok"
+    except pickle.UnpicklingError as err:
+        out[key] = "numpy" if "numpy" in str(err) else str(err)
+print("RESULT" + json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU fallback")
+def test_env_var_in_fresh_processes(trained_run: SimpleNamespace, both_names_ckpt: Path, tmp_path: Path) -> None:
+    cases = {"all": None, "torch_load": None, "lpips,device": None}
+    procs = {}
+    for value in cases:
+        env = dict(os.environ, PROB3D_DISABLE_COMPAT=value, TORCH_HOME=str(tmp_path / "th"))
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")])
+        cmd = [sys.executable, "-c", _PROBE, str(trained_run.ckpt), str(both_names_ckpt)]
+        procs[value] = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for value, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 0, stderr[-2000:]
+        cases[value] = json.loads(next(line for line in stdout.splitlines() if line.startswith("RESULT"))[6:])
+    assert cases["all"] == {
+        "device": "cuda",
+        "lpips": False,
+        "pipeline": False,
+        "ckpt": "numpy",
+        "both_names": "numpy",
+    }
+    assert cases["torch_load"] == {
+        "device": "cpu",
+        "lpips": True,
+        "pipeline": True,
+        "ckpt": "numpy",
+        "both_names": "numpy",
+    }
+    assert cases["lpips,device"] == {
+        "device": "cuda",
+        "lpips": False,
+        "pipeline": False,
+        "ckpt": "ok",
+        "both_names": "ok",
+    }
+
+
+def test_apply_is_idempotent() -> None:
+    import torchmetrics.image
+    import torchmetrics.image.lpip
+
+    compat.apply()
+    names = ("get_eval_image_metrics_and_images", "get_average_image_metrics", "get_average_eval_image_metrics")
+    before = (
+        MachineConfig.__init__,
+        [vars(VanillaPipeline)[n] for n in names],
+        len(torch.serialization.get_safe_globals()),
+    )
+    assert compat.apply() == compat.apply() == {name: True for name in compat.FIX_NAMES}
+    after = (
+        MachineConfig.__init__,
+        [vars(VanillaPipeline)[n] for n in names],
+        len(torch.serialization.get_safe_globals()),
+    )
+    assert before == after
+    for func in [MachineConfig.__init__, *before[1]]:
+        assert getattr(func, compat._MARK) and not getattr(func.__wrapped__, compat._MARK, False)  # wrapped once
+    assert torchmetrics.image.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips
+    assert torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips
+    assert MachineConfig().device_type == compat.default_device_type()
