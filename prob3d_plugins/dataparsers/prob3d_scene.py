@@ -1,7 +1,8 @@
 """``prob3d-scene``: nerfstudio-data with the defaults our toy scenes need, plus their extra ground truth.
 
 Our scenes are ordinary nerfstudio-data folders, so ``nerfstudio-data --eval-mode filename
---depth-unit-scale-factor 1`` reads them too. This parser sets those two defaults and also passes the exact ground
+--depth-unit-scale-factor 1 --orientation-method none --center-method none`` reads them too. This parser sets
+those defaults (the poses are then only scaled to fit the unit box) and also passes the exact ground
 truth that nerfstudio-data ignores to the model through ``DataparserOutputs.metadata``:
 
 - ``normal_filenames``: world-space normals (``.npy``, in the scene's original world frame; rotate them by
@@ -39,6 +40,11 @@ class Prob3dSceneDataParserConfig(NerfstudioDataParserConfig):
     """Split by filename: ``frame_train_*`` trains, ``frame_eval_*`` (the second capture) evaluates."""
     depth_unit_scale_factor: float = 1.0
     """Our depths are stored in scene units, not millimetres."""
+    orientation_method: Literal["pca", "up", "vertical", "none"] = "none"
+    """Our worlds are already z-up; nerfstudio's "up" would tilt them by the cameras' mean up vector."""
+    center_method: Literal["poses", "focus", "none"] = "none"
+    """Our scenes are centred on the object; centring on the cameras of a one-sided capture would push the room out
+    of the scene box."""
 
 
 class Prob3dScene(Nerfstudio):

@@ -1,0 +1,128 @@
+"""Multiscale k-planes: C(d, 2) feature planes per scale, combined by Hadamard product (eq 5.2), concatenated over scales.
+
+For d = 3 these are tri-planes (xy, xz, yz); for d = 4 hex-planes (three space planes xy, xz, yz and three
+space-time planes xt, yt, zt). Only the spatial axes are multiscaled; the time resolution is the same at every scale
+(thesis sec. 5.2.2). Space planes are initialised U(0.1, 0.5) and planes that contain time to 1, so that at
+initialisation every point is static.
+
+Planes of one scale with the same shape live in one tensor ``[P, C, H, W]`` and are sampled with a single batched
+``grid_sample`` (bilinear, ``align_corners=True``, border padding) instead of one call per plane as in nerfstudio's
+``KPlanesEncoding`` (see ``benchmarks/kplanes_field_throughput.py``). The plane for the axis pair (a, b) has
+``W = res[a]`` and ``H = res[b]``, so on space-time planes time runs along H (dim -2) and space along W (dim -1).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Literal, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+Reduce = Literal["product", "sum"]
+
+
+class PlaneGroup(nn.Module):
+    """Planes of one scale that share a shape: ``planes[p]`` belongs to the axis pair ``pairs[p]``."""
+
+    def __init__(
+        self, pairs: Sequence[tuple[int, int]], shape: tuple[int, int], num_components: int, init: str
+    ) -> None:
+        super().__init__()
+        self.pairs = [tuple(p) for p in pairs]
+        data = torch.empty(len(self.pairs), num_components, shape[0], shape[1])
+        if init == "ones":
+            nn.init.ones_(data)
+        else:
+            nn.init.uniform_(data, 0.1, 0.5)
+        self.planes = nn.Parameter(data)
+        self.register_buffer("index", torch.tensor(self.pairs, dtype=torch.long), persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Features ``[P, N, C]`` of points ``x`` ``[N, d]`` in [-1, 1] on every plane of the group."""
+        coords = x[:, self.index].permute(1, 0, 2).unsqueeze(2)  # [P, N, 1, 2], (x -> W, y -> H)
+        feats = F.grid_sample(self.planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
+        return feats.squeeze(-1).permute(0, 2, 1)  # [P, N, C]
+
+
+class KPlanesEncoding(nn.Module):
+    """Multiscale k-planes encoding of points in [-1, 1]^d (d = 3 or 4, the last axis is time when d = 4).
+
+    Args:
+        resolution: base resolution per axis, e.g. ``(64, 64, 64)`` or ``(64, 64, 64, 25)``.
+        num_components: features per plane (M in the thesis).
+        multiscale: multipliers of the spatial resolution, one scale each, e.g. ``(1, 2, 4)``.
+        reduce: ``"product"`` (the Hadamard product of eq 5.2) or ``"sum"`` (the ablation of Table 5.1).
+    """
+
+    def __init__(
+        self,
+        resolution: Sequence[int],
+        num_components: int = 32,
+        multiscale: Sequence[int] = (1, 2, 4),
+        reduce: Reduce = "product",
+    ) -> None:
+        super().__init__()
+        self.dims = len(resolution)
+        if self.dims not in (3, 4):
+            raise ValueError(f"k-planes supports 3 or 4 dimensions, got resolution {tuple(resolution)}")
+        if reduce not in ("product", "sum"):
+            raise ValueError(f"reduce must be 'product' or 'sum', got {reduce!r}")
+        self.num_components = num_components
+        self.multiscale = tuple(multiscale)
+        self.reduce = reduce
+        self.base_resolution = tuple(int(r) for r in resolution)
+        pairs = list(itertools.combinations(range(self.dims), 2))
+        self.space_pairs = [p for p in pairs if 3 not in p]
+        self.time_pairs = [p for p in pairs if 3 in p]
+        self.scales = nn.ModuleList()
+        for s in self.multiscale:
+            res = [r * s for r in self.base_resolution[:3]] + list(self.base_resolution[3:])
+            groups = nn.ModuleDict()
+            groups["space"] = _grouped(self.space_pairs, res, num_components, "uniform")
+            if self.time_pairs:
+                groups["time"] = _grouped(self.time_pairs, res, num_components, "ones")
+            self.scales.append(groups)
+
+    @property
+    def out_dim(self) -> int:
+        """Feature length: ``num_components`` per scale."""
+        return self.num_components * len(self.multiscale)
+
+    def space_planes(self) -> list[Tensor]:
+        """Per scale, the ``[3, C, H, W]`` tensor of the space planes."""
+        return [g["space"].planes for g in self.scales]
+
+    def time_planes(self) -> list[Tensor]:
+        """Per scale, the ``[3, C, T, W]`` tensor of the space-time planes (empty list in 3D)."""
+        return [g["time"].planes for g in self.scales if "time" in g]
+
+    def forward(self, x: Tensor, static_only: bool = False) -> Tensor:
+        """Features ``[..., C * S]`` of points ``x`` ``[..., d]`` in [-1, 1].
+
+        With ``static_only`` the space-time planes are taken to be 1 (the static part of a dynamic scene).
+        """
+        shape = x.shape[:-1]
+        flat = x.reshape(-1, self.dims)
+        outs = []
+        for groups in self.scales:
+            per_plane = [groups["space"](flat)]
+            if "time" in groups and not static_only:
+                per_plane.append(groups["time"](flat))
+            feats = torch.cat(per_plane, dim=0)  # [P, N, C]
+            if self.reduce == "product":
+                outs.append(feats.prod(dim=0))
+            else:
+                outs.append(feats.sum(dim=0))
+        return torch.cat(outs, dim=-1).reshape(*shape, self.out_dim)
+
+
+def _grouped(pairs: list[tuple[int, int]], res: list[int], num_components: int, init: str) -> PlaneGroup:
+    """One group for planes of one shape; the space planes of a scale are square, the time planes T x R."""
+    shapes = {(res[b], res[a]) for a, b in pairs}
+    if len(shapes) != 1:
+        raise ValueError(
+            f"planes {pairs} must share a shape for grouping; got {sorted(shapes)} (use equal spatial resolutions)"
+        )
+    return PlaneGroup(pairs, shapes.pop(), num_components, init)

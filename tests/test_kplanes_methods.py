@@ -1,0 +1,177 @@
+"""K-Planes methods through nerfstudio's own machinery: registry, Trainer, ns-eval, bad input."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from nerfstudio.configs.method_configs import all_methods
+from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRFDataParserConfig
+from nerfstudio.engine.trainer import TrainerConfig
+
+from method_configs import kplanes as kp
+from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+from prob3d_plugins.models.kplanes import KPlanesModelConfig, time_plane_images
+from prob3d_plugins.scripts.make_scene import main as make_scene
+
+
+def test_methods_are_registered():
+    for name in (
+        "kplanes",
+        "kplanes-dynamic",
+        "kplanes-appearance",
+        "kplanes-small",
+        "kplanes-dynamic-small",
+        "kplanes-appearance-small",
+    ):
+        assert name in all_methods, name
+        assert isinstance(all_methods[name].pipeline.model, KPlanesModelConfig), name
+    assert all_methods["kplanes"].pipeline.model.grid_base_resolution == (128, 128, 128)
+    assert all_methods["kplanes-dynamic"].pipeline.model.multiscale_res == (1, 2, 4, 8)
+    assert all_methods["kplanes-appearance"].pipeline.model.appearance_embedding_dim == 32
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("kp_scenes")
+    out = {}
+    for kind in ("static", "dynamic", "appearance"):
+        out[kind] = root / kind
+        assert (
+            make_scene(
+                [
+                    kind,
+                    "--out",
+                    str(out[kind]),
+                    "--resolution",
+                    "24",
+                    "--num-train",
+                    "6",
+                    "--num-eval",
+                    "2",
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
+    return out
+
+
+def _tiny(config: TrainerConfig, data: Path, dataparser, out: Path, iterations: int) -> TrainerConfig:
+    config = copy.deepcopy(config)
+    config.pipeline.datamanager.dataparser = dataparser
+    config.pipeline.datamanager.data = data
+    config.pipeline.datamanager.train_num_rays_per_batch = 256
+    config.pipeline.datamanager.eval_num_rays_per_batch = 256
+    model = config.pipeline.model
+    model.grid_base_resolution = tuple(16 for _ in model.grid_base_resolution[:3])
+    model.proposal_net_args_list = [
+        {"num_output_coords": 4, "resolution": [16, 16, 16]},
+        {"num_output_coords": 4, "resolution": [32, 32, 32]},
+    ]
+    model.num_proposal_samples = (32, 16)
+    model.num_samples = 16
+    config.max_num_iterations = iterations
+    config.steps_per_save = iterations
+    config.steps_per_eval_batch = 10_000
+    config.steps_per_eval_image = 10_000
+    config.steps_per_eval_all_images = 10_000
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    config.output_dir = out
+    config.set_timestamp()
+    return config
+
+
+def _fixed_batch_loss(pipeline, batch_rays) -> float:
+    bundle, batch = batch_rays
+    pipeline.eval()
+    with torch.no_grad():
+        outputs = pipeline.model(bundle)
+        loss = pipeline.model.get_loss_dict(outputs, batch)["rgb"]
+    pipeline.train()
+    return float(loss)
+
+
+def test_static_training_lowers_loss_and_ns_eval_writes_psnr(scenes, tmp_path):
+    from nerfstudio.scripts.eval import ComputePSNR
+
+    config = _tiny(
+        kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=40
+    )
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    torch.manual_seed(0)
+    fixed = trainer.pipeline.datamanager.next_train(0)
+    before = _fixed_batch_loss(trainer.pipeline, fixed)
+    trainer.train()
+    after = _fixed_batch_loss(trainer.pipeline, fixed)
+    assert after < 0.7 * before, (before, after)
+    config.save_config()  # ns-train does this in its main()
+    config_path = config.get_base_dir() / "config.yml"
+    assert config_path.is_file()
+    out_json = tmp_path / "eval.json"
+    ComputePSNR(load_config=config_path, output_path=out_json).main()
+    results = json.loads(out_json.read_text())
+    assert results["method_name"] == "kplanes-small"
+    assert 5.0 < results["results"]["psnr"] < 60.0
+    assert "psnr_std" in results["results"] and "ssim" in results["results"]
+
+
+@pytest.mark.parametrize("decoder", ["explicit", "hybrid"])
+def test_decoders_train(scenes, tmp_path, decoder):
+    config = _tiny(
+        kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=3
+    )
+    config.pipeline.model.decoder = decoder
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    assert (config.get_checkpoint_dir() / "step-000000002.ckpt").is_file()
+
+
+def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes, tmp_path):
+    config = _tiny(
+        kp.kplanes_dynamic_small_method.config, scenes["dynamic"], DNeRFDataParserConfig(), tmp_path, iterations=3
+    )
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    model = trainer.pipeline.model
+    assert model.time_resolution == 3  # 6 distinct training times -> T = 3
+    assert model.field.encoding.time_planes()[0].shape[-2] == 3
+    trainer.train()
+    camera = trainer.pipeline.datamanager.eval_dataset.cameras[0:1]
+    model.eval()
+    outputs = model.get_outputs_for_camera(camera)
+    assert outputs["rgb_static"].shape == outputs["rgb"].shape == (24, 24, 3)
+    assert torch.all(outputs["rgb_dynamic_residual"] >= 0)
+    images = time_plane_images(model)
+    assert set(images) == {"xt", "yt", "zt"} and images["xt"].shape[0] == 3
+
+
+def test_dynamic_method_on_static_data_errors(scenes, tmp_path):
+    config = _tiny(
+        kp.kplanes_dynamic_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=2
+    )
+    trainer = config.setup(local_rank=0, world_size=1)
+    with pytest.raises(ValueError, match="needs data with per-frame times"):
+        trainer.setup()
+
+
+def test_appearance_training(scenes, tmp_path):
+    config = _tiny(
+        kp.kplanes_appearance_small_method.config,
+        scenes["appearance"],
+        Prob3dSceneDataParserConfig(),
+        tmp_path,
+        iterations=3,
+    )
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    field = trainer.pipeline.model.field
+    assert field.appearance_embedding.weight.shape == (6, 32)
+    assert trainer.pipeline.model.config.is_contracted
