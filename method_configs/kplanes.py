@@ -23,6 +23,7 @@ from prob3d_plugins import compat
 from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManagerConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
 from prob3d_plugins.models.kplanes import KPlanesModelConfig
+from prob3d_plugins.pipelines.appearance_eval import AppearanceEvalPipelineConfig
 
 compat.apply()
 
@@ -71,6 +72,7 @@ def _trainer(
     lr: float = 0.01,
     camera_res_scale_factor: float = 1.0,
     small: bool = False,
+    pipeline: type[VanillaPipelineConfig] = VanillaPipelineConfig,
 ) -> TrainerConfig:
     """A TrainerConfig for one K-Planes method."""
     return TrainerConfig(
@@ -82,7 +84,7 @@ def _trainer(
         max_num_iterations=iterations + 1 if not small else iterations,
         mixed_precision=not small,
         save_only_latest_checkpoint=True,
-        pipeline=VanillaPipelineConfig(
+        pipeline=pipeline(
             datamanager=CameraMetadataDataManagerConfig(
                 dataparser=dataparser,
                 train_num_rays_per_batch=rays,
@@ -172,7 +174,12 @@ kplanes_dynamic_method = MethodSpecification(
 )
 kplanes_appearance_method = MethodSpecification(
     config=_trainer(
-        "kplanes-appearance", appearance_model(), PhototourismDataParserConfig(), iterations=30000, rays=4096
+        "kplanes-appearance",
+        appearance_model(),
+        PhototourismDataParserConfig(),
+        iterations=30000,
+        rays=4096,
+        pipeline=AppearanceEvalPipelineConfig,
     ),
     description="K-Planes with scene contraction and per-image appearance codes (Phototourism)",
 )
@@ -201,6 +208,7 @@ kplanes_appearance_small_method = MethodSpecification(
         iterations=1000,
         rays=1024,
         small=True,
+        pipeline=AppearanceEvalPipelineConfig,
     ),
     description="K-Planes appearance CPU preset for prob3d-make-scene appearance scenes",
 )

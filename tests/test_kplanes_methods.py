@@ -151,6 +151,15 @@ def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes
     images = time_plane_images(model)
     assert set(images) == {"xt", "yt", "zt"} and images["xt"].shape[0] == 3
 
+    from prob3d_plugins.scripts.kplanes_cli import Decompose, TimePlanes, decompose, save_time_planes
+
+    config.save_config()
+    config_path = config.get_base_dir() / "config.yml"
+    pngs = save_time_planes(TimePlanes(load_config=config_path, out=tmp_path / "tp"))
+    assert len(pngs) == 3 * len(config.pipeline.model.multiscale_res) and all(p.is_file() for p in pngs)
+    parts = decompose(Decompose(load_config=config_path, out=tmp_path / "dec", max_images=1))
+    assert sorted(p.name for p in parts) == ["0000_rgb.png", "0000_rgb_dynamic_residual.png", "0000_rgb_static.png"]
+
 
 def test_dynamic_method_on_static_data_errors(scenes, tmp_path):
     config = _tiny(
@@ -175,3 +184,55 @@ def test_appearance_training(scenes, tmp_path):
     field = trainer.pipeline.model.field
     assert field.appearance_embedding.weight.shape == (6, 32)
     assert trainer.pipeline.model.config.is_contracted
+
+
+def test_left_half_appearance_protocol_fits_the_test_exposure(scenes, tmp_path):
+    """The test image's code is fitted on its left half: it lowers the left-half error against the mean code."""
+    config = _tiny(
+        kp.kplanes_appearance_small_method.config,
+        scenes["appearance"],
+        Prob3dSceneDataParserConfig(),
+        tmp_path,
+        iterations=15,
+    )
+    config.pipeline.appearance_steps = 10
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    pipeline = trainer.pipeline
+    fitted = pipeline.get_average_eval_image_metrics(get_std=True)
+    assert set(fitted) >= {"psnr", "psnr_std", "ssim"} and "lpips" not in fitted
+
+    camera, batch = next(iter(pipeline.datamanager.fixed_indices_eval_dataloader))
+    image = batch["image"][..., :3]
+    half = image.shape[1] // 2
+    model = pipeline.model
+    model.zero_grad(set_to_none=True)
+    code = pipeline.fit_appearance(camera, batch["image"])
+    assert code.shape == (32,)
+    assert all(p.grad is None for p in model.parameters())  # the model stays frozen
+
+    def left_mse(test_code):
+        model.eval()
+        model.field.set_test_appearance(test_code)
+        with torch.no_grad():
+            rgb = model.get_outputs_for_camera(camera)["rgb"]
+        model.field.set_test_appearance(None)
+        return float(((rgb[:, :half] - image[:, :half]) ** 2).mean())
+
+    assert left_mse(code) < left_mse(None)
+
+
+def test_unbounded_data_without_contraction_warns(scenes, tmp_path, capsys):
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    # nerfstudio-data scales the cameras into the unit box, as for a real (unbounded) capture
+    parser = NerfstudioDataParserConfig(eval_mode="filename")
+    config = _tiny(kp.kplanes_small_method.config, scenes["static"], parser, tmp_path, iterations=1)
+    config.setup(local_rank=0, world_size=1).setup()
+    assert "--pipeline.model.is-contracted True" in capsys.readouterr().out.replace("\n", "")
+    ours = _tiny(
+        kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=1
+    )
+    ours.setup(local_rank=0, world_size=1).setup()
+    assert "is-contracted" not in capsys.readouterr().out

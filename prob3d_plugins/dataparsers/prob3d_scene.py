@@ -9,7 +9,8 @@ truth that nerfstudio-data ignores to the model through ``DataparserOutputs.meta
   ``dataparser_transform[:3, :3]`` to get the parser's frame);
 - ``foreground_mask_filenames``: foreground masks (``.png``; *not* a sampling mask);
 - ``background_filenames`` / ``background_depth_filenames``: object-removal ground truth, when present;
-- ``depth_convention``: ``"z"`` (depth along the optical axis, in scene units, 0 = no surface).
+- ``depth_convention``: ``"z"`` (depth along the optical axis, in scene units, 0 = no surface);
+- ``bounded_scene``: True: every surface of a toy scene lies inside the unit scene box, cameras included.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ class Prob3dScene(Nerfstudio):
         root = self.config.data if self.config.data.is_dir() else self.config.data.parent
         meta_path = self.config.data if self.config.data.suffix == ".json" else root / "transforms.json"
         frames = {Path(f["file_path"]).name: f for f in json.loads(meta_path.read_text())["frames"]}
-        extra: dict = {"depth_convention": "z"}
+        extra: dict = {"depth_convention": "z", "bounded_scene": True}
         for key, name in EXTRA_KEYS.items():
             entries = [frames.get(p.name, {}).get(key) for p in outputs.image_filenames]
             if all(e is not None for e in entries):

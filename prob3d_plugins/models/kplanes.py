@@ -131,6 +131,7 @@ class KPlanesModel(Model):
         elif len(resolution) != 3:
             raise ValueError("a static k-planes model takes a 3-entry grid_base_resolution; set dynamic=True for 4D")
         self.time_resolution = resolution[3] if cfg.dynamic else None
+        self._check_bounds(metadata)
         spatial = SceneContraction(order=float("inf")) if cfg.is_contracted else None
         aabb = self.scene_box.aabb
         self.field = KPlanesField(
@@ -183,6 +184,20 @@ class KPlanesModel(Model):
         self.ssim = structural_similarity_index_measure
         self.lpips = compat.offline_lpips(normalize=True)
         self.lpips_available = compat.lpips_available()
+
+    def _check_bounds(self, metadata: dict) -> None:
+        """Warn when the data looks unbounded (cameras inside the scene box) but the scene is not contracted."""
+        origins = metadata.get("train_camera_origins")
+        if self.config.is_contracted or origins is None or metadata.get("bounded_scene", False):
+            return
+        aabb = self.scene_box.aabb.to(origins)
+        inside = ((origins > aabb[0]) & (origins < aabb[1])).all(dim=-1).float().mean()
+        if inside >= 0.5:
+            CONSOLE.print(
+                f"[yellow]k-planes: {100 * float(inside):.0f}% of the training cameras lie inside the scene box, so the "
+                "scene probably extends beyond it (unbounded capture); without contraction that content is lost. "
+                "Use --pipeline.model.is-contracted True."
+            )
 
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
         return {"proposal_networks": list(self.proposal_networks.parameters()), "fields": list(self.field.parameters())}
