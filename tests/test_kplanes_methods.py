@@ -236,3 +236,21 @@ def test_unbounded_data_without_contraction_warns(scenes, tmp_path, capsys):
     )
     ours.setup(local_rank=0, world_size=1).setup()
     assert "is-contracted" not in capsys.readouterr().out
+
+
+def test_appearance_method_on_phototourism_data(scenes, tmp_path):
+    from nerfstudio.data.dataparsers.phototourism_dataparser import PhototourismDataParserConfig
+
+    config = _tiny(
+        kp.kplanes_appearance_small_method.config,
+        scenes["appearance"],
+        PhototourismDataParserConfig(),
+        tmp_path,
+        iterations=2,
+    )
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    assert trainer.pipeline.model.field.appearance_embedding.weight.shape[0] == len(
+        trainer.pipeline.datamanager.train_dataset
+    )

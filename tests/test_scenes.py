@@ -352,3 +352,37 @@ def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
         gen.generate(gen.StaticOptions(out=out, resolution=16, num_train=4, num_eval=2, progress=False))
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_phototourism_parser_reads_the_appearance_scene(tmp_path):
+    from nerfstudio.data.dataparsers.phototourism_dataparser import PhototourismDataParserConfig
+
+    out = tmp_path / "app"
+    assert (
+        main(
+            [
+                "appearance",
+                "--out",
+                str(out),
+                "--resolution",
+                "24",
+                "--num-train",
+                "8",
+                "--num-eval",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    parser = PhototourismDataParserConfig(
+        data=out, auto_scale_poses=False, orientation_method="none", center_method="none", scale_factor=1.0
+    )
+    outputs = parser.setup().get_dataparser_outputs("train")
+    assert len(outputs.image_filenames) == 9  # nerfstudio's own 0.9 split of all 10 images
+    assert all(p.is_file() for p in outputs.image_filenames)
+    # the COLMAP round trip gives back our camera-to-world poses
+    frames = json.loads((out / "transforms.json").read_text())["frames"]
+    by_name = {Path(f["file_path"]).name: np.array(f["transform_matrix"]) for f in frames}
+    for k, path in enumerate(outputs.image_filenames):
+        np.testing.assert_allclose(outputs.cameras.camera_to_worlds[k].numpy(), by_name[path.name][:3], atol=1e-5)

@@ -52,6 +52,9 @@ class DatasetSpec:
     """Write RGBA images whose alpha marks the hit pixels (Blender/SRN style)."""
     meta: dict = field(default_factory=dict)
     """Extra metadata stored in the transforms file under ``prob3d``."""
+    colmap: bool = False
+    """Also write the poses as a COLMAP model in the Phototourism layout (``dense/sparse/*.bin`` and
+    ``dense/images``), which nerfstudio's ``phototourism-data`` reads."""
 
 
 def frame_name(split: Split, index: int) -> str:
@@ -142,7 +145,8 @@ def appearance_scene(
 ) -> list[DatasetSpec]:
     """The static scene with a per-image exposure, white balance and tint (Phototourism-like).
 
-    Image = clip(render * exposure * white_balance + tint). ``strength`` scales all three changes.
+    Image = clip(render * exposure * white_balance + tint). ``strength`` scales all three changes. Besides the
+    nerfstudio layout, the poses are written as a COLMAP model in the Phototourism layout.
     """
     (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
     rng = np.random.default_rng(seed + 1)
@@ -153,6 +157,7 @@ def appearance_scene(
             "white_balance": (wb / wb.mean()).tolist(),
             "tint": (strength * rng.uniform(-0.04, 0.04, 3)).tolist(),
         }
+    spec.colmap = True
     return [spec]
 
 

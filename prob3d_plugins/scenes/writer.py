@@ -222,6 +222,8 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
 def _write_transforms(root: Path, spec: DatasetSpec, records: list[dict]) -> None:
     """Write ``transforms.json`` (nerfstudio layout) or ``transforms_{train,val,test}.json`` (Blender layout)."""
     meta = {"prob3d": {**DEPTH_CONVENTION, **spec.meta}}
+    if spec.colmap:
+        _write_colmap(root, spec, records)
     if spec.layout == "nerfstudio":
         cam = spec.frames[0].camera
         doc = {
@@ -243,6 +245,38 @@ def _write_transforms(root: Path, spec: DatasetSpec, records: list[dict]) -> Non
     for split, frames in (("train", train), ("val", test), ("test", test)):
         doc = {"camera_angle_x": camera_angle_x, **meta, "frames": frames}
         (root / f"transforms_{split}.json").write_text(json.dumps(doc, indent=2))
+
+
+def _write_colmap(root: Path, spec: DatasetSpec, records: list[dict]) -> None:
+    """The Phototourism layout: a COLMAP model (one PINHOLE camera per image, world-to-camera OpenCV poses) in
+    ``dense/sparse`` and ``dense/images`` linking to ``images``. Its train/test split is nerfstudio's own
+    (``train_split_fraction``), not our capture split."""
+    from nerfstudio.data.utils.colmap_parsing_utils import Camera as ColmapCamera
+    from nerfstudio.data.utils.colmap_parsing_utils import Image as ColmapImage
+    from nerfstudio.data.utils.colmap_parsing_utils import rotmat2qvec, write_cameras_binary, write_images_binary
+
+    sparse = root / "dense" / "sparse"
+    sparse.mkdir(parents=True)
+    (root / "dense" / "images").symlink_to(Path("..") / "images", target_is_directory=True)
+    cameras, images = {}, {}
+    for i, (frame, record) in enumerate(zip(spec.frames, records, strict=True), start=1):
+        cam = frame.camera
+        cameras[i] = ColmapCamera(
+            id=i, model="PINHOLE", width=cam.width, height=cam.height, params=np.array([cam.fx, cam.fy, cam.cx, cam.cy])
+        )
+        c2w = cam.c2w @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL -> OpenCV axes
+        w2c = np.linalg.inv(c2w)
+        images[i] = ColmapImage(
+            id=i,
+            qvec=rotmat2qvec(w2c[:3, :3]),
+            tvec=w2c[:3, 3],
+            camera_id=i,
+            name=Path(record["file_path"]).name,
+            xys=np.zeros((0, 2)),
+            point3D_ids=np.zeros(0, dtype=np.int64),
+        )
+    write_cameras_binary(cameras, sparse / "cameras.bin")
+    write_images_binary(images, sparse / "images.bin")
 
 
 class RerunLog:
