@@ -111,6 +111,7 @@ def _small(model: KPlanesModelConfig, dynamic: bool = False) -> KPlanesModelConf
         {"num_output_coords": 8, "resolution": [32, 32, 32]},
         {"num_output_coords": 8, "resolution": [64, 64, 64]},
     ]
+    model.explicit_layers = 1
     model.proposal_warmup = 200
     model.proposal_weights_anneal_max_num_iters = 100
     model.eval_num_rays_per_chunk = 4096
@@ -119,7 +120,9 @@ def _small(model: KPlanesModelConfig, dynamic: bool = False) -> KPlanesModelConf
 
 def static_model(small: bool = False) -> KPlanesModelConfig:
     """``kplanes``: NeRF-synthetic hybrid, 32 features, base 128, scales [1, 2, 4]."""
-    model = KPlanesModelConfig(loss_coefficients=dict(STATIC_LOSSES), eval_num_rays_per_chunk=1 << 15)
+    model = KPlanesModelConfig(
+        loss_coefficients=dict(STATIC_LOSSES), explicit_layers=4, eval_num_rays_per_chunk=1 << 15
+    )
     return _small(model) if small else model
 
 
@@ -129,6 +132,7 @@ def dynamic_model(small: bool = False) -> KPlanesModelConfig:
         dynamic=True,
         grid_base_resolution=(64, 64, 64),
         multiscale_res=(1, 2, 4, 8),
+        explicit_layers=4,
         loss_coefficients=dict(DYNAMIC_LOSSES),
         eval_num_rays_per_chunk=1 << 15,
     )
