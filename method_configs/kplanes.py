@@ -4,6 +4,8 @@
 Regulariser weights are the paper's converted to our mean normalisation (``prob3d_plugins/losses/kplanes_losses.py``):
 the original sums TV over scales x planes (x2: it also runs over all planes again), so e.g. NeRF-synthetic TV 1e-4
 becomes ~3.6e-3 here, D-NeRF TV 1e-4 -> ~7.2e-3, time smoothness 1e-2 -> 0.12 and L1-time 1e-4 -> 1.2e-3.
+``kplanes`` reads Blender data with ``alpha_color=None`` so that it trains on random backgrounds against the RGBA
+ground truth and evaluates on white, as the reference does (nerfstudio's blender-data composites on white first).
 Importing this module applies :mod:`prob3d_plugins.compat`.
 """
 
@@ -162,7 +164,7 @@ def appearance_model(small: bool = False) -> KPlanesModelConfig:
 
 
 kplanes_method = MethodSpecification(
-    config=_trainer("kplanes", static_model(), BlenderDataParserConfig(), iterations=30000, rays=4096),
+    config=_trainer("kplanes", static_model(), BlenderDataParserConfig(alpha_color=None), iterations=30000, rays=4096),
     description="K-Planes (static tri-planes, hybrid decoder; --pipeline.model.decoder explicit for the linear colour basis)",
 )
 kplanes_dynamic_method = MethodSpecification(

@@ -254,3 +254,46 @@ def test_appearance_method_on_phototourism_data(scenes, tmp_path):
     assert trainer.pipeline.model.field.appearance_embedding.weight.shape[0] == len(
         trainer.pipeline.datamanager.train_dataset
     )
+
+
+def test_rgba_blender_data_trains_on_random_background_and_evaluates_on_white(tmp_path):
+    from nerfstudio.data.dataparsers.blender_dataparser import BlenderDataParserConfig
+
+    out = tmp_path / "col"
+    args = [
+        "collection",
+        "--out",
+        str(out),
+        "--num-instances",
+        "1",
+        "--num-heldout",
+        "0",
+        "--num-train",
+        "4",
+        "--num-eval",
+        "1",
+    ]
+    assert make_scene(args + ["--resolution", "24", "--no-progress"]) == 0
+    config = _tiny(
+        kp.kplanes_method.config,
+        out / "instance_00000",
+        BlenderDataParserConfig(alpha_color=None),
+        tmp_path,
+        iterations=2,
+    )
+    config.pipeline.model.multiscale_res = (1,)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    pipeline = trainer.pipeline
+    assert pipeline.datamanager.train_dataset[0]["image"].shape[-1] == 4
+    trainer.train()
+    model = pipeline.model
+    bundle, batch = pipeline.datamanager.next_train(0)
+    model.train()
+    outputs = model(bundle)
+    losses = [
+        float(model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))["rgb"]) for _ in range(2)
+    ]
+    assert losses[0] != losses[1]  # a fresh random background each time
+    metrics = pipeline.get_average_eval_image_metrics()
+    assert model.renderer_rgb.background_color == "white" and metrics["psnr"] > 0

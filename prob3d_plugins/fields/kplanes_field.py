@@ -31,6 +31,7 @@ from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.field_components.mlp import MLP
 from nerfstudio.field_components.spatial_distortions import SpatialDistortion
 from nerfstudio.fields.base_field import Field
+from nerfstudio.utils.external import TCNN_EXISTS
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor, nn
 
@@ -38,6 +39,39 @@ from prob3d_plugins.fields.kplanes_encoding import KPlanesEncoding, Reduce
 
 Decoder = Literal["explicit", "hybrid"]
 Implementation = Literal["tcnn", "torch"]
+
+
+def decoder_mlp(
+    in_dim: int,
+    num_layers: int,
+    width: int,
+    out_dim: int,
+    out_activation: Optional[nn.Module] = None,
+    implementation: Implementation = "torch",
+) -> nn.Module:
+    """A ReLU MLP with ``num_layers`` linear layers and **no biases**, as tinycudann's fully fused MLPs that the
+    reference uses. (With biases and features that start tiny, the Hadamard product of three U(0.1, 0.5) planes,
+    the output bias alone can switch the density off everywhere and training on object scenes collapses to an
+    empty volume.) Uses nerfstudio's tcnn MLP when ``implementation == "tcnn"`` and tinycudann is installed."""
+    if implementation == "tcnn" and TCNN_EXISTS:
+        return MLP(
+            in_dim,
+            num_layers,
+            width,
+            out_dim,
+            activation=nn.ReLU(),
+            out_activation=out_activation,
+            implementation="tcnn",
+        )
+    layers: list[nn.Module] = []
+    dims = [in_dim] + [width] * (num_layers - 1) + [out_dim]
+    for i in range(num_layers):
+        layers.append(nn.Linear(dims[i], dims[i + 1], bias=False))
+        if i < num_layers - 1:
+            layers.append(nn.ReLU())
+    if out_activation is not None:
+        layers.append(out_activation)
+    return nn.Sequential(*layers)
 
 
 def kplanes_inputs(
@@ -99,27 +133,14 @@ class KPlanesField(Field):
         self._warned_unseen = False
         dir_dim = self.direction_encoding.get_out_dim()
         if decoder == "hybrid":
-            self.sigma_net = MLP(
-                feat, 2, hidden_dim, geo_feat_dim + 1, activation=nn.ReLU(), implementation=implementation
-            )
-            self.color_net = MLP(
-                dir_dim + geo_feat_dim + appearance_dim,
-                3,
-                hidden_dim_color,
-                3,
-                activation=nn.ReLU(),
-                out_activation=nn.Sigmoid(),
-                implementation=implementation,
+            self.sigma_net = decoder_mlp(feat, 2, hidden_dim, geo_feat_dim + 1, implementation=implementation)
+            self.color_net = decoder_mlp(
+                dir_dim + geo_feat_dim + appearance_dim, 3, hidden_dim_color, 3, nn.Sigmoid(), implementation
             )
         elif decoder == "explicit":
             self.sigma_basis = nn.Linear(feat, 1, bias=False)
-            self.color_basis = MLP(
-                dir_dim + appearance_dim,
-                explicit_layers + 1,
-                explicit_width,
-                3 * feat,
-                activation=nn.ReLU(),
-                implementation=implementation,
+            self.color_basis = decoder_mlp(
+                dir_dim + appearance_dim, explicit_layers + 1, explicit_width, 3 * feat, implementation=implementation
             )
         else:
             raise ValueError(f"decoder must be 'explicit' or 'hybrid', got {decoder!r}")
@@ -224,7 +245,7 @@ class KPlanesDensityField(Field):
         self.dims = len(resolution)
         self.spatial_distortion = spatial_distortion
         self.encoding = KPlanesEncoding(resolution, num_components, (1,), reduce)
-        self.sigma_net = MLP(num_components, 2, hidden_dim, 1, activation=nn.ReLU(), implementation="torch")
+        self.sigma_net = decoder_mlp(num_components, 2, hidden_dim, 1)
 
     def density_at(self, positions: Tensor, times: Optional[Tensor] = None) -> Tensor:
         """Density ``[..., 1]`` at world positions (and times)."""

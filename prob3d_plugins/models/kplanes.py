@@ -97,8 +97,11 @@ class KPlanesModelConfig(ModelConfig):
     """Iterations of the proposal weight annealing."""
     single_jitter: bool = False
     """One jitter per ray instead of per sample."""
-    background_color: Literal["random", "last_sample", "black", "white"] = "white"
-    """Background colour (Blender-style data is composited on white)."""
+    background_color: Literal["random", "last_sample", "black", "white"] = "random"
+    """Training background. ``random`` (the reference's choice) blends prediction and RGBA ground truth on random
+    colours; for data without alpha it falls back to ``eval_background_color``."""
+    eval_background_color: Literal["black", "white"] = "white"
+    """Background for evaluation and rendering (RGBA ground truth is blended on it too)."""
     loss_coefficients: Dict[str, float] = field(default_factory=_default_loss_coefficients)
     """Weights of the loss terms, in our mean normalisation (see ``prob3d_plugins/losses/kplanes_losses.py``)."""
     implementation: Literal["tcnn", "torch"] = "tcnn" if TCNN_EXISTS else "torch"
@@ -241,6 +244,9 @@ class KPlanesModel(Model):
         weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
         weights_list.append(weights)
         ray_samples_list.append(ray_samples)
+        self.renderer_rgb.background_color = (
+            self.config.background_color if self.training else self.config.eval_background_color
+        )
         rgb = self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights)
         outputs: Dict[str, Tensor | List] = {
             "rgb": rgb,
@@ -280,9 +286,23 @@ class KPlanesModel(Model):
             ).mean()
         return terms
 
-    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+    def _prediction_and_target(self, outputs, batch) -> tuple[Tensor, Tensor]:
+        """Predicted and ground-truth RGB on a common background, as used by the photometric loss."""
         image = batch["image"].to(self.device)
-        metrics = {"psnr": self.psnr(outputs["rgb"], self.renderer_rgb.blend_background(image))}
+        pred, acc = outputs["rgb"], outputs["accumulation"]
+        if self.training and self.renderer_rgb.background_color == "random" and image.shape[-1] == 3:
+            # no alpha to composite the ground truth with: use the evaluation background for both
+            background = RGBRenderer.get_background_color(self.config.eval_background_color, pred.shape, pred.device)
+            return pred + background * (1.0 - acc), image
+        if not self.training:
+            return pred, self.renderer_rgb.blend_background(image, self.config.eval_background_color)
+        return self.renderer_rgb.blend_background_for_loss_computation(
+            pred_image=pred, pred_accumulation=acc, gt_image=image
+        )
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        pred, gt = self._prediction_and_target(outputs, batch)
+        metrics = {"psnr": self.psnr(pred, gt)}
         if self.training:
             metrics["distortion"] = distortion_loss(outputs["weights_list"], outputs["ray_samples_list"])
             metrics.update(self.regularisers())
@@ -290,10 +310,7 @@ class KPlanesModel(Model):
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         coef = self.config.loss_coefficients
-        image = batch["image"].to(self.device)
-        pred, gt = self.renderer_rgb.blend_background_for_loss_computation(
-            pred_image=outputs["rgb"], pred_accumulation=outputs["accumulation"], gt_image=image
-        )
+        pred, gt = self._prediction_and_target(outputs, batch)
         losses = {"rgb": coef.get("img", 1.0) * self.rgb_loss(gt, pred)}
         if self.training:
             assert metrics_dict is not None
@@ -316,7 +333,7 @@ class KPlanesModel(Model):
     def get_image_metrics_and_images(
         self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
     ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
-        gt = self.renderer_rgb.blend_background(batch["image"].to(self.device))
+        gt = self.renderer_rgb.blend_background(batch["image"].to(self.device), self.config.eval_background_color)
         pred = outputs["rgb"]
         images = {
             "img": torch.cat([gt, pred], dim=1),
