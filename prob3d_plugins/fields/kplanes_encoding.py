@@ -7,7 +7,7 @@ initialisation every point is static.
 
 Planes of one scale with the same shape live in one tensor ``[P, C, H, W]`` and are sampled with a single batched
 ``grid_sample`` (bilinear, ``align_corners=True``, border padding) instead of one call per plane as in nerfstudio's
-``KPlanesEncoding`` (see ``benchmarks/kplanes_field_throughput.py``). The plane for the axis pair (a, b) has
+``KPlanesEncoding`` (``python benchmarks/kplanes_benchmark.py throughput`` compares the two). The plane for the axis pair (a, b) has
 ``W = res[a]`` and ``H = res[b]``, so on space-time planes time runs along H (dim -2) and space along W (dim -1).
 """
 
@@ -40,10 +40,11 @@ class PlaneGroup(nn.Module):
         self.register_buffer("index", torch.tensor(self.pairs, dtype=torch.long), persistent=False)
 
     def forward(self, x: Tensor) -> Tensor:
-        """Features ``[P, N, C]`` of points ``x`` ``[N, d]`` in [-1, 1] on every plane of the group."""
-        coords = x[:, self.index].permute(1, 0, 2).unsqueeze(2)  # [P, N, 1, 2], (x -> W, y -> H)
+        """Features ``[P, C, N]`` of points ``x`` ``[N, d]`` in [-1, 1] on every plane of the group."""
+        # A [P, 1, N, 2] sampling grid (x -> W, y -> H) is ~1.3x faster on CPU than [P, N, 1, 2].
+        coords = x[:, self.index].permute(1, 0, 2).unsqueeze(1)
         feats = F.grid_sample(self.planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
-        return feats.squeeze(-1).permute(0, 2, 1)  # [P, N, C]
+        return feats.squeeze(2)
 
 
 class KPlanesEncoding(nn.Module):
@@ -107,15 +108,14 @@ class KPlanesEncoding(nn.Module):
         flat = x.reshape(-1, self.dims)
         outs = []
         for groups in self.scales:
-            per_plane = [groups["space"](flat)]
+            planes = list(groups["space"](flat).unbind(0))
             if "time" in groups and not static_only:
-                per_plane.append(groups["time"](flat))
-            feats = torch.cat(per_plane, dim=0)  # [P, N, C]
-            if self.reduce == "product":
-                outs.append(feats.prod(dim=0))
-            else:
-                outs.append(feats.sum(dim=0))
-        return torch.cat(outs, dim=-1).reshape(*shape, self.out_dim)
+                planes += list(groups["time"](flat).unbind(0))
+            combined = planes[0]
+            for feat in planes[1:]:  # pairwise products back-propagate faster than torch.prod
+                combined = combined * feat if self.reduce == "product" else combined + feat
+            outs.append(combined)  # [C, N]
+        return torch.cat(outs, dim=0).T.reshape(*shape, self.out_dim)
 
 
 def _grouped(pairs: list[tuple[int, int]], res: list[int], num_components: int, init: str) -> PlaneGroup:
