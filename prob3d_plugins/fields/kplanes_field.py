@@ -49,10 +49,9 @@ def decoder_mlp(
     out_activation: Optional[nn.Module] = None,
     implementation: Implementation = "torch",
 ) -> nn.Module:
-    """A ReLU MLP with ``num_layers`` linear layers and **no biases**, as tinycudann's fully fused MLPs that the
-    reference uses. (With biases and features that start tiny, the Hadamard product of three U(0.1, 0.5) planes,
-    the output bias alone can switch the density off everywhere and training on object scenes collapses to an
-    empty volume.) Uses nerfstudio's tcnn MLP when ``implementation == "tcnn"`` and tinycudann is installed."""
+    """A ReLU MLP with ``num_layers`` linear layers and no biases, like the tinycudann fully fused MLPs of the
+    reference implementation (nerfstudio's torch ``MLP`` always has biases). Uses nerfstudio's tcnn MLP when
+    ``implementation == "tcnn"`` and tinycudann is installed."""
     if implementation == "tcnn" and TCNN_EXISTS:
         return MLP(
             in_dim,

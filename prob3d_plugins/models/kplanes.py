@@ -99,7 +99,9 @@ class KPlanesModelConfig(ModelConfig):
     """One jitter per ray instead of per sample."""
     background_color: Literal["random", "last_sample", "black", "white"] = "random"
     """Training background. ``random`` (the reference's choice) blends prediction and RGBA ground truth on random
-    colours; for data without alpha it falls back to ``eval_background_color``."""
+    colours; for data without alpha it falls back to ``eval_background_color``. On object scenes composited on
+    white, the hybrid decoder otherwise tends to a degenerate fixed point (a uniform white fog: constant density and
+    colour, no gradient to localise anything); random backgrounds make the fog wrong and break it."""
     eval_background_color: Literal["black", "white"] = "white"
     """Background for evaluation and rendering (RGBA ground truth is blended on it too)."""
     loss_coefficients: Dict[str, float] = field(default_factory=_default_loss_coefficients)
