@@ -7,7 +7,7 @@ holds the per-method settings. Pure torch on every device (tinycudann optional).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Sequence, Tuple, Type
+from typing import Dict, List, Literal, Tuple, Type
 
 import numpy as np
 import torch
@@ -363,8 +363,3 @@ def time_plane_images(model: KPlanesModel, scale: int = 0) -> Dict[str, np.ndarr
     dev = (planes[scale].detach() - 1.0).abs().mean(dim=1).cpu().numpy()  # [3, T, W]
     top = max(float(dev.max()), 1e-12)
     return {name: dev[i] / top for i, name in enumerate(("xt", "yt", "zt"))}
-
-
-def count_parameters(modules: Sequence[nn.Module]) -> int:
-    """Number of trainable parameters."""
-    return sum(p.numel() for m in modules for p in m.parameters() if p.requires_grad)
