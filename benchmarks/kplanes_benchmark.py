@@ -84,7 +84,9 @@ def build_config(run: str, data: Path, rays: int, device: str, out: Path) -> Any
     run = ALIASES.get(run, run)
     if run.startswith("kplanes-dynamic"):
         config = copy.deepcopy(all_methods["kplanes-dynamic-small"])
-        config.pipeline.datamanager.dataparser = DNeRFDataParserConfig()
+        config.pipeline.datamanager.dataparser = DNeRFDataParserConfig(
+            alpha_color=None
+        )  # as the kplanes-dynamic method
     elif run.startswith("kplanes-"):
         _, decoder, *rest = run.split("-")
         config = copy.deepcopy(all_methods["kplanes-small"])

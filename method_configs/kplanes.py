@@ -4,8 +4,9 @@
 Regulariser weights are the paper's converted to our mean normalisation (``prob3d_plugins/losses/kplanes_losses.py``):
 the original sums TV over scales x planes (x2: it also runs over all planes again), so e.g. NeRF-synthetic TV 1e-4
 becomes ~3.6e-3 here, D-NeRF TV 1e-4 -> ~7.2e-3, time smoothness 1e-2 -> 0.12 and L1-time 1e-4 -> 1.2e-3.
-``kplanes`` reads Blender data with ``alpha_color=None`` so that it trains on random backgrounds against the RGBA
-ground truth and evaluates on white, as the reference does (nerfstudio's blender-data composites on white first).
+``kplanes`` and ``kplanes-dynamic`` read Blender / D-NeRF data with ``alpha_color=None`` so that they train on random
+backgrounds against the RGBA ground truth and evaluate on white, as the reference does (nerfstudio's parsers would
+composite on white first).
 Importing this module applies :mod:`prob3d_plugins.compat`.
 """
 
@@ -171,7 +172,7 @@ kplanes_dynamic_method = MethodSpecification(
     config=_trainer(
         "kplanes-dynamic",
         dynamic_model(),
-        DNeRFDataParserConfig(),
+        DNeRFDataParserConfig(alpha_color=None),
         iterations=30000,
         rays=4096,
         camera_res_scale_factor=0.5,
@@ -199,7 +200,7 @@ kplanes_dynamic_small_method = MethodSpecification(
     config=_trainer(
         "kplanes-dynamic-small",
         dynamic_model(small=True),
-        DNeRFDataParserConfig(),
+        DNeRFDataParserConfig(alpha_color=None),
         iterations=1000,
         rays=1024,
         small=True,
