@@ -136,8 +136,8 @@ def test_render_matches_mask_definition():
     out = render(frame.objects, frame.camera)
     mask = out.mask_of(frame.objects)
     np.testing.assert_array_equal(mask, out.object_id == 0)
-    assert out.alpha.all() or (~out.alpha).any()
-    assert np.all(out.depth[~out.alpha] == 0)
+    np.testing.assert_array_equal(out.alpha, out.depth > 0)
+    np.testing.assert_array_equal(out.alpha, out.object_id >= 0)
 
 
 def _digest(folder: Path) -> dict[str, str]:
@@ -237,10 +237,13 @@ def test_dnerf_parser_reads_dynamic(tmp_path):
     test = DNeRFDataParserConfig(data=out).setup().get_dataparser_outputs("test")
     assert len(test.image_filenames) == 2
     assert np.array(Image.open(outputs.image_filenames[0])).shape == (24, 24, 4)
-    # The object moves: its mask differs between the first and last frame.
-    frames = json.loads((out / "transforms_train.json").read_text())["frames"]
-    depth0 = np.load(out / frames[0]["depth_file_path"])
-    assert depth0.max() > 0
+    # The object moves: rendered from one fixed camera at t=0 and t=1 its footprint differs.
+    from prob3d_plugins.scenes.kinds import dynamic_scene
+
+    frames = dynamic_scene("bunny", 24, 5, 2, 40.0, 0)[0].frames
+    first = render(frames[0].objects, frames[0].camera).mask_of(frames[0].objects)
+    last = render(frames[-3].objects, frames[0].camera).mask_of(frames[-3].objects)
+    assert first.any() and last.any() and (first != last).any()
 
 
 def test_blender_parser_reads_collection(tmp_path):
