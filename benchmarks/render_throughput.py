@@ -28,7 +28,7 @@ def main() -> None:
     rays = args.views * args.resolution**2
     objects = len(frames[0].objects)
     print(
-        f"{rays} rays x {objects} objects in {seconds:.2f} s: {rays / seconds / 1e6:.3f} M rays/s ({rays * objects / seconds / 1e6:.2f} M ray-object casts/s)"
+        f"{rays} rays, {objects} objects, {seconds:.2f} s: {rays / seconds / 1e6:.3f} M rays/s (cast + shade, no I/O)"
     )
 
 

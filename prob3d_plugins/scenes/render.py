@@ -1,7 +1,7 @@
 """Ray-cast renderer: exact depth, normals and masks of posed meshes with trimesh + embree.
 
-Each object is intersected in its own local frame (rays mapped through the inverse pose), so a moving object never
-rebuilds its BVH. The nearest hit over all objects wins.
+The objects of a frame are merged, at their poses, into one world-space mesh with one embree BVH (cached: a static
+scene builds it once; a dynamic one once per frame), so each pixel costs one ray cast whatever the object count.
 
 Outputs, per pixel:
 - ``rgb``: albedo x (ambient + diffuse Lambert) under one directional light, view-independent; misses get the
@@ -49,15 +49,42 @@ class RenderOutput:
         return np.isin(self.object_id, ids)
 
 
-_INTERSECTORS: dict[int, trimesh.ray.ray_pyembree.RayMeshIntersector] = {}
+@dataclass
+class _PosedScene:
+    """All objects of a frame merged into one world-space mesh with one embree BVH."""
+
+    meshes: tuple
+    """The objects' local meshes (held so that their ids stay unique while cached)."""
+    intersector: trimesh.ray.ray_pyembree.RayMeshIntersector
+    """Embree intersector of the merged mesh."""
+    face_offsets: np.ndarray
+    """(K + 1,) first merged face of each object, then the total."""
+    mesh: trimesh.Trimesh
+    """The merged world-space mesh."""
 
 
-def _intersector(mesh: trimesh.Trimesh):
-    """Cached embree intersector of a mesh (keyed by the mesh object, which scene objects share across poses)."""
-    key = id(mesh)
-    if key not in _INTERSECTORS:
-        _INTERSECTORS[key] = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh)
-    return _INTERSECTORS[key]
+_SCENES: dict[tuple, _PosedScene] = {}
+_MAX_CACHED = 8
+
+
+def _posed_scene(objects: Sequence[SceneObject]) -> _PosedScene:
+    """The merged BVH of the objects at their poses; cached, so a static scene builds it once for all frames."""
+    key = tuple((id(o.mesh), o.pose.tobytes()) for o in objects)
+    cached = _SCENES.get(key)
+    if cached is not None and all(m is o.mesh for m, o in zip(cached.meshes, objects, strict=True)):
+        return cached
+    vertices, faces, offsets, base = [], [], [0], 0
+    for obj in objects:
+        vertices.append(obj.mesh.vertices @ obj.pose[:3, :3].T + obj.pose[:3, 3])
+        faces.append(obj.mesh.faces + base)
+        base += len(obj.mesh.vertices)
+        offsets.append(offsets[-1] + len(obj.mesh.faces))
+    mesh = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
+    scene = _PosedScene(tuple(o.mesh for o in objects), trimesh.ray.ray_pyembree.RayMeshIntersector(mesh), np.array(offsets), mesh)
+    if len(_SCENES) >= _MAX_CACHED:
+        _SCENES.pop(next(iter(_SCENES)))
+    _SCENES[key] = scene
+    return scene
 
 
 @dataclass
@@ -82,41 +109,31 @@ def render(
     """Ray-cast all objects from one camera (see the module docstring)."""
     origins, dirs = camera.rays()
     n = len(origins)
+    scene = _posed_scene(objects)
+    tri, ray, loc = scene.intersector.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+    owner = np.searchsorted(scene.face_offsets, tri, side="right") - 1
     best_t = np.full(n, np.inf)
     best_obj = np.full(n, -1, np.int64)
-    hits: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    for k, obj in enumerate(objects):
-        inv = np.linalg.inv(obj.pose)
-        o_l = origins @ inv[:3, :3].T + inv[:3, 3]
-        d_l = dirs @ inv[:3, :3].T
-        tri, ray, loc = _intersector(obj.mesh).intersects_id(o_l, d_l, multiple_hits=False, return_locations=True)
-        world = loc @ obj.pose[:3, :3].T + obj.pose[:3, 3]
-        t = np.einsum("nc,nc->n", world - origins[ray], dirs[ray])
-        closer = t < best_t[ray]
-        best_t[ray[closer]] = t[closer]
-        best_obj[ray[closer]] = k
-        hits.append((ray, tri, loc, t))
+    best_t[ray] = np.einsum("nc,nc->n", loc - origins[ray], dirs[ray])
+    best_obj[ray] = owner
 
     albedo = np.zeros((n, 3))
     normal = np.zeros((n, 3))
     shade_n = np.zeros((n, 3))
-    for k, (ray, tri, loc, t) in enumerate(hits):
-        keep = best_obj[ray] == k
-        keep &= t == best_t[ray]
-        ray, tri, loc = ray[keep], tri[keep], loc[keep]
-        if len(ray) == 0:
-            continue
+    normal[ray] = scene.mesh.face_normals[tri]
+    for k in np.unique(owner):
+        sel = owner == k
         obj = objects[k]
-        faces = obj.mesh.faces[tri]
-        bary = trimesh.triangles.points_to_barycentric(obj.mesh.vertices[faces], loc)
+        rays_k, local_tri = ray[sel], tri[sel] - scene.face_offsets[k]
+        inv = np.linalg.inv(obj.pose)
+        local = loc[sel] @ inv[:3, :3].T + inv[:3, 3]
+        faces = obj.mesh.faces[local_tri]
+        bary = trimesh.triangles.points_to_barycentric(obj.mesh.vertices[faces], local)
         bary = np.clip(np.nan_to_num(bary), 0.0, 1.0)
         bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)
-        albedo[ray] = obj.material.albedo(faces, bary, loc)
+        albedo[rays_k] = obj.material.albedo(faces, bary, local)
         rot = obj.pose[:3, :3] / np.cbrt(np.linalg.det(obj.pose[:3, :3]))
-        n_face = obj.mesh.face_normals[tri] @ rot.T
-        n_vert = np.einsum("nk,nkc->nc", bary, obj.mesh.vertex_normals[faces]) @ rot.T
-        normal[ray] = n_face
-        shade_n[ray] = n_vert
+        shade_n[rays_k] = np.einsum("nk,nkc->nc", bary, obj.mesh.vertex_normals[faces]) @ rot.T
     hit = best_obj >= 0
     # Orient normals towards the camera (meshes may be open or have inconsistent winding).
     flip = np.einsum("nc,nc->n", normal, dirs) > 0
