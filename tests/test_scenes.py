@@ -192,6 +192,12 @@ def test_object_removal_background(tmp_path):
         np.testing.assert_array_equal(d_full[~mask], d_bg[~mask])
         # Without the object, each masked pixel sees something farther away (or nothing).
         assert np.all((d_bg[mask] > d_full[mask]) | (d_bg[mask] == 0))
+    # nerfstudio-data (through our prob3d-scene subclass) reads it, with the background renders in the metadata
+    from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+
+    outputs = Prob3dSceneDataParserConfig(data=out).setup().get_dataparser_outputs("train")
+    assert len(outputs.image_filenames) == 3
+    assert [p.name for p in outputs.metadata["background_filenames"]] == [p.name for p in outputs.image_filenames]
 
 
 def test_nerfstudio_parser_reads_static_and_depths_agree(static_dir):
