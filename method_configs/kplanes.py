@@ -103,7 +103,7 @@ def _trainer(
     )
 
 
-def _small(model: KPlanesModelConfig, dynamic: bool = False) -> KPlanesModelConfig:
+def _small(model: KPlanesModelConfig) -> KPlanesModelConfig:
     """Shrink a model for a 2-core CPU: coarser planes, fewer samples, short proposal warm-up."""
     model.grid_base_resolution = (32, 32, 32)
     model.grid_feature_dim = 16
@@ -139,7 +139,7 @@ def dynamic_model(small: bool = False) -> KPlanesModelConfig:
         loss_coefficients=dict(DYNAMIC_LOSSES),
         eval_num_rays_per_chunk=1 << 15,
     )
-    return _small(model, dynamic=True) if small else model
+    return _small(model) if small else model
 
 
 def appearance_model(small: bool = False) -> KPlanesModelConfig:

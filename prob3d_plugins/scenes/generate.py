@@ -8,7 +8,7 @@ from typing import Optional, Union
 
 from prob3d_plugins.scenes import kinds
 from prob3d_plugins.scenes.errors import SceneError
-from prob3d_plugins.scenes.writer import FORMAT_VERSION, WriteStats, write_datasets
+from prob3d_plugins.scenes.writer import FORMAT_VERSION, WriteStats, check_output, write_datasets
 
 MIN_RESOLUTION, MAX_RESOLUTION = 16, 2048
 MAX_VIEWS = 5000
@@ -175,8 +175,6 @@ def generate(options: SceneOptions) -> WriteStats:
     options.validate()
     manifest = options.manifest()
     out = Path(options.out)
-    from prob3d_plugins.scenes.writer import check_output
-
     if check_output(out, manifest, options.overwrite):  # cheap exit before loading meshes
         return WriteStats(out, 0, 0, 0.0, skipped=True)
     specs = options.specs()

@@ -80,7 +80,9 @@ def _posed_scene(objects: Sequence[SceneObject]) -> _PosedScene:
         base += len(obj.mesh.vertices)
         offsets.append(offsets[-1] + len(obj.mesh.faces))
     mesh = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
-    scene = _PosedScene(tuple(o.mesh for o in objects), trimesh.ray.ray_pyembree.RayMeshIntersector(mesh), np.array(offsets), mesh)
+    scene = _PosedScene(
+        tuple(o.mesh for o in objects), trimesh.ray.ray_pyembree.RayMeshIntersector(mesh), np.array(offsets), mesh
+    )
     if len(_SCENES) >= _MAX_CACHED:
         _SCENES.pop(next(iter(_SCENES)))
     _SCENES[key] = scene

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -95,8 +96,6 @@ def write_datasets(
     progress: bool = True,
 ) -> WriteStats:
     """Render every frame of ``specs`` and write them under ``out`` atomically (see the module docstring)."""
-    import time
-
     out = Path(out)
     if check_output(out, manifest, overwrite):
         return WriteStats(out, 0, 0, 0.0, skipped=True)
