@@ -5,6 +5,7 @@ Importing this module applies :mod:`prob3d_plugins.compat`."""
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
 
 compat.apply()
@@ -12,4 +13,9 @@ compat.apply()
 prob3d_scene_dataparser = DataParserSpecification(
     config=Prob3dSceneDataParserConfig(),
     description="prob3d-make-scene output (nerfstudio-data, eval by filename, exact depth/normals/masks)",
+)
+
+nerfbusters_dataparser = DataParserSpecification(
+    config=NerfbustersDataParserConfig(),
+    description="two captures (Nerfbusters protocol): train on frame_XXXXX, evaluate on frame_1_XXXXX, joint normalisation",
 )

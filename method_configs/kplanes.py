@@ -27,6 +27,7 @@ from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManage
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
 from prob3d_plugins.models.kplanes import KPlanesModelConfig
 from prob3d_plugins.pipelines.appearance_eval import AppearanceEvalPipelineConfig
+from prob3d_plugins.pipelines.protocol_pipeline import ProtocolPipelineConfig
 
 compat.apply()
 
@@ -75,7 +76,7 @@ def _trainer(
     lr: float = 0.01,
     camera_res_scale_factor: float = 1.0,
     small: bool = False,
-    pipeline: type[VanillaPipelineConfig] = VanillaPipelineConfig,
+    pipeline: type[VanillaPipelineConfig] = ProtocolPipelineConfig,
 ) -> TrainerConfig:
     """A TrainerConfig for one K-Planes method."""
     return TrainerConfig(

@@ -1,0 +1,272 @@
+"""The two-video evaluation of a trained nerfstudio pipeline (thesis sec. 5.5), shared by ``ns-eval`` (our
+:class:`~prob3d_plugins.pipelines.protocol_pipeline.ProtocolPipeline`) and ``prob3d-eval-protocol`` (any method).
+
+For every image of the evaluation video it renders the model at the evaluation camera, loads the ground truth the
+``nerfbusters-data`` parser listed (exact for toy scenes, else the pseudo-ground truth of ``prob3d-pseudo-gt``),
+brings it into the parser's frame, computes (or loads) the visibility counts, and calls
+:func:`prob3d_plugins.evaluation.protocol_metrics.image_metrics`.
+
+Conventions:
+- GT depth is z-depth in the dataset's units; it becomes a ray distance in normalised units as
+  ``z * dataparser_scale * |d_cam|`` (``d_cam`` the camera-space ray with z = -1, nerfstudio's ``directions_norm``).
+  GT normals are rotated by ``dataparser_transform[:3, :3]``.
+- Model depth: the ``depth`` output, a distance along the (unit) ray for nerfstudio's ray-marched models (nerfacto
+  renders the median depth, our K-Planes the expected depth); Gaussian splatting renders camera z-depth, which is
+  converted (see :data:`Z_DEPTH_MODELS`).
+- Model normals: the ``normals`` output in nerfstudio's shaded convention ``(n + 1) / 2`` (nerfacto with
+  ``--pipeline.model.predict-normals True``); models without it get normals from their depth map (cross product of
+  the back-projected neighbours, facing the camera).
+- Visibility of a pixel: the frustum count of its GT point against the training-video cameras
+  (:func:`prob3d_plugins.geometry.visibility.frustum_visibility_counts`); pixels without GT surface are not visible.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from time import time
+from typing import Any, Callable, Optional
+
+import numpy as np
+import torch
+from nerfstudio.utils.rich_utils import CONSOLE
+from PIL import Image
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from torch import Tensor
+
+from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError
+from prob3d_plugins.evaluation import protocol_metrics
+from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
+
+Z_DEPTH_MODELS = ("SplatfactoModel",)
+"""Model classes (and subclasses) whose ``depth`` output is camera z-depth instead of a distance along the ray."""
+RENDERS_DIR_NAME = "protocol_renders"
+"""Sub-folder of an ``ns-eval --render-output-path`` / ``prob3d-eval-protocol --renders`` folder with per-image data."""
+
+
+def spatial_lpips(device: torch.device | str) -> Optional[Callable[[Tensor, Tensor], Tensor]]:
+    """A spatial AlexNet-LPIPS map function, or None (with the foundation's one warning) when the backbone weights
+    are not on disk."""
+    if not compat.lpips_available("alex"):
+        compat.offline_lpips(net_type="alex", normalize=True)  # warns once, naming the file to provide
+        return None
+    metric = compat.offline_lpips(net_type="alex", normalize=True).to(device)
+    net = metric.net
+    net.spatial = True
+
+    def fn(a: Tensor, b: Tensor) -> Tensor:
+        with torch.no_grad():
+            return net(a, b, normalize=True)
+
+    return fn
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path)
+    except Exception as err:
+        raise TwoVideoDataError(f"{path}: cannot read ({err})") from err
+
+
+def depth_normals(depth: Tensor, origins: Tensor, directions: Tensor) -> Tensor:
+    """(H, W, 3) unit normals of a ray-distance depth map, facing the camera (zero where undefined)."""
+    pts = origins + directions * depth
+    pad = torch.nn.functional.pad(pts.permute(2, 0, 1)[None], (1, 1, 1, 1), mode="replicate")[0].permute(1, 2, 0)
+    dx = pad[1:-1, 2:] - pad[1:-1, :-2]
+    dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
+    n = torch.nn.functional.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
+    flip = (n * directions).sum(dim=-1, keepdim=True) > 0
+    return torch.where(flip, -n, n)
+
+
+class ProtocolEvaluator:
+    """Ground truth, visibility and metrics for the evaluation images of one ``nerfbusters-data`` dataset."""
+
+    def __init__(self, eval_dataset: Any, device: torch.device | str, use_lpips: bool = True) -> None:
+        meta = getattr(eval_dataset, "metadata", {}) or {}
+        if "two_video_protocol" not in meta:
+            raise TwoVideoDataError(
+                "this model was not trained with the nerfbusters-data parser: its evaluation split has no two-video "
+                "ground truth (train with `ns-train <method> ... nerfbusters-data --data DIR`)"
+            )
+        self.meta = meta["two_video_protocol"]
+        if self.meta.get("source") is None:
+            raise TwoVideoDataError(
+                "the evaluation video has no ground truth: run `prob3d-pseudo-gt` on the dataset first"
+            )
+        self.dataset = eval_dataset
+        self.device = torch.device(device)
+        outputs = eval_dataset._dataparser_outputs
+        self.scale = float(outputs.dataparser_scale)
+        self.rotation = outputs.dataparser_transform[:3, :3].float()
+        self.threshold = float(self.meta["depth_threshold"])
+        self.min_views = int(self.meta["min_views"])
+        self.lpips = spatial_lpips(self.device) if use_lpips else None
+        train_depths = None
+        if self.meta.get("occlusion_aware"):
+            train_depths = [
+                torch.from_numpy(_load_npy(p).astype(np.float32)).squeeze(-1) * self.scale
+                for p in self.meta["training_depth_filenames"]
+            ]
+        self.training_cameras = FrustumCameras.from_cameras(self.meta["training_cameras"], train_depths)
+
+    def ground_truth(self, index: int) -> dict[str, Tensor]:
+        """GT depth (ray distance, normalised units), normals (parser frame), points and visibility of an image."""
+        camera = self.dataset.cameras[index : index + 1]
+        rays = camera.generate_rays(camera_indices=0, keep_shape=True)
+        origins, directions = rays.origins.float(), rays.directions.float()
+        norm = rays.metadata["directions_norm"].float()
+        z = torch.from_numpy(_load_npy(self.meta["depth_filenames"][index]).astype(np.float32))
+        z = z.reshape(origins.shape[0], origins.shape[1], 1)
+        depth = z * self.scale * norm
+        normals = torch.from_numpy(_load_npy(self.meta["normal_filenames"][index]).astype(np.float32))
+        normals = normals.reshape(origins.shape) @ self.rotation.T
+        surface = z[..., 0] > 0
+        vis_files = self.meta.get("visibility_filenames")
+        if vis_files:
+            visibility = torch.from_numpy(_load_npy(vis_files[index]).astype(np.int32)).reshape(surface.shape)
+        else:
+            points = origins + directions * depth
+            visibility = frustum_visibility_counts(
+                points.to(self.device), self.training_cameras, occlusion=bool(self.meta.get("occlusion_aware"))
+            ).cpu()
+        visibility = torch.where(surface, visibility, torch.zeros_like(visibility))
+        return {
+            "depth": depth,
+            "normals": normals,
+            "visibility": visibility,
+            "origins": origins,
+            "directions": directions,
+            "directions_norm": norm,
+        }
+
+    def model_geometry(self, outputs: dict[str, Tensor], gt: dict[str, Tensor], z_depth: bool) -> tuple[Tensor, Tensor]:
+        """The model's ray-distance depth (H, W, 1) and unit normals (H, W, 3) in the parser's frame."""
+        if "depth" not in outputs:
+            raise TwoVideoDataError("the model renders no 'depth' output; the protocol needs depth")
+        depth = outputs["depth"].detach().float().cpu().reshape(gt["depth"].shape)
+        if z_depth:
+            depth = depth * gt["directions_norm"]
+        if "normals" in outputs and outputs["normals"].shape[-1] == 3:
+            normals = torch.nn.functional.normalize(outputs["normals"].detach().float().cpu() * 2.0 - 1.0, dim=-1)
+        else:
+            normals = depth_normals(depth, gt["origins"], gt["directions"])
+        return depth, normals
+
+    def evaluate_image(
+        self, index: int, outputs: dict[str, Tensor], gt_rgb: Tensor, z_depth: bool = False
+    ) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+        """Metrics of one rendered evaluation image, and the arrays for a panel."""
+        gt = self.ground_truth(index)
+        rgb = outputs["rgb"].detach().float().cpu()[..., :3]
+        gt_rgb = gt_rgb.detach().float().cpu()[..., :3]
+        if gt_rgb.shape[:2] != gt["depth"].shape[:2]:
+            raise TwoVideoDataError(
+                f"{self.meta['depth_filenames'][index]}: ground truth is {tuple(gt['depth'].shape[:2])}, "
+                f"image is {tuple(gt_rgb.shape[:2])}"
+            )
+        depth, normals = self.model_geometry(outputs, gt, z_depth)
+        metrics, mask = protocol_metrics.image_metrics(
+            rgb,
+            depth,
+            normals,
+            gt_rgb,
+            gt["depth"],
+            gt["normals"],
+            gt["visibility"],
+            threshold=self.threshold,
+            min_views=self.min_views,
+            spatial_lpips=None if self.lpips is None else lambda a, b: self.lpips(a.to(self.device), b.to(self.device)),
+        )
+        arrays = {
+            "rgb": (rgb.clamp(0, 1).numpy() * 255).round().astype(np.uint8),
+            "gt_rgb": (gt_rgb.clamp(0, 1).numpy() * 255).round().astype(np.uint8),
+            "visibility": gt["visibility"].numpy().astype(np.uint16),
+            "mask": mask.numpy(),
+            "depth": depth[..., 0].numpy().astype(np.float32),
+            "gt_depth": gt["depth"][..., 0].numpy().astype(np.float32),
+        }
+        return metrics, arrays
+
+
+def is_z_depth_model(model: Any) -> bool:
+    """True for models whose ``depth`` output is camera z-depth (see :data:`Z_DEPTH_MODELS`)."""
+    return any(cls.__name__ in Z_DEPTH_MODELS for cls in type(model).__mro__)
+
+
+@torch.no_grad()
+def evaluate_pipeline(
+    pipeline: Any, output_path: Optional[Path] = None, get_std: bool = True, use_lpips: bool = True
+) -> dict[str, float]:
+    """Protocol metrics of a trained pipeline over the evaluation video, in ``ns-eval``'s layout.
+
+    Renders every evaluation camera with ``pipeline.model.get_outputs_for_camera``. When ``output_path`` is given,
+    per-image arrays (render, GT, visibility, mask, depths) go to ``output_path/protocol_renders/<frame>.npz`` for
+    ``prob3d-eval-table --panels``.
+    """
+    datamanager = pipeline.datamanager
+    dataset = datamanager.eval_dataset
+    evaluator = ProtocolEvaluator(dataset, pipeline.device, use_lpips=use_lpips)
+    z_depth = is_z_depth_model(pipeline.model)
+    renders = None
+    if output_path is not None:
+        renders = Path(output_path) / RENDERS_DIR_NAME
+        renders.mkdir(parents=True, exist_ok=True)
+    was_training = pipeline.training
+    pipeline.eval()
+    per_image: list[dict[str, float]] = []
+    loader = datamanager.fixed_indices_eval_dataloader
+    with (
+        Progress(
+            TextColumn("[progress.description]{task.description}"),
+            BarColumn(),
+            TimeElapsedColumn(),
+            MofNCompleteColumn(),
+            transient=True,
+        ) as progress,
+        warnings.catch_warnings(),
+    ):
+        warnings.simplefilter("ignore", UserWarning)
+        task = progress.add_task("[green]Two-video protocol...", total=len(loader))
+        for camera, batch in loader:
+            start = time()
+            outputs = pipeline.model.get_outputs_for_camera(camera=camera)
+            seconds = time() - start
+            index = int(batch["image_idx"])
+            metrics, arrays = evaluator.evaluate_image(index, outputs, batch["image"], z_depth=z_depth)
+            rays = int(camera.height) * int(camera.width)
+            metrics["num_rays_per_sec"] = rays / max(seconds, 1e-9)
+            metrics["fps"] = 1.0 / max(seconds, 1e-9)
+            per_image.append(metrics)
+            if renders is not None:
+                np.savez_compressed(renders / f"{Path(dataset.image_filenames[index]).stem}.npz", **arrays)
+            progress.advance(task)
+    pipeline.train(was_training)
+    result = protocol_metrics.aggregate(per_image, get_std=get_std)
+    CONSOLE.print(
+        f"two-video protocol: {len(per_image)} images, GT {evaluator.meta['source']}, "
+        f"depth threshold {evaluator.threshold:.3g}, coverage {result.get('coverage', float('nan')):.3f}"
+    )
+    return result
+
+
+def write_eval_json(
+    path: Path, experiment_name: str, method_name: str, checkpoint: Optional[Path], results: dict, extra: dict
+) -> None:
+    """Write ``ns-eval``'s JSON layout (plus a ``protocol`` section)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "experiment_name": experiment_name,
+        "method_name": method_name,
+        "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "results": results,
+        "protocol": extra,
+    }
+    path.write_text(json.dumps(payload, indent=2), "utf8")
+
+
+def save_png(path: Path, array: np.ndarray) -> None:
+    """Write a uint8 image."""
+    Image.fromarray(array).save(path)
