@@ -81,6 +81,28 @@ def depth_normals(depth: Tensor, origins: Tensor, directions: Tensor) -> Tensor:
     return torch.where(flip, -n, n)
 
 
+def camera_rays(cameras: Any, index: int) -> tuple[Tensor, Tensor, Tensor]:
+    """(H, W, 3) origins and unit directions, and (H, W, 1) ``directions_norm`` of one camera, on the CPU."""
+    rays = cameras[index : index + 1].generate_rays(camera_indices=0, keep_shape=True)
+    return rays.origins.float(), rays.directions.float(), rays.metadata["directions_norm"].float()
+
+
+def model_geometry(
+    outputs: dict[str, Tensor], origins: Tensor, directions: Tensor, directions_norm: Tensor, z_depth: bool
+) -> tuple[Tensor, Tensor]:
+    """A model's ray-distance depth (H, W, 1) and unit normals (H, W, 3) from its outputs (see the module docstring)."""
+    if "depth" not in outputs:
+        raise TwoVideoDataError("the model renders no 'depth' output; the protocol needs depth")
+    depth = outputs["depth"].detach().float().cpu().reshape(directions_norm.shape)
+    if z_depth:
+        depth = depth * directions_norm
+    if "normals" in outputs and outputs["normals"].shape[-1] == 3:
+        normals = torch.nn.functional.normalize(outputs["normals"].detach().float().cpu() * 2.0 - 1.0, dim=-1)
+    else:
+        normals = depth_normals(depth, origins, directions)
+    return depth, normals
+
+
 class ProtocolEvaluator:
     """Ground truth, visibility and metrics for the evaluation images of one ``nerfbusters-data`` dataset."""
 
@@ -114,10 +136,7 @@ class ProtocolEvaluator:
 
     def ground_truth(self, index: int) -> dict[str, Tensor]:
         """GT depth (ray distance, normalised units), normals (parser frame), points and visibility of an image."""
-        camera = self.dataset.cameras[index : index + 1]
-        rays = camera.generate_rays(camera_indices=0, keep_shape=True)
-        origins, directions = rays.origins.float(), rays.directions.float()
-        norm = rays.metadata["directions_norm"].float()
+        origins, directions, norm = camera_rays(self.dataset.cameras, index)
         z = torch.from_numpy(_load_npy(self.meta["depth_filenames"][index]).astype(np.float32))
         z = z.reshape(origins.shape[0], origins.shape[1], 1)
         depth = z * self.scale * norm
@@ -142,19 +161,6 @@ class ProtocolEvaluator:
             "directions_norm": norm,
         }
 
-    def model_geometry(self, outputs: dict[str, Tensor], gt: dict[str, Tensor], z_depth: bool) -> tuple[Tensor, Tensor]:
-        """The model's ray-distance depth (H, W, 1) and unit normals (H, W, 3) in the parser's frame."""
-        if "depth" not in outputs:
-            raise TwoVideoDataError("the model renders no 'depth' output; the protocol needs depth")
-        depth = outputs["depth"].detach().float().cpu().reshape(gt["depth"].shape)
-        if z_depth:
-            depth = depth * gt["directions_norm"]
-        if "normals" in outputs and outputs["normals"].shape[-1] == 3:
-            normals = torch.nn.functional.normalize(outputs["normals"].detach().float().cpu() * 2.0 - 1.0, dim=-1)
-        else:
-            normals = depth_normals(depth, gt["origins"], gt["directions"])
-        return depth, normals
-
     def evaluate_image(
         self, index: int, outputs: dict[str, Tensor], gt_rgb: Tensor, z_depth: bool = False
     ) -> tuple[dict[str, float], dict[str, np.ndarray]]:
@@ -167,7 +173,7 @@ class ProtocolEvaluator:
                 f"{self.meta['depth_filenames'][index]}: ground truth is {tuple(gt['depth'].shape[:2])}, "
                 f"image is {tuple(gt_rgb.shape[:2])}"
             )
-        depth, normals = self.model_geometry(outputs, gt, z_depth)
+        depth, normals = model_geometry(outputs, gt["origins"], gt["directions"], gt["directions_norm"], z_depth)
         metrics, mask = protocol_metrics.image_metrics(
             rgb,
             depth,

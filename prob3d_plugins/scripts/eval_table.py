@@ -1,0 +1,183 @@
+"""``prob3d-eval-table``: several ``ns-eval`` / ``prob3d-eval-protocol`` JSONs as one table shaped like Table 5.3.
+
+Example: ``prob3d-eval-table nerfacto=runs/a.json nerfbusters=runs/b.json --out table`` writes ``table.md`` and
+``table.csv`` (rows = methods, columns = PSNR, SSIM, LPIPS, depth, disparity, normal angles, coverage). A row is
+named ``NAME=`` or, without it, by the JSON's ``method_name``. ``--panels DIR`` also writes, per evaluation image,
+``render | GT | visibility | error`` PNG panels from the per-image arrays that ``prob3d-eval-protocol --renders`` or
+``ns-eval --render-output-path`` saved (``renders_dir`` in the JSON, or ``--renders NAME=DIR``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import tyro
+
+from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME, save_png
+
+COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("psnr", "PSNR ↑", "{:.2f}"),
+    ("ssim", "SSIM ↑", "{:.4f}"),
+    ("lpips", "LPIPS ↓", "{:.4f}"),
+    ("depth_mse", "Depth ↓", "{:.4g}"),
+    ("disparity", "Disp. ↓", "{:.4g}"),
+    ("normals_mean", "Mean° ↓", "{:.2f}"),
+    ("normals_median", "Median° ↓", "{:.2f}"),
+    ("normals_11.25", "% 11.25° ↑", "{:.3f}"),
+    ("normals_22.5", "% 22.5° ↑", "{:.3f}"),
+    ("normals_30", "% 30° ↑", "{:.3f}"),
+    ("coverage", "Coverage ↑", "{:.3f}"),
+    ("psnr_unmasked", "PSNR (unmasked) ↑", "{:.2f}"),
+)
+"""(key, header, format) of the table's columns, in Table 5.3's order."""
+
+
+class TableError(ValueError):
+    """Bad input to the table builder (its message is the CLI's one-line error)."""
+
+
+@dataclass
+class EvalTableArgs:
+    """Arguments of ``prob3d-eval-table``."""
+
+    runs: tyro.conf.Positional[tuple[str, ...]]
+    """Metric JSONs, each ``PATH`` or ``NAME=PATH``."""
+    out: Path = Path("protocol_table")
+    """Output prefix: writes ``OUT.md`` and ``OUT.csv``."""
+    panels: Optional[Path] = None
+    """Write per-image ``render | GT | visibility | error`` panels into this folder (one sub-folder per row)."""
+    renders: tuple[str, ...] = field(default_factory=tuple)
+    """Per-image arrays for rows whose JSON has no ``renders_dir``: ``NAME=DIR``."""
+
+
+def _parse_run(spec: str) -> tuple[Optional[str], Path]:
+    name, sep, path = spec.partition("=")
+    return (name, Path(path)) if sep else (None, Path(spec))
+
+
+def load_rows(runs: Sequence[str]) -> list[tuple[str, dict]]:
+    """(row name, JSON) for each run; names default to the method name (made unique)."""
+    rows: list[tuple[str, dict]] = []
+    for spec in runs:
+        name, path = _parse_run(spec)
+        if not path.exists():
+            raise TableError(f"{path}: not found")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise TableError(f"{path}: not a JSON file ({err})") from err
+        if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
+            raise TableError(f"{path}: no 'results' (is it an ns-eval or prob3d-eval-protocol output?)")
+        base = name or data.get("method_name") or path.stem
+        unique, k = base, 2
+        while any(unique == r[0] for r in rows):
+            unique, k = f"{base} ({k})", k + 1
+        rows.append((unique, {**data, "_path": str(path)}))
+    return rows
+
+
+def _cell(results: dict, key: str, fmt: str) -> str:
+    value = results.get(key)
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    return fmt.format(value)
+
+
+def markdown_table(rows: list[tuple[str, dict]]) -> str:
+    """Table 5.3-shaped Markdown (columns absent from every run are dropped)."""
+    cols = [c for c in COLUMNS if any(c[0] in data["results"] for _, data in rows)]
+    lines = ["| Method | " + " | ".join(c[1] for c in cols) + " |", "| --- |" + " ---: |" * len(cols)]
+    for name, data in rows:
+        lines.append(f"| {name} | " + " | ".join(_cell(data["results"], k, f) for k, _, f in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(rows: list[tuple[str, dict]], path: Path) -> None:
+    """One row per method, the metric keys (and their ``_std``) as columns."""
+    keys = [c[0] for c in COLUMNS if any(c[0] in data["results"] for _, data in rows)]
+    header = ["method"] + [x for k in keys for x in (k, f"{k}_std")] + ["json"]
+    with open(path, "w", newline="", encoding="utf8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        for name, data in rows:
+            res = data["results"]
+            writer.writerow([name] + [res.get(x, "") for k in keys for x in (k, f"{k}_std")] + [data["_path"]])
+
+
+def _colour(values: np.ndarray, vmax: float) -> np.ndarray:
+    """Grey-to-red ramp of a non-negative map as uint8 RGB."""
+    t = np.clip(values / max(vmax, 1e-9), 0.0, 1.0)
+    rgb = np.stack([t, 1.0 - np.abs(2 * t - 1.0) * 0.5 - 0.5 * t, 1.0 - t], axis=-1)
+    return (rgb * 255).astype(np.uint8)
+
+
+def panel(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """``render | GT | visibility | error`` side by side (outside the evaluation mask is darkened)."""
+    rgb, gt, vis, mask = arrays["rgb"], arrays["gt_rgb"], arrays["visibility"], arrays["mask"].astype(bool)
+    vis_img = _colour(vis.astype(np.float32), float(max(vis.max(), 1)))
+    err = np.abs(rgb.astype(np.float32) - gt.astype(np.float32)).mean(axis=-1) / 255.0
+    err_img = _colour(err, 0.5)
+    err_img[~mask] //= 4
+    return np.concatenate([rgb, gt, vis_img, err_img], axis=1)
+
+
+def write_panels(rows: list[tuple[str, dict]], out: Path, renders: dict[str, Path]) -> int:
+    """Panels for every row that has per-image arrays; returns how many were written."""
+    written = 0
+    for name, data in rows:
+        source = renders.get(name) or (data.get("protocol") or {}).get("renders_dir")
+        if source is None:
+            print(f"prob3d-eval-table: no per-image arrays for '{name}' (use --renders {name}=DIR); no panels")
+            continue
+        source = Path(source)
+        if (source / RENDERS_DIR_NAME).is_dir():
+            source = source / RENDERS_DIR_NAME
+        files = sorted(source.glob("*.npz"))
+        if not files:
+            raise TableError(f"{source}: no per-image arrays (*.npz)")
+        target = out / name.replace("/", "_").replace(" ", "_")
+        target.mkdir(parents=True, exist_ok=True)
+        for f in files:
+            with np.load(f) as arrays:
+                save_png(target / f"{f.stem}.png", panel(dict(arrays)))
+            written += 1
+    return written
+
+
+def run(args: EvalTableArgs) -> str:
+    """Build the table (and panels); returns the Markdown."""
+    if not args.runs:
+        raise TableError("give at least one metrics JSON")
+    rows = load_rows(args.runs)
+    table = markdown_table(rows)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".md").write_text(table, "utf8")
+    write_csv(rows, args.out.with_suffix(".csv"))
+    if args.panels is not None:
+        renders = {n: Path(p) for n, p in (_parse_run(s) for s in args.renders) if n is not None}
+        write_panels(rows, args.panels, renders)
+    return table
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Parse arguments, write the table, and return the exit status (2 on bad input)."""
+    args = tyro.cli(EvalTableArgs, args=argv, prog="prob3d-eval-table", description=__doc__)
+    try:
+        table = run(args)
+    except TableError as err:
+        print(f"prob3d-eval-table: error: {err}", file=sys.stderr)
+        return 2
+    print(table, end="")
+    return 0
+
+
+def entrypoint() -> None:
+    """Console-script entry point."""
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""``prob3d-pseudo-gt``: pseudo-ground truth for the evaluation video of a real two-video dataset (thesis sec. 5.5).
+
+The protocol's pseudo-ground truth is a model trained on **both** videos. Give one (``--load-config``, a run trained
+with ``nerfbusters-data --train-videos 0 1``) or let this command train it (``--train-method nerfacto``, run through
+``ns-train``). It renders depth and normals for every evaluation frame (and, with ``--include-training-frames``, for
+the training video's frames too, which the occlusion-aware visibility needs), computes the frustum visibility
+counts, and stores them beside the dataset in ``DATA/pseudo_gt/``:
+
+- ``depths/<frame>.npy``: float32 z-depth in the dataset's units (the toy scenes' convention);
+- ``normals/<frame>.npy``: float32 unit normals in the dataset's world frame;
+- ``visibility/<frame>.npy``: uint16 training-video frustum counts (evaluation frames);
+- ``pseudo_gt.json``: which model, checkpoint and downscale factor made them.
+
+A dataset with exact ground truth (our toy scenes) needs none of this: the parser uses its exact depth and normals,
+and the command says so and writes nothing. Nothing already there is replaced without ``--overwrite``; files are
+written to a temporary folder and moved into place at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional, Sequence
+
+import numpy as np
+import torch
+import tyro
+
+from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST, TwoVideoDataError
+
+
+@dataclass
+class PseudoGTArgs:
+    """Arguments of ``prob3d-pseudo-gt``."""
+
+    data: Path
+    """The two-video dataset folder (``transforms.json``)."""
+    load_config: Optional[Path] = None
+    """A run trained on both videos (``nerfbusters-data --train-videos 0 1``)."""
+    train_method: Optional[str] = None
+    """Train the pseudo-GT model with this nerfstudio method instead (e.g. ``nerfacto``)."""
+    max_num_iterations: int = 30_000
+    """Iterations when training (the protocol trains nerfacto for 30k)."""
+    train_args: tuple[str, ...] = ()
+    """Extra ``ns-train`` method arguments when training, e.g. ``--pipeline.model.predict-normals True``."""
+    downscale_factor: Optional[int] = None
+    """Image downscale (must match the one used for evaluation; None = nerfstudio's automatic choice)."""
+    include_training_frames: bool = False
+    """Also render the training video's frames (needed by ``--occlusion-aware-visibility``)."""
+    ground_truth: Literal["auto", "pseudo"] = "auto"
+    """``auto``: keep the exact GT of a toy scene (write nothing); ``pseudo``: make pseudo-GT even so."""
+    overwrite: bool = False
+    """Replace an existing ``pseudo_gt`` folder."""
+
+
+def _has_exact_gt(data: Path) -> bool:
+    meta_path = data / "transforms.json"
+    if not meta_path.exists():
+        raise TwoVideoDataError(f"{meta_path}: not found")
+    frames = json.loads(meta_path.read_text()).get("frames", [])
+    return bool(frames) and all("depth_file_path" in f and "normal_file_path" in f for f in frames)
+
+
+def train_pseudo_gt_model(args: PseudoGTArgs, output_dir: Path) -> Path:
+    """Train ``args.train_method`` on both videos through ``ns-train``; returns its ``config.yml``."""
+    cmd = [
+        "ns-train",
+        str(args.train_method),
+        "--output-dir",
+        str(output_dir),
+        "--experiment-name",
+        "pseudo_gt",
+        "--timestamp",
+        "run",
+        "--max-num-iterations",
+        str(args.max_num_iterations),
+        "--vis",
+        "tensorboard",
+        *args.train_args,
+        "nerfbusters-data",
+        "--data",
+        str(args.data),
+        "--train-videos",
+        "0",
+        "1",
+    ]
+    if args.downscale_factor is not None:
+        cmd += ["--downscale-factor", str(args.downscale_factor)]
+    print("+ " + " ".join(cmd))
+    if shutil.which("ns-train") is None:
+        raise TwoVideoDataError("ns-train not found on PATH (is nerfstudio installed in this environment?)")
+    subprocess.run(cmd, check=True)
+    return output_dir / "pseudo_gt" / str(args.train_method) / "run" / "config.yml"
+
+
+@torch.no_grad()
+def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool) -> dict:
+    """Render depth/normals (+ visibility of evaluation frames) of a both-videos run into ``out``."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.evaluation.protocol import camera_rays, is_z_depth_model, model_geometry
+    from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
+
+    config, pipeline, checkpoint, _ = eval_setup(config_path, test_mode="test")
+    dm = pipeline.datamanager
+    eval_meta = dm.eval_dataset.metadata
+    if "two_video_protocol" not in eval_meta:
+        raise TwoVideoDataError(f"{config_path}: not trained with the nerfbusters-data parser")
+    train_meta = dm.train_dataset.metadata
+    if set(train_meta.get("video_indices", [])) == {0}:
+        print("prob3d-pseudo-gt: warning: this model was trained on the training video only; the protocol's pseudo-GT")
+        print("  is trained on both videos (nerfbusters-data --train-videos 0 1)")
+    outputs_scale = float(dm.eval_dataset._dataparser_outputs.dataparser_scale)
+    rotation = dm.eval_dataset._dataparser_outputs.dataparser_transform[:3, :3].float()
+    training_cameras = FrustumCameras.from_cameras(eval_meta["two_video_protocol"]["training_cameras"])
+    z_depth = is_z_depth_model(pipeline.model)
+    for sub in ("depths", "normals", "visibility"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    jobs = [(dm.eval_dataset, True)]
+    if include_training_frames:
+        jobs.append((dm.train_dataset, False))
+    pipeline.eval()
+    frames: list[str] = []
+    for dataset, is_eval in jobs:
+        mask = dataset.metadata.get("training_video_mask", [True] * len(dataset))
+        for i in range(len(dataset)):
+            if not is_eval and not mask[i]:
+                continue
+            origins, directions, norm = camera_rays(dataset.cameras, i)
+            camera = dataset.cameras[i : i + 1].to(pipeline.device)
+            outputs = pipeline.model.get_outputs_for_camera(camera=camera)
+            depth, normals = model_geometry(outputs, origins, directions, norm, z_depth)
+            stem = Path(dataset.image_filenames[i]).stem
+            z = (depth / norm / outputs_scale)[..., 0]
+            np.save(out / "depths" / f"{stem}.npy", z.numpy().astype(np.float32))
+            np.save(out / "normals" / f"{stem}.npy", (normals @ rotation).numpy().astype(np.float32))
+            if is_eval:
+                counts = frustum_visibility_counts(origins + directions * depth, training_cameras)
+                np.save(out / "visibility" / f"{stem}.npy", counts.clamp(max=65535).numpy().astype(np.uint16))
+            frames.append(stem)
+            print(f"  {stem}")
+    manifest = {
+        "model": config.method_name,
+        "config": str(config_path),
+        "checkpoint": str(checkpoint),
+        "downscale_factor": getattr(dm.train_dataparser, "downscale_factor", None),
+        "depth_convention": "z, dataset units",
+        "normals": "world frame of transforms.json",
+        "frames": frames,
+    }
+    (out / PSEUDO_GT_MANIFEST).write_text(json.dumps(manifest, indent=2), "utf8")
+    return manifest
+
+
+def run(args: PseudoGTArgs) -> Optional[Path]:
+    """Make the pseudo-GT folder; returns it (None when exact GT is kept)."""
+    compat.apply()
+    if not args.data.is_dir():
+        raise TwoVideoDataError(f"{args.data}: not a dataset folder")
+    if args.ground_truth == "auto" and _has_exact_gt(args.data):
+        print(f"{args.data} has exact depth and normals for every frame; the protocol uses them (nothing written)")
+        return None
+    if (args.load_config is None) == (args.train_method is None):
+        raise TwoVideoDataError("give exactly one of --load-config (a both-videos run) or --train-method")
+    target = args.data / PSEUDO_GT_DIR
+    if target.exists() and any(target.iterdir()) and not args.overwrite:
+        raise TwoVideoDataError(f"{target}: already exists (pass --overwrite to replace it)")
+    config = args.load_config
+    if config is None:
+        config = train_pseudo_gt_model(args, args.data / "pseudo_gt_model")
+    if not config.exists():
+        raise TwoVideoDataError(f"{config}: not found")
+    tmp = Path(tempfile.mkdtemp(prefix=".pseudo_gt_", dir=args.data))
+    try:
+        render_pseudo_gt(config, tmp, args.include_training_frames)
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return target
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Parse arguments, run, and return the exit status (2 on bad input)."""
+    args = tyro.cli(PseudoGTArgs, args=argv, prog="prob3d-pseudo-gt", description=__doc__)
+    try:
+        target = run(args)
+    except TwoVideoDataError as err:
+        print(f"prob3d-pseudo-gt: error: {err}", file=sys.stderr)
+        return 2
+    if target is not None:
+        print(f"wrote pseudo-ground truth to {target}")
+    return 0
+
+
+def entrypoint() -> None:
+    """Console-script entry point."""
+    sys.exit(main())

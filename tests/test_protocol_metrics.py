@@ -1,0 +1,143 @@
+"""Protocol metrics against hand-computed values on tiny arrays, and the evaluator on exact ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from prob3d_plugins.evaluation import protocol_metrics as pm
+
+
+def test_masked_psnr_is_per_channel_then_averaged_and_ignores_unmasked_pixels():
+    gt = torch.zeros(2, 2, 3)
+    pred = torch.zeros(2, 2, 3)
+    pred[0, 0] = pred[0, 1] = torch.tensor([0.1, 0.01, 0.001])  # channel MSEs 1e-2, 1e-4, 1e-6 -> 20, 40, 60 dB
+    pred[1] = 1.0  # outside the mask: ignored
+    mask = torch.tensor([[True, True], [False, False]])
+    assert pm.masked_psnr(pred, gt, mask) == pytest.approx(40.0, abs=1e-3)
+    assert math.isnan(pm.masked_psnr(pred, gt, torch.zeros(2, 2, dtype=torch.bool)))
+    # plain PSNR over everything: MSE = (2*(1e-2+1e-4+1e-6) + 2*3) / 12
+    mse = (2 * (1e-2 + 1e-4 + 1e-6) + 6) / 12
+    assert pm.psnr(pred, gt) == pytest.approx(-10 * math.log10(mse), abs=1e-4)
+
+
+def test_coverage_zero_for_infinite_depth_and_one_for_perfect_depth():
+    visibility = torch.tensor([[1, 3], [0, 2]])
+    gt_depth = torch.tensor([[0.5, 1.0], [0.7, 1.9]])
+    visible = visibility >= 1
+    inf = torch.full((2, 2), float("inf"))
+    assert pm.coverage(pm.protocol_mask(visibility, inf, 2.0), visible) == 0.0
+    assert pm.coverage(pm.protocol_mask(visibility, gt_depth, 2.0), visible) == 1.0
+    half = torch.tensor([[0.5, 5.0], [0.7, 1.9]])  # one of three visible pixels beyond the threshold
+    assert pm.coverage(pm.protocol_mask(visibility, half, 2.0), visible) == pytest.approx(2 / 3)
+    # min_views: two views needed -> only the pixels seen 3 and 2 times
+    assert pm.protocol_mask(visibility, gt_depth, 2.0, min_views=2).tolist() == [[False, True], [False, True]]
+
+
+def test_depth_and_disparity_errors_by_hand():
+    depth = torch.tensor([[1.0, 2.0], [4.0, 9.0]])
+    gt = torch.tensor([[2.0, 2.0], [2.0, 1.0]])
+    mask = torch.tensor([[True, True], [True, False]])
+    assert pm.depth_mse(depth, gt, mask) == pytest.approx((1 + 0 + 4) / 3)
+    assert pm.disparity_error(depth, gt, mask) == pytest.approx((0.5 + 0 + 0.25) / 3)
+    assert pm.depth_mse(depth[..., None], gt[..., None], mask) == pytest.approx(5 / 3)  # (H, W, 1) accepted
+
+
+def test_normal_metrics_by_hand():
+    angles = torch.deg2rad(torch.tensor([10.0, 20.0, 60.0, 80.0]))
+    gt = torch.tensor([[0.0, 0.0, 1.0]]).repeat(4, 1).reshape(2, 2, 3)
+    normals = torch.stack([torch.sin(angles), torch.zeros(4), torch.cos(angles)], dim=-1).reshape(2, 2, 3) * 3.0
+    mask = torch.tensor([[True, True], [True, False]])  # the 80 degree pixel is masked out
+    out = pm.normal_metrics(normals, gt, mask)
+    assert out["normals_mean"] == pytest.approx(30.0, abs=1e-3)
+    assert out["normals_median"] == pytest.approx(20.0, abs=1e-3)
+    assert out["normals_11.25"] == pytest.approx(1 / 3)
+    assert out["normals_22.5"] == pytest.approx(2 / 3)
+    assert out["normals_30"] == pytest.approx(2 / 3)
+
+
+def test_ssim_and_lpips_are_masked_means_of_their_maps():
+    gen = torch.Generator().manual_seed(0)
+    gt = torch.rand(16, 16, 3, generator=gen)
+    mask = torch.zeros(16, 16, dtype=torch.bool)
+    mask[4:12, 4:12] = True
+    assert pm.masked_ssim(gt, gt, mask) == pytest.approx(1.0, abs=1e-5)
+    noisy = (gt + 0.3 * torch.rand(16, 16, 3, generator=gen)).clamp(0, 1)
+    assert pm.masked_ssim(noisy, gt, mask) < 0.95
+    assert pm.masked_ssim(noisy, gt, mask) == pytest.approx(float(pm.ssim_map(noisy, gt)[mask].mean()))
+
+    def fake_lpips(a, b):  # a per-pixel map: 1 on the left half, 3 on the right half
+        out = torch.ones(1, 1, 16, 16)
+        out[..., 8:] = 3.0
+        return out
+
+    assert pm.masked_lpips(noisy, gt, mask, fake_lpips) == pytest.approx(2.0)
+
+
+def test_aggregate_skips_nan_and_gives_std():
+    rows = [{"psnr": 10.0, "coverage": 0.0}, {"psnr": 20.0, "coverage": 1.0}, {"psnr": float("nan"), "coverage": 0.5}]
+    agg = pm.aggregate(rows)
+    assert agg["psnr"] == pytest.approx(15.0)
+    assert agg["psnr_std"] == pytest.approx(float(np.std([10.0, 20.0], ddof=1)))
+    assert agg["coverage"] == pytest.approx(0.5)
+    assert set(agg) == {"psnr", "psnr_std", "coverage", "coverage_std"}
+
+
+def test_image_metrics_keys_and_perfect_prediction():
+    gen = torch.Generator().manual_seed(1)
+    rgb = torch.rand(8, 8, 3, generator=gen)
+    depth = 0.5 + torch.rand(8, 8, 1, generator=gen)
+    normals = torch.nn.functional.normalize(torch.randn(8, 8, 3, generator=gen), dim=-1)
+    vis = torch.ones(8, 8, dtype=torch.int32)
+    metrics, mask = pm.image_metrics(rgb, depth, normals, rgb, depth, normals, vis, spatial_lpips=None)
+    assert list(metrics) == [k for k in pm.PROTOCOL_KEYS if k != "lpips"]
+    assert bool(mask.all())
+    assert metrics["psnr"] > 90 and metrics["depth_mse"] == 0.0 and metrics["disparity"] == 0.0
+    assert metrics["normals_mean"] < 0.1 and metrics["normals_30"] == 1.0 and metrics["coverage"] == 1.0
+
+
+def test_exact_ground_truth_round_trips_through_the_parser_frame(demo_protocol):
+    """GT points in the parser's frame map back onto the toy renderer's own back-projection of the z-depth."""
+    from prob3d_plugins.scenes.cameras import Camera
+
+    evaluator, dataset = demo_protocol
+    gt = evaluator.ground_truth(0)
+    points = (gt["origins"] + gt["directions"] * gt["depth"]).reshape(-1, 3)
+    transform = dataset._dataparser_outputs.dataparser_transform.float()
+    original = (points / evaluator.scale - transform[:3, 3]) @ transform[:3, :3]  # inverse of p' = s (R p + t)
+    import json
+
+    meta = json.loads((dataset.image_filenames[0].parent.parent / "transforms.json").read_text())
+    frame = next(f for f in meta["frames"] if f["file_path"].endswith(dataset.image_filenames[0].name))
+    cam = Camera(
+        np.array(frame["transform_matrix"]),
+        frame["fl_x"],
+        frame["fl_y"],
+        frame["cx"],
+        frame["cy"],
+        frame["w"],
+        frame["h"],
+    )
+    z = np.load(evaluator.meta["depth_filenames"][0])
+    expected = cam.backproject(z)
+    hit = z.reshape(-1) > 0
+    assert np.abs(original.numpy()[hit] - expected[hit]).max() < 1e-3
+    # normals rotate with the frame and stay unit length where there is a surface
+    norms = gt["normals"].reshape(-1, 3)[torch.from_numpy(hit)].norm(dim=-1)
+    assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4)
+
+
+def test_evaluator_scores_the_ground_truth_as_perfect(demo_protocol):
+    evaluator, dataset = demo_protocol
+    gt = evaluator.ground_truth(1)
+    outputs = {"rgb": dataset[1]["image"][..., :3], "depth": gt["depth"], "normals": (gt["normals"] + 1) / 2}
+    metrics, arrays = evaluator.evaluate_image(1, outputs, dataset[1]["image"])
+    assert metrics["depth_mse"] < 1e-10 and metrics["normals_mean"] < 0.5 and metrics["psnr"] > 60
+    assert 0.5 < metrics["coverage"] <= 1.0
+    assert arrays["rgb"].dtype == np.uint8 and arrays["mask"].shape == arrays["visibility"].shape
+    # without a normals output, normals come from the depth map: close to the truth on this planar-heavy scene
+    metrics2, _ = evaluator.evaluate_image(1, {"rgb": outputs["rgb"], "depth": gt["depth"]}, dataset[1]["image"])
+    assert metrics2["normals_median"] < 10.0
