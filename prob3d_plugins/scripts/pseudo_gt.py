@@ -149,7 +149,7 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
         "model": config.method_name,
         "config": str(config_path),
         "checkpoint": str(checkpoint),
-        "downscale_factor": getattr(dm.train_dataparser, "downscale_factor", None),
+        "downscale_factor": getattr(getattr(dm, "dataparser", None), "downscale_factor", None),
         "depth_convention": "z, dataset units",
         "normals": "world frame of transforms.json",
         "frames": frames,
