@@ -1,0 +1,381 @@
+"""Nerfbusters cube prior: cube data, exact surface voxelisation, the 3D U-Net, the DDPM wrapper and its CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy import ndimage
+
+from prob3d_plugins.diffusion.cube_data import (
+    CubeDataConfig,
+    CubeSource,
+    CubeStream,
+    PreparedMesh,
+    cut_cube,
+    evaluation_cubes,
+    random_rotation,
+    voxelize_triangles,
+)
+from prob3d_plugins.diffusion.cube_prior import CubePrior, CubePriorConfig, prior_preset, read_weights
+from prob3d_plugins.diffusion.unet3d import count_parameters, unet_preset
+from prob3d_plugins.scripts import train_cube_prior as cli
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on a busy 2-core machine OpenMP's spinning threads slow small convolutions down ~10x."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# voxelisation
+
+
+def _plane_triangles(normal: np.ndarray, offset: float, size: float = 200.0) -> np.ndarray:
+    """Two triangles of the plane n.x = offset, much larger than any grid here."""
+    n = normal / np.linalg.norm(normal)
+    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    c = n * offset
+    corners = [c + size * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    return np.array([[corners[0], corners[1], corners[2]], [corners[0], corners[2], corners[3]]])
+
+
+def test_axis_aligned_plane_is_one_full_layer():
+    occ = voxelize_triangles(_plane_triangles(np.array([0, 0, 1.0]), 10.3), 32)
+    assert occ.sum() == 32 * 32 and occ[:, :, 10].all()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tilted_plane_is_exactly_the_voxels_it_crosses_and_watertight(seed):
+    rng = np.random.default_rng(seed)
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    res = 32
+    offset = float(n @ np.full(3, res / 2)) + rng.uniform(-3, 3)
+    occ = voxelize_triangles(_plane_triangles(n, offset), res)
+    # exact: the plane meets a voxel iff |n.(c - p)| <= (|nx| + |ny| + |nz|) / 2 for its centre c
+    centres = np.stack(np.meshgrid(*[np.arange(res) + 0.5] * 3, indexing="ij"), axis=-1)
+    dist = centres @ n - offset
+    assert np.array_equal(occ, np.abs(dist) <= np.abs(n).sum() / 2)
+    # thin along the dominant axis: at most 3 voxels per column (the plane's rise over one column is <= 2 voxels),
+    # and none missing in columns the plane crosses well inside the grid
+    axis = int(np.abs(n).argmax())
+    per_column = occ.sum(axis=axis)
+    rise = np.take(centres, 0, axis=axis)  # column centres (the dominant coordinate is 0.5 here)
+    w_at_column = (offset - (rise @ n - 0.5 * n[axis])) / n[axis]
+    assert per_column.max() <= 3 and per_column.mean() < 2.5
+    assert per_column[(w_at_column > 3) & (w_at_column < res - 3)].min() >= 1
+    # watertight: the two sides are different 6-connected components of the free space
+    labels, _ = ndimage.label(~occ)
+    above, below = np.unique(labels[dist > 1.0]), np.unique(labels[dist < -1.0])
+    assert len(set(above) & set(below)) == 0
+
+
+def _clip_overlaps(tri: np.ndarray, lo: np.ndarray) -> bool:
+    """Independent reference: clip the triangle against the unit box at ``lo`` (Sutherland-Hodgman)."""
+    poly = list(tri)
+    for axis, sign in itertools.product(range(3), (1, -1)):
+        bound = lo[axis] + (1 if sign == 1 else 0)
+        inside = lambda p, a=axis, s=sign, b=bound: s * (b - p[a]) >= 0  # noqa: E731
+        out = []
+        for i, p in enumerate(poly):
+            q = poly[(i + 1) % len(poly)]
+            if inside(p):
+                out.append(p)
+            if inside(p) != inside(q):
+                t = (bound - p[axis]) / (q[axis] - p[axis])
+                out.append(p + t * (q - p))
+        poly = out
+        if not poly:
+            return False
+    return True
+
+
+def test_voxelisation_matches_brute_force_clipping():
+    rng = np.random.default_rng(7)
+    res = 6
+    tris = rng.uniform(-1, res + 1, size=(12, 3, 3))
+    expected = np.zeros((res, res, res), bool)
+    for tri, idx in itertools.product(tris, itertools.product(range(res), repeat=3)):
+        expected[idx] |= _clip_overlaps(tri, np.array(idx, float))
+    assert np.array_equal(voxelize_triangles(tris, res), expected)
+
+
+def _plane_mesh(size: float = 4.0) -> PreparedMesh:
+    h = size / 2
+    mesh = trimesh.Trimesh([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0], [0, 0, 0.01]], [[0, 1, 2], [0, 2, 3]])
+    return PreparedMesh.from_trimesh("plane", mesh)
+
+
+def test_dilation_grows_occupancy_monotonically():
+    mesh = PreparedMesh.from_trimesh("sphere", trimesh.creation.icosphere(subdivisions=3))
+    rng = np.random.default_rng(0)
+    centre, rotation = mesh.sample_point(rng), random_rotation(rng)
+    cubes = [cut_cube(mesh, centre, rotation, side=0.3, dilation=k) for k in range(5)]
+    counts = [int(c.sum()) for c in cubes]
+    assert all(a < b for a, b in itertools.pairwise(counts)), counts
+    assert all((small <= big).all() for small, big in itertools.pairwise(cubes))
+
+
+def test_rotation_is_uniform_over_so3():
+    rng = np.random.default_rng(0)
+    rots = np.stack([random_rotation(rng) for _ in range(3000)])
+    assert np.allclose(rots @ rots.transpose(0, 2, 1), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(rots), 1.0)
+    # Haar measure: E[R] = 0 (a turn about one fixed axis would keep that axis: E[R] != 0)
+    assert np.abs(rots.mean(0)).max() < 0.05
+
+
+def test_cubes_of_an_axis_aligned_plane_take_every_orientation():
+    mesh = _plane_mesh()
+    rng = np.random.default_rng(1)
+    grid = np.stack(np.meshgrid(*[np.arange(32)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    normals = []
+    for _ in range(40):
+        occ = cut_cube(mesh, np.array([0.1, -0.2, 0.0]), random_rotation(rng), side=0.2)
+        pts = grid[occ.reshape(-1)].astype(float)
+        _, _, vt = np.linalg.svd(pts - pts.mean(0), full_matrices=False)
+        normals.append(np.abs(vt[-1]))  # sheet normal in cube coordinates
+        labels, count = ndimage.label(~occ)
+        assert count >= 2  # still a watertight sheet after rotation
+    normals = np.array(normals)
+    assert (normals.max(1) < 0.9).mean() > 0.5  # mostly oblique, not axis-aligned
+    assert 0.3 < normals[:, 2].mean() < 0.7  # uniform directions: E|n_z| = 1/2
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# cube data
+
+
+def test_cubes_are_binary_with_the_right_shape():
+    cubes, scales = evaluation_cubes(12, seed=5)
+    assert cubes.shape == (12, 1, 32, 32, 32) and cubes.dtype == torch.float32
+    assert set(torch.unique(cubes).tolist()) <= {-1.0, 1.0}
+    assert ((scales >= 0.01) & (scales <= 0.10)).all()
+    occupied = (cubes > 0).flatten(1).float().mean(1)
+    assert (occupied > 0).sum() >= 8  # nearly all cubes contain surface (a few may be the empty ones)
+
+
+def test_evaluation_set_is_reproducible():
+    a, sa = evaluation_cubes(6, seed=11)
+    b, sb = evaluation_cubes(6, seed=11)
+    c, _ = evaluation_cubes(6, seed=12)
+    assert torch.equal(a, b) and torch.equal(sa, sb)
+    assert not torch.equal(a, c)
+
+
+def test_stream_batches_depend_only_on_seed_rank_and_step():
+    config = CubeDataConfig()
+    from_start = iter(CubeStream(config, batch_size=2, seed=3))
+    next(from_start)
+    second = next(from_start)
+    resumed = next(iter(CubeStream(config, batch_size=2, seed=3, start_step=1)))
+    assert second["step"] == resumed["step"] == 1
+    assert torch.equal(second["cubes"], resumed["cubes"])
+    other_rank = next(iter(CubeStream(config, batch_size=2, seed=3, rank=1, start_step=1)))
+    assert not torch.equal(other_rank["cubes"], resumed["cubes"])
+
+
+def test_sources_include_sample_meshes_primitives_and_composites():
+    source = CubeSource(CubeDataConfig(num_composites=3))
+    names = [m.name for m in source.meshes]
+    assert {"bunny", "cow", "box", "torus", "composite-0"} <= set(names)
+    for mesh in source.meshes:
+        lo, hi = mesh.triangles.reshape(-1, 3).min(0), mesh.triangles.reshape(-1, 3).max(0)
+        assert np.isclose((hi - lo).max(), 2.0) and np.allclose((hi + lo) / 2, 0, atol=1e-9)
+
+
+def test_user_mesh_folder(tmp_path):
+    nested = tmp_path / "a" / "b"
+    nested.mkdir(parents=True)
+    trimesh.creation.box().export(nested / "box.STL")
+    (tmp_path / "broken.obj").write_text("this is not a mesh\n")
+    with pytest.warns(UserWarning, match="skipped 1"):
+        source = CubeSource(CubeDataConfig(mesh_dirs=(tmp_path,), sample_meshes=(), num_composites=0))
+    assert [Path(m.name).name for m in source.groups[0]] == ["box.STL"]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# U-Net and prior
+
+
+def test_unet_shapes_and_parameter_counts():
+    paper = count_parameters(unet_preset("paper").setup())
+    small = count_parameters(unet_preset("small").setup())
+    print(f"U-Net parameters: paper {paper / 1e6:.3f} M, small {small / 1e6:.3f} M")
+    assert abs(paper - 7.2e6) / 7.2e6 < 0.10
+    assert 0.4e6 < small < 1.0e6
+    net = unet_preset("small").setup()
+    x = torch.randn(2, 1, 32, 32, 32)
+    out = net(x, torch.tensor([3, 900]))
+    assert out.shape == x.shape
+    assert out.abs().max() == 0  # zero-initialised output conv
+    conditioned = unet_preset("paper").setup()
+    with pytest.raises(ValueError, match="scale"):
+        conditioned(x[:1], 5)
+
+
+def test_scheduler_matches_the_released_model():
+    prior = CubePrior(prior_preset("tiny"))
+    cfg = prior.scheduler.config
+    assert cfg.num_train_timesteps == 1000 and cfg.beta_schedule == "linear" and cfg.prediction_type == "epsilon"
+    assert prior.scheduler.betas[0].item() == pytest.approx(0.0015)
+    assert prior.scheduler.betas[-1].item() == pytest.approx(0.05)
+    assert prior.alphas_cumprod[10].item() == pytest.approx(0.981, abs=1e-3)
+    assert prior.alphas_cumprod[50].item() == pytest.approx(0.871, abs=1e-3)
+
+
+def _randomised(prior: CubePrior, seed: int = 0) -> CubePrior:
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in prior.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.1)
+    return prior
+
+
+def test_single_step_denoise_matches_diffusers_step():
+    prior = _randomised(CubePrior(prior_preset("tiny"))).eval()
+    x_t = torch.randn(2, 1, 32, 32, 32)
+    ours = prior.single_step_denoise(x_t, 37)
+    with torch.no_grad():
+        theirs = prior.scheduler.step(prior(x_t, 37), 37, x_t).pred_original_sample
+    assert torch.allclose(ours, theirs, atol=1e-5)
+    per_cube = prior.single_step_denoise(x_t, torch.tensor([37, 500]))
+    assert torch.allclose(per_cube[0], ours[0], atol=1e-6) and not torch.allclose(per_cube[1], ours[1])
+
+
+def test_training_loss_decreases():
+    torch.manual_seed(0)
+    # 16^3 cubes keep this fast; the network and loss are the same as at 32^3
+    prior = CubePrior(CubePriorConfig(unet=dataclasses.replace(unet_preset("tiny"), resolution=16)))
+    cubes, _ = evaluation_cubes(4, seed=2, config=CubeDataConfig(resolution=16))
+    gen = torch.Generator().manual_seed(0)
+    t_fixed = torch.tensor([50, 300, 600, 900])
+    noise_fixed = torch.randn(cubes.shape, generator=gen)
+
+    def held_out_loss() -> float:
+        with torch.no_grad():
+            x_t = prior.add_noise(cubes, noise_fixed, t_fixed)
+            return torch.nn.functional.mse_loss(prior(x_t, t_fixed), noise_fixed).item()
+
+    before = held_out_loss()
+    optimizer = torch.optim.Adam(prior.parameters(), lr=3e-3)
+    for _ in range(30):
+        loss = prior.training_loss(cubes, generator=gen)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = held_out_loss()
+    print(f"held-out diffusion loss {before:.3f} -> {after:.3f} after 30 steps")
+    assert before == pytest.approx(1.0, abs=0.1)  # eps_theta = 0 at initialisation
+    assert after < 0.8 * before, (before, after)
+
+
+def test_save_load_round_trip(tmp_path):
+    prior = _randomised(CubePrior(prior_preset("tiny")), seed=4).eval()
+    path = prior.save(tmp_path / "prior.pt", meta={"step": 7})
+    raw = torch.load(path, weights_only=True)
+    assert raw["meta"]["step"] == 7 and isinstance(raw["config"]["unet"]["channel_mults"], list)
+    loaded = CubePrior.load(path)
+    x_t = torch.randn(1, 1, 32, 32, 32)
+    a, b = prior.single_step_denoise(x_t, 20), loaded.single_step_denoise(x_t, 20)
+    assert torch.equal(a, b) and a.abs().sum() > 0
+    assert loaded.config.unet == prior.config.unet
+
+
+def test_sampling_shapes():
+    prior = _randomised(CubePrior(prior_preset("tiny")), seed=1).eval()
+    gen = torch.Generator().manual_seed(0)
+    for method in ("ddim", "ddpm"):
+        x = prior.sample(2, steps=3, method=method, generator=gen)
+        assert x.shape == (2, 1, 32, 32, 32) and x.abs().max() <= 1
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CLI
+
+FAST = ["--model", "tiny", "--batch-size", "2", "--eval-cubes", "2", "--eval-samples", "0", "--no-progress"]
+
+
+def _run(args: list[str]) -> int:
+    return cli.main(args)
+
+
+def test_cli_train_resume_and_sample(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _run(["--out", str(run), "--steps", "3", "--checkpoint-every", "2", *FAST]) == 0
+    assert {"run.json", "latest.pt", "final.pt", "tb"} <= {p.name for p in run.iterdir()}
+    assert read_weights(run / "latest.pt")["meta"]["step"] == 3
+    assert "optimizer" not in torch.load(run / "final.pt", weights_only=True)
+    # a second start into the same folder is refused unless resumed
+    assert _run(["--out", str(run), "--steps", "5", *FAST]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert _run(["--out", str(run), "--steps", "5", "--resume", *FAST]) == 0
+    record = json.loads((run / "run.json").read_text())
+    assert record["step"] == 5 and read_weights(run / "final.pt")["meta"]["step"] == 5
+    assert {"iou_t50", "f1_t50", "iou_t200", "f1_t200"} <= set(record["metrics"])
+    # resuming continues exactly: the weights equal those of an uninterrupted 5-step run
+    straight = tmp_path / "straight"
+    assert _run(["--out", str(straight), "--steps", "5", *FAST]) == 0
+    assert cli.state_hash(CubePrior.load(straight / "final.pt")) == cli.state_hash(CubePrior.load(run / "final.pt"))
+    # sampling
+    samples = tmp_path / "samples"
+    assert (
+        _run(["--out", str(samples), "--sample", "2", "--sample-steps", "2", "--checkpoint", str(run / "final.pt")])
+        == 0
+    )
+    assert (samples / "samples.png").stat().st_size > 0
+    plys = sorted(samples.glob("sample_*.ply"))
+    assert plys and len(trimesh.load(plys[0]).faces) > 0
+
+
+def test_cli_one_line_errors(tmp_path, capsys):
+    cases = [
+        (["--out", str(tmp_path / "a"), "--mesh-dir", str(tmp_path / "missing"), *FAST], "mesh folder not found"),
+        (["--out", str(tmp_path / "b"), "--mesh-dir", str(tmp_path), *FAST], "no meshes"),
+        (["--out", str(tmp_path / "c"), "--sample", "1", "--checkpoint", str(tmp_path / "nope.pt")], "not found"),
+    ]
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    cases.append(
+        (["--out", str(tmp_path / "d"), "--sample", "1", "--checkpoint", str(tmp_path / "bad.pt")], "cannot read")
+    )
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    cases.append((["--out", str(foreign), *FAST], "holds no prob3d-train-cube-prior run"))
+    for args, message in cases:
+        assert _run(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("prob3d-train-cube-prior: error:") and message in err and "\n" not in err, err
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_cli_two_processes_with_gloo_end_with_identical_weights(tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    cmd += ["-m", "prob3d_plugins.scripts.train_cube_prior", "--out", str(out), "--steps", "2", "--write-state-hash"]
+    cmd += [*FAST, "--device", "cpu"]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    hashes = [(out / f"state_hash_rank{r}.txt").read_text().strip() for r in range(2)]
+    assert hashes[0] == hashes[1]
+    assert json.loads((out / "run.json").read_text())["world_size"] == 2
+    torch.manual_seed(0)  # the run's initial weights (seed 0): training must have changed them
+    assert cli.state_hash(CubePrior(prior_preset("tiny"))) != hashes[0]
+    assert cli.state_hash(CubePrior.load(out / "final.pt")) == hashes[0]
