@@ -113,29 +113,47 @@ class FrustumCameras:
         )
 
 
+def _pixel_matrix(cams: FrustumCameras, lo: int, hi: int) -> Tensor:
+    """(4, 3c) matrix taking homogeneous world points to ``[a | b | z]`` for cameras ``lo:hi``: ``z`` is the depth in
+    front of the camera (OpenGL looks along -z) and ``(u, v) = (a / z, b / z)`` the pixel coordinates."""
+    w2c = cams.w2c[lo:hi]
+    fx, fy, cx, cy = (t[:, None] for t in cams.intrinsics[lo:hi].unbind(-1))
+    x, y, z = w2c[:, 0], w2c[:, 1], -w2c[:, 2]  # (c, 4) rows
+    return torch.cat([fx * x + cx * z, -fy * y + cy * z, z], dim=0).T.contiguous()
+
+
+def _frustum_matrix(cams: FrustumCameras, lo: int, hi: int) -> Tensor:
+    """(4, 4c) matrix giving ``[2a - Wz | 2b - Hz | Wz | Hz]`` (see :func:`_pixel_matrix`): the frustum test
+    ``z > 0, 0 < u < W, 0 < v < H`` is then ``|2a - Wz| < Wz and |2b - Hz| < Hz``, one matrix product and no division
+    (points exactly on the image border count as outside)."""
+    c = hi - lo
+    abz = _pixel_matrix(cams, lo, hi)
+    a, b, z = abz[:, :c], abz[:, c : 2 * c], abz[:, 2 * c :]
+    w = cams.width[lo:hi].to(abz.dtype)
+    h = cams.height[lo:hi].to(abz.dtype)
+    return torch.cat([2 * a - w * z, 2 * b - h * z, w * z, h * z], dim=1)
+
+
 def _count_chunk(
-    points: Tensor, cams: FrustumCameras, lo: int, hi: int, occlusion: bool, occlusion_tolerance: float
+    points_h: Tensor, cams: FrustumCameras, lo: int, hi: int, occlusion: bool, occlusion_tolerance: float
 ) -> Tensor:
-    """(P,) number of cameras ``lo:hi`` that see each of ``points`` (P, 3)."""
-    w2c = cams.w2c[lo:hi]  # (c, 3, 4)
-    p = torch.einsum("cij,pj->cpi", w2c[:, :, :3], points) + w2c[:, None, :, 3]  # (c, P, 3)
-    z = -p[..., 2]  # depth in front of the camera (OpenGL looks along -z)
-    intr = cams.intrinsics[lo:hi]
-    safe_z = torch.where(z > 0, z, torch.ones_like(z))
-    u = intr[:, 0:1] * p[..., 0] / safe_z + intr[:, 2:3]
-    v = -intr[:, 1:2] * p[..., 1] / safe_z + intr[:, 3:4]
-    w = cams.width[lo:hi, None].to(u.dtype)
-    h = cams.height[lo:hi, None].to(u.dtype)
-    seen = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    """(P,) number of cameras ``lo:hi`` that see each of the homogeneous ``points_h`` (P, 4)."""
+    c = hi - lo
+    out = points_h @ _frustum_matrix(cams, lo, hi)  # (P, 4c)
+    du, dv, wz, hz = out[:, :c], out[:, c : 2 * c], out[:, 2 * c : 3 * c], out[:, 3 * c :]
+    seen = du.abs_() < wz
+    seen &= dv.abs_() < hz
     if occlusion:
         assert cams.depths is not None
         maps = cams.depths[lo:hi]  # (c, H, W)
-        width_max = maps.shape[2]
-        col = u.clamp(0, width_max - 1).long()
-        row = v.clamp(0, maps.shape[1] - 1).long()
-        surface = torch.gather(maps.reshape(maps.shape[0], -1), 1, row * width_max + col)
+        abz = points_h @ _pixel_matrix(cams, lo, hi)
+        z = abz[:, 2 * c :]
+        safe_z = torch.where(seen, z, torch.ones_like(z))
+        col = (abz[:, :c] / safe_z).clamp(0, maps.shape[2] - 1).long()
+        row = (abz[:, c : 2 * c] / safe_z).clamp(0, maps.shape[1] - 1).long()
+        surface = torch.gather(maps.reshape(c, -1), 1, (row * maps.shape[2] + col).T).T  # (P, c)
         seen &= (surface <= 0) | (z <= surface * (1.0 + occlusion_tolerance))
-    return seen.sum(dim=0, dtype=torch.int32)
+    return seen.sum(dim=1, dtype=torch.int32)
 
 
 @torch.no_grad()
@@ -144,8 +162,8 @@ def frustum_visibility_counts(
     cameras: FrustumCameras,
     occlusion: bool = False,
     occlusion_tolerance: float = 0.02,
-    point_chunk: int = 1 << 17,
-    camera_chunk: int = 64,
+    point_chunk: int = 1 << 13,
+    camera_chunk: int = 256,
 ) -> Tensor:
     """Number of ``cameras`` whose frustum contains each point (sec. 5.5; V of eq 5.11 is ``counts < 1``).
 
@@ -172,6 +190,7 @@ def frustum_visibility_counts(
     counts = torch.zeros(flat.shape[0], dtype=torch.int32, device=flat.device)
     for start in range(0, flat.shape[0], point_chunk):
         chunk = flat[start : start + point_chunk]
+        chunk = torch.cat([chunk, torch.ones_like(chunk[:, :1])], dim=-1)
         acc = counts[start : start + point_chunk]
         for lo in range(0, len(cams), camera_chunk):
             acc += _count_chunk(chunk, cams, lo, min(lo + camera_chunk, len(cams)), occlusion, occlusion_tolerance)
