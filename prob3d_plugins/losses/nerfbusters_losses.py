@@ -15,6 +15,8 @@ on occupancy in {-1, 1}.
 :func:`dsds_loss`, the rest to :func:`dsds_targets`). The loss weight is the caller's. Only the diffusion model's *prediction* is used: it runs
 under ``no_grad`` and the gradient reaches the densities through eq 5.10 alone.
 
+**Visibility loss** (eq 5.11): :func:`visibility_loss`.
+
 **Baselines** of Table 5.3 on the same cubes: 3D total variation (Plenoxels [Fri+22]) and a sparsity prior
 (PlenOctrees [Yu+21b]).
 """
@@ -136,3 +138,16 @@ def density_sparsity(
     if kind == "cauchy":
         return torch.log1p(density_cubes.square() / 0.5).mean()
     raise ValueError(f"unknown sparsity kind {kind!r}; choose 'plenoctrees' or 'cauchy'")
+
+
+def visibility_loss(density: Tensor, counts: Tensor, min_views: int = 1) -> Tensor:
+    """Visibility loss (eq 5.11): mean density of the samples that fewer than ``min_views`` training cameras see.
+
+    ``V(q) = 1{sum_j v_j(q) < 1}`` with ``v_j`` the frustum test of camera j (no occlusion test, as in the paper;
+    ``counts`` from :func:`prob3d_plugins.geometry.visibility.frustum_visibility_counts`). The mean is over the
+    unseen samples (the released code's ``mean(density[n < 1])``); zero when every sample is seen.
+    """
+    unseen = counts.reshape(density.shape) < min_views
+    if not bool(unseen.any()):
+        return density.sum() * 0.0
+    return density[unseen].mean()

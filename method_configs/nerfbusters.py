@@ -1,0 +1,70 @@
+"""Nerfbusters method specifications: ``nerfbusters`` (the paper's fine-tune, GPU) and ``nerfbusters-small`` (CPU).
+
+Both fine-tune a nerfstudio ``nerfacto`` run: ``ns-train nerfbusters --pipeline.init-checkpoint RUN ... nerfbusters-data
+--data DIR``. Importing this module applies :mod:`prob3d_plugins.compat`.
+"""
+
+from __future__ import annotations
+
+from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
+from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+from prob3d_plugins.models.nerfbusters import NerfbustersModelConfig
+from prob3d_plugins.pipelines.nerfbusters_pipeline import NerfbustersPipelineConfig
+
+compat.apply()
+
+
+def _optimizers() -> dict:
+    """Adam 1e-2 with no scheduler for both parameter groups (the reference's fine-tune)."""
+    opt = {"optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15), "scheduler": None}
+    return {"proposal_networks": dict(opt), "fields": dict(opt)}
+
+
+def nerfbusters_config(small: bool = False) -> TrainerConfig:
+    """``nerfbusters``: 5k steps, 4096 rays, 40 cubes; ``-small``: 300 steps, 1024 rays, 1 cube, torch field."""
+    model = NerfbustersModelConfig(eval_num_rays_per_chunk=1 << 15, average_init_density=0.01)
+    if small:
+        model.implementation = "torch"
+        model.num_cubes = 1
+        model.cube_chunk = 1
+        model.eval_num_rays_per_chunk = 4096
+    iterations = 300 if small else 5001
+    rays = 1024 if small else 4096
+    return TrainerConfig(
+        method_name="nerfbusters-small" if small else "nerfbusters",
+        steps_per_eval_batch=1000 if not small else 100,
+        steps_per_eval_image=1000 if not small else 10_000,
+        steps_per_eval_all_images=0 if not small else 1_000_000,
+        steps_per_save=5000 if not small else iterations,
+        max_num_iterations=iterations,
+        mixed_precision=not small,
+        save_only_latest_checkpoint=False if not small else True,
+        pipeline=NerfbustersPipelineConfig(
+            datamanager=VanillaDataManagerConfig(
+                dataparser=NerfbustersDataParserConfig(),
+                train_num_rays_per_batch=rays,
+                eval_num_rays_per_batch=rays,
+            ),
+            model=model,
+        ),
+        optimizers=_optimizers(),
+        machine=MachineConfig(device_type=compat.default_device_type()),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
+        vis="viewer" if not small else "tensorboard",
+    )
+
+
+nerfbusters_method = MethodSpecification(
+    config=nerfbusters_config(),
+    description="Nerfbusters: fine-tune a nerfacto run with the visibility loss and DSDS (local 3D diffusion prior)",
+)
+nerfbusters_small_method = MethodSpecification(
+    config=nerfbusters_config(small=True),
+    description="Nerfbusters CPU preset (300 steps, 1024 rays, 1 cube per step, torch nerfacto field)",
+)

@@ -1,0 +1,168 @@
+"""Nerfbusters NeRF side: cube placement, the visibility loss, and fine-tuning a nerfacto run through the Trainer."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import torch
+from nerfstudio.configs.method_configs import all_methods
+
+from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+from prob3d_plugins.geometry.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
+from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
+from prob3d_plugins.losses.nerfbusters_losses import visibility_loss
+from prob3d_plugins.pipelines.nerfbusters_pipeline import InitCheckpointError
+
+BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+
+
+def test_cube_sampler_follows_the_grid():
+    grid = OccupancyGrid(BOX, resolution=4, decay=0.5)
+    grid.values.zero_()
+    grid.values[0, 0, 0] = 3.0
+    grid.values[3, 2, 1] = 1.0
+    gen = torch.Generator().manual_seed(0)
+    pts = grid.sample(20_000, gen)
+    idx, inside = grid.cell_index(pts)
+    assert bool(inside.all())
+    first = ((idx == torch.tensor([0, 0, 0])).all(-1)).float().mean()
+    second = ((idx == torch.tensor([3, 2, 1])).all(-1)).float().mean()
+    assert float(first) == pytest.approx(0.75, abs=0.02) and float(second) == pytest.approx(0.25, abs=0.02)
+    assert float(first + second) == pytest.approx(1.0)
+    # half importance, half uniform
+    centres = sample_cube_centres(grid, BOX, 1000, importance_fraction=0.5, generator=gen)
+    cells, _ = grid.cell_index(centres)
+    in_grid_cells = ((cells == torch.tensor([0, 0, 0])).all(-1) | (cells == torch.tensor([3, 2, 1])).all(-1)).float()
+    assert 0.5 <= float(in_grid_cells.mean()) < 0.6  # 500 from the grid + ~2/64 of the uniform ones
+
+
+def test_grid_update_is_an_ema():
+    grid = OccupancyGrid(BOX, resolution=2, decay=0.5)
+    grid.update(torch.tensor([[0.5, 0.5, 0.5], [0.6, 0.6, 0.6], [5.0, 0, 0]]), torch.tensor([1.0, 2.0, 9.0]))
+    assert float(grid.values[1, 1, 1]) == pytest.approx(0.5 + 3.0)  # decayed 1 + both samples; outside ignored
+    assert float(grid.values[0, 0, 0]) == pytest.approx(0.5)
+
+
+def test_cube_points_sizes_and_box():
+    sizes = cube_sizes(BOX, 100, (0.01, 0.10), torch.Generator().manual_seed(0))
+    assert float(sizes.min()) >= 0.02 - 1e-6 and float(sizes.max()) <= 0.2 + 1e-6
+    pts = cube_points(torch.tensor([[0.99, 0.0, 0.0]]), torch.tensor([0.2]), resolution=4, aabb=BOX)
+    assert pts.shape == (1, 4, 4, 4, 3)
+    assert float(pts[..., 0].max()) <= 1.0 and float(pts[..., 0].max() - pts[..., 0].min()) == pytest.approx(0.15)
+    assert float(pts[0, 1, 0, 0, 0] - pts[0, 0, 0, 0, 0]) == pytest.approx(0.05)  # x is the first grid axis
+
+
+def test_visibility_loss_zero_inside_frustums_positive_outside():
+    c2w = torch.eye(4)[None, :3]
+    cams = FrustumCameras.from_c2w(c2w, 10.0, 10.0, 5.0, 5.0, 10, 10)
+    inside = torch.tensor([[0.0, 0.0, -3.0], [0.5, 0.5, -2.0]])
+    outside = torch.tensor([[0.0, 0.0, 3.0], [9.0, 0.0, -1.0]])
+    density = torch.tensor([2.0, 4.0], requires_grad=True)
+    assert float(visibility_loss(density, frustum_visibility_counts(inside, cams))) == 0.0
+    loss = visibility_loss(density, frustum_visibility_counts(outside, cams))
+    assert float(loss) == pytest.approx(3.0)
+    loss.backward()
+    assert torch.all(density.grad > 0)
+    mixed = visibility_loss(density, frustum_visibility_counts(torch.stack([inside[0], outside[0]]), cams))
+    assert float(mixed) == pytest.approx(4.0)  # only the unseen sample counts
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def _run(method: str, data: Path, out: Path, iterations: int, **model) -> object:
+    config = copy.deepcopy(all_methods[method])
+    dm = config.pipeline.datamanager
+    dm.dataparser, dm.data = NerfbustersDataParserConfig(), data
+    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 128
+    config.pipeline.model.implementation = "torch"
+    config.pipeline.model.eval_num_rays_per_chunk = 4096
+    config.pipeline.model.camera_optimizer.mode = "off"
+    config.pipeline.model.predict_normals = True
+    for key, value in model.items():
+        setattr(config.pipeline.model, key, value)
+    config.max_num_iterations = config.steps_per_save = iterations
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    config.mixed_precision = False
+    config.output_dir = out
+    config.experiment_name = "toy"
+    config.set_timestamp()
+    return config
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+
+    root = tmp_path_factory.mktemp("nb")
+    scene = root / "scene"
+    argv = ["static", "--out", str(scene), "--resolution", "24", "--num-train", "6", "--num-eval", "2", "--no-progress"]
+    assert make_scene(argv) == 0
+    config = _run("nerfacto", scene, root, 2)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    config.save_config()
+    torch.manual_seed(0)
+    prior_path = CubePrior(prior_preset("tiny")).save(root / "tiny_prior.pt")
+    return {"scene": scene, "root": root, "nerfacto": config.get_base_dir(), "prior": prior_path}
+
+
+def test_fine_tune_loads_nerfacto_and_adds_both_losses(toy, tmp_path):
+    config = _run("nerfbusters-small", toy["scene"], tmp_path, 3, prior_checkpoint=toy["prior"], num_cubes=2)
+    config.pipeline.init_checkpoint = toy["nerfacto"]
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    pipeline = trainer.pipeline
+    ckpt = torch.load(sorted((toy["nerfacto"] / "nerfstudio_models").glob("*.ckpt"))[-1], map_location="cpu")
+    key = next(k for k in ckpt["pipeline"] if k.startswith("_model.field.") and k.endswith("weight"))
+    assert torch.equal(pipeline.state_dict()[key], ckpt["pipeline"][key])  # initialised from nerfacto
+    assert len(pipeline.model.training_cameras) == 6
+    bundle, batch = pipeline.datamanager.next_train(0)
+    outputs = pipeline.model(bundle)
+    losses = pipeline.model.get_loss_dict(outputs, batch, pipeline.model.get_metrics_dict(outputs, batch))
+    assert {"rgb_loss", "visibility_loss", "dsds_loss"} <= set(losses)
+    assert all(torch.isfinite(v) for v in losses.values())
+    sum(losses.values()).backward()
+    trainer.train()
+    assert (config.get_checkpoint_dir() / "step-000000002.ckpt").is_file()
+    # the prior is not part of the checkpoint
+    saved = torch.load(config.get_checkpoint_dir() / "step-000000002.ckpt", map_location="cpu")
+    assert not any("prior" in k for k in saved["pipeline"])
+
+
+@pytest.mark.parametrize("regulariser", ["sparsity", "tv", "none"])
+def test_ablation_switches(toy, tmp_path, regulariser):
+    config = _run("nerfbusters-small", toy["scene"], tmp_path, 1, cube_regulariser=regulariser, num_cubes=1)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    bundle, batch = trainer.pipeline.datamanager.next_train(0)
+    model = trainer.pipeline.model
+    outputs = model(bundle)
+    losses = model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))
+    assert (f"{regulariser}_loss" in losses) == (regulariser != "none") and "dsds_loss" not in losses
+
+
+def test_bad_checkpoints_and_missing_prior(toy, tmp_path):
+    from prob3d_plugins.models.nerfbusters import PriorMissingError
+
+    config = _run("nerfbusters-small", toy["scene"], tmp_path, 1)
+    config.pipeline.init_checkpoint = tmp_path / "nowhere.ckpt"
+    with pytest.raises(InitCheckpointError, match="nowhere.ckpt: checkpoint not found"):
+        config.setup(local_rank=0, world_size=1).setup()
+    kp = _run("nerfbusters-small", toy["scene"], tmp_path, 1)
+    fake = tmp_path / "kp" / "nerfstudio_models"
+    fake.mkdir(parents=True)
+    (tmp_path / "kp" / "config.yml").write_text("method_name: kplanes-small\n")
+    torch.save({"pipeline": {}}, fake / "step-000000001.ckpt")
+    kp.pipeline.init_checkpoint = tmp_path / "kp"
+    with pytest.raises(InitCheckpointError, match="a 'kplanes-small' checkpoint"):
+        kp.setup(local_rank=0, world_size=1).setup()
+    missing = _run("nerfbusters-small", toy["scene"], tmp_path, 1, prior_checkpoint=tmp_path / "none.pt")
+    trainer = missing.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    with pytest.raises(PriorMissingError, match="prob3d-train-cube-prior"):
+        trainer.pipeline.model.cube_prior()
