@@ -296,14 +296,30 @@ def test_save_load_round_trip(tmp_path):
     a, b = prior.single_step_denoise(x_t, 20), loaded.single_step_denoise(x_t, 20)
     assert torch.equal(a, b) and a.abs().sum() > 0
     assert loaded.config.unet == prior.config.unet
+    assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())  # frozen for DSDS
 
 
-def test_sampling_shapes():
-    prior = _randomised(CubePrior(prior_preset("tiny")), seed=1).eval()
+class _Oracle(torch.nn.Module):
+    """The exact noise predictor for a data set holding one cube: eps = (x_t - sqrt(ab_t) x*) / sqrt(1 - ab_t)."""
+
+    def __init__(self, cube: torch.Tensor, alphas_cumprod: torch.Tensor) -> None:
+        super().__init__()
+        self.cube, self.ab = cube, alphas_cumprod
+
+    def forward(self, x, t, scale=None):
+        ab = self.ab[torch.as_tensor(t).long().reshape(-1)].reshape(-1, 1, 1, 1, 1)
+        return (x - ab.sqrt() * self.cube) / (1 - ab).sqrt()
+
+
+def test_samplers_recover_the_only_cube_of_an_oracle():
+    prior = CubePrior(prior_preset("tiny")).eval()
+    cube, _ = evaluation_cubes(1, seed=9)
+    prior.unet = _Oracle(cube, prior.alphas_cumprod)
     gen = torch.Generator().manual_seed(0)
-    for method in ("ddim", "ddpm"):
-        x = prior.sample(2, steps=3, method=method, generator=gen)
-        assert x.shape == (2, 1, 32, 32, 32) and x.abs().max() <= 1
+    for method, steps in (("ddim", 5), ("ddpm", 20)):
+        x = prior.sample(2, steps=steps, method=method, generator=gen)
+        assert x.shape == (2, 1, 32, 32, 32)
+        assert torch.equal(x > 0, (cube > 0).expand_as(x)), method
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -379,3 +395,31 @@ def test_cli_two_processes_with_gloo_end_with_identical_weights(tmp_path):
     torch.manual_seed(0)  # the run's initial weights (seed 0): training must have changed them
     assert cli.state_hash(CubePrior(prior_preset("tiny"))) != hashes[0]
     assert cli.state_hash(CubePrior.load(out / "final.pt")) == hashes[0]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the shipped prior
+
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior_small.pt"
+
+
+def test_shipped_prior_deletes_floaters_and_keeps_a_surface():
+    from prob3d_plugins.losses.nerfbusters_losses import PAPER_DSDS, RELEASED_DSDS, dsds_targets
+
+    prior = CubePrior.load(SHIPPED)
+    assert torch.load(SHIPPED, weights_only=True)["meta"]["model"] == "small"
+    density = torch.zeros(2, 32, 32, 32)
+    density[:, :, :, 14:16] = 1.0  # a sheet two voxels thick
+    rng = np.random.default_rng(0)
+    floaters = torch.zeros_like(density, dtype=torch.bool)
+    for i in range(2):
+        for x, y, z in zip(rng.integers(0, 32, 12), rng.integers(0, 32, 12), rng.integers(0, 10, 12), strict=True):
+            floaters[i, x, y, z] = True  # isolated voxels away from the sheet
+    density[floaters] = 1.0
+    sheet = (density > 0.5) & ~floaters
+    for settings in (PAPER_DSDS, RELEASED_DSDS):
+        kwargs = {k: v for k, v in settings.items() if k != "w"}
+        x0 = dsds_targets(prior, density, generator=torch.Generator().manual_seed(0), **kwargs)
+        assert (x0[floaters] > 0).float().mean() < 0.25, settings  # the prior calls most floaters empty
+        assert (x0[sheet] > 0).float().mean() > 0.95, settings  # and keeps the surface
+        assert ((x0 > 0) & (density < 0.5)).float().mean() < 0.01, settings  # without inventing occupancy

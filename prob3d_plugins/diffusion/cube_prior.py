@@ -216,14 +216,17 @@ class CubePrior(nn.Module):
 
     @classmethod
     def load(cls, path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> CubePrior:
-        """Load a weights file (or a training checkpoint) in eval mode; :class:`CheckpointError` if it is not one."""
+        """Load a weights file (or a training checkpoint) for inference: eval mode, parameters frozen.
+
+        Raises :class:`CheckpointError` if ``path`` is not a cube-prior file.
+        """
         data = read_weights(path, map_location)
         prior = cls(config_from_dict(data["config"]))
         try:
             prior.load_state_dict(data["state_dict"])
         except RuntimeError as err:
             raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
-        return prior.to(map_location).eval()
+        return prior.requires_grad_(False).to(map_location).eval()
 
 
 def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> dict:

@@ -73,6 +73,8 @@ class TrainCubePrior:
     (~0.1 M, for tests and smoke runs)."""
     mesh_dir: Optional[Path] = None
     """Extra folder of meshes (.obj/.ply/.off/.stl, searched recursively) added to the built-in sources."""
+    max_minutes: Optional[float] = None
+    """Also stop (validate, checkpoint, write ``final.pt``) after this much training time in this invocation."""
     resume: bool = False
     """Continue the run in ``--out`` from its ``latest.pt``."""
     overwrite: bool = False
@@ -316,6 +318,8 @@ def train(args: TrainCubePrior) -> dict:
     writer = None
     record = {}
     if rank == 0:
+        if args.resume and previous is None:
+            print(f"nothing to resume in {args.out}; starting a new run")
         args.out.mkdir(parents=True, exist_ok=True)
         if previous is None and _read_run(args.out) is not None:
             _clear_run(args.out)
@@ -347,7 +351,9 @@ def train(args: TrainCubePrior) -> dict:
         disable=not (args.progress and rank == 0),
     ) as bar:
         task = bar.add_task("", total=args.steps, completed=step)
+        busy = 0.0  # seconds spent making batches and taking optimiser steps (no validation or checkpoints)
         while step < args.steps:
+            tick = time.perf_counter()
             batch = next(batches)
             assert batch["step"] == step, (batch["step"], step)
             x0 = batch["cubes"].to(device, non_blocking=True)
@@ -359,8 +365,15 @@ def train(args: TrainCubePrior) -> dict:
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            busy += time.perf_counter() - tick
             step += 1
-            if step % args.log_every == 0 or step == args.steps:
+            last = step == args.steps
+            if args.max_minutes is not None:
+                stop = torch.tensor(float(time.perf_counter() - started > 60 * args.max_minutes))
+                if world > 1:
+                    dist.all_reduce(stop, op=dist.ReduceOp.MAX)  # every rank stops at the same step
+                last = last or bool(stop)
+            if step % args.log_every == 0 or last:
                 value = loss.detach()
                 if world > 1:
                     dist.all_reduce(value)
@@ -370,18 +383,20 @@ def train(args: TrainCubePrior) -> dict:
                 bar.update(task, description=f"loss {float(value):.4f}")
             bar.advance(task)
             if rank != 0:
+                if last:
+                    break
                 continue
             elapsed = seconds + time.perf_counter() - started
-            if step % args.eval_every == 0 or step == args.steps:
+            if step % args.eval_every == 0 or last:
                 metrics = _evaluate(prior, eval_set, args, writer, step)
-                metrics["cubes_per_second"] = (
-                    (step - start_step) * args.batch_size * world / max(elapsed - seconds, 1e-9)
-                )
-            if step % args.checkpoint_every == 0 or step == args.steps:
+                metrics["train_cubes_per_second"] = (step - start_step) * args.batch_size * world / max(busy, 1e-9)
+            if step % args.checkpoint_every == 0 or last:
                 meta = {"step": step, "train_seconds": elapsed, "metrics": metrics}
                 atomic_save({**prior.weights(meta), "optimizer": optimizer.state_dict()}, args.out / LATEST)
                 record.update(step=step, train_seconds=elapsed, metrics=metrics)
                 _write_run(args.out, record)
+            if last:
+                break
 
     elapsed = seconds + time.perf_counter() - started
     if rank == 0:
