@@ -75,10 +75,11 @@ class NerfbustersDataParserConfig(Prob3dSceneDataParserConfig):
 
     _target: Type = field(default_factory=lambda: NerfbustersData)
     """Target class to instantiate."""
-    orientation_method: Literal["pca", "up", "vertical", "none"] = "up"
-    """nerfstudio's default orientation, computed over the frames of both videos (as the protocol)."""
-    center_method: Literal["poses", "focus", "none"] = "poses"
-    """nerfstudio's default centring, over the frames of both videos."""
+    orientation_method: Literal["auto", "pca", "up", "vertical", "none"] = "auto"
+    """Orientation over the frames of both videos: ``auto`` = nerfstudio's default ``up`` for real captures, ``none``
+    for our toy scenes (already z-up and centred on the object; see ``prob3d-scene``)."""
+    center_method: Literal["auto", "poses", "focus", "none"] = "auto"
+    """Centring over the frames of both videos: ``auto`` = ``poses`` for real captures, ``none`` for toy scenes."""
     auto_scale_poses: bool = True
     """Scale the poses of both videos into nerfstudio's unit box (this is what makes the depth threshold 2.0)."""
     train_videos: Tuple[int, ...] = (0,)
@@ -137,8 +138,16 @@ class NerfbustersData(Prob3dScene):
         data = self.config.data
         return data if data.suffix == ".json" else data / "transforms.json"
 
+    def _is_toy_scene(self) -> bool:
+        return (self._meta_path().parent / "prob3d_scene.json").exists()
+
     def _parse(self, split: str, train_selection: Sequence[int]) -> DataparserOutputs:
         self.config.eval_mode = "filename"
+        toy = self._is_toy_scene()
+        if self.config.orientation_method == "auto":
+            self.config.orientation_method = "none" if toy else "up"
+        if self.config.center_method == "auto":
+            self.config.center_method = "none" if toy else "poses"
         with self._select(train_selection, [self.config.eval_video]):
             outputs = super()._generate_dataparser_outputs(split)
         if len(outputs.image_filenames) == 0:
@@ -153,7 +162,7 @@ class NerfbustersData(Prob3dScene):
         extra: dict = {
             "video_indices": videos,
             "training_video_mask": [v == self.config.training_video for v in videos],
-            "bounded_scene": False,
+            "bounded_scene": self._is_toy_scene(),
         }
         if split != "train":
             extra["two_video_protocol"] = self._protocol_metadata(outputs)
