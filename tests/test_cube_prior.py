@@ -400,7 +400,7 @@ def test_cli_two_processes_with_gloo_end_with_identical_weights(tmp_path):
 # ----------------------------------------------------------------------------------------------------------------
 # the shipped prior
 
-SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior_small.pt"
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior.pt"
 
 
 def test_shipped_prior_deletes_floaters_and_keeps_a_surface():
