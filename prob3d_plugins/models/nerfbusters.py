@@ -131,7 +131,7 @@ class NerfbustersModel(NerfactoModel):
             if not path.is_file():
                 raise PriorMissingError(
                     f"{path}: no cube prior; make one with `prob3d-train-cube-prior --out DIR` and pass "
-                    "--pipeline.model.prior-checkpoint DIR/cube_prior.pt"
+                    "--pipeline.model.prior-checkpoint DIR/final.pt"
                 )
             prior = CubePrior.load(path, map_location="cpu").eval()
             for p in prior.parameters():
