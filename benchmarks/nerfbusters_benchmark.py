@@ -39,7 +39,6 @@ TOY_NERFACTO = [
     "--pipeline.model.log2-hashmap-size", "17",
     "--pipeline.model.max-res", "512",
     "--pipeline.model.eval-num-rays-per-chunk", "4096",
-    "--pipeline.datamanager.train-num-rays-per-batch", "1024",
     "--machine.device-type", "cpu",
     "--vis", "tensorboard",
 ]  # fmt: skip
@@ -86,6 +85,8 @@ class Reproduce:
     """Cubes per step for the cube regularisers."""
     variants: tuple[str, ...] = tuple(VARIANTS)
     """Which rows to run."""
+    rays: int = 1024
+    """Rays per batch, baseline and fine-tunes."""
 
 
 Command = Union[
@@ -97,6 +98,10 @@ Command = Union[
 def _sh(cmd: list[str]) -> None:
     print("+ " + shlex.join(cmd), flush=True)
     subprocess.run(cmd, check=True)
+
+
+def _rays(cfg: Reproduce) -> list[str]:
+    return ["--pipeline.datamanager.train-num-rays-per-batch", str(cfg.rays)]
 
 
 def run_reproduce(cfg: Reproduce) -> str:
@@ -113,7 +118,8 @@ def run_reproduce(cfg: Reproduce) -> str:
         start = time.time()
         _sh(
             ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy", "--timestamp", "baseline"]
-            + ["--max-num-iterations", str(cfg.baseline_steps), *TOY_NERFACTO, "nerfbusters-data", "--data", str(scene)]
+            + ["--max-num-iterations", str(cfg.baseline_steps), *TOY_NERFACTO, *_rays(cfg)]
+            + ["nerfbusters-data", "--data", str(scene)]
         )
         timings["baseline_train_s"] = time.time() - start
     jsons = []
@@ -126,7 +132,7 @@ def run_reproduce(cfg: Reproduce) -> str:
                 ["ns-train", "nerfbusters-small", "--output-dir", str(runs), "--experiment-name", "toy"]
                 + ["--timestamp", stamp, "--max-num-iterations", str(cfg.finetune_steps)]
                 + ["--pipeline.init-checkpoint", str(base), "--pipeline.model.num-cubes", str(cfg.num_cubes)]
-                + [*TOY_NERFACTO, *VARIANTS[name], "nerfbusters-data", "--data", str(scene)]
+                + [*TOY_NERFACTO, *_rays(cfg), *VARIANTS[name], "nerfbusters-data", "--data", str(scene)]
             )
             timings[f"{name}_train_s"] = time.time() - start
         metrics = out / f"{stamp}.json"

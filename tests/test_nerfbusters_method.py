@@ -166,3 +166,51 @@ def test_bad_checkpoints_and_missing_prior(toy, tmp_path):
     trainer.setup()
     with pytest.raises(PriorMissingError, match="prob3d-train-cube-prior"):
         trainer.pipeline.model.cube_prior()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior.pt"
+
+
+def _sphere_shell(radius: float = 11.0) -> torch.Tensor:
+    """(1, 32, 32, 32) occupancy in {-1, 1}: a spherical shell one voxel thick, centred off the cube's middle."""
+    g = torch.arange(32, dtype=torch.float32) + 0.5
+    x, y, z = torch.meshgrid(g, g, g, indexing="ij")
+    r = ((x - 14) ** 2 + (y - 17) ** 2 + (z - 16) ** 2).sqrt()
+    return torch.where((r - radius).abs() < 0.75, 1.0, -1.0)[None]
+
+
+def test_shipped_prior_denoises_a_noised_curved_cube():
+    """One-step x0 of a noised one-voxel spherical shell at t = 100: IoU >= 0.85 (we measure 0.91-0.93 for shells of
+    radius 6-20 voxels; validation IoU of the fixed evaluation cubes is 0.999 at t = 50 and 0.917 at t = 200)."""
+    from prob3d_plugins.diffusion.cube_prior import CubePrior
+
+    prior = CubePrior.load(SHIPPED)
+    clean = _sphere_shell()[None]  # (1, 1, 32, 32, 32)
+    gen = torch.Generator().manual_seed(0)
+    t = torch.tensor([100])
+    noisy = prior.add_noise(clean, torch.randn(clean.shape, generator=gen), t)
+    with torch.no_grad():
+        x0 = prior.single_step_denoise(noisy, t)
+
+    def iou(a, b):
+        return float(((a > 0) & (b > 0)).sum() / ((a > 0) | (b > 0)).sum())
+
+    assert iou(x0, clean) >= 0.85
+    assert iou(x0, clean) > iou(noisy, clean) + 0.3
+
+
+def test_dsds_gradient_pushes_floaters_down_and_leaves_the_surface():
+    from prob3d_plugins.diffusion.cube_prior import CubePrior
+    from prob3d_plugins.losses.nerfbusters_losses import dsds_loss, dsds_targets
+
+    prior = CubePrior.load(SHIPPED)
+    surface = _sphere_shell()[0] > 0
+    floaters = torch.zeros_like(surface)
+    floaters[2, 3, 28] = floaters[29, 30, 2] = floaters[30, 2, 30] = floaters[2, 29, 3] = True  # far from the shell
+    density = torch.where(surface | floaters, 5.0, 0.0)[None].requires_grad_(True)
+    x0 = dsds_targets(prior, density, generator=torch.Generator().manual_seed(0))  # the paper form
+    dsds_loss(density, x0, w=0.01).backward()
+    grad = density.grad[0]
+    assert bool((grad[floaters] > 0).all())  # gradient descent lowers the floaters' density
+    assert float((grad[surface] == 0).float().mean()) > 0.95  # the surface is left alone
