@@ -43,14 +43,23 @@ TOY_NERFACTO = [
     "--vis", "tensorboard",
 ]  # fmt: skip
 
+VIS_ON = ["--pipeline.model.use-visibility-loss", "True"]
 VARIANTS = {
     "nerfacto": ["--pipeline.model.use-visibility-loss", "False", "--pipeline.model.cube-regulariser", "none"],
-    "+vis": ["--pipeline.model.use-visibility-loss", "True", "--pipeline.model.cube-regulariser", "none"],
-    "+vis+sparsity": ["--pipeline.model.use-visibility-loss", "True", "--pipeline.model.cube-regulariser", "sparsity"],
-    "+vis+TV": ["--pipeline.model.use-visibility-loss", "True", "--pipeline.model.cube-regulariser", "tv"],
-    "+vis+DSDS": ["--pipeline.model.use-visibility-loss", "True", "--pipeline.model.cube-regulariser", "dsds"],
+    "+vis": [*VIS_ON, "--pipeline.model.cube-regulariser", "none"],
+    "+vis+sparsity": [
+        *VIS_ON,
+        "--pipeline.model.cube-regulariser",
+        "sparsity",
+        "--pipeline.model.cube-loss-mult",
+        "0.01",
+    ],
+    "+vis+TV": [*VIS_ON, "--pipeline.model.cube-regulariser", "tv", "--pipeline.model.cube-loss-mult", "0.001"],
+    "+vis+DSDS": [*VIS_ON, "--pipeline.model.cube-regulariser", "dsds", "--pipeline.model.cube-loss-mult", "1.0"],
 }
-"""Table 5.3's rows as switches of ``nerfbusters-small`` (``nerfacto`` = the same fine-tune with both losses off)."""
+"""Table 5.3's rows as switches of ``nerfbusters-small`` (``nerfacto`` = the same fine-tune with both losses off).
+Weights: sparsity 1e-2 (the released code's), TV 1e-3 (ours: the released 1e-7 multiplies a sum, our TV is a mean),
+DSDS 1.0 (10x the released 0.1: a CPU run sees ~4 cubes x 150 steps instead of 40 x 5000)."""
 
 
 @dataclass
@@ -81,8 +90,8 @@ class Reproduce:
     """nerfacto iterations."""
     finetune_steps: int = 300
     """Fine-tune iterations per variant."""
-    num_cubes: int = 1
-    """Cubes per step for the cube regularisers."""
+    num_cubes: int = 4
+    """Cubes per step for the cube regularisers (4: DSDS costs ~0.9x a base step on 2 CPU cores)."""
     variants: tuple[str, ...] = tuple(VARIANTS)
     """Which rows to run."""
     rays: int = 1024
