@@ -27,12 +27,15 @@ def _optimizers() -> dict:
 
 
 def nerfbusters_config(small: bool = False) -> TrainerConfig:
-    """``nerfbusters``: 5k steps, 4096 rays, 40 cubes; ``-small``: 300 steps, 1024 rays, 1 cube, torch field."""
+    """``nerfbusters``: 5k steps, 4096 rays, 40 cubes; ``-small``: 300 steps, 1024 rays, 4 cubes, DSDS 1.0, torch field."""
     model = NerfbustersModelConfig(eval_num_rays_per_chunk=1 << 15, average_init_density=0.01)
     if small:
         model.implementation = "torch"
-        model.num_cubes = 1
-        model.cube_chunk = 1
+        # 4 cubes cost ~0.9x a base step on 2 cores; with 0.1 x 40 x 5000 cube-steps of the paper out of reach, the
+        # DSDS weight is raised to 1.0 (at 1 cube and 0.1 DSDS barely moved a toy scene in 150 steps).
+        model.num_cubes = 4
+        model.cube_chunk = 4
+        model.cube_loss_mult = 1.0
         model.eval_num_rays_per_chunk = 4096
     iterations = 300 if small else 5001
     rays = 1024 if small else 4096
@@ -66,5 +69,5 @@ nerfbusters_method = MethodSpecification(
 )
 nerfbusters_small_method = MethodSpecification(
     config=nerfbusters_config(small=True),
-    description="Nerfbusters CPU preset (300 steps, 1024 rays, 1 cube per step, torch nerfacto field)",
+    description="Nerfbusters CPU preset (300 steps, 1024 rays, 4 cubes per step, DSDS weight 1.0, torch nerfacto field)",
 )
