@@ -25,3 +25,15 @@ def demo_evaluator(**parser_options):
 def demo_protocol():
     """The frustum-count (paper) evaluator of the demo scene."""
     return demo_evaluator()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module: on a busy 2-core machine OpenMP's spinning threads slow small convolutions
+    down ~10x."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -30,14 +30,7 @@ from prob3d_plugins.diffusion.cube_prior import CubePrior, CubePriorConfig, prio
 from prob3d_plugins.diffusion.unet3d import count_parameters, unet_preset
 from prob3d_plugins.scripts import train_cube_prior as cli
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a busy 2-core machine OpenMP's spinning threads slow small convolutions down ~10x."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # ----------------------------------------------------------------------------------------------------------------

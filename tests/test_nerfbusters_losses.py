@@ -18,14 +18,7 @@ from prob3d_plugins.losses.nerfbusters_losses import (
     dsds_targets,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a busy 2-core machine OpenMP's spinning threads slow small convolutions down ~10x."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_density_to_cube_thresholds_at_tau():
