@@ -101,7 +101,7 @@ class NerfbustersDataParserConfig(Prob3dSceneDataParserConfig):
     frames). Off = the paper's frustum-only test."""
 
 
-def _split_indices(filenames: Sequence[Path], videos: Sequence[int], selected: Sequence[int]) -> np.ndarray:
+def _split_indices(videos: Sequence[int], selected: Sequence[int]) -> np.ndarray:
     return np.array([i for i, v in enumerate(videos) if v in selected], dtype=np.int64)
 
 
@@ -124,8 +124,8 @@ class NerfbustersData(Prob3dScene):
                     f"(videos found: {sorted(set(videos))})"
                 )
             return (
-                _split_indices(image_filenames, videos, train_selection),
-                _split_indices(image_filenames, videos, eval_selection),
+                _split_indices(videos, train_selection),
+                _split_indices(videos, eval_selection),
             )
 
         nerfstudio_dataparser.get_train_eval_split_filename = by_video

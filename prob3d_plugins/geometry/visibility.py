@@ -135,23 +135,26 @@ def _frustum_matrix(cams: FrustumCameras, lo: int, hi: int) -> Tensor:
 
 
 def _count_chunk(
-    points_h: Tensor, cams: FrustumCameras, lo: int, hi: int, occlusion: bool, occlusion_tolerance: float
+    points_h: Tensor,
+    frustum: Tensor,
+    pixel: Optional[Tensor],
+    depths: Optional[Tensor],
+    occlusion_tolerance: float,
 ) -> Tensor:
-    """(P,) number of cameras ``lo:hi`` that see each of the homogeneous ``points_h`` (P, 4)."""
-    c = hi - lo
-    out = points_h @ _frustum_matrix(cams, lo, hi)  # (P, 4c)
+    """(P,) number of cameras of one chunk that see each of the homogeneous ``points_h`` (P, 4), given the chunk's
+    :func:`_frustum_matrix` and, for the occlusion test, its :func:`_pixel_matrix` and (c, H, W) depth maps."""
+    c = frustum.shape[1] // 4
+    out = points_h @ frustum  # (P, 4c)
     du, dv, wz, hz = out[:, :c], out[:, c : 2 * c], out[:, 2 * c : 3 * c], out[:, 3 * c :]
     seen = du.abs_() < wz
     seen &= dv.abs_() < hz
-    if occlusion:
-        assert cams.depths is not None
-        maps = cams.depths[lo:hi]  # (c, H, W)
-        abz = points_h @ _pixel_matrix(cams, lo, hi)
+    if pixel is not None and depths is not None:
+        abz = points_h @ pixel
         z = abz[:, 2 * c :]
         safe_z = torch.where(seen, z, torch.ones_like(z))
-        col = (abz[:, :c] / safe_z).clamp(0, maps.shape[2] - 1).long()
-        row = (abz[:, c : 2 * c] / safe_z).clamp(0, maps.shape[1] - 1).long()
-        surface = torch.gather(maps.reshape(c, -1), 1, (row * maps.shape[2] + col).T).T  # (P, c)
+        col = (abz[:, :c] / safe_z).clamp(0, depths.shape[2] - 1).long()
+        row = (abz[:, c : 2 * c] / safe_z).clamp(0, depths.shape[1] - 1).long()
+        surface = torch.gather(depths.reshape(c, -1), 1, (row * depths.shape[2] + col).T).T  # (P, c)
         seen &= (surface <= 0) | (z <= surface * (1.0 + occlusion_tolerance))
     return seen.sum(dim=1, dtype=torch.int32)
 
@@ -188,10 +191,19 @@ def frustum_visibility_counts(
     flat = points.reshape(-1, 3).float()
     cams = cameras.to(flat.device)
     counts = torch.zeros(flat.shape[0], dtype=torch.int32, device=flat.device)
+    spans = [(lo, min(lo + camera_chunk, len(cams))) for lo in range(0, len(cams), camera_chunk)]
+    per_chunk = [
+        (
+            _frustum_matrix(cams, lo, hi),
+            _pixel_matrix(cams, lo, hi) if occlusion else None,
+            cams.depths[lo:hi] if occlusion and cams.depths is not None else None,
+        )
+        for lo, hi in spans
+    ]
     for start in range(0, flat.shape[0], point_chunk):
         chunk = flat[start : start + point_chunk]
         chunk = torch.cat([chunk, torch.ones_like(chunk[:, :1])], dim=-1)
         acc = counts[start : start + point_chunk]
-        for lo in range(0, len(cams), camera_chunk):
-            acc += _count_chunk(chunk, cams, lo, min(lo + camera_chunk, len(cams)), occlusion, occlusion_tolerance)
+        for frustum, pixel, depths in per_chunk:
+            acc += _count_chunk(chunk, frustum, pixel, depths, occlusion_tolerance)
     return counts.reshape(lead)
