@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from nerfstudio.data.datasets.base_dataset import InputDataset
 
-from prob3d_plugins.dataparsers.masked_scene import MaskError, check_mask_size, read_mask
 from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManager, CameraMetadataDataManagerConfig
+from prob3d_plugins.dataparsers.masked_scene import MaskError, check_mask_size, read_mask
 
 
 class ForegroundMaskDataset(InputDataset):

@@ -133,7 +133,7 @@ class Similarity:
         rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
         scale: float = 1.0,
         centre: Optional[tuple[float, float, float]] = None,
-    ) -> "Similarity":
+    ) -> Similarity:
         """Build T from a translation, XYZ Euler angles (degrees, applied x then y then z) and a scale about
         ``centre`` (the origin when None): ``T(x) = s R (x - c) + c + t``."""
         if scale <= 0:

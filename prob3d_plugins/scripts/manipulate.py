@@ -1,0 +1,336 @@
+"""``prob3d-manipulate CONFIG TASK``: render a manipulation of a trained ``disentangled-nerf`` run (thesis 6.2).
+
+Tasks (one subcommand each): ``remove`` (the background alone), ``transform`` (move/rotate/scale the foreground;
+eq 6.3), ``camouflage`` (eq 6.4), ``non-negative`` (eq 6.5) and ``semantic`` (CLIP text prompt; eqs 6.6-6.8).
+
+Examples::
+
+    prob3d-manipulate outputs/scene/disentangled-nerf-small/run/config.yml remove
+    prob3d-manipulate CONFIG transform --translation 0.2 0 0 --rotation-deg 0 0 45 --video
+    prob3d-manipulate CONFIG semantic --prompt "a strawberry" --clip-weights ~/clip/ViT-B-32.bin
+
+It renders the evaluation cameras (``--cameras train`` for the training ones, or ``--camera-path`` with an
+``ns-render``/viewer camera path JSON) into ``--output`` (default: ``RUN/manipulations/TASK``): ``rgb/NNNNN.png``,
+``depth/NNNNN.npy`` (the model's depth units), ``disparity/NNNNN.png``, extra outputs (foreground, residual) as PNGs,
+``rgb.mp4`` with ``--video``, ``edit.pt`` (the optimised field of camouflage / non-negative / semantic) and
+``manipulation.json`` (parameters, losses, seconds per frame). Existing outputs are not overwritten without
+``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import tyro
+
+from prob3d_plugins import compat
+
+
+@dataclass
+class Common:
+    """Options shared by every task (they follow the task name on the command line)."""
+
+    output: Optional[Path] = None
+    """Output folder (default: RUN/manipulations/TASK)."""
+    cameras: Literal["eval", "train"] = "eval"
+    """Which dataset cameras to render (ignored with --camera-path)."""
+    camera_path: Optional[Path] = None
+    """A camera path JSON (as written by the viewer, for ``ns-render camera-path``)."""
+    max_frames: Optional[int] = None
+    """Render at most this many frames."""
+    video: bool = False
+    """Also write rgb.mp4 (opencv)."""
+    fps: float = 10.0
+    """Video frame rate."""
+    seed: int = 0
+    """Seed of the optimised edits."""
+    overwrite: bool = False
+    """Replace an existing output folder."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass
+class Remove(Common):
+    """Object removal: render the background volume alone."""
+
+
+@dataclass
+class Transform(Common):
+    """Move the foreground by ``T(x) = s R (x - c) + c + t``; samples are evaluated at T^-1(p) and recombined (eq 6.3)."""
+
+    translation: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Translation t, in the model's (dataparser) coordinates."""
+    rotation_deg: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Rotation about x, y, z (degrees, applied in that order)."""
+    scale: float = 1.0
+    """Uniform scale s."""
+    centre: Optional[Tuple[float, float, float]] = None
+    """Centre c of rotation and scaling; default: the centre of the foreground's bounds."""
+    composite: Literal["signed", "occlusion"] = "signed"
+    """``signed``: eq 6.3 as written (identity = the full render); ``occlusion``: the moved object hides what is
+    behind it (see ``prob3d_plugins/geometry/volume_mixing.py``)."""
+
+
+@dataclass
+class Camouflage(Common):
+    """Fix the foreground's weights and optimise its colours so the composite looks like the background (eq 6.4)."""
+
+    steps: int = 300
+    """Optimisation steps."""
+    rays: int = 1024
+    """Training-camera rays per step."""
+    lr: float = 1e-2
+    """Adam learning rate."""
+
+
+@dataclass
+class NonNegative(Common):
+    """Learn a residual volume that only adds light so that full + residual looks like the background (eq 6.5)."""
+
+    steps: int = 300
+    """Optimisation steps."""
+    rays: int = 1024
+    """Training-camera rays per step."""
+    lr: float = 1e-2
+    """Adam learning rate."""
+
+
+@dataclass
+class Semantic(Common):
+    """CLIP-guided editing of the foreground's colours towards a text prompt (eqs 6.6-6.8)."""
+
+    prompt: str = ""
+    """Target text, e.g. "a strawberry"."""
+    steps: int = 200
+    """Optimisation steps (one rendered training view each)."""
+    resolution: int = 64
+    """Longer image side of the views rendered for CLIP."""
+    lr: float = 1e-2
+    """Adam learning rate."""
+    clip_model: str = "ViT-B-32"
+    """open_clip architecture, or ``tiny-random`` (a tiny random encoder for smoke tests)."""
+    clip_weights: Optional[Path] = None
+    """Local CLIP checkpoint (else ``$PROB3D_CLIP_WEIGHTS``); nothing is downloaded."""
+
+
+TASKS = {"remove": Remove, "transform": Transform, "camouflage": Camouflage, "non-negative": NonNegative,
+         "semantic": Semantic}
+"""Subcommand name -> options class."""
+TASK_NAMES = {cls: name for name, cls in TASKS.items()}
+Task = Union[Remove, Transform, Camouflage, NonNegative, Semantic]
+
+USAGE = """usage: prob3d-manipulate CONFIG TASK [OPTIONS]
+
+Render a manipulation of a trained disentangled-nerf run (config.yml).
+TASK is one of: remove, transform, camouflage, non-negative, semantic.
+Run `prob3d-manipulate CONFIG TASK --help` for the task's options."""
+
+
+@dataclass
+class ManipulateArgs:
+    """Parsed arguments: the run's config and the task with its options."""
+
+    config: Path
+    """The ``config.yml`` of a disentangled-nerf run."""
+    task: Task
+    """The task and its options."""
+
+
+def parse(argv: Sequence[str]) -> ManipulateArgs:
+    """``CONFIG TASK [OPTIONS]`` -> :class:`ManipulateArgs` (the options are parsed by tyro for the task's class)."""
+    from prob3d_plugins.manipulation.tasks import ManipulationError
+
+    argv = list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        raise SystemExit(0)
+    if len(argv) < 2 or argv[1] not in TASKS:
+        got = argv[1] if len(argv) > 1 else "nothing"
+        raise ManipulationError(f"expected CONFIG TASK with TASK one of {', '.join(TASKS)}; got {got}")
+    cls = TASKS[argv[1]]
+    task = tyro.cli(cls, args=argv[2:], prog=f"prob3d-manipulate CONFIG {argv[1]}")
+    return ManipulateArgs(Path(argv[0]), task)
+
+
+def _load(config: Path):
+    compat.apply()
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.manipulation.tasks import ManipulationError
+
+    if not config.exists():
+        raise ManipulationError(f"{config}: not found")
+    _, pipeline, _, _ = eval_setup(config, test_mode="test")
+    pipeline.eval()
+    return pipeline
+
+
+def _render_cameras(args: ManipulateArgs, pipeline):
+    from nerfstudio.cameras.camera_paths import get_path_from_json
+
+    if args.task.camera_path is not None:
+        cams = get_path_from_json(json.loads(args.task.camera_path.read_text()))
+    elif args.task.cameras == "train":
+        cams = pipeline.datamanager.train_dataset.cameras
+    else:
+        cams = pipeline.datamanager.eval_dataset.cameras
+    return cams
+
+
+def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True):
+    """The renderer of a task (and, for optimised edits, its EditResult). Library entry point of the CLI."""
+    from prob3d_plugins.geometry.volume_mixing import Similarity
+    from prob3d_plugins.manipulation import tasks as T
+
+    T.check_model(model)
+    if isinstance(task, Remove):
+        return T.removal_renderer(model), None, {}
+    if isinstance(task, Transform):
+        bounds = T.foreground_bounds(model)
+        centre = task.centre
+        if centre is None:
+            centre = tuple(bounds.mean(dim=0).tolist()) if bounds is not None else (0.0, 0.0, 0.0)
+        transform = Similarity.from_params(task.translation, task.rotation_deg, task.scale, centre)
+        outside = T.warn_if_outside(model, transform, bounds)
+        info = {"centre": list(centre), "outside_scene_box": outside,
+                "foreground_bounds": None if bounds is None else bounds.tolist()}
+        return T.transform_renderer(model, transform, task.composite), None, info
+    if isinstance(task, Camouflage):
+        res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
+        return res.renderer, res, {}
+    if isinstance(task, NonNegative):
+        res = T.non_negative(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
+        return res.renderer, res, {}
+    if isinstance(task, Semantic):
+        from prob3d_plugins.manipulation.clip_model import load_clip
+
+        encoder = load_clip(task.clip_model, task.clip_weights, device=str(model.device))
+        res = T.semantic(model, train_cameras, encoder, task.prompt, task.steps, task.resolution, task.lr, seed,
+                         progress)
+        return res.renderer, res, {}
+    raise T.ManipulationError(f"unknown task {task!r}")
+
+
+def _save_png(path: Path, image: np.ndarray) -> None:
+    from PIL import Image
+
+    Image.fromarray((np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8).squeeze()).save(path)
+
+
+def run(args: ManipulateArgs) -> dict:
+    """Render the task for the chosen cameras; returns the ``manipulation.json`` content."""
+    from nerfstudio.utils import colormaps
+
+    from prob3d_plugins.manipulation.tasks import ManipulationError, render_image
+
+    name = TASK_NAMES[type(args.task)]
+    out = args.task.output if args.task.output is not None else args.config.parent / "manipulations" / name
+    if out.exists() and any(out.iterdir()) and not args.task.overwrite:
+        raise ManipulationError(f"{out} already holds outputs; pass --overwrite to replace them")
+    if isinstance(args.task, Semantic):  # fail before loading the run
+        from prob3d_plugins.manipulation.clip_model import TINY, resolve_weights
+
+        if not args.task.prompt.strip():
+            raise ManipulationError("semantic editing needs a non-empty --prompt")
+        if args.task.clip_model != TINY:
+            resolve_weights(args.task.clip_weights, args.task.clip_model)
+    pipeline = _load(args.config)
+    model = pipeline.model
+    cams = _render_cameras(args, pipeline).to(model.device)
+    train_cams = pipeline.datamanager.train_dataset.cameras.to(model.device)
+    t0 = time.perf_counter()
+    renderer, edit, info = build_renderer(args.task, model, train_cams, args.task.seed, args.task.progress)
+    optimise_s = time.perf_counter() - t0
+    n = len(cams) if args.task.max_frames is None else min(len(cams), args.task.max_frames)
+    if n == 0:
+        raise ManipulationError("no cameras to render")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=out.parent if out.parent.exists() else None))
+    if not out.parent.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+    frame_seconds = []
+    frames = []
+    try:
+        for sub in ("rgb", "depth", "disparity"):
+            (tmp / sub).mkdir(parents=True)
+        for i in range(n):
+            t = time.perf_counter()
+            with torch.no_grad():
+                img = render_image(renderer, model, cams, i)
+            frame_seconds.append(time.perf_counter() - t)
+            rgb = img["rgb"].cpu().numpy()
+            depth = img["depth"].cpu().numpy()[..., 0]
+            _save_png(tmp / "rgb" / f"{i:05d}.png", rgb)
+            np.save(tmp / "depth" / f"{i:05d}.npy", depth.astype(np.float32))
+            disp = colormaps.apply_depth_colormap(img["depth"].cpu(), accumulation=img["accumulation"].cpu())
+            _save_png(tmp / "disparity" / f"{i:05d}.png", disp.numpy())
+            for key in ("rgb_foreground", "rgb_residual"):
+                if key in img:
+                    (tmp / key).mkdir(exist_ok=True)
+                    _save_png(tmp / key / f"{i:05d}.png", img[key].cpu().numpy())
+            frames.append((rgb * 255).astype(np.uint8))
+        if args.task.video:
+            import cv2
+
+            h, w = frames[0].shape[:2]
+            writer = cv2.VideoWriter(str(tmp / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), args.task.fps, (w, h))
+            for f in frames:
+                writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            writer.release()
+        if edit is not None:
+            torch.save(edit.field.state_dict(), tmp / "edit.pt")
+        report = {
+            "task": name,
+            "parameters": asdict(args.task),
+            "config": str(args.config),
+            "cameras": str(args.task.camera_path) if args.task.camera_path else args.task.cameras,
+            "frames": n,
+            "seconds_per_frame": float(np.mean(frame_seconds)),
+            "optimise_seconds": optimise_s,
+            "losses": None if edit is None else {"first": edit.losses[0], "last": edit.losses[-1],
+                                                 "steps": len(edit.losses)},
+            **info,
+        }
+        (tmp / "manipulation.json").write_text(json.dumps(report, indent=2, default=str))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    from prob3d_plugins.manipulation.clip_model import ClipWeightsMissing
+    from prob3d_plugins.manipulation.tasks import ManipulationError
+
+    try:
+        args = parse(sys.argv[1:] if argv is None else argv)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            report = run(args)
+    except (ManipulationError, ClipWeightsMissing, ValueError) as err:
+        print(f"prob3d-manipulate: error: {err}", file=sys.stderr)
+        return 2
+    out = args.task.output if args.task.output is not None else args.config.parent / "manipulations" / report["task"]
+    print(f"{report['task']}: {report['frames']} frames in {out} ({report['seconds_per_frame']:.2f} s per frame)")
+    return 0
+
+
+def entrypoint() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()
