@@ -74,11 +74,11 @@ def foreground_volume(full: Volume, background: Volume) -> Foreground:
 
 
 def render_foreground(fg: Foreground, eps: float = 1e-10) -> dict[str, Tensor]:
-    """The foreground shown on its own: its light over positive-weight samples, accumulation and expected-depth
+    """The foreground shown on its own: its light over non-negative-weight samples, accumulation and expected-depth
     weights (negative weights clamped to 0). Returns ``rgb`` ``[..., 3]`` (clamped to [0, 1]), ``accumulation``
     ``[..., 1]`` and ``weights`` (the clamped per-sample weights, for a depth renderer)."""
     w = fg.positive_weights
-    light = torch.where(fg.weights > 0, fg.light, torch.zeros_like(fg.light))
+    light = torch.where(fg.weights >= 0, fg.light, torch.zeros_like(fg.light))
     return {"rgb": light.sum(dim=-2).clamp(0.0, 1.0), "accumulation": w.sum(dim=-2), "weights": w}
 
 
@@ -109,7 +109,7 @@ def recombine(
     if composite != "occlusion":
         raise ValueError(f"unknown composite {composite!r}; choose signed or occlusion")
     w_fg = fg_weights.clamp_min(0.0)
-    light_fg = torch.where(fg_weights > 0, fg_light, torch.zeros_like(fg_light))
+    light_fg = torch.where(fg_weights >= 0, fg_light, torch.zeros_like(fg_light))
     bg_part = background.light * (1.0 - _accumulated_before(w_fg))
     fg_part = light_fg * (1.0 - _accumulated_before(background.weights))
     return (bg_part + fg_part).sum(dim=-2)

@@ -62,10 +62,6 @@ class DisentangledModelConfig(KPlanesModelConfig):
     """nerfacto field: features per level."""
     hash_hidden_dim: int = 64
     """nerfacto field: hidden units of the density and colour MLPs."""
-    background_color: Literal["random", "last_sample", "black", "white"] = "last_sample"
-    """Training background: our object-removal scenes are closed rooms (RGB images), so the last sample."""
-    eval_background_color: Literal["black", "white"] = "white"
-    """Background for evaluation and rendering (RGBA ground truth is blended on it too)."""
 
 
 class DisentangledModel(KPlanesModel):

@@ -1,0 +1,390 @@
+"""Volumetric disentanglement: masks, the masked loss, volume mixing, transforms, the manipulations, evaluation."""
+
+from __future__ import annotations
+
+import copy
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from nerfstudio.cameras.rays import Frustums, RaySamples
+from nerfstudio.configs.method_configs import all_methods
+from PIL import Image
+
+from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig, MaskError
+from prob3d_plugins.geometry.volume_mixing import (
+    Similarity,
+    Volume,
+    foreground_volume,
+    recombine,
+    render_foreground,
+    transform_ray_samples,
+)
+from prob3d_plugins.losses.disentangle_losses import masked_rgb_loss, semantic_loss
+
+
+def _scene(root: Path, resolution: int = 24, num_train: int = 6, num_eval: int = 2) -> Path:
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+
+    scene = root / "scene"
+    argv = ["object-removal", "--out", str(scene), "--resolution", str(resolution), "--num-train", str(num_train)]
+    assert make_scene([*argv, "--num-eval", str(num_eval), "--no-progress"]) == 0
+    return scene
+
+
+def _config(method: str, data: Path, out: Path, iterations: int, **model):
+    config = copy.deepcopy(all_methods[method])
+    dm = config.pipeline.datamanager
+    dm.data = data
+    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 256
+    config.pipeline.model.implementation = "torch"
+    config.pipeline.model.eval_num_rays_per_chunk = 4096
+    for key, value in model.items():
+        setattr(config.pipeline.model, key, value)
+    config.max_num_iterations = config.steps_per_save = iterations
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    config.mixed_precision = False
+    config.output_dir = out
+    config.experiment_name = "toy"
+    config.set_timestamp()
+    return config
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, one_torch_thread):
+    """A disentangled-nerf-small run of 40 steps on a 24 px object-removal scene (through nerfstudio's Trainer)."""
+    root = tmp_path_factory.mktemp("dn")
+    scene = _scene(root)
+    config = _config("disentangled-nerf-small", scene, root, 40)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    first = trainer.pipeline.get_train_loss_dict(0)[1]
+    trainer.train()
+    config.save_config()
+    model = trainer.pipeline.model
+    model.eval()
+    cams = trainer.pipeline.datamanager.train_dataset.cameras
+    return {"scene": scene, "root": root, "trainer": trainer, "model": model, "cams": cams, "first": first,
+            "config": config.get_base_dir() / "config.yml"}
+
+
+def _rays(model, cams, n: int = 256, seed: int = 0):
+    from prob3d_plugins.manipulation.tasks import random_rays
+
+    return model.collider(random_rays(cams, n, torch.Generator().manual_seed(seed), model.device))
+
+
+# ---- masks ----------------------------------------------------------------------------------------------------------
+
+
+def _edit_frames(scene: Path, fn) -> None:
+    meta = json.loads((scene / "transforms.json").read_text())
+    fn(meta["frames"])
+    (scene / "transforms.json").write_text(json.dumps(meta))
+
+
+def _parse(scene: Path, **opts):
+    return MaskedSceneDataParserConfig(data=scene, **opts).setup().get_dataparser_outputs("train")
+
+
+def test_masks_parse_and_scale_with_the_images(tmp_path):
+    from prob3d_plugins.datamanagers.foreground_masks import ForegroundMaskDataset
+
+    scene = _scene(tmp_path)
+    outputs = _parse(scene)
+    masks = outputs.metadata["foreground_mask_filenames"]
+    assert len(masks) == len(outputs.image_filenames) == 6
+    assert all(m.stem == i.stem for m, i in zip(masks, outputs.image_filenames, strict=True))
+    full = ForegroundMaskDataset(outputs)[0]["fg_mask"]
+    assert full.shape == (24, 24, 1) and 0 < float(full.mean()) < 1
+    half = ForegroundMaskDataset(outputs, scale_factor=0.5)[0]
+    assert half["fg_mask"].shape[:2] == half["image"].shape[:2] == (12, 12)
+    # a mask stored at twice the image size is scaled down to it
+    big = np.array(Image.open(masks[0]).resize((48, 48), Image.NEAREST))
+    Image.fromarray(big).save(masks[0])
+    assert ForegroundMaskDataset(outputs)[0]["fg_mask"].shape == (24, 24, 1)
+
+
+def test_bad_masks_name_the_frame(tmp_path):
+    scene = _scene(tmp_path)
+    name = "frame_train_00002.png"
+    mask = scene / "masks" / name
+
+    Image.fromarray(np.zeros((24, 30), np.uint8)).save(mask)  # other aspect ratio
+    with pytest.raises(MaskError, match=f"frame {name}.*aspect"):
+        _parse(scene)
+    Image.fromarray(np.full((24, 24), 255, np.uint8)).save(mask)  # all object
+    with pytest.raises(MaskError, match=f"frame {name}.*every pixel"):
+        _parse(scene)
+    Image.fromarray(np.zeros((24, 24), np.uint8)).save(mask)  # no object
+    with pytest.raises(MaskError, match=f"frame {name}.*no object pixel"):
+        _parse(scene)
+    assert len(_parse(scene, allow_empty_masks=True).image_filenames) == 6
+    _edit_frames(scene, lambda frames: frames[2].pop("foreground_mask_path"))
+    with pytest.raises(MaskError, match=f"frame {name}: no foreground mask .*1 of 6"):
+        _parse(scene)
+    _edit_frames(scene, lambda frames: [f.pop("foreground_mask_path", None) for f in frames])
+    with pytest.raises(MaskError, match="missing for any frames"):
+        _parse(scene)
+    (scene / "empty_masks").mkdir()
+    with pytest.raises(MaskError, match="frame frame_train_00000.png: no mask frame_train_00000"):
+        _parse(scene, mask_dir=Path("empty_masks"))
+
+
+# ---- losses and volume mixing ---------------------------------------------------------------------------------------
+
+
+def test_masked_loss_has_no_gradient_from_masked_pixels():
+    pred = torch.rand(10, 3, requires_grad=True)
+    target = torch.rand(10, 3)
+    mask = torch.zeros(10, 1)
+    mask[:4] = 1.0
+    loss = masked_rgb_loss(pred, target, mask)
+    loss.backward()
+    loss = loss.detach()
+    assert torch.all(pred.grad[:4] == 0)
+    assert torch.all(pred.grad[4:].abs().sum(dim=-1) > 0)
+    assert float(loss) == pytest.approx(float(((pred[4:] - target[4:]) ** 2).mean()), rel=1e-5)
+    changed = target.clone()
+    changed[:4] = 0.5
+    assert float(masked_rgb_loss(pred, changed, mask)) == pytest.approx(float(loss))
+
+
+def _samples(n_rays: int = 4, n: int = 256, near: float = 0.0, far: float = 4.0) -> RaySamples:
+    origins = torch.tensor([[0.0, 0.0, -2.0]]).repeat(n_rays, 1)
+    directions = torch.tensor([[0.0, 0.0, 1.0]]).repeat(n_rays, 1)
+    bins = torch.linspace(near, far, n + 1)
+    starts = bins[:-1].expand(n_rays, n)[..., None]
+    ends = bins[1:].expand(n_rays, n)[..., None]
+    fr = Frustums(
+        origins=origins[:, None].expand(n_rays, n, 3),
+        directions=directions[:, None].expand(n_rays, n, 3),
+        starts=starts,
+        ends=ends,
+        pixel_area=torch.ones(n_rays, n, 1),
+    )
+    return RaySamples(frustums=fr, deltas=ends - starts)
+
+
+def _sphere_and_wall(samples: RaySamples, with_sphere: bool = True) -> Volume:
+    """Analytic volume: a dense sphere (r 0.2 at the origin, red) in front of a wall at z in [1, 1.1] (grey)."""
+    p = samples.frustums.get_positions()
+    sphere = (p.norm(dim=-1, keepdim=True) < 0.2).float() * (50.0 if with_sphere else 0.0)
+    wall = ((p[..., 2:] > 1.0) & (p[..., 2:] < 1.1)).float() * 50.0
+    density = sphere + wall
+    colours = torch.where(sphere > 0, torch.tensor([1.0, 0.1, 0.1]), torch.tensor([0.5, 0.5, 0.5]))
+    return Volume(samples.get_weights(density), colours)
+
+
+def test_recombination_of_unedited_volumes_is_the_full_render():
+    samples = _samples()
+    full, bg = _sphere_and_wall(samples), _sphere_and_wall(samples, with_sphere=False)
+    bg = Volume(bg.weights, torch.full_like(bg.colours, 0.2))  # the background volume sees a darker wall
+    fg = foreground_volume(full, bg)
+    assert float(fg.weights.min()) < -0.5  # the wall hidden behind the sphere: negative foreground weights
+    torch.testing.assert_close(recombine(bg, fg.weights, fg.light, "signed"), full.light.sum(dim=-2))
+    # the literal c_fg = c_full - c_bg would not give it back
+    literal = (bg.light + fg.weights * (full.colours - bg.colours)).sum(dim=-2)
+    assert float((literal - full.light.sum(dim=-2)).abs().max()) > 0.1
+
+
+def test_foreground_plus_background_matches_full_where_weights_are_non_negative():
+    torch.manual_seed(0)
+    samples = _samples(n_rays=64, n=32)
+    sigma_bg = torch.rand(64, 32, 1) * 2
+    sigma_bg[:, 16:] = 0.0
+    extra = torch.zeros(64, 32, 1)
+    extra[:32, 16:] = torch.rand(32, 16, 1) * 2  # rays 0..31: an object behind all background mass
+    extra[32:, :8] = torch.rand(32, 8, 1) * 2  # rays 32..63: an object in front of background mass
+    full = Volume(samples.get_weights(sigma_bg + extra), torch.rand(64, 32, 3))
+    bg = Volume(samples.get_weights(sigma_bg), torch.rand(64, 32, 3))
+    fg = foreground_volume(full, bg)
+    combined = bg.light.sum(dim=-2) + torch.where(fg.weights >= 0, fg.light, 0 * fg.light).sum(dim=-2)
+    non_negative = (fg.weights >= 0).all(dim=-2).squeeze(-1)
+    assert torch.equal(non_negative, torch.arange(64) < 32)
+    torch.testing.assert_close(combined[:32], full.light.sum(dim=-2)[:32])
+    assert float((combined[32:] - full.light.sum(dim=-2)[32:]).abs().max()) > 1e-3
+    shown = render_foreground(fg)
+    assert float(shown["accumulation"].min()) >= 0.0 and float(shown["rgb"].min()) >= 0.0
+
+
+def test_identity_transform_is_a_no_op_and_translation_moves_the_depth():
+    samples = _samples()
+    ident = transform_ray_samples(samples, Similarity.from_params())
+    torch.testing.assert_close(ident.frustums.get_positions(), samples.frustums.get_positions())
+    shift = 0.3
+    moved = transform_ray_samples(samples, Similarity.from_params(translation=(0.0, 0.0, shift)))
+    torch.testing.assert_close(moved.frustums.get_positions() + torch.tensor([0.0, 0.0, shift]),
+                               samples.frustums.get_positions())
+
+    def fg_depth(s: RaySamples) -> torch.Tensor:
+        fg = foreground_volume(_sphere_and_wall(s), _sphere_and_wall(s, with_sphere=False))
+        w = render_foreground(fg)["weights"]
+        mid = (samples.frustums.starts + samples.frustums.ends) / 2  # depth along the *rendered* ray
+        return (w * mid).sum(dim=-2) / w.sum(dim=-2)
+
+    before, after = fg_depth(samples), fg_depth(moved)
+    assert float(before[0]) == pytest.approx(1.8, abs=0.04)
+    torch.testing.assert_close(after - before, torch.full_like(before, shift), atol=0.02, rtol=0)
+    # a scaled object keeps its optical thickness: density is integrated over the shrunk intervals
+    scaled = transform_ray_samples(samples, Similarity.from_params(scale=2.0))
+    assert float(fg_depth(scaled)[0]) == pytest.approx(2.0 - 0.4, abs=0.06)
+
+
+def test_transform_outside_the_scene_box_warns(trained):
+    from prob3d_plugins.manipulation.tasks import warn_if_outside
+
+    model = trained["model"]
+    bounds = torch.tensor([[-0.2, -0.2, -0.2], [0.2, 0.2, 0.2]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert not warn_if_outside(model, Similarity.from_params(translation=(0.1, 0, 0)), bounds)
+    with pytest.warns(UserWarning, match="outside the scene box"):
+        assert warn_if_outside(model, Similarity.from_params(translation=(5.0, 0, 0)), bounds)
+
+
+# ---- the method and the manipulations -------------------------------------------------------------------------------
+
+
+def test_training_lowers_both_losses_and_names_outputs(trained):
+    trainer = trained["trainer"]
+    last = trainer.pipeline.get_train_loss_dict(40)[1]
+    for key in ("rgb", "rgb_background"):
+        assert float(last[key]) < float(trained["first"][key])
+    model = trained["model"]
+    outputs = model.get_outputs_for_camera(trained["cams"][0:1])
+    for kind in ("rgb", "depth", "accumulation"):
+        for vol in ("full", "background", "foreground"):
+            assert f"{kind}_{vol}" in outputs and outputs[f"{kind}_{vol}"].shape[:2] == (24, 24)
+
+
+def test_model_recombination_and_identity_transform_reproduce_the_full_render(trained):
+    from prob3d_plugins.manipulation.tasks import recombination_renderer, transform_renderer
+
+    model, cams = trained["model"], trained["cams"]
+    rays = _rays(model, cams)
+    with torch.no_grad():
+        full = model.get_outputs(rays)["rgb_full"]
+        recombined = recombination_renderer(model)(rays)["rgb"]
+        ident = transform_renderer(model, Similarity.from_params(rotation_deg=(0, 0, 0)))(rays)["rgb"]
+        moved = transform_renderer(model, Similarity.from_params(translation=(0.3, 0, 0)))(rays)["rgb"]
+    torch.testing.assert_close(recombined, full, atol=1e-5, rtol=0)
+    torch.testing.assert_close(ident, full, atol=1e-5, rtol=0)
+    assert float((moved - full).abs().max()) > 1e-3
+
+
+def test_camouflage_lowers_its_loss_and_keeps_foreground_depth(trained):
+    from prob3d_plugins.manipulation.tasks import camouflage, transform_renderer
+
+    model, cams = trained["model"], trained["cams"]
+    params = [p.detach().clone() for p in model.parameters()]
+    rays = _rays(model, cams, seed=3)
+    with torch.no_grad():
+        before = transform_renderer(model, Similarity.from_params())(rays)["depth_foreground"]
+    result = camouflage(model, cams, steps=25, num_rays=256, progress=False)
+    assert np.mean(result.losses[-5:]) < np.mean(result.losses[:5])
+    with torch.no_grad():
+        after = result.renderer(rays)
+    torch.testing.assert_close(after["depth_foreground"], before)
+    assert all(torch.equal(a, b.detach()) for a, b in zip(params, model.parameters(), strict=True))
+
+
+def test_non_negative_residual_only_adds_light(trained):
+    from prob3d_plugins.fields.edit_fields import ResidualField
+    from prob3d_plugins.manipulation.tasks import non_negative
+
+    model, cams = trained["model"], trained["cams"]
+    result = non_negative(model, cams, steps=20, num_rays=256, progress=False)
+    assert np.mean(result.losses[-5:]) < np.mean(result.losses[:5])
+    with torch.no_grad():
+        out = result.renderer(_rays(model, cams, seed=5))
+    assert float(out["rgb_residual_raw"].min()) >= 0.0
+    field = ResidualField(model.scene_box.aabb)
+    density, colour = field(torch.randn(1000, 3) * 5)  # far outside the box too
+    assert float(density.min()) >= 0 and float(colour.min()) >= 0 and float(colour.max()) <= 1
+
+
+def test_semantic_editing_runs_a_step_with_the_tiny_encoder(trained):
+    from prob3d_plugins.manipulation.clip_model import tiny_clip
+    from prob3d_plugins.manipulation.tasks import semantic
+
+    encoder = tiny_clip()
+    result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16,
+                      progress=False)
+    assert len(result.losses) == 2 and all(np.isfinite(result.losses))
+    img = torch.rand(1, 3, 16, 16)
+    terms = semantic_loss(img, img, torch.zeros(1, 1, 16, 16), encoder.encode_image, encoder.encode_text(["x"]))
+    assert float(terms["keep"]) == 0.0 and float(terms["context"]) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_clip_weights_missing_says_how_to_provide_them(monkeypatch, tmp_path):
+    from prob3d_plugins.manipulation.clip_model import ClipWeightsMissing, load_clip
+
+    monkeypatch.delenv("PROB3D_CLIP_WEIGHTS", raising=False)
+    with pytest.raises(ClipWeightsMissing, match="PROB3D_CLIP_WEIGHTS"):
+        load_clip("ViT-B-32")
+    monkeypatch.setenv("PROB3D_CLIP_WEIGHTS", str(tmp_path / "nope.bin"))
+    with pytest.raises(ClipWeightsMissing, match="nope.bin do not exist"):
+        load_clip("ViT-B-32")
+
+
+def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatch):
+    from prob3d_plugins.scripts.manipulate import main
+
+    config = trained["config"]
+    tasks = {
+        "remove": [],
+        "transform": ["--translation", "0.1", "0", "0", "--composite", "occlusion"],
+        "camouflage": ["--steps", "2", "--rays", "64"],
+        "non-negative": ["--steps", "2", "--rays", "64"],
+        "semantic": ["--prompt", "a red apple", "--clip-model", "tiny-random", "--steps", "1", "--resolution", "16"],
+    }
+    for task, extra in tasks.items():
+        out = tmp_path / task
+        argv = [str(config), task, *extra, "--max-frames", "2", "--output", str(out), "--no-progress"]
+        assert main(argv) == 0, task
+        assert sorted(p.name for p in (out / "rgb").iterdir()) == ["00000.png", "00001.png"]
+        assert np.load(out / "depth" / "00000.npy").shape == (24, 24)
+        report = json.loads((out / "manipulation.json").read_text())
+        assert report["frames"] == 2 and report["seconds_per_frame"] > 0
+    assert main([str(config), "remove", "--output", str(tmp_path / "remove"), "--no-progress"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main([str(config), "explode"]) == 2
+    monkeypatch.delenv("PROB3D_CLIP_WEIGHTS", raising=False)
+    assert main([str(config), "semantic", "--prompt", "x", "--output", str(tmp_path / "s2")]) == 2
+    assert "PROB3D_CLIP_WEIGHTS" in capsys.readouterr().err
+
+
+# ---- evaluation -----------------------------------------------------------------------------------------------------
+
+
+def test_inpainting_and_reprojection_consistency(tmp_path):
+    from prob3d_plugins.evaluation.removal import inpaint_frames, region_metrics, sequence_reprojection_error
+
+    scene = _scene(tmp_path, resolution=32, num_train=5, num_eval=1)
+    meta = json.loads((scene / "transforms.json").read_text())
+    frames = [f for f in meta["frames"] if f["split"] == "train"]
+
+    def rgb(p):
+        return np.asarray(Image.open(scene / p).convert("RGB")).astype(np.float32) / 255
+
+    bgs = [rgb(f["background_file_path"]) for f in frames]
+    masks = [np.asarray(Image.open(scene / f["foreground_mask_path"])) > 127 for f in frames]
+    depths = [np.load(scene / f["background_depth_file_path"]) for f in frames]
+    c2ws = [np.asarray(f["transform_matrix"]) for f in frames]
+    intr = [(meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"])] * len(frames)
+    images = [rgb(f["file_path"]) for f in frames]
+    painted = inpaint_frames(images, masks, "telea", dilate=0)
+    outside = ~masks[0]
+    assert np.abs(painted[0][outside] - images[0][outside]).max() <= 1 / 255 + 1e-6
+    assert np.abs(painted[0][masks[0]] - images[0][masks[0]]).mean() > 0.01
+    assert region_metrics(bgs[0], bgs[0], masks[0])["psnr"] > 90
+    truth = sequence_reprojection_error(bgs, masks, depths, c2ws, intr)
+    rng = np.random.default_rng(0)
+    noisy = [np.clip(b + rng.normal(0, 0.1, b.shape), 0, 1).astype(np.float32) for b in bgs]
+    assert truth < 0.1 and sequence_reprojection_error(noisy, masks, depths, c2ws, intr) > truth + 0.03
