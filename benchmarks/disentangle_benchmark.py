@@ -8,7 +8,7 @@
   (evaluation) cameras; (b) the same for the 2D baselines (the inpainted frames themselves on training views, and
   their NeRF on both); (c) the reprojection error of the removed region between neighbouring views.
 - ``cost``: seconds per ``Trainer.train_iteration`` of the two-volume model against the single-volume one at the
-  same rays per step (and nerfstudio's ``nerfacto``, torch field, for reference).
+  same rays per step, for the k-planes and the nerfacto field (iterations interleaved, so load hits all alike).
 - ``render-time``: seconds per rendered frame of each ``prob3d-manipulate`` task on a trained run.
 
 Examples::
@@ -269,7 +269,7 @@ def run_evaluate(cfg: Evaluate) -> str:
 
 
 def run_cost(cfg: Cost) -> dict:
-    """Median seconds per Trainer iteration: two volumes vs one (same field, sampler and rays), and nerfacto."""
+    """Median seconds per Trainer iteration: two volumes vs one (same field, sampler and rays), per field type."""
     import torch
     from nerfstudio.configs.method_configs import all_methods
 
@@ -283,6 +283,7 @@ def run_cost(cfg: Cost) -> dict:
     for ft in cfg.field_types:
         for two in (True, False):
             settings.append((f"{ft}, {'two volumes' if two else 'one volume'}", ft, two))
+    trainers = {}
     for name, ft, two in settings:
         config = copy.deepcopy(all_methods["disentangled-nerf-small"])
         config.pipeline.datamanager.data = scene
@@ -294,17 +295,21 @@ def run_cost(cfg: Cost) -> dict:
             config.pipeline.model.hash_log2_size = 17
             config.pipeline.model.hash_max_res = 512
         config.output_dir, config.vis, config.machine.device_type = tmp / "runs", "tensorboard", "cpu"
+        config.experiment_name = name.replace(" ", "_").replace(",", "")
         config.set_timestamp()
         trainer = config.setup(local_rank=0, world_size=1)
         trainer.setup()
-        times = []
-        for step in range(cfg.steps + 3):
+        trainers[name] = trainer
+    # round-robin, so that a busy machine slows every model alike and the ratios stay fair
+    times: dict[str, list[float]] = {name: [] for name in trainers}
+    for step in range(cfg.steps + 3):
+        for name, trainer in trainers.items():
             start = time.perf_counter()
             trainer.train_iteration(step)
-            times.append(time.perf_counter() - start)
-        result["seconds_per_iteration"][name] = statistics.median(times[3:])
-        del trainer
-        torch.cuda.empty_cache() if torch.cuda.is_available() else None
+            times[name].append(time.perf_counter() - start)
+    for name in trainers:
+        result["seconds_per_iteration"][name] = statistics.median(times[name][3:])
+    torch.cuda.empty_cache() if torch.cuda.is_available() else None
     secs = result["seconds_per_iteration"]
     result["two_over_one"] = {
         ft: secs[f"{ft}, two volumes"] / secs[f"{ft}, one volume"] for ft in cfg.field_types

@@ -388,3 +388,17 @@ def test_inpainting_and_reprojection_consistency(tmp_path):
     rng = np.random.default_rng(0)
     noisy = [np.clip(b + rng.normal(0, 0.1, b.shape), 0, 1).astype(np.float32) for b in bgs]
     assert truth < 0.1 and sequence_reprojection_error(noisy, masks, depths, c2ws, intr) > truth + 0.03
+
+
+def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_path):
+    config = _config(
+        "disentangled-nerf", trained["scene"], tmp_path, 3, hash_log2_size=14, hash_max_res=256,
+        num_proposal_samples=(32, 16), num_samples=16,
+    )
+    assert config.pipeline.model.field_type == "nerfacto"
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    losses = trainer.pipeline.get_train_loss_dict(3)[1]
+    assert {"rgb", "rgb_background", "interlevel", "interlevel_background"} <= set(losses)
+    assert type(trainer.pipeline.model.bg_field).__name__ == "NerfactoField"

@@ -8,7 +8,7 @@ been through the model's collider. Optimising tasks (camouflage, non-negative, s
 
 from __future__ import annotations
 
-import math
+import copy
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Dict, Optional
@@ -225,7 +225,7 @@ def _optimise(
     return losses
 
 
-def camouflage_colours(model: DisentangledModel, colours: ColourField, sv: SampledVolumes) -> Tensor:
+def camouflage_colours(colours: ColourField, sv: SampledVolumes) -> Tensor:
     """Eq 6.3 with the foreground weights fixed (detached) and its colours from ``colours``."""
     positions = sv.ray_samples.frustums.get_positions()
     light_fg = sv.foreground.weights.detach() * colours(positions)
@@ -256,13 +256,13 @@ def camouflage(
         rays = model.collider(random_rays(cameras, num_rays, gen, model.device))
         with torch.no_grad():
             sv = sample_volumes(model, rays)
-        return camouflage_loss(camouflage_colours(model, colours, sv), sv.background.light.sum(dim=-2))
+        return camouflage_loss(camouflage_colours(colours, sv), sv.background.light.sum(dim=-2))
 
     losses = _optimise(colours, loss_fn, steps, lr, "camouflage", progress)
 
     def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
         sv = sample_volumes(model, ray_bundle)
-        rgb = camouflage_colours(model, colours, sv)
+        rgb = camouflage_colours(colours, sv)
         out = _finish(model, rgb, sv.background.weights + sv.foreground.weights, sv.ray_samples)
         out.update(_foreground_outputs(model, sv.foreground, sv.ray_samples))
         return out
@@ -361,7 +361,7 @@ def semantic(
             sv = sample_volumes(model, rays)
             bg = sv.background.light.sum(dim=-2)
             mask = render_foreground(sv.foreground)["accumulation"].clamp(0.0, 1.0)
-        comp = camouflage_colours(model, colours, sv)
+        comp = camouflage_colours(colours, sv)
 
         def img(x: Tensor) -> Tensor:
             return x.reshape(h, w, -1).permute(2, 0, 1)[None]
@@ -372,7 +372,7 @@ def semantic(
 
     def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
         sv = sample_volumes(model, ray_bundle)
-        rgb = camouflage_colours(model, colours, sv)
+        rgb = camouflage_colours(colours, sv)
         out = _finish(model, rgb, sv.background.weights + sv.foreground.weights, sv.ray_samples)
         out.update(_foreground_outputs(model, sv.foreground, sv.ray_samples))
         return out
@@ -381,20 +381,9 @@ def semantic(
 
 
 def _rescaled(cameras: Cameras, resolution: int) -> Cameras:
-    """A copy of the cameras with the longer image side at ``resolution`` pixels."""
+    """A copy of the cameras with the longer image side at ``resolution`` pixels (never upscaled)."""
     longest = float(max(int(cameras.width.max()), int(cameras.height.max())))
-    factor = min(1.0, resolution / longest)
-    cams = Cameras(
-        camera_to_worlds=cameras.camera_to_worlds.clone(),
-        fx=cameras.fx.clone(),
-        fy=cameras.fy.clone(),
-        cx=cameras.cx.clone(),
-        cy=cameras.cy.clone(),
-        width=cameras.width.clone(),
-        height=cameras.height.clone(),
-        distortion_params=None if cameras.distortion_params is None else cameras.distortion_params.clone(),
-        camera_type=cameras.camera_type.clone(),
-    )
-    if not math.isclose(factor, 1.0):
-        cams.rescale_output_resolution(factor)
+    cams = copy.deepcopy(cameras)
+    if resolution < longest:
+        cams.rescale_output_resolution(resolution / longest)
     return cams

@@ -72,31 +72,19 @@ class DisentangledModel(KPlanesModel):
     def populate_modules(self) -> None:
         if self.config.dynamic:
             raise ValueError("disentangled-nerf is for static scenes (dynamic=False)")
-        super().populate_modules()
-        self.field = self._make_field()
-        self.bg_field: Optional[nn.Module] = self._make_field() if self.config.background_volume else None
+        super().populate_modules()  # proposal sampler, renderers and the full volume (self.field)
+        self.bg_field: Optional[nn.Module] = (
+            self.make_field(list(self.config.grid_base_resolution)) if self.config.background_volume else None
+        )
 
-    def _make_field(self) -> nn.Module:
+    def make_field(self, resolution: List[int]) -> nn.Module:
+        """One volume's field: k-planes (the parent's) or nerfstudio's nerfacto hash field."""
         cfg = self.config
-        spatial = SceneContraction(order=float("inf")) if cfg.is_contracted else None
-        aabb = self.scene_box.aabb
         if cfg.field_type == "kplanes":
-            return KPlanesField(
-                aabb,
-                num_images=self.num_train_data,
-                resolution=list(cfg.grid_base_resolution),
-                num_components=cfg.grid_feature_dim,
-                multiscale=cfg.multiscale_res,
-                reduce=cfg.reduce,
-                decoder=cfg.decoder,
-                spatial_distortion=spatial,
-                appearance_dim=cfg.appearance_embedding_dim,
-                explicit_layers=cfg.explicit_layers,
-                implementation=cfg.implementation,
-            )
+            return super().make_field(resolution)
         if cfg.field_type == "nerfacto":
             return NerfactoField(
-                aabb,
+                self.scene_box.aabb,
                 num_images=self.num_train_data,
                 hidden_dim=cfg.hash_hidden_dim,
                 hidden_dim_color=cfg.hash_hidden_dim,
@@ -105,7 +93,7 @@ class DisentangledModel(KPlanesModel):
                 log2_hashmap_size=cfg.hash_log2_size,
                 features_per_level=cfg.hash_features_per_level,
                 appearance_embedding_dim=cfg.appearance_embedding_dim,
-                spatial_distortion=spatial,
+                spatial_distortion=SceneContraction(order=float("inf")) if cfg.is_contracted else None,
                 implementation=cfg.implementation,
             )
         raise ValueError(f"unknown field_type {cfg.field_type!r}; choose kplanes or nerfacto")

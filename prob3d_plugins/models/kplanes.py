@@ -139,19 +139,7 @@ class KPlanesModel(Model):
         self._check_bounds(metadata)
         spatial = SceneContraction(order=float("inf")) if cfg.is_contracted else None
         aabb = self.scene_box.aabb
-        self.field = KPlanesField(
-            aabb,
-            num_images=self.num_train_data,
-            resolution=resolution,
-            num_components=cfg.grid_feature_dim,
-            multiscale=cfg.multiscale_res,
-            reduce=cfg.reduce,
-            decoder=cfg.decoder,
-            spatial_distortion=spatial,
-            appearance_dim=cfg.appearance_embedding_dim,
-            explicit_layers=cfg.explicit_layers,
-            implementation=cfg.implementation,
-        )
+        self.field = self.make_field(resolution)
         self.proposal_networks = nn.ModuleList()
         for args in cfg.proposal_net_args_list:
             res = list(args["resolution"]) + ([self.time_resolution] if cfg.dynamic else [])
@@ -189,6 +177,23 @@ class KPlanesModel(Model):
         self.ssim = structural_similarity_index_measure
         self.lpips = compat.offline_lpips(normalize=True)
         self.lpips_available = compat.lpips_available()
+
+    def make_field(self, resolution: List[int]) -> nn.Module:
+        """The radiance field (k-planes with the config's settings at ``resolution``)."""
+        cfg = self.config
+        return KPlanesField(
+            self.scene_box.aabb,
+            num_images=self.num_train_data,
+            resolution=resolution,
+            num_components=cfg.grid_feature_dim,
+            multiscale=cfg.multiscale_res,
+            reduce=cfg.reduce,
+            decoder=cfg.decoder,
+            spatial_distortion=SceneContraction(order=float("inf")) if cfg.is_contracted else None,
+            appearance_dim=cfg.appearance_embedding_dim,
+            explicit_layers=cfg.explicit_layers,
+            implementation=cfg.implementation,
+        )
 
     def _check_bounds(self, metadata: dict) -> None:
         """Warn when the data looks unbounded (cameras inside the scene box) but the scene is not contracted."""

@@ -255,9 +255,8 @@ def run(args: ManipulateArgs) -> dict:
     n = len(cams) if args.task.max_frames is None else min(len(cams), args.task.max_frames)
     if n == 0:
         raise ManipulationError("no cameras to render")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=out.parent if out.parent.exists() else None))
-    if not out.parent.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=out.parent))  # renamed into place when complete
     frame_seconds = []
     frames = []
     try:
