@@ -56,11 +56,6 @@ class Foreground:
     light: Tensor
     """``w_full c_full - w_bg c_bg``, ``[..., S, 3]``."""
 
-    def colours(self, eps: float = 1e-4) -> Tensor:
-        """``c_fg = light / w_fg`` where ``|w_fg| > eps``, else 0 (such samples add no light either way)."""
-        safe = torch.where(self.weights.abs() > eps, self.weights, torch.ones_like(self.weights))
-        return torch.where(self.weights.abs() > eps, self.light / safe, torch.zeros_like(self.light))
-
     @property
     def positive_weights(self) -> Tensor:
         """The weights clamped at 0: the foreground on its own."""
@@ -156,15 +151,6 @@ class Similarity:
         """T^-1(p) = R^T (p - t) / s for ``[..., 3]`` points."""
         r, t = self.rotation.to(points), self.translation.to(points)
         return ((points - t) @ r) / self.scale
-
-    def is_identity(self, atol: float = 1e-7) -> bool:
-        """Whether T is the identity."""
-        eye = torch.eye(3)
-        return bool(
-            torch.allclose(self.rotation, eye, atol=atol)
-            and torch.allclose(self.translation, torch.zeros(3), atol=atol)
-            and abs(self.scale - 1.0) < atol
-        )
 
 
 def transform_ray_samples(ray_samples: RaySamples, transform: Similarity) -> RaySamples:
