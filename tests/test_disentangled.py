@@ -402,3 +402,9 @@ def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_pa
     losses = trainer.pipeline.get_train_loss_dict(3)[1]
     assert {"rgb", "rgb_background", "interlevel", "interlevel_background"} <= set(losses)
     assert type(trainer.pipeline.model.bg_field).__name__ == "NerfactoField"
+
+
+def test_ns_eval_scores_the_removal_against_the_exact_background(trained):
+    metrics = trained["trainer"].pipeline.get_average_eval_image_metrics()
+    assert {"psnr", "psnr_removal", "ssim_removal"} <= set(metrics)
+    assert 5.0 < metrics["psnr_removal"] < 60.0

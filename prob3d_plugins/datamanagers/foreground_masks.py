@@ -14,13 +14,21 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from nerfstudio.data.datasets.base_dataset import InputDataset
+from PIL import Image
 
 from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManager, CameraMetadataDataManagerConfig
 from prob3d_plugins.dataparsers.masked_scene import MaskError, check_mask_size, read_mask
 
 
 class ForegroundMaskDataset(InputDataset):
-    """An InputDataset whose items also hold ``fg_mask``, scaled to the image size (nearest neighbour)."""
+    """An InputDataset whose items also hold ``fg_mask``, scaled to the image size (nearest neighbour).
+
+    With ``load_background_truth`` (set by the datamanager for the evaluation split) and a scene that has
+    object-removal ground truth (``background_filenames``), items also hold ``background_image``, so ``ns-eval``
+    can score the object removal."""
+
+    load_background_truth: bool = False
+    """Also load the ground-truth background image of each frame (evaluation only)."""
 
     def __init__(self, dataparser_outputs, scale_factor: float = 1.0):
         super().__init__(dataparser_outputs, scale_factor)
@@ -40,7 +48,13 @@ class ForegroundMaskDataset(InputDataset):
         if mask.shape != (h, w):
             check_mask_size(path.name, tuple(mask.shape), (h, w))
             mask = F.interpolate(mask[None, None], size=(h, w), mode="nearest")[0, 0]
-        return {"fg_mask": mask[..., None]}
+        out = {"fg_mask": mask[..., None]}
+        backgrounds = self.metadata.get("background_filenames")
+        if self.load_background_truth and backgrounds is not None:
+            with Image.open(backgrounds[idx]) as im:
+                bg = im.convert("RGB").resize((w, h), Image.BILINEAR) if im.size != (w, h) else im.convert("RGB")
+                out["background_image"] = torch.from_numpy(np.asarray(bg).astype(np.float32) / 255.0)
+        return out
 
 
 @dataclass
@@ -57,3 +71,8 @@ class ForegroundMaskDataManager(CameraMetadataDataManager):
     @property
     def dataset_type(self) -> Type[ForegroundMaskDataset]:  # type: ignore[override]
         return ForegroundMaskDataset
+
+    def create_eval_dataset(self) -> ForegroundMaskDataset:
+        dataset = super().create_eval_dataset()
+        dataset.load_background_truth = True
+        return dataset

@@ -30,6 +30,7 @@ from nerfstudio.model_components.losses import distortion_loss, interlevel_loss
 from nerfstudio.utils import colormaps
 from torch import Tensor, nn
 
+from prob3d_plugins.evaluation.protocol_metrics import masked_psnr, masked_ssim
 from prob3d_plugins.fields.kplanes_field import KPlanesField
 from prob3d_plugins.geometry.volume_mixing import Foreground, Volume, foreground_volume, render_foreground
 from prob3d_plugins.losses.disentangle_losses import masked_rgb_loss
@@ -220,6 +221,12 @@ class DisentangledModel(KPlanesModel):
         self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
     ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if "rgb_background" in outputs and "background_image" in batch and "fg_mask" in batch:
+            # object removal against exact ground truth (toy object-removal scenes): inside the object's mask
+            inside = batch["fg_mask"][..., 0].to(self.device) > 0.5
+            truth = batch["background_image"].to(self.device)
+            metrics["psnr_removal"] = masked_psnr(outputs["rgb_background"], truth, inside)
+            metrics["ssim_removal"] = masked_ssim(outputs["rgb_background"], truth, inside)
         if "rgb_background" in outputs:
             images["full_background_foreground"] = torch.cat(
                 [outputs["rgb_full"], outputs["rgb_background"], outputs["rgb_foreground"]], dim=1
