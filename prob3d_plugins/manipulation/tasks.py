@@ -237,6 +237,19 @@ def camouflage_colours(colours: ColourField, sv: SampledVolumes) -> Tensor:
     )
 
 
+def recoloured_renderer(model: DisentangledModel, colours: ColourField) -> Renderer:
+    """Renders eq 6.3 with the foreground's weights as trained and its colours from ``colours``."""
+
+    def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        sv = sample_volumes(model, ray_bundle)
+        out = _finish(model, camouflage_colours(colours, sv), sv.background.weights + sv.foreground.weights,
+                      sv.ray_samples)
+        out.update(_foreground_outputs(model, sv.foreground, sv.ray_samples))
+        return out
+
+    return render
+
+
 def camouflage(
     model: DisentangledModel,
     cameras: Cameras,
@@ -260,14 +273,7 @@ def camouflage(
 
     losses = _optimise(colours, loss_fn, steps, lr, "camouflage", progress)
 
-    def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
-        sv = sample_volumes(model, ray_bundle)
-        rgb = camouflage_colours(colours, sv)
-        out = _finish(model, rgb, sv.background.weights + sv.foreground.weights, sv.ray_samples)
-        out.update(_foreground_outputs(model, sv.foreground, sv.ray_samples))
-        return out
-
-    return EditResult(render, colours, losses)
+    return EditResult(recoloured_renderer(model, colours), colours, losses)
 
 
 def residual_light(residual: ResidualField, ray_samples: RaySamples) -> Tensor:
@@ -370,14 +376,7 @@ def semantic(
 
     losses = _optimise(colours, loss_fn, steps, lr, "semantic", progress)
 
-    def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
-        sv = sample_volumes(model, ray_bundle)
-        rgb = camouflage_colours(colours, sv)
-        out = _finish(model, rgb, sv.background.weights + sv.foreground.weights, sv.ray_samples)
-        out.update(_foreground_outputs(model, sv.foreground, sv.ray_samples))
-        return out
-
-    return EditResult(render, colours, losses)
+    return EditResult(recoloured_renderer(model, colours), colours, losses)
 
 
 def _rescaled(cameras: Cameras, resolution: int) -> Cameras:
