@@ -5,6 +5,7 @@ Importing this module applies :mod:`prob3d_plugins.compat`."""
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
 from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
 
@@ -18,4 +19,9 @@ prob3d_scene_dataparser = DataParserSpecification(
 nerfbusters_dataparser = DataParserSpecification(
     config=NerfbustersDataParserConfig(),
     description="two captures (Nerfbusters protocol): train on frame_XXXXX, evaluate on frame_1_XXXXX, joint normalisation",
+)
+
+collection_dataparser = DataParserSpecification(
+    config=CollectionDataParserConfig(),
+    description="prob3d-make-scene collection: training instances only, scene_index per camera (multi-scene models)",
 )

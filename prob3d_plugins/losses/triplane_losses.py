@@ -1,0 +1,31 @@
+"""Losses of the triplane-latent auto-decoder and the Gaussian observation likelihoods of posterior sampling.
+
+All are small pure functions of tensors returning a scalar (means, so weights do not depend on batch size).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def latent_l2(latents: Tensor) -> Tensor:
+    """Mean squared latent value (SSDNeRF ``RegLoss(power=2)``; a Gaussian prior on the codes in auto-decoding,
+    DeepSDF eq. 9). ``latents``: ``[B, C, r, r]``."""
+    return latents.square().mean()
+
+
+def latent_tv(latents: Tensor) -> Tensor:
+    """Total variation of latent grids ``[B, C, r, r]``: mean squared difference between neighbours along both
+    spatial axes (SSDNeRF stage-1 ``TVLoss``; K-Planes eq. 5.3 form)."""
+    dh = latents[..., 1:, :] - latents[..., :-1, :]
+    dw = latents[..., :, 1:] - latents[..., :, :-1]
+    return dh.square().mean() + dw.square().mean()
+
+
+def gaussian_nll(pred: Tensor, target: Tensor, sigma: float) -> Tensor:
+    """Per-observation Gaussian negative log-likelihood without its constant,
+    ``-log N(y; A(z), sigma^2 I) = ||y - A(z)||^2 / (2 sigma^2) + const``, averaged over observations (rows of
+    ``pred``/``target``; channels are summed). DPS (Chung et al. 2023) eq. 11 with ``A`` = rendering."""
+    residual = (pred - target).reshape(pred.shape[0], -1)
+    return residual.square().sum(-1).mean() / (2.0 * sigma * sigma)
