@@ -1,0 +1,1 @@
+"""Posterior sampling with the triplane-latent model: observations, loading a trained auto-decoder, baselines."""
