@@ -1,0 +1,153 @@
+"""Posterior sampling of latents given observations: ``grad log p(Z | y) = grad log p(Z) + grad log p(y | Z)``.
+
+The prior term is the DDIM sampler of :class:`~prob3d_plugins.diffusion.latent_prior.LatentPrior`; the likelihood
+term is a DPS / SSDNeRF guidance step on the predicted clean latent. At each DDIM step ``t`` (in the prior's
+normalised space, ``ab = alphas_cumprod[t]``):
+
+1. ``out = net(x_t, t)``, ``x0 = sqrt(ab) x_t - sqrt(1 - ab) out`` (v-prediction; eps analogous);
+2. ``L = sum_k NLL_k`` with ``NLL_k = mean_i ||y_ki - A_ki(Z(x0))||^2 / (2 sigma_k^2)`` (:func:`gaussian_nll`),
+   ``A`` = volume rendering of ``Z = denormalise(x0)`` at ``rays_per_step`` random rays drawn from all observed rays
+   (each observation kind keeps its own sigma and its share of the rays);
+3. ``g = dL/dx_t`` back-propagated **through the U-Net** (SSDNeRF ``grad_through_unet``; ``grad_through_unet=False``
+   takes ``dL/dx0`` instead, the cheaper DPS-free variant);
+4. ``x0' = x0 - scale * sqrt(1 - ab_t) * g`` — SSDNeRF's rule ``g * sqrt(1-ab)^(2-2w) * sqrt(ab)^(2w-1)`` with
+   ``w = 0.5``: the step shrinks with the noise level, so late (low-noise) steps make small corrections;
+5. the DDIM update from ``x0'`` with the implied noise ``(x_t - sqrt(ab) x0') / sqrt(1 - ab)``, implemented by
+   handing diffusers' ``DDIMScheduler.step`` the network output that implies ``x0'``
+   (:meth:`LatentPrior.output_for_x0`). For v-prediction this is simply ``out + scale * g``.
+
+**Step-size schedule**: ``lambda_t = scale * sqrt(1 - ab_t)`` (monotone in t, from ~``scale`` at t = T to
+``scale * 0.01`` at t = 0 for the linear 1e-4..2e-2 schedule). SSDNeRF's ``guidance_gain = 3.2 * 2^14`` multiplies a
+*mean* MSE over 2^14 rays, i.e. it is ~3.2 per ray of a *sum*; our NLL is a per-ray mean divided by ``2 sigma^2``,
+so ``scale ~ 3.2 * 2 sigma^2`` would be SSDNeRF's setting for its ray count; the default is tuned on the toy
+collections (``benchmarks/triplane_benchmark.py``). With ``scale = 0`` every step returns the network output
+unchanged, so the sampler reproduces the unconditional one exactly for the same noise.
+
+:func:`finetune_latent` is the optional short latent fine-tune after sampling (SSDNeRF ``guide_optim``: Adam on
+the latent with the likelihood plus the diffusion loss as the prior term).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional
+
+import torch
+from nerfstudio.cameras.rays import RayBundle
+from torch import Tensor
+
+from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.losses.triplane_losses import gaussian_nll
+from prob3d_plugins.models.triplane_latent import LatentRenderer
+from prob3d_plugins.posterior.observations import Observation
+
+
+@dataclass
+class GuidanceConfig:
+    """Settings of the guidance step."""
+
+    scale: float = 1.0
+    """``scale`` of the step size ``scale * sqrt(1 - ab_t)`` (0: unconditional)."""
+    rays_per_step: int = 1024
+    """Observed rays rendered per step (drawn at random from all observations; all if fewer)."""
+    grad_through_unet: bool = True
+    """Differentiate with respect to ``x_t`` through the U-Net (SSDNeRF) or with respect to ``x0`` only."""
+
+
+def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
+                     subsets: Optional[List[Tensor]] = None) -> Tensor:
+    """``sum_k NLL_k`` of one latent ``z [C, r, r]`` (optionally only rays ``subsets[k]`` of observation k)."""
+    planes = renderer.planes(z[None])
+    total = z.new_zeros(())
+    for k, obs in enumerate(observations):
+        idx = subsets[k] if subsets is not None else None
+        rays = obs.rays[idx] if idx is not None else obs.rays
+        target = obs.target[idx] if idx is not None else obs.target
+        if len(target) == 0:
+            continue
+        out = renderer.render_planes(planes, rays)
+        total = total + gaussian_nll(out[obs.channel], target, obs.sigma)
+    return total
+
+
+def _subsets(observations: List[Observation], budget: int, generator: torch.Generator) -> List[Tensor]:
+    total = sum(o.num_rays for o in observations)
+    out = []
+    for o in observations:
+        share = o.num_rays if total <= budget else max(1, round(budget * o.num_rays / total))
+        out.append(torch.randperm(o.num_rays, generator=generator)[:share])
+    return out
+
+
+class PosteriorGuidance:
+    """The guidance callable for :meth:`LatentPrior.sample` (see the module docstring)."""
+
+    def __init__(self, renderer: LatentRenderer, observations: List[Observation], config: GuidanceConfig,
+                 generator: Optional[torch.Generator] = None) -> None:
+        self.renderer, self.observations, self.config = renderer, observations, config
+        self.generator = generator or torch.Generator().manual_seed(0)
+        self.history: List[Dict[str, float]] = []
+
+    def __call__(self, prior: LatentPrior, x_t: Tensor, t: int, step: int) -> Tensor:
+        cfg = self.config
+        x = x_t.detach().requires_grad_(cfg.grad_through_unet)
+        with torch.set_grad_enabled(cfg.grad_through_unet):
+            out = prior(x, t)
+        x0 = prior.predict_x0(x, t, out)
+        if not cfg.grad_through_unet:
+            x0 = x0.detach().requires_grad_(True)
+        subsets = _subsets(self.observations, cfg.rays_per_step, self.generator)
+        with torch.enable_grad():
+            z = prior.denormalise(x0)
+            loss = sum(observation_loss(self.renderer, z[i], self.observations, subsets) for i in range(len(z)))
+            grad = torch.autograd.grad(loss, x if cfg.grad_through_unet else x0)[0]
+        ab = prior.alphas_cumprod[int(t)]
+        step_size = cfg.scale * float((1 - ab).sqrt())
+        self.history.append({"t": int(t), "nll": float(loss.detach()) / len(z), "step_size": step_size})
+        x0_new = x0.detach() - step_size * grad
+        return prior.output_for_x0(x_t.detach(), t, x0_new) if cfg.scale != 0 else out.detach()
+
+
+def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations: List[Observation], n: int,
+                     steps: int, config: GuidanceConfig, generator: torch.Generator) -> tuple[Tensor, list]:
+    """``n`` posterior latents ``[n, C, r, r]`` (DDIM ``steps``); returns (latents, per-step history)."""
+    guidance = PosteriorGuidance(renderer, observations, config, torch.Generator().manual_seed(
+        int(torch.randint(0, 2**31 - 1, (1,), generator=generator))))
+    noise = torch.randn((n, *prior.latent_shape), generator=generator)
+    z = prior.sample(n, steps=steps, guidance=guidance, noise=noise)
+    return z, guidance.history
+
+
+def finetune_latent(renderer: LatentRenderer, z: Tensor, observations: List[Observation], steps: int,
+                    lr: float = 5e-3, prior: Optional[LatentPrior] = None, prior_weight: float = 1.0,
+                    rays_per_step: int = 2048, generator: Optional[torch.Generator] = None) -> Tensor:
+    """Optimise one latent ``z [C, r, r]`` (through ``tanh``, so it stays bounded) for ``steps`` Adam steps on
+    ``sum_k NLL_k + prior_weight * diffusion loss`` (no prior term if ``prior`` is None: the MAP / maximum-likelihood
+    baseline when started from 0)."""
+    gen = generator or torch.Generator().manual_seed(0)
+    raw = torch.atanh(z.detach().clamp(-0.999, 0.999)).clone().requires_grad_(True)
+    opt = torch.optim.Adam([raw], lr=lr)
+    for _ in range(steps):
+        latent = torch.tanh(raw)
+        loss = observation_loss(renderer, latent, observations, _subsets(observations, rays_per_step, gen))
+        if prior is not None and prior_weight > 0:
+            loss = loss + prior_weight * prior.training_loss(latent[None], generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return torch.tanh(raw).detach()
+
+
+def render_views(renderer: LatentRenderer, z: Tensor, cameras, chunk: int = 4096) -> Dict[str, Tensor]:
+    """``rgb [V, H, W, 3]``, ``z_depth [V, H, W]``, ``accumulation [V, H, W]`` of one latent at every camera."""
+    from prob3d_plugins.models.triplane_latent import render_latent
+
+    outs = {"rgb": [], "z_depth": [], "accumulation": []}
+    with torch.no_grad():
+        for i in range(len(cameras)):
+            bundle: RayBundle = cameras.generate_rays(camera_indices=i)
+            out = render_latent(renderer, z, bundle, chunk)
+            outs["rgb"].append(out["rgb"])
+            outs["z_depth"].append(out["z_depth"][..., 0])
+            outs["accumulation"].append(out["accumulation"][..., 0])
+    return {k: torch.stack(v) for k, v in outs.items()}

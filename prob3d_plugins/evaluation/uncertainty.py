@@ -1,0 +1,90 @@
+"""Scores of sampled reconstructions and their uncertainty (research notes sec. 3; Ilg et al. 2018 for AUSE).
+
+Inputs are flat per-pixel arrays (numpy or torch): ``error`` the per-pixel error of the prediction (e.g. RMSE over
+RGB of the posterior mean against the truth) and ``uncertainty`` the predicted per-pixel uncertainty (the samples'
+std). All functions are pure.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def sparsification_curve(error, order_by, fractions: Sequence[float]) -> np.ndarray:
+    """RMSE of the pixels left after removing the fraction ``f`` with the largest ``order_by`` (for each ``f``;
+    ``error`` is the per-pixel error whose squares are averaged)."""
+    err = _np(error).reshape(-1).astype(np.float64)
+    order = np.argsort(-_np(order_by).reshape(-1), kind="stable")
+    sq = err[order] ** 2
+    n = len(sq)
+    # suffix means: RMSE of the pixels from index k on
+    suffix = np.cumsum(sq[::-1])[::-1]
+    out = []
+    for f in fractions:
+        k = min(int(round(f * n)), n - 1)
+        out.append(math.sqrt(suffix[k] / (n - k)))
+    return np.asarray(out)
+
+
+def ause(error, uncertainty, num_fractions: int = 100) -> float:
+    """Area Under the Sparsification Error curve (RMSE): area between the sparsification curve ordered by
+    ``uncertainty`` and the oracle curve ordered by ``error`` itself, fractions 0..1 (Ilg et al. ECCV 2018, eq. in
+    sec. 4.1; CF-NeRF, S-NeRF). 0 for an oracle uncertainty, > 0 otherwise; lower is better."""
+    fractions = np.linspace(0.0, 1.0, num_fractions, endpoint=False)
+    curve = sparsification_curve(error, uncertainty, fractions)
+    oracle = sparsification_curve(error, error, fractions)
+    return float(np.trapezoid(curve - oracle, fractions) if hasattr(np, "trapezoid") else np.trapz(curve - oracle,
+                                                                                                   fractions))
+
+
+def gaussian_nll(truth, mean, std, eps: float = 1e-3) -> float:
+    """Mean negative log-likelihood of ``truth`` under ``N(mean, std^2 + eps)`` per element:
+    ``0.5 log(2 pi s^2) + (truth - mean)^2 / (2 s^2)`` (S-NeRF / CF-NeRF's NLL)."""
+    t, m, s = _np(truth).astype(np.float64), _np(mean).astype(np.float64), _np(std).astype(np.float64)
+    var = s**2 + eps
+    return float(np.mean(0.5 * np.log(2 * np.pi * var) + (t - m) ** 2 / (2 * var)))
+
+
+def spearman(uncertainty, error) -> float:
+    """Spearman rank correlation of per-pixel uncertainty with |error| (NaN if either is constant)."""
+    from scipy.stats import spearmanr
+
+    u, e = _np(uncertainty).reshape(-1), np.abs(_np(error).reshape(-1))
+    if np.ptp(u) == 0 or np.ptp(e) == 0:
+        return float("nan")
+    return float(spearmanr(u, e).statistic)
+
+
+def psnr(pred, truth, mask: Optional[np.ndarray] = None) -> float:
+    """PSNR (data range 1) of images ``[..., 3]``."""
+    p, t = _np(pred).astype(np.float64), _np(truth).astype(np.float64)
+    mse = float(np.mean((p - t) ** 2)) if mask is None else float(np.mean(((p - t) ** 2)[mask]))
+    return float(-10 * np.log10(max(mse, 1e-10)))
+
+
+def ssim(pred, truth) -> float:
+    """Mean SSIM (skimage, data range 1, channel axis last) over images ``[N, H, W, 3]`` or one ``[H, W, 3]``."""
+    from skimage.metrics import structural_similarity
+
+    p, t = _np(pred), _np(truth)
+    if p.ndim == 3:
+        p, t = p[None], t[None]
+    win = min(7, p.shape[1], p.shape[2])
+    win -= 1 - win % 2
+    return float(np.mean([structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win)
+                          for a, b in zip(p, t)]))
+
+
+def best_of_n(samples, truth) -> tuple[float, int]:
+    """(best PSNR, index) over samples ``[N, ...]`` against ``truth``."""
+    scores = [psnr(s, truth) for s in _np(samples)]
+    i = int(np.argmax(scores))
+    return scores[i], i

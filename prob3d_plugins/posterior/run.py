@@ -1,0 +1,297 @@
+"""One posterior-sampling experiment on a held-out instance: samples, their renders and scores, and the baselines.
+
+Baselines (same observations, same query cameras):
+
+- ``map``: maximum likelihood over Z with no prior (Adam on ``tanh``-bounded Z from 0, :func:`finetune_latent`
+  without prior term): what auto-decoding alone gives;
+- ``nerf``: a single-scene NeRF of ours fitted to the observation alone: free triplanes of D1's output size plus a
+  freshly initialised D2 MLP, same renderer and likelihood, no shared decoder and no prior (cheaper than training
+  ``kplanes-small`` through ns-train per experiment, and it accepts every observation kind, sparse pixels and depth
+  included);
+- ``prior``: unconditional samples of the prior (guidance scale 0, same noise as the posterior samples).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from prob3d_plugins.dataparsers.collection import InstanceViews, load_instance_views, resolve_scene
+from prob3d_plugins.diffusion.guidance import (
+    GuidanceConfig,
+    finetune_latent,
+    observation_loss,
+    render_views,
+    sample_posterior,
+)
+from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.evaluation import uncertainty as U
+from prob3d_plugins.fields.triplane_field import TriplaneDecoder
+from prob3d_plugins.models.triplane_latent import LatentRenderer
+from prob3d_plugins.posterior.autodecoder import AutoDecoder
+from prob3d_plugins.posterior.observations import Observation, ObservationSpec, build_observation, observed_fraction
+
+
+@dataclass
+class PosteriorSettings:
+    """Settings of one experiment."""
+
+    num_samples: int = 4
+    """Posterior samples N."""
+    steps: int = 50
+    """DDIM steps."""
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    """Guidance step."""
+    finetune_steps: int = 0
+    """Optional latent fine-tune after sampling (Adam steps per sample; 0: none)."""
+    finetune_lr: float = 5e-3
+    """Fine-tune learning rate."""
+    baselines: tuple[str, ...] = ("map", "nerf", "prior")
+    """Baselines to run."""
+    map_steps: int = 200
+    """Adam steps of the MAP baseline."""
+    nerf_steps: int = 300
+    """Adam steps of the single-scene NeRF baseline."""
+    seed: int = 0
+    """Seed of the observation's random choices, the noise and the baselines."""
+
+
+@dataclass
+class PosteriorResult:
+    """Everything an experiment produced."""
+
+    scene: str
+    """Held-out instance."""
+    observations: List[Observation]
+    """The observations."""
+    query: InstanceViews
+    """Query (evaluation-capture) views with ground truth."""
+    latents: Tensor
+    """``[N, C, r, r]`` posterior samples."""
+    renders: Dict[str, Tensor]
+    """``rgb [N, V, H, W, 3]``, ``z_depth [N, V, H, W]``, ``accumulation``."""
+    metrics: Dict
+    """Scores (see :func:`score_samples`)."""
+    baselines: Dict[str, Dict]
+    """Baseline name -> {"metrics": ..., "rgb": ...}."""
+    seconds_per_sample: float
+    """Wall time of guided sampling (and fine-tune) per sample."""
+
+
+def score_samples(rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None,
+                  truth_depth: Optional[Tensor] = None) -> Dict[str, float]:
+    """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``: PSNR/SSIM of the mean, mean and
+    best-of-N sample PSNR, and the uncertainty scores of the per-pixel std (mean over RGB of the std over samples)
+    against the per-pixel RMSE of the mean: AUSE (RMSE), NLL of the truth under N(mean, std^2), Spearman."""
+    mean = rgb.mean(0)
+    out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
+    per = [U.psnr(s, truth) for s in rgb]
+    out["psnr_samples_mean"] = float(np.mean(per))
+    out["psnr_best_of_n"] = float(np.max(per))
+    out["ssim_best_of_n"] = U.ssim(rgb[int(np.argmax(per))], truth)
+    if rgb.shape[0] > 1:
+        std_rgb = rgb.std(0, unbiased=False)
+        std = std_rgb.mean(-1)
+        err = (mean - truth).square().mean(-1).sqrt()
+        out.update(
+            mean_std=float(std.mean()),
+            ause_rmse=U.ause(err, std),
+            nll=U.gaussian_nll(truth, mean, std_rgb),
+            spearman=U.spearman(std, err),
+        )
+    if depth is not None and truth_depth is not None:
+        fg = truth_depth > 0
+        if bool(fg.any()):
+            dmean = depth.mean(0)
+            out["depth_rmse_mean"] = float((dmean - truth_depth)[fg].square().mean().sqrt())
+            if depth.shape[0] > 1:
+                dstd = depth.std(0, unbiased=False)
+                out["depth_mean_std"] = float(dstd[fg].mean())
+                out["depth_ause_rmse"] = U.ause((dmean - truth_depth).abs()[fg], dstd[fg])
+    return out
+
+
+def fit_single_scene_nerf(renderer: LatentRenderer, latent_shape: tuple, observations: List[Observation], steps: int,
+                          generator: torch.Generator, lr: float = 1e-2) -> tuple[Tensor, LatentRenderer]:
+    """The ``nerf`` baseline: free planes (shape of D1's output) and a new D2, fitted to the observations only.
+    Returns (planes ``[1, 3, F, R, R]``, its renderer)."""
+    from prob3d_plugins.diffusion.guidance import _subsets
+    from prob3d_plugins.losses.triplane_losses import gaussian_nll
+
+    with torch.no_grad():
+        planes_shape = renderer.planes(torch.zeros(1, *latent_shape)).shape
+    torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
+    d1 = renderer.d1
+    planes = (0.1 * torch.randn(planes_shape)).requires_grad_(True)
+    d2 = TriplaneDecoder(renderer.d2.config)
+    single = LatentRenderer(d1, d2, renderer.config)
+    opt = torch.optim.Adam([planes, *d2.parameters()], lr=lr)
+    for _ in range(steps):
+        subsets = _subsets(observations, 2048, generator)
+        loss = planes.new_zeros(())
+        for k, obs in enumerate(observations):
+            out = single.render_planes(planes, obs.rays[subsets[k]])
+            loss = loss + gaussian_nll(out[obs.channel], obs.target[subsets[k]], obs.sigma)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return planes.detach(), single
+
+
+def render_planes_views(renderer: LatentRenderer, planes: Tensor, cameras) -> Dict[str, Tensor]:
+    """Like :func:`render_views` for explicit planes."""
+    rgb, depth = [], []
+    with torch.no_grad():
+        for i in range(len(cameras)):
+            bundle = cameras.generate_rays(camera_indices=i)
+            flat = bundle.flatten()
+            parts = [renderer.render_planes(planes, flat[j : j + 4096]) for j in range(0, len(flat), 4096)]
+            rgb.append(torch.cat([p["rgb"] for p in parts]).reshape(*bundle.shape, 3))
+            depth.append(torch.cat([p["z_depth"] for p in parts]).reshape(*bundle.shape))
+    return {"rgb": torch.stack(rgb), "z_depth": torch.stack(depth)}
+
+
+def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[ObservationSpec],
+                  settings: PosteriorSettings, query_views: Optional[int] = None) -> PosteriorResult:
+    """Sample the posterior of a held-out instance given ``specs`` and score it and the baselines on the instance's
+    evaluation views (the first ``query_views`` of them, default all)."""
+    name = resolve_scene(ad.collection, scene, "heldout")
+    captured = load_instance_views(ad.collection, name, "train")
+    query = load_instance_views(ad.collection, name, "test")
+    if query_views is not None:
+        n = min(query_views, len(query.names))
+        query = InstanceViews(query.cameras[:n], query.images[:n], query.alpha[:n], query.depths[:n], query.names[:n])
+    gen = torch.Generator().manual_seed(settings.seed)
+    observations = [build_observation(s, captured, gen) for s in specs]
+    renderer = ad.model.field
+    prior = prior.to("cpu")
+    started = time.perf_counter()
+    sample_gen = torch.Generator().manual_seed(settings.seed + 1)
+    latents, history = sample_posterior(prior, renderer, observations, settings.num_samples, settings.steps,
+                                        settings.guidance, sample_gen)
+    if settings.finetune_steps:
+        latents = torch.stack([finetune_latent(renderer, z, observations, settings.finetune_steps,
+                                               settings.finetune_lr, prior, generator=gen) for z in latents])
+    seconds = (time.perf_counter() - started) / settings.num_samples
+    per = [render_views(renderer, z, query.cameras) for z in latents]
+    renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
+    metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths)
+    with torch.no_grad():
+        metrics["observation_nll"] = float(np.mean([float(observation_loss(renderer, z, observations))
+                                                    for z in latents]))
+    metrics.update(seconds_per_sample=seconds, num_samples=settings.num_samples, steps=settings.steps,
+                   guidance_scale=settings.guidance.scale, observed_fraction=observed_fraction(observations, captured),
+                   observed_rays=sum(o.num_rays for o in observations), finetune_steps=settings.finetune_steps)
+    metrics["guidance_history"] = history[:: max(1, len(history) // 10)]
+    baselines: Dict[str, Dict] = {}
+    for base in settings.baselines:
+        tick = time.perf_counter()
+        if base == "map":
+            z = finetune_latent(renderer, torch.zeros(prior.latent_shape), observations, settings.map_steps, lr=5e-2,
+                                prior=None, generator=gen)
+            rend = render_views(renderer, z, query.cameras)
+            rgb = rend["rgb"][None]
+            scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
+        elif base == "nerf":
+            planes, single = fit_single_scene_nerf(renderer, prior.latent_shape, observations, settings.nerf_steps, gen)
+            rend = render_planes_views(single, planes, query.cameras)
+            rgb = rend["rgb"][None]
+            scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
+        elif base == "prior":
+            z = prior.sample(settings.num_samples, steps=settings.steps,
+                             noise=torch.randn((settings.num_samples, *prior.latent_shape),
+                                               generator=torch.Generator().manual_seed(settings.seed + 1)))
+            per = [render_views(renderer, zi, query.cameras) for zi in z]
+            rgb = torch.stack([p["rgb"] for p in per])
+            scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths)
+        else:
+            raise ValueError(f"unknown baseline {base!r}; choose from map, nerf, prior")
+        scores["seconds"] = time.perf_counter() - tick
+        baselines[base] = {"metrics": scores, "rgb": rgb}
+    return PosteriorResult(name, observations, query, latents, renders, metrics, baselines, seconds)
+
+
+def write_outputs(result: PosteriorResult, out: Path, rerun_path: Optional[Path] = None) -> Dict:
+    """PNG renders (every sample, mean, std map, depth), ``metrics.json`` and optionally a rerun recording."""
+    import json
+
+    from prob3d_plugins.scripts.train_latent_prior import save_png
+
+    out.mkdir(parents=True, exist_ok=True)
+    rgb, depth = result.renders["rgb"], result.renders["z_depth"]
+    dmax = float(max(result.query.depths.max(), depth.max())) or 1.0
+    for v, name in enumerate(result.query.names):
+        for i in range(rgb.shape[0]):
+            save_png(out / f"sample{i:02d}_{name}.png", rgb[i, v].numpy())
+            save_png(out / f"sample{i:02d}_{name}_depth.png", (depth[i, v] / dmax).numpy())
+        save_png(out / f"mean_{name}.png", rgb[:, v].mean(0).numpy())
+        std = rgb[:, v].std(0, unbiased=False).mean(-1) if rgb.shape[0] > 1 else torch.zeros(rgb.shape[2:4])
+        save_png(out / f"std_{name}.png", (std / max(float(std.max()), 1e-6)).numpy())
+        np.save(out / f"std_{name}.npy", std.numpy())
+        save_png(out / f"truth_{name}.png", result.query.images[v].numpy())
+        for base, data in result.baselines.items():
+            save_png(out / f"baseline_{base}_{name}.png", data["rgb"][:, v].mean(0).numpy())
+    for k, obs in enumerate(result.observations):
+        if obs.image is not None:
+            shown = torch.where(obs.pixel_mask[..., None], obs.image.clamp(0, 1), torch.full_like(obs.image, 0.5))
+            save_png(out / f"observation{k}.png", torch.cat(list(shown), dim=1).numpy())
+        else:
+            save_png(out / f"observation{k}.png", torch.cat(list(obs.pixel_mask.float()), dim=1).numpy())
+    torch.save(result.latents, out / "latents.pt")
+    doc = {
+        "scene": result.scene,
+        "observations": [o.spec.text for o in result.observations],
+        "posterior": result.metrics,
+        "baselines": {k: v["metrics"] for k, v in result.baselines.items()},
+        "query_views": result.query.names,
+    }
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2))
+    if rerun_path is not None:
+        record_rerun(result, rerun_path)
+    return doc
+
+
+def record_rerun(result: PosteriorResult, path: Path, stride: int = 1) -> None:
+    """A rerun recording: query cameras, the truth, and each sample's renders and back-projected coloured points
+    (``world/sample_i/points``) so the samples can be compared in 3D."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("prob3d_posterior")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    cams = result.query.cameras
+    for v, name in enumerate(result.query.names):
+        c2w = cams.camera_to_worlds[v].numpy()
+        base = f"world/cameras/{name}"
+        rec.log(base, rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]), static=True)
+        rec.log(base + "/image", rr.Pinhole(focal_length=[float(cams.fx[v]), float(cams.fy[v])],
+                                            principal_point=[float(cams.cx[v]), float(cams.cy[v])],
+                                            width=int(cams.width[v]), height=int(cams.height[v]),
+                                            camera_xyz=rr.ViewCoordinates.RUB), static=True)
+        rec.log(base + "/image/truth", rr.Image((result.query.images[v].numpy() * 255).astype(np.uint8)), static=True)
+    for i in range(result.renders["rgb"].shape[0]):
+        points, colors = [], []
+        for v in range(len(result.query.names)):
+            bundle = cams.generate_rays(camera_indices=v)
+            depth = result.renders["z_depth"][i, v]
+            acc = result.renders["accumulation"][i, v]
+            t = depth * bundle.metadata["directions_norm"][..., 0]
+            pts = bundle.origins + bundle.directions * t[..., None]
+            keep = acc > 0.5
+            points.append(pts[keep][::stride])
+            colors.append(result.renders["rgb"][i, v][keep][::stride])
+            rec.log(f"world/cameras/{result.query.names[v]}/image/sample_{i}",
+                    rr.Image((result.renders["rgb"][i, v].numpy() * 255).astype(np.uint8)), static=True)
+        if points:
+            rec.log(f"world/sample_{i}/points", rr.Points3D(torch.cat(points).numpy(),
+                                                            colors=(torch.cat(colors).numpy() * 255).astype(np.uint8),
+                                                            radii=0.01), static=True)
+    rec.flush()
+    rec.disconnect()

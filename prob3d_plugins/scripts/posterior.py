@@ -1,0 +1,142 @@
+"""``prob3d-posterior CONFIG --prior CKPT --scene HELDOUT --observe SPEC [--observe SPEC ...] --num-samples N``:
+sample the posterior p(Z | y) of a held-out collection instance and render the samples at its evaluation views.
+
+``CONFIG`` is the ``config.yml`` of a ``triplane-latent`` run, ``--prior`` a ``prob3d-train-latent-prior`` weights
+file (``final.pt``), ``--scene`` a held-out instance (``instance_00014`` or ``14``). Observation specs
+(:mod:`prob3d_plugins.posterior.observations`): ``views:k=3``, ``pixels:frac=0.01,views=2``, ``depth:n=200,views=2``,
+``noisy:sigma=0.1,k=3``; each may set ``sigma=`` (the likelihood std; for ``noisy`` the noise level, with
+``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.diffusion.guidance`.
+
+Writes to ``--out``: ``sampleII_VIEW.png`` and ``sampleII_VIEW_depth.png`` (every sample), ``mean_VIEW.png``,
+``std_VIEW.png`` / ``.npy`` (per-pixel std over samples: the uncertainty map), ``truth_VIEW.png``,
+``baseline_{map,nerf,prior}_VIEW.png``, ``observationK.png``, ``latents.pt`` and ``metrics.json`` (PSNR/SSIM of the
+mean and best-of-N, AUSE, NLL, Spearman, mean std, seconds per sample, the baselines' scores); ``--rerun`` adds
+``posterior.rrd`` (cameras, truth and every sample's coloured point cloud).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, List, Optional, Sequence, Tuple
+
+import torch
+import tyro
+
+from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.collection import CollectionError
+from prob3d_plugins.diffusion.cube_prior import CheckpointError
+from prob3d_plugins.diffusion.guidance import GuidanceConfig
+from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.posterior.autodecoder import AutoDecoderError, load_autodecoder
+from prob3d_plugins.posterior.observations import ObservationError, parse_observation
+from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write_outputs
+
+TOOL = "prob3d-posterior"
+
+
+class CLIError(ValueError):
+    """Bad command-line input; printed as a one-line error (exit status 2)."""
+
+
+@dataclass
+class Posterior:
+    """Posterior sampling of a held-out instance."""
+
+    config: tyro.conf.Positional[Path]
+    """``config.yml`` of the trained triplane-latent run."""
+    prior: Path
+    """Latent prior weights (``prob3d-train-latent-prior`` ``final.pt``)."""
+    scene: str
+    """Held-out instance (folder name or instance number)."""
+    observe: Annotated[List[str], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """Observation spec (required; repeat the option to combine several: ``--observe views:k=1 --observe depth:n=50``)."""
+    num_samples: int = 4
+    """Posterior samples N."""
+    steps: int = 50
+    """DDIM steps."""
+    guidance_scale: float = 1.0
+    """Guidance step scale (step size = scale * sqrt(1 - alpha_bar_t)); 0 gives unconditional samples."""
+    rays_per_step: int = 1024
+    """Observed rays rendered per guidance step."""
+    grad_through_unet: bool = True
+    """Differentiate the likelihood with respect to x_t through the U-Net (SSDNeRF) instead of x0 only."""
+    finetune_steps: int = 0
+    """Optional latent fine-tune (Adam steps per sample) after sampling."""
+    baselines: Tuple[str, ...] = ("map", "nerf", "prior")
+    """Baselines to run (any of map, nerf, prior; none: ``--baselines``)."""
+    map_steps: int = 200
+    """Adam steps of the MAP baseline."""
+    nerf_steps: int = 300
+    """Adam steps of the single-scene NeRF baseline."""
+    query_views: Optional[int] = None
+    """Render only the first this many evaluation views (default all)."""
+    out: Path = Path("posterior")
+    """Output folder."""
+    collection: Optional[Path] = None
+    """Collection folder (default: the one recorded in the run's config)."""
+    rerun: bool = False
+    """Also write ``posterior.rrd`` (rerun recording of the samples in 3D)."""
+    seed: int = 0
+    """Seed of observations, noise and baselines."""
+    threads: Optional[int] = None
+    """torch CPU threads."""
+
+
+def run(args: Posterior) -> dict:
+    """Check the arguments, run and write; returns the metrics document."""
+    if args.num_samples < 1 or args.steps < 1 or args.rays_per_step < 1:
+        raise CLIError("--num-samples, --steps and --rays-per-step must be at least 1")
+    if args.guidance_scale < 0:
+        raise CLIError("--guidance-scale must be >= 0")
+    unknown = set(args.baselines) - {"map", "nerf", "prior"}
+    if unknown:
+        raise CLIError(f"unknown baselines {sorted(unknown)}; choose from map, nerf, prior")
+    specs = [parse_observation(s) for s in args.observe]
+    if not specs:
+        raise CLIError("give at least one --observe spec")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    ad = load_autodecoder(args.config, args.collection)
+    prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
+    settings = PosteriorSettings(
+        num_samples=args.num_samples,
+        steps=args.steps,
+        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet),
+        finetune_steps=args.finetune_steps,
+        baselines=tuple(args.baselines),
+        map_steps=args.map_steps,
+        nerf_steps=args.nerf_steps,
+        seed=args.seed,
+    )
+    result = run_posterior(ad, prior, args.scene, specs, settings, args.query_views)
+    return write_outputs(result, args.out, args.out / "posterior.rrd" if args.rerun else None)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Parse, run, print a summary; returns the exit status (2 on bad input)."""
+    compat.apply()
+    args = tyro.cli(Posterior, args=argv, prog=TOOL, description=__doc__)
+    try:
+        doc = run(args)
+    except (CLIError, ObservationError, CollectionError, CheckpointError, AutoDecoderError) as err:
+        print(f"{TOOL}: error: {err}", file=sys.stderr)
+        return 2
+    post = doc["posterior"]
+    keys = ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "seconds_per_sample")
+    summary = {k: round(post[k], 4) for k in keys if k in post}
+    summary.update({f"{b}_psnr": round(m["psnr_mean"], 3) for b, m in doc["baselines"].items()})
+    print(json.dumps(summary))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def entrypoint() -> None:
+    """Console-script entry point."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()
