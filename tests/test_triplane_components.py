@@ -1,0 +1,178 @@
+"""Triplane-latent building blocks without nerfstudio's trainer: rendering, guidance, prior, metrics, specs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from nerfstudio.cameras.cameras import Cameras
+
+from prob3d_plugins.diffusion.cube_prior import CheckpointError
+from prob3d_plugins.diffusion.guidance import GuidanceConfig, PosteriorGuidance, observation_loss
+from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
+from prob3d_plugins.evaluation.uncertainty import ause, gaussian_nll, sparsification_curve, spearman
+from prob3d_plugins.fields.triplane_field import LatentDecoderConfig, TriplaneDecoderConfig
+from prob3d_plugins.losses.triplane_losses import latent_l2, latent_tv
+from prob3d_plugins.models.triplane_latent import LatentRenderer, LatentRendererConfig, LatentTable, render_latent
+from prob3d_plugins.posterior.observations import Observation, ObservationError, ObservationSpec, parse_observation
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+SHAPE = (4, 4, 4)
+
+
+def _renderer(seed: int = 0) -> LatentRenderer:
+    torch.manual_seed(seed)
+    d1 = LatentDecoderConfig(latent_channels=4, hidden_channels=16, num_upsamples=1, plane_features=4).setup()
+    d2 = TriplaneDecoderConfig(plane_features=4, hidden_dim=16, density_bias=0.0).setup()
+    return LatentRenderer(d1, d2, LatentRendererConfig(num_samples=12)).eval()
+
+
+def _camera(size: int = 8) -> Cameras:
+    c2w = torch.tensor([[1.0, 0, 0, 0], [0, 0, -1, -2.6], [0, 1, 0, 0]])[None]  # looks along +y at the origin
+    return Cameras(camera_to_worlds=c2w, fx=12.0, fy=12.0, cx=size / 2, cy=size / 2, width=size, height=size)
+
+
+def _observation(renderer: LatentRenderer, z_true: torch.Tensor) -> Observation:
+    rays = _camera().generate_rays(camera_indices=0).flatten()
+    with torch.no_grad():
+        target = renderer.render_planes(renderer.planes(z_true[None]), rays)["rgb"]
+    spec = ObservationSpec("views", views=1, sigma=0.05, text="views:k=1")
+    return Observation(spec, rays, target, "rgb", 0.05, [0], torch.ones(1, 8, 8, dtype=torch.bool))
+
+
+def test_render_of_decoded_latent_is_differentiable_in_z():
+    renderer = _renderer()
+    z = (0.5 * torch.randn(SHAPE)).requires_grad_(True)
+    out = render_latent(renderer, z, _camera().generate_rays(camera_indices=0))
+    assert out["rgb"].shape == (8, 8, 3) and out["z_depth"].shape == (8, 8, 1)
+    out["rgb"].sum().backward()
+    assert z.grad is not None and torch.isfinite(z.grad).all() and z.grad.abs().sum() > 0
+
+
+def test_latent_table_shards_scenes_over_ranks():
+    tables = [LatentTable(7, SHAPE, rank=r, world_size=3) for r in range(3)]
+    owned = torch.cat([t.owned_scenes() for t in tables]).sort().values
+    assert torch.equal(owned, torch.arange(7))
+    assert [t.weight.shape[0] for t in tables] == [3, 3, 3]  # ceil(7 / 3): never the whole table
+    assert tables[1](torch.tensor([1, 4])).shape == (2, *SHAPE)
+    with pytest.raises(ValueError, match="does not hold"):
+        tables[1](torch.tensor([2]))
+
+
+def test_latent_regularisers():
+    z = torch.zeros(2, *SHAPE)
+    assert latent_l2(z) == 0 and latent_tv(z) == 0
+    z[:, :, 1, 1] = 1.0
+    assert latent_l2(z) > 0 and latent_tv(z) > 0
+
+
+def test_zero_guidance_reproduces_the_unconditional_sampler_exactly():
+    torch.manual_seed(0)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval()
+    renderer = _renderer()
+    obs = _observation(renderer, 0.5 * torch.randn(SHAPE))
+    plain = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3))
+    again = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3))
+    guided = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3),
+                          guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=0.0)))
+    assert torch.equal(plain, again) and torch.equal(plain, guided)
+    moved = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3),
+                         guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0)))
+    assert not torch.equal(plain, moved)
+
+
+@pytest.mark.parametrize("through_unet", [True, False])
+def test_one_guidance_step_lowers_the_observation_error(through_unet):
+    torch.manual_seed(1)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
+    renderer = _renderer().requires_grad_(False)
+    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    x_t = torch.randn(1, *SHAPE)
+    t = 500
+
+    def error_of(output: torch.Tensor) -> float:
+        z = prior.denormalise(prior.predict_x0(x_t, t, output))
+        return float(observation_loss(renderer, z[0], [obs]))
+
+    base = error_of(prior(x_t, t))
+    probe = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0, grad_through_unet=through_unet))(
+        prior, x_t, t, 0)
+    delta = (prior.predict_x0(x_t, t, probe) - prior.predict_x0(x_t, t, prior(x_t, t))).abs().max()
+    scale = 0.02 / float(delta)  # a step of at most 0.02 in x0
+    guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=scale, grad_through_unet=through_unet))(
+        prior, x_t, t, 0)
+    assert error_of(guided) < base
+
+
+def test_prior_round_trip_and_latent_shape_check(tmp_path):
+    torch.manual_seed(0)
+    prior = LatentPrior(prior_preset("tiny", SHAPE))
+    z = torch.tanh(torch.randn(6, *SHAPE))
+    with torch.no_grad():
+        first = float(prior.training_loss(z, torch.Generator().manual_seed(0)))
+    opt = torch.optim.Adam(prior.parameters(), lr=2e-3)
+    for step in range(30):
+        loss = prior.training_loss(z, torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(prior.training_loss(z, torch.Generator().manual_seed(0))) < first
+    path = prior.save(tmp_path / "p.pt")
+    loaded = LatentPrior.load(path, expected_shape=SHAPE)
+    noise = torch.randn(1, *SHAPE)
+    assert torch.equal(prior.eval().sample(1, 3, noise=noise), loaded.sample(1, 3, noise=noise))
+    with pytest.raises(CheckpointError, match=r"trained on latents of shape \(4, 4, 4\).*\(8, 8, 8\)"):
+        LatentPrior.load(path, expected_shape=(8, 8, 8))
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="cannot read"):
+        LatentPrior.load(tmp_path / "junk.pt")
+
+
+def test_ause_is_zero_for_an_oracle_and_positive_for_random():
+    rng = np.random.default_rng(0)
+    err = rng.random(2000)
+    assert ause(err, err) == pytest.approx(0.0, abs=1e-12)
+    assert ause(err, rng.random(2000)) > 0.05
+    curve = sparsification_curve(err, err, [0.0, 0.5, 0.9])
+    assert curve[0] > curve[1] > curve[2]
+    assert spearman(err, err) == pytest.approx(1.0)
+    truth = rng.random(100)
+    assert gaussian_nll(truth, truth, np.full(100, 0.1)) < gaussian_nll(truth, truth + 0.3, np.full(100, 0.1))
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("views:k=3", ObservationSpec("views", views=3, sigma=0.05, text="views:k=3")),
+        ("pixels:frac=0.01,views=2,sigma=0.1", ObservationSpec("pixels", views=2, frac=0.01, sigma=0.1,
+                                                                text="pixels:frac=0.01,views=2,sigma=0.1")),
+        ("depth:n=200", ObservationSpec("depth", views=1, n=200, sigma=0.02, text="depth:n=200")),
+        ("noisy:sigma=0.1,k=3", ObservationSpec("noisy", views=3, noise=0.1, sigma=0.1, text="noisy:sigma=0.1,k=3")),
+    ],
+)
+def test_observation_specs_parse(text, expected):
+    assert parse_observation(text) == expected
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("photo:k=1", "unknown kind"),
+        ("views:k=0", "k must be at least 1"),
+        ("views:k=two", "not a valid int"),
+        ("views:q=1", "unknown key 'q'"),
+        ("views:sigma=0", "sigma must be > 0"),
+        ("noisy:sigma=-0.1", "sigma must be > 0"),
+        ("noisy:sigma=0.1,sigma_lik=0", "sigma_lik must be > 0"),
+        ("noisy:k=2", "noisy needs sigma"),
+        ("pixels:frac=1.5", "frac must lie in (0, 1]"),
+        ("pixels:frac=0", "frac must lie in (0, 1]"),
+        ("depth:views=2", "depth needs n"),
+        ("views:k=1,k=2", "given twice"),
+        ("views:k", "expected key=value"),
+    ],
+)
+def test_observation_specs_reject_bad_values(text, message):
+    with pytest.raises(ObservationError) as info:
+        parse_observation(text)
+    assert message in str(info.value) and "\n" not in str(info.value)
