@@ -19,7 +19,7 @@ Weights files are ``torch.save`` dicts readable with ``weights_only=True``: ``fo
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Optional, Tuple, Union
 

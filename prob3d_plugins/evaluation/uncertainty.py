@@ -80,7 +80,7 @@ def ssim(pred, truth) -> float:
     win = min(7, p.shape[1], p.shape[2])
     win -= 1 - win % 2
     return float(np.mean([structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win)
-                          for a, b in zip(p, t)]))
+                          for a, b in zip(p, t, strict=True)]))
 
 
 def best_of_n(samples, truth) -> tuple[float, int]:

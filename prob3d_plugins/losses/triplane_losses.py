@@ -5,7 +5,6 @@ All are small pure functions of tensors returning a scalar (means, so weights do
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 
