@@ -124,7 +124,7 @@ class LatentRenderer(nn.Module):
         Returns ``rgb [N, 3]``, ``accumulation [N, 1]``, ``depth [N, 1]`` (expected distance along the ray) and
         ``z_depth [N, 1]`` (along the camera's optical axis, the collection's depth convention).
         """
-        ray_bundle = self.collider(ray_bundle)
+        ray_bundle = self.collider(ray_bundle)  # the box of the collection (rays that already have nears are kept)
         samples = self.sampler(ray_bundle)
         points = samples.frustums.get_positions() / self.config.scene_bound  # [N, S, 3]
         n, s = points.shape[:2]
@@ -171,6 +171,10 @@ class TriplaneLatentModelConfig(ModelConfig):
 
     _target: Type = field(default_factory=lambda: TriplaneLatentModel)
     """Target class to instantiate."""
+    enable_collider: bool = False
+    """Off: nerfstudio's default NearFarCollider (near 2, far 6) would set every ray's near/far before the model's
+    own ``AABBBoxCollider`` (which leaves rays with a near/far alone), and training would sample a different interval
+    than :func:`render_latent` does outside training."""
     latent_resolution: int = 8
     """r: side of the latent grid."""
     latent_decoder: LatentDecoderConfig = field(default_factory=LatentDecoderConfig)

@@ -1,0 +1,169 @@
+"""Triplane-latent posterior benchmark: every observation kind at increasing information on the held-out instances of
+a collection; posterior mean / best-of-N against the MAP, single-scene NeRF and unconditional-prior baselines, plus
+the uncertainty scores of the sample std (AUSE, NLL, Spearman) and the time per posterior sample.
+
+    OMP_NUM_THREADS=1 python benchmarks/triplane_benchmark.py CONFIG PRIOR --out benchmarks/results/triplane.json \
+        --markdown benchmarks/results/triplane_cpu_2026-12-12.md
+
+``CONFIG``: ``config.yml`` of a ``triplane-latent`` run; ``PRIOR``: its ``prob3d-train-latent-prior`` ``final.pt``.
+Scores are averaged over the held-out instances (``--scenes``, default all). Levels (``--levels``) are observation
+specs; a level may combine specs with ``+``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+import numpy as np
+import torch
+import tyro
+
+from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.collection import instance_names
+from prob3d_plugins.diffusion.guidance import GuidanceConfig
+from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.posterior.autodecoder import load_autodecoder
+from prob3d_plugins.posterior.observations import parse_observation
+from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+
+DEFAULT_LEVELS = (
+    "views:k=1",
+    "views:k=3",
+    "views:k=12",
+    "pixels:frac=0.01,views=3",
+    "pixels:frac=0.1,views=3",
+    "depth:n=50,views=3",
+    "depth:n=500,views=3",
+    "noisy:sigma=0.3,k=3",
+    "noisy:sigma=0.1,k=3",
+    "noisy:sigma=0.03,k=3",
+)
+COLUMNS = (
+    ("psnr_mean", "post. mean PSNR"),
+    ("ssim_mean", "post. mean SSIM"),
+    ("psnr_best_of_n", "best-of-N PSNR"),
+    ("map", "MAP PSNR"),
+    ("nerf", "NeRF PSNR"),
+    ("prior", "prior PSNR"),
+    ("mean_std", "mean std"),
+    ("ause_rmse", "AUSE"),
+    ("nll", "NLL"),
+    ("spearman", "Spearman"),
+    ("depth_mean_std", "depth std"),
+    ("seconds_per_sample", "s/sample"),
+)
+
+
+@dataclass
+class Benchmark:
+    """Run the benchmark."""
+
+    config: tyro.conf.Positional[Path]
+    """``config.yml`` of the triplane-latent run."""
+    prior: tyro.conf.Positional[Path]
+    """Latent prior weights."""
+    levels: Tuple[str, ...] = DEFAULT_LEVELS
+    """Observation levels (specs; ``+`` combines several)."""
+    scenes: Optional[Tuple[str, ...]] = None
+    """Held-out instances (default all)."""
+    num_samples: int = 4
+    """Posterior samples per experiment."""
+    steps: int = 50
+    """DDIM steps."""
+    guidance_scale: float = 1.0
+    """Guidance scale."""
+    rays_per_step: int = 1024
+    """Observed rays per guidance step."""
+    map_steps: int = 200
+    """MAP baseline steps."""
+    nerf_steps: int = 200
+    """Single-scene NeRF baseline steps."""
+    baselines: Tuple[str, ...] = ("map", "nerf", "prior")
+    """Baselines."""
+    seed: int = 0
+    """Seed."""
+    out: Path = Path("benchmarks/results/triplane.json")
+    """All results (per scene and averaged)."""
+    markdown: Optional[Path] = None
+    """Also write the averaged table as markdown."""
+    extra: List[str] = field(default_factory=list)
+    """Notes appended to the markdown."""
+
+
+def _mean(rows: List[dict], key: str) -> float:
+    vals = [r[key] for r in rows if key in r and r[key] is not None and np.isfinite(r[key])]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def main(args: Benchmark) -> dict:
+    """Run every level on every scene; returns the results document."""
+    compat.apply()
+    torch.set_num_threads(1)
+    ad = load_autodecoder(args.config)
+    prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
+    scenes = list(args.scenes or instance_names(ad.collection, "heldout"))
+    settings = PosteriorSettings(
+        num_samples=args.num_samples,
+        steps=args.steps,
+        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True),
+        baselines=tuple(args.baselines),
+        map_steps=args.map_steps,
+        nerf_steps=args.nerf_steps,
+        seed=args.seed,
+    )
+    results = {"config": str(args.config), "prior": str(args.prior), "scenes": scenes, "levels": {}}
+    started = time.perf_counter()
+    for level in args.levels:
+        specs = [parse_observation(s) for s in level.split("+")]
+        rows = []
+        for scene in scenes:
+            res = run_posterior(ad, prior, scene, specs, settings)
+            row = {k: v for k, v in res.metrics.items() if isinstance(v, (int, float))}
+            for base, data in res.baselines.items():
+                row[base] = data["metrics"]["psnr_mean"]
+                row[f"{base}_ssim"] = data["metrics"]["ssim_mean"]
+                if base == "prior":
+                    row["prior_mean_std"] = data["metrics"].get("mean_std", float("nan"))
+                    row["prior_ause_rmse"] = data["metrics"].get("ause_rmse", float("nan"))
+            row["scene"] = res.scene
+            rows.append(row)
+            print(f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
+                  f"best {row['psnr_best_of_n']:.2f} map {row.get('map', float('nan')):.2f} "
+                  f"nerf {row.get('nerf', float('nan')):.2f} prior {row.get('prior', float('nan')):.2f} "
+                  f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f}",
+                  flush=True)
+        keys = sorted({k for r in rows for k in r if k != "scene"})
+        results["levels"][level] = {"per_scene": rows, "mean": {k: _mean(rows, k) for k in keys}}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=2))
+    results["total_seconds"] = time.perf_counter() - started
+    args.out.write_text(json.dumps(results, indent=2))
+    if args.markdown:
+        args.markdown.write_text(markdown(results, args))
+    return results
+
+
+def markdown(results: dict, args: Benchmark) -> str:
+    """The averaged table."""
+    head = "| observation | observed rays | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+    for level, data in results["levels"].items():
+        m = data["mean"]
+        cells = [f"{m.get(k, float('nan')):.3f}" if k not in ("seconds_per_sample",) else
+                 f"{m.get(k, float('nan')):.1f}" for k, _ in COLUMNS]
+        lines.append(f"| `{level}` | {m.get('observed_rays', float('nan')):.0f} | " + " | ".join(cells) + " |")
+    notes = [
+        f"Held-out scenes: {', '.join(results['scenes'])}; N = {args.num_samples} samples, {args.steps} DDIM steps, "
+        f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step; MAP {args.map_steps} "
+        f"steps; single-scene NeRF {args.nerf_steps} steps; total {results['total_seconds']:.0f} s.",
+        *args.extra,
+    ]
+    return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Benchmark))
