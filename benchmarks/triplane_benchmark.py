@@ -74,10 +74,12 @@ class Benchmark:
     """Posterior samples per experiment."""
     steps: int = 50
     """DDIM steps."""
-    guidance_scale: float = 1.0
+    guidance_scale: float = 10.0
     """Guidance scale."""
     rays_per_step: int = 1024
     """Observed rays per guidance step."""
+    finetune_steps: int = 0
+    """Latent fine-tune steps after sampling (0: none)."""
     map_steps: int = 200
     """MAP baseline steps."""
     nerf_steps: int = 200
@@ -110,6 +112,7 @@ def main(args: Benchmark) -> dict:
         num_samples=args.num_samples,
         steps=args.steps,
         guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True),
+        finetune_steps=args.finetune_steps,
         baselines=tuple(args.baselines),
         map_steps=args.map_steps,
         nerf_steps=args.nerf_steps,
@@ -158,7 +161,8 @@ def markdown(results: dict, args: Benchmark) -> str:
         lines.append(f"| `{level}` | {m.get('observed_rays', float('nan')):.0f} | " + " | ".join(cells) + " |")
     notes = [
         f"Held-out scenes: {', '.join(results['scenes'])}; N = {args.num_samples} samples, {args.steps} DDIM steps, "
-        f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step; MAP {args.map_steps} "
+        f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, fine-tune "
+        f"{args.finetune_steps} steps; MAP {args.map_steps} "
         f"steps; single-scene NeRF {args.nerf_steps} steps; total {results['total_seconds']:.0f} s.",
         *args.extra,
     ]

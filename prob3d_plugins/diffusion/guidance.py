@@ -5,7 +5,9 @@ term is a DPS / SSDNeRF guidance step on the predicted clean latent. At each DDI
 normalised space, ``ab = alphas_cumprod[t]``):
 
 1. ``out = net(x_t, t)``, ``x0 = sqrt(ab) x_t - sqrt(1 - ab) out`` (v-prediction; eps analogous);
-2. ``L = sum_k NLL_k`` with ``NLL_k = mean_i ||y_ki - A_ki(Z(x0))||^2 / (2 sigma_k^2)`` (:func:`gaussian_nll`),
+2. ``L = sum_k w_k NLL_k`` with ``NLL_k = mean_i ||y_ki - A_ki(Z(x0))||^2 / (2 sigma_k^2)`` (:func:`gaussian_nll`)
+   and ``w_k = sqrt(M_k / reference_rays)`` (``M_k`` observed rays, in units of one 64^2 view: more information
+   guides more strongly; the exact product likelihood would be linear in ``M_k``, tempered here for stable steps),
    ``A`` = volume rendering of ``Z = denormalise(x0)`` at ``rays_per_step`` random rays drawn from all observed rays
    (each observation kind keeps its own sigma and its share of the rays);
 3. ``g = dL/dx_t`` back-propagated **through the U-Net** (SSDNeRF ``grad_through_unet``; ``grad_through_unet=False``
@@ -46,17 +48,24 @@ from prob3d_plugins.posterior.observations import Observation
 class GuidanceConfig:
     """Settings of the guidance step."""
 
-    scale: float = 1.0
+    scale: float = 10.0
     """``scale`` of the step size ``scale * sqrt(1 - ab_t)`` (0: unconditional)."""
     rays_per_step: int = 1024
     """Observed rays rendered per step (drawn at random from all observations; all if fewer)."""
     grad_through_unet: bool = True
     """Differentiate with respect to ``x_t`` through the U-Net (SSDNeRF) or with respect to ``x0`` only."""
+    reference_rays: Optional[int] = 4096
+    """Likelihood strength grows with the amount observed: observation ``k`` with ``M_k`` rays weighs
+    ``sqrt(M_k / reference_rays)`` (4096 = one 64^2 view), so a few pixels guide weakly and many views strongly. The
+    exact product likelihood would weigh ``M_k / reference_rays`` (the sum over rays); that made the fixed-size
+    guidance steps overshoot at 12 views on the toy collection, so the weight is tempered by the square root.
+    None: every observation weighs 1 (per-ray mean NLL)."""
 
 
 def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
-                     subsets: Optional[List[Tensor]] = None) -> Tensor:
-    """``sum_k NLL_k`` of one latent ``z [C, r, r]`` (optionally only rays ``subsets[k]`` of observation k)."""
+                     subsets: Optional[List[Tensor]] = None, reference_rays: Optional[int] = None) -> Tensor:
+    """``sum_k w_k NLL_k`` of one latent ``z [C, r, r]`` (optionally only rays ``subsets[k]`` of observation k;
+    ``w_k = sqrt(M_k / reference_rays)``, or 1 when ``reference_rays`` is None)."""
     planes = renderer.planes(z[None])
     total = z.new_zeros(())
     for k, obs in enumerate(observations):
@@ -66,7 +75,8 @@ def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Obs
         if len(target) == 0:
             continue
         out = renderer.render_planes(planes, rays)
-        total = total + gaussian_nll(out[obs.channel], target, obs.sigma)
+        weight = (obs.num_rays / reference_rays) ** 0.5 if reference_rays else 1.0
+        total = total + weight * gaussian_nll(out[obs.channel], target, obs.sigma)
     return total
 
 
@@ -99,7 +109,8 @@ class PosteriorGuidance:
         subsets = _subsets(self.observations, cfg.rays_per_step, self.generator)
         with torch.enable_grad():
             z = prior.denormalise(x0)
-            loss = sum(observation_loss(self.renderer, z[i], self.observations, subsets) for i in range(len(z)))
+            loss = sum(observation_loss(self.renderer, z[i], self.observations, subsets, cfg.reference_rays)
+                       for i in range(len(z)))
             grad = torch.autograd.grad(loss, x if cfg.grad_through_unet else x0)[0]
         ab = prior.alphas_cumprod[int(t)]
         step_size = cfg.scale * float((1 - ab).sqrt())
@@ -120,7 +131,8 @@ def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations:
 
 def finetune_latent(renderer: LatentRenderer, z: Tensor, observations: List[Observation], steps: int,
                     lr: float = 5e-3, prior: Optional[LatentPrior] = None, prior_weight: float = 1.0,
-                    rays_per_step: int = 2048, generator: Optional[torch.Generator] = None) -> Tensor:
+                    rays_per_step: int = 2048, generator: Optional[torch.Generator] = None,
+                    reference_rays: Optional[int] = 4096) -> Tensor:
     """Optimise one latent ``z [C, r, r]`` (through ``tanh``, so it stays bounded) for ``steps`` Adam steps on
     ``sum_k NLL_k + prior_weight * diffusion loss`` (no prior term if ``prior`` is None: the MAP / maximum-likelihood
     baseline when started from 0)."""
@@ -129,7 +141,8 @@ def finetune_latent(renderer: LatentRenderer, z: Tensor, observations: List[Obse
     opt = torch.optim.Adam([raw], lr=lr)
     for _ in range(steps):
         latent = torch.tanh(raw)
-        loss = observation_loss(renderer, latent, observations, _subsets(observations, rays_per_step, gen))
+        loss = observation_loss(renderer, latent, observations, _subsets(observations, rays_per_step, gen),
+                                reference_rays)
         if prior is not None and prior_weight > 0:
             loss = loss + prior_weight * prior.training_loss(latent[None], generator=gen)
         opt.zero_grad()

@@ -57,7 +57,7 @@ class Posterior:
     """Posterior samples N."""
     steps: int = 50
     """DDIM steps."""
-    guidance_scale: float = 1.0
+    guidance_scale: float = 10.0
     """Guidance step scale (step size = scale * sqrt(1 - alpha_bar_t)); 0 gives unconditional samples."""
     rays_per_step: int = 1024
     """Observed rays rendered per guidance step."""
