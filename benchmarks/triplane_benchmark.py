@@ -37,7 +37,7 @@ DEFAULT_LEVELS = (
     "pixels:frac=0.01,views=3",
     "pixels:frac=0.1,views=3",
     "depth:n=50,views=3",
-    "depth:n=500,views=3",
+    "depth:n=300,views=3",
     "noisy:sigma=0.3,k=3",
     "noisy:sigma=0.1,k=3",
     "noisy:sigma=0.03,k=3",
@@ -80,6 +80,8 @@ class Benchmark:
     """Observed rays per guidance step."""
     finetune_steps: int = 0
     """Latent fine-tune steps after sampling (0: none)."""
+    finetune_lr: float = 5e-3
+    """Latent fine-tune learning rate."""
     map_steps: int = 200
     """MAP baseline steps."""
     nerf_steps: int = 200
@@ -94,6 +96,8 @@ class Benchmark:
     """Also write the averaged table as markdown."""
     extra: List[str] = field(default_factory=list)
     """Notes appended to the markdown."""
+    keep_existing: bool = False
+    """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
 
 
 def _mean(rows: List[dict], key: str) -> float:
@@ -113,14 +117,21 @@ def main(args: Benchmark) -> dict:
         steps=args.steps,
         guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True),
         finetune_steps=args.finetune_steps,
+        finetune_lr=args.finetune_lr,
         baselines=tuple(args.baselines),
         map_steps=args.map_steps,
         nerf_steps=args.nerf_steps,
         seed=args.seed,
     )
     results = {"config": str(args.config), "prior": str(args.prior), "scenes": scenes, "levels": {}}
+    if args.keep_existing and args.out.is_file():
+        previous = json.loads(args.out.read_text())
+        results["levels"] = {k: v for k, v in previous["levels"].items() if k in args.levels}
+        results["previous_seconds"] = previous.get("total_seconds", previous.get("previous_seconds", 0.0))
     started = time.perf_counter()
     for level in args.levels:
+        if level in results["levels"]:
+            continue
         specs = [parse_observation(s) for s in level.split("+")]
         rows = []
         for scene in scenes:
@@ -143,7 +154,8 @@ def main(args: Benchmark) -> dict:
         results["levels"][level] = {"per_scene": rows, "mean": {k: _mean(rows, k) for k in keys}}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))
-    results["total_seconds"] = time.perf_counter() - started
+    results["total_seconds"] = time.perf_counter() - started + results.get("previous_seconds", 0.0)
+    results["levels"] = {k: results["levels"][k] for k in args.levels if k in results["levels"]}
     args.out.write_text(json.dumps(results, indent=2))
     if args.markdown:
         args.markdown.write_text(markdown(results, args))

@@ -65,6 +65,8 @@ class Posterior:
     """Differentiate the likelihood with respect to x_t through the U-Net (SSDNeRF) instead of x0 only."""
     finetune_steps: int = 0
     """Optional latent fine-tune (Adam steps per sample) after sampling."""
+    finetune_lr: float = 5e-3
+    """Adam learning rate of the fine-tune."""
     baselines: Tuple[str, ...] = ("map", "nerf", "prior")
     """Baselines to run (any of map, nerf, prior; none: ``--baselines``)."""
     map_steps: int = 200
@@ -106,6 +108,7 @@ def run(args: Posterior) -> dict:
         steps=args.steps,
         guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet),
         finetune_steps=args.finetune_steps,
+        finetune_lr=args.finetune_lr,
         baselines=tuple(args.baselines),
         map_steps=args.map_steps,
         nerf_steps=args.nerf_steps,
