@@ -5,6 +5,7 @@ Importing this module applies :mod:`prob3d_plugins.compat`."""
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
 from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig
 from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
@@ -24,4 +25,9 @@ nerfbusters_dataparser = DataParserSpecification(
 prob3d_masked_dataparser = DataParserSpecification(
     config=MaskedSceneDataParserConfig(),
     description="prob3d-scene plus per-frame foreground masks (foreground_mask_path or --mask-dir), checked per frame",
+)
+
+collection_dataparser = DataParserSpecification(
+    config=CollectionDataParserConfig(),
+    description="prob3d-make-scene collection: training instances only, scene_index per camera (multi-scene models)",
 )
