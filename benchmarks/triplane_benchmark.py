@@ -82,6 +82,10 @@ class Benchmark:
     """Latent fine-tune steps after sampling (0: none)."""
     finetune_lr: float = 5e-3
     """Latent fine-tune learning rate."""
+    finetune_likelihood_power: float = 1.0
+    """Exponent of the fine-tune's likelihood weight (1: exact product likelihood)."""
+    likelihood_power: float = 0.5
+    """Exponent of the guidance steps' likelihood weight."""
     map_steps: int = 200
     """MAP baseline steps."""
     nerf_steps: int = 200
@@ -115,9 +119,11 @@ def main(args: Benchmark) -> dict:
     settings = PosteriorSettings(
         num_samples=args.num_samples,
         steps=args.steps,
-        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True),
+        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True,
+                                likelihood_power=args.likelihood_power),
         finetune_steps=args.finetune_steps,
         finetune_lr=args.finetune_lr,
+        finetune_likelihood_power=args.finetune_likelihood_power,
         baselines=tuple(args.baselines),
         map_steps=args.map_steps,
         nerf_steps=args.nerf_steps,

@@ -60,12 +60,16 @@ class GuidanceConfig:
     exact product likelihood would weigh ``M_k / reference_rays`` (the sum over rays); that made the fixed-size
     guidance steps overshoot at 12 views on the toy collection, so the weight is tempered by the square root.
     None: every observation weighs 1 (per-ray mean NLL)."""
+    likelihood_power: float = 0.5
+    """Exponent of that weight, ``(M_k / reference_rays) ** likelihood_power``: 1 is the exact product likelihood,
+    0.5 the tempered default of the guidance steps."""
 
 
 def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
-                     subsets: Optional[List[Tensor]] = None, reference_rays: Optional[int] = None) -> Tensor:
+                     subsets: Optional[List[Tensor]] = None, reference_rays: Optional[int] = None,
+                     power: float = 0.5) -> Tensor:
     """``sum_k w_k NLL_k`` of one latent ``z [C, r, r]`` (optionally only rays ``subsets[k]`` of observation k;
-    ``w_k = sqrt(M_k / reference_rays)``, or 1 when ``reference_rays`` is None)."""
+    ``w_k = (M_k / reference_rays) ** power``, or 1 when ``reference_rays`` is None)."""
     planes = renderer.planes(z[None])
     total = z.new_zeros(())
     for k, obs in enumerate(observations):
@@ -75,7 +79,7 @@ def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Obs
         if len(target) == 0:
             continue
         out = renderer.render_planes(planes, rays)
-        weight = (obs.num_rays / reference_rays) ** 0.5 if reference_rays else 1.0
+        weight = (obs.num_rays / reference_rays) ** power if reference_rays else 1.0
         total = total + weight * gaussian_nll(out[obs.channel], target, obs.sigma)
     return total
 
@@ -109,8 +113,8 @@ class PosteriorGuidance:
         subsets = _subsets(self.observations, cfg.rays_per_step, self.generator)
         with torch.enable_grad():
             z = prior.denormalise(x0)
-            loss = sum(observation_loss(self.renderer, z[i], self.observations, subsets, cfg.reference_rays)
-                       for i in range(len(z)))
+            loss = sum(observation_loss(self.renderer, z[i], self.observations, subsets, cfg.reference_rays,
+                                        cfg.likelihood_power) for i in range(len(z)))
             grad = torch.autograd.grad(loss, x if cfg.grad_through_unet else x0)[0]
         ab = prior.alphas_cumprod[int(t)]
         step_size = cfg.scale * float((1 - ab).sqrt())
@@ -132,22 +136,26 @@ def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations:
 def finetune_latent(renderer: LatentRenderer, z: Tensor, observations: List[Observation], steps: int,
                     lr: float = 5e-3, prior: Optional[LatentPrior] = None, prior_weight: float = 1.0,
                     rays_per_step: int = 2048, generator: Optional[torch.Generator] = None,
-                    reference_rays: Optional[int] = 4096) -> Tensor:
+                    reference_rays: Optional[int] = 4096, power: float = 0.5) -> Tensor:
     """Optimise one latent ``z [C, r, r]`` (through ``tanh``, so it stays bounded) for ``steps`` Adam steps on
     ``sum_k NLL_k + prior_weight * diffusion loss`` (no prior term if ``prior`` is None: the MAP / maximum-likelihood
     baseline when started from 0)."""
     gen = generator or torch.Generator().manual_seed(0)
     raw = torch.atanh(z.detach().clamp(-0.999, 0.999)).clone().requires_grad_(True)
     opt = torch.optim.Adam([raw], lr=lr)
+    # cosine decay to 0: without it Adam's fixed-size steps keep the latent jittering under the stochastic diffusion
+    # loss (random t and noise each step), a spread between samples that no amount of observation removes
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps))
     for _ in range(steps):
         latent = torch.tanh(raw)
         loss = observation_loss(renderer, latent, observations, _subsets(observations, rays_per_step, gen),
-                                reference_rays)
+                                reference_rays, power)
         if prior is not None and prior_weight > 0:
             loss = loss + prior_weight * prior.training_loss(latent[None], generator=gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        schedule.step()
     return torch.tanh(raw).detach()
 
 

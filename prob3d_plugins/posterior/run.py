@@ -51,7 +51,10 @@ class PosteriorSettings:
     finetune_steps: int = 0
     """Optional latent fine-tune after sampling (Adam steps per sample; 0: none)."""
     finetune_lr: float = 5e-3
-    """Fine-tune learning rate."""
+    """Latent fine-tune learning rate."""
+    finetune_likelihood_power: float = 1.0
+    """Exponent of the fine-tune's likelihood weight ``(M / 4096) ** p``: 1 is the exact product likelihood, so the
+    more is observed, the more the samples are pulled to agree with it."""
     baselines: tuple[str, ...] = ("map", "nerf", "prior")
     """Baselines to run."""
     map_steps: int = 200
@@ -177,7 +180,8 @@ def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[O
                                         settings.guidance, sample_gen)
     if settings.finetune_steps:
         latents = torch.stack([finetune_latent(renderer, z, observations, settings.finetune_steps,
-                                               settings.finetune_lr, prior, generator=gen) for z in latents])
+                                               settings.finetune_lr, prior, generator=gen,
+                                               power=settings.finetune_likelihood_power) for z in latents])
     seconds = (time.perf_counter() - started) / settings.num_samples
     per = [render_views(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}

@@ -66,7 +66,11 @@ class Posterior:
     finetune_steps: int = 0
     """Optional latent fine-tune (Adam steps per sample) after sampling."""
     finetune_lr: float = 5e-3
-    """Adam learning rate of the fine-tune."""
+    """Learning rate of the fine-tune (cosine-decayed to 0)."""
+    likelihood_power: float = 0.5
+    """Guidance: an observation of M rays weighs (M / 4096) ** p (0: every observation alike; 1: exact)."""
+    finetune_likelihood_power: float = 1.0
+    """Fine-tune: the same exponent (1: the exact product likelihood)."""
     baselines: Tuple[str, ...] = ("map", "nerf", "prior")
     """Baselines to run (any of map, nerf, prior; none: ``--baselines``)."""
     map_steps: int = 200
@@ -106,9 +110,11 @@ def run(args: Posterior) -> dict:
     settings = PosteriorSettings(
         num_samples=args.num_samples,
         steps=args.steps,
-        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet),
+        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet,
+                                likelihood_power=args.likelihood_power),
         finetune_steps=args.finetune_steps,
         finetune_lr=args.finetune_lr,
+        finetune_likelihood_power=args.finetune_likelihood_power,
         baselines=tuple(args.baselines),
         map_steps=args.map_steps,
         nerf_steps=args.nerf_steps,
