@@ -16,7 +16,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import List, Literal, Optional, Tuple
 
 import numpy as np
 import torch
@@ -53,6 +53,9 @@ COLUMNS = (
     ("ause_rmse", "AUSE"),
     ("nll", "NLL"),
     ("spearman", "Spearman"),
+    ("fg_mean_std", "object std"),
+    ("fg_ause_rmse", "object AUSE"),
+    ("fg_spearman", "object Spearman"),
     ("depth_mean_std", "depth std"),
     ("seconds_per_sample", "s/sample"),
 )
@@ -86,6 +89,12 @@ class Benchmark:
     """Exponent of the fine-tune's likelihood weight (1: exact product likelihood)."""
     likelihood_power: float = 0.5
     """Exponent of the guidance steps' likelihood weight."""
+    step_rule: Literal["nll", "dps"] = "nll"
+    """Guidance step rule (see ``GuidanceConfig.step_rule``)."""
+    backtracks: int = 0
+    """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
+    max_noise_change: float = 0.0
+    """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     map_steps: int = 200
     """MAP baseline steps."""
     nerf_steps: int = 200
@@ -120,7 +129,8 @@ def main(args: Benchmark) -> dict:
         num_samples=args.num_samples,
         steps=args.steps,
         guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True,
-                                likelihood_power=args.likelihood_power),
+                                likelihood_power=args.likelihood_power, step_rule=args.step_rule,
+                                backtracks=args.backtracks, max_noise_change=args.max_noise_change),
         finetune_steps=args.finetune_steps,
         finetune_lr=args.finetune_lr,
         finetune_likelihood_power=args.finetune_likelihood_power,

@@ -104,6 +104,57 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
     assert error_of(guided) < base
 
 
+def test_dps_step_rule_lowers_the_observation_error():
+    torch.manual_seed(1)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
+    renderer = _renderer().requires_grad_(False)
+    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    x_t, t = torch.randn(1, *SHAPE), 500
+    base = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, prior(x_t, t)))[0], [obs]))
+    guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e-3, step_rule="dps"))(prior, x_t, t, 0)
+    after = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, guided))[0], [obs]))
+    assert after < base
+
+
+def test_trust_region_bounds_the_implied_noise_change():
+    torch.manual_seed(2)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
+    renderer = _renderer().requires_grad_(False)
+    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    x_t, t = torch.randn(2, *SHAPE), 300
+    ab = prior.alphas_cumprod[t]
+    plain = prior.predict_x0(x_t, t, prior(x_t, t))
+
+    def noise_change(config: GuidanceConfig) -> torch.Tensor:
+        x0 = prior.predict_x0(x_t, t, PosteriorGuidance(renderer, [obs], config)(prior, x_t, t, 0))
+        return ((x0 - plain) * ab.sqrt() / (1 - ab).sqrt()).flatten(1).square().mean(1).sqrt()
+
+    free = noise_change(GuidanceConfig(scale=1e11, likelihood_power=1.0))
+    clipped = noise_change(GuidanceConfig(scale=1e11, likelihood_power=1.0, max_noise_change=0.3))
+    assert (free > 1.0).all()  # the unclipped step would throw x_{t-1} far off its noise level
+    assert torch.allclose(clipped, torch.full_like(clipped, 0.3), atol=1e-3)
+
+
+def test_backtracking_never_takes_a_step_that_raises_the_fit():
+    torch.manual_seed(3)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
+    renderer = _renderer().requires_grad_(False)
+    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    x_t, t = torch.randn(2, *SHAPE), 500
+
+    def errors(output: torch.Tensor) -> list:
+        z = prior.denormalise(prior.predict_x0(x_t, t, output))
+        return [float(observation_loss(renderer, zi, [obs])) for zi in z]
+
+    base = errors(prior(x_t, t))
+    huge = GuidanceConfig(scale=1e3, likelihood_power=1.0, rays_per_step=10**6)
+    free = errors(PosteriorGuidance(renderer, [obs], huge)(prior, x_t, t, 0))
+    assert any(a > b for a, b in zip(free, base, strict=True))
+    huge.backtracks = 30
+    searched = errors(PosteriorGuidance(renderer, [obs], huge)(prior, x_t, t, 0))
+    assert all(a < b for a, b in zip(searched, base, strict=True))
+
+
 def test_prior_round_trip_and_latent_shape_check(tmp_path):
     torch.manual_seed(0)
     prior = LatentPrior(prior_preset("tiny", SHAPE))

@@ -18,6 +18,15 @@ normalised space, ``ab = alphas_cumprod[t]``):
    handing diffusers' ``DDIMScheduler.step`` the network output that implies ``x0'``
    (:meth:`LatentPrior.output_for_x0`). For v-prediction this is simply ``out + scale * g``.
 
+**Trust region** (``max_noise_change = kappa``): the DDIM update reads the guided ``x0'`` back as the noise
+``eps' = (x_t - sqrt(ab) x0') / sqrt(1 - ab)``, so a step ``d`` on ``x0`` changes the noise by
+``sqrt(ab) / sqrt(1 - ab) * d``. Each sample's step is clipped so that change has RMS <= ``kappa`` (``eps`` has RMS
+1): ``lambda_t <= kappa * sqrt(1 - ab) / (sqrt(ab) * rms(g))``. Without it the exact likelihood (``likelihood_power =
+1``: weight ``M / 4096``, and ``1 / sigma^2``) takes steps that leave ``x_{t-1}`` off the noise level the U-Net was
+trained on, and the samples then spread *more* as the observations get stronger (12 views, sigma = 0.03); with it a
+stronger likelihood moves the samples at most as far as the sampler can follow. Two alternatives are kept for
+comparison: ``step_rule = "dps"`` (DPS's residual-norm step) and ``backtracks`` (a line search on the fit).
+
 **Step-size schedule**: ``lambda_t = scale * sqrt(1 - ab_t)`` (monotone in t, from ~``scale`` at t = T to
 ``scale * 0.01`` at t = 0 for the linear 1e-4..2e-2 schedule). SSDNeRF's ``guidance_gain = 3.2 * 2^14`` multiplies a
 *mean* MSE over 2^14 rays, i.e. it is ~3.2 per ray of a *sum*; our NLL is a per-ray mean divided by ``2 sigma^2``,
@@ -32,7 +41,7 @@ the latent with the likelihood plus the diffusion loss as the prior term).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional
+from typing import Dict, List, Literal, Optional
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
@@ -62,7 +71,22 @@ class GuidanceConfig:
     None: every observation weighs 1 (per-ray mean NLL)."""
     likelihood_power: float = 0.5
     """Exponent of that weight, ``(M_k / reference_rays) ** likelihood_power``: 1 is the exact product likelihood,
-    0.5 the tempered default of the guidance steps."""
+    0.5 the tempered default of the guidance steps (``step_rule="nll"`` only)."""
+    step_rule: Literal["nll", "dps"] = "nll"
+    """``nll``: the gradient of the weighted NLL (above). ``dps``: the gradient of the whitened residual norm
+    ``||(y - A(x0)) / sigma||`` over *all* observed rays (estimated from the drawn subset), DPS's step
+    ``zeta_t = zeta / ||y - A(x0)||`` (Chung et al. 2023, Alg. 1): its size cannot blow up with ``1 / sigma^2`` or
+    the number of rays, and a residual dominated by observation noise (large sigma) guides weakly."""
+    max_noise_change: float = 0.0
+    """Trust region (0: off): clip each sample's step so that the noise it implies for the DDIM update,
+    ``eps' = (x_t - sqrt(ab) x0') / sqrt(1 - ab)``, changes by at most this RMS (``eps`` itself has RMS 1). A larger
+    change throws ``x_{t-1}`` off the noise level the U-Net expects, and the samples then spread instead of agreeing;
+    with the clip a strong likelihood (the exact ``likelihood_power = 1``, small sigma) cannot do that."""
+    backtracks: int = 0
+    """Backtracking line search on each sample's step (0: off): the step ``lambda_t * g`` is halved, up to this many
+    times, while it does not lower the sample's objective on the same rays. A strong likelihood (many rays, small
+    sigma) then takes the largest step that still improves the fit instead of overshooting; one extra render of
+    ``rays_per_step`` rays (no U-Net) per trial."""
 
 
 def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
@@ -82,6 +106,24 @@ def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Obs
         weight = (obs.num_rays / reference_rays) ** power if reference_rays else 1.0
         total = total + weight * gaussian_nll(out[obs.channel], target, obs.sigma)
     return total
+
+
+def residual_norm(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
+                  subsets: Optional[List[Tensor]] = None) -> Tensor:
+    """``||(y - A(z)) / sigma||`` over every observed ray of every observation, estimated from the rays
+    ``subsets[k]`` (``sqrt(sum_k 2 M_k NLL_k)``: the subset mean scaled to all ``M_k`` rays); the objective of the
+    ``dps`` step rule."""
+    planes = renderer.planes(z[None])
+    total = z.new_zeros(())
+    for k, obs in enumerate(observations):
+        idx = subsets[k] if subsets is not None else None
+        rays = obs.rays[idx] if idx is not None else obs.rays
+        target = obs.target[idx] if idx is not None else obs.target
+        if len(target) == 0:
+            continue
+        out = renderer.render_planes(planes, rays)
+        total = total + 2.0 * obs.num_rays * gaussian_nll(out[obs.channel], target, obs.sigma)
+    return (total + 1e-12).sqrt()
 
 
 def _subsets(observations: List[Observation], budget: int, generator: torch.Generator) -> List[Tensor]:
@@ -113,14 +155,44 @@ class PosteriorGuidance:
         subsets = _subsets(self.observations, cfg.rays_per_step, self.generator)
         with torch.enable_grad():
             z = prior.denormalise(x0)
-            loss = sum(observation_loss(self.renderer, z[i], self.observations, subsets, cfg.reference_rays,
-                                        cfg.likelihood_power) for i in range(len(z)))
+            losses = [self._objective(prior, z[i], subsets) for i in range(len(z))]
+            loss = sum(losses)
             grad = torch.autograd.grad(loss, x if cfg.grad_through_unet else x0)[0]
         ab = prior.alphas_cumprod[int(t)]
         step_size = cfg.scale * float((1 - ab).sqrt())
-        self.history.append({"t": int(t), "nll": float(loss.detach()) / len(z), "step_size": step_size})
-        x0_new = x0.detach() - step_size * grad
+        steps = torch.full((len(x0),), step_size)
+        if cfg.max_noise_change > 0 and cfg.scale != 0:
+            # rms(d eps) = sqrt(ab) / sqrt(1 - ab) * step * rms(g) <= max_noise_change
+            rms = grad.detach().flatten(1).square().mean(1).sqrt().clamp_min(1e-12)
+            bound = cfg.max_noise_change * float((1 - ab).sqrt() / ab.sqrt()) / rms
+            steps = torch.minimum(steps, bound)
+        if cfg.backtracks > 0 and cfg.scale != 0:
+            steps = self._backtrack(prior, x0.detach(), grad, steps, [float(v.detach()) for v in losses], subsets)
+        self.history.append({"t": int(t), "nll": float(loss.detach()) / len(z), "step_size": float(steps.mean())})
+        x0_new = x0.detach() - steps.view(-1, *([1] * (grad.dim() - 1))) * grad
         return prior.output_for_x0(x_t.detach(), t, x0_new) if cfg.scale != 0 else out.detach()
+
+
+    def _objective(self, prior: LatentPrior, z: Tensor, subsets: List[Tensor]) -> Tensor:
+        cfg = self.config
+        if cfg.step_rule == "dps":
+            return residual_norm(self.renderer, z, self.observations, subsets)
+        return observation_loss(self.renderer, z, self.observations, subsets, cfg.reference_rays,
+                                cfg.likelihood_power)
+
+    def _backtrack(self, prior: LatentPrior, x0: Tensor, grad: Tensor, steps: Tensor, before: List[float],
+                   subsets: List[Tensor]) -> Tensor:
+        """Halve each sample's step until it lowers that sample's objective (at most ``backtracks`` times; the last
+        halving is kept even if it does not)."""
+        steps = steps.clone()
+        with torch.no_grad():
+            for i in range(len(x0)):
+                for _ in range(self.config.backtracks):
+                    trial = prior.denormalise((x0[i] - steps[i] * grad[i])[None])[0]
+                    if float(self._objective(prior, trial, subsets)) < before[i]:
+                        break
+                    steps[i] = steps[i] / 2
+        return steps
 
 
 def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations: List[Observation], n: int,

@@ -117,6 +117,12 @@ def score_samples(rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None,
                 dstd = depth.std(0, unbiased=False)
                 out["depth_mean_std"] = float(dstd[fg].mean())
                 out["depth_ause_rmse"] = U.ause((dmean - truth_depth).abs()[fg], dstd[fg])
+        if bool(fg.any()) and rgb.shape[0] > 1:
+            # on the object alone: the background is white and certain in every sample, so the all-pixel scores
+            # mostly separate object from background
+            out["fg_mean_std"] = float(std[fg].mean())
+            out["fg_ause_rmse"] = U.ause(err[fg], std[fg])
+            out["fg_spearman"] = U.spearman(std[fg], err[fg])
     return out
 
 

@@ -20,7 +20,7 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, List, Optional, Sequence, Tuple
+from typing import Annotated, List, Literal, Optional, Sequence, Tuple
 
 import torch
 import tyro
@@ -69,6 +69,13 @@ class Posterior:
     """Learning rate of the fine-tune (cosine-decayed to 0)."""
     likelihood_power: float = 0.5
     """Guidance: an observation of M rays weighs (M / 4096) ** p (0: every observation alike; 1: exact)."""
+    step_rule: Literal["nll", "dps"] = "nll"
+    """Guidance step: gradient of the weighted NLL, or DPS's gradient of the whitened residual norm over all
+    observed rays (bounded whatever sigma and the number of rays)."""
+    backtracks: int = 0
+    """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
+    max_noise_change: float = 0.0
+    """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     finetune_likelihood_power: float = 1.0
     """Fine-tune: the same exponent (1: the exact product likelihood)."""
     baselines: Tuple[str, ...] = ("map", "nerf", "prior")
@@ -111,7 +118,8 @@ def run(args: Posterior) -> dict:
         num_samples=args.num_samples,
         steps=args.steps,
         guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet,
-                                likelihood_power=args.likelihood_power),
+                                likelihood_power=args.likelihood_power, step_rule=args.step_rule,
+                                backtracks=args.backtracks, max_noise_change=args.max_noise_change),
         finetune_steps=args.finetune_steps,
         finetune_lr=args.finetune_lr,
         finetune_likelihood_power=args.finetune_likelihood_power,
