@@ -81,19 +81,19 @@ class Benchmark:
     """Guidance scale."""
     rays_per_step: int = 1024
     """Observed rays per guidance step."""
-    finetune_steps: int = 0
-    """Latent fine-tune steps after sampling (0: none)."""
-    finetune_lr: float = 5e-3
+    finetune_steps: int = 40
+    """Latent fine-tune steps after sampling (0: guidance only)."""
+    finetune_lr: float = 1e-2
     """Latent fine-tune learning rate."""
     finetune_likelihood_power: float = 1.0
     """Exponent of the fine-tune's likelihood weight (1: exact product likelihood)."""
-    likelihood_power: float = 0.5
+    likelihood_power: float = 1.0
     """Exponent of the guidance steps' likelihood weight."""
     step_rule: Literal["nll", "dps"] = "nll"
     """Guidance step rule (see ``GuidanceConfig.step_rule``)."""
     backtracks: int = 0
     """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
-    max_noise_change: float = 0.0
+    max_noise_change: float = 0.5
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     map_steps: int = 200
     """MAP baseline steps."""
@@ -157,8 +157,8 @@ def main(args: Benchmark) -> dict:
                 row[base] = data["metrics"]["psnr_mean"]
                 row[f"{base}_ssim"] = data["metrics"]["ssim_mean"]
                 if base == "prior":
-                    row["prior_mean_std"] = data["metrics"].get("mean_std", float("nan"))
-                    row["prior_ause_rmse"] = data["metrics"].get("ause_rmse", float("nan"))
+                    for key in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse", "fg_spearman"):
+                        row[f"prior_{key}"] = data["metrics"].get(key, float("nan"))
             row["scene"] = res.scene
             rows.append(row)
             print(f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
@@ -182,6 +182,13 @@ def markdown(results: dict, args: Benchmark) -> str:
     """The averaged table."""
     head = "| observation | observed rays | " + " | ".join(c[1] for c in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+    first = next(iter(results["levels"].values()), {"mean": {}})["mean"]
+    if "prior" in first:  # no information: the unconditional prior, the same for every level
+        prior_row = {"psnr_mean": first["prior"], "ssim_mean": first.get("prior_ssim"),
+                     **{k: first.get(f"prior_{k}") for k in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse",
+                                                               "fg_spearman")}}
+        cells = [f"{prior_row[k]:.3f}" if prior_row.get(k) is not None else "-" for k, _ in COLUMNS]
+        lines.append("| none (unconditional prior) | 0 | " + " | ".join(cells) + " |")
     for level, data in results["levels"].items():
         m = data["mean"]
         cells = [f"{m.get(k, float('nan')):.3f}" if k not in ("seconds_per_sample",) else

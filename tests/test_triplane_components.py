@@ -95,10 +95,11 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
         return float(observation_loss(renderer, z[0], [obs]))
 
     base = error_of(prior(x_t, t))
-    probe = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0, grad_through_unet=through_unet))(
+    probe = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e4, grad_through_unet=through_unet))(
         prior, x_t, t, 0)
     delta = (prior.predict_x0(x_t, t, probe) - prior.predict_x0(x_t, t, prior(x_t, t))).abs().max()
-    scale = 0.02 / float(delta)  # a step of at most 0.02 in x0
+    assert float(delta) > 0
+    scale = 1e4 * 0.02 / float(delta)  # a step of at most 0.02 in x0
     guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=scale, grad_through_unet=through_unet))(
         prior, x_t, t, 0)
     assert error_of(guided) < base
@@ -129,8 +130,8 @@ def test_trust_region_bounds_the_implied_noise_change():
         x0 = prior.predict_x0(x_t, t, PosteriorGuidance(renderer, [obs], config)(prior, x_t, t, 0))
         return ((x0 - plain) * ab.sqrt() / (1 - ab).sqrt()).flatten(1).square().mean(1).sqrt()
 
-    free = noise_change(GuidanceConfig(scale=1e11, likelihood_power=1.0))
-    clipped = noise_change(GuidanceConfig(scale=1e11, likelihood_power=1.0, max_noise_change=0.3))
+    free = noise_change(GuidanceConfig(scale=1e11, max_noise_change=0.0))
+    clipped = noise_change(GuidanceConfig(scale=1e11, max_noise_change=0.3))
     assert (free > 1.0).all()  # the unclipped step would throw x_{t-1} far off its noise level
     assert torch.allclose(clipped, torch.full_like(clipped, 0.3), atol=1e-3)
 
@@ -147,7 +148,7 @@ def test_backtracking_never_takes_a_step_that_raises_the_fit():
         return [float(observation_loss(renderer, zi, [obs])) for zi in z]
 
     base = errors(prior(x_t, t))
-    huge = GuidanceConfig(scale=1e3, likelihood_power=1.0, rays_per_step=10**6)
+    huge = GuidanceConfig(scale=1e3, rays_per_step=10**6, max_noise_change=0.0)
     free = errors(PosteriorGuidance(renderer, [obs], huge)(prior, x_t, t, 0))
     assert any(a > b for a, b in zip(free, base, strict=True))
     huge.backtracks = 30

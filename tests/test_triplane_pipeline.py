@@ -134,8 +134,7 @@ def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe
     for spec in observe:
         args += ["--observe", spec]
     args += ["--num-samples", "2", "--steps", "3", "--map-steps", "3", "--nerf-steps", "3", "--out", str(out)]
-    if len(observe) == 2:
-        args += ["--rerun", "--finetune-steps", "2"]
+    args += ["--rerun", "--finetune-steps", "2"] if len(observe) == 2 else ["--finetune-steps", "0"]
     assert posterior(args) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["observations"] == observe

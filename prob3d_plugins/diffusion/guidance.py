@@ -6,14 +6,15 @@ normalised space, ``ab = alphas_cumprod[t]``):
 
 1. ``out = net(x_t, t)``, ``x0 = sqrt(ab) x_t - sqrt(1 - ab) out`` (v-prediction; eps analogous);
 2. ``L = sum_k w_k NLL_k`` with ``NLL_k = mean_i ||y_ki - A_ki(Z(x0))||^2 / (2 sigma_k^2)`` (:func:`gaussian_nll`)
-   and ``w_k = sqrt(M_k / reference_rays)`` (``M_k`` observed rays, in units of one 64^2 view: more information
-   guides more strongly; the exact product likelihood would be linear in ``M_k``, tempered here for stable steps),
+   and ``w_k = (M_k / reference_rays) ** p`` (``M_k`` observed rays, in units of one 64^2 view: more information
+   guides more strongly; ``p = 1``, the default, is the exact product likelihood),
    ``A`` = volume rendering of ``Z = denormalise(x0)`` at ``rays_per_step`` random rays drawn from all observed rays
    (each observation kind keeps its own sigma and its share of the rays);
 3. ``g = dL/dx_t`` back-propagated **through the U-Net** (SSDNeRF ``grad_through_unet``; ``grad_through_unet=False``
    takes ``dL/dx0`` instead, the cheaper DPS-free variant);
-4. ``x0' = x0 - scale * sqrt(1 - ab_t) * g`` — SSDNeRF's rule ``g * sqrt(1-ab)^(2-2w) * sqrt(ab)^(2w-1)`` with
-   ``w = 0.5``: the step shrinks with the noise level, so late (low-noise) steps make small corrections;
+4. ``x0' = x0 - lambda_t * g`` with ``lambda_t = scale * sqrt(1 - ab_t)`` (clipped by the trust region below):
+   SSDNeRF's rule ``g * sqrt(1-ab)^(2-2w) * sqrt(ab)^(2w-1)`` with ``w = 0.5``; the step shrinks with the noise
+   level, so late (low-noise) steps make small corrections;
 5. the DDIM update from ``x0'`` with the implied noise ``(x_t - sqrt(ab) x0') / sqrt(1 - ab)``, implemented by
    handing diffusers' ``DDIMScheduler.step`` the network output that implies ``x0'``
    (:meth:`LatentPrior.output_for_x0`). For v-prediction this is simply ``out + scale * g``.
@@ -65,19 +66,18 @@ class GuidanceConfig:
     """Differentiate with respect to ``x_t`` through the U-Net (SSDNeRF) or with respect to ``x0`` only."""
     reference_rays: Optional[int] = 4096
     """Likelihood strength grows with the amount observed: observation ``k`` with ``M_k`` rays weighs
-    ``sqrt(M_k / reference_rays)`` (4096 = one 64^2 view), so a few pixels guide weakly and many views strongly. The
-    exact product likelihood would weigh ``M_k / reference_rays`` (the sum over rays); that made the fixed-size
-    guidance steps overshoot at 12 views on the toy collection, so the weight is tempered by the square root.
-    None: every observation weighs 1 (per-ray mean NLL)."""
-    likelihood_power: float = 0.5
-    """Exponent of that weight, ``(M_k / reference_rays) ** likelihood_power``: 1 is the exact product likelihood,
-    0.5 the tempered default of the guidance steps (``step_rule="nll"`` only)."""
+    ``(M_k / reference_rays) ** likelihood_power`` (4096 = one 64^2 view), so a few pixels guide weakly and many
+    views strongly. None: every observation weighs 1 (per-ray mean NLL)."""
+    likelihood_power: float = 1.0
+    """Exponent of that weight: 1 (default) is the exact product likelihood (the sum over rays); 0.5 tempers it,
+    0 weighs every observation alike (``step_rule="nll"`` only). Without the trust region below the exact weight
+    overshoots at 12 views and sigma = 0.03 on the toy collection."""
     step_rule: Literal["nll", "dps"] = "nll"
     """``nll``: the gradient of the weighted NLL (above). ``dps``: the gradient of the whitened residual norm
     ``||(y - A(x0)) / sigma||`` over *all* observed rays (estimated from the drawn subset), DPS's step
     ``zeta_t = zeta / ||y - A(x0)||`` (Chung et al. 2023, Alg. 1): its size cannot blow up with ``1 / sigma^2`` or
     the number of rays, and a residual dominated by observation noise (large sigma) guides weakly."""
-    max_noise_change: float = 0.0
+    max_noise_change: float = 0.5
     """Trust region (0: off): clip each sample's step so that the noise it implies for the DDIM update,
     ``eps' = (x_t - sqrt(ab) x0') / sqrt(1 - ab)``, changes by at most this RMS (``eps`` itself has RMS 1). A larger
     change throws ``x_{t-1}`` off the noise level the U-Net expects, and the samples then spread instead of agreeing;

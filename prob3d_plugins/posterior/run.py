@@ -48,9 +48,9 @@ class PosteriorSettings:
     """DDIM steps."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     """Guidance step."""
-    finetune_steps: int = 0
+    finetune_steps: int = 40
     """Optional latent fine-tune after sampling (Adam steps per sample; 0: none)."""
-    finetune_lr: float = 5e-3
+    finetune_lr: float = 1e-2
     """Latent fine-tune learning rate."""
     finetune_likelihood_power: float = 1.0
     """Exponent of the fine-tune's likelihood weight ``(M / 4096) ** p``: 1 is the exact product likelihood, so the

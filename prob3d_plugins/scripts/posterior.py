@@ -63,18 +63,19 @@ class Posterior:
     """Observed rays rendered per guidance step."""
     grad_through_unet: bool = True
     """Differentiate the likelihood with respect to x_t through the U-Net (SSDNeRF) instead of x0 only."""
-    finetune_steps: int = 0
-    """Optional latent fine-tune (Adam steps per sample) after sampling."""
-    finetune_lr: float = 5e-3
+    finetune_steps: int = 40
+    """Latent fine-tune after sampling (Adam steps per sample on the exact likelihood plus the diffusion loss;
+    0: guidance only). It is what makes the samples agree as the observations grow (benchmark, 2026-12-12)."""
+    finetune_lr: float = 1e-2
     """Learning rate of the fine-tune (cosine-decayed to 0)."""
-    likelihood_power: float = 0.5
+    likelihood_power: float = 1.0
     """Guidance: an observation of M rays weighs (M / 4096) ** p (0: every observation alike; 1: exact)."""
     step_rule: Literal["nll", "dps"] = "nll"
     """Guidance step: gradient of the weighted NLL, or DPS's gradient of the whitened residual norm over all
     observed rays (bounded whatever sigma and the number of rays)."""
     backtracks: int = 0
     """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
-    max_noise_change: float = 0.0
+    max_noise_change: float = 0.5
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     finetune_likelihood_power: float = 1.0
     """Fine-tune: the same exponent (1: the exact product likelihood)."""
