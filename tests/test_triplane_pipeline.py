@@ -182,3 +182,25 @@ def test_prior_trains_with_two_gloo_processes(run, tmp_path):
     assert hashes[0] == hashes[1]
     assert json.loads((out / "run.json").read_text())["world_size"] == 2
     assert Path(out / "final.pt").is_file()
+
+
+def test_auto_decoder_trains_with_two_gloo_processes(run, tmp_path):
+    """nerfstudio's multi-device path (``--machine.num-devices 2``) with its own Trainer: each rank holds half of the
+    latent table and trains only its scenes, the decoders stay identical (DDP all-reduce), and the posterior side
+    merges the two latent shards."""
+    from prob3d_plugins.posterior.autodecoder import load_autodecoder
+
+    out = tmp_path / "ddp"
+    out.mkdir()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    worker = Path(__file__).with_name("ddp_autodecoder_worker.py")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", str(worker)]
+    done = subprocess.run([*cmd, str(run["data"]), str(out)], env=env, capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).parents[1])
+    assert done.returncode == 0, done.stderr[-3000:]
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
+    assert [r["owned"] for r in ranks] == [[0], [1]] and all(r["rows"] == 1 for r in ranks)
+    assert all(r["latent_change"] > 0 for r in ranks)
+    assert ranks[0]["decoder_sha"] == ranks[1]["decoder_sha"]
+    ad = load_autodecoder(out / "collection" / "triplane-latent-small" / "ddp" / "config.yml")
+    assert ad.latents.shape[0] == 2 and torch.isfinite(ad.latents).all()
