@@ -40,6 +40,14 @@ def _observation(renderer: LatentRenderer, z_true: torch.Tensor) -> Observation:
     return Observation(spec, rays, target, "rgb", 0.05, [0], torch.ones(1, 8, 8, dtype=torch.bool))
 
 
+def _guidance_problem(seed: int) -> tuple[LatentPrior, LatentRenderer, Observation]:
+    """A frozen tiny prior and renderer, and one view of a random latent."""
+    torch.manual_seed(seed)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
+    renderer = _renderer().requires_grad_(False)
+    return prior, renderer, _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+
+
 def test_render_of_decoded_latent_is_differentiable_in_z():
     renderer = _renderer()
     z = (0.5 * torch.randn(SHAPE)).requires_grad_(True)
@@ -83,10 +91,7 @@ def test_zero_guidance_reproduces_the_unconditional_sampler_exactly():
 
 @pytest.mark.parametrize("through_unet", [True, False])
 def test_one_guidance_step_lowers_the_observation_error(through_unet):
-    torch.manual_seed(1)
-    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
-    renderer = _renderer().requires_grad_(False)
-    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    prior, renderer, obs = _guidance_problem(1)
     x_t = torch.randn(1, *SHAPE)
     t = 500
 
@@ -106,10 +111,7 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
 
 
 def test_dps_step_rule_lowers_the_observation_error():
-    torch.manual_seed(1)
-    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
-    renderer = _renderer().requires_grad_(False)
-    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    prior, renderer, obs = _guidance_problem(1)
     x_t, t = torch.randn(1, *SHAPE), 500
     base = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, prior(x_t, t)))[0], [obs]))
     guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e-3, step_rule="dps"))(prior, x_t, t, 0)
@@ -118,10 +120,7 @@ def test_dps_step_rule_lowers_the_observation_error():
 
 
 def test_trust_region_bounds_the_implied_noise_change():
-    torch.manual_seed(2)
-    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
-    renderer = _renderer().requires_grad_(False)
-    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    prior, renderer, obs = _guidance_problem(2)
     x_t, t = torch.randn(2, *SHAPE), 300
     ab = prior.alphas_cumprod[t]
     plain = prior.predict_x0(x_t, t, prior(x_t, t))
@@ -137,10 +136,7 @@ def test_trust_region_bounds_the_implied_noise_change():
 
 
 def test_backtracking_never_takes_a_step_that_raises_the_fit():
-    torch.manual_seed(3)
-    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
-    renderer = _renderer().requires_grad_(False)
-    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+    prior, renderer, obs = _guidance_problem(3)
     x_t, t = torch.randn(2, *SHAPE), 500
 
     def errors(output: torch.Tensor) -> list:

@@ -89,22 +89,29 @@ class GuidanceConfig:
     ``rays_per_step`` rays (no U-Net) per trial."""
 
 
+def observation_nlls(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
+                     subsets: Optional[List[Tensor]] = None) -> List[tuple[Observation, Tensor]]:
+    """``(observation k, NLL_k)`` of one latent ``z [C, r, r]`` for every observation with rays (optionally only
+    its rays ``subsets[k]``); the one place that renders the observed rays."""
+    planes = renderer.planes(z[None])
+    out = []
+    for k, obs in enumerate(observations):
+        idx = subsets[k] if subsets is not None else None
+        rays = obs.rays[idx] if idx is not None else obs.rays
+        target = obs.target[idx] if idx is not None else obs.target
+        if len(target) > 0:
+            out.append((obs, gaussian_nll(renderer.render_planes(planes, rays)[obs.channel], target, obs.sigma)))
+    return out
+
+
 def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
                      subsets: Optional[List[Tensor]] = None, reference_rays: Optional[int] = None,
                      power: float = 0.5) -> Tensor:
     """``sum_k w_k NLL_k`` of one latent ``z [C, r, r]`` (optionally only rays ``subsets[k]`` of observation k;
     ``w_k = (M_k / reference_rays) ** power``, or 1 when ``reference_rays`` is None)."""
-    planes = renderer.planes(z[None])
     total = z.new_zeros(())
-    for k, obs in enumerate(observations):
-        idx = subsets[k] if subsets is not None else None
-        rays = obs.rays[idx] if idx is not None else obs.rays
-        target = obs.target[idx] if idx is not None else obs.target
-        if len(target) == 0:
-            continue
-        out = renderer.render_planes(planes, rays)
-        weight = (obs.num_rays / reference_rays) ** power if reference_rays else 1.0
-        total = total + weight * gaussian_nll(out[obs.channel], target, obs.sigma)
+    for obs, nll in observation_nlls(renderer, z, observations, subsets):
+        total = total + ((obs.num_rays / reference_rays) ** power if reference_rays else 1.0) * nll
     return total
 
 
@@ -113,16 +120,9 @@ def residual_norm(renderer: LatentRenderer, z: Tensor, observations: List[Observ
     """``||(y - A(z)) / sigma||`` over every observed ray of every observation, estimated from the rays
     ``subsets[k]`` (``sqrt(sum_k 2 M_k NLL_k)``: the subset mean scaled to all ``M_k`` rays); the objective of the
     ``dps`` step rule."""
-    planes = renderer.planes(z[None])
     total = z.new_zeros(())
-    for k, obs in enumerate(observations):
-        idx = subsets[k] if subsets is not None else None
-        rays = obs.rays[idx] if idx is not None else obs.rays
-        target = obs.target[idx] if idx is not None else obs.target
-        if len(target) == 0:
-            continue
-        out = renderer.render_planes(planes, rays)
-        total = total + 2.0 * obs.num_rays * gaussian_nll(out[obs.channel], target, obs.sigma)
+    for obs, nll in observation_nlls(renderer, z, observations, subsets):
+        total = total + 2.0 * obs.num_rays * nll
     return (total + 1e-12).sqrt()
 
 
