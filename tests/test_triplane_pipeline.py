@@ -168,6 +168,12 @@ def test_posterior_cli_bad_input(run, prior_path, tmp_path, capsys):
     args = [str(run["config"]), "--prior", str(other), "--scene", heldout, "--observe", "views:k=1"]
     assert posterior(args) == 2
     assert "trained on latents of shape (4, 4, 4)" in capsys.readouterr().err
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / "metrics.json").write_text("{}")
+    args = [str(run["config"]), "--prior", str(prior_path), "--scene", heldout, "--observe", "views:k=1"]
+    assert posterior([*args, "--out", str(earlier)]) == 2
+    assert "pass --overwrite" in capsys.readouterr().err and (earlier / "metrics.json").read_text() == "{}"
 
 
 def test_prior_trains_with_two_gloo_processes(run, tmp_path):

@@ -89,6 +89,8 @@ class Posterior:
     """Render only the first this many evaluation views (default all)."""
     out: Path = Path("posterior")
     """Output folder."""
+    overwrite: bool = False
+    """Replace the results of an earlier run in ``--out`` (without it an existing ``metrics.json`` is an error)."""
     collection: Optional[Path] = None
     """Collection folder (default: the one recorded in the run's config)."""
     rerun: bool = False
@@ -111,6 +113,9 @@ def run(args: Posterior) -> dict:
     specs = [parse_observation(s) for s in args.observe]
     if not specs:
         raise CLIError("give at least one --observe spec")
+    if (args.out / "metrics.json").exists() and not args.overwrite:
+        raise CLIError(f"{args.out} holds an earlier posterior run; pass --overwrite to replace it or choose another "
+                       "--out")
     if args.threads:
         torch.set_num_threads(args.threads)
     ad = load_autodecoder(args.config, args.collection)
