@@ -155,7 +155,7 @@ class PosteriorGuidance:
         subsets = _subsets(self.observations, cfg.rays_per_step, self.generator)
         with torch.enable_grad():
             z = prior.denormalise(x0)
-            losses = [self._objective(prior, z[i], subsets) for i in range(len(z))]
+            losses = [self._objective(z[i], subsets) for i in range(len(z))]
             loss = sum(losses)
             grad = torch.autograd.grad(loss, x if cfg.grad_through_unet else x0)[0]
         ab = prior.alphas_cumprod[int(t)]
@@ -172,8 +172,8 @@ class PosteriorGuidance:
         x0_new = x0.detach() - steps.view(-1, *([1] * (grad.dim() - 1))) * grad
         return prior.output_for_x0(x_t.detach(), t, x0_new) if cfg.scale != 0 else out.detach()
 
-
-    def _objective(self, prior: LatentPrior, z: Tensor, subsets: List[Tensor]) -> Tensor:
+    def _objective(self, z: Tensor, subsets: List[Tensor]) -> Tensor:
+        """The guidance objective of one latent on the drawn rays (``step_rule``)."""
         cfg = self.config
         if cfg.step_rule == "dps":
             return residual_norm(self.renderer, z, self.observations, subsets)
@@ -189,7 +189,7 @@ class PosteriorGuidance:
             for i in range(len(x0)):
                 for _ in range(self.config.backtracks):
                     trial = prior.denormalise((x0[i] - steps[i] * grad[i])[None])[0]
-                    if float(self._objective(prior, trial, subsets)) < before[i]:
+                    if float(self._objective(trial, subsets)) < before[i]:
                         break
                     steps[i] = steps[i] / 2
         return steps
