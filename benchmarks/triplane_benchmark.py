@@ -24,11 +24,11 @@ import tyro
 
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import instance_names
-from prob3d_plugins.diffusion.guidance import GuidanceConfig
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
-from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+from prob3d_plugins.posterior.run import run_posterior
+from prob3d_plugins.scripts.posterior import posterior_settings
 
 DEFAULT_LEVELS = (
     "views:k=1",
@@ -81,6 +81,8 @@ class Benchmark:
     """Guidance scale."""
     rays_per_step: int = 1024
     """Observed rays per guidance step."""
+    grad_through_unet: bool = True
+    """Differentiate the likelihood through the U-Net (SSDNeRF) instead of with respect to x0 only."""
     finetune_steps: int = 40
     """Latent fine-tune steps after sampling (0: guidance only)."""
     finetune_lr: float = 1e-2
@@ -125,20 +127,7 @@ def main(args: Benchmark) -> dict:
     ad = load_autodecoder(args.config)
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
     scenes = list(args.scenes or instance_names(ad.collection, "heldout"))
-    settings = PosteriorSettings(
-        num_samples=args.num_samples,
-        steps=args.steps,
-        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, True,
-                                likelihood_power=args.likelihood_power, step_rule=args.step_rule,
-                                backtracks=args.backtracks, max_noise_change=args.max_noise_change),
-        finetune_steps=args.finetune_steps,
-        finetune_lr=args.finetune_lr,
-        finetune_likelihood_power=args.finetune_likelihood_power,
-        baselines=tuple(args.baselines),
-        map_steps=args.map_steps,
-        nerf_steps=args.nerf_steps,
-        seed=args.seed,
-    )
+    settings = posterior_settings(args)
     results = {"config": str(args.config), "prior": str(args.prior), "scenes": scenes, "levels": {}}
     if args.keep_existing and args.out.is_file():
         previous = json.loads(args.out.read_text())

@@ -20,7 +20,7 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, List, Literal, Optional, Sequence, Tuple
+from typing import Annotated, Any, List, Literal, Optional, Sequence, Tuple
 
 import torch
 import tyro
@@ -101,6 +101,19 @@ class Posterior:
     """torch CPU threads."""
 
 
+def posterior_settings(args: Any) -> PosteriorSettings:
+    """The :class:`PosteriorSettings` of parsed arguments that carry the sampling options under the names of
+    :class:`Posterior` (this CLI and ``benchmarks/triplane_benchmark.py``)."""
+    guidance = GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet,
+                              likelihood_power=args.likelihood_power, step_rule=args.step_rule,
+                              backtracks=args.backtracks, max_noise_change=args.max_noise_change)
+    return PosteriorSettings(num_samples=args.num_samples, steps=args.steps, guidance=guidance,
+                             finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
+                             finetune_likelihood_power=args.finetune_likelihood_power,
+                             baselines=tuple(args.baselines), map_steps=args.map_steps, nerf_steps=args.nerf_steps,
+                             seed=args.seed)
+
+
 def run(args: Posterior) -> dict:
     """Check the arguments, run and write; returns the metrics document."""
     if args.num_samples < 1 or args.steps < 1 or args.rays_per_step < 1:
@@ -120,20 +133,7 @@ def run(args: Posterior) -> dict:
         torch.set_num_threads(args.threads)
     ad = load_autodecoder(args.config, args.collection)
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
-    settings = PosteriorSettings(
-        num_samples=args.num_samples,
-        steps=args.steps,
-        guidance=GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet,
-                                likelihood_power=args.likelihood_power, step_rule=args.step_rule,
-                                backtracks=args.backtracks, max_noise_change=args.max_noise_change),
-        finetune_steps=args.finetune_steps,
-        finetune_lr=args.finetune_lr,
-        finetune_likelihood_power=args.finetune_likelihood_power,
-        baselines=tuple(args.baselines),
-        map_steps=args.map_steps,
-        nerf_steps=args.nerf_steps,
-        seed=args.seed,
-    )
+    settings = posterior_settings(args)
     result = run_posterior(ad, prior, args.scene, specs, settings, args.query_views)
     return write_outputs(result, args.out, args.out / "posterior.rrd" if args.rerun else None)
 
