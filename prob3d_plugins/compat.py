@@ -27,20 +27,29 @@ The fixes
     torchmetrics' LPIPS downloads torchvision's backbone weights (AlexNet: ``alexnet-owt-7be5be79.pth``) into
     ``torch.hub.get_dir()/checkpoints`` when a model is built, so nerfstudio's models cannot even be constructed
     offline (nerfstudio #2415). The name ``LearnedPerceptualImagePatchSimilarity`` in ``torchmetrics.image``,
-    ``torchmetrics.image.lpip`` and every imported ``nerfstudio.*`` module is rebound to :func:`offline_lpips`,
-    which returns the real metric when the weights file is already on disk and otherwise a placeholder that
-    returns NaN and warns once, naming the file to fetch and where to put it. ``VanillaPipeline``'s evaluation
-    methods then drop every ``*lpips*`` entry, so LPIPS is left out of the metrics (and of ``ns-eval``'s json)
-    instead of being reported as NaN. To get LPIPS back, download the file on a networked machine and copy it
-    into that folder (set ``TORCH_HOME`` to move the folder); no hash check is made on a cached file.
+    ``torchmetrics.image.lpip`` and every imported ``nerfstudio.*`` module is rebound to :class:`OfflineLPIPS`
+    (:func:`offline_lpips_class`), a *subclass* of torchmetrics' class, so ``isinstance`` checks keep working. It is
+    the real metric when the weights file is already on disk; otherwise it is built without its backbone, returns
+    NaN and warns once, naming the file to fetch and where to put it. ``VanillaPipeline``'s evaluation methods then
+    drop every ``*lpips*`` entry of a model holding such a stand-in, so LPIPS is left out of the metrics (and of
+    ``ns-eval``'s json) instead of being reported as NaN. To get LPIPS back, download the file on a networked machine
+    and copy it into that folder (set ``TORCH_HOME`` to move the folder); no hash check is made on a cached file.
 ``device``
     ``MachineConfig.device_type`` defaults to ``"cuda"``, so ``ns-train <method>`` fails on a machine without
-    CUDA. With the fix, a ``MachineConfig`` whose device is ``"cuda"`` becomes ``"cpu"`` (with one printed note)
-    when ``torch.cuda.is_available()`` is false (checked at construction); the configs already registered in
-    ``nerfstudio.configs.method_configs`` are updated too, which is what tyro uses as the CLI defaults (so
-    ``ns-train nerfacto --help`` shows ``cpu``). An explicit ``--machine.device-type cuda`` is also turned into
-    ``cpu`` on such a machine. Configs loaded from a ``config.yml`` (``--load-config``) bypass ``__init__`` and are
-    not changed. With CUDA available nothing changes.
+    CUDA. With the fix, only the *default* follows what is available: a ``MachineConfig`` whose device is
+    ``"cuda"`` becomes ``"cpu"`` (with one printed note) when ``torch.cuda.is_available()`` is false (checked at
+    construction), and the configs already registered in ``nerfstudio.configs.method_configs`` are updated too,
+    which is what tyro uses as the CLI defaults (so ``ns-train nerfacto --help`` shows ``cpu``). An *explicit*
+    ``--machine.device-type cuda`` on the command line of such a machine is not overridden: it stops with one line
+    (:class:`DeviceUnavailableError`) saying that CUDA is not available, as nerfstudio itself would stop, only
+    shorter. Configs loaded from a ``config.yml`` (``--load-config``) bypass ``__init__`` and are not changed.
+    With CUDA available nothing changes.
+
+One-line errors
+---------------
+``apply()`` also installs :func:`prob3d_plugins.errors.install_one_line_errors` in nerfstudio's own commands
+(``ns-*``), so prob3d's errors raised inside them print as their one line (``PROB3D_TRACEBACK=1`` shows the
+traceback). It is not a compatibility fix and has no switch of its own beyond that variable.
 
 Turning fixes off
 -----------------
@@ -64,10 +73,13 @@ from urllib.parse import urlparse
 import torch
 from torch import Tensor, nn
 
+from prob3d_plugins.errors import Prob3dError, install_one_line_errors
+
 __all__ = [
     "DISABLE_ENV_VAR",
+    "DeviceUnavailableError",
+    "cli_device_type",
     "FIX_NAMES",
-    "LPIPSPlaceholder",
     "LPIPSUnavailableWarning",
     "apply",
     "default_device_type",
@@ -76,6 +88,7 @@ __all__ = [
     "lpips_weights_path",
     "lpips_weights_url",
     "offline_lpips",
+    "offline_lpips_class",
     "torch_load_safe_globals",
 ]
 
@@ -132,6 +145,8 @@ def apply() -> dict[str, bool]:
                 continue
             fix()
             result[name] = True
+        if os.path.basename(sys.argv[0] if sys.argv else "").startswith("ns-"):
+            install_one_line_errors()
     return result
 
 
@@ -243,43 +258,81 @@ def _real_lpips_class() -> type:
         import torchmetrics.image.lpip as lpip_mod
 
         candidate = getattr(lpip_mod, _LPIPS_NAME)
-        if candidate is offline_lpips:  # pragma: no cover - only if the module state was tampered with
+        if getattr(candidate, "is_placeholder", None) is not None:  # pragma: no cover - module state tampered with
             raise RuntimeError("the real torchmetrics LPIPS class is no longer reachable")
         _REAL_LPIPS = candidate
     return _REAL_LPIPS
 
 
-class LPIPSPlaceholder(nn.Module):
-    """Stand-in for torchmetrics' LPIPS when its backbone weights are missing: every call returns NaN.
+_OFFLINE_LPIPS: type | None = None
 
-    nerfstudio pipelines patched by :func:`apply` drop ``lpips`` metrics of models holding one of these.
+
+def offline_lpips_class() -> type:
+    """Return :class:`OfflineLPIPS`: a subclass of torchmetrics' ``LearnedPerceptualImagePatchSimilarity``.
+
+    With the backbone weights on disk (:func:`lpips_weights_path`) an instance *is* the real metric (same
+    ``__init__``, ``update`` and ``compute``). Without them it is built without its backbone, so nothing is
+    downloaded: ``forward`` and ``compute`` return NaN, ``update`` ignores its batch, ``is_placeholder`` is True,
+    and one warning names the file to fetch. Being a subclass, ``isinstance(metric,
+    LearnedPerceptualImagePatchSimilarity)`` holds either way. The class is made on first use, because torchmetrics
+    is imported lazily.
     """
+    global _OFFLINE_LPIPS
+    with _LOCK:
+        if _OFFLINE_LPIPS is not None:
+            return _OFFLINE_LPIPS
+        real = _real_lpips_class()
+        from torchmetrics import Metric
 
-    is_placeholder = True
+        class OfflineLPIPS(real):  # type: ignore[misc, valid-type]
+            """torchmetrics' LPIPS that never downloads: the real metric when the backbone weights are on disk,
+            otherwise a NaN-valued stand-in (``is_placeholder``); see :func:`offline_lpips_class`."""
 
-    def __init__(self, net_type: str = "alex", reduction: str = "mean", normalize: bool = False, **_: Any) -> None:
-        super().__init__()
-        self.net_type = net_type
-        self.reduction = reduction
-        self.normalize = normalize
+            is_placeholder: bool = False
 
-    def forward(self, img1: Tensor, img2: Tensor | None = None) -> Tensor:
-        """Return a NaN scalar (LPIPS unavailable) on the device of ``img1``."""
-        return torch.full((), float("nan"), device=img1.device if isinstance(img1, Tensor) else None)
+            def __init__(
+                self, net_type: str = "alex", reduction: Any = "mean", normalize: bool = False, **kwargs: Any
+            ) -> None:
+                if lpips_available(net_type):
+                    super().__init__(net_type=net_type, reduction=reduction, normalize=normalize, **kwargs)
+                    return
+                if net_type not in _LPIPS_WEIGHTS_ENUMS:
+                    raise ValueError(f"net_type must be one of {sorted(_LPIPS_WEIGHTS_ENUMS)}, got {net_type!r}")
+                Metric.__init__(self, **kwargs)  # the metric machinery without the backbone that would download
+                self.is_placeholder = True
+                self.net_type = net_type
+                self.reduction = reduction
+                self.normalize = normalize
+                _warn_lpips_missing(net_type)
+                if _LPIPS_ACTIVE:
+                    _patch_pipeline_metrics()
 
-    def update(self, img1: Tensor, img2: Tensor | None = None) -> None:
-        """Accept a batch and ignore it (torchmetrics ``Metric`` API)."""
+            def forward(self, img1: Tensor, img2: Tensor | None = None) -> Tensor:  # type: ignore[override]
+                """The real LPIPS, or a NaN scalar on the device of ``img1`` without the backbone weights."""
+                if self.is_placeholder:
+                    return torch.full((), float("nan"), device=img1.device if isinstance(img1, Tensor) else None)
+                return super().forward(img1, img2)
 
-    def compute(self) -> Tensor:
-        """Return NaN (torchmetrics ``Metric`` API)."""
-        return torch.tensor(float("nan"))
+            def update(self, img1: Tensor, img2: Tensor) -> None:  # type: ignore[override]
+                """The real update, or nothing without the backbone weights."""
+                if not self.is_placeholder:
+                    super().update(img1, img2)
 
-    def reset(self) -> None:
-        """Do nothing (torchmetrics ``Metric`` API)."""
+            def compute(self) -> Tensor:  # type: ignore[override]
+                """The real value, or NaN without the backbone weights."""
+                if self.is_placeholder:
+                    return torch.tensor(float("nan"))
+                return super().compute()
 
-    def extra_repr(self) -> str:
-        """Describe the missing backbone."""
-        return f"net_type={self.net_type!r}, unavailable (missing {lpips_weights_path(self.net_type).name})"
+            def extra_repr(self) -> str:
+                """Name the missing backbone of a stand-in."""
+                if self.is_placeholder:
+                    return f"net_type={self.net_type!r}, unavailable (missing {lpips_weights_path(self.net_type).name})"
+                return super().extra_repr()
+
+        OfflineLPIPS.__module__ = __name__
+        _OFFLINE_LPIPS = OfflineLPIPS
+        return OfflineLPIPS
 
 
 def _warn_lpips_missing(net_type: str) -> None:
@@ -299,23 +352,12 @@ def _warn_lpips_missing(net_type: str) -> None:
 
 
 def offline_lpips(*args: Any, **kwargs: Any) -> nn.Module:
-    """Build torchmetrics' ``LearnedPerceptualImagePatchSimilarity`` without touching the network.
-
-    Takes the same arguments as the torchmetrics class. Returns the real metric when the backbone weights are in
-    the torch hub cache (see :func:`lpips_weights_path`), otherwise an :class:`LPIPSPlaceholder` (NaN values) and
-    warns once naming the file to fetch.
-    """
-    net_type = args[0] if args else kwargs.get("net_type", "alex")
-    if lpips_available(net_type):
-        return _real_lpips_class()(*args, **kwargs)
-    _warn_lpips_missing(net_type)
-    if _LPIPS_ACTIVE:
-        _patch_pipeline_metrics()
-    return LPIPSPlaceholder(*args, **kwargs)
+    """Build an :class:`OfflineLPIPS` (see :func:`offline_lpips_class`); same arguments as torchmetrics' class."""
+    return offline_lpips_class()(*args, **kwargs)
 
 
 def _uses_lpips_placeholder(module: Any) -> bool:
-    return isinstance(module, nn.Module) and any(isinstance(m, LPIPSPlaceholder) for m in module.modules())
+    return isinstance(module, nn.Module) and any(getattr(m, "is_placeholder", False) is True for m in module.modules())
 
 
 def _drop_lpips(metrics: Any) -> Any:
@@ -339,11 +381,12 @@ def _wrap_dropping_lpips(method: Callable[..., Any], returns_tuple: bool) -> Cal
 
 def _rebind_lpips_names() -> None:
     real = _real_lpips_class()
+    offline = offline_lpips_class()
     for modname, module in list(sys.modules.items()):
         if not isinstance(module, ModuleType) or not modname.startswith(("torchmetrics", "nerfstudio")):
             continue
         if vars(module).get(_LPIPS_NAME) is real:
-            setattr(module, _LPIPS_NAME, offline_lpips)
+            setattr(module, _LPIPS_NAME, offline)
 
 
 def _loaded_attr(modname: str, attr: str) -> Any:
@@ -392,6 +435,11 @@ def _fix_lpips() -> None:
 # ----------------------------------------------------------------------------------------------------------------------
 
 _NOTED_CPU = False
+_DEVICE_FLAGS = ("--machine.device-type", "--machine.device_type")
+
+
+class DeviceUnavailableError(Prob3dError, RuntimeError):
+    """``--machine.device-type cuda`` was given explicitly on a machine where CUDA is not available."""
 
 
 def default_device_type() -> str:
@@ -399,10 +447,28 @@ def default_device_type() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def cli_device_type(argv: list[str] | None = None) -> str | None:
+    """Return the value of an explicit ``--machine.device-type`` in ``argv`` (default ``sys.argv``), or None."""
+    args = list(sys.argv if argv is None else argv)
+    for i, arg in enumerate(args):
+        for flag in _DEVICE_FLAGS:
+            if arg == flag and i + 1 < len(args):
+                return args[i + 1]
+            if arg.startswith(flag + "="):
+                return arg.split("=", 1)[1]
+    return None
+
+
 def _cpu_fallback(machine: Any) -> None:
     global _NOTED_CPU
     if getattr(machine, "device_type", None) != "cuda" or torch.cuda.is_available():
         return
+    if cli_device_type() == "cuda":
+        raise DeviceUnavailableError(
+            "--machine.device-type cuda was given, but CUDA is not available on this machine "
+            f"(torch {torch.__version__}, torch.cuda.is_available() is False); use --machine.device-type cpu, "
+            "or leave the flag out to use the CPU"
+        )
     machine.device_type = "cpu"
     if not _NOTED_CPU:
         _NOTED_CPU = True

@@ -269,7 +269,7 @@ def test_eval_setup_loads_real_checkpoint_and_drops_lpips(trained_run: SimpleNam
     # eval_setup -> eval_load_checkpoint -> torch.load(path, map_location="cpu"), as in ns-eval / ns-render
     config, pipeline, ckpt_path, step = eval_setup(trained_run.config, update_config_callback=in_process_datamanager)
     assert ckpt_path == trained_run.ckpt and step == 1
-    assert isinstance(pipeline.model.lpips, compat.LPIPSPlaceholder)
+    assert pipeline.model.lpips.is_placeholder
     reference = torch.load(trained_run.ckpt, map_location="cpu")["pipeline"]
     for key, value in pipeline.state_dict().items():
         if key in reference and key.startswith("_model.field"):
@@ -322,7 +322,12 @@ def test_nerfacto_builds_offline_with_one_warning_and_no_lpips_metric(offline: A
     assert not compat.lpips_available()
 
     model = models[1]
-    assert isinstance(model.lpips, compat.LPIPSPlaceholder)
+    from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+    # a subclass of torchmetrics' class, so isinstance checks on nerfstudio's models keep working offline
+    assert model.lpips.is_placeholder and isinstance(model.lpips, compat._real_lpips_class())
+    assert isinstance(model.lpips, LearnedPerceptualImagePatchSimilarity)
+    assert not any(isinstance(m, torch.nn.Conv2d) for m in model.lpips.modules())  # no backbone was built
     fake = _fake_eval_pipeline(model)
     raw_metrics, _ = model.get_image_metrics_and_images(fake.outputs, fake.batch)
     assert math.isnan(raw_metrics["lpips"]) and math.isfinite(raw_metrics["psnr"])
@@ -360,8 +365,9 @@ def test_real_lpips_when_weights_are_cached(offline: Any) -> None:
         model = _tiny_nerfacto().setup(scene_box=scene_box, num_train_data=2)
     assert not any(issubclass(w.category, compat.LPIPSUnavailableWarning) for w in caught)
     real_cls = compat._real_lpips_class()
-    assert LearnedPerceptualImagePatchSimilarity is compat.offline_lpips and real_cls is not compat.offline_lpips
-    assert isinstance(model.lpips, real_cls)
+    assert LearnedPerceptualImagePatchSimilarity is compat.offline_lpips_class()
+    assert issubclass(compat.offline_lpips_class(), real_cls) and real_cls is not compat.offline_lpips_class()
+    assert isinstance(model.lpips, real_cls) and not model.lpips.is_placeholder
 
     fake = _fake_eval_pipeline(model)
     metrics, _ = VanillaPipeline.get_eval_image_metrics_and_images(fake, step=0)  # type: ignore[arg-type]
@@ -379,11 +385,41 @@ def test_real_lpips_when_weights_are_cached(offline: Any) -> None:
 def test_machine_config_falls_back_to_cpu_only_without_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
     assert MachineConfig().device_type == compat.default_device_type()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(sys, "argv", ["ns-train", "nerfacto"])
     assert MachineConfig().device_type == "cpu" and compat.default_device_type() == "cpu"
-    assert MachineConfig(device_type="cuda").device_type == "cpu"
+    assert MachineConfig(device_type="cuda").device_type == "cpu"  # a config's default, not the user's choice
     assert MachineConfig(device_type="mps").device_type == "mps"
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert MachineConfig().device_type == "cuda" and compat.default_device_type() == "cuda"
+
+
+@pytest.mark.parametrize("flag", [["--machine.device-type", "cuda"], ["--machine.device-type=cuda"]])
+def test_explicit_cuda_without_cuda_is_a_one_line_error(monkeypatch: pytest.MonkeyPatch, flag: list) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(sys, "argv", ["ns-train", "nerfacto", *flag])
+    assert compat.cli_device_type() == "cuda"
+    with pytest.raises(compat.DeviceUnavailableError, match="CUDA is not available") as err:
+        MachineConfig(device_type="cuda")
+    assert "\n" not in str(err.value) and "--machine.device-type cpu" in str(err.value)
+    monkeypatch.setattr(sys, "argv", ["ns-train", "nerfacto", "--machine.device-type", "cpu"])
+    assert MachineConfig(device_type="cpu").device_type == "cpu" and compat.cli_device_type() == "cpu"
+
+
+def test_explicit_cuda_through_real_ns_train_exits_with_one_line() -> None:
+    if torch.cuda.is_available():
+        pytest.skip("checks a machine without CUDA")
+    ns_train = Path(sys.executable).with_name("ns-train")
+    proc = subprocess.run(
+        [str(ns_train), "kplanes-small", "--machine.device-type", "cuda", "--data", "/nonexistent-prob3d"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PROB3D_TRACEBACK="0"),
+    )
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "CUDA is not available" in lines[0], proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
 
 
 def test_registered_method_configs_and_cli_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -445,7 +481,7 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline
 import torchmetrics.image.lpip as lpip
 compat.offline_lpips(normalize=True)
 out = {"device": MachineConfig().device_type,
-       "lpips": lpip.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips,
+       "lpips": lpip.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips_class(),
        "pipeline": getattr(VanillaPipeline.get_average_eval_image_metrics, "_prob3d_compat_patched", False)}
 for key, path in (("ckpt", sys.argv[1]), ("both_names", sys.argv[2])):
     try:
@@ -513,6 +549,6 @@ def test_apply_is_idempotent() -> None:
     assert before == after
     for func in [MachineConfig.__init__, *before[1]]:
         assert getattr(func, compat._MARK) and not getattr(func.__wrapped__, compat._MARK, False)  # wrapped once
-    assert torchmetrics.image.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips
-    assert torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips
+    assert torchmetrics.image.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips_class()
+    assert torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips_class()
     assert MachineConfig().device_type == compat.default_device_type()

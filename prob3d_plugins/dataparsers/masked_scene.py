@@ -27,11 +27,12 @@ from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from PIL import Image
 
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dScene, Prob3dSceneDataParserConfig
+from prob3d_plugins.errors import Prob3dError
 
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy")
 
 
-class MaskError(ValueError):
+class MaskError(Prob3dError, ValueError):
     """A foreground mask is missing, unreadable, of the wrong size or degenerate (the message names the frame)."""
 
 

@@ -39,6 +39,7 @@ from nerfstudio.data.dataparsers import nerfstudio_dataparser
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dScene, Prob3dSceneDataParserConfig
+from prob3d_plugins.errors import Prob3dError
 
 PSEUDO_GT_DIR = "pseudo_gt"
 """Folder (inside the dataset) that ``prob3d-pseudo-gt`` writes."""
@@ -49,7 +50,7 @@ _PUBLIC = re.compile(r"^frame_(?:(\d+)_)?(\d+)$")
 _OURS = re.compile(r"^frame_(train|eval)_(\d+)$")
 
 
-class TwoVideoDataError(ValueError):
+class TwoVideoDataError(Prob3dError, ValueError):
     """Bad two-video data: the message names the file and is printed as a one-line error by our CLIs."""
 
 

@@ -40,6 +40,7 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.scenes.meshes import SAMPLE_MESHES, sample_mesh_dir
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -52,7 +53,7 @@ _CROSS = ndimage.generate_binary_structure(3, 1)
 _HAS_MANIFOLD = importlib.util.find_spec("manifold3d") is not None  # trimesh booleans need it
 
 
-class CubeDataError(ValueError):
+class CubeDataError(Prob3dError, ValueError):
     """Bad input to the cube generator (missing mesh folder, no readable meshes, unknown mesh name)."""
 
 

@@ -29,6 +29,7 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
 from prob3d_plugins.diffusion.unet3d import UNet3DConfig, unet_preset
+from prob3d_plugins.errors import Prob3dError
 
 FORMAT = "prob3d-cube-prior"
 """Value of the ``format`` key of every weights file."""
@@ -36,7 +37,7 @@ VERSION = 1
 """Weights-file layout version."""
 
 
-class CheckpointError(ValueError):
+class CheckpointError(Prob3dError, ValueError):
     """A weights file that is missing, unreadable, or not a cube prior."""
 
 

@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from prob3d_plugins.errors import Prob3dError
+
 CLIP_WEIGHTS_ENV = "PROB3D_CLIP_WEIGHTS"
 """Environment variable naming a local CLIP checkpoint."""
 TINY = "tiny-random"
@@ -26,7 +28,7 @@ OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
-class ClipWeightsMissing(FileNotFoundError):
+class ClipWeightsMissing(Prob3dError, FileNotFoundError):
     """No local CLIP weights were given or found; the message says how to provide them."""
 
 

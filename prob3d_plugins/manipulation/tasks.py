@@ -20,6 +20,7 @@ from nerfstudio.model_components.renderers import RGBRenderer
 from rich.progress import track
 from torch import Tensor
 
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.fields.edit_fields import ColourField, ResidualField
 from prob3d_plugins.geometry.volume_mixing import (
     Composite,
@@ -37,7 +38,7 @@ from prob3d_plugins.models.disentangled import DisentangledModel
 Renderer = Callable[[RayBundle], Dict[str, Tensor]]
 
 
-class ManipulationError(ValueError):
+class ManipulationError(Prob3dError, ValueError):
     """A manipulation cannot run (wrong model, bad parameters); the message says why."""
 
 

@@ -30,6 +30,7 @@ from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.geometry.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
 from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
 from prob3d_plugins.losses.nerfbusters_losses import (
@@ -46,7 +47,7 @@ DEFAULT_PRIOR = Path(__file__).resolve().parents[2] / "data" / "cube_prior" / "c
 """The cube prior shipped in ``data/`` (made by ``prob3d-train-cube-prior``; see ``data/README.md``)."""
 
 
-class PriorMissingError(FileNotFoundError):
+class PriorMissingError(Prob3dError, FileNotFoundError):
     """The cube prior checkpoint is not there."""
 
 

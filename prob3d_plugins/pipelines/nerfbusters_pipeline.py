@@ -18,6 +18,7 @@ from typing import Literal, Optional, Type
 import torch
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.geometry.visibility import FrustumCameras
 from prob3d_plugins.pipelines.protocol_pipeline import ProtocolPipeline, ProtocolPipelineConfig
 
@@ -25,7 +26,7 @@ COMPATIBLE_METHODS = ("nerfacto", "nerfacto-big", "nerfacto-huge", "nerfbusters"
 """Methods whose checkpoints hold a nerfacto model."""
 
 
-class InitCheckpointError(ValueError):
+class InitCheckpointError(Prob3dError, ValueError):
     """The fine-tuning checkpoint is missing or not a nerfacto run (one-line message)."""
 
 

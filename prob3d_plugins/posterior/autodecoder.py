@@ -13,10 +13,11 @@ from nerfstudio.data.scene_box import SceneBox
 
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import SCENE_BOUND, CollectionError, instance_names, read_collection
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.models.triplane_latent import TriplaneLatentModel, TriplaneLatentModelConfig
 
 
-class AutoDecoderError(ValueError):
+class AutoDecoderError(Prob3dError, ValueError):
     """A config that is not a finished triplane-latent run, or whose collection cannot be found."""
 
 

@@ -30,6 +30,7 @@ import torch
 from nerfstudio.cameras.rays import RayBundle
 
 from prob3d_plugins.dataparsers.collection import InstanceViews
+from prob3d_plugins.errors import Prob3dError
 
 KINDS = ("views", "pixels", "depth", "noisy")
 """Observation kinds."""
@@ -42,7 +43,7 @@ _KEYS = {
 _REQUIRED = {"views": (), "pixels": ("frac",), "depth": ("n",), "noisy": ("sigma",)}
 
 
-class ObservationError(ValueError):
+class ObservationError(Prob3dError, ValueError):
     """A malformed observation spec or one that asks for more than the instance has."""
 
 

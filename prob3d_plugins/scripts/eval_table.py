@@ -20,6 +20,7 @@ from typing import Optional, Sequence
 import numpy as np
 import tyro
 
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME, save_png
 
 COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -39,7 +40,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
 """(key, header, format) of the table's columns, in Table 5.3's order."""
 
 
-class TableError(ValueError):
+class TableError(Prob3dError, ValueError):
     """Bad input to the table builder (its message is the CLI's one-line error)."""
 
 

@@ -30,6 +30,7 @@ from prob3d_plugins.dataparsers.collection import CollectionError
 from prob3d_plugins.diffusion.cube_prior import CheckpointError
 from prob3d_plugins.diffusion.guidance import GuidanceConfig
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.posterior.autodecoder import AutoDecoderError, load_autodecoder
 from prob3d_plugins.posterior.observations import ObservationError, parse_observation
 from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write_outputs
@@ -37,7 +38,7 @@ from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write
 TOOL = "prob3d-posterior"
 
 
-class CLIError(ValueError):
+class CLIError(Prob3dError, ValueError):
     """Bad command-line input; printed as a one-line error (exit status 2)."""
 
 

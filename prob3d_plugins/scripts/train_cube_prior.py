@@ -44,6 +44,7 @@ from prob3d_plugins.diffusion.cube_prior import (
     prior_preset,
     read_weights,
 )
+from prob3d_plugins.errors import Prob3dError
 
 TOOL = "prob3d-train-cube-prior"
 RUN_FILE = "run.json"
@@ -52,7 +53,7 @@ FINAL = "final.pt"
 TB_DIR = "tb"
 
 
-class CLIError(ValueError):
+class CLIError(Prob3dError, ValueError):
     """Bad command-line input; printed as a one-line error (exit status 2)."""
 
 

@@ -36,6 +36,7 @@ from prob3d_plugins.diffusion.latent_prior import (
     prior_preset,
     read_weights,
 )
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.models.triplane_latent import render_latent
 from prob3d_plugins.posterior.autodecoder import AutoDecoder, AutoDecoderError, load_autodecoder
 
@@ -43,7 +44,7 @@ TOOL = "prob3d-train-latent-prior"
 LATEST, FINAL, RUN_FILE = "latest.pt", "final.pt", "run.json"
 
 
-class CLIError(ValueError):
+class CLIError(Prob3dError, ValueError):
     """Bad command-line input; printed as a one-line error (exit status 2)."""
 
 
