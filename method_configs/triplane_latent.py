@@ -11,7 +11,6 @@ from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
-from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from prob3d_plugins import compat
@@ -19,6 +18,7 @@ from prob3d_plugins.datamanagers.collection_datamanager import CollectionDataMan
 from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
 from prob3d_plugins.fields.triplane_field import LatentDecoderConfig, TriplaneDecoderConfig
 from prob3d_plugins.models.triplane_latent import TriplaneLatentModelConfig
+from prob3d_plugins.pipelines.collection_pipeline import CollectionPipelineConfig
 
 compat.apply()
 
@@ -34,7 +34,7 @@ def _trainer(name: str, model: TriplaneLatentModelConfig, iterations: int, rays:
         max_num_iterations=iterations,
         mixed_precision=not small,
         save_only_latest_checkpoint=True,
-        pipeline=VanillaPipelineConfig(
+        pipeline=CollectionPipelineConfig(
             datamanager=CollectionDataManagerConfig(
                 dataparser=CollectionDataParserConfig(),
                 train_num_rays_per_batch=rays,

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+from nerfstudio.pipelines import base_pipeline
+from torch.nn.parallel import DistributedDataParallel
 
 from method_configs import triplane_latent as tl
 from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
@@ -52,6 +54,8 @@ def main(data: Path, out: Path) -> None:
         "rows": int(model.latents.weight.shape[0]),
         "latent_change": float((model.latents.weight.detach() - before).abs().max()),
         "decoder_sha": hashlib.sha256(decoders.numpy().tobytes()).hexdigest(),
+        "wrapped_in": type(trainer.pipeline._model).__name__,
+        "module_ddp_untouched": base_pipeline.DDP is DistributedDataParallel,
     }
     (out / f"rank{rank}.json").write_text(json.dumps(doc))
     dist.barrier()

@@ -208,5 +208,7 @@ def test_auto_decoder_trains_with_two_gloo_processes(run, tmp_path):
     assert [r["owned"] for r in ranks] == [[0], [1]] and all(r["rows"] == 1 for r in ranks)
     assert all(r["latent_change"] > 0 for r in ranks)
     assert ranks[0]["decoder_sha"] == ranks[1]["decoder_sha"]
+    # wrapped by the pipeline's own CPU-aware DDP; nerfstudio's module-level DDP name is left as it was
+    assert all(r["wrapped_in"] == "CpuAwareDDP" and r["module_ddp_untouched"] for r in ranks)
     ad = load_autodecoder(out / "collection" / "triplane-latent-small" / "ddp" / "config.yml")
     assert ad.latents.shape[0] == 2 and torch.isfinite(ad.latents).all()

@@ -8,7 +8,7 @@ processes (``--machine.num-devices``), this datamanager tells the dataparser its
 the data, so each rank loads and samples only the scenes it owns (``s % world_size == rank``; see
 :class:`~prob3d_plugins.models.triplane_latent.LatentTable`).
 
-Two gaps of nerfstudio 1.1.5's multi-process path are closed here, for this datamanager only:
+Two gaps of nerfstudio 1.1.5's multi-process path are closed for the triplane-latent methods, the first one here:
 
 - ``VanillaPipeline.get_train_loss_dict`` asserts ``datamanager.train_sampler is not None`` and calls its
   ``set_epoch(step)`` whenever ``world_size > 1``, but ``VanillaDataManager`` never sets one, so
@@ -16,16 +16,15 @@ Two gaps of nerfstudio 1.1.5's multi-process path are closed here, for this data
   draws its rays, so the samplers set here are rank-local ``DistributedSampler`` s (``num_replicas=1``) that only
   supply ``set_epoch``.
 - ``VanillaPipeline`` wraps the model in ``DDP(model, device_ids=[local_rank])``, which torch refuses for a CPU model.
-  With ``--machine.device-type cpu`` (gloo) the wrap is made without ``device_ids``, so the multi-process path also
-  runs, and is tested, on a CPU.
+  :class:`~prob3d_plugins.pipelines.collection_pipeline.CollectionPipeline` (the methods' pipeline) makes that wrap
+  without ``device_ids`` for a CPU model, so the multi-process path also runs, and is tested, on a CPU (gloo).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Type
+from typing import Type
 
-import torch
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from torch.utils.data.distributed import DistributedSampler
 
@@ -57,26 +56,4 @@ class CollectionDataManager(VanillaDataManager):
         if world_size > 1:
             self.train_sampler = DistributedSampler(self.train_dataset, num_replicas=1, rank=0)
             self.eval_sampler = DistributedSampler(self.eval_dataset, num_replicas=1, rank=0)
-            if torch.device(device).type == "cpu":
-                _wrap_cpu_models_without_device_ids()
 
-
-def _wrap_cpu_models_without_device_ids() -> None:
-    """Rebind the ``DDP`` name nerfstudio's pipeline module uses (it is fully imported here: this runs inside
-    ``VanillaPipeline.__init__``, before the model is wrapped) to a subclass that drops ``device_ids`` for CPU
-    modules (a subclass, so the module's ``isinstance(model, DDP)`` checks still hold)."""
-    import nerfstudio.pipelines.base_pipeline as base_pipeline
-
-    ddp = base_pipeline.DDP
-    if getattr(ddp, "_prob3d_cpu_aware", False):
-        return
-
-    class CpuAwareDDP(ddp):  # type: ignore[misc, valid-type]
-        _prob3d_cpu_aware = True
-
-        def __init__(self, module: torch.nn.Module, *args: Any, device_ids: Any = None, **kwargs: Any) -> None:
-            if all(p.device.type == "cpu" for p in module.parameters()):
-                device_ids = None
-            super().__init__(module, *args, device_ids=device_ids, **kwargs)
-
-    base_pipeline.DDP = CpuAwareDDP
