@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The prepared device check (see benchmarks/gpu_check.py). On one CUDA GPU, about 5-8 minutes:
+#   bash benchmarks/gpu_check.sh                      -> benchmarks/results/gpu_check_<date>.json
+# Anywhere, in seconds (what CI runs so the script keeps working):
+#   bash benchmarks/gpu_check.sh --device cpu --quick --out /tmp/gpu_check.json
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="benchmarks/results/gpu_check_$(date +%Y-%m-%d).json"
+for arg in "$@"; do [ "$arg" = "--out" ] && out=""; done
+if [ -n "$out" ]; then set -- --out "$out" "$@"; fi
+exec python benchmarks/gpu_check.py "$@"
