@@ -147,6 +147,9 @@ def apply() -> dict[str, bool]:
             result[name] = True
         if os.path.basename(sys.argv[0] if sys.argv else "").startswith("ns-"):
             install_one_line_errors()
+            from prob3d_plugins.plugin_conflicts import note_method_conflicts
+
+            note_method_conflicts()
     return result
 
 
