@@ -67,3 +67,12 @@ def test_our_error_inside_real_ns_train_is_one_line(tmp_path: Path) -> None:
     lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and "IMG_1" in lines[0], proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
+
+
+def test_missing_clip_extra_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    from prob3d_plugins.manipulation import clip_model
+
+    monkeypatch.setitem(sys.modules, "open_clip", None)  # as if open_clip were not installed
+    with pytest.raises(clip_model.ClipUnavailableError, match=r"pip install 'prob3d\[clip\]'") as err:
+        clip_model.load_clip("tiny-random")
+    assert isinstance(err.value, errors.Prob3dError) and "\n" not in str(err.value)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 from typing import Callable, Optional
 
 import torch
@@ -26,6 +27,21 @@ TINY = "tiny-random"
 """Architecture name of the tiny random test encoder."""
 OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+class ClipUnavailableError(Prob3dError, ImportError):
+    """open_clip is not installed: CLIP is the optional extra ``prob3d[clip]``."""
+
+
+def import_open_clip() -> ModuleType:
+    """Import open_clip, or raise :class:`ClipUnavailableError` naming the extra that provides it."""
+    try:
+        import open_clip
+    except ImportError as err:
+        raise ClipUnavailableError(
+            f"semantic editing needs CLIP (open_clip, not installed: {err}); install the extra: pip install 'prob3d[clip]'"
+        ) from err
+    return open_clip
 
 
 class ClipWeightsMissing(Prob3dError, FileNotFoundError):
@@ -65,7 +81,7 @@ class ClipEncoder:
 
 def tiny_clip(seed: int = 0) -> ClipEncoder:
     """A tiny randomly initialised CLIP (16-d embeddings, 32 px images, one transformer layer each)."""
-    import open_clip
+    open_clip = import_open_clip()
 
     torch.manual_seed(seed)
     model = open_clip.model.CLIP(
@@ -96,7 +112,7 @@ def load_clip(model_name: str = "ViT-B-32", weights: Optional[Path] = None, devi
     """Load CLIP ``model_name`` (an open_clip architecture) from a local checkpoint, or ``tiny-random``."""
     if model_name == TINY:
         return _to(tiny_clip(), device)
-    import open_clip
+    open_clip = import_open_clip()
 
     if model_name not in open_clip.list_models():
         raise ValueError(f"unknown CLIP architecture {model_name!r}; open_clip knows e.g. ViT-B-32, ViT-B-16, ViT-L-14")
