@@ -9,7 +9,7 @@ mapped back and clamped to the codes' range (-1, 1). Loss: ``MSE(net(x_t, t), ta
 
 Sampling (:meth:`LatentPrior.sample`) is DDIM (eta = 0, diffusers' ``DDIMScheduler`` built from the training
 scheduler's config). A ``guidance`` callable may replace the network output at each step (posterior sampling,
-:mod:`prob3d_plugins.diffusion.guidance`); with none the loop is the plain unconditional sampler.
+:mod:`prob3d_plugins.posterior.guidance`); with none the loop is the plain unconditional sampler.
 
 Weights files are ``torch.save`` dicts readable with ``weights_only=True``: ``format``, ``version``, ``config``
 (plain dict, including ``latent_shape``), ``state_dict``, ``meta``. :meth:`LatentPrior.load` with

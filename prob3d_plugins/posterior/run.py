@@ -23,18 +23,18 @@ import torch
 from torch import Tensor
 
 from prob3d_plugins.dataparsers.collection import InstanceViews, load_instance_views, resolve_scene
-from prob3d_plugins.diffusion.guidance import (
+from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.evaluation import uncertainty as U
+from prob3d_plugins.fields.triplane_field import TriplaneDecoder
+from prob3d_plugins.models.triplane_latent import LatentRenderer
+from prob3d_plugins.posterior.autodecoder import AutoDecoder
+from prob3d_plugins.posterior.guidance import (
     GuidanceConfig,
     finetune_latent,
     observation_loss,
     render_views,
     sample_posterior,
 )
-from prob3d_plugins.diffusion.latent_prior import LatentPrior
-from prob3d_plugins.evaluation import uncertainty as U
-from prob3d_plugins.fields.triplane_field import TriplaneDecoder
-from prob3d_plugins.models.triplane_latent import LatentRenderer
-from prob3d_plugins.posterior.autodecoder import AutoDecoder
 from prob3d_plugins.posterior.observations import Observation, ObservationSpec, build_observation, observed_fraction
 
 
@@ -130,8 +130,8 @@ def fit_single_scene_nerf(renderer: LatentRenderer, latent_shape: tuple, observa
                           generator: torch.Generator, lr: float = 1e-2) -> tuple[Tensor, LatentRenderer]:
     """The ``nerf`` baseline: free planes (shape of D1's output) and a new D2, fitted to the observations only.
     Returns (planes ``[1, 3, F, R, R]``, its renderer)."""
-    from prob3d_plugins.diffusion.guidance import _subsets
     from prob3d_plugins.losses.triplane_losses import gaussian_nll
+    from prob3d_plugins.posterior.guidance import _subsets
 
     with torch.no_grad():
         planes_shape = renderer.planes(torch.zeros(1, *latent_shape)).shape

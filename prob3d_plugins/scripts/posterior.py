@@ -5,7 +5,7 @@ sample the posterior p(Z | y) of a held-out collection instance and render the s
 file (``final.pt``), ``--scene`` a held-out instance (``instance_00014`` or ``14``). Observation specs
 (:mod:`prob3d_plugins.posterior.observations`): ``views:k=3``, ``pixels:frac=0.01,views=2``, ``depth:n=200,views=2``,
 ``noisy:sigma=0.1,k=3``; each may set ``sigma=`` (the likelihood std; for ``noisy`` the noise level, with
-``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.diffusion.guidance`.
+``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.posterior.guidance`.
 
 Writes to ``--out``: ``sampleII_VIEW.png`` and ``sampleII_VIEW_depth.png`` (every sample), ``mean_VIEW.png``,
 ``std_VIEW.png`` / ``.npy`` (per-pixel std over samples: the uncertainty map), ``truth_VIEW.png``,
@@ -28,10 +28,10 @@ import tyro
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import CollectionError
 from prob3d_plugins.diffusion.cube_prior import CheckpointError
-from prob3d_plugins.diffusion.guidance import GuidanceConfig
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.posterior.autodecoder import AutoDecoderError, load_autodecoder
+from prob3d_plugins.posterior.guidance import GuidanceConfig
 from prob3d_plugins.posterior.observations import ObservationError, parse_observation
 from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write_outputs
 
