@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import imageio.v2 as imageio
 import pytest
 import torch
 from nerfstudio.configs.method_configs import all_methods
@@ -144,6 +145,33 @@ def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe
     assert set(doc["baselines"]) == {"map", "nerf", "prior"}
     assert (out / "std_frame_eval_00000.png").is_file() and (out / "sample01_frame_eval_00000_depth.png").is_file()
     assert (out / "posterior.rrd").is_file() == (len(observe) == 2)
+    std_png = imageio.imread(out / "std_frame_eval_00000.png")
+    render = imageio.imread(out / "mean_frame_eval_00000.png")
+    assert std_png.shape[1] > std_png.shape[0] and std_png.shape[0] > render.shape[0]  # a figure with a colour bar
+
+
+def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeypatch):
+    from prob3d_plugins.diffusion.latent_prior import LatentPrior as Prior
+    from prob3d_plugins.posterior.autodecoder import load_autodecoder
+    from prob3d_plugins.posterior.observations import parse_observation
+    from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+
+    ad = load_autodecoder(run["config"])
+    prior = Prior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
+    seen = []
+    original = Prior.sample
+
+    def recording(self, n, steps=50, generator=None, guidance=None, noise=None, callback=None):
+        seen.append((guidance is not None, noise.clone()))
+        return original(self, n, steps=steps, generator=generator, guidance=guidance, noise=noise, callback=callback)
+
+    monkeypatch.setattr(Prior, "sample", recording)
+    settings = PosteriorSettings(num_samples=2, steps=2, finetune_steps=0, baselines=("prior",), progress=False)
+    heldout = instance_names(run["data"], "heldout")[0]
+    run_posterior(ad, prior, heldout, [parse_observation("views:k=1")], settings, query_views=1)
+    (guided, posterior_noise), (unguided, prior_noise) = seen
+    assert guided and not unguided and posterior_noise.shape[0] == 2
+    assert torch.equal(posterior_noise, prior_noise)
 
 
 def test_posterior_cli_bad_input(run, prior_path, tmp_path, capsys):

@@ -193,10 +193,11 @@ class LatentPrior(nn.Module):
         generator: Optional[torch.Generator] = None,
         guidance: Optional[Guidance] = None,
         noise: Optional[Tensor] = None,
+        callback: Optional[Callable[[int], None]] = None,
     ) -> Tensor:
         """``n`` latents ``[n, C, r, r]`` by DDIM with ``steps`` steps from ``noise`` (default: drawn from
         ``generator``). ``guidance(prior, x_t, t, i)`` replaces the network output at step ``i`` (posterior
-        sampling); None gives unconditional samples."""
+        sampling); None gives unconditional samples. ``callback(i)`` is called after each step (progress)."""
         device = self.alphas_cumprod.device
         sched = self.ddim(steps)
         x = noise if noise is not None else torch.randn((n, *self.latent_shape), generator=generator)
@@ -208,6 +209,8 @@ class LatentPrior(nn.Module):
             else:
                 out = guidance(self, x, int(t), i)
             x = sched.step(out.detach(), t, x, eta=0.0).prev_sample
+            if callback is not None:
+                callback(i)
         return self.denormalise(x)
 
     def weights(self, meta: Optional[dict] = None) -> dict:

@@ -42,7 +42,7 @@ the latent with the likelihood plus the diffusion loss as the prior term).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Literal, Optional
+from typing import Callable, Dict, List, Literal, Optional
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
@@ -195,13 +195,21 @@ class PosteriorGuidance:
         return steps
 
 
+def initial_noise(prior: LatentPrior, n: int, generator: torch.Generator) -> tuple[int, Tensor]:
+    """What :func:`sample_posterior` draws from ``generator``, in its order: the seed of the guidance's ray
+    subsets, then the DDIM start noise ``[n, C, r, r]``. The ``prior`` baseline draws the same noise this way."""
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+    return seed, torch.randn((n, *prior.latent_shape), generator=generator)
+
+
 def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations: List[Observation], n: int,
-                     steps: int, config: GuidanceConfig, generator: torch.Generator) -> tuple[Tensor, list]:
-    """``n`` posterior latents ``[n, C, r, r]`` (DDIM ``steps``); returns (latents, per-step history)."""
-    guidance = PosteriorGuidance(renderer, observations, config, torch.Generator().manual_seed(
-        int(torch.randint(0, 2**31 - 1, (1,), generator=generator))))
-    noise = torch.randn((n, *prior.latent_shape), generator=generator)
-    z = prior.sample(n, steps=steps, guidance=guidance, noise=noise)
+                     steps: int, config: GuidanceConfig, generator: torch.Generator,
+                     callback: Optional[Callable[[int], None]] = None) -> tuple[Tensor, list]:
+    """``n`` posterior latents ``[n, C, r, r]`` (DDIM ``steps``; ``callback(i)`` after each); returns (latents,
+    per-step history)."""
+    seed, noise = initial_noise(prior, n, generator)
+    guidance = PosteriorGuidance(renderer, observations, config, torch.Generator().manual_seed(seed))
+    z = prior.sample(n, steps=steps, guidance=guidance, noise=noise, callback=callback)
     return z, guidance.history
 
 

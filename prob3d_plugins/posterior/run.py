@@ -20,6 +20,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
 from prob3d_plugins.dataparsers.collection import InstanceViews, load_instance_views, resolve_scene
@@ -31,6 +32,7 @@ from prob3d_plugins.posterior.autodecoder import AutoDecoder
 from prob3d_plugins.posterior.guidance import (
     GuidanceConfig,
     finetune_latent,
+    initial_noise,
     observation_loss,
     render_views,
     sample_posterior,
@@ -63,6 +65,11 @@ class PosteriorSettings:
     """Adam steps of the single-scene NeRF baseline."""
     seed: int = 0
     """Seed of the observation's random choices, the noise and the baselines."""
+    progress: bool = True
+    """Show a progress bar over the DDIM steps, the fine-tunes and the baselines."""
+    std_vmax: float = 0.25
+    """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different
+    observation levels compare by eye."""
 
 
 @dataclass
@@ -180,15 +187,22 @@ def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[O
     observations = [build_observation(s, captured, gen) for s in specs]
     renderer = ad.model.field
     prior = prior.to("cpu")
-    started = time.perf_counter()
-    sample_gen = torch.Generator().manual_seed(settings.seed + 1)
-    latents, history = sample_posterior(prior, renderer, observations, settings.num_samples, settings.steps,
-                                        settings.guidance, sample_gen)
-    if settings.finetune_steps:
-        latents = torch.stack([finetune_latent(renderer, z, observations, settings.finetune_steps,
-                                               settings.finetune_lr, prior, generator=gen,
-                                               power=settings.finetune_likelihood_power) for z in latents])
-    seconds = (time.perf_counter() - started) / settings.num_samples
+    bar = _progress(settings.progress)
+    with bar:
+        sampling = bar.add_task(f"{name}: {settings.num_samples} guided samples", total=settings.steps)
+        started = time.perf_counter()
+        sample_gen = torch.Generator().manual_seed(settings.seed + 1)
+        latents, history = sample_posterior(prior, renderer, observations, settings.num_samples, settings.steps,
+                                            settings.guidance, sample_gen, callback=lambda i: bar.advance(sampling))
+        if settings.finetune_steps:
+            tuning = bar.add_task(f"{name}: fine-tune", total=settings.num_samples)
+            tuned = []
+            for z in latents:
+                tuned.append(finetune_latent(renderer, z, observations, settings.finetune_steps, settings.finetune_lr,
+                                             prior, generator=gen, power=settings.finetune_likelihood_power))
+                bar.advance(tuning)
+            latents = torch.stack(tuned)
+        seconds = (time.perf_counter() - started) / settings.num_samples
     per = [render_views(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
     metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths)
@@ -200,35 +214,69 @@ def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[O
                    observed_rays=sum(o.num_rays for o in observations), finetune_steps=settings.finetune_steps)
     metrics["guidance_history"] = history[:: max(1, len(history) // 10)]
     baselines: Dict[str, Dict] = {}
-    for base in settings.baselines:
-        tick = time.perf_counter()
-        if base == "map":
-            z = finetune_latent(renderer, torch.zeros(prior.latent_shape), observations, settings.map_steps, lr=5e-2,
-                                prior=None, generator=gen)
-            rend = render_views(renderer, z, query.cameras)
-            rgb = rend["rgb"][None]
-            scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
-        elif base == "nerf":
-            planes, single = fit_single_scene_nerf(renderer, prior.latent_shape, observations, settings.nerf_steps, gen)
-            rend = render_planes_views(single, planes, query.cameras)
-            rgb = rend["rgb"][None]
-            scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
-        elif base == "prior":
-            z = prior.sample(settings.num_samples, steps=settings.steps,
-                             noise=torch.randn((settings.num_samples, *prior.latent_shape),
-                                               generator=torch.Generator().manual_seed(settings.seed + 1)))
-            per = [render_views(renderer, zi, query.cameras) for zi in z]
-            rgb = torch.stack([p["rgb"] for p in per])
-            scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths)
-        else:
-            raise ValueError(f"unknown baseline {base!r}; choose from map, nerf, prior")
-        scores["seconds"] = time.perf_counter() - tick
-        baselines[base] = {"metrics": scores, "rgb": rgb}
+    bar = _progress(settings.progress)
+    with bar:
+        baseline_task = bar.add_task(f"{name}: baselines", total=len(settings.baselines))
+        for base in settings.baselines:
+            baselines[base] = _run_baseline(base, renderer, prior, observations, query, settings, gen)
+            bar.advance(baseline_task)
     return PosteriorResult(name, observations, query, latents, renders, metrics, baselines, seconds)
 
 
-def write_outputs(result: PosteriorResult, out: Path, rerun_path: Optional[Path] = None) -> Dict:
-    """PNG renders (every sample, mean, std map, depth), ``metrics.json`` and optionally a rerun recording."""
+def _run_baseline(base: str, renderer: LatentRenderer, prior: LatentPrior, observations: List[Observation],
+                  query: InstanceViews, settings: PosteriorSettings, gen: torch.Generator) -> Dict:
+    """One baseline's renders of the query views and their scores (see the module docstring)."""
+    tick = time.perf_counter()
+    if base == "map":
+        z = finetune_latent(renderer, torch.zeros(prior.latent_shape), observations, settings.map_steps, lr=5e-2,
+                            prior=None, generator=gen)
+        rend = render_views(renderer, z, query.cameras)
+        rgb = rend["rgb"][None]
+        scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
+    elif base == "nerf":
+        planes, single = fit_single_scene_nerf(renderer, prior.latent_shape, observations, settings.nerf_steps, gen)
+        rend = render_planes_views(single, planes, query.cameras)
+        rgb = rend["rgb"][None]
+        scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
+    elif base == "prior":
+        _, noise = initial_noise(prior, settings.num_samples, torch.Generator().manual_seed(settings.seed + 1))
+        z = prior.sample(settings.num_samples, steps=settings.steps, noise=noise)  # the posterior's own noise
+        per = [render_views(renderer, zi, query.cameras) for zi in z]
+        rgb = torch.stack([p["rgb"] for p in per])
+        scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths)
+    else:
+        raise ValueError(f"unknown baseline {base!r}; choose from map, nerf, prior")
+    scores["seconds"] = time.perf_counter() - tick
+    return {"metrics": scores, "rgb": rgb}
+
+
+def _progress(enabled: bool) -> Progress:
+    """A rich progress bar (disabled: one that draws nothing)."""
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    return Progress(*columns, disable=not enabled, transient=False)
+
+
+def save_std_map(path: Path, std: np.ndarray, vmax: float) -> None:
+    """The per-pixel std as a PNG with a colour bar, on the fixed scale ``[0, vmax]`` (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    height, width = std.shape
+    fig, ax = plt.subplots(figsize=(3.2 * width / max(height, width) + 0.9, 3.2 * height / max(height, width)))
+    shown = ax.imshow(std, cmap="inferno", vmin=0.0, vmax=vmax, interpolation="nearest")
+    ax.set_axis_off()
+    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.04, label="sample std (RGB mean)")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
+def write_outputs(result: PosteriorResult, out: Path, rerun_path: Optional[Path] = None,
+                  std_vmax: float = 0.25) -> Dict:
+    """PNG renders (every sample, mean, depth), the std maps (on one colour scale ``[0, std_vmax]`` with a colour bar;
+    the values in ``std_<view>.npy``), ``metrics.json`` and optionally a rerun recording."""
     import json
 
     from prob3d_plugins.scripts.train_latent_prior import save_png
@@ -242,7 +290,7 @@ def write_outputs(result: PosteriorResult, out: Path, rerun_path: Optional[Path]
             save_png(out / f"sample{i:02d}_{name}_depth.png", (depth[i, v] / dmax).numpy())
         save_png(out / f"mean_{name}.png", rgb[:, v].mean(0).numpy())
         std = rgb[:, v].std(0, unbiased=False).mean(-1) if rgb.shape[0] > 1 else torch.zeros(rgb.shape[2:4])
-        save_png(out / f"std_{name}.png", (std / max(float(std.max()), 1e-6)).numpy())
+        save_std_map(out / f"std_{name}.png", std.numpy(), std_vmax)
         np.save(out / f"std_{name}.npy", std.numpy())
         save_png(out / f"truth_{name}.png", result.query.images[v].numpy())
         for base, data in result.baselines.items():

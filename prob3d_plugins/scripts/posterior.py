@@ -100,6 +100,10 @@ class Posterior:
     """Seed of observations, noise and baselines."""
     threads: Optional[int] = None
     """torch CPU threads."""
+    progress: bool = True
+    """Show a progress bar (``--no-progress`` for logs)."""
+    std_vmax: float = 0.25
+    """Top of the colour scale of the std maps (one scale for every run, so maps compare by eye)."""
 
 
 def posterior_settings(args: Any) -> PosteriorSettings:
@@ -112,7 +116,8 @@ def posterior_settings(args: Any) -> PosteriorSettings:
                              finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
                              finetune_likelihood_power=args.finetune_likelihood_power,
                              baselines=tuple(args.baselines), map_steps=args.map_steps, nerf_steps=args.nerf_steps,
-                             seed=args.seed)
+                             seed=args.seed, progress=getattr(args, "progress", True),
+                             std_vmax=getattr(args, "std_vmax", 0.25))
 
 
 def run(args: Posterior) -> dict:
@@ -136,7 +141,7 @@ def run(args: Posterior) -> dict:
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
     settings = posterior_settings(args)
     result = run_posterior(ad, prior, args.scene, specs, settings, args.query_views)
-    return write_outputs(result, args.out, args.out / "posterior.rrd" if args.rerun else None)
+    return write_outputs(result, args.out, args.out / "posterior.rrd" if args.rerun else None, args.std_vmax)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
