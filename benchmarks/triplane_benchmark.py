@@ -6,6 +6,9 @@ the uncertainty scores of the sample std (AUSE, NLL, Spearman) and the time per 
         --markdown benchmarks/results/triplane_cpu_2026-12-12.md
 
 ``CONFIG``: ``config.yml`` of a ``triplane-latent`` run; ``PRIOR``: its ``prob3d-train-latent-prior`` ``final.pt``.
+The run also writes ``<out>.png``: object std, depth std and PSNR (posterior mean, MAP, single-scene NeRF) against
+the amount of information, one curve per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
+[B.json ...] --out FIG.png`` draws it from earlier result files (levels merged in order).
 Scores are averaged over the held-out instances (``--scenes``, default all). Levels (``--levels``) are observation
 specs; a level may combine specs with ``+``.
 """
@@ -164,7 +167,70 @@ def main(args: Benchmark) -> dict:
     args.out.write_text(json.dumps(results, indent=2))
     if args.markdown:
         args.markdown.write_text(markdown(results, args))
+    figure(results["levels"], args.out.with_suffix(".png"))
     return results
+
+
+KIND_AXES = {"views": ("views", "observed views"), "pixels": ("frac", "fraction of pixels"),
+             "depth": ("n", "depth points"), "noisy": ("noise", "image noise sigma (falling = more information)")}
+
+
+CURVE_LABELS = {"psnr_mean": "posterior mean", "fg_mean_std": "posterior samples", "depth_mean_std": "posterior samples",
+                "map": "MAP (likelihood only)", "nerf": "single-scene NeRF"}
+
+
+def _kind_and_amount(level: str) -> Tuple[str, float]:
+    spec = parse_observation(level.split("+")[0])
+    return spec.kind, float(getattr(spec, KIND_AXES[spec.kind][0]))
+
+
+def figure(levels: dict, path: Path) -> Path:
+    """Object std, depth std and PSNR against information, one row per observation kind (matplotlib PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_kind: dict = {}
+    for level, data in levels.items():
+        kind, amount = _kind_and_amount(level)
+        by_kind.setdefault(kind, []).append((amount, data["mean"]))
+    kinds = [k for k in KIND_AXES if k in by_kind]
+    fig, axes = plt.subplots(len(kinds), 3, figsize=(11, 2.6 * len(kinds)), squeeze=False)
+    for row, kind in zip(axes, kinds, strict=True):
+        points = sorted(by_kind[kind], key=lambda p: p[0], reverse=kind == "noisy")
+        x = np.arange(len(points))
+        labels = [f"{a:g}" for a, _ in points]
+        for ax, (keys, title) in zip(row, [(("fg_mean_std", "prior_fg_mean_std"), "object std"),
+                                           (("depth_mean_std",), "depth std"),
+                                           (("psnr_mean", "map", "nerf"), "PSNR (dB)")], strict=True):
+            for key in keys:
+                ys = [m.get(key, float("nan")) for _, m in points]
+                if key.startswith("prior_"):
+                    ax.axhline(np.nanmean(ys), color="grey", ls="--", label="prior (no observation)")
+                else:
+                    ax.plot(x, ys, "o-", label=CURVE_LABELS.get(key, key))
+            ax.set_xticks(x, labels)
+            ax.set_xlabel(KIND_AXES[kind][1])
+            ax.set_title(f"{kind}: {title}")
+            ax.grid(alpha=0.3)
+            if len(keys) > 1:
+                ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass
+class Figure:
+    """Draw the benchmark figure from result files."""
+
+    results: tyro.conf.Positional[Tuple[Path, ...]]
+    """Result JSON files of this benchmark (their levels are merged in order)."""
+    out: Path = Path("benchmarks/results/triplane.png")
+    """PNG to write."""
 
 
 def markdown(results: dict, args: Benchmark) -> str:
@@ -194,4 +260,13 @@ def markdown(results: dict, args: Benchmark) -> str:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Benchmark))
+    import sys
+
+    if sys.argv[1:2] == ["figure"]:
+        fig_args = tyro.cli(Figure, args=sys.argv[2:])
+        merged: dict = {}
+        for result in fig_args.results:
+            merged.update(json.loads(result.read_text())["levels"])
+        print(f"wrote {figure(merged, fig_args.out)}")
+    else:
+        main(tyro.cli(Benchmark))
