@@ -253,7 +253,7 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     if train_prior([str(cfg), "--out", str(prior_dir), "--steps", steps, "--num-samples", "0", *fast]) != 0:
         raise RuntimeError("prob3d-train-latent-prior failed")
     out = work / "posterior"
-    argv = [str(cfg), "--prior", str(prior_dir / "final.pt"), "--scene", "instance_00002", "--observe", "views:k=1"]
+    argv = [str(cfg), "--prior", str(prior_dir / "final"), "--scene", "instance_00002", "--observe", "views:k=1"]
     argv += ["--num-samples", "1", "--steps", str(opts.posterior_steps), "--out", str(out), "--baselines", "prior"]
     if posterior(argv) != 0:
         raise RuntimeError("prob3d-posterior failed")

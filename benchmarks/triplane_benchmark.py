@@ -5,7 +5,7 @@ the uncertainty scores of the sample std (AUSE, NLL, Spearman) and the time per 
     OMP_NUM_THREADS=1 python benchmarks/triplane_benchmark.py CONFIG PRIOR --out benchmarks/results/triplane.json \
         --markdown benchmarks/results/triplane_cpu_2026-12-12.md
 
-``CONFIG``: ``config.yml`` of a ``triplane-latent`` run; ``PRIOR``: its ``prob3d-train-latent-prior`` ``final.pt``.
+``CONFIG``: ``config.yml`` of a ``triplane-latent`` run; ``PRIOR``: its ``prob3d-train-latent-prior`` ``final`` folder`.
 The run also writes ``<out>.png``: object std, depth std and PSNR (posterior mean, MAP, single-scene NeRF) against
 the amount of information, one curve per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
 [B.json ...] --out FIG.png`` draws it from earlier result files (levels merged in order).

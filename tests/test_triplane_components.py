@@ -165,10 +165,27 @@ def test_prior_round_trip_and_latent_shape_check(tmp_path):
         loss.backward()
         opt.step()
     assert float(prior.training_loss(z, torch.Generator().manual_seed(0))) < first
-    path = prior.save(tmp_path / "p.pt")
+    path = prior.save(tmp_path / "p", meta={"step": 30})
+    # diffusers' own format: the U-Net in safetensors, readable by diffusers alone; nothing pickled
+    assert {p.name for p in path.iterdir()} == {"unet", "scheduler", "prob3d_latent_prior.json"}
+    assert (path / "unet" / "diffusion_pytorch_model.safetensors").is_file()
+    assert not list(path.rglob("*.pt")) and not list(path.rglob("*.bin"))
+    from diffusers import DDPMScheduler, UNet2DModel
+
+    unet = UNet2DModel.from_pretrained(path, subfolder="unet")
+    assert DDPMScheduler.from_pretrained(path, subfolder="scheduler").config.prediction_type == "v_prediction"
+    assert all(torch.equal(a, b) for a, b in zip(unet.state_dict().values(), prior.unet.state_dict().values(),
+                                                  strict=True))
     loaded = LatentPrior.load(path, expected_shape=SHAPE)
+    assert LatentPrior.from_pretrained(path)[1] == {"step": 30}
     noise = torch.randn(1, *SHAPE)
     assert torch.equal(prior.eval().sample(1, 3, noise=noise), loaded.sample(1, 3, noise=noise))
+    legacy = tmp_path / "legacy.pt"  # the single-file format of earlier versions still loads
+    torch.save(prior.weights({"step": 30}), legacy)
+    assert torch.equal(LatentPrior.load(legacy, expected_shape=SHAPE).sample(1, 3, noise=noise),
+                       loaded.sample(1, 3, noise=noise))
+    with pytest.raises(CheckpointError, match="not a latent-prior folder"):
+        prior.save(tmp_path)  # a folder of something else is never overwritten
     with pytest.raises(CheckpointError, match=r"trained on latents of shape \(4, 4, 4\).*\(8, 8, 8\)"):
         LatentPrior.load(path, expected_shape=(8, 8, 8))
     (tmp_path / "junk.pt").write_bytes(b"junk")

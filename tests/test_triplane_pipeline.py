@@ -58,6 +58,7 @@ def run(tmp_path_factory):
     config.vis = "tensorboard"
     config.output_dir = root / "outputs"
     config.set_timestamp()
+    torch.manual_seed(0)  # the decoders' and latents' initialisation too: the loss check must not depend on the draw
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     model = trainer.pipeline.model
@@ -108,7 +109,7 @@ def prior_path(run):
     out = run["root"] / "prior"
     assert train_prior([str(run["config"]), "--out", str(out), "--steps", "20", "--num-samples", "2", *PRIOR_FAST]) == 0
     assert (out / "samples.png").is_file() and (out / "latest.pt").is_file()
-    return out / "final.pt"
+    return out / "final"
 
 
 def test_prior_cli_resume_and_errors(run, prior_path, capsys):
@@ -178,7 +179,7 @@ def test_posterior_cli_bad_input(run, prior_path, tmp_path, capsys):
     base = [str(run["config"]), "--prior", str(prior_path), "--out", str(tmp_path / "p"), "--steps", "2"]
     heldout = instance_names(run["data"], "heldout")[0]
     train_scene = instance_names(run["data"], "train")[0]
-    other = tmp_path / "other_prior.pt"
+    other = tmp_path / "other_prior"
     LatentPrior(prior_preset("tiny", (4, 4, 4))).save(other)
     cases = [
         (["--scene", "instance_09999", "--observe", "views:k=1"], "not in the collection"),
@@ -215,7 +216,7 @@ def test_prior_trains_with_two_gloo_processes(run, tmp_path):
     hashes = [(out / f"state_hash_rank{r}.txt").read_text().strip() for r in range(2)]
     assert hashes[0] == hashes[1]
     assert json.loads((out / "run.json").read_text())["world_size"] == 2
-    assert Path(out / "final.pt").is_file()
+    assert (out / "final" / "unet" / "diffusion_pytorch_model.safetensors").is_file()
 
 
 def test_auto_decoder_trains_with_two_gloo_processes(run, tmp_path):

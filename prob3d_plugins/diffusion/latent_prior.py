@@ -11,14 +11,23 @@ Sampling (:meth:`LatentPrior.sample`) is DDIM (eta = 0, diffusers' ``DDIMSchedul
 scheduler's config). A ``guidance`` callable may replace the network output at each step (posterior sampling,
 :mod:`prob3d_plugins.posterior.guidance`); with none the loop is the plain unconditional sampler.
 
-Weights files are ``torch.save`` dicts readable with ``weights_only=True``: ``format``, ``version``, ``config``
-(plain dict, including ``latent_shape``), ``state_dict``, ``meta``. :meth:`LatentPrior.load` with
-``expected_shape`` refuses a prior trained on latents of another shape.
+Trained priors are saved in diffusers' own format (:meth:`LatentPrior.save_pretrained`): a folder with
+``unet/`` (``UNet2DModel.save_pretrained``: ``config.json`` + ``diffusion_pytorch_model.safetensors``),
+``scheduler/`` (``DDPMScheduler.save_pretrained``) and ``prob3d_latent_prior.json`` (the latent shape, the
+per-channel normalisation and the run's meta data), so no pickle is loaded and a diffusers user can read the parts
+with ``UNet2DModel.from_pretrained(folder, subfolder="unet")``. :meth:`LatentPrior.load` reads such a folder, and
+still reads the single-file ``torch.save`` dicts of earlier versions (``format``, ``version``, ``config``,
+``state_dict``, ``meta``; ``weights_only=True``), which also remain the resumable training checkpoints
+(``latest.pt``, with the optimiser state). With ``expected_shape`` it refuses a prior trained on latents of another
+shape.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Optional, Tuple, Union
@@ -28,12 +37,16 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
 from torch import Tensor, nn
 
-from prob3d_plugins.diffusion.cube_prior import CheckpointError, atomic_save
+from prob3d_plugins.diffusion.cube_prior import CheckpointError
 
 FORMAT = "prob3d-latent-prior"
 """Value of the ``format`` key of every weights file."""
 VERSION = 1
-"""Weights-file layout version."""
+"""Single-file layout version (training checkpoints and priors of earlier versions)."""
+PRETRAINED_FILE = "prob3d_latent_prior.json"
+"""The prior's own part of a :meth:`LatentPrior.save_pretrained` folder."""
+PRETRAINED_VERSION = 2
+"""Folder layout version."""
 
 Guidance = Callable[["LatentPrior", Tensor, int, int], Tensor]
 """``guidance(prior, x_t, t, step_index) -> model output`` used instead of ``prior(x_t, t)`` at each step."""
@@ -220,8 +233,54 @@ class LatentPrior(nn.Module):
                 "meta": dict(meta or {})}
 
     def save(self, path: Union[str, Path], meta: Optional[dict] = None) -> Path:
-        """Write the weights file atomically."""
-        return atomic_save(self.weights(meta), path)
+        """Write the prior as a diffusers-format folder (:meth:`save_pretrained`)."""
+        return self.save_pretrained(path, meta)
+
+    def save_pretrained(self, directory: Union[str, Path], meta: Optional[dict] = None) -> Path:
+        """Write ``unet/``, ``scheduler/`` and ``prob3d_latent_prior.json`` into ``directory`` (see the module
+        docstring); written to a temporary folder next to it and moved into place when complete."""
+        directory = Path(directory)
+        if directory.exists() and not (directory / PRETRAINED_FILE).is_file():
+            raise CheckpointError(f"{directory} exists and is not a latent-prior folder; not overwriting it")
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+        try:
+            self.unet.save_pretrained(tmp / "unet", safe_serialization=True)
+            self.scheduler.save_pretrained(tmp / "scheduler")
+            doc = {"format": FORMAT, "version": PRETRAINED_VERSION, "config": config_to_dict(self.config),
+                   "meta": dict(meta or {})}
+            (tmp / PRETRAINED_FILE).write_text(json.dumps(doc, indent=2))
+            if directory.exists():
+                shutil.rmtree(directory)
+            tmp.rename(directory)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        return directory
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
+    ) -> tuple[LatentPrior, dict]:
+        """A prior and its meta data from a :meth:`save_pretrained` folder (the U-Net through
+        ``UNet2DModel.from_pretrained``, safetensors; nothing is unpickled)."""
+        directory = Path(directory)
+        try:
+            doc = json.loads((directory / PRETRAINED_FILE).read_text())
+        except (OSError, ValueError) as err:
+            raise CheckpointError(f"cannot read prior folder {directory}: {err}") from None
+        if doc.get("format") != FORMAT or doc.get("version") != PRETRAINED_VERSION:
+            raise CheckpointError(f"{directory / PRETRAINED_FILE} is not a {FORMAT} v{PRETRAINED_VERSION} file")
+        prior = cls(config_from_dict(doc["config"]))
+        try:
+            unet = UNet2DModel.from_pretrained(directory, subfolder="unet", low_cpu_mem_usage=False)
+        except (OSError, ValueError, RuntimeError) as err:
+            raise CheckpointError(f"cannot read the U-Net of {directory}: {str(err).splitlines()[0][:200]}") from None
+        try:
+            prior.unet.load_state_dict(unet.state_dict())
+        except RuntimeError as err:
+            raise CheckpointError(f"{directory}: U-Net does not match its config: {str(err).splitlines()[0]}") from None
+        return prior.to(map_location), dict(doc.get("meta", {}))
 
     @classmethod
     def load(
@@ -230,20 +289,25 @@ class LatentPrior(nn.Module):
         expected_shape: Optional[Tuple[int, int, int]] = None,
         map_location: Union[str, torch.device] = "cpu",
     ) -> LatentPrior:
-        """Load for inference (eval mode, frozen). :class:`CheckpointError` if ``path`` is not a latent prior or was
-        trained on latents of a shape other than ``expected_shape``."""
-        data = read_weights(path, map_location)
-        config = config_from_dict(data["config"])
-        if expected_shape is not None and tuple(config.latent_shape) != tuple(expected_shape):
+        """Load for inference (eval mode, frozen) from a :meth:`save_pretrained` folder or a single-file weights dict
+        of an earlier version. :class:`CheckpointError` if ``path`` is not a latent prior or was trained on latents of
+        a shape other than ``expected_shape``."""
+        path = Path(path)
+        if path.is_dir():
+            prior, _ = cls.from_pretrained(path, map_location)
+        else:
+            data = read_weights(path, map_location)
+            prior = cls(config_from_dict(data["config"]))
+            try:
+                prior.load_state_dict(data["state_dict"])
+            except RuntimeError as err:
+                raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
+        shape = tuple(prior.config.latent_shape)
+        if expected_shape is not None and shape != tuple(expected_shape):
             raise CheckpointError(
-                f"{path} was trained on latents of shape {tuple(config.latent_shape)}, but the auto-decoder's latents "
+                f"{path} was trained on latents of shape {shape}, but the auto-decoder's latents "
                 f"have shape {tuple(expected_shape)}"
             )
-        prior = cls(config)
-        try:
-            prior.load_state_dict(data["state_dict"])
-        except RuntimeError as err:
-            raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
         return prior.requires_grad_(False).to(map_location).eval()
 
 
@@ -257,8 +321,10 @@ def fit_normalisation(config: LatentPriorConfig, latents: Tensor) -> LatentPrior
 def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> dict[str, Any]:
     """``torch.load(path, weights_only=True)`` of a latent-prior file, checked."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"prior checkpoint not found: {path}")
+    if not path.is_file():
+        raise CheckpointError(f"{path} is a folder without {PRETRAINED_FILE}: not a latent prior")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # pickle/zip errors of many types

@@ -2,7 +2,7 @@
 sample the posterior p(Z | y) of a held-out collection instance and render the samples at its evaluation views.
 
 ``CONFIG`` is the ``config.yml`` of a ``triplane-latent`` run, ``--prior`` a ``prob3d-train-latent-prior`` weights
-file (``final.pt``), ``--scene`` a held-out instance (``instance_00014`` or ``14``). Observation specs
+folder (``final``), ``--scene`` a held-out instance (``instance_00014`` or ``14``). Observation specs
 (:mod:`prob3d_plugins.posterior.observations`): ``views:k=3``, ``pixels:frac=0.01,views=2``, ``depth:n=200,views=2``,
 ``noisy:sigma=0.1,k=3``; each may set ``sigma=`` (the likelihood std; for ``noisy`` the noise level, with
 ``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.posterior.guidance`.
@@ -49,7 +49,7 @@ class Posterior:
     config: tyro.conf.Positional[Path]
     """``config.yml`` of the trained triplane-latent run."""
     prior: Path
-    """Latent prior weights (``prob3d-train-latent-prior`` ``final.pt``)."""
+    """Latent prior weights (``prob3d-train-latent-prior`` ``final`` folder, or an older single-file prior)."""
     scene: str
     """Held-out instance (folder name or instance number)."""
     observe: Annotated[List[str], tyro.conf.UseAppendAction] = field(default_factory=list)

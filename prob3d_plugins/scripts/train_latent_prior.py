@@ -2,8 +2,8 @@
 
 ``prob3d-train-latent-prior outputs/.../config.yml --out runs/prior --steps 3000`` writes into ``--out``:
 ``run.json`` (arguments, step, loss), ``latest.pt`` (model + optimizer + step, every ``--checkpoint-every`` steps,
-atomically), ``final.pt`` (weights only), ``samples.png`` (``--num-samples`` unconditional samples rendered by the
-auto-decoder at ``--num-views`` cameras of the collection: one row per sample) and ``samples.pt`` (their latents).
+atomically), ``final/`` (the trained prior in diffusers' format: ``unet/`` + ``scheduler/`` +
+``prob3d_latent_prior.json``), ``samples.png`` (``--num-samples`` unconditional samples rendered by the auto-decoder at ``--num-views`` cameras of the collection: one row per sample) and ``samples.pt`` (their latents).
 ``--resume`` continues from ``latest.pt``. The prior's latent shape and per-channel normalisation come from the run.
 
 Several processes: ``torchrun --nproc-per-node K -m prob3d_plugins.scripts.train_latent_prior CONFIG ...``
@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +42,7 @@ from prob3d_plugins.models.triplane_latent import render_latent
 from prob3d_plugins.posterior.autodecoder import AutoDecoder, AutoDecoderError, load_autodecoder
 
 TOOL = "prob3d-train-latent-prior"
-LATEST, FINAL, RUN_FILE = "latest.pt", "final.pt", "run.json"
+LATEST, FINAL, RUN_FILE = "latest.pt", "final", "run.json"
 
 
 class CLIError(Prob3dError, ValueError):
@@ -125,8 +126,10 @@ def _prepare_out(args: TrainLatentPrior) -> bool:
     if args.resume and (out / LATEST).is_file():
         return True
     if args.overwrite:
-        for name in (LATEST, FINAL, RUN_FILE, "samples.png", "samples.pt"):
+        for name in (LATEST, RUN_FILE, "samples.png", "samples.pt"):
             (out / name).unlink(missing_ok=True)
+        if (out / FINAL).is_dir():
+            shutil.rmtree(out / FINAL)
         return False
     raise CLIError(f"{out} is not empty; pass --resume to continue or --overwrite to start over")
 
