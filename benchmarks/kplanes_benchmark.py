@@ -231,7 +231,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     import torch
     from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 
-    import method_configs.kplanes  # noqa: F401  (applies prob3d_plugins.compat: offline LPIPS, CPU defaults)
+    import prob3d_plugins.method_configs.kplanes  # noqa: F401  (applies prob3d_plugins.compat: offline LPIPS, CPU defaults)
 
     torch.manual_seed(args.seed)
     data = Path(args.scene)
@@ -452,7 +452,7 @@ def cmd_throughput(args: argparse.Namespace, cache: Optional[dict[str, dict]] = 
     from nerfstudio.field_components.field_heads import FieldHeadNames
     from torch import nn
 
-    import method_configs.kplanes  # noqa: F401
+    import prob3d_plugins.method_configs.kplanes  # noqa: F401
     from prob3d_plugins.fields.kplanes_encoding import KPlanesEncoding
     from prob3d_plugins.fields.kplanes_field import KPlanesField
 

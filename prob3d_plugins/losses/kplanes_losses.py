@@ -9,7 +9,7 @@ runs over all planes a second time (so space planes count twice, and space-time 
 the nerfstudio plugin averages like us. To convert an original weight ``w`` to ours, multiply it by about
 ``num_planes x num_scales`` (the terms it summed): ~x36 for NeRF-synthetic settings (3 planes, 3 scales, counted
 twice, x4 for the two directions) and ~x72 for D-NeRF settings, as worked out in ``../shared/ANCHORS.md``; the
-per-method weights in ``method_configs/kplanes.py`` are already in our normalisation.
+per-method weights in ``prob3d_plugins/method_configs/kplanes.py`` are already in our normalisation.
 """
 
 from __future__ import annotations

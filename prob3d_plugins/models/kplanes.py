@@ -1,6 +1,6 @@
 """K-Planes model for nerfstudio (thesis ch. 5.2): k-planes field, k-planes proposal sampling, space/time regularisers.
 
-One model serves the static (tri-planes), dynamic (hex-planes) and appearance variants; ``method_configs/kplanes.py``
+One model serves the static (tri-planes), dynamic (hex-planes) and appearance variants; ``prob3d_plugins/method_configs/kplanes.py``
 holds the per-method settings. Pure torch on every device (tinycudann optional).
 """
 
