@@ -61,3 +61,13 @@ def test_wheel_holds_the_assets_and_the_installed_package_finds_them(tmp_path: P
     path = Path(found.stdout.strip())
     assert path.is_file() and path.resolve().is_relative_to(target.resolve())
     assert path.read_bytes() == (REPO / "data" / "cube_prior" / "cube_prior.pt").read_bytes()
+
+
+def test_saved_nerfbusters_config_records_no_install_path() -> None:
+    import yaml
+
+    from prob3d_plugins.method_configs.nerfbusters import nerfbusters_small_method
+
+    text = yaml.dump(nerfbusters_small_method.config)
+    assert "cube_prior.pt" not in text and str(REPO) not in text
+    assert nerfbusters_small_method.config.pipeline.model.prior_checkpoint is None  # the shipped prior, by name

@@ -30,6 +30,7 @@ from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
+from prob3d_plugins.assets import CUBE_PRIOR, data_root
 from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.geometry.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
 from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
@@ -43,8 +44,9 @@ from prob3d_plugins.losses.nerfbusters_losses import (
     visibility_loss,
 )
 
-DEFAULT_PRIOR = Path(__file__).resolve().parents[2] / "data" / "cube_prior" / "cube_prior.pt"
-"""The cube prior shipped in ``data/`` (made by ``prob3d-train-cube-prior``; see ``data/README.md``)."""
+DEFAULT_PRIOR = data_root() / CUBE_PRIOR
+"""Where the shipped cube prior is (``data/``, made by ``prob3d-train-cube-prior``; see ``data/README.md``). Configs
+keep ``prior_checkpoint=None`` for it, so a saved ``config.yml`` records no install path."""
 
 
 class PriorMissingError(Prob3dError, FileNotFoundError):
@@ -97,8 +99,9 @@ class NerfbustersModelConfig(NerfactoModelConfig):
     """EMA decay of the grid per update."""
     dsds_form: Literal["paper", "released"] = "paper"
     """DSDS as in the thesis (noised to t in [10, 50], w = tau = 0.01) or as released (t = 10, no noise, w = 0)."""
-    prior_checkpoint: Path = DEFAULT_PRIOR
-    """The cube prior (``prob3d-train-cube-prior`` output)."""
+    prior_checkpoint: Optional[Path] = None
+    """The cube prior (``prob3d-train-cube-prior`` output); None: the prior shipped with prob3d
+    (:mod:`prob3d_plugins.assets`), found wherever the package is installed."""
 
 
 class NerfbustersModel(NerfactoModel):
@@ -128,7 +131,8 @@ class NerfbustersModel(NerfactoModel):
         if not self._prior:
             from prob3d_plugins.diffusion.cube_prior import CubePrior
 
-            path = Path(self.config.prior_checkpoint)
+            given = self.config.prior_checkpoint
+            path = Path(given) if given is not None else data_root() / CUBE_PRIOR
             if not path.is_file():
                 raise PriorMissingError(
                     f"{path}: no cube prior; make one with `prob3d-train-cube-prior --out DIR` and pass "
