@@ -37,3 +37,61 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The `slow` marker: tests that run a nerfstudio Trainer, a subprocess or torchrun. The marker is put on at collection
+# from what the test and the fixtures it uses (transitively) call, so a new test is marked as soon as it does one of
+# these things. `pytest -m "not slow"` is the quick development loop; the README's test command runs everything.
+# ----------------------------------------------------------------------------------------------------------------------
+
+import inspect  # noqa: E402
+import re  # noqa: E402
+
+SLOW_CALLS = re.compile(
+    r"subprocess\.(run|Popen|check_call|check_output)|torch\.distributed\.run|torchrun|train_loop\(|"
+    r"\bTrainer\b|\.setup\(local_rank|trainer\.train\(|\btrainer\.setup\("
+)
+"""What makes a test slow: a nerfstudio Trainer (built, set up or run), a subprocess, torchrun."""
+
+
+def _source(func) -> str:
+    try:
+        return inspect.getsource(func)
+    except (OSError, TypeError):
+        return ""
+
+
+def _is_slow(item) -> bool:
+    seen: set = set()
+    todo = [getattr(item, "function", None)]
+    info = getattr(item, "_fixtureinfo", None)
+    defs = dict(info.name2fixturedefs) if info is not None else {}
+    for name in getattr(info, "names_closure", ()):
+        for fixturedef in defs.get(name, ()):
+            todo.append(fixturedef.func)
+    module = inspect.getmodule(getattr(item, "function", None))
+    while todo:
+        func = todo.pop()
+        if func is None or id(func) in seen:
+            continue
+        seen.add(id(func))
+        src = _source(func)
+        if SLOW_CALLS.search(src):
+            return True
+        # helpers of the test module that the function calls (e.g. `_run(...)` building a Trainer)
+        for called in re.findall(r"\b(_?[A-Za-z]\w*)\(", src):
+            helper = getattr(module, called, None)
+            if inspect.isfunction(helper) and inspect.getmodule(helper) is module:
+                todo.append(helper)
+    return False
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "slow: runs a nerfstudio Trainer, a subprocess or torchrun")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        if item.get_closest_marker("slow") is None and _is_slow(item):
+            item.add_marker(pytest.mark.slow)
