@@ -18,8 +18,8 @@ import torch.distributed as dist
 from nerfstudio.pipelines import base_pipeline
 from torch.nn.parallel import DistributedDataParallel
 
-from prob3d_plugins.method_configs import triplane_latent as tl
 from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
+from prob3d_plugins.method_configs import triplane_latent as tl
 
 
 def main(data: Path, out: Path) -> None:

@@ -15,9 +15,9 @@ import pytest
 import torch
 from nerfstudio.configs.method_configs import all_methods
 
-from prob3d_plugins.method_configs import triplane_latent as tl
 from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig, instance_names
 from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
+from prob3d_plugins.method_configs import triplane_latent as tl
 from prob3d_plugins.models.triplane_latent import TriplaneLatentModelConfig
 from prob3d_plugins.scripts.make_scene import main as make_scene
 from prob3d_plugins.scripts.posterior import main as posterior

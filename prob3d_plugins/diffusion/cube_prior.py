@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional, Type, Union
@@ -29,16 +28,12 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
 from prob3d_plugins.diffusion.unet3d import UNet3DConfig, unet_preset
-from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.files import CheckpointError, atomic_save
 
 FORMAT = "prob3d-cube-prior"
 """Value of the ``format`` key of every weights file."""
 VERSION = 1
 """Weights-file layout version."""
-
-
-class CheckpointError(Prob3dError, ValueError):
-    """A weights file that is missing, unreadable, or not a cube prior."""
 
 
 @dataclass
@@ -247,17 +242,3 @@ def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] 
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("state_dict"), dict):
         raise CheckpointError(f"{path} lacks its config or state_dict")
     return data
-
-
-def atomic_save(obj: Any, path: Union[str, Path]) -> Path:
-    """``torch.save`` to a temporary file next to ``path``, then rename it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
 from torch import Tensor, nn
 
-from prob3d_plugins.diffusion.cube_prior import CheckpointError
+from prob3d_plugins.files import CheckpointError
 
 FORMAT = "prob3d-latent-prior"
 """Value of the ``format`` key of every weights file."""

@@ -14,10 +14,10 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from prob3d_plugins.method_configs.kplanes import STATIC_LOSSES, _small
 from prob3d_plugins import compat
 from prob3d_plugins.datamanagers.foreground_masks import ForegroundMaskDataManagerConfig
 from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig
+from prob3d_plugins.method_configs.kplanes import STATIC_LOSSES, _small
 from prob3d_plugins.models.disentangled import DisentangledModelConfig
 
 compat.apply()

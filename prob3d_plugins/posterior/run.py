@@ -27,6 +27,7 @@ from prob3d_plugins.dataparsers.collection import InstanceViews, load_instance_v
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.evaluation import uncertainty as U
 from prob3d_plugins.fields.triplane_field import TriplaneDecoder
+from prob3d_plugins.files import save_png
 from prob3d_plugins.models.triplane_latent import LatentRenderer
 from prob3d_plugins.posterior.autodecoder import AutoDecoder
 from prob3d_plugins.posterior.guidance import (
@@ -279,7 +280,6 @@ def write_outputs(result: PosteriorResult, out: Path, rerun_path: Optional[Path]
     the values in ``std_<view>.npy``), ``metrics.json`` and optionally a rerun recording."""
     import json
 
-    from prob3d_plugins.scripts.train_latent_prior import save_png
 
     out.mkdir(parents=True, exist_ok=True)
     rgb, depth = result.renders["rgb"], result.renders["z_depth"]

@@ -27,9 +27,9 @@ import tyro
 
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import CollectionError
-from prob3d_plugins.diffusion.cube_prior import CheckpointError
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.files import CheckpointError
 from prob3d_plugins.posterior.autodecoder import AutoDecoderError, load_autodecoder
 from prob3d_plugins.posterior.guidance import GuidanceConfig
 from prob3d_plugins.posterior.observations import ObservationError, parse_observation

@@ -29,7 +29,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import CollectionError, load_instance_views
-from prob3d_plugins.diffusion.cube_prior import CheckpointError, atomic_save
 from prob3d_plugins.diffusion.latent_prior import (
     LatentPrior,
     config_to_dict,
@@ -38,6 +37,7 @@ from prob3d_plugins.diffusion.latent_prior import (
     read_weights,
 )
 from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.files import CheckpointError, atomic_save, save_png
 from prob3d_plugins.models.triplane_latent import render_latent
 from prob3d_plugins.posterior.autodecoder import AutoDecoder, AutoDecoderError, load_autodecoder
 
@@ -145,16 +145,6 @@ def render_samples(ad: AutoDecoder, latents: torch.Tensor, num_views: int) -> np
                    range(len(cams))]
             rows.append(torch.cat(row, dim=1))
     return torch.cat(rows, dim=0).clamp(0, 1).numpy()
-
-
-def save_png(path: Path, image: np.ndarray, upscale: int = 1) -> None:
-    """Write an ``[H, W, 3]`` or ``[H, W]`` float image in [0, 1] as PNG."""
-    from PIL import Image
-
-    data = np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
-    if upscale > 1:
-        data = data.repeat(upscale, axis=0).repeat(upscale, axis=1)
-    Image.fromarray(data).save(path)
 
 
 def train(args: TrainLatentPrior) -> dict:
