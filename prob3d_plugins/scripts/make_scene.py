@@ -6,13 +6,12 @@ Example: ``prob3d-make-scene static --out data/demo --resolution 64 --num-train 
 
 from __future__ import annotations
 
-import sys
 from typing import Optional, Sequence
 
 import tyro
 
-from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.generate import KINDS, SceneOptions, generate
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -20,22 +19,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     options: SceneOptions = tyro.extras.subcommand_cli_from_dict(
         dict(KINDS), args=argv, prog="prob3d-make-scene", description=__doc__
     )
-    try:
+
+    def work() -> None:
         stats = generate(options)
-    except SceneError as err:
-        print(f"prob3d-make-scene: error: {err}", file=sys.stderr)
-        return 2
-    if stats.skipped:
-        print(f"{stats.out} already holds this dataset; nothing to do")
-    else:
-        rate = stats.rays / max(stats.seconds, 1e-9)
-        print(f"wrote {stats.frames} frames to {stats.out} in {stats.seconds:.1f} s ({rate / 1e6:.2f} M rays/s)")
-    return 0
+        if stats.skipped:
+            print(f"{stats.out} already holds this dataset; nothing to do")
+        else:
+            rate = stats.rays / max(stats.seconds, 1e-9)
+            print(f"wrote {stats.frames} frames to {stats.out} in {stats.seconds:.1f} s ({rate / 1e6:.2f} M rays/s)")
+
+    return run_tool("prob3d-make-scene", work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ mean and best-of-N, AUSE, NLL, Spearman, mean std, seconds per sample, the basel
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, List, Literal, Optional, Sequence, Tuple
@@ -25,21 +24,14 @@ from typing import Annotated, Any, List, Literal, Optional, Sequence, Tuple
 import torch
 import tyro
 
-from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.collection import CollectionError
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
-from prob3d_plugins.errors import Prob3dError
-from prob3d_plugins.files import CheckpointError
-from prob3d_plugins.posterior.autodecoder import AutoDecoderError, load_autodecoder
+from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.guidance import GuidanceConfig
-from prob3d_plugins.posterior.observations import ObservationError, parse_observation
+from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write_outputs
+from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
 
 TOOL = "prob3d-posterior"
-
-
-class CLIError(Prob3dError, ValueError):
-    """Bad command-line input; printed as a one-line error (exit status 2)."""
 
 
 @dataclass
@@ -146,25 +138,21 @@ def run(args: Posterior) -> dict:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse, run, print a summary; returns the exit status (2 on bad input)."""
-    compat.apply()
     args = tyro.cli(Posterior, args=argv, prog=TOOL, description=__doc__)
-    try:
+
+    def work() -> None:
         doc = run(args)
-    except (CLIError, ObservationError, CollectionError, CheckpointError, AutoDecoderError) as err:
-        print(f"{TOOL}: error: {err}", file=sys.stderr)
-        return 2
-    post = doc["posterior"]
-    keys = ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "seconds_per_sample")
-    summary = {k: round(post[k], 4) for k in keys if k in post}
-    summary.update({f"{b}_psnr": round(m["psnr_mean"], 3) for b, m in doc["baselines"].items()})
-    print(json.dumps(summary))
-    print(f"wrote {args.out}")
-    return 0
+        post = doc["posterior"]
+        keys = ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "seconds_per_sample")
+        summary = {k: round(post[k], 4) for k in keys if k in post}
+        summary.update({f"{b}_psnr": round(m["psnr_mean"], 3) for b, m in doc["baselines"].items()})
+        print(json.dumps(summary))
+        print(f"wrote {args.out}")
+
+    return run_tool(TOOL, work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":

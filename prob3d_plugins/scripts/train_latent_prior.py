@@ -17,7 +17,6 @@ import hashlib
 import json
 import os
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional, Sequence
@@ -27,8 +26,7 @@ import torch
 import tyro
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.collection import CollectionError, load_instance_views
+from prob3d_plugins.dataparsers.collection import load_instance_views
 from prob3d_plugins.diffusion.latent_prior import (
     LatentPrior,
     config_to_dict,
@@ -36,17 +34,13 @@ from prob3d_plugins.diffusion.latent_prior import (
     prior_preset,
     read_weights,
 )
-from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.files import CheckpointError, atomic_save, save_png
 from prob3d_plugins.models.triplane_latent import render_latent
-from prob3d_plugins.posterior.autodecoder import AutoDecoder, AutoDecoderError, load_autodecoder
+from prob3d_plugins.posterior.autodecoder import AutoDecoder, load_autodecoder
+from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
 
 TOOL = "prob3d-train-latent-prior"
 LATEST, FINAL, RUN_FILE = "latest.pt", "final", "run.json"
-
-
-class CLIError(Prob3dError, ValueError):
-    """Bad command-line input; printed as a one-line error (exit status 2)."""
 
 
 @dataclass
@@ -225,22 +219,18 @@ def train(args: TrainLatentPrior) -> dict:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments and train; returns the exit status (2 on bad input)."""
-    compat.apply()
     args = tyro.cli(TrainLatentPrior, args=argv, prog=TOOL, description=__doc__)
-    try:
+
+    def work() -> None:
         record = train(args)
         if record:
             print(f"{args.out}: step {record['step']}, loss {record['loss']:.4f} on {record['num_latents']} latents "
                   f"of shape {tuple(record['latent_shape'])}")
-    except (CLIError, CheckpointError, AutoDecoderError, CollectionError) as err:
-        print(f"{TOOL}: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+
+    return run_tool(TOOL, work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":
