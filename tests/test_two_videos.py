@@ -1,4 +1,5 @@
-"""prob3d-process-two-videos: frame extraction, naming and splitting on small videos written by opencv."""
+"""prob3d-process-two-videos: frame extraction (PyAV's bundled ffmpeg), naming and splitting on small videos written
+by opencv."""
 
 from __future__ import annotations
 
@@ -34,12 +35,12 @@ def test_extract_picks_evenly_and_blur_aware_avoids_blurred_frames(tmp_path):
     assert count_frames(video) == 20
     out = tmp_path / "plain"
     out.mkdir()
-    picks = extract_frames(video, out, "frame_", 4)
+    picks = extract_frames(video, out, "frame_", 4, selection="uniform")
     assert [p["file"] for p in picks] == [f"frame_{k:05d}.png" for k in range(1, 5)]
     assert [p["video_frame"] for p in picks] == [2, 7, 12, 17]  # middles of [0,5) [5,10) [10,15) [15,20)
     sharp = tmp_path / "sharp"
     sharp.mkdir()
-    picks = extract_frames(video, sharp, "frame_", 4, blur_aware=True)
+    picks = extract_frames(video, sharp, "frame_", 4, selection="sharpest")
     assert all(p["video_frame"] not in (1, 2, 6, 7, 11, 12, 16, 17) for p in picks)
     assert all(5 * k <= p["video_frame"] < 5 * (k + 1) for k, p in enumerate(picks))
     # a target above the frame count gives every frame once
@@ -52,14 +53,14 @@ def test_cli_names_frames_per_layout_and_refuses_to_overwrite(tmp_path, capsys):
     train = _write_video(tmp_path / "train.avi", 12)
     evalv = _write_video(tmp_path / "eval.avi", 9)
     out = tmp_path / "scene"
-    argv = [str(train), str(evalv), "--out", str(out), "--num-frames-target", "6", "--colmap", "skip"]
+    argv = [str(train), str(evalv), "--out", str(out), "--num-frames-target", "6", "--poses", "none"]
     assert process(argv) == 0
     names = sorted(p.name for p in (out / "images").iterdir())
     assert names[:3] == ["frame_00001.png", "frame_00002.png", "frame_00003.png"]
     videos = [video_index(n) for n in names]
     assert videos.count(0) == 6 and videos.count(1) == 3  # eval target defaults to half
     manifest = json.loads((out / "prob3d_two_videos.json").read_text())
-    assert manifest["colmap"] is None and manifest["videos"]["1"]["prefix"] == "frame_1_"
+    assert manifest["poses"] is None and manifest["videos"]["1"]["prefix"] == "frame_1_"
     first = (out / "images" / "frame_00001.png").read_bytes()
     assert process(argv) == 2
     assert "already exists" in capsys.readouterr().err
@@ -72,9 +73,9 @@ def test_unreadable_video_gives_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "broken.mp4"
     bad.write_text("not a video")
     good = _write_video(tmp_path / "good.avi", 4)
-    assert process([str(bad), str(good), "--out", str(tmp_path / "o"), "--colmap", "skip"]) == 2
+    assert process([str(bad), str(good), "--out", str(tmp_path / "o"), "--poses", "none"]) == 2
     err = capsys.readouterr().err
-    assert "broken.mp4: opencv cannot open this video" in err and err.count("\n") == 1
+    assert "broken.mp4: ffmpeg cannot read this file as a video" in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
     assert process([str(tmp_path / "nope.mp4"), str(good), "--out", str(tmp_path / "o")]) == 2
     assert "nope.mp4: not found" in capsys.readouterr().err

@@ -159,7 +159,64 @@ class CollectionOptions(SceneOptions):
         )
 
 
-AnyOptions = Union[StaticOptions, DynamicOptions, AppearanceOptions, ObjectRemovalOptions, CollectionOptions]
+@dataclass
+class TwoVideosOptions(SceneOptions):
+    """Two hand-held style .mp4 videos of a textured scene along two different paths (``train.mp4``, ``eval.mp4``),
+    with camera shake, motion blur and exposure drift, and the exact camera, depth and normals of every frame in
+    ``truth/`` (not read by the real-capture path; used to score it). See :mod:`prob3d_plugins.scenes.two_videos`."""
+
+    num_train: int = 120
+    """Frames of the training video (``train.mp4``)."""
+    num_eval: int = 90
+    """Frames of the evaluation video (``eval.mp4``)."""
+    fps: float = 30.0
+    """Frame rate of both videos."""
+    shake: float = 1.0
+    """Camera shake scale (slow sway plus hand tremor; 0 = smooth paths)."""
+    motion_blur: float = 0.5
+    """Shutter open for this fraction of the frame interval (0 = no motion blur)."""
+    blur_samples: int = 5
+    """Renders averaged per blurred frame."""
+    exposure: float = 0.5
+    """Auto-exposure drift amplitude in stops (0 = constant exposure)."""
+
+    kind = "two-videos"
+
+    def validate(self) -> None:
+        super().validate()
+        if self.resolution % 2:
+            raise SceneError(f"--resolution must be even for H.264 video, got {self.resolution}")
+        if not 0.0 <= self.motion_blur <= 1.0:
+            raise SceneError(f"--motion-blur must be in [0, 1], got {self.motion_blur}")
+        if not 1 <= self.blur_samples <= 64:
+            raise SceneError(f"--blur-samples must be in [1, 64], got {self.blur_samples}")
+        if self.fps <= 0:
+            raise SceneError(f"--fps must be positive, got {self.fps}")
+
+    def write(self, manifest: dict) -> WriteStats:
+        """Render and write the videos and their truth (see :func:`prob3d_plugins.scenes.two_videos.write_scene`)."""
+        from prob3d_plugins.scenes import two_videos
+
+        effects = two_videos.CaptureEffects(self.shake, self.motion_blur, self.blur_samples, self.exposure)
+        return two_videos.write_scene(
+            Path(self.out),
+            manifest,
+            self.mesh,
+            self.resolution,
+            self.num_train,
+            self.num_eval,
+            self.fov,
+            self.seed,
+            self.fps,
+            effects,
+            overwrite=self.overwrite,
+            progress=self.progress,
+        )
+
+
+AnyOptions = Union[
+    StaticOptions, DynamicOptions, AppearanceOptions, ObjectRemovalOptions, CollectionOptions, TwoVideosOptions
+]
 
 KINDS: dict[str, type[SceneOptions]] = {
     "static": StaticOptions,
@@ -167,6 +224,7 @@ KINDS: dict[str, type[SceneOptions]] = {
     "appearance": AppearanceOptions,
     "object-removal": ObjectRemovalOptions,
     "collection": CollectionOptions,
+    "two-videos": TwoVideosOptions,
 }
 
 
@@ -177,6 +235,8 @@ def generate(options: SceneOptions) -> WriteStats:
     out = Path(options.out)
     if check_output(out, manifest, options.overwrite):  # cheap exit before loading meshes
         return WriteStats(out, 0, 0, 0.0, skipped=True)
+    if isinstance(options, TwoVideosOptions):  # videos + truth: its own writer
+        return options.write(manifest)
     specs = options.specs()
     extra = None
     if isinstance(options, CollectionOptions):
