@@ -52,7 +52,8 @@ class CaptureEffects:
     blur_samples: int = 5
     """Renders averaged per blurred frame."""
     exposure: float = 0.5
-    """Amplitude of the auto-exposure drift in stops (0 = constant exposure)."""
+    """Amplitude of the auto-exposure drift in stops (gain = 2^(exposure * tanh(slow wave)), so never beyond
+    +-exposure stops; 0 = constant exposure)."""
 
 
 # --- textures ------------------------------------------------------------------------------------------------------
@@ -97,7 +98,8 @@ def textured_plane(
 
 
 def textured_room(rng: np.random.Generator) -> list[SceneObject]:
-    """Floor and two back walls with noise textures, and the static scenes' three props."""
+    """Floor and two back walls with noise textures (the floor reaching past the open sides), and the static scenes'
+    three props."""
     floor_tex = noise_texture(rng, 256, np.array([0.82, 0.78, 0.7]), np.array([0.25, 0.3, 0.4]))
     wall_tex = noise_texture(rng, 256, np.array([0.78, 0.72, 0.6]), np.array([0.15, 0.42, 0.5]))
     size = 2 * ROOM_HALF
@@ -107,7 +109,8 @@ def textured_room(rng: np.random.Generator) -> list[SceneObject]:
     wall_x = similarity(yaw=np.pi / 2, axis=(0.0, 0.0, 1.0)) @ upright
     wall_x[:3, 3] = (-ROOM_HALF, 0.0, 0.8)
     objects = [
-        textured_plane("floor", size, size, floor_tex, 1.1, np.eye(4)),
+        # the floor runs on past the open sides (+x, +y), so that views towards them still see texture
+        textured_plane("floor", size + 3.0, size + 3.0, floor_tex, 1.1, similarity((1.5, 1.5, 0.0))),
         textured_plane("wall_x", size, 1.6, wall_tex, 1.1, wall_x),
         textured_plane("wall_y", size, 1.6, wall_tex, 1.1, wall_y),
     ]
@@ -195,9 +198,9 @@ class VideoPath:
 
 def two_paths(rng: np.random.Generator, durations: tuple[float, float], shake: float) -> tuple[VideoPath, VideoPath]:
     """The training capture (a partial low arc, the static scenes' path) and a different evaluation capture (higher,
-    closer, ending on the far side); the two overlap over azimuths 70..120 degrees."""
+    closer, ending on the far side); the two overlap over azimuths 50..120 degrees."""
     paths = []
-    specs = (((-20.0, 120.0), 22.0, 3.0), ((70.0, 230.0), 40.0, 2.2))
+    specs = (((-20.0, 120.0), 22.0, 3.0), ((50.0, 200.0), 40.0, 2.2))
     for (az, el, radius), duration in zip(specs, durations, strict=True):
         paths.append(
             VideoPath(az, el, radius, duration, _wave(rng, 6, (0.08, 0.4)), _wave(rng, 4, (4.0, 9.0)), shake=shake)
@@ -235,7 +238,9 @@ def video_frames(
         shutter = [make_camera(path.c2w(mid + o), resolution, fov) for o in offsets]
         frames.append(
             VideoFrame(
-                make_camera(path.c2w(mid), resolution, fov), shutter, float(2.0 ** (effects.exposure * gain(mid)[0]))
+                make_camera(path.c2w(mid), resolution, fov),
+                shutter,
+                float(2.0 ** (effects.exposure * np.tanh(gain(mid)[0]))),
             )
         )
     return frames

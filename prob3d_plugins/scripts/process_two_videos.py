@@ -302,18 +302,18 @@ def choose_model(models: dict, totals: Sequence[int], min_fraction: float) -> tu
     counts = {k: registered_per_video(m, len(totals)) for k, m in models.items()}
     best = max(counts, key=lambda k: (min(counts[k]) > 0, sum(counts[k])))
     got = counts[best]
-    if got[1] == 0:
-        other = [k for k, c in counts.items() if c[1] > 0]
-        if other:
+    if 0 in got[:2]:
+        missing = got.index(0)
+        if any(c[missing] > 0 for k, c in counts.items() if k != best):
             raise TwoVideoDataError(
                 f"the two videos ended up in separate reconstructions ({len(models)} models; the largest holds "
-                f"{got[0]} training and 0 evaluation frames): their views do not overlap enough ({hint})"
+                f"{got[0]} training and {got[1]} evaluation frames): their views do not overlap enough ({hint})"
             )
-        raise TwoVideoDataError(
-            f"no frame of the evaluation video registered ({got[0]}/{totals[0]} training frames did; {hint}, or "
-            "film the evaluation video over the same scene)"
-        )
-    if got[0] == 0:
+        if missing == 1:
+            raise TwoVideoDataError(
+                f"no frame of the evaluation video registered ({got[0]}/{totals[0]} training frames did; {hint}, or "
+                "film the evaluation video over the same scene)"
+            )
         raise TwoVideoDataError(f"no frame of the training video registered ({hint})")
     for k, (n, total) in enumerate(zip(got, totals, strict=True)):
         if n < min_fraction * total:
