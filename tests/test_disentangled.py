@@ -69,15 +69,8 @@ def trained(tmp_path_factory, one_torch_thread):
     model = trainer.pipeline.model
     model.eval()
     cams = trainer.pipeline.datamanager.train_dataset.cameras
-    return {
-        "scene": scene,
-        "root": root,
-        "trainer": trainer,
-        "model": model,
-        "cams": cams,
-        "first": first,
-        "config": config.get_base_dir() / "config.yml",
-    }
+    return {"scene": scene, "root": root, "trainer": trainer, "model": model, "cams": cams, "first": first,
+            "config": config.get_base_dir() / "config.yml"}
 
 
 def _rays(model, cams, n: int = 256, seed: int = 0):
@@ -226,9 +219,8 @@ def test_identity_transform_is_a_no_op_and_translation_moves_the_depth():
     torch.testing.assert_close(ident.frustums.get_positions(), samples.frustums.get_positions())
     shift = 0.3
     moved = transform_ray_samples(samples, Similarity.from_params(translation=(0.0, 0.0, shift)))
-    torch.testing.assert_close(
-        moved.frustums.get_positions() + torch.tensor([0.0, 0.0, shift]), samples.frustums.get_positions()
-    )
+    torch.testing.assert_close(moved.frustums.get_positions() + torch.tensor([0.0, 0.0, shift]),
+                               samples.frustums.get_positions())
 
     def fg_depth(s: RaySamples) -> torch.Tensor:
         fg = foreground_volume(_sphere_and_wall(s), _sphere_and_wall(s, with_sphere=False))
@@ -322,7 +314,8 @@ def test_semantic_editing_runs_a_step_with_the_tiny_encoder(trained):
     from prob3d_plugins.manipulation.tasks import semantic
 
     encoder = tiny_clip()
-    result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16, progress=False)
+    result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16,
+                      progress=False)
     assert len(result.losses) == 2 and all(np.isfinite(result.losses))
     img = torch.rand(1, 3, 16, 16)
     terms = semantic_loss(img, img, torch.zeros(1, 1, 16, 16), encoder.encode_image, encoder.encode_text(["x"]))
@@ -399,14 +392,8 @@ def test_inpainting_and_reprojection_consistency(tmp_path):
 
 def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_path):
     config = _config(
-        "disentangled-nerf",
-        trained["scene"],
-        tmp_path,
-        3,
-        hash_log2_size=14,
-        hash_max_res=256,
-        num_proposal_samples=(32, 16),
-        num_samples=16,
+        "disentangled-nerf", trained["scene"], tmp_path, 3, hash_log2_size=14, hash_max_res=256,
+        num_proposal_samples=(32, 16), num_samples=16,
     )
     assert config.pipeline.model.field_type == "nerfacto"
     trainer = config.setup(local_rank=0, world_size=1)

@@ -81,19 +81,11 @@ def test_zero_guidance_reproduces_the_unconditional_sampler_exactly():
     obs = _observation(renderer, 0.5 * torch.randn(SHAPE))
     plain = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3))
     again = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3))
-    guided = prior.sample(
-        2,
-        steps=4,
-        generator=torch.Generator().manual_seed(3),
-        guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=0.0)),
-    )
+    guided = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3),
+                          guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=0.0)))
     assert torch.equal(plain, again) and torch.equal(plain, guided)
-    moved = prior.sample(
-        2,
-        steps=4,
-        generator=torch.Generator().manual_seed(3),
-        guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0)),
-    )
+    moved = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3),
+                         guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0)))
     assert not torch.equal(plain, moved)
 
 
@@ -109,14 +101,12 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
 
     base = error_of(prior(x_t, t))
     probe = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e4, grad_through_unet=through_unet))(
-        prior, x_t, t, 0
-    )
+        prior, x_t, t, 0)
     delta = (prior.predict_x0(x_t, t, probe) - prior.predict_x0(x_t, t, prior(x_t, t))).abs().max()
     assert float(delta) > 0
     scale = 1e4 * 0.02 / float(delta)  # a step of at most 0.02 in x0
     guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=scale, grad_through_unet=through_unet))(
-        prior, x_t, t, 0
-    )
+        prior, x_t, t, 0)
     assert error_of(guided) < base
 
 
@@ -202,10 +192,8 @@ def test_ause_is_zero_for_an_oracle_and_positive_for_random():
     ("text", "expected"),
     [
         ("views:k=3", ObservationSpec("views", views=3, sigma=0.05, text="views:k=3")),
-        (
-            "pixels:frac=0.01,views=2,sigma=0.1",
-            ObservationSpec("pixels", views=2, frac=0.01, sigma=0.1, text="pixels:frac=0.01,views=2,sigma=0.1"),
-        ),
+        ("pixels:frac=0.01,views=2,sigma=0.1", ObservationSpec("pixels", views=2, frac=0.01, sigma=0.1,
+                                                                text="pixels:frac=0.01,views=2,sigma=0.1")),
         ("depth:n=200", ObservationSpec("depth", views=1, n=200, sigma=0.02, text="depth:n=200")),
         ("noisy:sigma=0.1,k=3", ObservationSpec("noisy", views=3, noise=0.1, sigma=0.1, text="noisy:sigma=0.1,k=3")),
     ],
