@@ -81,3 +81,13 @@ def test_unreadable_video_gives_a_clear_error(tmp_path, capsys):
     assert "nope.mp4: not found" in capsys.readouterr().err
     with pytest.raises(ValueError, match="at least 1"):
         extract_frames(good, tmp_path, "frame_", 0)
+
+
+def test_colmap_binary_option_fails_clearly_when_colmap_is_not_on_path(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))  # nothing on PATH
+    good = _write_video(tmp_path / "good.avi", 4)
+    out = tmp_path / "o"
+    assert process([str(good), str(good), "--out", str(out), "--poses", "colmap"]) == 2
+    err = capsys.readouterr().err
+    assert "colmap: not on PATH (use the default --poses pycolmap" in err and err.count("\n") == 1
+    assert not out.exists() and not list(tmp_path.glob(".o_*"))

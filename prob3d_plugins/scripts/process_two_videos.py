@@ -266,13 +266,10 @@ def _estimate_colmap_binary(args: ProcessTwoVideosArgs, root: Path, work: Path) 
     from nerfstudio.process_data.colmap_utils import run_colmap
     from nerfstudio.process_data.process_data_utils import CameraModel
 
-    if shutil.which(args.colmap_cmd) is None:
-        raise TwoVideoDataError(f"{args.colmap_cmd}: not on PATH (use the default --poses pycolmap, or install COLMAP)")
-    model = {"OPENCV": CameraModel.OPENCV, "SIMPLE_RADIAL": CameraModel.SIMPLE_RADIAL, "RADIAL": CameraModel.RADIAL}
     run_colmap(
         image_dir=root / "images",
         colmap_dir=work,
-        camera_model=model.get(args.camera_model, CameraModel.OPENCV),
+        camera_model=CameraModel[args.camera_model],
         gpu=args.gpu,
         matching_method="exhaustive",
         colmap_cmd=args.colmap_cmd,
@@ -346,6 +343,16 @@ def run(args: ProcessTwoVideosArgs) -> dict:
         raise TwoVideoDataError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
     if not 0.0 <= args.min_registered_fraction <= 1.0:
         raise TwoVideoDataError(f"--min-registered-fraction must be in [0, 1], got {args.min_registered_fraction}")
+    if args.poses == "colmap":
+        from nerfstudio.process_data.process_data_utils import CameraModel
+
+        if shutil.which(args.colmap_cmd) is None:
+            raise TwoVideoDataError(
+                f"{args.colmap_cmd}: not on PATH (use the default --poses pycolmap, or install COLMAP)"
+            )
+        if args.camera_model not in CameraModel.__members__:
+            supported = ", ".join(m for m in CameraModel.__members__ if m in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"))
+            raise TwoVideoDataError(f"--poses colmap (nerfstudio's run_colmap) supports --camera-model {supported}")
     for video in (args.train_video, args.eval_video):
         next(iter(_frames(video)), None)  # fail early, before any work, on a file that does not open
     eval_target = args.eval_num_frames_target or max(1, args.num_frames_target // 2)
