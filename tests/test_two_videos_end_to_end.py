@@ -1,4 +1,4 @@
-"""END-TO-END (slow, about two minutes on a 2-core CPU): the README's real-capture recipe, run as written.
+"""END-TO-END (slow: 4 min on the shared 2-core CPU, up to 12 min when it is busy): the README's real-capture recipe, run as written.
 
 Two tiny hand-held .mp4 videos (96 px, 36 + 24 frames) -> poses for both in one pycolmap reconstruction ->
 a pseudo-GT model on both videos -> prob3d-pseudo-gt -> kplanes-small on the training video -> ns-eval and
