@@ -181,6 +181,10 @@ def test_failures_are_one_line_and_leave_no_dataset(scene, tmp_path, capsys):
         "too few frames registered: ",
         "--min-registered-fraction",
         "1.0",
+        "--matching",
+        "sequential",
+        "--cross-video-stride",
+        "2",
     )
     # an evaluation video that shows nothing
     check(good_train, _write(tmp_path / "eval_blank.mp4", blank * 2), "no frame of the evaluation video registered")
