@@ -1,0 +1,180 @@
+"""Post-hoc Laplace over the perturbation grid: closed forms, the per-ray Jacobian trick against brute force, and
+higher uncertainty where no training camera looked (on the shipped demo scene)."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from prob3d_plugins.uncertainty.laplace import (
+    diagonal_ggn,
+    heldout_log_likelihood,
+    linearised_variance,
+    posterior_variance,
+    select_prior_precision,
+)
+from prob3d_plugins.uncertainty.perturbation_grid import GridGeometry
+
+DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
+
+
+def test_diagonal_laplace_of_a_linear_gaussian_model_is_the_closed_form_posterior():
+    """y = X theta + N(0, s^2), theta ~ N(0, 1/lam): the exact posterior covariance is (X^T X / s^2 + lam I)^-1; with
+    orthogonal columns it is diagonal, so the diagonal GGN Laplace must reproduce it, and its linearised predictive
+    variance x^T Sigma x for a new input."""
+    g = torch.Generator().manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(40, 5, generator=g, dtype=torch.float64))
+    x = q * torch.tensor([1.0, 2.0, 0.5, 3.0, 0.1], dtype=torch.float64)  # orthogonal columns, different norms
+    s2, lam = 0.3, 2.5
+    exact = torch.linalg.inv(x.T @ x / s2 + lam * torch.eye(5, dtype=torch.float64))
+    # the Jacobian of every output (a ray) wrt every parameter is X itself: write it in sparse (ray, param) form
+    rays, params = torch.meshgrid(torch.arange(40), torch.arange(5), indexing="ij")
+    values = x.reshape(-1, 1)
+    h = diagonal_ggn(values, params.reshape(-1), 5, s2)
+    var = posterior_variance(h, lam)
+    torch.testing.assert_close(var, torch.diagonal(exact))
+    assert torch.allclose(exact - torch.diag(torch.diagonal(exact)), torch.zeros(5, 5, dtype=torch.float64), atol=1e-12)
+    x_new = torch.randn(3, 5, generator=g, dtype=torch.float64)
+    r2, p2 = torch.meshgrid(torch.arange(3), torch.arange(5), indexing="ij")
+    pred = linearised_variance(x_new.reshape(-1, 1), r2.reshape(-1), p2.reshape(-1), var, 3)[:, 0]
+    torch.testing.assert_close(pred, torch.einsum("ni,ij,nj->n", x_new, exact, x_new))
+
+
+def test_one_parameter_laplace_variance_and_heldout_choice():
+    """One parameter: var = 1 / (sum a_r^2 / s^2 + lam); the held-out choice picks the lam whose predictive variance
+    matches the held-out residuals' spread (here residuals drawn with a known model variance)."""
+    a = torch.tensor([[0.5], [1.5], [-2.0]], dtype=torch.float64)
+    h = diagonal_ggn(a, torch.zeros(3, dtype=torch.long), 1, noise_var=0.1)
+    assert float(posterior_variance(h, 4.0)[0]) == pytest.approx(1.0 / ((0.25 + 2.25 + 4.0) / 0.1 + 4.0))
+    # held-out rays with unit Jacobian on the parameter: predictive var = 1 / (h + lam) + s^2
+    n = 4000
+    target_var = 0.05
+    lam_true = 1.0 / target_var - float(h[0])
+    res = torch.randn(n, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * (target_var + 0.1) ** 0.5
+    vals = torch.ones(n, 3, dtype=torch.float64)
+    cands = [lam_true / 10, lam_true, lam_true * 10]
+    best, scores = select_prior_precision(cands, h, vals, torch.arange(n), torch.zeros(n, dtype=torch.long), res, 0.1)
+    assert best == lam_true and scores[1] > max(scores[0], scores[2])
+    assert heldout_log_likelihood(res, torch.full((n, 3), target_var, dtype=torch.float64), 0.1) == pytest.approx(
+        scores[1]
+    )
+
+
+def test_grid_corners_are_trilinear_weights():
+    geo = GridGeometry(resolution=4, aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    pts = torch.rand(50, 3) * 2.4 - 1.2  # some outside: clamped onto the border
+    idx, w = geo.corners(pts)
+    torch.testing.assert_close(w.sum(-1), torch.ones(50))
+    # a linear function of the vertex coordinates is reproduced exactly inside the box
+    r = geo.resolution
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(r + 1.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    coords = ijk / r * 2 - 1
+    f = coords @ torch.tensor([0.3, -1.0, 2.0])
+    inside = (pts.abs() <= 1).all(-1)
+    torch.testing.assert_close(geo.interpolate(f, pts)[inside], (pts @ torch.tensor([0.3, -1.0, 2.0]))[inside])
+
+
+# ---- on a trained K-Planes run of the demo scene --------------------------------------------------------------------
+
+
+def _train_kplanes(out: Path, iterations: int) -> Path:
+    from nerfstudio.configs.method_configs import all_methods
+
+    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+
+    config = copy.deepcopy(all_methods["kplanes-small"])
+    dm = config.pipeline.datamanager
+    dm.dataparser, dm.data = NerfbustersDataParserConfig(), DEMO
+    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 512
+    config.max_num_iterations = iterations
+    config.steps_per_save = iterations
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    config.output_dir = out
+    config.experiment_name = "demo"
+    config.set_timestamp()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    config.save_config()
+    return config.get_base_dir() / "config.yml"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, one_torch_thread):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    root = tmp_path_factory.mktemp("laplace_run")
+    config_path = _train_kplanes(root, iterations=100)
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    return config_path, pipeline
+
+
+def test_per_ray_jacobian_equals_brute_force_jacobian_wrt_the_grid(trained):
+    """Bayes' Rays' trick (zero leaves per sample, one backward per output, scatter within rays) must give the
+    same Jacobian as autograd wrt real grid parameters theta (offsets = trilinear(theta) at every sample)."""
+    from prob3d_plugins.uncertainty.jacobians import SamplePerturbation, ray_jacobians
+
+    _, pipeline = trained
+    model = pipeline.model
+    model.eval()
+    geo = GridGeometry(resolution=3, aabb=model.scene_box.aabb.float())
+    ray_bundle, _ = pipeline.datamanager.next_train(0)
+    rays = ray_bundle[:6]
+    jac = ray_jacobians(model, rays, geo)
+    sparse = torch.zeros(6, geo.num_vertices * 3, 4, dtype=torch.float64)
+    sparse[jac.ray_index, jac.param_index] = jac.values
+    theta = torch.zeros(geo.num_vertices, 3, requires_grad=True)
+    with SamplePerturbation(model, offsets_fn=lambda p: geo.interpolate(theta, p)) as pert:
+        out = model(rays)
+    from prob3d_plugins.uncertainty.jacobians import expected_depth
+
+    depth = expected_depth(pert.calls[0][0])[0]
+    targets = [out["rgb"][:, 0], out["rgb"][:, 1], out["rgb"][:, 2], depth]
+    for q, t in enumerate(targets):
+        for r in range(6):
+            (g,) = torch.autograd.grad(t[r], theta, retain_graph=True)
+            torch.testing.assert_close(sparse[r, :, q], g.reshape(-1).double(), rtol=1e-4, atol=1e-7)
+    assert sparse[..., :3].abs().sum() > 0 and sparse[..., 3].abs().sum() > 0
+
+
+def test_unseen_regions_get_higher_std_than_regions_every_camera_saw(trained, demo_protocol):
+    """On the demo scene's evaluation views (the far side of the object, partly unseen by the training arc), surface
+    points no training camera saw get a higher spatial std, and their pixels a higher rendered depth std, than
+    points that every training camera saw."""
+    from prob3d_plugins.uncertainty.posterior import fit_laplace
+    from prob3d_plugins.uncertainty.render import render_uncertainty
+
+    _, pipeline = trained
+    evaluator, _ = demo_protocol
+    posterior = fit_laplace(pipeline, resolution=16, num_batches=8, prior_precision=100.0)
+    n_train = len(evaluator.training_cameras.w2c)
+    pts_seen, pts_unseen, std_seen, std_unseen, masks = [], [], [], [], []
+    dataset = pipeline.datamanager.eval_dataset
+    for i in range(len(dataset)):
+        gt = evaluator.ground_truth(i)
+        points = gt["origins"] + gt["directions"] * gt["depth"]
+        vis = gt["visibility"]
+        surface = gt["depth"][..., 0] > 0
+        seen, unseen = surface & (vis >= n_train), surface & (vis == 0)
+        pts_seen.append(points[seen])
+        pts_unseen.append(points[unseen])
+        masks.append((int(unseen.sum()), i, seen, unseen))
+    for _, i, seen, unseen in sorted(masks, key=lambda m: -m[0])[:2]:  # the two views with most unseen surface
+        out = render_uncertainty(pipeline.model, dataset.cameras[i : i + 1], posterior)
+        std_seen.append(out["depth_std"][..., 0][seen])
+        std_unseen.append(out["depth_std"][..., 0][unseen])
+    seen, unseen = torch.cat(pts_seen), torch.cat(pts_unseen)
+    assert len(seen) > 50 and len(unseen) > 50
+    s_seen = posterior.spatial_std(seen, relative=True)
+    s_unseen = posterior.spatial_std(unseen, relative=True)
+    assert float(s_unseen.median()) > float(s_seen.median())
+    d_seen, d_unseen = torch.cat(std_seen), torch.cat(std_unseen)
+    assert len(d_seen) > 20 and len(d_unseen) > 20
+    assert float(d_unseen.mean()) > float(d_seen.mean())
+    assert np.isfinite(posterior.noise_var) and posterior.num_rays == 8 * 512
