@@ -178,3 +178,52 @@ def test_unseen_regions_get_higher_std_than_regions_every_camera_saw(trained, de
     assert len(d_seen) > 20 and len(d_unseen) > 20
     assert float(d_unseen.mean()) > float(d_seen.mean())
     assert np.isfinite(posterior.noise_var) and posterior.num_rays == 8 * 512
+
+
+def test_cleaned_run_loads_in_ns_eval_and_removes_only_uncertain_density(trained, demo_protocol, tmp_path):
+    """prob3d-uncertainty-clean: the cleaned run loads through ns-eval's own code; its density is zero where the
+    relative spatial std reaches the threshold (where the trained model had density) and exactly the trained
+    density on the surface every training camera saw."""
+    from nerfstudio.scripts.eval import ComputePSNR
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.scripts.uncertainty_cleanup import main as clean_main
+    from prob3d_plugins.uncertainty.posterior import fit_laplace
+
+    config_path, pipeline = trained
+    evaluator, _ = demo_protocol
+    posterior = fit_laplace(pipeline, resolution=16, num_batches=4, prior_precision=100.0)
+    laplace = tmp_path / "laplace.pt"
+    posterior.save(laplace)
+    n_train = len(evaluator.training_cameras.w2c)
+    surface = []
+    for i in range(len(pipeline.datamanager.eval_dataset)):
+        gt = evaluator.ground_truth(i)
+        points = gt["origins"] + gt["directions"] * gt["depth"]
+        surface.append(points[(gt["depth"][..., 0] > 0) & (gt["visibility"] >= n_train)])
+    surface = torch.cat(surface)[::7]
+    threshold = min(1.0, float(posterior.spatial_std(surface, relative=True).max()) + 1e-3)
+    assert threshold < 1.0
+    argv = ["--load-config", str(config_path), "--laplace", str(laplace), "--output-dir", str(tmp_path / "out")]
+    assert clean_main([*argv, "--threshold", str(threshold)]) == 0
+    assert clean_main([*argv, "--threshold", str(threshold)]) == 2  # refuses to overwrite
+    cleaned_config = next((tmp_path / "out").rglob("config.yml"))
+    ComputePSNR(load_config=cleaned_config, output_path=tmp_path / "eval.json").main()
+    assert (tmp_path / "eval.json").is_file()
+    _, cleaned, _, _ = eval_setup(cleaned_config, test_mode="test")
+    base_field, model = pipeline.model.field, cleaned.model
+    g = torch.Generator().manual_seed(0)
+    aabb = pipeline.model.scene_box.aabb
+    probe = aabb[0] + torch.rand(20000, 3, generator=g) * (aabb[1] - aabb[0])
+    with torch.no_grad():
+        before = base_field.density_fn(probe)[..., 0]
+        uncertain = posterior.spatial_std(probe, relative=True) >= threshold
+        removed = uncertain & (before > 1e-3)
+        assert int(removed.sum()) > 10
+        with model.mask():
+            after = model.base.field.density_fn(probe)[..., 0]
+            after_surface = model.base.field.density_fn(surface)[..., 0]
+        torch.testing.assert_close(after[removed], torch.zeros_like(after[removed]))
+        assert float(before[removed].min()) > 0
+        torch.testing.assert_close(after_surface, base_field.density_fn(surface)[..., 0])
+        torch.testing.assert_close(after[~uncertain], before[~uncertain])

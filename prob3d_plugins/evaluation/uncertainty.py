@@ -88,3 +88,23 @@ def best_of_n(samples, truth) -> tuple[float, int]:
     scores = [psnr(s, truth) for s in _np(samples)]
     i = int(np.argmax(scores))
     return scores[i], i
+
+
+def interval_coverage(truth, mean, std, level: float) -> float:
+    """Fraction of ``truth`` inside the central ``level`` interval of ``N(mean, std^2)``, i.e.
+    ``|truth - mean| <= z std`` with ``z = Phi^-1((1 + level) / 2)`` (0.674 for 50%, 1.645 for 90%)."""
+    from scipy.stats import norm
+
+    z = float(norm.ppf(0.5 + level / 2.0))
+    t, m, s = (_np(a).reshape(-1).astype(np.float64) for a in (truth, mean, std))
+    return float(np.mean(np.abs(t - m) <= z * s))
+
+
+def sparsification_curves(error, uncertainties: dict, num_fractions: int = 20) -> dict:
+    """Sparsification curves (RMSE of the pixels left, :func:`sparsification_curve`) of ``error`` for each named
+    uncertainty, plus ``"oracle"`` (ordered by the error itself), with the ``"fractions"`` removed (for plots)."""
+    fractions = np.linspace(0.0, 1.0, num_fractions, endpoint=False)
+    out = {name: sparsification_curve(error, u, fractions) for name, u in uncertainties.items()}
+    out["oracle"] = sparsification_curve(error, error, fractions)
+    out["fractions"] = fractions
+    return out

@@ -1,0 +1,283 @@
+"""Deduced (Laplace) uncertainty scored against exact ground truth, with baselines and costs.
+
+Runs: ``<runs>/<scene>/<method>/seed<k>/config.yml`` (``ns-train <method> --data <scene> --machine.seed k
+--output-dir <runs> --experiment-name <scene> --timestamp seed<k> nerfbusters-data``). For each scene and method:
+
+1. ``fit_laplace`` on seed 0 (``--resolution``, ``--num-batches`` training batches), the prior precision chosen on
+   the even-indexed evaluation images (held out: the run never saw the evaluation capture).
+2. Scored on the odd-indexed evaluation images (never used for the choice), on pixels with a GT surface: depth
+   error ``|depth - gt|`` (ray distance, the model's own depth output) and RGB error (RMSE over channels), against
+   - ours: ``depth_std`` (spatial std along the ray) and ``depth_std_linearised``; for RGB the linearised ``rgb_std``;
+   - baselines: the std of the sample distances under the rendering weights, ``1 - accumulation``, and the std over
+     an ensemble of the 3 seeds' renders (if seeds 1 and 2 exist) - the error is always that of seed 0.
+   AUSE (RMSE, :func:`prob3d_plugins.evaluation.uncertainty.ause`), Spearman, and the fraction of GT depths inside
+   the predicted 50% / 90% Gaussian intervals (std-valued uncertainties only).
+3. Costs: the Hessian pass per training batch and in all, one training step (loss forward + backward on one batch,
+   no optimiser step), one ordinary render (``get_outputs_for_camera``) and one uncertainty render of an image.
+
+Writes ``<out>/uncertainty.json``, ``<out>/uncertainty.md`` and per scene/method ``<out>/<scene>_<method>.png``
+(sparsification curves of the depth error: ours, baselines, oracle; and the depth-error map next to the depth-std
+map of the scored view with the most unseen surface).
+
+``python benchmarks/uncertainty_benchmark.py --runs outputs/bench/runs --scenes demo cow airplane
+--methods kplanes-small --out benchmarks/results/uncertainty``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from prob3d_plugins.evaluation import uncertainty as U
+
+
+def _time(fn, repeat: int = 1) -> float:
+    start = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - start) / repeat
+
+
+def _train_step_seconds(pipeline, repeat: int = 3) -> float:
+    pipeline.train()
+
+    def step():
+        _, loss_dict, _ = pipeline.get_train_loss_dict(0)
+        sum(loss_dict.values()).backward()
+        pipeline.zero_grad(set_to_none=True)
+
+    step()  # warm-up
+    seconds = _time(step, repeat)
+    pipeline.eval()
+    return seconds
+
+
+def _score(err, mean_pred, truth, stds: dict, others: dict) -> dict:
+    out = {}
+    for name, s in {**stds, **others}.items():
+        row = {"ause": U.ause(err, s), "spearman": U.spearman(s, err)}
+        if name in stds and truth is not None:
+            row["cover50"] = U.interval_coverage(truth, mean_pred, s, 0.5)
+            row["cover90"] = U.interval_coverage(truth, mean_pred, s, 0.9)
+        out[name] = row
+    return out
+
+
+def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
+    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator
+    from prob3d_plugins.uncertainty.methods import load_pipeline
+    from prob3d_plugins.uncertainty.posterior import fit_laplace
+    from prob3d_plugins.uncertainty.render import render_uncertainty
+
+    _, pipeline, _ = load_pipeline(run_dir / "seed0" / "config.yml")
+    model = pipeline.model
+    dataset = pipeline.datamanager.eval_dataset
+    n_eval = len(dataset)
+    heldout, scored = tuple(range(0, n_eval, 2)), tuple(range(1, n_eval, 2))
+    start = time.perf_counter()
+    posterior = fit_laplace(pipeline, resolution, num_batches, None, heldout)
+    fit_seconds = time.perf_counter() - start
+    evaluator = ProtocolEvaluator(dataset, "cpu", use_lpips=False)
+    n_train = len(evaluator.training_cameras.w2c)
+    costs = {
+        "hessian_pass_s": posterior.info["hessian_seconds"],
+        "hessian_per_batch_s": posterior.info["hessian_seconds"] / num_batches,
+        "prior_selection_s": posterior.info["selection_seconds"],
+        "fit_total_s": fit_seconds,
+        "train_step_s": _train_step_seconds(pipeline),
+    }
+    cam0 = dataset.cameras[scored[0] : scored[0] + 1].to(model.device)
+    model.eval()
+    costs["render_s"] = _time(lambda: model.get_outputs_for_camera(cam0), 2)
+    renders, gts = {}, {}
+    for i in scored:
+        renders[i] = render_uncertainty(model, dataset.cameras[i : i + 1].to(model.device), posterior)
+        gts[i] = (evaluator.ground_truth(i), dataset.get_image_float32(i)[..., :3])
+    costs["uncertainty_render_s"] = float(np.mean([float(r["seconds"]) for r in renders.values()]))
+    ensemble = {}
+    seeds = [run_dir / f"seed{k}" / "config.yml" for k in (1, 2)]
+    if all(p.is_file() for p in seeds):
+        for k, path in enumerate(seeds, start=1):
+            _, other, _ = load_pipeline(path)
+            other.model.eval()
+            with torch.no_grad():
+                ensemble[k] = {
+                    i: other.model.get_outputs_for_camera(dataset.cameras[i : i + 1].to(other.model.device))
+                    for i in scored
+                }
+            del other
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "derr",
+            "depth",
+            "gt",
+            "rgb_err",
+            "ours",
+            "ours_lin",
+            "rgb_std",
+            "wstd",
+            "acc",
+            "ens",
+            "ens_rgb",
+            "vis",
+        )
+    }
+    for i in scored:
+        r, (gt, image) = renders[i], gts[i]
+        surface = gt["depth"][..., 0] > 0
+        depth = r["depth"][..., 0]
+        cols["depth"].append(depth[surface])
+        cols["gt"].append(gt["depth"][..., 0][surface])
+        cols["derr"].append((depth - gt["depth"][..., 0]).abs()[surface])
+        cols["rgb_err"].append(((r["rgb"] - image) ** 2).mean(-1).sqrt()[surface])
+        cols["ours"].append(r["depth_std"][..., 0][surface])
+        cols["ours_lin"].append(r["depth_std_linearised"][..., 0][surface])
+        cols["rgb_std"].append(r["rgb_std"].mean(-1)[surface])
+        cols["wstd"].append(r["weight_std"][..., 0][surface])
+        cols["acc"].append(1.0 - r["accumulation"][..., 0][surface])
+        cols["vis"].append(gt["visibility"][surface])
+        if ensemble:
+            d = torch.stack([depth] + [ensemble[k][i]["depth"].cpu()[..., 0] for k in ensemble])
+            c = torch.stack([r["rgb"]] + [ensemble[k][i]["rgb"].cpu()[..., :3] for k in ensemble])
+            cols["ens"].append(d.std(0)[surface])
+            cols["ens_rgb"].append(c.std(0).mean(-1)[surface])
+    a = {k: torch.cat(v).numpy() for k, v in cols.items() if v}
+    depth_stds = {"ours": a["ours"], "ours_linearised": a["ours_lin"], "weight_std": a["wstd"]}
+    if "ens" in a:
+        depth_stds["ensemble3"] = a["ens"]
+    depth_scores = _score(a["derr"], a["depth"], a["gt"], depth_stds, {"one_minus_acc": a["acc"]})
+    rgb_u = {"ours": a["rgb_std"], "weight_std": a["wstd"], "one_minus_acc": a["acc"]}
+    if "ens_rgb" in a:
+        rgb_u["ensemble3"] = a["ens_rgb"]
+    rgb_scores = {
+        k: {"ause": U.ause(a["rgb_err"], u), "spearman": U.spearman(u, a["rgb_err"])} for k, u in rgb_u.items()
+    }
+    unseen, seen = a["vis"] == 0, a["vis"] >= n_train
+    result = {
+        "run": str(run_dir),
+        "prior_precision": posterior.prior_precision,
+        "noise_var": posterior.noise_var,
+        "num_rays": posterior.num_rays,
+        "heldout_images": heldout,
+        "scored_images": scored,
+        "num_pixels": int(len(a["derr"])),
+        "depth_rmse": float(np.sqrt(np.mean(a["derr"] ** 2))),
+        "depth": depth_scores,
+        "rgb": rgb_scores,
+        "ours_std_unseen_over_seen": float(a["ours"][unseen].mean() / a["ours"][seen].mean())
+        if unseen.any() and seen.any()
+        else None,
+        "costs": costs,
+    }
+    # for the figure
+    worst = max(scored, key=lambda i: int((gts[i][0]["visibility"] == 0).sum()))
+    result["_figure"] = {
+        "curves": U.sparsification_curves(a["derr"], {**depth_stds, "one_minus_acc": a["acc"]}),
+        "err_map": (renders[worst]["depth"][..., 0] - gts[worst][0]["depth"][..., 0]).abs().numpy(),
+        "std_map": renders[worst]["depth_std"][..., 0].numpy(),
+        "rgb": gts[worst][1].numpy(),
+        "index": worst,
+    }
+    return result
+
+
+def figure(path: Path, title: str, fig_data: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    curves = fig_data["curves"]
+    for name, curve in curves.items():
+        if name == "fractions":
+            continue
+        style = {"oracle": "k--", "ours": "r-", "ours_linearised": "r:"}.get(name, "-")
+        axes[0].plot(curves["fractions"], curve, style, label=name)
+    axes[0].set_xlabel("fraction of pixels removed (most uncertain first)")
+    axes[0].set_ylabel("depth RMSE of the rest")
+    axes[0].legend(fontsize=7)
+    axes[0].set_title(title, fontsize=9)
+    axes[1].imshow(fig_data["rgb"])
+    axes[1].set_title(f"ground truth, eval view {fig_data['index']}", fontsize=9)
+    im = axes[2].imshow(fig_data["err_map"], cmap="inferno")
+    axes[2].set_title("|depth error|", fontsize=9)
+    fig.colorbar(im, ax=axes[2], fraction=0.046)
+    im = axes[3].imshow(fig_data["std_map"], cmap="inferno")
+    axes[3].set_title("Laplace depth std (ours)", fontsize=9)
+    fig.colorbar(im, ax=axes[3], fraction=0.046)
+    for ax in axes[1:]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def table(results: dict) -> str:
+    lines = [
+        "| scene / method | uncertainty | depth AUSE | Spearman | in 50% | in 90% | RGB AUSE | RGB Spearman |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for key, r in results.items():
+        for name, row in r["depth"].items():
+            rgb = r["rgb"].get(name if name != "ours_linearised" else "", {})
+            cover = [f"{row[c]:.2f}" if c in row else "-" for c in ("cover50", "cover90")]
+            rgb_cells = [f"{rgb['ause']:.4f}", f"{rgb['spearman']:.2f}"] if rgb else ["-", "-"]
+            lines.append(
+                f"| {key} | {name} | {row['ause']:.4f} | {row['spearman']:.2f} | {cover[0]} | {cover[1]} | "
+                f"{rgb_cells[0]} | {rgb_cells[1]} |"
+            )
+    lines += [
+        "",
+        "| scene / method | lambda | sigma_n^2 | Hessian pass s (per batch) | train step s | render s | "
+        "uncertainty render s | depth RMSE | ours std unseen/seen |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for key, r in results.items():
+        c = r["costs"]
+        ratio = r["ours_std_unseen_over_seen"]
+        lines.append(
+            f"| {key} | {r['prior_precision']:.3g} | {r['noise_var']:.2g} | {c['hessian_pass_s']:.1f} "
+            f"({c['hessian_per_batch_s']:.2f}) | {c['train_step_s']:.2f} | {c['render_s']:.2f} | "
+            f"{c['uncertainty_render_s']:.2f} | {r['depth_rmse']:.3f} | "
+            f"{'-' if ratio is None else f'{ratio:.2f}'} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", type=Path, required=True)
+    parser.add_argument("--scenes", nargs="+", required=True)
+    parser.add_argument("--methods", nargs="+", default=["kplanes-small"])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--resolution", type=int, default=32)
+    parser.add_argument("--num-batches", type=int, default=20)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "uncertainty.json"
+    results = json.loads(path.read_text()) if path.is_file() else {}
+    for scene in args.scenes:
+        for method in args.methods:
+            run_dir = args.runs / scene / method
+            if not (run_dir / "seed0" / "config.yml").is_file():
+                print(f"skip {run_dir}: no seed0 run")
+                continue
+            r = evaluate(run_dir, args.resolution, args.num_batches)
+            key = f"{scene} / {method}"
+            figure(args.out / f"{scene}_{method}.png", key, r.pop("_figure"))
+            results[key] = r
+            path.write_text(json.dumps(results, indent=1, default=float))
+            (args.out / "uncertainty.md").write_text(table(results) + "\n")
+            print(table({key: r}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""``prob3d-uncertainty-clean``: remove what the training rays did not constrain (Bayes' Rays' floater filter).
+
+``prob3d-uncertainty-clean --load-config RUN/config.yml --laplace laplace.pt --output-dir outputs --threshold 0.9``
+writes ``outputs/<experiment>/<method>/cleaned/{config.yml,nerfstudio_models/}``: the run's model, unchanged, with
+every density zeroed where the relative spatial std (posterior over prior, in [0, 1]) is at or above the threshold.
+Evaluate it with ``ns-eval --load-config .../cleaned/config.yml``. See :mod:`prob3d_plugins.uncertainty.cleanup`.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import tyro
+
+from prob3d_plugins.uncertainty.methods import UnsupportedRunError
+
+
+@dataclass
+class CleanArgs:
+    """Arguments of ``prob3d-uncertainty-clean``."""
+
+    load_config: Path
+    """The ``config.yml`` of the run the posterior was fitted for."""
+    laplace: Path
+    """The file written by ``prob3d-uncertainty``."""
+    output_dir: Path = Path("outputs")
+    """Root of the cleaned run (nerfstudio's layout below it)."""
+    name: str = "cleaned"
+    """The cleaned run's timestamp folder."""
+    threshold: float = 0.9
+    """Relative spatial std at or above which densities are removed (in (0, 1])."""
+    overwrite: bool = False
+    """Replace an existing cleaned run."""
+
+
+def clean(args: CleanArgs) -> Path:
+    """Write the cleaned run; return its config path."""
+    from prob3d_plugins.uncertainty.cleanup import write_cleaned_run
+    from prob3d_plugins.uncertainty.methods import load_pipeline
+    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
+
+    if not 0.0 < args.threshold <= 1.0:
+        raise UnsupportedRunError(f"--threshold must be in (0, 1], got {args.threshold}")
+    config, pipeline, checkpoint = load_pipeline(args.load_config)
+    try:
+        posterior = LaplacePosterior.load(args.laplace, pipeline.model)
+    except (FileNotFoundError, ValueError) as err:
+        raise UnsupportedRunError(str(err)) from err
+    removed = float((posterior.relative_std() >= args.threshold).float().mean())
+    path = write_cleaned_run(config, checkpoint, posterior, args.threshold, args.output_dir, args.name, args.overwrite)
+    print(f"removed {100 * removed:.1f}% of the grid vertices; wrote {path}")
+    return path
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Parse arguments, clean, and return the exit status (2 on bad input)."""
+    args = tyro.cli(CleanArgs, args=argv, prog="prob3d-uncertainty-clean", description=__doc__)
+    try:
+        clean(args)
+    except (UnsupportedRunError, FileExistsError) as err:
+        print(f"prob3d-uncertainty-clean: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def entrypoint() -> None:
+    """Console-script entry point."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()

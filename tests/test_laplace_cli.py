@@ -1,0 +1,116 @@
+"""prob3d-uncertainty / prob3d-uncertainty-render on 2-iteration runs of the four supported methods, and bad input."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from nerfstudio.configs.method_configs import all_methods
+
+from prob3d_plugins.scripts.uncertainty import main, main_render
+from prob3d_plugins.uncertainty.methods import SUPPORTED_METHODS
+
+
+def _config(method: str, data: Path, out: Path, dataparser=None, iterations: int = 2, **model):
+    config = copy.deepcopy(all_methods[method])
+    dm = config.pipeline.datamanager
+    if dataparser is not None:
+        dm.dataparser = dataparser
+    dm.data = data
+    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 128
+    if hasattr(config.pipeline.model, "implementation"):
+        config.pipeline.model.implementation = "torch"
+    config.pipeline.model.eval_num_rays_per_chunk = 4096
+    for key, value in model.items():
+        setattr(config.pipeline.model, key, value)
+    config.max_num_iterations = config.steps_per_save = iterations
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    config.mixed_precision = False
+    config.output_dir = out
+    config.experiment_name = "toy"
+    config.set_timestamp()
+    return config
+
+
+def _train(config) -> Path:
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    config.save_config()
+    return config.get_base_dir() / "config.yml"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, one_torch_thread) -> dict[str, Path]:
+    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+    from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+
+    root = tmp_path_factory.mktemp("laplace_cli")
+    static, removal = root / "static", root / "removal"
+    small = ["--resolution", "16", "--num-train", "4", "--num-eval", "2", "--no-progress"]
+    assert make_scene(["static", "--out", str(static), *small]) == 0
+    assert make_scene(["object-removal", "--out", str(removal), *small]) == 0
+    out = {}
+    nb = NerfbustersDataParserConfig
+    out["nerfacto"] = _train(_config("nerfacto", static, root / "a", nb(), camera_optimizer=_off()))
+    out["kplanes-small"] = _train(_config("kplanes-small", static, root / "b", nb()))
+    torch.manual_seed(0)
+    prior = CubePrior(prior_preset("tiny")).save(root / "tiny_prior.pt")
+    config = _config(
+        "nerfbusters-small", static, root / "c", nb(), 3, prior_checkpoint=prior, num_cubes=2, camera_optimizer=_off()
+    )
+    config.pipeline.init_checkpoint = out["nerfacto"].parent
+    out["nerfbusters-small"] = _train(config)
+    out["disentangled-nerf-small"] = _train(_config("disentangled-nerf-small", removal, root / "d"))
+    return out
+
+
+def _off():
+    from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+
+    return CameraOptimizerConfig(mode="off")
+
+
+@pytest.mark.parametrize("method", ["nerfacto", "kplanes-small", "nerfbusters-small", "disentangled-nerf-small"])
+def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
+
+    laplace = tmp_path / "laplace.pt"
+    argv = ["--load-config", str(runs[method]), "--output-path", str(laplace), "--resolution", "4"]
+    assert main([*argv, "--num-batches", "2"]) == 0  # prior precision chosen on held-out eval image 0
+    assert main([*argv, "--num-batches", "2"]) == 2  # refuses to overwrite
+    _, pipeline, _, _ = eval_setup(runs[method], test_mode="test")
+    posterior = LaplacePosterior.load(laplace, pipeline.model)
+    assert posterior.h.shape == (5**3 * 3,) and float(posterior.h.sum()) > 0
+    assert posterior.num_rays == 2 * 128 and posterior.info["heldout_indices"] == [0]
+    out = tmp_path / "renders"
+    r_argv = ["--load-config", str(runs[method]), "--laplace", str(laplace), "--output-dir", str(out)]
+    assert main_render([*r_argv, "--indices", "1"]) == 0
+    arrays = np.load(out / "test_0001.npz")
+    assert arrays["depth_std"].shape == (16, 16, 1) and arrays["rgb_std"].shape == (16, 16, 3)
+    assert np.isfinite(arrays["depth_std"]).all() and (arrays["depth_std"] > 0).any()
+    assert (out / "test_0001_depth_std.png").is_file()
+
+
+def test_unsupported_method_gives_one_line_error_naming_the_supported_ones(tmp_path, capsys):
+    config = copy.deepcopy(all_methods["tensorf"])
+    path = tmp_path / "config.yml"
+    path.write_text(yaml.dump(config))
+    assert main(["--load-config", str(path), "--output-path", str(tmp_path / "l.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'tensorf' is not supported" in err
+    assert all(m in err for m in SUPPORTED_METHODS)
+    assert main(["--load-config", str(tmp_path / "missing.yml"), "--output-path", str(tmp_path / "l.pt")]) == 2
+    assert "no such config file" in capsys.readouterr().err
+    path.write_text("just: text\n")
+    assert main(["--load-config", str(path), "--output-path", str(tmp_path / "l.pt")]) == 2
+    assert "not a nerfstudio run config" in capsys.readouterr().err
