@@ -9,7 +9,8 @@ Runs: ``<runs>/<scene>/<method>/seed<k>/config.yml`` (``ns-train <method> --data
    error ``|depth - gt|`` (ray distance, the model's own depth output) and RGB error (RMSE over channels), against
    - ours: ``depth_std`` (spatial std along the ray) and ``depth_std_linearised``; for RGB the linearised ``rgb_std``;
    - baselines: the std of the sample distances under the rendering weights, ``1 - accumulation``, and the std over
-     an ensemble of the 3 seeds' renders (if seeds 1 and 2 exist) - the error is always that of seed 0.
+     an ensemble of the seeds' renders (seed 0 and whichever of seeds 1, 2 have a checkpoint; ``ensembleN`` in the
+     table) - the error is always that of seed 0.
    AUSE (RMSE, :func:`prob3d_plugins.evaluation.uncertainty.ause`), Spearman, and the fraction of GT depths inside
    the predicted 50% / 90% Gaussian intervals (std-valued uncertainties only).
 3. Costs: the Hessian pass per training batch and in all, one training step (loss forward + backward on one batch,
@@ -101,7 +102,8 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
     costs["uncertainty_render_s"] = float(np.mean([float(r["seconds"]) for r in renders.values()]))
     ensemble = {}
     seeds = [run_dir / f"seed{k}" / "config.yml" for k in (1, 2)]
-    if all(p.is_file() for p in seeds):
+    seeds = [p for p in seeds if p.is_file() and any((p.parent / "nerfstudio_models").glob("*.ckpt"))]
+    if seeds:
         for k, path in enumerate(seeds, start=1):
             _, other, _ = load_pipeline(path)
             other.model.eval()
@@ -149,12 +151,13 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
             cols["ens_rgb"].append(c.std(0).mean(-1)[surface])
     a = {k: torch.cat(v).numpy() for k, v in cols.items() if v}
     depth_stds = {"ours": a["ours"], "ours_linearised": a["ours_lin"], "weight_std": a["wstd"]}
+    ens_name = f"ensemble{len(ensemble) + 1}"
     if "ens" in a:
-        depth_stds["ensemble3"] = a["ens"]
+        depth_stds[ens_name] = a["ens"]
     depth_scores = _score(a["derr"], a["depth"], a["gt"], depth_stds, {"one_minus_acc": a["acc"]})
     rgb_u = {"ours": a["rgb_std"], "weight_std": a["wstd"], "one_minus_acc": a["acc"]}
     if "ens_rgb" in a:
-        rgb_u["ensemble3"] = a["ens_rgb"]
+        rgb_u[ens_name] = a["ens_rgb"]
     rgb_scores = {
         k: {"ause": U.ause(a["rgb_err"], u), "spearman": U.spearman(u, a["rgb_err"])} for k, u in rgb_u.items()
     }
