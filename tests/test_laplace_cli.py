@@ -59,7 +59,9 @@ def runs(tmp_path_factory, one_torch_thread) -> dict[str, Path]:
     assert make_scene(["object-removal", "--out", str(removal), *small]) == 0
     out = {}
     nb = NerfbustersDataParserConfig
-    out["nerfacto"] = _train(_config("nerfacto", static, root / "a", nb(), camera_optimizer=_off()))
+    out["nerfacto"] = _train(
+        _config("nerfacto", static, root / "a", nb(), camera_optimizer=_off(), predict_normals=True)
+    )
     out["kplanes-small"] = _train(_config("kplanes-small", static, root / "b", nb()))
     torch.manual_seed(0)
     prior = CubePrior(prior_preset("tiny")).save(root / "tiny_prior.pt")
