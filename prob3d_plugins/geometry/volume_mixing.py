@@ -18,6 +18,18 @@ background volume fills in. These weights are *kept, signed,* wherever the foreg
 remove the hidden background's light, which is what makes the recombination exact. They are *clamped at 0* wherever
 the foreground is shown on its own (its image, accumulation and depth), because a negative opacity has no meaning
 there, and for the ``occlusion`` composite of a moved foreground (see :func:`recombine`).
+
+**Recolouring (camouflage, semantic editing).** New foreground colours ``cbar`` replace the colour of the
+*positive* foreground samples only (the object): their light becomes ``w_fg cbar``. The negative samples keep their
+light ``w_full c_full - w_bg c_bg``, which cancels the hidden background with the background's *own* colours
+(:func:`recoloured_light`). Multiplying the signed weights by ``cbar`` instead would give
+``c_bg(hidden) + cbar (w_object - w_hidden)``: for an opaque object in front of an opaque wall that is the
+background whatever ``cbar`` is, so the eq 6.4 loss would be ~0 for any colour field.
+
+**Composites (which to use).** ``signed`` is eq 6.3 as written; it is exact for the foreground *in place* (the
+identity transform and recolouring). ``occlusion`` is the default for every other transform: the negative weights
+belong to the background behind the object's *old* place, so after a move they would darken the new place and
+brighten nothing; instead the moved object occludes what is behind its new place.
 """
 
 from __future__ import annotations
@@ -77,6 +89,14 @@ def render_foreground(fg: Foreground, eps: float = 1e-10) -> dict[str, Tensor]:
     return {"rgb": light.sum(dim=-2).clamp(0.0, 1.0), "accumulation": w.sum(dim=-2), "weights": w}
 
 
+def recoloured_light(fg: Foreground, colours: Tensor) -> Tensor:
+    """Premultiplied light ``[..., S, 3]`` of the foreground with new ``colours`` ``[..., S, 3]``: ``w_fg cbar`` on
+    its positive samples (the object), its own light on the negative ones (the hidden background, cancelled with
+    the background's own colours; see the module docstring). With ``colours`` = the foreground's own colours
+    ``fg.light / fg.weights`` it gives back ``fg.light``."""
+    return torch.where(fg.weights >= 0, fg.weights * colours, fg.light)
+
+
 def _accumulated_before(weights: Tensor) -> Tensor:
     """Opacity accumulated strictly before each sample, ``A_i = min(1, sum_{j<i} w_j)``."""
     cum = torch.cumsum(weights, dim=-2) - weights
@@ -110,6 +130,23 @@ def recombine(
     return (bg_part + fg_part).sum(dim=-2)
 
 
+def recombine_weights(background_weights: Tensor, fg_weights: Tensor, composite: Composite = "signed") -> Tensor:
+    """Per-sample weights ``[..., S, 1]`` of the composite of :func:`recombine` (for its accumulation and depth)."""
+    if composite == "signed":
+        return background_weights + fg_weights
+    if composite != "occlusion":
+        raise ValueError(f"unknown composite {composite!r}; choose signed or occlusion")
+    w_fg = fg_weights.clamp_min(0.0)
+    return background_weights * (1.0 - _accumulated_before(w_fg)) + w_fg * (
+        1.0 - _accumulated_before(background_weights)
+    )
+
+
+def default_composite(transform: Similarity, atol: float = 1e-6) -> Composite:
+    """``signed`` for the identity (the foreground in place, where eq 6.3 is exact), ``occlusion`` otherwise."""
+    return "signed" if transform.is_identity(atol) else "occlusion"
+
+
 @dataclass
 class Similarity:
     """A similarity transform ``T(x) = s R x + t`` of the foreground (in the model's coordinates)."""
@@ -141,6 +178,31 @@ class Similarity:
         c = torch.zeros(3) if centre is None else torch.tensor(centre, dtype=torch.float32)
         t = torch.tensor(translation, dtype=torch.float32) + c - scale * (r @ c)
         return cls(rotation=r, translation=t, scale=float(scale))
+
+    @classmethod
+    def from_matrix(cls, matrix) -> Similarity:
+        """From a 4x4 (or 3x4) similarity matrix ``[s R | t]``."""
+        m = torch.as_tensor(matrix, dtype=torch.float64)
+        lin = m[:3, :3]
+        det = float(torch.linalg.det(lin))
+        if det <= 0:
+            raise ValueError(f"not a similarity transform (det {det:.3g} <= 0)")
+        s = det ** (1.0 / 3.0)
+        r = lin / s
+        if float((r @ r.T - torch.eye(3, dtype=torch.float64)).abs().max()) > 1e-4:
+            raise ValueError("not a similarity transform (the linear part is not a scaled rotation)")
+        return cls(rotation=r.float(), translation=m[:3, 3].float(), scale=float(s))
+
+    def matrix(self) -> Tensor:
+        """The 4x4 matrix ``[s R | t]`` (float64)."""
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3] = self.scale * self.rotation.double()
+        m[:3, 3] = self.translation.double()
+        return m
+
+    def is_identity(self, atol: float = 1e-6) -> bool:
+        """True when T is the identity (within ``atol``)."""
+        return bool((self.matrix() - torch.eye(4, dtype=torch.float64)).abs().max() <= atol)
 
     def apply(self, points: Tensor) -> Tensor:
         """T(x) for ``[..., 3]`` points."""

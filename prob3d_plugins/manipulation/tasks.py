@@ -26,8 +26,11 @@ from prob3d_plugins.geometry.volume_mixing import (
     Foreground,
     Similarity,
     Volume,
+    default_composite,
     foreground_volume,
+    recoloured_light,
     recombine,
+    recombine_weights,
     render_foreground,
     transform_ray_samples,
 )
@@ -64,9 +67,15 @@ def check_model(model: DisentangledModel) -> None:
         )
 
 
-def sample_volumes(model: DisentangledModel, ray_bundle: RayBundle) -> SampledVolumes:
-    """Sample once and evaluate both volumes (the rays must have nears/fars: pass them through ``model.collider``)."""
-    ray_samples, _, _ = model.sample(ray_bundle)
+def sample_volumes(
+    model: DisentangledModel, ray_bundle: RayBundle, density_fns: Optional[list] = None
+) -> SampledVolumes:
+    """Sample once and evaluate both volumes (the rays must have nears/fars: pass them through ``model.collider``).
+    ``density_fns`` replaces the proposal density functions (see :func:`edited_density_fns`).
+
+    ``model`` only needs ``sample(ray_bundle, density_fns)`` and ``volumes(ray_samples)`` (a
+    :class:`DisentangledModel`, or an analytic scene in the tests)."""
+    ray_samples, _, _ = model.sample(ray_bundle, density_fns)
     full, background = model.volumes(ray_samples)
     assert background is not None
     return SampledVolumes(ray_samples, full, background, foreground_volume(full, background))
@@ -112,26 +121,81 @@ def recombination_renderer(model: DisentangledModel, composite: Composite = "sig
     return transform_renderer(model, Similarity.from_params(), composite)
 
 
-def transform_renderer(model: DisentangledModel, transform: Similarity, composite: Composite = "signed") -> Renderer:
-    """Object transformation: the foreground evaluated at ``T^-1(p)`` (both volumes there, then eq 6.2) and
-    recombined with the untouched background by eq 6.3 (``composite``: see
-    :func:`prob3d_plugins.geometry.volume_mixing.recombine`). Also returns the moved foreground alone
-    (``*_foreground``)."""
+def edited_density_fns(
+    density_fns: list, transform: Similarity, bounds: Optional[Tensor] = None, margin: float = 0.05
+) -> list:
+    """Proposal density functions of the edited scene: at x, the max of the proposal density at x (the scene as
+    trained, which holds the background behind the object's old place) and at ``T^-1(x)`` (the moved object),
+    the latter divided by the scale s (a scaled object keeps its optical thickness) and, when ``bounds``
+    (``[2, 3]``, the foreground's box) is given, kept only where ``T^-1(x)`` lies in the box grown by ``margin``
+    of its size, so the rest of the moved scene (floor, walls) does not draw samples."""
+    lo = hi = None
+    if bounds is not None:
+        pad = margin * (bounds[1] - bounds[0]).clamp_min(1e-3)
+        lo, hi = bounds[0] - pad, bounds[1] + pad
+
+    def edited(fn):
+        def density(x: Tensor, *args, **kwargs) -> Tensor:
+            here = fn(x, *args, **kwargs)
+            src = transform.inverse_apply(x)
+            moved = fn(src, *args, **kwargs) / transform.scale
+            if lo is not None:
+                inside = ((src >= lo.to(src)) & (src <= hi.to(src))).all(dim=-1, keepdim=True)
+                moved = torch.where(inside, moved, torch.zeros_like(moved))
+            return torch.maximum(here, moved)
+
+        return density
+
+    return [edited(fn) for fn in density_fns]
+
+
+def transform_composite(
+    model: DisentangledModel,
+    ray_bundle: RayBundle,
+    transform: Similarity,
+    composite: Optional[Composite] = None,
+    bounds: Optional[Tensor] = None,
+    edit_sampling: bool = True,
+) -> Dict:
+    """The moved foreground (both volumes at ``T^-1(p)``, then eq 6.2) recombined with the untouched background by
+    eq 6.3 on shared samples. ``composite`` None picks :func:`default_composite` (``occlusion`` unless T is the
+    identity). ``edit_sampling``: the proposal sampler sees the original and the moved foreground
+    (:func:`edited_density_fns`; ``bounds`` gates the moved part); otherwise the samples are those of the unmoved
+    scene. Returns ``rgb`` (no background colour blended), per-sample ``weights``, ``ray_samples`` and the moved
+    ``foreground``."""
+    composite = default_composite(transform) if composite is None else composite
+    fns = None
+    if edit_sampling and not transform.is_identity():
+        fns = edited_density_fns(model.proposal_density_fns(ray_bundle), transform, bounds)
+    sv = sample_volumes(model, ray_bundle, fns)
+    moved = transform_ray_samples(sv.ray_samples, transform)
+    full_m, bg_m = model.volumes(moved)
+    assert bg_m is not None
+    fg = foreground_volume(full_m, bg_m)
+    return {
+        "rgb": recombine(sv.background, fg.weights, fg.light, composite),
+        "weights": recombine_weights(sv.background.weights, fg.weights, composite),
+        "ray_samples": sv.ray_samples,
+        "foreground": fg,
+        "composite": composite,
+    }
+
+
+def transform_renderer(
+    model: DisentangledModel,
+    transform: Similarity,
+    composite: Optional[Composite] = None,
+    bounds: Optional[Tensor] = None,
+    edit_sampling: bool = True,
+) -> Renderer:
+    """Object transformation (see :func:`transform_composite`; ``composite`` None = ``occlusion`` unless T is the
+    identity). Also returns the moved foreground alone (``*_foreground``)."""
     check_model(model)
 
     def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
-        sv = sample_volumes(model, ray_bundle)
-        moved = transform_ray_samples(sv.ray_samples, transform)
-        full_m, bg_m = model.volumes(moved)
-        assert bg_m is not None
-        fg = foreground_volume(full_m, bg_m)
-        rgb = recombine(sv.background, fg.weights, fg.light, composite)
-        if composite == "signed":
-            weights = sv.background.weights + fg.weights
-        else:
-            weights = sv.background.weights + fg.positive_weights
-        out = _finish(model, rgb, weights, sv.ray_samples)
-        out.update(_foreground_outputs(model, fg, sv.ray_samples))
+        res = transform_composite(model, ray_bundle, transform, composite, bounds, edit_sampling)
+        out = _finish(model, res["rgb"], res["weights"], res["ray_samples"])
+        out.update(_foreground_outputs(model, res["foreground"], res["ray_samples"]))
         return out
 
     return render
@@ -210,9 +274,15 @@ class EditResult:
     """The loss at every optimisation step."""
 
 
-def _optimise(
-    module: torch.nn.Module, loss_fn: Callable[[int], Tensor], steps: int, lr: float, desc: str, progress: bool
+def optimise(
+    module: torch.nn.Module,
+    loss_fn: Callable[[int], Tensor],
+    steps: int,
+    lr: float,
+    desc: str = "edit",
+    progress: bool = False,
 ) -> list:
+    """Adam on ``module``'s parameters for ``steps`` steps of ``loss_fn(step)``; returns the losses."""
     opt = torch.optim.Adam(module.parameters(), lr=lr, eps=1e-15)
     losses = []
     steps_iter = track(range(steps), description=desc, transient=True) if progress else range(steps)
@@ -225,26 +295,57 @@ def _optimise(
     return losses
 
 
+def _frozen(sv: SampledVolumes) -> SampledVolumes:
+    """The volumes detached (the trained model stays fixed while an edit field is optimised)."""
+    bg = Volume(sv.background.weights.detach(), sv.background.colours.detach())
+    fg = Foreground(sv.foreground.weights.detach(), sv.foreground.light.detach())
+    full = Volume(sv.full.weights.detach(), sv.full.colours.detach())
+    return SampledVolumes(sv.ray_samples, full, bg, fg)
+
+
+def recoloured_foreground(colours: ColourField, sv: SampledVolumes) -> Foreground:
+    """The foreground with its weights as trained and the colours of ``colours`` on its object samples; the hidden
+    background keeps its own light (:func:`prob3d_plugins.geometry.volume_mixing.recoloured_light`)."""
+    fv = _frozen(sv).foreground
+    return Foreground(fv.weights, recoloured_light(fv, colours(sv.ray_samples.frustums.get_positions())))
+
+
 def camouflage_colours(colours: ColourField, sv: SampledVolumes) -> Tensor:
-    """Eq 6.3 with the foreground weights fixed (detached) and its colours from ``colours``."""
-    positions = sv.ray_samples.frustums.get_positions()
-    light_fg = sv.foreground.weights.detach() * colours(positions)
-    return recombine(
-        Volume(sv.background.weights.detach(), sv.background.colours.detach()),
-        sv.foreground.weights.detach(),
-        light_fg,
-        "signed",
-    )
+    """Eq 6.3 with the foreground weights fixed and its colours from ``colours`` (``[..., 3]``, no background colour
+    blended): ``sum_i w_bg c_bg + w_fg^+ cbar + (negative samples' own light)``."""
+    fg = recoloured_foreground(colours, sv)
+    return recombine(_frozen(sv).background, fg.weights, fg.light, "signed")
+
+
+def camouflage_objective(colours: ColourField, sv: SampledVolumes) -> Tensor:
+    """Eq 6.4 on a batch of sampled rays: the recoloured composite against the background render."""
+    return camouflage_loss(camouflage_colours(colours, sv), sv.background.light.sum(dim=-2).detach())
+
+
+def recoloured_outputs(colours: ColourField, sv: SampledVolumes) -> Dict[str, Tensor]:
+    """The recoloured composite ``rgb`` and the recoloured foreground alone (``rgb_foreground``,
+    ``accumulation_foreground``, ``weights_foreground``), before any background colour is blended in."""
+    fg = recoloured_foreground(colours, sv)
+    shown = render_foreground(fg)
+    return {
+        "rgb": recombine(_frozen(sv).background, fg.weights, fg.light, "signed"),
+        "rgb_foreground": shown["rgb"],
+        "accumulation_foreground": shown["accumulation"],
+        "weights_foreground": shown["weights"],
+    }
 
 
 def recoloured_renderer(model: DisentangledModel, colours: ColourField) -> Renderer:
-    """Renders eq 6.3 with the foreground's weights as trained and its colours from ``colours``."""
+    """Renders eq 6.3 with the foreground's weights as trained and its colours from ``colours``; the foreground
+    outputs show the new colours."""
 
     def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
         sv = sample_volumes(model, ray_bundle)
-        out = _finish(model, camouflage_colours(colours, sv), sv.background.weights + sv.foreground.weights,
-                      sv.ray_samples)
-        out.update(_foreground_outputs(model, sv.foreground, sv.ray_samples))
+        res = recoloured_outputs(colours, sv)
+        out = _finish(model, res["rgb"], sv.background.weights + sv.foreground.weights, sv.ray_samples)
+        out["rgb_foreground"] = res["rgb_foreground"]
+        out["accumulation_foreground"] = res["accumulation_foreground"]
+        out["depth_foreground"] = model.renderer_depth(weights=res["weights_foreground"], ray_samples=sv.ray_samples)
         return out
 
     return render
@@ -269,9 +370,9 @@ def camouflage(
         rays = model.collider(random_rays(cameras, num_rays, gen, model.device))
         with torch.no_grad():
             sv = sample_volumes(model, rays)
-        return camouflage_loss(camouflage_colours(colours, sv), sv.background.light.sum(dim=-2))
+        return camouflage_objective(colours, sv)
 
-    losses = _optimise(colours, loss_fn, steps, lr, "camouflage", progress)
+    losses = optimise(colours, loss_fn, steps, lr, "camouflage", progress)
 
     return EditResult(recoloured_renderer(model, colours), colours, losses)
 
@@ -305,7 +406,7 @@ def non_negative(
             sv.full.light.sum(dim=-2), residual_light(residual, sv.ray_samples), sv.background.light.sum(dim=-2)
         )
 
-    losses = _optimise(residual, loss_fn, steps, lr, "non-negative", progress)
+    losses = optimise(residual, loss_fn, steps, lr, "non-negative", progress)
 
     def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
         sv = sample_volumes(model, ray_bundle)
@@ -365,18 +466,31 @@ def semantic(
         rays = model.collider(bundle.flatten())
         with torch.no_grad():
             sv = sample_volumes(model, rays)
-            bg = sv.background.light.sum(dim=-2)
-            mask = render_foreground(sv.foreground)["accumulation"].clamp(0.0, 1.0)
-        comp = camouflage_colours(colours, sv)
+        return semantic_objective(colours, sv, (h, w), encoder.encode_image, text)["total"]
 
-        def img(x: Tensor) -> Tensor:
-            return x.reshape(h, w, -1).permute(2, 0, 1)[None]
-
-        return semantic_loss(img(comp), img(bg), img(mask), encoder.encode_image, text)["total"]
-
-    losses = _optimise(colours, loss_fn, steps, lr, "semantic", progress)
+    losses = optimise(colours, loss_fn, steps, lr, "semantic", progress)
 
     return EditResult(recoloured_renderer(model, colours), colours, losses)
+
+
+def semantic_objective(
+    colours: ColourField,
+    sv: SampledVolumes,
+    shape: tuple[int, int],
+    encode_image: Callable[[Tensor], Tensor],
+    text: Tensor,
+) -> Dict[str, Tensor]:
+    """Eqs 6.6-6.8 on the sampled rays of one image of ``shape`` (H, W): the recoloured composite x_hat, the
+    background x_hat_bg and the mask m = the foreground's opacity (clamped to [0, 1])."""
+    h, w = shape
+    bg = sv.background.light.sum(dim=-2).detach()
+    mask = render_foreground(_frozen(sv).foreground)["accumulation"].clamp(0.0, 1.0)
+    comp = camouflage_colours(colours, sv)
+
+    def img(x: Tensor) -> Tensor:
+        return x.reshape(h, w, -1).permute(2, 0, 1)[None]
+
+    return semantic_loss(img(comp), img(bg), img(mask), encode_image, text)
 
 
 def _rescaled(cameras: Cameras, resolution: int) -> Cameras:

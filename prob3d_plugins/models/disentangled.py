@@ -107,9 +107,17 @@ class DisentangledModel(KPlanesModel):
 
     # ---- the two volumes on shared samples -------------------------------------------------------------------------
 
-    def sample(self, ray_bundle: RayBundle) -> Tuple[RaySamples, List[Tensor], List[RaySamples]]:
-        """The shared ray samples (and the proposal levels' weights and samples)."""
-        return self.proposal_sampler(ray_bundle, density_fns=self._density_fns(ray_bundle))
+    def sample(
+        self, ray_bundle: RayBundle, density_fns: Optional[List] = None
+    ) -> Tuple[RaySamples, List[Tensor], List[RaySamples]]:
+        """The shared ray samples (and the proposal levels' weights and samples). ``density_fns`` replaces the
+        proposal networks' density functions (edited scenes: see ``manipulation/tasks.py``)."""
+        fns = self.proposal_density_fns(ray_bundle) if density_fns is None else density_fns
+        return self.proposal_sampler(ray_bundle, density_fns=fns)
+
+    def proposal_density_fns(self, ray_bundle: RayBundle) -> List:
+        """The proposal networks' density functions, one per proposal level (positions ``[..., 3]`` -> ``[..., 1]``)."""
+        return self._density_fns(ray_bundle)
 
     @staticmethod
     def evaluate(field_module: nn.Module, ray_samples: RaySamples) -> Tuple[Volume, Tensor]:
