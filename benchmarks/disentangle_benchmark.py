@@ -10,11 +10,16 @@
 - ``cost``: seconds per ``Trainer.train_iteration`` of the two-volume model against the single-volume one at the
   same rays per step, for the k-planes and the nerfacto field (iterations interleaved, so load hits all alike).
 - ``render-time``: seconds per rendered frame of each ``prob3d-manipulate`` task on a trained run.
+- ``edits``: against the exact renders of toy object-removal scenes: the scene's own transform (signed vs occlusion
+  composite, with and without the edited proposal sampling) inside the union of the old and new masks; camouflage
+  (ours and the pre-issue-15 signed-colour composite) against the background inside the mask; removal of several
+  runs (shadows on/off, noisy training masks) inside the mask and in the object's shadow.
 
 Examples::
 
     python benchmarks/disentangle_benchmark.py evaluate --out /tmp/dn_bench --steps 1000
     python benchmarks/disentangle_benchmark.py cost --steps 20
+    python benchmarks/disentangle_benchmark.py edits --runs RUN_A/config.yml RUN_B/config.yml
     python benchmarks/disentangle_benchmark.py render-time --config /tmp/dn_bench/runs/ours/disentangled-nerf-small/run/config.yml
 """
 
@@ -85,8 +90,24 @@ class RenderTime:
     """Optimisation steps of the optimised edits (camouflage, non-negative, semantic with the tiny encoder)."""
 
 
+@dataclass
+class Edits:
+    """Transform, camouflage and removal against the exact ground truth of toy object-removal scenes."""
+
+    runs: tuple[Path, ...] = ()
+    """config.yml of trained disentangled-nerf runs. The first is scored on every edit; all on removal (with the
+    shadow region and, for runs trained on noisy masks, the noise named by their experiment)."""
+    train_stride: int = 4
+    """Score every N-th training camera (all evaluation cameras are scored)."""
+    camouflage_steps: int = 200
+    """Optimisation steps of camouflage (eq 6.4), ours and the old signed-colour composite."""
+    out: Path = Path("/tmp/dn_edits")
+    """Where the table (edits_table.md / .json) goes."""
+
+
 Command = Union[
     Annotated[Evaluate, tyro.conf.subcommand("evaluate")],
+    Annotated[Edits, tyro.conf.subcommand("edits")],
     Annotated[Cost, tyro.conf.subcommand("cost")],
     Annotated[RenderTime, tyro.conf.subcommand("render-time")],
 ]
@@ -134,6 +155,32 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     masks = [_read_mask(scene / f["foreground_mask_path"]) for f in train]
     for f, img in zip(train, inpaint_frames(images, masks, method), strict=True):
         Image.fromarray((img * 255 + 0.5).astype(np.uint8)).save(tmp / f["file_path"])
+    (tmp / "prob3d_scene.json").unlink(missing_ok=True)
+    tmp.rename(out)
+    return out
+
+
+def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: int = 0) -> Path:
+    """A copy of ``scene`` whose *training* masks are corrupted by :func:`noisy_mask` (``dilate``, ``erode`` or
+    ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched."""
+    from PIL import Image
+
+    from prob3d_plugins.evaluation.removal import noisy_mask
+
+    if (out / "transforms.json").exists():
+        return out
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(scene, tmp)
+    rng = np.random.default_rng(seed)
+    for f in _frames(scene).values():
+        if f.get("split") != "train":
+            continue
+        m = noisy_mask(_read_mask(scene / f["foreground_mask_path"]), kind, pixels, rng)  # type: ignore[arg-type]
+        if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
+            ys, xs = np.nonzero(_read_mask(scene / f["foreground_mask_path"]))
+            m[ys[len(ys) // 2], xs[len(xs) // 2]] = True
+        Image.fromarray(m.astype(np.uint8) * 255).save(tmp / f["foreground_mask_path"])
     (tmp / "prob3d_scene.json").unlink(missing_ok=True)
     tmp.rename(out)
     return out
@@ -198,7 +245,10 @@ def run_evaluate(cfg: Evaluate) -> str:
     for method in ("telea", "ns"):
         data = make_inpainted_scene(scene, out / f"inpainted_{method}", method)
         start = time.time()
-        baselines[method] = (data, _train(data, runs, f"inpaint_{method}", cfg, ["--pipeline.model.background-volume", "False"]))
+        baselines[method] = (
+            data,
+            _train(data, runs, f"inpaint_{method}", cfg, ["--pipeline.model.background-volume", "False"]),
+        )
         timings[f"inpaint_{method}_train_s"] = time.time() - start
 
     frames = _frames(scene)
@@ -215,12 +265,12 @@ def run_evaluate(cfg: Evaluate) -> str:
             intr,
         )
 
-    results: dict[str, dict[str, dict[str, np.ndarray]]] = {"ours (background volume)": _render_split(ours, "background")}
+    results: dict[str, dict[str, dict[str, np.ndarray]]] = {
+        "ours (background volume)": _render_split(ours, "background")
+    }
     for method, (data, config) in baselines.items():
         label = {"telea": "Telea", "ns": "Navier-Stokes"}[method]
-        inpainted = {
-            n: _read_rgb(data / f["file_path"]) for n, f in _frames(data).items() if f.get("split") == "train"
-        }
+        inpainted = {n: _read_rgb(data / f["file_path"]) for n, f in _frames(data).items() if f.get("split") == "train"}
         results[f"cv2.inpaint {label} (2D, per frame)"] = {"train": inpainted, "eval": {}}
         results[f"cv2.inpaint {label} + NeRF"] = _render_split(config, "full")
     results["ground truth"] = {
@@ -311,9 +361,7 @@ def run_cost(cfg: Cost) -> dict:
         result["seconds_per_iteration"][name] = statistics.median(times[name][3:])
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
     secs = result["seconds_per_iteration"]
-    result["two_over_one"] = {
-        ft: secs[f"{ft}, two volumes"] / secs[f"{ft}, one volume"] for ft in cfg.field_types
-    }
+    result["two_over_one"] = {ft: secs[f"{ft}, two volumes"] / secs[f"{ft}, one volume"] for ft in cfg.field_types}
     return result
 
 
@@ -340,11 +388,205 @@ def run_render_time(cfg: RenderTime) -> dict:
     return out
 
 
+def _legacy_camouflage_colours(colours, sv):
+    """The camouflage composite before issue 15 (for comparison only): new colours times the *signed* foreground
+    weights, so the hidden background is removed with the new colours instead of its own."""
+    from prob3d_plugins.geometry.volume_mixing import recombine
+
+    fg_w = sv.foreground.weights.detach()
+    light = fg_w * colours(sv.ray_samples.frustums.get_positions())
+    bg = sv.background
+    return recombine(type(bg)(bg.weights.detach(), bg.colours.detach()), fg_w, light, "signed")
+
+
+def _legacy_camouflage(model, train_cams, steps: int):
+    """Camouflage fitted and rendered with :func:`_legacy_camouflage_colours`: (renderer, losses)."""
+    import torch
+
+    from prob3d_plugins.manipulation import tasks as T
+
+    colours = T.ColourField(model.scene_box.aabb).to(model.device)
+    gen = torch.Generator().manual_seed(0)
+
+    def legacy_loss(step: int):
+        rays = model.collider(T.random_rays(train_cams, 1024, gen, model.device))
+        with torch.no_grad():
+            sv = T.sample_volumes(model, rays)
+        return T.camouflage_loss(_legacy_camouflage_colours(colours, sv), sv.background.light.sum(dim=-2))
+
+    losses = T.optimise(colours, legacy_loss, steps, 1e-2)
+
+    def legacy_render(ray_bundle):
+        sv = T.sample_volumes(model, ray_bundle)
+        rgb = _legacy_camouflage_colours(colours, sv)
+        return T._finish(model, rgb, sv.background.weights + sv.foreground.weights, sv.ray_samples)
+
+    return legacy_render, losses
+
+
+def run_edits(cfg: Edits) -> str:
+    """Score transform variants, camouflage (ours and the old composite) and removal against exact renders."""
+    import torch
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins import compat
+    from prob3d_plugins.evaluation.removal import EditTruth, _load_mask, _load_rgb, scene_edit_in_model_frame
+    from prob3d_plugins.manipulation import tasks as T
+
+    compat.apply()
+    if not cfg.runs:
+        raise SystemExit("edits: pass --runs CONFIG [CONFIG ...]")
+    rows: list[dict] = []
+
+    def cameras_of(pipeline):
+        dm = pipeline.datamanager
+        out = []
+        for split, ds, stride in (("train", dm.train_dataset, cfg.train_stride), ("eval", dm.eval_dataset, 1)):
+            md = ds._dataparser_outputs.metadata
+            out.append((split, ds.cameras.to(pipeline.model.device), list(range(0, len(ds.cameras), stride)), md))
+        return out
+
+    def score(model, renderer, kind: str, cams) -> dict:
+        res = {}
+        for split, cameras, idx, md in cams:
+            truth = EditTruth.from_metadata(md, kind)  # type: ignore[arg-type]
+            scores = []
+            for i in idx:
+                with torch.no_grad():
+                    rgb = T.render_image(renderer, model, cameras, i)["rgb"].cpu().numpy()
+                scores.append(truth.score(i, rgb))
+            for key in ("psnr", "ssim", "psnr_image"):
+                res[f"{split}_{key}"] = float(np.nanmean([s_[key] for s_ in scores]))
+        return res
+
+    def shadow_score(model, cams) -> dict:
+        """The background volume in the object's shadow: pixels outside the mask where the photo and the exact
+        background differ by more than 0.05 (mean over channels)."""
+        res = {}
+        renderer = T.removal_renderer(model)
+        for split, cameras, idx, md in cams:
+            err_gt, err_photo, n = [], [], 0
+            for i in idx:
+                photo = _load_rgb(md_images[split][i])
+                gt = _load_rgb(md["background_filenames"][i])
+                mask = _load_mask(md["foreground_mask_filenames"][i])
+                shadow = (~mask) & (np.abs(photo - gt).mean(axis=-1) > 0.05)
+                if not shadow.any():
+                    continue
+                with torch.no_grad():
+                    rgb = T.render_image(renderer, model, cameras, i)["rgb"].cpu().numpy()
+                err_gt.append(np.mean((rgb[shadow] - gt[shadow]) ** 2) * shadow.sum())
+                err_photo.append(np.mean((rgb[shadow] - photo[shadow]) ** 2) * shadow.sum())
+                n += int(shadow.sum())
+            if n:
+                res[f"{split}_shadow_psnr_vs_truth"] = float(-10 * np.log10(sum(err_gt) / n))
+                res[f"{split}_shadow_psnr_vs_photo"] = float(-10 * np.log10(sum(err_photo) / n))
+                res[f"{split}_shadow_pixels"] = n
+        return res
+
+    for k, config in enumerate(cfg.runs):
+        _, pipeline, _, _ = eval_setup(Path(config), test_mode="test")
+        pipeline.eval()
+        model = pipeline.model
+        cams = cameras_of(pipeline)
+        dm = pipeline.datamanager
+        md_images = {
+            "train": dm.train_dataset._dataparser_outputs.image_filenames,
+            "eval": dm.eval_dataset._dataparser_outputs.image_filenames,
+        }
+        name = Path(config).parents[2].name
+        start = time.perf_counter()
+        rows.append(
+            {
+                "run": name,
+                "task": "remove",
+                **score(model, T.removal_renderer(model), "background", cams),
+                **shadow_score(model, cams),
+                "seconds": time.perf_counter() - start,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+        if k > 0:
+            continue
+        edit = scene_edit_in_model_frame(dm.train_dataparser_outputs)
+        bounds = T.foreground_bounds(model)
+        ident = T.transform_renderer(model, T.Similarity.from_params(), "signed")
+        rows.append(
+            {"run": name, "task": "no edit (full render) vs edited truth", **score(model, ident, "edited", cams)}
+        )
+        print(json.dumps(rows[-1]), flush=True)
+        for composite in ("signed", "occlusion"):
+            for sampling in (False, True):
+                start = time.perf_counter()
+                renderer = T.transform_renderer(model, edit, composite, bounds, sampling)
+                rows.append(
+                    {
+                        "run": name,
+                        "task": f"transform, {composite}, edit sampling {'on' if sampling else 'off'}",
+                        **score(model, renderer, "edited", cams),
+                        "seconds": time.perf_counter() - start,
+                    }
+                )
+                print(json.dumps(rows[-1]), flush=True)
+        train_cams = dm.train_dataset.cameras.to(model.device)
+        start = time.perf_counter()
+        res = T.camouflage(model, train_cams, steps=cfg.camouflage_steps, num_rays=1024, progress=False)
+        rows.append(
+            {
+                "run": name,
+                "task": "camouflage (ours)",
+                **score(model, res.renderer, "background", cams),
+                "loss_first": res.losses[0],
+                "loss_last": res.losses[-1],
+                "seconds": time.perf_counter() - start,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+        legacy_render, losses = _legacy_camouflage(model, train_cams, cfg.camouflage_steps)
+        rows.append(
+            {
+                "run": name,
+                "task": "camouflage (old signed-colour composite)",
+                **score(model, legacy_render, "background", cams),
+                "loss_first": losses[0],
+                "loss_last": losses[-1],
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / "edits_table.json").write_text(json.dumps(rows, indent=2))
+    head = [
+        "run",
+        "task",
+        "PSNR region, train",
+        "SSIM, train",
+        "PSNR image, train",
+        "PSNR region, novel",
+        "SSIM, novel",
+        "PSNR image, novel",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["run"], r["task"]]
+        for split in ("train", "eval"):
+            cells += [
+                f"{r.get(f'{split}_psnr', float('nan')):.2f}",
+                f"{r.get(f'{split}_ssim', float('nan')):.3f}",
+                f"{r.get(f'{split}_psnr_image', float('nan')):.2f}",
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    table = "\n".join(lines)
+    (cfg.out / "edits_table.md").write_text(table + "\n")
+    return table
+
+
 def main(command: Optional[Command] = None) -> None:
     """Run one benchmark and print its result."""
     cfg = command if command is not None else tyro.cli(Command)  # type: ignore[arg-type]
     if isinstance(cfg, Evaluate):
         print(run_evaluate(cfg))
+    elif isinstance(cfg, Edits):
+        print(run_edits(cfg))
     elif isinstance(cfg, Cost):
         print(json.dumps(run_cost(cfg), indent=2))
     else:

@@ -285,13 +285,20 @@ def test_camouflage_lowers_its_loss_and_keeps_foreground_depth(trained):
     params = [p.detach().clone() for p in model.parameters()]
     rays = _rays(model, cams, seed=3)
     with torch.no_grad():
-        before = transform_renderer(model, Similarity.from_params())(rays)["depth_foreground"]
+        shown = transform_renderer(model, Similarity.from_params())(rays)
+    before = shown["depth_foreground"]
     result = camouflage(model, cams, steps=25, num_rays=256, progress=False)
     assert np.mean(result.losses[-5:]) < np.mean(result.losses[:5])
     with torch.no_grad():
         after = result.renderer(rays)
     torch.testing.assert_close(after["depth_foreground"], before)
     assert all(torch.equal(a, b.detach()) for a, b in zip(params, model.parameters(), strict=True))
+    # the foreground output shows the new colours, not the trained ones
+    acc = shown["accumulation_foreground"][..., 0]
+    on_object = acc.topk(16).indices  # the short run's most opaque foreground rays
+    assert float(acc[on_object].min()) > 0.0
+    diff = (after["rgb_foreground"] - shown["rgb_foreground"]).abs()[on_object].mean(dim=-1)
+    assert float(diff.mean()) > 0.02 * float(acc[on_object].mean())  # the new colours, scaled by the opacity
 
 
 def test_non_negative_residual_only_adds_light(trained):
@@ -352,6 +359,19 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
         assert np.load(out / "depth" / "00000.npy").shape == (24, 24)
         report = json.loads((out / "manipulation.json").read_text())
         assert report["frames"] == 2 and report["seconds_per_frame"] > 0
+    # scores against the exact ground truth of the scene: removal and the scene's own edit
+    for task, extra in {"remove": [], "transform": ["--scene-edit"], "camouflage": ["--steps", "2", "--rays", "64"]}.items():
+        out = tmp_path / f"{task}_eval"
+        argv = [str(config), task, *extra, "--evaluate", "--max-frames", "2", "--output", str(out), "--no-progress"]
+        assert main(argv) == 0, task
+        ev = json.loads((out / "manipulation.json").read_text())["evaluation"]
+        assert ev["against"] == ("edited" if task == "transform" else "background")
+        assert len(ev["per_frame"]) == 2 and 0.0 < ev["psnr"] < 60.0 and -1.0 <= ev["ssim"] <= 1.0
+        assert all(f["region_pixels"] > 0 for f in ev["per_frame"])
+    report = json.loads((tmp_path / "transform_eval" / "manipulation.json").read_text())
+    assert report["composite"] == "occlusion" and report["edit_sampling"]
+    assert main([str(config), "transform", "--evaluate", "--output", str(tmp_path / "t2"), "--no-progress"]) == 2
+    assert "--scene-edit" in capsys.readouterr().err
     assert main([str(config), "remove", "--output", str(tmp_path / "remove"), "--no-progress"]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert main([str(config), "explode"]) == 2
@@ -408,3 +428,80 @@ def test_ns_eval_scores_the_removal_against_the_exact_background(trained):
     metrics = trained["trainer"].pipeline.get_average_eval_image_metrics()
     assert {"psnr", "psnr_removal", "ssim_removal"} <= set(metrics)
     assert 5.0 < metrics["psnr_removal"] < 60.0
+
+
+# ---- exact ground truth of edits, shadows, mask noise ----------------------------------------------------------------
+
+
+def test_object_removal_scene_renders_the_edit_and_shadows(tmp_path):
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+
+    scene = _scene(tmp_path, resolution=32, num_train=3, num_eval=1)
+    meta = json.loads((scene / "transforms.json").read_text())
+    edit = meta["prob3d"]["edit"]
+    assert meta["prob3d"]["shadows"] is True
+    matrix = np.asarray(edit["matrix"])
+    np.testing.assert_allclose(matrix[:3, 3], [0.4, 0.4, 0.0], atol=1e-9)  # default: 30 deg yaw about the origin
+    np.testing.assert_allclose(np.rad2deg(np.arctan2(matrix[1, 0], matrix[0, 0])), 30.0, atol=1e-6)
+    for f in meta["frames"]:
+        old = np.asarray(Image.open(scene / f["foreground_mask_path"])) > 127
+        new = np.asarray(Image.open(scene / f["edited_mask_path"])) > 127
+        assert new.any() and (old != new).any()  # the object moved
+        image = np.asarray(Image.open(scene / f["file_path"]).convert("RGB")).astype(float)
+        edited = np.asarray(Image.open(scene / f["edited_file_path"]).convert("RGB")).astype(float)
+        background = np.asarray(Image.open(scene / f["background_file_path"]).convert("RGB")).astype(float)
+        outside = ~(old | new)
+        # outside both masks the edited render differs from the photo only by the object's shadow
+        assert np.abs(edited - image)[outside].max() > 0
+        # the object's shadow falls outside its mask: darker floor there than in the render without the object
+        darker = (background - image).mean(axis=-1)[~old]
+        assert (darker > 20).sum() > 3
+    plain = tmp_path / "plain"
+    argv = ["object-removal", "--out", str(plain), "--resolution", "32", "--num-train", "3", "--num-eval", "1"]
+    assert make_scene([*argv, "--no-shadows", "--no-edit", "--no-progress"]) == 0
+    meta = json.loads((plain / "transforms.json").read_text())
+    assert "edit" not in meta["prob3d"] and "edited_file_path" not in meta["frames"][0]
+    f = meta["frames"][0]
+    old = np.asarray(Image.open(plain / f["foreground_mask_path"])) > 127
+    image = np.asarray(Image.open(plain / f["file_path"]).convert("RGB")).astype(float)
+    background = np.asarray(Image.open(plain / f["background_file_path"]).convert("RGB")).astype(float)
+    assert np.abs(background - image)[~old].max() <= 1  # without shadows nothing changes outside the mask
+    assert make_scene([*argv, "--out", str(tmp_path / "x"), "--edit-scale", "0", "--no-progress"]) == 2
+
+
+def test_scene_edit_maps_into_the_model_frame():
+    from types import SimpleNamespace
+
+    from prob3d_plugins.evaluation.removal import scene_edit_in_model_frame
+    from prob3d_plugins.scenes.kinds import edit_matrix
+
+    world = edit_matrix((0.4, -0.2, 0.1), 30.0, 1.3, (0.1, 0.2, 0.0))
+    rot = torch.tensor([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, -0.1], [0.0, 0.0, 1.0, 0.2]])
+    outputs = SimpleNamespace(metadata={"scene_edit": {"matrix": world.tolist()}}, dataparser_transform=rot,
+                              dataparser_scale=0.37)
+    t = scene_edit_in_model_frame(outputs)
+    p = torch.rand(20, 3, dtype=torch.float64)
+    to_model = lambda x: 0.37 * (x @ rot[:, :3].double().T + rot[:, 3].double())  # noqa: E731
+    moved_world = p @ torch.from_numpy(world[:3, :3]).T + torch.from_numpy(world[:3, 3])
+    torch.testing.assert_close(t.apply(to_model(p).float()), to_model(moved_world).float(), atol=1e-5, rtol=0)
+    assert t.scale == pytest.approx(1.3, abs=1e-6)
+    assert scene_edit_in_model_frame(SimpleNamespace(metadata={})) is None
+
+
+@pytest.mark.parametrize("kind", ["dilate", "erode", "jitter"])
+def test_noisy_masks(kind):
+    from prob3d_plugins.evaluation.removal import noisy_mask
+
+    mask = np.zeros((32, 32), bool)
+    mask[10:20, 12:22] = True
+    noisy = noisy_mask(mask, kind, 2, np.random.default_rng(1))
+    assert noisy.shape == mask.shape and noisy.dtype == bool
+    if kind == "dilate":
+        assert noisy.sum() == 14 * 14 and noisy[mask].all()
+    elif kind == "erode":
+        assert noisy.sum() == 6 * 6 and mask[noisy].all()
+    else:
+        assert noisy.sum() <= mask.sum() and not np.array_equal(noisy, mask)
+    assert np.array_equal(noisy_mask(mask, "none", 2, np.random.default_rng(0)), mask)
+    with pytest.raises(ValueError, match="unknown mask noise"):
+        noisy_mask(mask, "blur", 2, np.random.default_rng(0))  # type: ignore[arg-type]

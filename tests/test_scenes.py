@@ -176,6 +176,7 @@ def test_object_removal_background(tmp_path):
                 "3",
                 "--num-eval",
                 "1",
+                "--no-shadows",  # with the default shadows the object also darkens the floor outside its mask
                 "--no-progress",
             ]
         )

@@ -12,7 +12,9 @@ remove exactly the pixels the full volume needs, so the masks travel separately:
 
 Every frame of the split must have a mask, and each mask must contain both object and background pixels (an empty or
 full mask usually means a wrong file; ``--allow-empty-masks`` accepts frames that do not see the object). Errors name
-the frame. The parser's metadata carries ``foreground_mask_filenames`` and ``foreground_mask_threshold``.
+the frame. The parser's metadata carries ``foreground_mask_filenames`` and ``foreground_mask_threshold``, and for
+toy ``object-removal`` scenes with an edit also ``edited_filenames`` / ``edited_mask_filenames`` (the exact renders
+and masks of the edited scene) and ``scene_edit`` (the edit's 4x4 world matrix and colour from ``prob3d.edit``).
 """
 
 from __future__ import annotations
@@ -159,5 +161,25 @@ class MaskedScene(Prob3dScene):
             **outputs.metadata,
             "foreground_mask_filenames": masks,
             "foreground_mask_threshold": self.config.mask_threshold,
+            **self._edit_metadata(outputs.image_filenames),
         }
         return outputs
+
+    def _edit_metadata(self, image_filenames: List[Path]) -> dict:
+        """The edited scene's ground truth (toy object-removal scenes), when every frame of the split has it."""
+        cfg = self.config
+        root = cfg.data if cfg.data.is_dir() else cfg.data.parent
+        meta_path = cfg.data if cfg.data.suffix == ".json" else root / "transforms.json"
+        if not meta_path.is_file():
+            return {}
+        meta = json.loads(meta_path.read_text())
+        edit = meta.get("prob3d", {}).get("edit")
+        if edit is None:
+            return {}
+        frames = {Path(f["file_path"]).name: f for f in meta["frames"]}
+        out: dict = {"scene_edit": edit}
+        for key, name in (("edited_file_path", "edited_filenames"), ("edited_mask_path", "edited_mask_filenames")):
+            entries = [frames.get(p.name, {}).get(key) for p in image_filenames]
+            if all(e is not None for e in entries):
+                out[name] = [root / e for e in entries]
+        return out

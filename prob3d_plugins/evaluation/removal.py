@@ -8,6 +8,11 @@
   only). A 3D-consistent result scores near the ground truth's own floor (shading and resampling); per-frame 2D
   inpainting invents each view separately and scores higher.
 
+- :class:`EditTruth`: exact ground truth of an edit on a toy scene (the background renders for removal and
+  camouflage, the edited renders for ``transform --scene-edit``) and its scores (PSNR / SSIM inside the object's
+  mask, or inside the union of the old and new masks for a transform; PSNR of the whole image).
+- :func:`noisy_mask`: dilated, eroded or jittered masks (robustness of removal to mask noise, thesis Fig. 6.9d).
+
 Images are ``[H, W, 3]`` float arrays in [0, 1], masks ``[H, W]`` bool, depths ``[H, W]`` z-depth in scene units
 (0 = no surface), cameras 4x4 camera-to-world (OpenGL axes) with pinhole intrinsics ``(fx, fy, cx, cy)``.
 """
@@ -15,7 +20,9 @@ Images are ``[H, W, 3]`` float arrays in [0, 1], masks ``[H, W]`` bool, depths `
 from __future__ import annotations
 
 import math
-from typing import Callable, Dict, Literal, Optional, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, List, Literal, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -41,7 +48,10 @@ def region_metrics(
 
 
 def inpaint_frames(
-    images: Sequence[np.ndarray], masks: Sequence[np.ndarray], method: InpaintMethod = "telea", radius: int = 3,
+    images: Sequence[np.ndarray],
+    masks: Sequence[np.ndarray],
+    method: InpaintMethod = "telea",
+    radius: int = 3,
     dilate: int = 1,
 ) -> list[np.ndarray]:
     """Per-frame 2D inpainting with ``cv2.inpaint`` (``telea``: Telea 2004; ``ns``: Navier-Stokes). Masks are
@@ -125,10 +135,147 @@ def sequence_reprojection_error(
     for i in range(len(results) - 1):
         for a, b in ((i, i + 1), (i + 1, i)):
             err, n = reprojection_error(
-                results[a], results[b], masks[a], depths[a], depths[b], c2ws[a], c2ws[b], intrinsics[a],
-                intrinsics[b], depth_tolerance,
+                results[a],
+                results[b],
+                masks[a],
+                depths[a],
+                depths[b],
+                c2ws[a],
+                c2ws[b],
+                intrinsics[a],
+                intrinsics[b],
+                depth_tolerance,
             )
             if n:
                 total += err * n
                 count += n
     return total / count if count else math.nan
+
+
+# ---- exact ground truth of edits ------------------------------------------------------------------------------------
+
+
+def _load_rgb(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB")).astype(np.float32) / 255.0
+
+
+def _load_mask(path: Path) -> np.ndarray:
+    from prob3d_plugins.dataparsers.masked_scene import read_mask
+
+    return read_mask(path)
+
+
+@dataclass
+class EditTruth:
+    """Ground-truth images and scoring regions of one dataset split for an edit (see the module docstring)."""
+
+    images: List[Path]
+    """The exact renders of the edited scene, one per camera of the split."""
+    masks: List[List[Path]]
+    """Per camera, the masks whose union is the scored region."""
+    against: str
+    """What the renders are compared with (``background`` or ``edited``)."""
+    region: str
+    """How the region is made (for the report)."""
+
+    @classmethod
+    def from_metadata(cls, metadata: dict, kind: Literal["background", "edited"]) -> EditTruth:
+        """From a ``prob3d-masked`` parser's metadata; raises ValueError naming what the scene lacks."""
+        masks = metadata.get("foreground_mask_filenames")
+        if masks is None:
+            raise ValueError("--evaluate needs a scene with foreground masks (prob3d-masked data)")
+        if kind == "background":
+            images = metadata.get("background_filenames")
+            if images is None:
+                raise ValueError("--evaluate: this scene has no exact background renders (background_file_path)")
+            return cls(list(images), [[m] for m in masks], "background", "object mask")
+        images = metadata.get("edited_filenames")
+        new = metadata.get("edited_mask_filenames")
+        if images is None or new is None:
+            raise ValueError(
+                "--evaluate: this scene has no exact renders of the edited object (make it with prob3d-make-scene "
+                "object-removal, whose --edit is on by default)"
+            )
+        return cls(
+            list(images), [[a, b] for a, b in zip(masks, new, strict=True)], "edited", "union of old and new masks"
+        )
+
+    def score(self, index: int, pred: np.ndarray) -> Dict[str, float]:
+        """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the region of camera ``index``, and whole-image PSNR."""
+        gt = _load_rgb(self.images[index])
+        if gt.shape != pred.shape:
+            raise ValueError(
+                f"{self.images[index].name}: ground truth is {gt.shape[1]}x{gt.shape[0]} but the render is "
+                f"{pred.shape[1]}x{pred.shape[0]} (evaluate at the scene's resolution)"
+            )
+        region = np.zeros(gt.shape[:2], dtype=bool)
+        for m in self.masks[index]:
+            mask = _load_mask(m)
+            if mask.shape != region.shape:
+                mask = cv2.resize(mask.astype(np.uint8), region.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+            region |= mask
+        out = region_metrics(pred, gt, region)
+        mse = float(np.mean((np.clip(pred, 0, 1) - gt) ** 2))
+        out["psnr_image"] = -10.0 * math.log10(max(mse, 1e-10))
+        out["region_pixels"] = int(region.sum())
+        return out
+
+
+def summarise_scores(scores: Sequence[Dict[str, float]]) -> Dict[str, float]:
+    """Mean of each score over the frames (NaN frames, with an empty region, left out)."""
+    if not scores:
+        return {}
+    keys = [k for k in scores[0] if k != "region_pixels"]
+    return {k: float(np.nanmean([s[k] for s in scores])) for k in keys}
+
+
+def scene_edit_in_model_frame(dataparser_outputs):
+    """The scene's recorded edit (``metadata["scene_edit"]``, a world-space 4x4 similarity) as a
+    :class:`~prob3d_plugins.geometry.volume_mixing.Similarity` in the model's frame, ``D M D^-1`` with ``D`` the
+    dataparser's map ``p -> scale (R p + t)``. None when the scene records no edit."""
+    import torch
+
+    from prob3d_plugins.geometry.volume_mixing import Similarity
+
+    edit = getattr(dataparser_outputs, "metadata", {}).get("scene_edit")
+    if edit is None:
+        return None
+    world = torch.tensor(edit["matrix"], dtype=torch.float64)
+    d = torch.eye(4, dtype=torch.float64)
+    d[:3, :] = torch.as_tensor(dataparser_outputs.dataparser_transform, dtype=torch.float64)[:3, :]
+    d[:3, :] *= float(dataparser_outputs.dataparser_scale)
+    return Similarity.from_matrix(d @ world @ torch.linalg.inv(d))
+
+
+# ---- mask noise -----------------------------------------------------------------------------------------------------
+
+MaskNoise = Literal["none", "dilate", "erode", "jitter"]
+
+
+def noisy_mask(mask: np.ndarray, kind: MaskNoise, pixels: int, rng: np.random.Generator) -> np.ndarray:
+    """A corrupted copy of a boolean mask: ``dilate`` / ``erode`` by ``pixels`` (a square kernel), or ``jitter``:
+    shifted by a random offset with ``max(|dx|, |dy|) == pixels`` (drawn from ``rng``, per mask; borders filled with
+    background). ``none`` or ``pixels == 0`` returns a copy."""
+    if kind == "none" or pixels <= 0:
+        return mask.copy()
+    m = mask.astype(np.uint8)
+    kernel = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
+    if kind == "dilate":
+        return cv2.dilate(m, kernel) > 0
+    if kind == "erode":
+        return cv2.erode(m, kernel) > 0
+    if kind == "jitter":
+        ring = [
+            (x, y)
+            for x in range(-pixels, pixels + 1)
+            for y in range(-pixels, pixels + 1)
+            if max(abs(x), abs(y)) == pixels
+        ]
+        dx, dy = ring[int(rng.integers(len(ring)))]
+        h, w = m.shape
+        shift = np.float32([[1, 0, dx], [0, 1, dy]])
+        return cv2.warpAffine(m, shift, (w, h), flags=cv2.INTER_NEAREST, borderValue=0) > 0
+    raise ValueError(f"unknown mask noise {kind!r}; choose none, dilate, erode or jitter")

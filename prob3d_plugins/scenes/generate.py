@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional, Union
 
+import numpy as np
+
 from prob3d_plugins.scenes import kinds
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.writer import FORMAT_VERSION, WriteStats, check_output, write_datasets
@@ -104,13 +106,46 @@ class AppearanceOptions(SceneOptions):
 
 @dataclass
 class ObjectRemovalOptions(SceneOptions):
-    """The static scene with per-frame foreground masks and renders of the same cameras without the object."""
+    """The static scene with per-frame foreground masks, renders of the same cameras without the object, and renders
+    with the object edited (moved by ``--edit-*``, optionally recoloured): exact ground truth of removal and of the
+    transform manipulation. Shadows on by default (``--no-shadows`` to turn them off)."""
+
+    shadows: bool = True
+    """Hard shadows of the scene's light (embree shadow rays): the object's shadow falls outside its mask."""
+    edit: bool = True
+    """Also render every camera with the object edited (``edited/``, ``edited_masks/``, ``edited_depths/``)."""
+    edit_translation: tuple[float, float, float] = (0.4, 0.4, 0.0)
+    """Translation of the edited object, in world units (the scene is about 4.4 units across)."""
+    edit_yaw_deg: float = 30.0
+    """Rotation of the edited object about the vertical axis through ``--edit-centre``, in degrees."""
+    edit_scale: float = 1.0
+    """Uniform scale of the edited object about ``--edit-centre``."""
+    edit_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Centre of the edit's rotation and scale (the object stands on the floor at the origin)."""
+    edit_colour: Optional[tuple[float, float, float]] = None
+    """A solid RGB albedo in [0, 1] for the edited object (default: keep its material)."""
 
     kind = "object-removal"
 
+    def validate(self) -> None:
+        super().validate()
+        if self.edit_scale <= 0:
+            raise SceneError(f"--edit-scale must be > 0, got {self.edit_scale}")
+        if self.edit_colour is not None and not all(0.0 <= c <= 1.0 for c in self.edit_colour):
+            raise SceneError(f"--edit-colour must lie in [0, 1], got {self.edit_colour}")
+
+    def scene_edit(self) -> Optional[kinds.SceneEdit]:
+        """The edit rendered as ground truth, or None with ``--no-edit``."""
+        if not self.edit:
+            return None
+        matrix = kinds.edit_matrix(self.edit_translation, self.edit_yaw_deg, self.edit_scale, self.edit_centre)
+        colour = None if self.edit_colour is None else np.asarray(self.edit_colour, np.float64)
+        return kinds.SceneEdit(matrix, colour)
+
     def specs(self) -> list[kinds.DatasetSpec]:
         return kinds.object_removal_scene(
-            self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed
+            self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.shadows,
+            self.scene_edit(),
         )
 
 

@@ -36,6 +36,46 @@ class FrameSpec:
 
 
 @dataclass
+class SceneEdit:
+    """An edit of the foreground objects: a world-space similarity ``matrix`` applied on top of their poses and an
+    optional solid ``colour`` that replaces their albedo."""
+
+    matrix: np.ndarray
+    """4x4 world-space similarity (rotation, uniform scale, translation)."""
+    colour: Optional[np.ndarray] = None
+    """RGB albedo in [0, 1] of the edited objects, or None to keep their materials."""
+
+    def apply(self, objects: list[SceneObject]) -> list[SceneObject]:
+        """The objects with the foreground ones edited (background objects unchanged)."""
+        out = []
+        for o in objects:
+            if not o.foreground:
+                out.append(o)
+                continue
+            material = o.material if self.colour is None else Material(kind="solid", color=np.asarray(self.colour))
+            out.append(SceneObject(o.name, o.mesh, material, self.matrix @ o.pose, o.foreground))
+        return out
+
+    def to_json(self) -> dict:
+        """What ``transforms.json`` records under ``prob3d.edit``."""
+        return {
+            "matrix": self.matrix.tolist(),
+            "colour": None if self.colour is None else np.asarray(self.colour).tolist(),
+            "space": "world (the transforms' frame); applied as matrix @ pose to the foreground objects",
+        }
+
+
+def edit_matrix(
+    translation: tuple[float, float, float], yaw_deg: float, scale: float, centre: tuple[float, float, float]
+) -> np.ndarray:
+    """4x4 world similarity ``x -> s Rz(yaw) (x - c) + c + t`` (yaw about the vertical axis through ``centre``)."""
+    c = np.asarray(centre, np.float64)
+    m = similarity(translation, yaw=np.deg2rad(yaw_deg), scale=scale)
+    m[:3, 3] = m[:3, 3] + c - m[:3, :3] @ c
+    return m
+
+
+@dataclass
 class DatasetSpec:
     """One dataset folder to write: its frames and its layout."""
 
@@ -55,6 +95,11 @@ class DatasetSpec:
     colmap: bool = False
     """Also write the poses as a COLMAP model in the Phototourism layout (``dense/sparse/*.bin`` and
     ``dense/images``), which nerfstudio's ``phototourism-data`` reads."""
+    shadows: bool = False
+    """Render hard shadows of the scene's light (embree shadow rays; see ``scenes/render.py``)."""
+    edit: Optional[SceneEdit] = None
+    """Also render every frame with the foreground objects edited (moved, optionally recoloured): exact ground truth
+    of the transform manipulation (object-removal scenes)."""
 
 
 def frame_name(split: Split, index: int) -> str:
@@ -162,11 +207,24 @@ def appearance_scene(
 
 
 def object_removal_scene(
-    mesh: str, resolution: int, num_train: int, num_eval: int, fov: float, seed: int
+    mesh: str,
+    resolution: int,
+    num_train: int,
+    num_eval: int,
+    fov: float,
+    seed: int,
+    shadows: bool = False,
+    edit: Optional[SceneEdit] = None,
 ) -> list[DatasetSpec]:
-    """The static scene, plus per-frame renders of the same cameras without the foreground object."""
+    """The static scene, plus per-frame renders of the same cameras without the foreground object, optionally with
+    shadows and with renders of the object edited by ``edit`` (moved / recoloured)."""
     (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
     spec.background_without_foreground = True
+    spec.shadows = shadows
+    spec.edit = edit
+    if edit is not None:
+        spec.meta = {**spec.meta, "edit": edit.to_json()}
+    spec.meta = {**spec.meta, "shadows": shadows}
     return [spec]
 
 

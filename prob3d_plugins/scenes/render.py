@@ -5,7 +5,8 @@ scene builds it once; a dynamic one once per frame), so each pixel costs one ray
 
 Outputs, per pixel:
 - ``rgb``: albedo x (ambient + diffuse Lambert) under one directional light, view-independent; misses get the
-  background colour;
+  background colour. With ``shadows=True`` every hit point also casts an embree shadow ray towards the light, and
+  points whose shadow ray hits any surface get the ambient term only (hard shadows of a directional light);
 - ``depth``: **z-depth** (distance along the camera's optical axis, not along the ray) in scene units, 0 for misses.
   This is nerfstudio's convention for depth images (its depth losses multiply by the ray's direction norm to get ray
   distance);
@@ -102,13 +103,33 @@ class Light:
 DEFAULT_LIGHT = Light(direction=np.array([0.4, 0.3, 0.87]) / np.linalg.norm([0.4, 0.3, 0.87]))
 
 
+def in_shadow(
+    scene: _PosedScene, points: np.ndarray, normals: np.ndarray, light: Light, ray: np.ndarray, n: int, offset: float
+) -> np.ndarray:
+    """(n,) bool: True for the primary rays ``ray`` whose hit ``points`` see another surface towards the light.
+    The shadow ray starts ``offset`` off the surface, on the side of the normal that faces the light (so thin,
+    open meshes such as the floor plane do not shadow themselves)."""
+    out = np.zeros(n, dtype=bool)
+    if len(points) == 0:
+        return out
+    side = np.sign(normals @ light.direction)
+    side[side == 0] = 1.0
+    origins = points + offset * side[:, None] * normals
+    dirs = np.broadcast_to(light.direction, origins.shape).copy()
+    out[ray] = scene.intersector.intersects_any(origins, dirs)
+    return out
+
+
 def render(
     objects: Sequence[SceneObject],
     camera: Camera,
     background: Sequence[float] = (1.0, 1.0, 1.0),
     light: Light = DEFAULT_LIGHT,
+    shadows: bool = False,
+    shadow_offset: float = 1e-3,
 ) -> RenderOutput:
-    """Ray-cast all objects from one camera (see the module docstring)."""
+    """Ray-cast all objects from one camera (see the module docstring). ``shadows``: cast a shadow ray from every
+    hit point (moved ``shadow_offset`` scene units off the surface along its normal) towards the light."""
     origins, dirs = camera.rays()
     n = len(origins)
     scene = _posed_scene(objects)
@@ -144,6 +165,8 @@ def render(
     shade_flip = np.einsum("nc,nc->n", shade_n, normal) < 0
     shade_n[shade_flip] *= -1
     diffuse = np.clip(shade_n @ light.direction, 0.0, 1.0)
+    if shadows:
+        diffuse *= ~in_shadow(scene, loc, normal[ray], light, ray, n, shadow_offset)
     rgb = albedo * (light.ambient + (1.0 - light.ambient) * diffuse)[:, None]
     rgb[~hit] = np.asarray(background, np.float64)
     depth = np.where(hit, best_t * (dirs @ camera.forward), 0.0)

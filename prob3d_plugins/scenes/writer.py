@@ -8,7 +8,10 @@ Files per frame (``NAME`` = ``frame_train_XXXXX`` or ``frame_eval_XXXXX``):
 - foreground mask: ``masks/NAME.png``, uint8 0/255, under the frame key ``foreground_mask_path`` (nerfstudio's
   own ``mask_path`` means "only sample here", so we deliberately do not use it);
 - object removal only: ``backgrounds/NAME.png`` and ``background_depths/NAME.npy`` (the same camera without the
-  foreground objects), under ``background_file_path`` / ``background_depth_file_path``.
+  foreground objects), under ``background_file_path`` / ``background_depth_file_path``; with an edit, also
+  ``edited/NAME.png``, ``edited_depths/NAME.npy`` and ``edited_masks/NAME.png`` (the same camera with the foreground
+  moved/recoloured by the edit recorded under ``prob3d.edit``), under ``edited_file_path`` /
+  ``edited_depth_file_path`` / ``edited_mask_path``.
 
 With nerfstudio-data, read depth with ``--depth-unit-scale-factor 1`` (its default 1e-3 assumes millimetres); the
 parser then rescales it together with the poses. A dataset is written to a temporary sibling folder and moved into
@@ -123,7 +126,9 @@ def write_datasets(
                 records = []
                 for frame in spec.frames:
                     records.append(_write_frame(root, spec, frame, recorder))
-                    rays += frame.camera.width * frame.camera.height * (2 if spec.background_without_foreground else 1)
+                    rays += frame.camera.width * frame.camera.height * (
+                        1 + int(spec.background_without_foreground) + int(spec.edit is not None)
+                    )
                     bar.advance(task)
                 _write_transforms(root, spec, records)
         seconds = time.perf_counter() - start
@@ -170,7 +175,7 @@ def _save_png(path: Path, array: np.ndarray) -> None:
 def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Optional[RerunLog]) -> dict:
     """Render one frame, write its files and return its transforms entry."""
     background = (1.0, 1.0, 1.0)
-    result = render(frame.objects, frame.camera, background=background)
+    result = render(frame.objects, frame.camera, background=background, shadows=spec.shadows)
     rgb = _apply_appearance(result.rgb, frame.appearance)
     if spec.layout == "blender":
         image_rel = f"{'train' if frame.split == 'train' else 'test'}/{frame.name}.png"
@@ -204,7 +209,9 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
     if frame.appearance is not None:
         entry["appearance"] = frame.appearance
     if spec.background_without_foreground:
-        bg = render([o for o in frame.objects if not o.foreground], frame.camera, background=background)
+        bg = render(
+            [o for o in frame.objects if not o.foreground], frame.camera, background=background, shadows=spec.shadows
+        )
         for key, rel in (
             ("background_file_path", f"backgrounds/{frame.name}.png"),
             ("background_depth_file_path", f"background_depths/{frame.name}.npy"),
@@ -213,6 +220,19 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
             entry[key] = rel
         _save_png(root / entry["background_file_path"], bg.rgb)
         np.save(root / entry["background_depth_file_path"], bg.depth)
+    if spec.edit is not None:
+        edited_objects = spec.edit.apply(frame.objects)
+        ed = render(edited_objects, frame.camera, background=background, shadows=spec.shadows)
+        for key, rel in (
+            ("edited_file_path", f"edited/{frame.name}.png"),
+            ("edited_depth_file_path", f"edited_depths/{frame.name}.npy"),
+            ("edited_mask_path", f"edited_masks/{frame.name}.png"),
+        ):
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            entry[key] = rel
+        _save_png(root / entry["edited_file_path"], _apply_appearance(ed.rgb, frame.appearance))
+        np.save(root / entry["edited_depth_file_path"], ed.depth)
+        _save_png(root / entry["edited_mask_path"], ed.mask_of(edited_objects))
     if recorder is not None:
         recorder.log_frame(spec.subdir, frame, rgb, result)
     return entry

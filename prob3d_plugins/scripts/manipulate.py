@@ -8,6 +8,7 @@ Examples::
     prob3d-manipulate outputs/scene/disentangled-nerf-small/run/config.yml remove
     prob3d-manipulate CONFIG transform --translation 0.2 0 0 --rotation-deg 0 0 45 --video
     prob3d-manipulate CONFIG semantic --prompt "a strawberry" --clip-weights ~/clip/ViT-B-32.bin
+    prob3d-manipulate CONFIG transform --scene-edit --evaluate   # toy scenes: against the exact edited renders
 
 It renders the evaluation cameras (``--cameras train`` for the training ones, or ``--camera-path`` with an
 ``ns-render``/viewer camera path JSON) into ``--output`` (default: ``RUN/manipulations/TASK``): ``rgb/NNNNN.png``,
@@ -58,6 +59,10 @@ class Common:
     """Replace an existing output folder."""
     progress: bool = True
     """Show progress bars."""
+    evaluate: bool = False
+    """Score the renders against the scene's exact ground truth (toy ``object-removal`` scenes): PSNR/SSIM inside
+    the object's mask (``remove``, ``camouflage``: against the background renders) or inside the union of the old
+    and new masks (``transform --scene-edit``: against the edited renders), and PSNR of the whole image."""
 
 
 @dataclass
@@ -77,9 +82,16 @@ class Transform(Common):
     """Uniform scale s."""
     centre: Optional[Tuple[float, float, float]] = None
     """Centre c of rotation and scaling; default: the centre of the foreground's bounds."""
-    composite: Literal["signed", "occlusion"] = "signed"
-    """``signed``: eq 6.3 as written (identity = the full render); ``occlusion``: the moved object hides what is
-    behind it (see ``prob3d_plugins/geometry/volume_mixing.py``)."""
+    scene_edit: bool = False
+    """Use the edit the scene recorded (``prob3d.edit`` of a toy ``object-removal`` scene, mapped into the model's
+    coordinates) instead of --translation/--rotation-deg/--scale/--centre; needed for --evaluate."""
+    composite: Optional[Literal["signed", "occlusion"]] = None
+    """``occlusion`` (the default for every transform but the identity): the moved object hides what is behind its
+    new place; ``signed`` (the default for the identity): eq 6.3 as written, exact for the object in place. See
+    ``prob3d_plugins/geometry/volume_mixing.py``."""
+    edit_sampling: bool = True
+    """Let the proposal sampler see the moved foreground too (max of the proposal densities at p and T^-1(p), inside
+    the moved foreground's box), so a moved object is sampled as densely as in place."""
 
 
 @dataclass
@@ -188,8 +200,10 @@ def _render_cameras(args: ManipulateArgs, pipeline):
     return cams
 
 
-def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True):
-    """The renderer of a task (and, for optimised edits, its EditResult). Library entry point of the CLI."""
+def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True, scene_edit=None):
+    """The renderer of a task (and, for optimised edits, its EditResult). Library entry point of the CLI.
+    ``scene_edit``: the scene's recorded edit in model coordinates (a ``Similarity``), for ``transform
+    --scene-edit``."""
     from prob3d_plugins.geometry.volume_mixing import Similarity
     from prob3d_plugins.manipulation import tasks as T
 
@@ -197,15 +211,27 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
     if isinstance(task, Remove):
         return T.removal_renderer(model), None, {}
     if isinstance(task, Transform):
+        from prob3d_plugins.geometry.volume_mixing import default_composite
+
         bounds = T.foreground_bounds(model)
-        centre = task.centre
-        if centre is None:
-            centre = tuple(bounds.mean(dim=0).tolist()) if bounds is not None else (0.0, 0.0, 0.0)
-        transform = Similarity.from_params(task.translation, task.rotation_deg, task.scale, centre)
+        if task.scene_edit:
+            if scene_edit is None:
+                raise T.ManipulationError(
+                    "--scene-edit: this scene records no edit (make it with prob3d-make-scene object-removal)"
+                )
+            transform, centre = scene_edit, None
+        else:
+            centre = task.centre
+            if centre is None:
+                centre = tuple(bounds.mean(dim=0).tolist()) if bounds is not None else (0.0, 0.0, 0.0)
+            transform = Similarity.from_params(task.translation, task.rotation_deg, task.scale, centre)
         outside = T.warn_if_outside(model, transform, bounds)
-        info = {"centre": list(centre), "outside_scene_box": outside,
-                "foreground_bounds": None if bounds is None else bounds.tolist()}
-        return T.transform_renderer(model, transform, task.composite), None, info
+        composite = task.composite if task.composite is not None else default_composite(transform)
+        info = {"centre": None if centre is None else list(centre), "outside_scene_box": outside,
+                "foreground_bounds": None if bounds is None else bounds.tolist(), "composite": composite,
+                "edit_sampling": task.edit_sampling, "transform_matrix": transform.matrix().tolist()}
+        renderer = T.transform_renderer(model, transform, composite, bounds, task.edit_sampling)
+        return renderer, None, info
     if isinstance(task, Camouflage):
         res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
         return res.renderer, res, {}
@@ -220,6 +246,26 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
                          progress)
         return res.renderer, res, {}
     raise T.ManipulationError(f"unknown task {task!r}")
+
+
+def _ground_truth(args: ManipulateArgs, pipeline):
+    """The exact ground truth of the task on the chosen dataset cameras (``--evaluate``)."""
+    from prob3d_plugins.evaluation.removal import EditTruth
+    from prob3d_plugins.manipulation.tasks import ManipulationError
+
+    task = args.task
+    if task.camera_path is not None:
+        raise ManipulationError("--evaluate needs dataset cameras (--cameras eval|train), not --camera-path")
+    if isinstance(task, Transform):
+        if not task.scene_edit:
+            raise ManipulationError("transform --evaluate scores against the scene's edited renders: add --scene-edit")
+        kind = "edited"
+    elif isinstance(task, (Remove, Camouflage)):
+        kind = "background"
+    else:
+        raise ManipulationError(f"--evaluate is for remove, transform and camouflage, not {TASK_NAMES[type(task)]}")
+    dataset = pipeline.datamanager.train_dataset if task.cameras == "train" else pipeline.datamanager.eval_dataset
+    return EditTruth.from_metadata(dataset._dataparser_outputs.metadata, kind)
 
 
 def _save_png(path: Path, image: np.ndarray) -> None:
@@ -249,8 +295,17 @@ def run(args: ManipulateArgs) -> dict:
     model = pipeline.model
     cams = _render_cameras(args, pipeline).to(model.device)
     train_cams = pipeline.datamanager.train_dataset.cameras.to(model.device)
+    from prob3d_plugins.evaluation.removal import scene_edit_in_model_frame
+
+    dp_outputs = pipeline.datamanager.train_dataparser_outputs
+    scene_edit = scene_edit_in_model_frame(dp_outputs)
+    truth = None
+    if args.task.evaluate:
+        truth = _ground_truth(args, pipeline)
     t0 = time.perf_counter()
-    renderer, edit, info = build_renderer(args.task, model, train_cams, args.task.seed, args.task.progress)
+    renderer, edit, info = build_renderer(
+        args.task, model, train_cams, args.task.seed, args.task.progress, scene_edit=scene_edit
+    )
     optimise_s = time.perf_counter() - t0
     n = len(cams) if args.task.max_frames is None else min(len(cams), args.task.max_frames)
     if n == 0:
@@ -259,6 +314,7 @@ def run(args: ManipulateArgs) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=out.parent))  # renamed into place when complete
     frame_seconds = []
     frames = []
+    scores: list = []
     try:
         for sub in ("rgb", "depth", "disparity"):
             (tmp / sub).mkdir(parents=True)
@@ -278,6 +334,8 @@ def run(args: ManipulateArgs) -> dict:
                     (tmp / key).mkdir(exist_ok=True)
                     _save_png(tmp / key / f"{i:05d}.png", img[key].cpu().numpy())
             frames.append((rgb * 255).astype(np.uint8))
+            if truth is not None:
+                scores.append(truth.score(i, rgb))
         if args.task.video:
             import cv2
 
@@ -300,6 +358,11 @@ def run(args: ManipulateArgs) -> dict:
                                                  "steps": len(edit.losses)},
             **info,
         }
+        if truth is not None:
+            from prob3d_plugins.evaluation.removal import summarise_scores
+
+            report["evaluation"] = {"against": truth.against, "region": truth.region,
+                                    **summarise_scores(scores), "per_frame": scores}
         (tmp / "manipulation.json").write_text(json.dumps(report, indent=2, default=str))
         if out.exists():
             shutil.rmtree(out)
