@@ -10,6 +10,8 @@
 - ``cost``: seconds per ``Trainer.train_iteration`` of the two-volume model against the single-volume one at the
   same rays per step, for the k-planes and the nerfacto field (iterations interleaved, so load hits all alike).
 - ``render-time``: seconds per rendered frame of each ``prob3d-manipulate`` task on a trained run.
+- ``noisy-masks``: a copy of a scene whose training masks are dilated, eroded or jittered (train on it, then score
+  its removal with ``edits``: removal against mask noise, thesis Fig. 6.9d).
 - ``edits``: against the exact renders of toy object-removal scenes: the scene's own transform (signed vs occlusion
   composite, with and without the edited proposal sampling) inside the union of the old and new masks; camouflage
   (ours and the pre-issue-15 signed-colour composite) against the background inside the mask; removal of several
@@ -103,9 +105,31 @@ class Edits:
     """Optimisation steps of camouflage (eq 6.4), ours and the old signed-colour composite."""
     out: Path = Path("/tmp/dn_edits")
     """Where the table (edits_table.md / .json) goes."""
+    truth_scene: Optional[Path] = None
+    """Score the transform against another object-removal scene made with the same options but another
+    ``--edit-*`` (same training images, checked): its edit and edited renders replace the run's own."""
+    only_transform: bool = False
+    """Score the transform variants only (no removal, camouflage)."""
+
+
+@dataclass
+class NoisyMasks:
+    """A copy of an object-removal scene with corrupted *training* masks (removal against mask noise)."""
+
+    scene: Path = Path()
+    """The object-removal scene."""
+    out: Path = Path()
+    """The copy to write (skipped when it exists)."""
+    kind: str = "dilate"
+    """``dilate``, ``erode`` or ``jitter`` (a random shift by ``pixels`` per mask)."""
+    pixels: int = 2
+    """Size of the corruption, in pixels."""
+    seed: int = 0
+    """Seed of the jitter."""
 
 
 Command = Union[
+    Annotated[NoisyMasks, tyro.conf.subcommand("noisy-masks")],
     Annotated[Evaluate, tyro.conf.subcommand("evaluate")],
     Annotated[Edits, tyro.conf.subcommand("edits")],
     Annotated[Cost, tyro.conf.subcommand("cost")],
@@ -399,6 +423,21 @@ def _legacy_camouflage_colours(colours, sv):
     return recombine(type(bg)(bg.weights.detach(), bg.colours.detach()), fg_w, light, "signed")
 
 
+def _other_edit(scene: Path, image_filenames) -> dict:
+    """The edit metadata (``scene_edit``, ``edited_filenames``, ``edited_mask_filenames``) of another scene for the
+    given images, after checking that its images are the same files' content."""
+    meta = json.loads((scene / "transforms.json").read_text())
+    frames = {Path(f["file_path"]).name: f for f in meta["frames"]}
+    first = Path(image_filenames[0])
+    if first.read_bytes() != (scene / frames[first.name]["file_path"]).read_bytes():
+        raise SystemExit(f"--truth-scene {scene}: its images differ from the run's ({first.name})")
+    return {
+        "scene_edit": meta["prob3d"]["edit"],
+        "edited_filenames": [scene / frames[Path(p).name]["edited_file_path"] for p in image_filenames],
+        "edited_mask_filenames": [scene / frames[Path(p).name]["edited_mask_path"] for p in image_filenames],
+    }
+
+
 def _legacy_camouflage(model, train_cams, steps: int):
     """Camouflage fitted and rendered with :func:`_legacy_camouflage_colours`: (renderer, losses)."""
     import torch
@@ -442,7 +481,9 @@ def run_edits(cfg: Edits) -> str:
         dm = pipeline.datamanager
         out = []
         for split, ds, stride in (("train", dm.train_dataset, cfg.train_stride), ("eval", dm.eval_dataset, 1)):
-            md = ds._dataparser_outputs.metadata
+            md = dict(ds._dataparser_outputs.metadata)
+            if cfg.truth_scene is not None:
+                md.update(_other_edit(cfg.truth_scene, ds._dataparser_outputs.image_filenames))
             out.append((split, ds.cameras.to(pipeline.model.device), list(range(0, len(ds.cameras), stride)), md))
         return out
 
@@ -495,20 +536,27 @@ def run_edits(cfg: Edits) -> str:
             "eval": dm.eval_dataset._dataparser_outputs.image_filenames,
         }
         name = Path(config).parents[2].name
+        if cfg.truth_scene is not None:
+            name += f" vs {cfg.truth_scene.name}"
         start = time.perf_counter()
-        rows.append(
-            {
-                "run": name,
-                "task": "remove",
-                **score(model, T.removal_renderer(model), "background", cams),
-                **shadow_score(model, cams),
-                "seconds": time.perf_counter() - start,
-            }
-        )
-        print(json.dumps(rows[-1]), flush=True)
+        if not cfg.only_transform:
+            rows.append(
+                {
+                    "run": name,
+                    "task": "remove",
+                    **score(model, T.removal_renderer(model), "background", cams),
+                    **shadow_score(model, cams),
+                    "seconds": time.perf_counter() - start,
+                }
+            )
+            print(json.dumps(rows[-1]), flush=True)
         if k > 0:
             continue
-        edit = scene_edit_in_model_frame(dm.train_dataparser_outputs)
+        dp = dm.train_dataparser_outputs
+        if cfg.truth_scene is not None:
+            dp = copy.copy(dp)
+            dp.metadata = {**dp.metadata, **_other_edit(cfg.truth_scene, dp.image_filenames)}
+        edit = scene_edit_in_model_frame(dp)
         bounds = T.foreground_bounds(model)
         ident = T.transform_renderer(model, T.Similarity.from_params(), "signed")
         rows.append(
@@ -528,6 +576,8 @@ def run_edits(cfg: Edits) -> str:
                     }
                 )
                 print(json.dumps(rows[-1]), flush=True)
+        if cfg.only_transform:
+            continue
         train_cams = dm.train_dataset.cameras.to(model.device)
         start = time.perf_counter()
         res = T.camouflage(model, train_cams, steps=cfg.camouflage_steps, num_rays=1024, progress=False)
@@ -585,6 +635,8 @@ def main(command: Optional[Command] = None) -> None:
     cfg = command if command is not None else tyro.cli(Command)  # type: ignore[arg-type]
     if isinstance(cfg, Evaluate):
         print(run_evaluate(cfg))
+    elif isinstance(cfg, NoisyMasks):
+        print(make_noisy_mask_scene(cfg.scene, cfg.out, cfg.kind, cfg.pixels, cfg.seed))
     elif isinstance(cfg, Edits):
         print(run_edits(cfg))
     elif isinstance(cfg, Cost):
