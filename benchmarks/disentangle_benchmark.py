@@ -110,6 +110,8 @@ class Edits:
     ``--edit-*`` (same training images, checked): its edit and edited renders replace the run's own."""
     only_transform: bool = False
     """Score the transform variants only (no removal, camouflage)."""
+    only_removal: bool = False
+    """Score removal only (every run; e.g. runs trained on noisy masks)."""
 
 
 @dataclass
@@ -550,7 +552,7 @@ def run_edits(cfg: Edits) -> str:
                 }
             )
             print(json.dumps(rows[-1]), flush=True)
-        if k > 0:
+        if k > 0 or cfg.only_removal:
             continue
         dp = dm.train_dataparser_outputs
         if cfg.truth_scene is not None:

@@ -203,23 +203,36 @@ def transform_renderer(
 
 @torch.no_grad()
 def foreground_bounds(
-    model: DisentangledModel, resolution: int = 48, rel_threshold: float = 0.2, chunk: int = 1 << 16
+    model: DisentangledModel,
+    resolution: int = 48,
+    opacity: float = 0.5,
+    own: float = 0.5,
+    quantile: float = 0.01,
+    chunk: int = 1 << 16,
 ) -> Optional[Tensor]:
-    """Axis-aligned bounds ``[2, 3]`` of the foreground: grid points of the scene box where the full volume's density
-    exceeds the background's by ``rel_threshold`` x the largest excess. None when the foreground is empty."""
+    """Axis-aligned bounds ``[2, 3]`` of the foreground, from a grid over the scene box: a grid cell is foreground
+    where the full volume is opaque there (``1 - exp(-sigma_full * cell) > opacity``) and at least ``own`` of its
+    density is the full volume's excess over the background's (``sigma_full - sigma_bg > own * sigma_full``), so
+    thin surfaces that both volumes hold (the floor, where their densities differ by large absolute amounts) do not
+    count. The bounds are the ``quantile`` / ``1 - quantile`` of those cells per axis (floaters ignored). None when
+    the foreground is empty."""
     check_model(model)
     aabb = model.scene_box.aabb.to(model.device)
     axes = [torch.linspace(float(aabb[0, i]), float(aabb[1, i]), resolution, device=model.device) for i in range(3)]
+    cell = float((aabb[1] - aabb[0]).max()) / (resolution - 1)
     points = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
-    excess = []
+    keep = []
     for s in range(0, len(points), chunk):
         p = points[s : s + chunk]
-        excess.append((model.field.density_fn(p) - model.bg_field.density_fn(p)).reshape(-1))  # type: ignore[union-attr]
-    ex = torch.cat(excess).clamp_min(0.0)
-    if float(ex.max()) <= 0:
+        full = model.field.density_fn(p).reshape(-1)
+        bg = model.bg_field.density_fn(p).reshape(-1)  # type: ignore[union-attr]
+        keep.append((1.0 - torch.exp(-full * cell) > opacity) & (full - bg > own * full))
+    occupied = points[torch.cat(keep)]
+    if len(occupied) == 0:
         return None
-    occupied = points[ex > rel_threshold * ex.max()]
-    return torch.stack([occupied.min(dim=0).values, occupied.max(dim=0).values])
+    q = torch.tensor([quantile, 1.0 - quantile], device=occupied.device)
+    lo_hi = torch.quantile(occupied, q, dim=0)
+    return torch.stack([lo_hi[0] - cell, lo_hi[1] + cell])
 
 
 def warn_if_outside(model: DisentangledModel, transform: Similarity, bounds: Optional[Tensor]) -> bool:
