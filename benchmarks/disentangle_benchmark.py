@@ -112,6 +112,9 @@ class Edits:
     """Score the transform variants only (no removal, camouflage)."""
     only_removal: bool = False
     """Score removal only (every run; e.g. runs trained on noisy masks)."""
+    mask_scene: Optional[Path] = None
+    """Take the scoring masks from this scene (matched by image name): the clean scene, for runs trained on
+    noisy masks, so that every run is scored inside the true object mask."""
 
 
 @dataclass
@@ -486,6 +489,12 @@ def run_edits(cfg: Edits) -> str:
             md = dict(ds._dataparser_outputs.metadata)
             if cfg.truth_scene is not None:
                 md.update(_other_edit(cfg.truth_scene, ds._dataparser_outputs.image_filenames))
+            if cfg.mask_scene is not None:
+                frames = _frames(cfg.mask_scene)
+                md["foreground_mask_filenames"] = [
+                    cfg.mask_scene / frames[Path(p).name]["foreground_mask_path"]
+                    for p in ds._dataparser_outputs.image_filenames
+                ]
             out.append((split, ds.cameras.to(pipeline.model.device), list(range(0, len(ds.cameras), stride)), md))
         return out
 
