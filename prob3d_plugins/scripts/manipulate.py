@@ -374,15 +374,14 @@ def run(args: ManipulateArgs) -> dict:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    from prob3d_plugins.manipulation.clip_model import ClipWeightsMissing
-    from prob3d_plugins.manipulation.tasks import ManipulationError
+    from prob3d_plugins.errors import Prob3dError
 
     try:
         args = parse(sys.argv[1:] if argv is None else argv)
         with warnings.catch_warnings():
             warnings.simplefilter("always")
             report = run(args)
-    except (ManipulationError, ClipWeightsMissing, ValueError) as err:
+    except (Prob3dError, ValueError) as err:  # every prob3d error (ClipWeightsMissing, ClipUnavailableError, ...)
         print(f"prob3d-manipulate: error: {err}", file=sys.stderr)
         return 2
     out = args.task.output if args.task.output is not None else args.config.parent / "manipulations" / report["task"]
