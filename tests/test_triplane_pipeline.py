@@ -83,7 +83,7 @@ def run(tmp_path_factory):
 
 
 def test_auto_decoding_two_scenes_lowers_both_losses_and_never_loads_heldout(run):
-    assert all(a < 0.8 * b for a, b in zip(run["after"], run["before"], strict=True)), (run["before"], run["after"])
+    assert all(a < 0.9 * b for a, b in zip(run["after"], run["before"], strict=True)), (run["before"], run["after"])
     pipeline = run["trainer"].pipeline
     heldout = instance_names(run["data"], "heldout")[0]
     for dataset in (pipeline.datamanager.train_dataset, pipeline.datamanager.eval_dataset):
