@@ -27,15 +27,18 @@ def _optimizers() -> dict:
 
 
 def nerfbusters_config(small: bool = False) -> TrainerConfig:
-    """``nerfbusters``: 5k steps, 4096 rays, 40 cubes; ``-small``: 300 steps, 1024 rays, 4 cubes, DSDS 1.0, torch field."""
+    """``nerfbusters``: 5k steps, 4096 rays, 40 cubes; ``-small``: 300 steps, 1024 rays, 4 cubes, regulariser weights
+    x10, 2 RegNeRF patches of 8^2, torch field."""
     model = NerfbustersModelConfig(eval_num_rays_per_chunk=1 << 15, average_init_density=0.01)
     if small:
         model.implementation = "torch"
-        # 4 cubes cost ~0.9x a base step on 2 cores; with 0.1 x 40 x 5000 cube-steps of the paper out of reach, the
-        # DSDS weight is raised to 1.0 (at 1 cube and 0.1 DSDS barely moved a toy scene in 150 steps).
+        # 4 cubes cost ~0.9x a base step on 2 cores; with 40 x 5000 cube-steps of the paper out of reach, every
+        # regulariser's weight is raised 10x (at 1 cube and 0.1, DSDS barely moved a toy scene in 150 steps).
         model.num_cubes = 4
         model.cube_chunk = 4
-        model.cube_loss_mult = 1.0
+        model.regulariser_weight_scale = 10.0
+        model.regnerf_num_patches = 2
+        model.regnerf_patch_resolution = 8
         model.eval_num_rays_per_chunk = 4096
     iterations = 300 if small else 5001
     rays = 1024 if small else 4096
@@ -69,5 +72,5 @@ nerfbusters_method = MethodSpecification(
 )
 nerfbusters_small_method = MethodSpecification(
     config=nerfbusters_config(small=True),
-    description="Nerfbusters CPU preset (300 steps, 1024 rays, 4 cubes per step, DSDS weight 1.0, torch nerfacto field)",
+    description="Nerfbusters CPU preset (300 steps, 1024 rays, 4 cubes per step, regulariser weights x10, torch nerfacto field)",
 )

@@ -397,7 +397,7 @@ SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_pr
 
 
 def test_shipped_prior_deletes_floaters_and_keeps_a_surface():
-    from prob3d_plugins.losses.nerfbusters_losses import PAPER_DSDS, RELEASED_DSDS, dsds_targets
+    from prob3d_plugins.losses.nerfbusters_losses import NOISED_DSDS, RELEASED_DSDS, THESIS_DSDS, dsds_targets
 
     prior = CubePrior.load(SHIPPED)
     assert torch.load(SHIPPED, weights_only=True)["meta"]["model"] == "small"
@@ -410,7 +410,7 @@ def test_shipped_prior_deletes_floaters_and_keeps_a_surface():
             floaters[i, x, y, z] = True  # isolated voxels away from the sheet
     density[floaters] = 1.0
     sheet = (density > 0.5) & ~floaters
-    for settings in (PAPER_DSDS, RELEASED_DSDS):
+    for settings in (RELEASED_DSDS, THESIS_DSDS, NOISED_DSDS):
         kwargs = {k: v for k, v in settings.items() if k != "w"}
         x0 = dsds_targets(prior, density, generator=torch.Generator().manual_seed(0), **kwargs)
         assert (x0[floaters] > 0).float().mean() < 0.25, settings  # the prior calls most floaters empty

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from prob3d_plugins.losses.nerfbusters_losses import (
-    PAPER_DSDS,
+    NOISED_DSDS,
     RELEASED_DSDS,
+    THESIS_DSDS,
     density_sparsity,
     density_to_cube,
     density_tv_3d,
@@ -75,17 +76,18 @@ def test_dsds_targets_released_form_is_identity_for_an_untrained_prior():
     assert torch.equal(x0, density_to_cube(density, 0.01))
 
 
-def test_dsds_targets_paper_form_noises_reproducibly():
+def test_dsds_targets_noised_option_is_reproducible():
     prior = _tiny_prior()
     density = torch.rand(2, 1, 32, 32, 32) * 0.02
-    a = dsds_targets(prior, density, generator=torch.Generator().manual_seed(3))
-    b = dsds_targets(prior, density, generator=torch.Generator().manual_seed(3))
+    noised = {k: v for k, v in NOISED_DSDS.items() if k != "w"}
+    a = dsds_targets(prior, density, generator=torch.Generator().manual_seed(3), **noised)
+    b = dsds_targets(prior, density, generator=torch.Generator().manual_seed(3), **noised)
     assert a.shape == density.shape and torch.equal(a, b)
     clean = density_to_cube(density)
     flipped = ((a > 0) != (clean > 0)).float().mean().item()
     # t in [10, 50]: noise std at most sqrt(1 - 0.871) = 0.36, so a few voxels change sign but not many
     assert 0 < flipped < 0.05
-    assert not torch.equal(a, dsds_targets(prior, density, generator=torch.Generator().manual_seed(4)))
+    assert not torch.equal(a, dsds_targets(prior, density, generator=torch.Generator().manual_seed(4), **noised))
     with pytest.raises(ValueError):
         dsds_targets(prior, density, t_range=(10, 1000))
 
@@ -97,7 +99,8 @@ def test_dsds_one_call_settings():
     # untrained prior, released form: x0 = binarised density, w = 0 -> loss is the mean density below tau
     below = (density.detach() <= 0.01).float()
     assert loss.item() == pytest.approx((density.detach() * below).mean().item(), rel=1e-5)
-    assert set(PAPER_DSDS) == set(RELEASED_DSDS) == {"tau", "w", "t_range", "noise"}
+    assert set(THESIS_DSDS) == set(RELEASED_DSDS) == set(NOISED_DSDS) == {"tau", "w", "t_range", "noise", "occupied_at_tau"}
+    assert float(dsds(prior, density).detach()) == pytest.approx(float(loss.detach()))  # the default is released
 
 
 def test_tv_3d_zero_on_constant_and_hand_value():

@@ -134,7 +134,7 @@ def test_fine_tune_loads_nerfacto_and_adds_both_losses(toy, tmp_path):
     assert not any("prior" in k for k in saved["pipeline"])
 
 
-@pytest.mark.parametrize("regulariser", ["sparsity", "tv", "none"])
+@pytest.mark.parametrize("regulariser", ["sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"])
 def test_ablation_switches(toy, tmp_path, regulariser):
     config = _run("nerfbusters-small", toy["scene"], tmp_path, 1, cube_regulariser=regulariser, num_cubes=1)
     trainer = config.setup(local_rank=0, world_size=1)
@@ -143,7 +143,12 @@ def test_ablation_switches(toy, tmp_path, regulariser):
     model = trainer.pipeline.model
     outputs = model(bundle)
     losses = model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))
-    assert (f"{regulariser}_loss" in losses) == (regulariser != "none") and "dsds_loss" not in losses
+    key = f"{regulariser.replace('-', '_')}_loss"
+    assert (key in losses) == (regulariser != "none") and "dsds_loss" not in losses
+    if regulariser != "none":
+        assert torch.isfinite(losses[key])
+        # the released sparsity has no gradient (binarised, detached cube); every other regulariser has one
+        assert losses[key].requires_grad == (regulariser != "sparsity-released")
 
 
 def test_bad_checkpoints_and_missing_prior(toy, tmp_path):
@@ -209,8 +214,8 @@ def test_dsds_gradient_pushes_floaters_down_and_leaves_the_surface():
     floaters = torch.zeros_like(surface)
     floaters[2, 3, 28] = floaters[29, 30, 2] = floaters[30, 2, 30] = floaters[2, 29, 3] = True  # far from the shell
     density = torch.where(surface | floaters, 5.0, 0.0)[None].requires_grad_(True)
-    x0 = dsds_targets(prior, density, generator=torch.Generator().manual_seed(0))  # the paper form
-    dsds_loss(density, x0, w=0.01).backward()
+    x0 = dsds_targets(prior, density, generator=torch.Generator().manual_seed(0))  # the released form
+    dsds_loss(density, x0, w=0.01).backward()  # w = tau (the thesis' setting) exercises the push-up term too
     grad = density.grad[0]
     assert bool((grad[floaters] > 0).all())  # gradient descent lowers the floaters' density
     assert float((grad[surface] == 0).float().mean()) > 0.95  # the surface is left alone

@@ -3,18 +3,23 @@
 The model is nerfstudio's nerfacto plus two terms in ``get_loss_dict``:
 
 - **visibility loss** (eq 5.11, :func:`~prob3d_plugins.losses.nerfbusters_losses.visibility_loss`): each step,
-  ``visibility_num_rays`` rays start on a sphere of radius ``visibility_radius`` around a random point of the scene
-  box and pass through that point; at every sampling level (both proposal networks and the field) the density of
-  samples that fewer than ``visibility_min_views`` training cameras see (frustum test,
-  :mod:`prob3d_plugins.geometry.visibility`) is penalised;
-- **cube regulariser** on ``num_cubes`` density cubes of ``cube_resolution``^3 (placement:
-  :mod:`prob3d_plugins.geometry.cube_sampling`): ``dsds`` (eq 5.10 with the shipped cube prior), or the Table 5.3
-  baselines ``sparsity`` and ``tv``, or ``none``. Densities come from the field (the fine level) only, as the
-  reference. The density queries are chunked (``cube_chunk`` cubes at a time) and the prior runs without gradients.
+  ``visibility_num_rays`` one-pixel cameras on a sphere of radius ``visibility_radius`` around a random point of the
+  cube box (the scene box x 1.5), all looking at it (nerfstudio's ``random_train_pose``, as released), shoot rays
+  through that point to the collider's far plane; each proposal network is penalised on its own samples and the
+  field on the final samples (nerfstudio 1.1.5's ``ProposalNetworkSampler`` returns the proposal levels only), by
+  the mean density of the samples that fewer than ``visibility_min_views`` training cameras see (frustum test,
+  :mod:`prob3d_plugins.geometry.visibility`);
+- **regulariser** ``cube_regulariser`` on ``num_cubes`` density cubes of ``cube_resolution``^3 (placement:
+  :mod:`prob3d_plugins.geometry.cube_sampling`): ``dsds`` (eq 5.10 with the shipped cube prior, in the form
+  ``dsds_form``: ``released`` by default), the Table 5.3 baselines in the released code's forms
+  (``sparsity-released``: no gradient; ``tv-released``) or ours (``sparsity``, ``tv``), ``regnerf`` (RegNeRF's depth
+  smoothness on rendered patches of random unseen views; not a cube term, but it takes the regulariser's slot as in
+  Table 5.3), or ``none``. Cube densities come from the field (the fine level) only, as the reference. The density
+  queries are chunked (``cube_chunk`` cubes at a time) and the prior runs without gradients.
 
 The ablation variants of Table 5.3 are switches: ``--pipeline.model.use-visibility-loss {True,False}`` and
-``--pipeline.model.cube-regulariser {dsds,sparsity,tv,none}``. Fine-tuning from a nerfacto run is the pipeline's job
-(:mod:`prob3d_plugins.pipelines.nerfbusters_pipeline`).
+``--pipeline.model.cube-regulariser {dsds,sparsity-released,tv-released,sparsity,tv,regnerf,none}``. Fine-tuning from a
+nerfacto run is the pipeline's job (:mod:`prob3d_plugins.pipelines.nerfbusters_pipeline`).
 """
 
 from __future__ import annotations
@@ -27,20 +32,37 @@ from typing import Literal, Optional, Tuple, Type
 import torch
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.data.datamanagers.random_cameras_datamanager import random_train_pose
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
 from prob3d_plugins.geometry.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
 from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
 from prob3d_plugins.losses.nerfbusters_losses import (
-    PAPER_DSDS,
-    RELEASED_DSDS,
+    DSDS_FORMS,
     density_sparsity,
     density_tv_3d,
     dsds_loss,
     dsds_targets,
+    regnerf_depth_smoothness,
+    released_sparsity,
+    released_tv,
     visibility_loss,
 )
+
+Regulariser = Literal["dsds", "sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"]
+"""The regulariser next to the visibility loss (Table 5.3's rows)."""
+RELEASED_WEIGHTS = {
+    "dsds": 0.1,
+    "sparsity-released": 1e-2,
+    "tv-released": 1e-7,
+    "regnerf": 1e-7,
+    "sparsity": 1e-2,
+    "tv": 1e-3,
+    "none": 0.0,
+}
+"""Default weight of each regulariser: the released pipeline's for dsds, sparsity-released, tv-released and regnerf;
+ours for our sparsity (the released sparsity weight) and our TV (1e-3: our TV is a mean norm, not a mean square)."""
 
 DEFAULT_PRIOR = Path(__file__).resolve().parents[2] / "data" / "cube_prior" / "cube_prior.pt"
 """The cube prior shipped in ``data/`` (made by ``prob3d-train-cube-prior``; see ``data/README.md``)."""
@@ -70,10 +92,13 @@ class NerfbustersModelConfig(NerfactoModelConfig):
     """Radius of that sphere (the released code's 1.5 sqrt(3))."""
     visibility_min_views: int = 1
     """Samples seen by fewer training cameras than this are penalised."""
-    cube_regulariser: Literal["dsds", "sparsity", "tv", "none"] = "dsds"
-    """Regulariser on density cubes: DSDS (Nerfbusters) or a Table 5.3 baseline."""
-    cube_loss_mult: float = 0.1
-    """Weight of the cube regulariser (DSDS: the released pipeline's 0.1)."""
+    cube_regulariser: Regulariser = "dsds"
+    """The regulariser: DSDS (Nerfbusters), a Table 5.3 baseline in the released form or ours, RegNeRF, or none."""
+    cube_loss_mult: Optional[float] = None
+    """Weight of the regulariser; None = :data:`RELEASED_WEIGHTS` (DSDS 0.1 as released) x ``regulariser_weight_scale``."""
+    regulariser_weight_scale: float = 1.0
+    """Multiplies the default weight of every regulariser (1 = the released weights; the CPU preset uses 10 because
+    its fine-tune is ~17x shorter than the released 5k steps)."""
     num_cubes: int = 40
     """Density cubes per step."""
     cube_resolution: int = 32
@@ -94,8 +119,20 @@ class NerfbustersModelConfig(NerfactoModelConfig):
     """Steps between grid updates."""
     occupancy_grid_decay: float = 0.5
     """EMA decay of the grid per update."""
-    dsds_form: Literal["paper", "released"] = "paper"
-    """DSDS as in the thesis (noised to t in [10, 50], w = tau = 0.01) or as released (t = 10, no noise, w = 0)."""
+    dsds_form: Literal["released", "thesis", "noised"] = "released"
+    """DSDS: ``released`` (binarised cube as x_t at t, no noise, w = 0), ``thesis`` (the same with w = tau = 0.01), or
+    our ``noised`` variant (noised to a random t in ``dsds_noised_t_range`` first; see the losses module)."""
+    dsds_t: int = 10
+    """t of the released and thesis forms (released: 10; the thesis picks a small t in [10, 50])."""
+    dsds_noised_t_range: Tuple[int, int] = (10, 50)
+    """t range of the noised form (drawn per cube)."""
+    regnerf_num_patches: int = 10
+    """RegNeRF: depth patches rendered per step (the released 10)."""
+    regnerf_patch_resolution: int = 32
+    """RegNeRF: patch side in pixels (the released 32)."""
+    regnerf_depth: Literal["expected", "median"] = "expected"
+    """RegNeRF: which depth is smoothed. ``expected`` (RegNeRF's own; differentiable) or ``median`` (the released
+    code's ``depth`` output, which carries no gradient to the densities)."""
     prior_checkpoint: Path = DEFAULT_PRIOR
     """The cube prior (``prob3d-train-cube-prior`` output)."""
 
@@ -154,39 +191,83 @@ class NerfbustersModel(NerfactoModel):
             values = density.detach().clamp(0, 1)
         self.occupancy_grid.update(positions.reshape(-1, 3), values.reshape(-1))
 
-    def visibility_rays(self, generator: Optional[torch.Generator] = None) -> RayBundle:
-        """Rays from random points of a sphere around a random scene point, through it (sec. 5.6.4)."""
-        box = self.scene_box.aabb.to(self.device).float()
-        n = self.config.visibility_num_rays
-        centre = box[0] + torch.rand(3, generator=generator).to(self.device) * (box[1] - box[0])
-        u = torch.nn.functional.normalize(torch.randn(n, 3, generator=generator), dim=-1).to(self.device)
-        radius = self.config.visibility_radius
-        ones = torch.ones(n, 1, device=self.device)
-        return RayBundle(
-            origins=centre + radius * u,
-            directions=-u,
-            pixel_area=ones * 1e-6,
-            camera_indices=torch.zeros(n, 1, dtype=torch.long, device=self.device),
-            nears=ones * 0.0,
-            fars=ones * 2.0 * radius,
-        )
+    def _collide(self, bundle: RayBundle) -> RayBundle:
+        """Near and far from the model's collider (nerfacto's: 0.05 to 1000, "far off into the distance")."""
+        return self.collider(bundle) if self.collider is not None else bundle
 
-    def visibility_term(self) -> Tensor:
-        """Eq 5.11 over the proposal and field samples of the visibility rays."""
+    def visibility_rays(self) -> RayBundle:
+        """Rays from a sphere of radius ``visibility_radius`` around a random point of the cube box, through that point
+        to the collider's far plane (sec. 5.6.4; the released ``random_train_pose`` call with one-pixel cameras)."""
+        box = self.occupancy_grid.aabb.to(self.device)
+        centre = box[0] + torch.rand(3).to(self.device) * (box[1] - box[0])
+        cameras, _, _ = random_train_pose(
+            size=self.config.visibility_num_rays,
+            resolution=1,
+            device=self.device,
+            radius_mean=self.config.visibility_radius,
+            radius_std=0.0,
+            central_rotation_range=(0, 360),
+            vertical_rotation_range=(-90, 90),
+            focal_range=(3.0, 3.0),
+            jitter_std=0.0,
+            center=tuple(float(c) for c in centre),
+        )
+        indices = torch.arange(self.config.visibility_num_rays, device=self.device)[:, None]
+        bundle = cameras.generate_rays(camera_indices=indices).flatten()
+        bundle.camera_indices = torch.zeros_like(bundle.camera_indices)  # appearance embedding 0, as released
+        return self._collide(bundle)
+
+    def level_densities(self, bundle: RayBundle) -> list[tuple[Tensor, Tensor]]:
+        """(positions, densities) of every sampling level of ``bundle``: each proposal network on its own samples,
+        then the field on the final samples (nerfstudio 1.1.5's sampler returns the proposal levels only)."""
+        final, _, proposal_samples = self.proposal_sampler(bundle, density_fns=self.density_fns)
+        levels = []
+        for level, samples in enumerate(proposal_samples):
+            positions = samples.frustums.get_positions()
+            levels.append((positions, self.density_fns[level](positions)))
+        density, _ = self.field.get_density(final)
+        levels.append((final.frustums.get_positions(), density))
+        return levels
+
+    def visibility_term(self, bundle: Optional[RayBundle] = None) -> Tensor:
+        """Eq 5.11 summed over the sampling levels of the visibility rays (``bundle``: given rays instead)."""
         if self.training_cameras is None:
             raise RuntimeError("the visibility loss needs the training cameras (NerfbustersPipeline sets them)")
-        bundle = self.visibility_rays()
-        _, _, samples_list = self.proposal_sampler(bundle, density_fns=self.density_fns)
+        bundle = self.visibility_rays() if bundle is None else bundle
         total = torch.zeros((), device=self.device)
-        for level, samples in enumerate(samples_list):
-            positions = samples.frustums.get_positions()
-            if level < len(samples_list) - 1:
-                density = self.density_fns[level](positions)
-            else:
-                density, _ = self.field.get_density(samples)
+        for positions, density in self.level_densities(bundle):
             counts = frustum_visibility_counts(positions.detach(), self.training_cameras)
             total = total + visibility_loss(density[..., 0], counts, self.config.visibility_min_views)
         return total
+
+    def regnerf_term(self) -> Tensor:
+        """RegNeRF depth smoothness on ``regnerf_num_patches`` patches rendered from random poses (the released
+        ``random_train_pose`` call: radius 1.5 around the origin, elevations -90 to 20 degrees, focal 3, jitter 0.05)."""
+        p, s = self.config.regnerf_num_patches, self.config.regnerf_patch_resolution
+        cameras, _, _ = random_train_pose(
+            size=p,
+            resolution=s,
+            device=self.device,
+            radius_mean=self.config.cube_box_scale,
+            radius_std=0.0,
+            central_rotation_range=(-180, 180),
+            vertical_rotation_range=(-90, 20),
+            focal_range=(3.0, 3.0),
+            jitter_std=0.05,
+            center=tuple(float(c) for c in self.scene_box.aabb.float().mean(dim=0)),
+        )
+        bundle = cameras.generate_rays(camera_indices=torch.arange(p, device=self.device)[:, None]).flatten()
+        bundle.camera_indices = torch.zeros_like(bundle.camera_indices)
+        bundle = self._collide(bundle)
+        final, _, _ = self.proposal_sampler(bundle, density_fns=self.density_fns)
+        density, _ = self.field.get_density(final)
+        weights = final.get_weights(density)
+        if self.config.regnerf_depth == "expected":
+            depth = self.renderer_expected_depth(weights=weights, ray_samples=final)
+        else:
+            depth = self.renderer_depth(weights=weights, ray_samples=final)
+        # generate_rays gives (S, S, P) rays; patches are (P, S, S)
+        return regnerf_depth_smoothness(depth.reshape(s, s, p).permute(2, 0, 1))
 
     def cube_densities(self) -> tuple[Tensor, Tensor]:
         """(N, R, R, R) field densities of this step's cubes and their sizes as a fraction of the cube box."""
@@ -201,18 +282,41 @@ class NerfbustersModel(NerfactoModel):
             chunks.append(self.field.density_fn(pts).reshape(-1, r, r, r))
         return torch.cat(chunks, dim=0), sizes / float((box[1] - box[0]).max())
 
+    def dsds_settings(self) -> dict:
+        """Keyword arguments of :func:`~prob3d_plugins.losses.nerfbusters_losses.dsds` for ``dsds_form``."""
+        form = dict(DSDS_FORMS[self.config.dsds_form])
+        if self.config.dsds_form == "noised":
+            form["t_range"] = tuple(self.config.dsds_noised_t_range)
+        else:
+            form["t_range"] = (self.config.dsds_t, self.config.dsds_t)
+        return form
+
     def cube_term(self) -> Tensor:
-        """The cube regulariser on this step's cubes (unweighted)."""
-        density, scales = self.cube_densities()
+        """The regulariser on this step's cubes (or, for ``regnerf``, patches), unweighted."""
         kind = self.config.cube_regulariser
+        if kind == "regnerf":
+            return self.regnerf_term()
+        density, scales = self.cube_densities()
+        if kind == "sparsity-released":
+            return released_sparsity(density)
+        if kind == "tv-released":
+            return released_tv(density)
         if kind == "sparsity":
             return density_sparsity(density)
         if kind == "tv":
             return density_tv_3d(density)
-        form = dict(PAPER_DSDS if self.config.dsds_form == "paper" else RELEASED_DSDS)
+        form = self.dsds_settings()
         w = form.pop("w")
         x0 = dsds_targets(self.cube_prior(), density, scale=scales, **form)
         return dsds_loss(density, x0, w)
+
+    @property
+    def regulariser_weight(self) -> float:
+        """``cube_loss_mult``, or the default weight of the chosen regulariser."""
+        mult = self.config.cube_loss_mult
+        if mult is None:
+            return RELEASED_WEIGHTS[self.config.cube_regulariser] * self.config.regulariser_weight_scale
+        return float(mult)
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
@@ -223,6 +327,7 @@ class NerfbustersModel(NerfactoModel):
         self._loss_step += 1
         if self.config.use_visibility_loss:
             loss_dict["visibility_loss"] = self.config.visibility_loss_mult * self.visibility_term()
-        if self.config.cube_regulariser != "none" and self.config.num_cubes > 0:
-            loss_dict[f"{self.config.cube_regulariser}_loss"] = self.config.cube_loss_mult * self.cube_term()
+        kind = self.config.cube_regulariser
+        if kind == "regnerf" or (kind != "none" and self.config.num_cubes > 0):
+            loss_dict[f"{kind.replace('-', '_')}_loss"] = self.regulariser_weight * self.cube_term()
         return loss_dict

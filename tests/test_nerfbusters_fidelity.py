@@ -1,0 +1,236 @@
+"""Nerfbusters against small re-implementations of the released code (ethanweber/nerfbusters, nerfstudio branch
+``nerfbusters-changes``): DSDS, the visibility loss's levels and rays, and the released baselines."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from diffusers import DDPMScheduler
+
+from prob3d_plugins.losses.nerfbusters_losses import (
+    NOISED_DSDS,
+    RELEASED_DSDS,
+    THESIS_DSDS,
+    dsds,
+    dsds_targets,
+    regnerf_depth_smoothness,
+    released_sparsity,
+    released_tv,
+)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior.pt"
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# re-implementations of the released formulas (nerfbusters_pipeline.py / nerfbusters_trainer.py)
+
+
+def released_singlestep_cube_loss(prior, density: torch.Tensor, scales: torch.Tensor, t: int = 10) -> torch.Tensor:
+    """``apply_singlestep_cube_loss`` with ``singlestep_target = 0`` (unweighted): the binarised cube is x_t, one
+    diffusers ``DDPMScheduler.step`` gives ``pred_original_sample``."""
+    sched = DDPMScheduler(num_train_timesteps=1000, beta_start=0.0015, beta_end=0.05)
+    x = torch.where(density.detach() < 0.01, -1.0, 1.0)[:, None]
+    with torch.no_grad():
+        eps = prior.unet(x, torch.tensor([t]).expand(x.shape[0]), scales)
+        xhat = sched.step(eps, t, x).pred_original_sample
+    xhat = torch.where(xhat < 0, -1, 1)
+    d = density[:, None]
+    loss = (d * (xhat == -1)).sum() + (torch.clamp(0.0 - d, 0) * (xhat == 1)).sum()
+    return loss / math.prod(d.shape)
+
+
+def _floater_cubes(n: int = 2, seed: int = 0) -> torch.Tensor:
+    """(n, 32, 32, 32) densities: a slab plus isolated floaters in empty space (so the prior has something to
+    delete); the empty voxels hold small densities below tau."""
+    gen = torch.Generator().manual_seed(seed)
+    density = torch.rand(n, 32, 32, 32, generator=gen) * 0.009
+    density[:, :, :, 20:23] += 3.0
+    speckle = torch.rand(n, 32, 32, 32, generator=gen) < 0.003
+    speckle[:, :, :, 10:] = False
+    return torch.where(speckle, torch.full_like(density, 2.0), density)
+
+
+def test_released_dsds_matches_the_released_formula_with_the_shipped_prior():
+    from prob3d_plugins.diffusion.cube_prior import CubePrior
+
+    prior = CubePrior.load(SHIPPED)
+    density = _floater_cubes().requires_grad_(True)
+    scales = torch.tensor([0.03, 0.08])
+    ours = dsds(prior, density, scale=scales)  # the default is the released form
+    ref = released_singlestep_cube_loss(prior, density, scales)
+    assert float(ours.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
+    assert float(ref.detach()) > 0
+    assert float(ours.detach()) == pytest.approx(float(dsds(prior, density, scale=scales, **RELEASED_DSDS).detach()))
+    # the prior does act: some voxels are deleted (not just the binarised cube's complement)
+    x0 = dsds_targets(prior, density, scale=scales)
+    x = torch.where(density.detach() < 0.01, -1.0, 1.0)
+    assert 0 < float(((x0 < 0) & (x > 0)).float().sum())
+    # the gradient matches the released loss's too
+    (g_ours,) = torch.autograd.grad(ours, density)
+    (g_ref,) = torch.autograd.grad(released_singlestep_cube_loss(prior, density, scales), density)
+    assert torch.allclose(g_ours, g_ref)
+
+
+def test_default_dsds_adds_no_noise_and_uses_a_fixed_t():
+    from prob3d_plugins.diffusion.cube_prior import CubePrior
+
+    prior = CubePrior.load(SHIPPED)
+    density = _floater_cubes(seed=1)
+    a = dsds_targets(prior, density, generator=torch.Generator().manual_seed(3))
+    b = dsds_targets(prior, density, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(a, b)  # nothing random: no noise, t fixed
+    x = torch.where(density < 0.01, -1.0, 1.0)[:, None]
+    direct = prior.single_step_denoise(x, torch.tensor([10, 10]))[:, 0]
+    assert torch.equal(a, direct)
+    assert THESIS_DSDS["noise"] is False and THESIS_DSDS["t_range"] == (10, 10) and THESIS_DSDS["w"] == 0.01
+    # our noised variant is an explicit option and does differ between draws
+    c = dsds_targets(prior, density, generator=torch.Generator().manual_seed(3), **_targets(NOISED_DSDS))
+    d = dsds_targets(prior, density, generator=torch.Generator().manual_seed(4), **_targets(NOISED_DSDS))
+    assert not torch.equal(c, d)
+
+
+def _targets(form: dict) -> dict:
+    return {k: v for k, v in form.items() if k != "w"}
+
+
+def test_model_defaults_are_the_released_dsds():
+    from prob3d_plugins.models.nerfbusters import RELEASED_WEIGHTS, NerfbustersModelConfig
+
+    config = NerfbustersModelConfig()
+    assert config.dsds_form == "released" and config.dsds_t == 10
+    assert config.cube_loss_mult is None and RELEASED_WEIGHTS["dsds"] == 0.1
+    assert RELEASED_WEIGHTS["tv-released"] == 1e-7 and RELEASED_WEIGHTS["sparsity-released"] == 1e-2
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# released baselines
+
+
+def test_released_sparsity_is_the_binarised_cube_and_has_no_gradient():
+    density = torch.tensor([[0.0, 0.005, 0.01, 3.0]], requires_grad=True).reshape(1, 1, 2, 2)
+    x = torch.where(density.detach() < 0.01, -1.0, 1.0)
+    ref = ((x + 1.0) ** 2).mean()  # released: ((x + 1) ** 2).mean() on the binarised cube
+    value = released_sparsity(density)
+    assert float(value) == pytest.approx(float(ref)) == pytest.approx(2.0)  # two occupied voxels of four, 4 each
+    assert not value.requires_grad
+
+
+def test_released_tv_is_the_mean_of_squared_differences_of_raw_densities():
+    gen = torch.Generator().manual_seed(0)
+    d = torch.rand(3, 5, 5, 5, generator=gen) * 10
+    dx = d[..., 1:, :-1, :-1] - d[..., :-1, :-1, :-1]
+    dy = d[..., :-1, 1:, :-1] - d[..., :-1, :-1, :-1]
+    dz = d[..., :-1, :-1, 1:] - d[..., :-1, :-1, :-1]
+    assert float(released_tv(d)) == pytest.approx(float(torch.mean(dx**2 + dy**2 + dz**2)))
+    ramp = torch.arange(4.0).reshape(4, 1, 1).expand(4, 4, 4)[None] * 3.0
+    assert float(released_tv(ramp)) == pytest.approx(9.0)  # slope 3 along x only
+
+
+def test_regnerf_depth_smoothness_hand_value():
+    depth = torch.tensor([[[0.0, 1.0], [2.0, 5.0]]])
+    # one pixel with both neighbours: dx = 1, dy = 2 -> 1 + 4
+    assert float(regnerf_depth_smoothness(depth)) == pytest.approx(5.0)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# the visibility loss on a real (tiny) nerfacto-based model
+
+
+@pytest.fixture(scope="module")
+def model():
+    from nerfstudio.data.scene_box import SceneBox
+
+    from prob3d_plugins import compat
+    from prob3d_plugins.geometry.visibility import FrustumCameras
+    from prob3d_plugins.models.nerfbusters import NerfbustersModelConfig
+
+    compat.apply()
+    torch.manual_seed(0)
+    config = NerfbustersModelConfig(
+        implementation="torch",
+        num_proposal_samples_per_ray=(16, 12),
+        num_nerf_samples_per_ray=8,
+        log2_hashmap_size=12,
+        max_res=64,
+        visibility_num_rays=6,
+        cube_regulariser="regnerf",
+        regnerf_num_patches=2,
+        regnerf_patch_resolution=4,
+    )
+    box = SceneBox(aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    m = config.setup(scene_box=box, num_train_data=4, metadata={}, device="cpu")
+    # one camera far away looking away from the scene: no sample is seen, every density counts
+    c2w = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))[None, :3].clone()  # looks along +z, away from the box
+    c2w[0, :3, 3] = torch.tensor([0.0, 0.0, 50.0])
+    m.set_training_cameras(FrustumCameras.from_c2w(c2w, 10.0, 10.0, 5.0, 5.0, 10, 10))
+    m.train()
+    return m
+
+
+def test_visibility_rays_run_to_the_far_plane_through_a_point_of_the_1_5x_box(model):
+    torch.manual_seed(1)
+    bundle = model.visibility_rays()
+    assert bundle.shape == (6,)
+    assert torch.allclose(bundle.fars, torch.full_like(bundle.fars, model.collider.far_plane))
+    assert model.collider.far_plane == 1000.0
+    # every ray passes through one centre, at the sphere radius from its origin
+    centre = bundle.origins + model.config.visibility_radius * bundle.directions
+    assert torch.allclose(centre, centre[0].expand_as(centre), atol=1e-4)
+    assert float(centre[0].abs().max()) <= 1.5 + 1e-5
+    assert float(torch.pdist(bundle.origins).min()) > 1e-3  # distinct rays (not one ray repeated)
+    hits = 0
+    for seed in range(40):  # centres fill the 1.5x box, not just the scene box
+        torch.manual_seed(seed)
+        b = model.visibility_rays()
+        hits += int(float((b.origins[0] + model.config.visibility_radius * b.directions[0]).abs().max()) > 1.0)
+    assert hits > 10
+
+
+def _loss(model, bundle) -> float:
+    return float(model.visibility_term(bundle).detach())
+
+
+def _fixed_bundle(model):
+    torch.manual_seed(2)
+    return model.visibility_rays()
+
+
+def test_visibility_loss_sees_proposal_network_2_and_the_field_at_the_final_samples(model, monkeypatch):
+    bundle = _fixed_bundle(model)
+    base = _loss(model, bundle)
+    assert base > 0
+    # the field is evaluated on the final samples (num_nerf_samples_per_ray of them), once
+    seen = []
+    get_density = model.field.get_density
+
+    def recording(samples):
+        seen.append(samples.shape)
+        return get_density(samples)
+
+    monkeypatch.setattr(model.field, "get_density", recording)
+    _loss(model, bundle)
+    assert seen == [(6, 8)]
+    # the field's density alone (at those samples) moves the loss by its own mean: every sample is unseen here
+    monkeypatch.setattr(model.field, "get_density", lambda s: (get_density(s)[0] + 1.0, get_density(s)[1]))
+    assert _loss(model, bundle) == pytest.approx(base + 1.0, rel=1e-4)
+    monkeypatch.undo()
+    assert _loss(model, bundle) == pytest.approx(base, rel=1e-5)
+    # proposal network 2 alone: its samples come from network 1's weights, so only its own term can move the loss
+    fns = list(model.density_fns)
+    monkeypatch.setattr(model, "density_fns", [fns[0], lambda x: fns[1](x) + 1.0])
+    assert _loss(model, bundle) == pytest.approx(base + 1.0, rel=1e-4)
+
+
+def test_regnerf_term_has_a_gradient(model):
+    torch.manual_seed(0)
+    model.zero_grad()
+    value = model.cube_term()
+    assert value.requires_grad and float(value) >= 0
+    value.backward()
+    grads = [p.grad for p in model.field.parameters() if p.grad is not None]
+    assert grads and any(float(g.abs().sum()) > 0 for g in grads)
