@@ -1,18 +1,22 @@
 """Nerfbusters benchmarks: DSDS overhead per fine-tune step, and the Table 5.3 reproduction on a toy scene.
 
+- ``prior-activity``: how far the shipped cube prior moves a nerfacto run's binarised density cubes in one DSDS step
+  (fraction of voxels flipped, occupied voxels deleted, loss), for the released, thesis and our noised DSDS forms;
 - ``overhead``: seconds per training iteration of ``nerfbusters-small`` (nerfstudio's Trainer, CPU) with no
   regulariser, with the visibility loss, and with visibility + DSDS at several cube counts; reports DSDS's extra time
   as a ratio to the base step.
-- ``reproduce``: the paper's post-processing experiment (Table 5.3) with exact ground truth. Renders a toy
-  two-trajectory scene whose training capture is sparse and one-sided, trains nerfstudio's ``nerfacto`` on it
-  (``ns-train``), fine-tunes that checkpoint with each variant (``ns-train nerfbusters-small``: plain, +vis,
-  +vis+sparsity, +vis+TV, +vis+DSDS; same steps, same settings), scores each with ``prob3d-eval-protocol`` and builds
-  the table with ``prob3d-eval-table``. Every command is printed before it runs.
+- ``reproduce``: the paper's post-processing experiment (Table 5.3) with exact ground truth on several toy scenes
+  (one per mesh). For each, renders a two-trajectory scene whose training capture is sparse and one-sided, trains
+  nerfstudio's ``nerfacto`` on it (``ns-train``), fine-tunes that checkpoint with each row (``ns-train
+  nerfbusters-small``: plain, +vis, +vis+DSDS (released form), our noised DSDS, released TV and sparsity, RegNeRF,
+  our TV and sparsity; same steps, same settings), scores each with ``prob3d-eval-protocol`` and builds the table
+  with ``prob3d-eval-table`` (averaged per frame, then over scenes). Every command is printed before it runs.
 
 Examples::
 
     python benchmarks/nerfbusters_benchmark.py overhead --cubes 1 4 40
-    python benchmarks/nerfbusters_benchmark.py reproduce --out runs/nerfbusters_toy
+    python benchmarks/nerfbusters_benchmark.py reproduce --out runs/nerfbusters_toy --meshes bunny cow airplane
+    python benchmarks/nerfbusters_benchmark.py prior-activity --load-config runs/nerfbusters_toy/bunny/runs/toy/nerfacto/baseline/config.yml
 """
 
 from __future__ import annotations
@@ -44,22 +48,30 @@ TOY_NERFACTO = [
 ]  # fmt: skip
 
 VIS_ON = ["--pipeline.model.use-visibility-loss", "True"]
+
+
+def _reg(kind: str, *extra: str) -> list[str]:
+    return [*VIS_ON, "--pipeline.model.cube-regulariser", kind, *extra]
+
+
 VARIANTS = {
     "nerfacto": ["--pipeline.model.use-visibility-loss", "False", "--pipeline.model.cube-regulariser", "none"],
-    "+vis": [*VIS_ON, "--pipeline.model.cube-regulariser", "none"],
-    "+vis+sparsity": [
-        *VIS_ON,
-        "--pipeline.model.cube-regulariser",
-        "sparsity",
-        "--pipeline.model.cube-loss-mult",
-        "0.01",
-    ],
-    "+vis+TV": [*VIS_ON, "--pipeline.model.cube-regulariser", "tv", "--pipeline.model.cube-loss-mult", "0.001"],
-    "+vis+DSDS": [*VIS_ON, "--pipeline.model.cube-regulariser", "dsds", "--pipeline.model.cube-loss-mult", "1.0"],
+    "+vis": _reg("none"),
+    "+vis+DSDS": _reg("dsds"),
+    "+vis+DSDS (noised, ours)": _reg("dsds", "--pipeline.model.dsds-form", "noised"),
+    "+vis+TV (released)": _reg("tv-released"),
+    "+vis+sparsity (released)": _reg("sparsity-released"),
+    "+vis+RegNeRF": _reg("regnerf"),
+    "+vis+TV (ours)": _reg("tv"),
+    "+vis+sparsity (ours)": _reg("sparsity"),
+    "+vis+DSDS (thesis w=0.01)": _reg("dsds", "--pipeline.model.dsds-form", "thesis"),
 }
-"""Table 5.3's rows as switches of ``nerfbusters-small`` (``nerfacto`` = the same fine-tune with both losses off).
-Weights: sparsity 1e-2 (the released code's), TV 1e-3 (ours: the released 1e-7 multiplies a sum, our TV is a mean),
-DSDS 1.0 (10x the released 0.1: a CPU run sees ~4 cubes x 150 steps instead of 40 x 5000)."""
+"""Table 5.3's rows as switches of ``nerfbusters-small`` (``nerfacto`` = the same fine-tune with both losses off). Every
+regulariser runs at its default weight (:data:`prob3d_plugins.models.nerfbusters.RELEASED_WEIGHTS`: the released
+pipeline's for DSDS 0.1, sparsity 1e-2, TV 1e-7, RegNeRF 1e-7) times the CPU preset's ``regulariser_weight_scale``
+10; the visibility loss at the released 1e-6."""
+DEFAULT_ROWS = tuple(k for k in VARIANTS if not k.startswith("+vis+DSDS (thesis"))
+"""Rows run by default, in priority order (the thesis-worded DSDS differs from the released one only in w)."""
 
 
 @dataclass
@@ -76,31 +88,54 @@ class Overhead:
 
 @dataclass
 class Reproduce:
-    """Table 5.3 on a toy scene with exact ground truth."""
+    """Table 5.3 on toy scenes (one per mesh) with exact ground truth, averaged per frame and then over scenes."""
 
     out: Path = Path("runs/nerfbusters_toy")
-    """Working folder (scene, runs, JSONs, table)."""
+    """Working folder: ``OUT/<mesh>/{scene,runs}``, per-run JSONs, ``OUT/table.{md,csv}``."""
+    meshes: tuple[str, ...] = ("bunny", "cow", "airplane")
+    """One scene per mesh (``prob3d-make-scene static --mesh``)."""
     resolution: int = 64
-    """Image size of the toy scene."""
+    """Image size of the toy scenes."""
     num_train: int = 10
     """Training views (sparse, on a one-sided arc)."""
     num_eval: int = 8
     """Evaluation views (a different path)."""
-    baseline_steps: int = 600
+    baseline_steps: int = 300
     """nerfacto iterations."""
-    finetune_steps: int = 300
-    """Fine-tune iterations per variant."""
+    finetune_steps: int = 60
+    """Fine-tune iterations per row."""
     num_cubes: int = 4
     """Cubes per step for the cube regularisers (4: DSDS costs ~0.9x a base step on 2 CPU cores)."""
-    variants: tuple[str, ...] = tuple(VARIANTS)
-    """Which rows to run."""
-    rays: int = 1024
+    variants: tuple[str, ...] = DEFAULT_ROWS
+    """Which rows to run (keys of :data:`VARIANTS`)."""
+    rays: int = 512
     """Rays per batch, baseline and fine-tunes."""
+    train_only: bool = False
+    """Train every run and stop (evaluate later with a second call)."""
+    eval_only: bool = False
+    """Train nothing: evaluate the runs that exist and build the table."""
+    re_eval: bool = False
+    """Evaluate again even where a JSON exists."""
+    downscale_factor: int = 1
+    """Evaluation downscale (``prob3d-eval-protocol --downscale-factor``; the released renders use 2)."""
+
+
+@dataclass
+class PriorActivity:
+    """How much the cube prior changes a binarised density cube in one DSDS step, per DSDS form."""
+
+    load_config: Path = Path("runs/nerfbusters_toy/bunny/runs/toy/nerfacto/baseline/config.yml")
+    """A nerfacto run on ``nerfbusters-data`` whose density cubes are denoised."""
+    num_cubes: int = 32
+    """Cubes, centred uniformly in the scene box, 1-10% of the cube box (the model's sizes)."""
+    seed: int = 0
+    """Seed of the cube placement and of the noised form's noise."""
 
 
 Command = Union[
     Annotated[Overhead, tyro.conf.subcommand("overhead")],
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
+    Annotated[PriorActivity, tyro.conf.subcommand("prior-activity")],
 ]
 
 
@@ -113,42 +148,67 @@ def _rays(cfg: Reproduce) -> list[str]:
     return ["--pipeline.datamanager.train-num-rays-per-batch", str(cfg.rays)]
 
 
+def _stamp(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.replace("+", "plus_")).strip("_")
+
+
 def run_reproduce(cfg: Reproduce) -> str:
     """Run every step (skipping finished ones) and return the Markdown table."""
+    unknown = [v for v in cfg.variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; choose from {list(VARIANTS)}")
     out = cfg.out.resolve()
-    scene, runs = out / "scene", out / "runs"
-    _sh(
-        ["prob3d-make-scene", "static", "--out", str(scene), "--resolution", str(cfg.resolution)]
-        + ["--num-train", str(cfg.num_train), "--num-eval", str(cfg.num_eval), "--no-progress"]
-    )
-    timings: dict[str, float] = {}
-    base = runs / "toy" / "nerfacto" / "baseline"
-    if not (base / "nerfstudio_models").is_dir():
-        start = time.time()
+    timings_path = out / "timings.json"
+    timings: dict[str, float] = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+    for mesh in cfg.meshes if not cfg.eval_only else ():
+        scene, runs = out / mesh / "scene", out / mesh / "runs"
         _sh(
-            ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy", "--timestamp", "baseline"]
-            + ["--max-num-iterations", str(cfg.baseline_steps), *TOY_NERFACTO, *_rays(cfg)]
-            + ["nerfbusters-data", "--data", str(scene)]
+            ["prob3d-make-scene", "static", "--out", str(scene), "--mesh", mesh, "--resolution", str(cfg.resolution)]
+            + ["--num-train", str(cfg.num_train), "--num-eval", str(cfg.num_eval), "--no-progress"]
         )
-        timings["baseline_train_s"] = time.time() - start
-    jsons = []
-    for name in cfg.variants:
-        stamp = name.replace("+", "plus_")
-        run = runs / "toy" / "nerfbusters-small" / stamp
-        if not (run / "nerfstudio_models").is_dir():
+        base = runs / "toy" / "nerfacto" / "baseline"
+        if not (base / "nerfstudio_models").is_dir():
             start = time.time()
             _sh(
-                ["ns-train", "nerfbusters-small", "--output-dir", str(runs), "--experiment-name", "toy"]
-                + ["--timestamp", stamp, "--max-num-iterations", str(cfg.finetune_steps)]
-                + ["--pipeline.init-checkpoint", str(base), "--pipeline.model.num-cubes", str(cfg.num_cubes)]
-                + [*TOY_NERFACTO, *_rays(cfg), *VARIANTS[name], "nerfbusters-data", "--data", str(scene)]
+                ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy"]
+                + ["--timestamp", "baseline", "--max-num-iterations", str(cfg.baseline_steps), *TOY_NERFACTO]
+                + [*_rays(cfg), "nerfbusters-data", "--data", str(scene)]
             )
-            timings[f"{name}_train_s"] = time.time() - start
-        metrics = out / f"{stamp}.json"
-        _sh(["prob3d-eval-protocol", "--load-config", str(run / "config.yml"), "--output-path", str(metrics)])
-        jsons.append(f"{name}={metrics}")
-    _sh(["prob3d-eval-table", *jsons, "--out", str(out / "table")])
-    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+            timings[f"{mesh}/baseline_train_s"] = time.time() - start
+    # rows outermost: a run cut short still has complete rows over every scene
+    for name in cfg.variants if not cfg.eval_only else ():
+        for mesh in cfg.meshes:
+            scene, runs = out / mesh / "scene", out / mesh / "runs"
+            base = runs / "toy" / "nerfacto" / "baseline"
+            run = runs / "toy" / "nerfbusters-small" / _stamp(name)
+            if not (run / "nerfstudio_models").is_dir():
+                start = time.time()
+                _sh(
+                    ["ns-train", "nerfbusters-small", "--output-dir", str(runs), "--experiment-name", "toy"]
+                    + ["--timestamp", _stamp(name), "--max-num-iterations", str(cfg.finetune_steps)]
+                    + ["--pipeline.init-checkpoint", str(base), "--pipeline.model.num-cubes", str(cfg.num_cubes)]
+                    + [*TOY_NERFACTO, *_rays(cfg), *VARIANTS[name], "nerfbusters-data", "--data", str(scene)]
+                )
+                timings[f"{mesh}/{name}_train_s"] = time.time() - start
+                timings_path.parent.mkdir(parents=True, exist_ok=True)
+                timings_path.write_text(json.dumps(timings, indent=2))
+    if cfg.train_only:
+        return "trained every run (--train-only)\n"
+    specs = []
+    for name in cfg.variants:
+        for mesh in cfg.meshes:
+            run = out / mesh / "runs" / "toy" / "nerfbusters-small" / _stamp(name)
+            metrics = out / mesh / f"{_stamp(name)}.json"
+            if not (run / "nerfstudio_models").is_dir():
+                print(f"skipping {mesh} / {name}: not trained", flush=True)
+                continue
+            if cfg.re_eval or not metrics.exists():
+                _sh(
+                    ["prob3d-eval-protocol", "--load-config", str(run / "config.yml"), "--output-path", str(metrics)]
+                    + ["--downscale-factor", str(cfg.downscale_factor)]
+                )
+            specs.append(f"{name}={metrics}")
+    _sh(["prob3d-eval-table", *specs, "--out", str(out / "table")])
     return (out / "table.md").read_text()
 
 
@@ -201,11 +261,56 @@ def run_overhead(cfg: Overhead) -> dict:
     return result
 
 
+def run_prior_activity(cfg: PriorActivity) -> dict:
+    """Fraction of voxels whose sign the one-step x0 flips, voxels deleted (occupied -> empty), and the unweighted
+    DSDS loss, for the released, thesis and noised forms, on a nerfacto run's density cubes (shipped prior)."""
+    import torch
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins import compat
+    from prob3d_plugins.diffusion.cube_prior import CubePrior
+    from prob3d_plugins.geometry.cube_sampling import cube_points, cube_sizes, uniform_points
+    from prob3d_plugins.losses.nerfbusters_losses import DSDS_FORMS, density_to_cube, dsds_loss, dsds_targets
+    from prob3d_plugins.models.nerfbusters import DEFAULT_PRIOR
+
+    compat.apply()
+    torch.manual_seed(cfg.seed)
+    _, pipeline, _, _ = eval_setup(cfg.load_config, test_mode="inference")
+    model = pipeline.model
+    box = model.scene_box.aabb.float()
+    centre, half = box.mean(dim=0), (box[1] - box[0]) / 2
+    cube_box = torch.stack([centre - 1.5 * half, centre + 1.5 * half])
+    gen = torch.Generator().manual_seed(cfg.seed)
+    centres = uniform_points(box, cfg.num_cubes, gen)
+    sizes = cube_sizes(cube_box, cfg.num_cubes, (0.01, 0.10), gen)
+    points = cube_points(centres, sizes, 32, cube_box)
+    with torch.no_grad():
+        density = torch.cat([model.field.density_fn(p.reshape(-1, 3)).reshape(1, 32, 32, 32) for p in points])
+    prior = CubePrior.load(DEFAULT_PRIOR)
+    scales = sizes / float((cube_box[1] - cube_box[0]).max())
+    out: dict = {"cubes": cfg.num_cubes, "occupied_fraction": float((density > 0.01).float().mean()), "forms": {}}
+    for name, form in DSDS_FORMS.items():
+        kwargs = {k: v for k, v in form.items() if k != "w"}
+        x = density_to_cube(density, form["tau"], form["occupied_at_tau"])
+        x0 = dsds_targets(prior, density, generator=torch.Generator().manual_seed(cfg.seed), scale=scales, **kwargs)
+        out["forms"][name] = {
+            "flipped_fraction": float(((x0 < 0) != (x < 0)).float().mean()),
+            "deleted_fraction_of_occupied": float(
+                ((x0 < 0) & (x > 0)).float().sum() / (x > 0).float().sum().clamp_min(1)
+            ),
+            "dsds_loss": float(dsds_loss(density, x0, form["w"])),
+            "mean_density_of_occupied": float(density[x > 0].mean()) if bool((x > 0).any()) else 0.0,
+        }
+    return out
+
+
 def main(command: Optional[Command] = None) -> None:
     """Run one benchmark and print its result."""
     cfg = command if command is not None else tyro.cli(Command)  # type: ignore[arg-type]
     if isinstance(cfg, Overhead):
         print(json.dumps(run_overhead(cfg), indent=2))
+    elif isinstance(cfg, PriorActivity):
+        print(json.dumps(run_prior_activity(cfg), indent=2))
     else:
         print(run_reproduce(cfg))
 

@@ -119,3 +119,101 @@ def test_pseudo_gt_keeps_exact_gt_and_renders_pseudo_gt_on_request(runs, tmp_pat
     assert parsed.metadata["two_video_protocol"]["source"] == "pseudo (nerfacto)"
     assert pseudo_gt(argv) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def _json(path: Path, method: str, results: dict) -> Path:
+    path.write_text(json.dumps({"method_name": method, "results": results}))
+    return path
+
+
+def test_eval_table_averages_per_frame_then_over_scenes(tmp_path):
+    """Two scenes per row: each JSON holds its per-frame means; the row is their mean over scenes (not a mean over
+    all frames pooled, which would weight the scene with more frames more)."""
+    from prob3d_plugins.scripts.eval_table import main as eval_table
+
+    a1 = _json(tmp_path / "a1.json", "x", {"psnr": 10.0, "psnr_std": 1.0, "coverage": 0.5, "ssim": None})
+    a2 = _json(tmp_path / "a2.json", "x", {"psnr": 20.0, "psnr_std": 2.0, "coverage": 1.0, "ssim": None})
+    b1 = _json(tmp_path / "b1.json", "y", {"psnr": 30.0, "coverage": 0.25, "ssim": 0.5})
+    out = tmp_path / "table"
+    assert eval_table([f"dsds={a1}", f"dsds={a2}", f"plain={b1}", "--out", str(out)]) == 0
+    md = (tmp_path / "table.md").read_text().splitlines()
+    assert md[2].startswith("| dsds | 15.00 | – |") and md[3].startswith("| plain | 30.00 | 0.5000 |")
+    assert len(md) == 4
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "table.csv").read_text().splitlines()))
+    assert rows[0]["method"] == "dsds" and float(rows[0]["coverage"]) == pytest.approx(0.75)
+    assert float(rows[0]["psnr_std"]) == pytest.approx(7.0710678, rel=1e-6)  # spread over the two scenes
+    assert rows[0]["scenes"] == "2" and rows[1]["scenes"] == "1" and rows[0]["ssim"] == ""
+
+
+def test_result_file_writes_null_and_says_why_when_nothing_is_covered(tmp_path):
+    from prob3d_plugins.evaluation.protocol import write_eval_json
+
+    path = tmp_path / "r.json"
+    results = {"psnr": float("nan"), "psnr_std": float("nan"), "coverage": 0.0, "coverage_std": 0.0}
+    write_eval_json(path, "e", "m", None, results, {"ground_truth": "exact"})
+    text = path.read_text()
+    assert "NaN" not in text
+    data = json.loads(text)
+    assert data["results"]["psnr"] is None and data["results"]["coverage"] == 0.0
+    assert "no evaluation pixel was covered" in data["protocol"]["note"] and "psnr" in data["protocol"]["note"]
+    write_eval_json(path, "e", "m", None, {"psnr": 20.0}, {})
+    assert "note" not in json.loads(path.read_text())["protocol"]
+
+
+def test_a_model_scored_against_its_own_pseudo_gt_is_perfect(runs, tmp_path, monkeypatch, capsys):
+    """Round trip: prob3d-pseudo-gt renders a run's depth/normals/visibility, the parser reads them back as the
+    ground truth, and the same run scores depth MSE ~0 and normal angle ~0, with the visibility the protocol itself
+    computes from those points. (The 2-step run is nearly empty, so its accumulation is forced to 1 and its depth
+    into the scene: the round trip tests the conventions, not the model.)"""
+    import torch
+    from nerfstudio.data.datasets.base_dataset import InputDataset
+    from nerfstudio.models.nerfacto import NerfactoModel
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator
+    from prob3d_plugins.geometry.visibility import frustum_visibility_counts
+    from prob3d_plugins.scripts.pseudo_gt import main as pseudo_gt
+
+    original = NerfactoModel.get_outputs_for_camera
+
+    def solid(self, camera, obb_box=None):
+        out = original(self, camera, obb_box)
+        depth = out["expected_depth"].clamp(0.3, 1.5)
+        return {**out, "depth": depth, "accumulation": torch.ones_like(out["accumulation"])}
+
+    monkeypatch.setattr(NerfactoModel, "get_outputs_for_camera", solid)
+    data = tmp_path / "scene"
+    shutil.copytree(runs["scene"], data)
+    assert pseudo_gt(["--data", str(data), "--ground-truth", "pseudo", "--load-config", str(runs["nerfacto"])]) == 0
+    printed = capsys.readouterr().out
+    assert "--pipeline.model.camera-optimizer.mode off" in printed  # this run refines poses: the warning names the flag
+    assert "--pipeline.model.predict-normals True" in printed
+    _, pipeline, _, _ = eval_setup(runs["nerfacto"], test_mode="test")
+    parser = NerfbustersDataParserConfig(data=data, ground_truth="pseudo").setup()
+    dataset = InputDataset(parser.get_dataparser_outputs("test"))
+    evaluator = ProtocolEvaluator(dataset, "cpu", use_lpips=False)
+    assert evaluator.meta["source"] == "pseudo (nerfacto)"
+    for i in range(len(dataset)):
+        outputs = pipeline.model.get_outputs_for_camera(dataset.cameras[i : i + 1])
+        metrics, _ = evaluator.evaluate_image(i, outputs, dataset[i]["image"])
+        assert metrics["coverage"] > 0 and metrics["depth_mse"] < 1e-8, metrics
+        assert metrics["normals_mean"] < 0.5 and metrics["normals_30"] == 1.0
+        gt = evaluator.ground_truth(i)
+        recount = frustum_visibility_counts(gt["origins"] + gt["directions"] * gt["depth"], evaluator.training_cameras)
+        assert torch.equal(gt["visibility"], recount.to(gt["visibility"].dtype))
+
+
+def test_pseudo_gt_trains_with_the_paper_settings_by_default(tmp_path, monkeypatch):
+    from prob3d_plugins.scripts import pseudo_gt as cli
+
+    calls = []
+    monkeypatch.setattr(cli.shutil, "which", lambda name: "/bin/true")
+    monkeypatch.setattr(cli.subprocess, "run", lambda cmd, check: calls.append(cmd))
+    args = cli.PseudoGTArgs(data=tmp_path, train_method="nerfacto")
+    cli.train_pseudo_gt_model(args, tmp_path / "m")
+    cmd = " ".join(calls[-1])
+    assert "--pipeline.model.predict-normals True --pipeline.model.camera-optimizer.mode off" in cmd
+    cli.train_pseudo_gt_model(cli.PseudoGTArgs(data=tmp_path, train_method="nerfacto", paper_settings=False), tmp_path)
+    assert "camera-optimizer" not in " ".join(calls[-1])

@@ -67,7 +67,7 @@ def test_ssim_and_lpips_are_masked_means_of_their_maps():
     assert pm.masked_ssim(gt, gt, mask) == pytest.approx(1.0, abs=1e-5)
     noisy = (gt + 0.3 * torch.rand(16, 16, 3, generator=gen)).clamp(0, 1)
     assert pm.masked_ssim(noisy, gt, mask) < 0.95
-    assert pm.masked_ssim(noisy, gt, mask) == pytest.approx(float(pm.ssim_map(noisy, gt)[mask].mean()))
+    assert pm.ssim_in_context(noisy, gt, mask) == pytest.approx(float(pm.ssim_map(noisy, gt)[mask].mean()))
 
     def fake_lpips(a, b):  # a per-pixel map: 1 on the left half, 3 on the right half
         out = torch.ones(1, 1, 16, 16)
@@ -93,7 +93,7 @@ def test_image_metrics_keys_and_perfect_prediction():
     normals = torch.nn.functional.normalize(torch.randn(8, 8, 3, generator=gen), dim=-1)
     vis = torch.ones(8, 8, dtype=torch.int32)
     metrics, mask = pm.image_metrics(rgb, depth, normals, rgb, depth, normals, vis, spatial_lpips=None)
-    assert list(metrics) == [k for k in pm.PROTOCOL_KEYS if k != "lpips"]
+    assert list(metrics) == [k for k in pm.PROTOCOL_KEYS if not k.startswith("lpips")]
     assert bool(mask.all())
     assert metrics["psnr"] > 90 and metrics["depth_mse"] == 0.0 and metrics["disparity"] == 0.0
     assert metrics["normals_mean"] < 0.1 and metrics["normals_30"] == 1.0 and metrics["coverage"] == 1.0
@@ -141,3 +141,107 @@ def test_evaluator_scores_the_ground_truth_as_perfect(demo_protocol):
     # without a normals output, normals come from the depth map: close to the truth on this planar-heavy scene
     metrics2, _ = evaluator.evaluate_image(1, {"rgb": outputs["rgb"], "depth": gt["depth"]}, dataset[1]["image"])
     assert metrics2["normals_median"] < 10.0
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# the released metric definitions (launch_nerf.py Metrics + the nerfbusters-changes SSIMModule / LPIPSModule)
+
+
+def _released_ssim(pred, gt, mask):
+    """Re-implementation: multiply both images by the mask, torchmetrics' full SSIM image, channel mean, masked mean."""
+    from torchmetrics.functional.image import structural_similarity_index_measure
+
+    m = mask[None, None].float()
+    p, g = pred.permute(2, 0, 1)[None] * m, gt.permute(2, 0, 1)[None] * m
+    _, image = structural_similarity_index_measure(
+        preds=p, target=g, reduction="none", data_range=1.0, return_full_image=True
+    )
+    image = image.mean(1)
+    return float((image * m[:, 0]).sum() / m.sum())
+
+
+def _neighbourhood_lpips(a, b):
+    """A stand-in spatial LPIPS whose value at a pixel depends on its neighbours (like the real network)."""
+    diff = torch.nn.functional.avg_pool2d((a - b).abs() + 0.1 * a, 3, stride=1, padding=1)
+    return diff.mean(dim=1, keepdim=True)
+
+
+def test_ssim_and_lpips_are_the_released_mask_first_definitions():
+    gen = torch.Generator().manual_seed(0)
+    gt = torch.rand(24, 24, 3, generator=gen)
+    pred = (gt + 0.2 * torch.randn(24, 24, 3, generator=gen)).clamp(0, 1)
+    mask = torch.zeros(24, 24, dtype=torch.bool)
+    mask[5:17, 3:20] = True
+    mask[8:10, 8:10] = False
+    ssim = pm.masked_ssim(pred, gt, mask)
+    assert ssim == pytest.approx(_released_ssim(pred, gt, mask), abs=1e-6)
+    assert abs(ssim - pm.ssim_in_context(pred, gt, mask)) > 1e-3  # the two definitions differ near the mask border
+    # LPIPS: the map of the zeroed images, averaged over the mask
+    m = mask[..., None].float()
+    zeroed = _neighbourhood_lpips((pred * m).permute(2, 0, 1)[None], (gt * m).permute(2, 0, 1)[None])[0, 0]
+    assert pm.masked_lpips(pred, gt, mask, _neighbourhood_lpips) == pytest.approx(float(zeroed[mask].mean()))
+    ctx = _neighbourhood_lpips(pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None])[0, 0]
+    assert pm.lpips_in_context(pred, gt, mask, _neighbourhood_lpips) == pytest.approx(float(ctx[mask].mean()))
+    metrics, _ = pm.image_metrics(
+        pred, torch.ones(24, 24, 1), torch.ones(24, 24, 3), gt, torch.ones(24, 24, 1), torch.ones(24, 24, 3),
+        mask.int(), spatial_lpips=_neighbourhood_lpips,
+    )  # fmt: skip
+    assert metrics["ssim"] == pytest.approx(ssim) and metrics["ssim_in_context"] != pytest.approx(ssim)
+    assert metrics["lpips"] == pytest.approx(float(zeroed[mask].mean()))
+    assert metrics["lpips_in_context"] == pytest.approx(float(ctx[mask].mean()))
+    # PSNR is per channel over the masked pixels, unchanged by zeroing the rest
+    mse = ((pred[mask] - gt[mask]) ** 2).mean(dim=0)
+    assert metrics["psnr"] == pytest.approx(float((10 * torch.log10(1 / mse)).mean()), abs=1e-4)
+
+
+def test_json_safe_turns_nan_into_null():
+    import json
+
+    data = pm.json_safe({"psnr": float("nan"), "rows": [1.0, float("nan")], "ok": 2.0})
+    text = json.dumps(data, allow_nan=False)
+    assert json.loads(text) == {"psnr": None, "rows": [1.0, None], "ok": 2.0}
+
+
+def test_coverage_rule_is_the_same_for_every_model_an_empty_model_covers_nothing(demo_protocol):
+    """An empty model whose depth output is an expected depth (accumulation-normalised, clipped into the sampled
+    range, like K-Planes') must not count as covered: depth is far where accumulation < 0.5, for every model."""
+    evaluator, dataset = demo_protocol
+    gt = evaluator.ground_truth(1)
+    image = dataset[1]["image"]
+    empty = {
+        "rgb": torch.zeros_like(image[..., :3]),
+        "depth": torch.full_like(gt["depth"], 0.3),  # inside the threshold, as an expected depth of an empty ray
+        "accumulation": torch.zeros_like(gt["depth"]),
+    }
+    metrics, arrays = evaluator.evaluate_image(1, empty, image)
+    assert metrics["coverage"] == 0.0 and not arrays["mask"].any()
+    assert math.isnan(metrics["psnr"]) and math.isnan(metrics["depth_mse"])
+    full = {**empty, "depth": gt["depth"], "accumulation": torch.ones_like(gt["depth"])}
+    assert evaluator.evaluate_image(1, full, image)[0]["coverage"] > 0.5
+
+
+def test_downscale_factor_evaluates_at_half_resolution(demo_protocol):
+    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator, block_mean, camera_rays
+
+    _, dataset = demo_protocol
+    half = ProtocolEvaluator(dataset, "cpu", use_lpips=False, downscale_factor=2)
+    full_gt = ProtocolEvaluator(dataset, "cpu", use_lpips=False).ground_truth(1)
+    gt = half.ground_truth(1)
+    h, w = full_gt["depth"].shape[:2]
+    assert gt["depth"].shape[:2] == (h // 2, w // 2) and int(half.camera(1).height) == h // 2
+    # GT colours are 2 x 2 block means; a perfect half-resolution render scores as perfect
+    image = dataset[1]["image"]
+    rgb = block_mean(image[..., :3].float(), 2)
+    out = {"rgb": rgb, "depth": gt["depth"], "normals": (gt["normals"] + 1) / 2}
+    metrics, arrays = half.evaluate_image(1, out, image)
+    assert arrays["rgb"].shape[:2] == (h // 2, w // 2)
+    assert metrics["psnr"] > 60 and metrics["depth_mse"] < 1e-10 and metrics["coverage"] > 0.5
+    # depth: block means of z where the whole block has a surface
+    z = torch.from_numpy(np.load(half.meta["depth_filenames"][1])).float()
+    _, _, norm = camera_rays(half.camera(1), 0)
+    blocks = z[: 2 * (h // 2), : 2 * (w // 2)].reshape(h // 2, 2, w // 2, 2)
+    i, j = (int(v) for v in torch.nonzero((blocks > 0).all(dim=3).all(dim=1))[0])
+    expected = blocks[i, :, j, :].mean() * half.scale * norm[i, j, 0]
+    assert float(gt["depth"][i, j, 0]) == pytest.approx(float(expected), rel=1e-5)
+    with pytest.raises(Exception, match="downscale factor"):
+        ProtocolEvaluator(dataset, "cpu", use_lpips=False, downscale_factor=0)

@@ -12,17 +12,26 @@ Conventions:
   GT normals are rotated by ``dataparser_transform[:3, :3]``.
 - Model depth: the ``depth`` output, a distance along the (unit) ray for nerfstudio's ray-marched models (nerfacto
   renders the median depth, our K-Planes the expected depth); Gaussian splatting renders camera z-depth, which is
-  converted (see :data:`Z_DEPTH_MODELS`).
+  converted (see :data:`Z_DEPTH_MODELS`). One coverage rule for every model: where the model's ``accumulation`` is
+  below 0.5 its depth is taken as far (infinite), which is what nerfacto's median depth does on an empty ray (the
+  released protocol's depth); an expected depth divided by accumulation would otherwise put empty rays inside the
+  threshold and count them as covered.
 - Model normals: the ``normals`` output in nerfstudio's shaded convention ``(n + 1) / 2`` (nerfacto with
   ``--pipeline.model.predict-normals True``); models without it get normals from their depth map (cross product of
   the back-projected neighbours, facing the camera).
 - Visibility of a pixel: the frustum count of its GT point against the training-video cameras
   (:func:`prob3d_plugins.geometry.visibility.frustum_visibility_counts`); pixels without GT surface are not visible.
+- ``downscale_factor`` f > 1 evaluates at 1/f resolution, as the released renders (``--downscale-factor 2``): the
+  evaluation cameras are rescaled and rendered at that size; GT colours and normals are f x f block means, GT depth the
+  block mean of z where the whole block has a surface (else no surface), and visibility is recounted from those points.
 """
 
 from __future__ import annotations
 
+import copy
 import json
+import math
+import os
 import warnings
 from pathlib import Path
 from time import time
@@ -87,10 +96,22 @@ def camera_rays(cameras: Any, index: int) -> tuple[Tensor, Tensor, Tensor]:
     return rays.origins.float(), rays.directions.float(), rays.metadata["directions_norm"].float()
 
 
+EMPTY_ACCUMULATION = 0.5
+"""Rays whose accumulation is below this have no surface: their depth is far (the median-depth rule)."""
+
+
 def model_geometry(
-    outputs: dict[str, Tensor], origins: Tensor, directions: Tensor, directions_norm: Tensor, z_depth: bool
+    outputs: dict[str, Tensor],
+    origins: Tensor,
+    directions: Tensor,
+    directions_norm: Tensor,
+    z_depth: bool,
+    empty_as_far: bool = True,
 ) -> tuple[Tensor, Tensor]:
-    """A model's ray-distance depth (H, W, 1) and unit normals (H, W, 3) from its outputs (see the module docstring)."""
+    """A model's ray-distance depth (H, W, 1) and unit normals (H, W, 3) from its outputs (see the module docstring).
+
+    With ``empty_as_far`` (the protocol's rule for every model) the depth is infinite where ``accumulation`` < 0.5.
+    """
     if "depth" not in outputs:
         raise TwoVideoDataError("the model renders no 'depth' output; the protocol needs depth")
     depth = outputs["depth"].detach().float().cpu().reshape(directions_norm.shape)
@@ -100,13 +121,38 @@ def model_geometry(
         normals = torch.nn.functional.normalize(outputs["normals"].detach().float().cpu() * 2.0 - 1.0, dim=-1)
     else:
         normals = depth_normals(depth, origins, directions)
+    if empty_as_far and "accumulation" in outputs:
+        acc = outputs["accumulation"].detach().float().cpu().reshape(directions_norm.shape)
+        depth = torch.where(acc < EMPTY_ACCUMULATION, torch.full_like(depth, math.inf), depth)
     return depth, normals
+
+
+def block_mean(x: Tensor, factor: int) -> Tensor:
+    """(H // f, W // f, C) means of f x f blocks of a (H, W, C) map (the bottom/right remainder is dropped)."""
+    if factor == 1:
+        return x
+    h, w = x.shape[0] // factor, x.shape[1] // factor
+    x = x[: h * factor, : w * factor]
+    return x.reshape(h, factor, w, factor, -1).mean(dim=(1, 3))
+
+
+def downscale_z(z: Tensor, factor: int) -> Tensor:
+    """Block means of a (H, W, 1) z-depth map, 0 (no surface) where any pixel of the block has none."""
+    if factor == 1:
+        return z
+    full = block_mean((z > 0).float(), factor) == 1.0
+    return torch.where(full, block_mean(z, factor), torch.zeros(()))
 
 
 class ProtocolEvaluator:
     """Ground truth, visibility and metrics for the evaluation images of one ``nerfbusters-data`` dataset."""
 
-    def __init__(self, eval_dataset: Any, device: torch.device | str, use_lpips: bool = True) -> None:
+    def __init__(
+        self, eval_dataset: Any, device: torch.device | str, use_lpips: bool = True, downscale_factor: int = 1
+    ) -> None:
+        if int(downscale_factor) < 1:
+            raise TwoVideoDataError(f"downscale factor must be >= 1, got {downscale_factor}")
+        self.downscale_factor = int(downscale_factor)
         meta = getattr(eval_dataset, "metadata", {}) or {}
         if "two_video_protocol" not in meta:
             raise TwoVideoDataError(
@@ -134,17 +180,29 @@ class ProtocolEvaluator:
             ]
         self.training_cameras = FrustumCameras.from_cameras(self.meta["training_cameras"], train_depths)
 
+    def camera(self, index: int) -> Any:
+        """Evaluation camera ``index`` (1, ...) at the evaluation resolution (a copy)."""
+        camera = copy.deepcopy(self.dataset.cameras[index : index + 1])
+        if self.downscale_factor > 1:
+            camera.rescale_output_resolution(1.0 / self.downscale_factor)
+        return camera
+
     def ground_truth(self, index: int) -> dict[str, Tensor]:
         """GT depth (ray distance, normalised units), normals (parser frame), points and visibility of an image."""
-        origins, directions, norm = camera_rays(self.dataset.cameras, index)
+        f = self.downscale_factor
+        full_origins, _, _ = camera_rays(self.dataset.cameras, index)
+        origins, directions, norm = camera_rays(self.camera(index), 0)
         z = torch.from_numpy(_load_npy(self.meta["depth_filenames"][index]).astype(np.float32))
-        z = z.reshape(origins.shape[0], origins.shape[1], 1)
+        z = downscale_z(z.reshape(full_origins.shape[0], full_origins.shape[1], 1), f)[
+            : origins.shape[0], : origins.shape[1]
+        ]
         depth = z * self.scale * norm
         normals = torch.from_numpy(_load_npy(self.meta["normal_filenames"][index]).astype(np.float32))
-        normals = normals.reshape(origins.shape) @ self.rotation.T
+        normals = block_mean(normals.reshape(full_origins.shape), f)[: origins.shape[0], : origins.shape[1]]
+        normals = torch.nn.functional.normalize(normals, dim=-1) @ self.rotation.T
         surface = z[..., 0] > 0
         vis_files = self.meta.get("visibility_filenames")
-        if vis_files:
+        if vis_files and f == 1:
             visibility = torch.from_numpy(_load_npy(vis_files[index]).astype(np.int32)).reshape(surface.shape)
         else:
             points = origins + directions * depth
@@ -167,7 +225,7 @@ class ProtocolEvaluator:
         """Metrics of one rendered evaluation image, and the arrays for a panel."""
         gt = self.ground_truth(index)
         rgb = outputs["rgb"].detach().float().cpu()[..., :3]
-        gt_rgb = gt_rgb.detach().float().cpu()[..., :3]
+        gt_rgb = block_mean(gt_rgb.detach().float().cpu()[..., :3], self.downscale_factor)
         if gt_rgb.shape[:2] != gt["depth"].shape[:2]:
             raise TwoVideoDataError(
                 f"{self.meta['depth_filenames'][index]}: ground truth is {tuple(gt['depth'].shape[:2])}, "
@@ -204,17 +262,22 @@ def is_z_depth_model(model: Any) -> bool:
 
 @torch.no_grad()
 def evaluate_pipeline(
-    pipeline: Any, output_path: Optional[Path] = None, get_std: bool = True, use_lpips: bool = True
+    pipeline: Any,
+    output_path: Optional[Path] = None,
+    get_std: bool = True,
+    use_lpips: bool = True,
+    downscale_factor: int = 1,
 ) -> dict[str, float]:
     """Protocol metrics of a trained pipeline over the evaluation video, in ``ns-eval``'s layout.
 
-    Renders every evaluation camera with ``pipeline.model.get_outputs_for_camera``. When ``output_path`` is given,
+    Renders every evaluation camera with ``pipeline.model.get_outputs_for_camera`` (at 1/``downscale_factor``
+    resolution; the released renders use 2). When ``output_path`` is given,
     per-image arrays (render, GT, visibility, mask, depths) go to ``output_path/protocol_renders/<frame>.npz`` for
     ``prob3d-eval-table --panels``.
     """
     datamanager = pipeline.datamanager
     dataset = datamanager.eval_dataset
-    evaluator = ProtocolEvaluator(dataset, pipeline.device, use_lpips=use_lpips)
+    evaluator = ProtocolEvaluator(dataset, pipeline.device, use_lpips=use_lpips, downscale_factor=downscale_factor)
     z_depth = is_z_depth_model(pipeline.model)
     renders = None
     if output_path is not None:
@@ -237,12 +300,14 @@ def evaluate_pipeline(
         warnings.simplefilter("ignore", UserWarning)
         task = progress.add_task("[green]Two-video protocol...", total=len(loader))
         for camera, batch in loader:
+            index = int(batch["image_idx"])
+            if evaluator.downscale_factor > 1:
+                camera = evaluator.camera(index).to(pipeline.device)
             start = time()
             outputs = pipeline.model.get_outputs_for_camera(camera=camera)
             seconds = time() - start
-            index = int(batch["image_idx"])
             metrics, arrays = evaluator.evaluate_image(index, outputs, batch["image"], z_depth=z_depth)
-            rays = int(camera.height) * int(camera.width)
+            rays = int(camera.height.reshape(-1)[0]) * int(camera.width.reshape(-1)[0])
             metrics["num_rays_per_sec"] = rays / max(seconds, 1e-9)
             metrics["fps"] = 1.0 / max(seconds, 1e-9)
             per_image.append(metrics)
@@ -261,16 +326,32 @@ def evaluate_pipeline(
 def write_eval_json(
     path: Path, experiment_name: str, method_name: str, checkpoint: Optional[Path], results: dict, extra: dict
 ) -> None:
-    """Write ``ns-eval``'s JSON layout (plus a ``protocol`` section)."""
+    """Write ``ns-eval``'s JSON layout (plus a ``protocol`` section), atomically.
+
+    Undefined metrics (NaN: no pixel of any image was covered) are written as ``null`` and ``protocol.note`` says why.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "experiment_name": experiment_name,
-        "method_name": method_name,
-        "checkpoint": str(checkpoint) if checkpoint is not None else None,
-        "results": results,
-        "protocol": extra,
-    }
-    path.write_text(json.dumps(payload, indent=2), "utf8")
+    extra = dict(extra)
+    undefined = sorted(
+        k for k, v in results.items() if isinstance(v, float) and math.isnan(v) and not k.endswith("_std")
+    )
+    if undefined:
+        extra["note"] = (
+            f"null: {', '.join(undefined)} undefined because no evaluation pixel was covered (on every image, no "
+            "visible pixel had a model depth below the threshold)"
+        )
+    payload = protocol_metrics.json_safe(
+        {
+            "experiment_name": experiment_name,
+            "method_name": method_name,
+            "checkpoint": str(checkpoint) if checkpoint is not None else None,
+            "results": results,
+            "protocol": extra,
+        }
+    )
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2, allow_nan=False), "utf8")
+    os.replace(tmp, path)
 
 
 def save_png(path: Path, array: np.ndarray) -> None:

@@ -5,14 +5,19 @@ Per evaluation image, with ``visible`` = (pseudo-)GT point seen by >= 1 training
 - mask = visible AND the evaluated model's depth < threshold (2 x the largest camera distance; 2.0 in nerfstudio's
   normalised box), :func:`protocol_mask`;
 - coverage = mask pixels / visible pixels (0 when the model predicts infinite depth everywhere);
-- PSNR per colour channel over the masked pixels, averaged over the channels; SSIM and LPIPS as masked means of
-  their per-pixel maps (SSIM: torchmetrics' full SSIM image, averaged over channels; LPIPS: the spatial AlexNet
-  LPIPS map);
+- PSNR per colour channel over the masked pixels, averaged over the channels;
+- ``ssim`` and ``lpips`` as the released code computes them (``launch_nerf.py`` with the branch's
+  ``SSIMModule``/``LPIPSModule``): render and GT are first multiplied by the mask (zero outside it), then the
+  per-pixel maps are computed on those images and averaged over the mask (SSIM: torchmetrics' full SSIM image,
+  averaged over channels; LPIPS: the spatial AlexNet LPIPS map);
+- ``ssim_in_context`` and ``lpips_in_context`` (ours): the same maps computed on the *unmasked* images, averaged over
+  the mask (pixels near the mask border see their real neighbours instead of black);
 - depth MSE and disparity error ``mean |1/d - 1/d_gt|`` (ray distances, normalised units);
 - normal angle (degrees) mean, median and the fractions below 11.25, 22.5 and 30 degrees.
 
 Images are (H, W, 3) in [0, 1], depths (H, W) or (H, W, 1), normals (H, W, 3) unit vectors, masks (H, W) bool. A
-metric over an empty mask is NaN (the image is left out of that metric's average; see :func:`aggregate`).
+metric over an empty mask is NaN (the image is left out of that metric's average; see :func:`aggregate`); result
+files write it as JSON ``null`` (:func:`json_safe`).
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ PROTOCOL_KEYS = (
     "normals_22.5",
     "normals_30",
     "psnr_unmasked",
+    "ssim_in_context",
+    "lpips_in_context",
 )
 """Metric keys, in the order of Table 5.3 (``lpips`` only when the LPIPS backbone is available offline)."""
 
@@ -86,17 +93,42 @@ def masked_mean(values: Tensor, mask: Tensor) -> float:
     return float(values[mask].mean()) if bool(mask.any()) else NAN
 
 
+def _zero_outside(image: Tensor, mask: Tensor) -> Tensor:
+    return image * mask[..., None].to(image.dtype)
+
+
 def masked_ssim(pred: Tensor, gt: Tensor, mask: Tensor) -> float:
-    """Masked mean of the SSIM map."""
+    """The released SSIM: the SSIM map of the mask-multiplied images, averaged over the mask."""
+    return masked_mean(ssim_map(_zero_outside(pred, mask), _zero_outside(gt, mask)), mask)
+
+
+def ssim_in_context(pred: Tensor, gt: Tensor, mask: Tensor) -> float:
+    """Ours: the SSIM map of the unmasked images, averaged over the mask."""
     return masked_mean(ssim_map(pred, gt), mask)
 
 
+def _lpips_map(pred: Tensor, gt: Tensor, spatial_lpips: Callable[[Tensor, Tensor], Tensor]) -> Tensor:
+    lp = spatial_lpips(pred.permute(2, 0, 1)[None].float(), gt.permute(2, 0, 1)[None].float())
+    return lp.reshape(pred.shape[0], pred.shape[1]).cpu()
+
+
 def masked_lpips(pred: Tensor, gt: Tensor, mask: Tensor, spatial_lpips: Callable[[Tensor, Tensor], Tensor]) -> float:
-    """Masked mean of a spatial LPIPS map; ``spatial_lpips`` maps two (1, 3, H, W) images in [0, 1] to (1, 1, H, W)."""
+    """The released LPIPS: the spatial LPIPS map of the mask-multiplied images, averaged over the mask.
+
+    ``spatial_lpips`` maps two (1, 3, H, W) images in [0, 1] to (1, 1, H, W).
+    """
     if not bool(mask.any()):
         return NAN
-    lp = spatial_lpips(pred.permute(2, 0, 1)[None].float(), gt.permute(2, 0, 1)[None].float())
-    return masked_mean(lp.reshape(pred.shape[0], pred.shape[1]), mask)
+    return masked_mean(_lpips_map(_zero_outside(pred, mask), _zero_outside(gt, mask), spatial_lpips), mask)
+
+
+def lpips_in_context(
+    pred: Tensor, gt: Tensor, mask: Tensor, spatial_lpips: Callable[[Tensor, Tensor], Tensor]
+) -> float:
+    """Ours: the spatial LPIPS map of the unmasked images, averaged over the mask."""
+    if not bool(mask.any()):
+        return NAN
+    return masked_mean(_lpips_map(pred, gt, spatial_lpips), mask)
 
 
 def depth_mse(depth: Tensor, gt_depth: Tensor, mask: Tensor) -> float:
@@ -145,8 +177,8 @@ def image_metrics(
     """All protocol metrics of one evaluation image, and its (H, W) evaluation mask.
 
     ``depth``/``gt_depth`` are ray distances in the model's (normalised) units, ``normals``/``gt_normals`` unit
-    vectors in one world frame, ``visibility`` the training-camera counts of the GT points. ``lpips`` is present
-    only when ``spatial_lpips`` is given.
+    vectors in one world frame, ``visibility`` the training-camera counts of the GT points. ``lpips`` and
+    ``lpips_in_context`` are present only when ``spatial_lpips`` is given.
     """
     rgb, gt_rgb = rgb[..., :3].float().clamp(0, 1), gt_rgb[..., :3].float()
     visible = _flat(visibility) >= min_views
@@ -159,9 +191,11 @@ def image_metrics(
         "disparity": disparity_error(depth, gt_depth, mask),
         **normal_metrics(normals, gt_normals, mask),
         "psnr_unmasked": psnr(rgb, gt_rgb),
+        "ssim_in_context": ssim_in_context(rgb, gt_rgb, mask),
     }
     if spatial_lpips is not None:
         out["lpips"] = masked_lpips(rgb, gt_rgb, mask, spatial_lpips)
+        out["lpips_in_context"] = lpips_in_context(rgb, gt_rgb, mask, spatial_lpips)
     return {k: out[k] for k in PROTOCOL_KEYS if k in out}, mask
 
 
@@ -181,3 +215,14 @@ def aggregate(per_image: Iterable[Mapping[str, float]], get_std: bool = True) ->
         if get_std:
             result[f"{key}_std"] = float(values.std()) if len(values) > 1 else (0.0 if len(values) else NAN)
     return result
+
+
+def json_safe(value):
+    """``value`` with every NaN float replaced by None (JSON ``null``; Python's ``NaN`` is not valid JSON)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value

@@ -4,8 +4,11 @@ Example: ``prob3d-eval-protocol --load-config outputs/scene/nerfacto/run/config.
 It loads the run as ``ns-eval`` does (newest checkpoint, test split = the evaluation video), renders every
 evaluation camera itself, and writes ``ns-eval``'s JSON layout with the keys psnr, ssim, lpips (when the LPIPS
 backbone is on disk), coverage, depth_mse, disparity, normals_mean, normals_median, normals_11.25, normals_22.5,
-normals_30, psnr_unmasked (each with ``_std``), plus a ``protocol`` section. Our own methods give the same numbers
-through ``ns-eval``.
+normals_30, psnr_unmasked, ssim_in_context, lpips_in_context (each with ``_std``), plus a ``protocol`` section.
+``ssim``/``lpips`` are the released definitions (images zeroed outside the mask first), the ``*_in_context`` keys
+ours. Metrics that no covered pixel defines are ``null``, with a ``protocol.note`` saying so. ``--downscale-factor 2``
+evaluates at half resolution, as the released renders. Our own methods give the same numbers through ``ns-eval``
+(at full resolution).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ class EvalProtocolArgs:
     """Also save per-image arrays (render, GT, visibility, mask, depths) here, for ``prob3d-eval-table --panels``."""
     lpips: bool = True
     """Compute LPIPS (needs the AlexNet weights on disk; skipped with a warning otherwise)."""
+    downscale_factor: int = 1
+    """Evaluate at 1/f resolution (the released renders use ``--downscale-factor 2``)."""
 
 
 def run(args: EvalProtocolArgs) -> dict:
@@ -45,7 +50,9 @@ def run(args: EvalProtocolArgs) -> dict:
     if not args.load_config.exists():
         raise TwoVideoDataError(f"{args.load_config}: not found")
     config, pipeline, checkpoint, _ = eval_setup(args.load_config, test_mode="test")
-    results = evaluate_pipeline(pipeline, output_path=args.renders, get_std=True, use_lpips=args.lpips)
+    results = evaluate_pipeline(
+        pipeline, output_path=args.renders, get_std=True, use_lpips=args.lpips, downscale_factor=args.downscale_factor
+    )
     meta = pipeline.datamanager.eval_dataset.metadata["two_video_protocol"]
     extra = {
         "ground_truth": meta["source"],
@@ -53,6 +60,9 @@ def run(args: EvalProtocolArgs) -> dict:
         "min_views": meta["min_views"],
         "occlusion_aware": bool(meta.get("occlusion_aware")),
         "num_images": len(pipeline.datamanager.eval_dataset),
+        "downscale_factor": args.downscale_factor,
+        "metric_definitions": "ssim/lpips: released (images zeroed outside the mask, maps averaged over the mask); "
+        "*_in_context: maps of the unmasked images averaged over the mask",
         "renders_dir": None if args.renders is None else str(args.renders / RENDERS_DIR_NAME),
     }
     write_eval_json(args.output_path, config.experiment_name, config.method_name, checkpoint, results, extra)

@@ -2,7 +2,10 @@
 
 Example: ``prob3d-eval-table nerfacto=runs/a.json nerfbusters=runs/b.json --out table`` writes ``table.md`` and
 ``table.csv`` (rows = methods, columns = PSNR, SSIM, LPIPS, depth, disparity, normal angles, coverage). A row is
-named ``NAME=`` or, without it, by the JSON's ``method_name``. ``--panels DIR`` also writes, per evaluation image,
+named ``NAME=`` or, without it, by the JSON's ``method_name``. Several JSONs with one name (one per scene:
+``dsds=a/dsds.json dsds=b/dsds.json``) make one row as Table 5.3 does: each JSON already holds the mean over its
+frames, and the row is the mean of those over the scenes (its ``_std`` in the CSV is the spread over scenes, and
+``scenes`` the count). ``null`` (undefined) values are left out of the mean. ``--panels DIR`` also writes, per evaluation image,
 ``render | GT | visibility | error`` PNG panels from the per-image arrays that ``prob3d-eval-protocol --renders`` or
 ``ns-eval --render-output-path`` saved (``renders_dir`` in the JSON, or ``--renders NAME=DIR``).
 """
@@ -62,9 +65,31 @@ def _parse_run(spec: str) -> tuple[Optional[str], Path]:
     return (name, Path(path)) if sep else (None, Path(spec))
 
 
+def _scene_mean(datas: list[dict]) -> dict:
+    """Mean over scenes of each metric (each scene's value is its per-frame mean); ``_std`` = spread over scenes."""
+    keys: list[str] = []
+    for data in datas:
+        keys += [k for k in data["results"] if k not in keys and not k.endswith("_std")]
+    results: dict = {}
+    for key in keys:
+        values = [
+            float(v)
+            for v in (d["results"].get(key) for d in datas)
+            if isinstance(v, (int, float)) and not math.isnan(float(v))
+        ]
+        results[key] = sum(values) / len(values) if values else None
+        if len(datas) > 1:
+            mean = results[key]
+            spread = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else None
+            results[f"{key}_std"] = spread
+        else:
+            results[f"{key}_std"] = datas[0]["results"].get(f"{key}_std")
+    return results
+
+
 def load_rows(runs: Sequence[str]) -> list[tuple[str, dict]]:
-    """(row name, JSON) for each run; names default to the method name (made unique)."""
-    rows: list[tuple[str, dict]] = []
+    """(row name, JSON) for each row; JSONs sharing a name are averaged over scenes (see the module docstring)."""
+    groups: dict[str, list[dict]] = {}
     for spec in runs:
         name, path = _parse_run(spec)
         if not path.exists():
@@ -76,10 +101,14 @@ def load_rows(runs: Sequence[str]) -> list[tuple[str, dict]]:
         if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
             raise TableError(f"{path}: no 'results' (is it an ns-eval or prob3d-eval-protocol output?)")
         base = name or data.get("method_name") or path.stem
-        unique, k = base, 2
-        while any(unique == r[0] for r in rows):
-            unique, k = f"{base} ({k})", k + 1
-        rows.append((unique, {**data, "_path": str(path)}))
+        groups.setdefault(base, []).append({**data, "_path": str(path)})
+    rows: list[tuple[str, dict]] = []
+    for base, datas in groups.items():
+        if len(datas) == 1:
+            rows.append((base, {**datas[0], "scenes": 1}))
+        else:
+            paths = ";".join(d["_path"] for d in datas)
+            rows.append((base, {"results": _scene_mean(datas), "_path": paths, "scenes": len(datas), "_group": datas}))
     return rows
 
 
@@ -102,13 +131,14 @@ def markdown_table(rows: list[tuple[str, dict]]) -> str:
 def write_csv(rows: list[tuple[str, dict]], path: Path) -> None:
     """One row per method, the metric keys (and their ``_std``) as columns."""
     keys = [c[0] for c in COLUMNS if any(c[0] in data["results"] for _, data in rows)]
-    header = ["method"] + [x for k in keys for x in (k, f"{k}_std")] + ["json"]
+    header = ["method"] + [x for k in keys for x in (k, f"{k}_std")] + ["scenes", "json"]
     with open(path, "w", newline="", encoding="utf8") as handle:
         writer = csv.writer(handle)
         writer.writerow(header)
         for name, data in rows:
             res = data["results"]
-            writer.writerow([name] + [res.get(x, "") for k in keys for x in (k, f"{k}_std")] + [data["_path"]])
+            cells = ["" if res.get(x) is None else res.get(x) for k in keys for x in (k, f"{k}_std")]
+            writer.writerow([name] + cells + [data.get("scenes", 1), data["_path"]])
 
 
 def _colour(values: np.ndarray, vmax: float) -> np.ndarray:
@@ -132,6 +162,9 @@ def write_panels(rows: list[tuple[str, dict]], out: Path, renders: dict[str, Pat
     """Panels for every row that has per-image arrays; returns how many were written."""
     written = 0
     for name, data in rows:
+        if "_group" in data:
+            print(f"prob3d-eval-table: '{name}' averages several scenes; no panels for it")
+            continue
         source = renders.get(name) or (data.get("protocol") or {}).get("renders_dir")
         if source is None:
             print(f"prob3d-eval-table: no per-image arrays for '{name}' (use --renders {name}=DIR); no panels")

@@ -2,7 +2,10 @@
 
 The protocol's pseudo-ground truth is a model trained on **both** videos. Give one (``--load-config``, a run trained
 with ``nerfbusters-data --train-videos 0 1``) or let this command train it (``--train-method nerfacto``, run through
-``ns-train``). It renders depth and normals for every evaluation frame (and, with ``--include-training-frames``, for
+``ns-train``). As in the paper the pseudo-GT nerfacto predicts normals and does not refine poses: when training, this
+command adds ``--pipeline.model.predict-normals True --pipeline.model.camera-optimizer.mode off`` (``--no-paper-settings``
+leaves them out); a loaded run with pose refinement on, or without a normals head, gets a warning naming the flag.
+Rays whose accumulation is below 0.5 have no surface (z = 0), the protocol's rule for every model. It renders depth and normals for every evaluation frame (and, with ``--include-training-frames``, for
 the training video's frames too, which the occlusion-aware visibility needs), computes the frustum visibility
 counts, and stores them beside the dataset in ``DATA/pseudo_gt/``:
 
@@ -48,7 +51,9 @@ class PseudoGTArgs:
     max_num_iterations: int = 30_000
     """Iterations when training (the protocol trains nerfacto for 30k)."""
     train_args: tuple[str, ...] = ()
-    """Extra ``ns-train`` method arguments when training, e.g. ``--pipeline.model.predict-normals True``."""
+    """Extra ``ns-train`` method arguments when training."""
+    paper_settings: bool = True
+    """When training: predict normals and turn pose optimisation off (the paper's pseudo-GT nerfacto)."""
     downscale_factor: Optional[int] = None
     """Image downscale (must match the one used for evaluation; None = nerfstudio's automatic choice)."""
     include_training_frames: bool = False
@@ -57,6 +62,29 @@ class PseudoGTArgs:
     """``auto``: keep the exact GT of a toy scene (write nothing); ``pseudo``: make pseudo-GT even so."""
     overwrite: bool = False
     """Replace an existing ``pseudo_gt`` folder."""
+
+
+PAPER_TRAIN_ARGS = ("--pipeline.model.predict-normals", "True", "--pipeline.model.camera-optimizer.mode", "off")
+"""``ns-train`` arguments of the paper's pseudo-GT nerfacto: normals predicted, poses not refined."""
+
+
+def settings_warnings(config) -> list[str]:
+    """One line per departure of a loaded pseudo-GT run from the paper's settings (naming the flag that fixes it)."""
+    model = config.pipeline.model
+    lines = []
+    cam = getattr(model, "camera_optimizer", None) or getattr(config.pipeline.datamanager, "camera_optimizer", None)
+    mode = getattr(cam, "mode", "off") if cam is not None else "off"
+    if mode != "off":
+        lines.append(
+            f"the pseudo-GT run refines poses (camera optimizer '{mode}'); the paper turns it off: train it with "
+            "--pipeline.model.camera-optimizer.mode off"
+        )
+    if hasattr(model, "predict_normals") and not model.predict_normals:
+        lines.append(
+            "the pseudo-GT run has no normals head (its normals come from its depth map); the paper predicts them: "
+            "train it with --pipeline.model.predict-normals True"
+        )
+    return lines
 
 
 def _has_exact_gt(data: Path) -> bool:
@@ -82,6 +110,7 @@ def train_pseudo_gt_model(args: PseudoGTArgs, output_dir: Path) -> Path:
         str(args.max_num_iterations),
         "--vis",
         "tensorboard",
+        *(PAPER_TRAIN_ARGS if args.paper_settings else ()),
         *args.train_args,
         "nerfbusters-data",
         "--data",
@@ -108,6 +137,8 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
     from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
 
     config, pipeline, checkpoint, _ = eval_setup(config_path, test_mode="test")
+    for line in settings_warnings(config):
+        print(f"prob3d-pseudo-gt: warning: {line}")
     dm = pipeline.datamanager
     eval_meta = dm.eval_dataset.metadata
     if "two_video_protocol" not in eval_meta:
@@ -138,10 +169,12 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
             depth, normals = model_geometry(outputs, origins, directions, norm, z_depth)
             stem = Path(dataset.image_filenames[i]).stem
             z = (depth / norm / outputs_scale)[..., 0]
+            z = torch.where(torch.isfinite(z), z, torch.zeros_like(z))  # accumulation < 0.5: no surface
             np.save(out / "depths" / f"{stem}.npy", z.numpy().astype(np.float32))
             np.save(out / "normals" / f"{stem}.npy", (normals @ rotation).numpy().astype(np.float32))
             if is_eval:
                 counts = frustum_visibility_counts(origins + directions * depth, training_cameras)
+                counts = torch.where(torch.isfinite(depth[..., 0]), counts, torch.zeros_like(counts))
                 np.save(out / "visibility" / f"{stem}.npy", counts.clamp(max=65535).numpy().astype(np.uint16))
             frames.append(stem)
             print(f"  {stem}")
