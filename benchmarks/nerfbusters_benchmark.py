@@ -130,6 +130,8 @@ class PriorActivity:
     """Cubes, centred uniformly in the scene box, 1-10% of the cube box (the model's sizes)."""
     seed: int = 0
     """Seed of the cube placement and of the noised form's noise."""
+    held_out_cubes: int = 16
+    """Also: held-out prior cubes (``evaluation_cubes``) with 1% of their empty voxels made isolated floaters."""
 
 
 Command = Union[
@@ -300,6 +302,23 @@ def run_prior_activity(cfg: PriorActivity) -> dict:
             ),
             "dsds_loss": float(dsds_loss(density, x0, form["w"])),
             "mean_density_of_occupied": float(density[x > 0].mean()) if bool((x > 0).any()) else 0.0,
+        }
+    # held-out prior cubes (never trained on) with 1% of their empty voxels turned into isolated floaters
+    from prob3d_plugins.diffusion.cube_data import evaluation_cubes
+
+    cubes, cube_scales = evaluation_cubes(cfg.held_out_cubes, seed=1234)
+    clean = cubes[:, 0] > 0
+    floaters = (torch.rand(clean.shape, generator=torch.Generator().manual_seed(cfg.seed)) < 0.01) & ~clean
+    held = torch.where(clean | floaters, 1.0, 0.0)
+    out["held_out"] = {"cubes": cfg.held_out_cubes, "floaters": int(floaters.sum()), "forms": {}}
+    for name, form in DSDS_FORMS.items():
+        kwargs = {k: v for k, v in form.items() if k != "w"}
+        x0 = dsds_targets(prior, held, generator=torch.Generator().manual_seed(cfg.seed), scale=cube_scales, **kwargs)
+        out["held_out"]["forms"][name] = {
+            "flipped_fraction": float(((x0 > 0) != clean.logical_or(floaters)).float().mean()),
+            "floaters_deleted": float((x0[floaters] < 0).float().mean()),
+            "surface_kept": float((x0[clean] > 0).float().mean()),
+            "dsds_loss": float(dsds_loss(held, x0, form["w"])),
         }
     return out
 

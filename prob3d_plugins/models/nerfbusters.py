@@ -121,7 +121,8 @@ class NerfbustersModelConfig(NerfactoModelConfig):
     """EMA decay of the grid per update."""
     dsds_form: Literal["released", "thesis", "noised"] = "released"
     """DSDS: ``released`` (binarised cube as x_t at t, no noise, w = 0), ``thesis`` (the same with w = tau = 0.01), or
-    our ``noised`` variant (noised to a random t in ``dsds_noised_t_range`` first; see the losses module)."""
+    our ``noised`` variant (noised to a random t in ``dsds_noised_t_range`` first; measured to act almost like the
+    released form, see the losses module)."""
     dsds_t: int = 10
     """t of the released and thesis forms (released: 10; the thesis picks a small t in [10, 50])."""
     dsds_noised_t_range: Tuple[int, int] = (10, 50)
@@ -197,7 +198,12 @@ class NerfbustersModel(NerfactoModel):
 
     def visibility_rays(self) -> RayBundle:
         """Rays from a sphere of radius ``visibility_radius`` around a random point of the cube box, through that point
-        to the collider's far plane (sec. 5.6.4; the released ``random_train_pose`` call with one-pixel cameras)."""
+        to the collider's far plane (sec. 5.6.4; the released ``random_train_pose`` call with one-pixel cameras).
+
+        The released code then asks for the rays of camera 0 ten times (``camera_indices=[0] * 10``), which in
+        nerfstudio's ``generate_rays`` repeats one ray; we take one ray from each camera, the "batches of rays" the
+        thesis describes.
+        """
         box = self.occupancy_grid.aabb.to(self.device)
         centre = box[0] + torch.rand(3).to(self.device) * (box[1] - box[0])
         cameras, _, _ = random_train_pose(
