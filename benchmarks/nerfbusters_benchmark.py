@@ -201,7 +201,7 @@ def run_reproduce(cfg: Reproduce) -> str:
         for mesh in cfg.meshes:
             run = out / mesh / "runs" / "toy" / "nerfbusters-small" / _stamp(name)
             metrics = out / mesh / f"{_stamp(name)}.json"
-            if not (run / "nerfstudio_models").is_dir():
+            if not list((run / "nerfstudio_models").glob("step-*.ckpt")):
                 print(f"skipping {mesh} / {name}: not trained", flush=True)
                 continue
             if cfg.re_eval or not metrics.exists():

@@ -15,7 +15,7 @@ from nerfstudio.configs.method_configs import all_methods
 from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.evaluation.protocol_metrics import PROTOCOL_KEYS
 
-KEYS = [k for k in PROTOCOL_KEYS if k != "lpips"]  # no LPIPS backbone offline
+KEYS = [k for k in PROTOCOL_KEYS if not k.startswith("lpips")]  # no LPIPS backbone offline
 
 
 def _train(method: str, data: Path, out: Path, iterations: int = 2) -> Path:
@@ -68,6 +68,7 @@ def test_eval_protocol_on_nerfacto_writes_every_key(runs, tmp_path):
     for key in KEYS:
         assert key in data["results"] and f"{key}_std" in data["results"], key
     assert 0.0 <= data["results"]["coverage"] <= 1.0
+    assert "NaN" not in out.read_text()
     assert len(list(Path(data["protocol"]["renders_dir"]).glob("*.npz"))) == 3
 
 
@@ -80,8 +81,9 @@ def test_ns_eval_of_our_method_agrees_with_eval_protocol(runs, tmp_path):
     ComputePSNR(load_config=runs["kplanes-small"], output_path=ns_json, render_output_path=tmp_path / "ns_r").main()
     assert eval_protocol(["--load-config", str(runs["kplanes-small"]), "--output-path", str(ours_json)]) == 0
     ns, ours = json.loads(ns_json.read_text())["results"], json.loads(ours_json.read_text())["results"]
-    for key in KEYS:
-        assert ns[key] == pytest.approx(ours[key], rel=1e-5, abs=1e-6), key
+    for key in KEYS:  # ns-eval writes an undefined metric as NaN, prob3d-eval-protocol as null
+        theirs, mine = (float("nan") if v is None else v for v in (ns[key], ours[key]))
+        assert theirs == pytest.approx(mine, rel=1e-5, abs=1e-6, nan_ok=True), key
     assert len(list((tmp_path / "ns_r" / "protocol_renders").glob("*.npz"))) == 3
 
     from prob3d_plugins.scripts.eval_table import main as eval_table
