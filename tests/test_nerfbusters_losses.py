@@ -99,7 +99,12 @@ def test_dsds_one_call_settings():
     # untrained prior, released form: x0 = binarised density, w = 0 -> loss is the mean density below tau
     below = (density.detach() <= 0.01).float()
     assert loss.item() == pytest.approx((density.detach() * below).mean().item(), rel=1e-5)
-    assert set(THESIS_DSDS) == set(RELEASED_DSDS) == set(NOISED_DSDS) == {"tau", "w", "t_range", "noise", "occupied_at_tau"}
+    assert (
+        set(THESIS_DSDS)
+        == set(RELEASED_DSDS)
+        == set(NOISED_DSDS)
+        == {"tau", "w", "t_range", "noise", "occupied_at_tau"}
+    )
     assert float(dsds(prior, density).detach()) == pytest.approx(float(loss.detach()))  # the default is released
 
 
