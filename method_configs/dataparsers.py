@@ -6,6 +6,7 @@ from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
+from prob3d_plugins.dataparsers.kplanes_data import KPlanesBlenderDataParserConfig, KPlanesDNeRFDataParserConfig
 from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig
 from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
@@ -30,4 +31,14 @@ prob3d_masked_dataparser = DataParserSpecification(
 collection_dataparser = DataParserSpecification(
     config=CollectionDataParserConfig(),
     description="prob3d-make-scene collection: training instances only, scene_index per camera (multi-scene models)",
+)
+
+kplanes_blender_dataparser = DataParserSpecification(
+    config=KPlanesBlenderDataParserConfig(),
+    description="blender-data in the K-Planes reference's box (+-1.3), RGBA images kept (random-background training)",
+)
+
+kplanes_dnerf_dataparser = DataParserSpecification(
+    config=KPlanesDNeRFDataParserConfig(),
+    description="dnerf-data in the K-Planes reference's box (+-1.3), RGBA images kept (random-background training)",
 )

@@ -4,27 +4,27 @@
 Regulariser weights are the paper's converted to our mean normalisation (``prob3d_plugins/losses/kplanes_losses.py``):
 the original sums TV over scales x planes (x2: it also runs over all planes again), so e.g. NeRF-synthetic TV 1e-4
 becomes ~3.6e-3 here, D-NeRF TV 1e-4 -> ~7.2e-3, time smoothness 1e-2 -> 0.12 and L1-time 1e-4 -> 1.2e-3.
-``kplanes`` and ``kplanes-dynamic`` read Blender / D-NeRF data with ``alpha_color=None`` so that they train on random
-backgrounds against the RGBA ground truth and evaluate on white, as the reference does (nerfstudio's parsers would
-composite on white first).
+``kplanes`` and ``kplanes-dynamic`` read Blender / D-NeRF data with ``kplanes-blender-data`` / ``kplanes-dnerf-data``
+(``prob3d_plugins/dataparsers/kplanes_data.py``): the reference's +-1.3 box and ``alpha_color=None``, so that they
+train on random backgrounds against the RGBA ground truth and evaluate on white, as the reference does (nerfstudio's
+parsers would composite on white first). Any other registered parser can be named on the command line.
 Importing this module applies :mod:`prob3d_plugins.compat`.
 """
 
 from __future__ import annotations
 
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
-from nerfstudio.data.dataparsers.blender_dataparser import BlenderDataParserConfig
-from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRFDataParserConfig
 from nerfstudio.data.dataparsers.phototourism_dataparser import PhototourismDataParserConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import CosineDecaySchedulerConfig
-from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from prob3d_plugins import compat
 from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManagerConfig
+from prob3d_plugins.dataparsers.kplanes_data import KPlanesBlenderDataParserConfig, KPlanesDNeRFDataParserConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+from prob3d_plugins.engine.schedule_trainer import ScheduleFollowingTrainerConfig
 from prob3d_plugins.models.kplanes import KPlanesModelConfig
 from prob3d_plugins.pipelines.appearance_eval import AppearanceEvalPipelineConfig
 from prob3d_plugins.pipelines.protocol_pipeline import ProtocolPipelineConfig
@@ -77,9 +77,9 @@ def _trainer(
     camera_res_scale_factor: float = 1.0,
     small: bool = False,
     pipeline: type[VanillaPipelineConfig] = ProtocolPipelineConfig,
-) -> TrainerConfig:
-    """A TrainerConfig for one K-Planes method."""
-    return TrainerConfig(
+) -> ScheduleFollowingTrainerConfig:
+    """A trainer config for one K-Planes method (cosine schedules follow ``--max-num-iterations``)."""
+    return ScheduleFollowingTrainerConfig(
         method_name=name,
         steps_per_eval_batch=500 if not small else 100,
         steps_per_eval_image=500 if not small else 10_000,
@@ -166,14 +166,14 @@ def appearance_model(small: bool = False) -> KPlanesModelConfig:
 
 
 kplanes_method = MethodSpecification(
-    config=_trainer("kplanes", static_model(), BlenderDataParserConfig(alpha_color=None), iterations=30000, rays=4096),
+    config=_trainer("kplanes", static_model(), KPlanesBlenderDataParserConfig(), iterations=30000, rays=4096),
     description="K-Planes (static tri-planes, hybrid decoder; --pipeline.model.decoder explicit for the linear colour basis)",
 )
 kplanes_dynamic_method = MethodSpecification(
     config=_trainer(
         "kplanes-dynamic",
         dynamic_model(),
-        DNeRFDataParserConfig(alpha_color=None),
+        KPlanesDNeRFDataParserConfig(),
         iterations=30000,
         rays=4096,
         camera_res_scale_factor=0.5,
@@ -201,7 +201,7 @@ kplanes_dynamic_small_method = MethodSpecification(
     config=_trainer(
         "kplanes-dynamic-small",
         dynamic_model(small=True),
-        DNeRFDataParserConfig(alpha_color=None),
+        KPlanesDNeRFDataParserConfig(),
         iterations=1000,
         rays=1024,
         small=True,
