@@ -2,6 +2,8 @@
 
 Subcommands (each prints a markdown table and writes ``<out>/<name>.json`` and ``<out>/<name>.md``):
 
+- ``suite``: kplanes-small (explicit, hybrid) vs tensorf and nerfacto at equal time on held-out scenes (``SUITE``:
+  validation scenes for tuning, test scenes for reporting), with a PSNR-vs-wall-time PNG.
 - ``peers``: kplanes-small (explicit, hybrid) vs nerfstudio's tensorf and nerfacto (torch) on a toy Blender scene.
 - ``ablation``: product vs sum plane reduction for both decoders (thesis Table 5.1).
 - ``dynamic``: kplanes-dynamic-small vs nerfstudio's dnerf, plus the static/dynamic decomposition of k-planes
@@ -73,38 +75,111 @@ def make_scenes(args: argparse.Namespace) -> dict[str, Path]:
     return {"static": root / "static" / "instance_00000", "dynamic": root / "dynamic"}
 
 
+# --- the held-out suite ----------------------------------------------------------------------------------------------
+# Scenes that no default was tuned on, made in different ways (meshes and materials, floor or transparent background,
+# full or half orbit, 64 or 128 px, nerfstudio transforms.json or Blender RGBA layout). ``validation`` scenes are for
+# tuning defaults; ``test`` scenes are only for reporting (``suite --split test``).
+SUITE: dict[str, dict[str, Any]] = {
+    # validation: the issue's scene (textured bunny on a floor) and two more
+    "val-bunny-floor-64": {"split": "validation", "mesh": "bunny", "layout": "nerfstudio"},
+    "val-solidbunny-floor-64": {"split": "validation", "mesh": "bunny", "material": "solid", "layout": "nerfstudio"},
+    "val-cow-rgba-64": {"split": "validation", "mesh": "cow", "layout": "blender", "floor": False},
+    # test
+    "test-airplane-floor-64": {"split": "test", "mesh": "airplane", "layout": "nerfstudio"},
+    "test-bone-rgba-64": {"split": "test", "mesh": "bone", "layout": "blender", "floor": False, "seed": 1},
+    "test-cow-floor-half-64": {
+        "split": "test",
+        "mesh": "cow",
+        "layout": "nerfstudio",
+        "azimuth_range_deg": (0.0, 180.0),
+        "seed": 2,
+    },
+    "test-plane-procedural-rgba-half-64": {
+        "split": "test",
+        "mesh": "airplane-plain",
+        "material": "procedural",
+        "color": (0.3, 0.5, 0.8),
+        "layout": "blender",
+        "floor": False,
+        "azimuth_range_deg": (0.0, 180.0),
+        "seed": 3,
+    },
+    "test-hiresbunny-floor-128": {
+        "split": "test",
+        "mesh": "bunny-hires",
+        "material": "procedural",
+        "color": (0.8, 0.4, 0.3),
+        "layout": "nerfstudio",
+        "resolution": 128,
+        "seed": 4,
+    },
+    "test-cow-solid-rgba-128": {
+        "split": "test",
+        "mesh": "cow",
+        "material": "solid",
+        "color": (0.55, 0.7, 0.4),
+        "layout": "blender",
+        "floor": False,
+        "resolution": 128,
+        "seed": 5,
+    },
+}
+
+
+def make_suite_scene(name: str, root: Path) -> tuple[Path, str]:
+    """Render (or reuse) one suite scene under ``root``; returns its folder and layout."""
+    from prob3d_plugins.scenes.orbit import OrbitOptions, make_orbit_scene
+
+    spec = {k: v for k, v in SUITE[name].items() if k != "split"}
+    make_orbit_scene(OrbitOptions(out=root / name, **spec))
+    return root / name, spec.get("layout", "nerfstudio")
+
+
 # --- configs ---------------------------------------------------------------------------------------------------------
-def build_config(run: str, data: Path, rays: int, device: str, out: Path) -> Any:
-    """The TrainerConfig of one benchmark run: a deep copy of a registered method with benchmark-wide settings."""
+def build_config(run: str, data: Path, rays: int, device: str, out: Path, layout: str = "blender") -> Any:
+    """The TrainerConfig of one benchmark run: a deep copy of a registered method with benchmark-wide settings.
+
+    ``layout`` picks the parser a user would name: ``blender`` (RGBA Blender folders: ``kplanes-blender-data``'s RGBA
+    for k-planes, as the ``kplanes`` method and the reference; stock ``blender-data`` for nerfstudio's methods) or
+    ``nerfstudio`` (``transforms.json`` read by stock ``nerfstudio-data --eval-mode filename`` for every method).
+    """
     from nerfstudio.configs.method_configs import all_methods
     from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
     from nerfstudio.data.dataparsers.blender_dataparser import BlenderDataParserConfig
     from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRFDataParserConfig
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    from prob3d_plugins.dataparsers.kplanes_data import KPlanesBlenderDataParserConfig
+
+    if layout not in ("blender", "nerfstudio"):
+        raise ValueError(f"layout must be blender or nerfstudio, got {layout!r}")
+
+    def stock_parser(kplanes: bool):
+        if layout == "nerfstudio":
+            return NerfstudioDataParserConfig(eval_mode="filename")
+        # nerfstudio's blender box (+-1.5) for everyone; k-planes keeps the alpha channel (random backgrounds)
+        return KPlanesBlenderDataParserConfig(scene_bound=1.5) if kplanes else BlenderDataParserConfig()
 
     run = ALIASES.get(run, run)
     if run.startswith("kplanes-dynamic"):
+        from prob3d_plugins.dataparsers.kplanes_data import KPlanesDNeRFDataParserConfig
+
         config = copy.deepcopy(all_methods["kplanes-dynamic-small"])
-        config.pipeline.datamanager.dataparser = DNeRFDataParserConfig(
-            alpha_color=None
-        )  # as the kplanes-dynamic method
+        config.pipeline.datamanager.dataparser = KPlanesDNeRFDataParserConfig(scene_bound=1.5)  # dnerf's box
     elif run.startswith("kplanes-"):
         _, decoder, *rest = run.split("-")
         config = copy.deepcopy(all_methods["kplanes-small"])
-        # as the `kplanes` method (and the reference): RGBA ground truth, random training background, white eval
-        config.pipeline.datamanager.dataparser = BlenderDataParserConfig(alpha_color=None)
+        config.pipeline.datamanager.dataparser = stock_parser(kplanes=True)
         config.pipeline.model.decoder = decoder
         config.pipeline.model.reduce = rest[0] if rest else "product"
-        # the preset's cosine schedule ends at its 1000 steps (and rises again after): stretch it for long budgets
-        for group in config.optimizers.values():
-            group["scheduler"].max_steps = max(group["scheduler"].max_steps, 3000)
     elif run in ("tensorf", "nerfacto"):
         config = copy.deepcopy(all_methods[run])
         # nerfstudio's ParallelDataManager forks data workers: use the plain one (same ray sampling, in-process)
-        config.pipeline.datamanager = VanillaDataManagerConfig(dataparser=BlenderDataParserConfig())
+        config.pipeline.datamanager = VanillaDataManagerConfig(dataparser=stock_parser(kplanes=False))
         model = config.pipeline.model
         if run == "nerfacto":
             model.implementation = "torch"
-            model.camera_optimizer.mode = "off"  # Blender poses are exact
+            model.camera_optimizer.mode = "off"  # synthetic poses are exact
     elif run == "dnerf":
         config = copy.deepcopy(all_methods["dnerf"])
         config.pipeline.datamanager.dataparser = DNeRFDataParserConfig()
@@ -121,6 +196,8 @@ def build_config(run: str, data: Path, rays: int, device: str, out: Path) -> Any
     config.output_dir = out / "runs"
     config.experiment_name = run
     config.max_num_iterations = BIG  # the time budget stops training
+    if hasattr(config, "schedules_follow_max_iterations"):
+        config.schedules_follow_max_iterations = False  # BudgetCallback ties the schedules to the budget instead
     config.steps_per_save = BIG
     config.steps_per_eval_batch = BIG
     config.steps_per_eval_image = BIG
@@ -138,11 +215,14 @@ class BudgetCallback:
     to the budget: the clock starts when it ends. Its duration is reported separately.
     """
 
-    def __init__(self, trainer: Any, budget_s: float) -> None:
+    def __init__(self, trainer: Any, budget_s: float, curve_points: int = 1, tie_schedules: bool = True) -> None:
         import psutil
 
         self.trainer = trainer
         self.budget_s = budget_s
+        self.tie_schedules = tie_schedules
+        self.curve_at = [budget_s * (i + 1) / curve_points for i in range(curve_points - 1)]
+        self.curve: list[dict[str, float]] = []
         self.process = psutil.Process()
         self.t_first: Optional[float] = None
         self.t0: Optional[float] = None
@@ -167,8 +247,38 @@ class BudgetCallback:
             self.t0 = now
             return
         self.elapsed = now - self.t0
+        if self.tie_schedules and self.timed_iterations % 25 == 0:
+            self.retime_schedules()
+        if self.curve_at and self.elapsed >= self.curve_at[0]:
+            self.curve_at.pop(0)
+            self.curve.append(self.evaluate())
+            self.t0 += time.perf_counter() - now  # evaluation is not charged to the budget
         if self.elapsed >= self.budget_s:
             self.trainer.stop_training = True  # checked at the top of the next step; then _after_train() runs
+
+    def retime_schedules(self) -> None:
+        """Let every learning-rate schedule with a ``max_steps`` end when the budget does (at the measured speed).
+
+        Registered presets decay over their iteration count; under a time budget that count is unknown, so the
+        estimate ``iterations + speed x remaining seconds`` is refreshed every 25 iterations, for every method alike.
+        """
+        rate = self.timed_iterations / max(self.elapsed, 1e-9)
+        total = int(self.iterations + rate * max(self.budget_s - self.elapsed, 0.0)) + 1
+        for group in self.trainer.optimizers.config.values():
+            sched = group.get("scheduler")
+            if sched is not None and hasattr(sched, "max_steps"):
+                sched.max_steps = max(total, getattr(sched, "warm_up_end", 0) + 1)
+
+    def evaluate(self) -> dict[str, float]:
+        """PSNR/SSIM of the test split now (for the PSNR-vs-time curve)."""
+        metrics = self.trainer.pipeline.get_average_eval_image_metrics(step=self.trainer.step, get_std=False)
+        self.trainer.pipeline.train()
+        return {
+            "train_s": self.elapsed,
+            "iterations": self.iterations,
+            "psnr": float(metrics["psnr"]),
+            "ssim": float(metrics.get("ssim", float("nan"))),
+        }
 
     @property
     def timed_iterations(self) -> int:
@@ -238,11 +348,11 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     rss0 = psutil.Process().memory_info().rss
     load_before = os.getloadavg()[0]
-    config = build_config(args.run, data, args.rays, args.device, out)
+    config = build_config(args.run, data, args.rays, args.device, out, getattr(args, "layout", "blender"))
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup(test_mode="test")  # eval dataset = the test split (transforms_test.json)
     config.save_config()
-    budget = BudgetCallback(trainer, args.budget_s)
+    budget = BudgetCallback(trainer, args.budget_s, getattr(args, "curve_points", 1), not args.fixed_schedules)
     trainer.callbacks.append(
         TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], budget.before, update_every_num_iters=1)
     )
@@ -275,7 +385,12 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
         "loadavg_1min_after_train": os.getloadavg()[0],
         "eval_images": len(pipeline.datamanager.eval_dataset),
         "config": str(config.get_base_dir() / "config.yml"),
+        "layout": getattr(args, "layout", "blender"),
     }
+    result["curve"] = [
+        *budget.curve,
+        {"train_s": budget.elapsed, "iterations": budget.iterations, "psnr": result["psnr"], "ssim": result["ssim"]},
+    ]
     if args.run.startswith("kplanes-dynamic"):
         result["decomposition"] = dynamic_decomposition(pipeline, data)
     result["eval_s"] = time.perf_counter() - t_eval
@@ -283,12 +398,13 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-def launch(run: str, scene: Path, args: argparse.Namespace) -> dict[str, Any]:
+def launch(run: str, scene: Path, args: argparse.Namespace, layout: str = "blender", tag: str = "") -> dict[str, Any]:
     """Run ``run-one`` in a fresh Python process (log in ``out/logs``) and return its result."""
     out = Path(args.out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     (out / "results").mkdir(parents=True, exist_ok=True)
-    result = out / "results" / f"{run}.json"
+    name = f"{tag}{run}"
+    result = out / "results" / f"{name}.json"
     result.unlink(missing_ok=True)
     cmd = [
         sys.executable,
@@ -310,17 +426,23 @@ def launch(run: str, scene: Path, args: argparse.Namespace) -> dict[str, Any]:
         str(out),
         "--seed",
         str(args.seed),
+        "--layout",
+        layout,
+        "--curve-points",
+        str(getattr(args, "curve_points", 1)),
     ]
-    print(f"[bench] {run}: training {args.budget_s:g} s on {scene.name} ...", flush=True)
+    if getattr(args, "fixed_schedules", False):
+        cmd.append("--fixed-schedules")
+    print(f"[bench] {name}: training {args.budget_s:g} s on {scene.name} ...", flush=True)
     t0 = time.perf_counter()
-    with open(out / "logs" / f"{run}.log", "w") as log:
+    with open(out / "logs" / f"{name}.log", "w") as log:
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, check=False)
     if proc.returncode != 0 or not result.is_file():
-        tail = (out / "logs" / f"{run}.log").read_text().splitlines()[-30:]
+        tail = (out / "logs" / f"{name}.log").read_text().splitlines()[-30:]
         raise RuntimeError(f"run {run} failed (rc {proc.returncode}):\n" + "\n".join(tail))
     res = json.loads(result.read_text())
     res["process_wall_s"] = time.perf_counter() - t0
-    print(f"[bench] {run}: {res['iterations']} it, PSNR {res['psnr']:.2f} ({res['process_wall_s']:.0f} s)", flush=True)
+    print(f"[bench] {name}: {res['iterations']} it, PSNR {res['psnr']:.2f} ({res['process_wall_s']:.0f} s)", flush=True)
     return res
 
 
@@ -535,6 +657,90 @@ def cmd_throughput(args: argparse.Namespace, cache: Optional[dict[str, dict]] = 
     return payload
 
 
+def cmd_suite(args: argparse.Namespace) -> dict[str, Any]:
+    """kplanes-small (explicit, hybrid) vs tensorf and nerfacto at equal time on the held-out suite's scenes.
+
+    Methods are interleaved scene by scene (one after another on each scene), so that machine contention hits them
+    alike; each run records a PSNR-vs-time curve (``--curve-points`` evaluations, not charged to the budget).
+    """
+    names = [n for n, spec in SUITE.items() if args.split in ("all", spec["split"])]
+    if args.scenes:
+        unknown = sorted(set(args.scenes) - set(SUITE))
+        if unknown:
+            raise SystemExit(f"unknown suite scene(s) {unknown}; known: {sorted(SUITE)}")
+        names = [n for n in names if n in args.scenes]
+    root = Path(args.out) / "scenes"
+    runs = list(args.methods)
+    tag = f"b{args.budget_s:g}-"
+    results: dict[str, dict[str, dict]] = {}
+    for name in names:
+        scene, layout = make_suite_scene(name, root)
+        results[name] = {}
+        for run in runs:
+            results[name][run] = launch(run, scene, args, layout, tag=f"{tag}{name}-")
+            partial = {"results": results, "split": args.split}
+            (Path(args.out) / f"suite-{tag}partial.json").write_text(json.dumps(partial, indent=2))
+    tables = [suite_table(results, runs)]
+    png = Path(args.out) / f"suite-{tag.rstrip('-')}.png"
+    plot_suite(results, runs, png, f"{args.split} scenes, budget {args.budget_s:g} s, {args.rays} rays, {args.device}")
+    tables.append(f"PSNR against training wall time: `{png}`")
+    emit(f"suite-{tag.rstrip('-')}", args, tables, {"results": results, "split": args.split, "png": str(png)})
+    return results
+
+
+def suite_table(results: dict[str, dict[str, dict]], runs: Sequence[str]) -> str:
+    """Scene x method PSNR / SSIM (and iterations), the mean over scenes and the number of scenes each method wins."""
+    headers = ["scene"] + [f"{r} PSNR / SSIM (it)" for r in runs]
+    rows, wins = [], {r: 0 for r in runs}
+    for scene, by_run in results.items():
+        if not all(r in by_run for r in runs):
+            continue
+        best = max(runs, key=lambda r: by_run[r]["psnr"])
+        wins[best] += 1
+        rows.append(
+            [scene] + [f"{by_run[r]['psnr']:.2f} / {by_run[r]['ssim']:.3f} ({by_run[r]['iterations']})" for r in runs]
+        )
+    complete = [s for s, by_run in results.items() if all(r in by_run for r in runs)]
+    if complete:
+        means = [statistics.mean(results[s][r]["psnr"] for s in complete) for r in runs]
+        ssims = [statistics.mean(results[s][r]["ssim"] for s in complete) for r in runs]
+        rows.append(
+            [f"**mean of {len(complete)}**"] + [f"{m:.2f} / {q:.3f}" for m, q in zip(means, ssims, strict=True)]
+        )
+        rows.append(["scenes won (PSNR)"] + [str(wins[r]) for r in runs])
+    return markdown(headers, rows)
+
+
+def plot_suite(results: dict[str, dict[str, dict]], runs: Sequence[str], path: Path, title: str) -> None:
+    """PSNR against training wall time: one thin curve per method and scene, a thick one for the mean over scenes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colors = dict(zip(runs, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    for run in runs:
+        curves = [by_run[run]["curve"] for by_run in results.values() if run in by_run and by_run[run].get("curve")]
+        for c in curves:
+            ax.plot([p["train_s"] for p in c], [p["psnr"] for p in c], color=colors[run], alpha=0.25, lw=1)
+        if curves and len({len(c) for c in curves}) == 1:
+            t = np.mean([[p["train_s"] for p in c] for c in curves], axis=0)
+            v = np.mean([[p["psnr"] for p in c] for c in curves], axis=0)
+            ax.plot(t, v, "o-", color=colors[run], lw=2.5, label=f"{run} (mean of {len(curves)})")
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
 def cmd_all(args: argparse.Namespace) -> None:
     """Everything in sequence; writes ``<out>/all.md`` with every table and the total wall time."""
     t0 = time.perf_counter()
@@ -565,6 +771,11 @@ def parser() -> argparse.ArgumentParser:
 
     def training(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--budget-s", type=float, default=100.0, help="training wall-clock seconds per method")
+        sp.add_argument(
+            "--fixed-schedules",
+            action="store_true",
+            help="keep each preset's own learning-rate schedule length instead of ending it with the budget",
+        )
         sp.add_argument("--resolution", type=int, default=64, help="scene image size in pixels")
         sp.add_argument("--static-train", type=int, default=40)
         sp.add_argument("--static-eval", type=int, default=8)
@@ -579,7 +790,16 @@ def parser() -> argparse.ArgumentParser:
         sp.add_argument("--warmup", type=int, default=1)
         sp.add_argument("--repeats", type=int, default=3)
 
+    def suite(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--split", default="test", choices=["test", "validation", "all"], help="which suite scenes")
+        sp.add_argument("--scenes", nargs="*", default=None, help="only these suite scenes (names from SUITE)")
+        sp.add_argument(
+            "--methods", nargs="+", default=list(STATIC_RUNS), choices=sorted({*STATIC_RUNS, *ABLATION_RUNS})
+        )
+        sp.add_argument("--curve-points", type=int, default=3, help="evaluations per run for the PSNR-vs-time curve")
+
     for name, func, kinds in (
+        ("suite", cmd_suite, (training, suite)),
         ("peers", cmd_peers, (training,)),
         ("ablation", cmd_ablation, (training,)),
         ("dynamic", cmd_dynamic, (training,)),
@@ -597,6 +817,9 @@ def parser() -> argparse.ArgumentParser:
     one.add_argument("--scene", required=True)
     one.add_argument("--result", required=True)
     one.add_argument("--budget-s", type=float, default=120.0)
+    one.add_argument("--layout", default="blender", choices=["blender", "nerfstudio"])
+    one.add_argument("--curve-points", type=int, default=1)
+    one.add_argument("--fixed-schedules", action="store_true")
     one.set_defaults(func=run_one)
     return p
 

@@ -1,9 +1,10 @@
 """K-Planes methods: ``kplanes``, ``kplanes-dynamic``, ``kplanes-appearance`` (paper defaults, for a GPU) and their
 ``-small`` CPU presets (a laptop finishes the demo scene in minutes).
 
-Regulariser weights are the paper's converted to our mean normalisation (``prob3d_plugins/losses/kplanes_losses.py``):
-the original sums TV over scales x planes (x2: it also runs over all planes again), so e.g. NeRF-synthetic TV 1e-4
-becomes ~3.6e-3 here, D-NeRF TV 1e-4 -> ~7.2e-3, time smoothness 1e-2 -> 0.12 and L1-time 1e-4 -> 1.2e-3.
+Regulariser weights are the paper's converted exactly to our mean normalisation (``prob3d_plugins/losses/
+kplanes_losses.py``): plane TV x 12 x scales (NeRF-synthetic 1e-4 -> 3.6e-3, D-NeRF and Phototourism x48), time
+smoothness and L1-time x 3 x scales (D-NeRF 1e-2 -> 0.12, 1e-4 -> 1.2e-3), proposal TV x 24 and proposal time terms
+x 6 (the original sums over its two proposal networks).
 ``kplanes`` and ``kplanes-dynamic`` read Blender / D-NeRF data with ``kplanes-blender-data`` / ``kplanes-dnerf-data``
 (``prob3d_plugins/dataparsers/kplanes_data.py``): the reference's +-1.3 box and ``alpha_color=None``, so that they
 train on random backgrounds against the RGBA ground truth and evaluate on white, as the reference does (nerfstudio's
@@ -25,37 +26,35 @@ from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManage
 from prob3d_plugins.dataparsers.kplanes_data import KPlanesBlenderDataParserConfig, KPlanesDNeRFDataParserConfig
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
 from prob3d_plugins.engine.schedule_trainer import ScheduleFollowingTrainerConfig
+from prob3d_plugins.losses.kplanes_losses import weight_from_original
 from prob3d_plugins.models.kplanes import KPlanesModelConfig
 from prob3d_plugins.pipelines.appearance_eval import AppearanceEvalPipelineConfig
 from prob3d_plugins.pipelines.protocol_pipeline import ProtocolPipelineConfig
 
 compat.apply()
 
-STATIC_LOSSES = {
-    "img": 1.0,
-    "interlevel": 1.0,
-    "distortion": 0.001,
-    "plane_tv": 0.0036,
-    "plane_tv_proposal_net": 0.0012,
+# The original repository's regulariser weights (paper configs, see ../shared/ANCHORS.md), converted to our mean
+# normalisation exactly by ``weight_from_original`` (field terms x scales, proposal terms x the two networks).
+ORIGINAL_STATIC = {"plane_tv": 1e-4, "plane_tv_proposal_net": 1e-4}
+ORIGINAL_DYNAMIC = {
+    "plane_tv": 1e-4,
+    "plane_tv_proposal_net": 1e-4,
+    "l1_time_planes": 1e-4,
+    "l1_time_planes_proposal_net": 1e-4,
+    "time_smoothness": 1e-2,
+    "time_smoothness_proposal_net": 1e-3,
 }
-DYNAMIC_LOSSES = {
-    "img": 1.0,
-    "interlevel": 1.0,
-    "distortion": 0.0,
-    "plane_tv": 0.0072,
-    "plane_tv_proposal_net": 0.0012,
-    "l1_time_planes": 0.0012,
-    "l1_time_planes_proposal_net": 0.0003,
-    "time_smoothness": 0.12,
-    "time_smoothness_proposal_net": 0.003,
-}
-APPEARANCE_LOSSES = {
-    "img": 1.0,
-    "interlevel": 1.0,
-    "distortion": 0.0,
-    "plane_tv": 0.0144,
-    "plane_tv_proposal_net": 0.0024,
-}
+ORIGINAL_APPEARANCE = {"plane_tv": 2e-4, "plane_tv_proposal_net": 2e-4}
+
+
+def converted(original: dict[str, float], num_scales: int, num_proposal_networks: int = 2) -> dict[str, float]:
+    """Original regulariser weights in our normalisation."""
+    return {k: weight_from_original(k, w, num_scales, num_proposal_networks) for k, w in original.items()}
+
+
+STATIC_LOSSES = {"img": 1.0, "interlevel": 1.0, "distortion": 0.001, **converted(ORIGINAL_STATIC, 3)}
+DYNAMIC_LOSSES = {"img": 1.0, "interlevel": 1.0, "distortion": 0.0, **converted(ORIGINAL_DYNAMIC, 4)}
+APPEARANCE_LOSSES = {"img": 1.0, "interlevel": 1.0, "distortion": 0.0, **converted(ORIGINAL_APPEARANCE, 4)}
 
 
 def _optimizers(lr: float, max_steps: int, warm_up: int = 512) -> dict:

@@ -47,6 +47,7 @@ LAYOUTS = {
 # Options that only make the 2-step run cheaper on a CPU (each still trains the method's own model and losses).
 FASTER = {
     "nerfbusters": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
+    "nerfbusters-small": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
     "disentangled-nerf": ["--pipeline.model.hash-num-levels", "4", "--pipeline.model.hash-max-res", "64"],
 }
 PARSER_LAYOUT = {

@@ -72,11 +72,14 @@ def test_plane_tv_by_hand():
     space = torch.tensor([[0.0, 1.0], [2.0, 3.0]]).reshape(1, 1, 2, 2)
     # rows differ by 2 (mean square 4), columns by 1 (mean square 1)
     assert plane_tv([space]).item() == pytest.approx(5.0)
-    # space-time planes: only differences along space (columns) count, not along time (rows)
+    # space-time planes of the same scale: the 2D form (time rows differ by 5: 25, space columns by 1: 1) at half
+    # weight, as the original (which runs TV over the space planes and then over all planes)
     time = torch.tensor([[0.0, 1.0], [5.0, 6.0], [0.0, 1.0]]).reshape(1, 1, 3, 2)
-    assert plane_tv([], [time]).item() == pytest.approx(1.0)
-    # averaged over the terms (scales / groups)
-    assert plane_tv([space], [time]).item() == pytest.approx(3.0)
+    assert plane_tv([space], [time]).item() == pytest.approx(5.0 + 0.5 * 26.0)
+    # averaged over scales
+    assert plane_tv([space, 2 * space]).item() == pytest.approx((5.0 + 20.0) / 2)
+    with pytest.raises(ValueError, match="1 scales of space planes but 2 of space-time planes"):
+        plane_tv([space], [time, time])
     assert plane_tv([torch.ones(3, 2, 4, 4)]).item() == 0.0
 
 

@@ -223,19 +223,23 @@ def test_left_half_appearance_protocol_fits_the_test_exposure(scenes, tmp_path):
     assert left_mse(code) < left_mse(None)
 
 
-def test_unbounded_data_without_contraction_warns(scenes, tmp_path, capsys):
+def test_unbounded_data_is_contracted_by_default_and_said(scenes, tmp_path, capsys):
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
     # nerfstudio-data scales the cameras into the unit box, as for a real (unbounded) capture
     parser = NerfstudioDataParserConfig(eval_mode="filename")
     config = _tiny(kp.kplanes_small_method.config, scenes["static"], parser, tmp_path, iterations=1)
-    config.setup(local_rank=0, world_size=1).setup()
-    assert "--pipeline.model.is-contracted True" in capsys.readouterr().out.replace("\n", "")
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    out = " ".join(capsys.readouterr().out.split())
+    assert trainer.pipeline.model.config.is_contracted and "contracting the scene" in out
     ours = _tiny(
         kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=1
     )
-    ours.setup(local_rank=0, world_size=1).setup()
-    assert "is-contracted" not in capsys.readouterr().out
+    trainer = ours.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    assert not trainer.pipeline.model.config.is_contracted
+    assert "bounded scene (the parser marks it bounded)" in " ".join(capsys.readouterr().out.split())
 
 
 def test_appearance_method_on_phototourism_data(scenes, tmp_path):

@@ -55,10 +55,11 @@ def test_disabled_follow_keeps_nerfstudio_behaviour():
     assert lr[1] > 100 * max(lr[0], 1e-12)
 
 
-def test_shorter_run_than_warm_up_is_refused_with_a_clear_message():
+def test_follow_copies_and_shortens_warm_up_of_very_short_runs():
     groups = {"fields": {"optimizer": None, "scheduler": CosineDecaySchedulerConfig(warm_up_end=50, max_steps=1000)}}
-    with pytest.raises(ValueError, match="ends inside the fields schedule's warm-up"):
-        follow_max_iterations(groups, 40)
     out, changed = follow_max_iterations(groups, 400)
     assert changed == ["fields"] and out["fields"]["scheduler"].max_steps == 400
+    assert out["fields"]["scheduler"].warm_up_end == 50
     assert groups["fields"]["scheduler"].max_steps == 1000  # the preset is not modified
+    short, _ = follow_max_iterations(groups, 40)
+    assert short["fields"]["scheduler"].warm_up_end == 2 and short["fields"]["scheduler"].max_steps == 40

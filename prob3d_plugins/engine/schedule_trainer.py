@@ -5,7 +5,8 @@ nerfstudio's ``CosineDecayScheduler`` computes ``cos(pi * progress)`` with ``pro
 initial value at ``2 * max_steps``). A preset's ``max_steps`` is written for its default length, so
 ``ns-train kplanes-small --max-num-iterations 3000`` would decay to zero at step 1000 and then climb back up.
 :class:`ScheduleFollowingTrainer` sets every cosine schedule's ``max_steps`` to the run's ``max_num_iterations``
-when it builds the optimizers (the warm-up is kept), so a longer run decays over its whole length.
+when it builds the optimizers, so a longer run decays over its whole length. The warm-up is kept unless the run is
+not longer than it; then it becomes 1/20 of the run.
 """
 
 from __future__ import annotations
@@ -30,12 +31,8 @@ def follow_max_iterations(optimizers: dict, max_num_iterations: int) -> tuple[di
         group = dict(group)
         sched = group.get("scheduler")
         if isinstance(sched, CosineDecaySchedulerConfig) and sched.max_steps != max_num_iterations:
-            if max_num_iterations <= sched.warm_up_end:
-                raise ValueError(
-                    f"--max-num-iterations {max_num_iterations} ends inside the {name} schedule's warm-up "
-                    f"({sched.warm_up_end} steps); lower --optimizers.{name}.scheduler.warm-up-end"
-                )
-            group["scheduler"] = dataclasses.replace(sched, max_steps=max_num_iterations)
+            warm = sched.warm_up_end if sched.warm_up_end < max_num_iterations else max_num_iterations // 20
+            group["scheduler"] = dataclasses.replace(sched, max_steps=max_num_iterations, warm_up_end=warm)
             changed.append(name)
         out[name] = group
     return out, changed

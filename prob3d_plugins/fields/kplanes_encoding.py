@@ -27,7 +27,12 @@ class PlaneGroup(nn.Module):
     """Planes of one scale that share a shape: ``planes[p]`` belongs to the axis pair ``pairs[p]``."""
 
     def __init__(
-        self, pairs: Sequence[tuple[int, int]], shape: tuple[int, int], num_components: int, init: str
+        self,
+        pairs: Sequence[tuple[int, int]],
+        shape: tuple[int, int],
+        num_components: int,
+        init: str,
+        init_range: tuple[float, float] = (0.1, 0.5),
     ) -> None:
         super().__init__()
         self.pairs = [tuple(p) for p in pairs]
@@ -35,7 +40,7 @@ class PlaneGroup(nn.Module):
         if init == "ones":
             nn.init.ones_(data)
         else:
-            nn.init.uniform_(data, 0.1, 0.5)
+            nn.init.uniform_(data, *init_range)
         self.planes = nn.Parameter(data)
         self.register_buffer("index", torch.tensor(self.pairs, dtype=torch.long), persistent=False)
 
@@ -55,6 +60,8 @@ class KPlanesEncoding(nn.Module):
         num_components: features per plane (M in the thesis).
         multiscale: multipliers of the spatial resolution, one scale each, e.g. ``(1, 2, 4)``.
         reduce: ``"product"`` (the Hadamard product of eq 5.2) or ``"sum"`` (the ablation of Table 5.1).
+        space_init: range of the uniform initialisation of the space planes (the reference's proposal networks use
+            (0.1, 0.15)).
     """
 
     def __init__(
@@ -63,6 +70,7 @@ class KPlanesEncoding(nn.Module):
         num_components: int = 32,
         multiscale: Sequence[int] = (1, 2, 4),
         reduce: Reduce = "product",
+        space_init: tuple[float, float] = (0.1, 0.5),
     ) -> None:
         super().__init__()
         self.dims = len(resolution)
@@ -81,7 +89,7 @@ class KPlanesEncoding(nn.Module):
         for s in self.multiscale:
             res = [r * s for r in self.base_resolution[:3]] + list(self.base_resolution[3:])
             groups = nn.ModuleDict()
-            groups["space"] = _grouped(self.space_pairs, res, num_components, "uniform")
+            groups["space"] = _grouped(self.space_pairs, res, num_components, "uniform", space_init)
             if self.time_pairs:
                 groups["time"] = _grouped(self.time_pairs, res, num_components, "ones")
             self.scales.append(groups)
@@ -118,11 +126,17 @@ class KPlanesEncoding(nn.Module):
         return torch.cat(outs, dim=0).T.reshape(*shape, self.out_dim)
 
 
-def _grouped(pairs: list[tuple[int, int]], res: list[int], num_components: int, init: str) -> PlaneGroup:
+def _grouped(
+    pairs: list[tuple[int, int]],
+    res: list[int],
+    num_components: int,
+    init: str,
+    init_range: tuple[float, float] = (0.1, 0.5),
+) -> PlaneGroup:
     """One group for planes of one shape; the space planes of a scale are square, the time planes T x R."""
     shapes = {(res[b], res[a]) for a, b in pairs}
     if len(shapes) != 1:
         raise ValueError(
             f"planes {pairs} must share a shape for grouping; got {sorted(shapes)} (use equal spatial resolutions)"
         )
-    return PlaneGroup(pairs, shapes.pop(), num_components, init)
+    return PlaneGroup(pairs, shapes.pop(), num_components, init, init_range)

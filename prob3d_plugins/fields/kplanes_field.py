@@ -2,11 +2,13 @@
 
 Decoders (``decoder=``):
 
-- ``"explicit"``: a learned colour basis (eqs 5.6-5.7). ``sigma = trunc_exp(f . b_sigma)`` with a bias-free
-  linear ``b_sigma``; an MLP maps the SH-encoded view direction (plus the appearance code) to 3 x M basis values
-  ``b_i(d)`` and ``rgb_i = sigmoid(f . b_i(d))``.
+- ``"explicit"``: a learned colour basis (eqs 5.6-5.7). ``sigma = trunc_exp(f . b_sigma - 1)`` with a bias-free
+  linear ``b_sigma``; an MLP maps the raw unit view direction (3 values, no SH encoding, plus the appearance code)
+  to 3 x M basis values ``b_i(d)`` and ``rgb_i = sigmoid(f . b_i(d))``. As in the reference
+  (sarafridov/K-Planes ``plenoxels/models/kplane_field.py``), whose explicit proposal networks are linear too
+  (:class:`KPlanesDensityField` with ``linear=True``).
 - ``"hybrid"``: ``g_sigma(f) -> (sigma, f_hat)`` and ``rgb = g_rgb(f_hat, SH(d)[, appearance])`` (eq 5.8), with
-  ``sigma = trunc_exp(x - 1)`` as in the reference.
+  ``sigma = trunc_exp(x - 1)`` as in the reference (the same activation as the explicit decoder).
 
 Both are pure torch (nerfstudio's ``MLP`` / ``SHEncoding`` with ``implementation="torch"``); with
 ``implementation="tcnn"`` and tinycudann installed, nerfstudio's tcnn versions are used. nerfstudio's torch
@@ -48,17 +50,19 @@ def decoder_mlp(
     out_dim: int,
     out_activation: Optional[nn.Module] = None,
     implementation: Implementation = "torch",
+    linear: bool = False,
 ) -> nn.Module:
     """A ReLU MLP with ``num_layers`` linear layers and no biases, like the tinycudann fully fused MLPs of the
-    reference implementation (nerfstudio's torch ``MLP`` always has biases). Uses nerfstudio's tcnn MLP when
-    ``implementation == "tcnn"`` and tinycudann is installed."""
+    reference implementation (nerfstudio's torch ``MLP`` always has biases). ``linear`` drops the hidden ReLUs (the
+    reference's ``activation: None`` networks). Uses nerfstudio's tcnn MLP when ``implementation == "tcnn"`` and
+    tinycudann is installed."""
     if implementation == "tcnn" and TCNN_EXISTS:
         return MLP(
             in_dim,
             num_layers,
             width,
             out_dim,
-            activation=nn.ReLU(),
+            activation=None if linear else nn.ReLU(),
             out_activation=out_activation,
             implementation="tcnn",
         )
@@ -66,7 +70,7 @@ def decoder_mlp(
     dims = [in_dim] + [width] * (num_layers - 1) + [out_dim]
     for i in range(num_layers):
         layers.append(nn.Linear(dims[i], dims[i + 1], bias=False))
-        if i < num_layers - 1:
+        if i < num_layers - 1 and not linear:
             layers.append(nn.ReLU())
     if out_activation is not None:
         layers.append(out_activation)
@@ -139,7 +143,7 @@ class KPlanesField(Field):
         elif decoder == "explicit":
             self.sigma_basis = nn.Linear(feat, 1, bias=False)
             self.color_basis = decoder_mlp(
-                dir_dim + appearance_dim, explicit_layers + 1, explicit_width, 3 * feat, implementation=implementation
+                3 + appearance_dim, explicit_layers + 1, explicit_width, 3 * feat, implementation=implementation
             )
         else:
             raise ValueError(f"decoder must be 'explicit' or 'hybrid', got {decoder!r}")
@@ -160,7 +164,7 @@ class KPlanesField(Field):
             density = trunc_exp(h[..., :1].float() - 1.0)
             geo = h[..., 1:]
         else:
-            density = trunc_exp(self.sigma_basis(feats).float())
+            density = trunc_exp(self.sigma_basis(feats).float() - 1.0)
             geo = feats
         return density * inside, geo
 
@@ -199,10 +203,12 @@ class KPlanesField(Field):
         """RGB of the samples from the features returned by :meth:`get_density`."""
         assert density_embedding is not None
         directions = ray_samples.frustums.directions
-        if self.implementation == "tcnn":
-            directions = (directions + 1.0) / 2.0
         lead = directions.shape[:-1]
-        d = self.direction_encoding(directions.reshape(-1, 3))
+        if self.decoder == "explicit":
+            d = directions.reshape(-1, 3)  # the reference feeds the raw direction to the colour basis
+        else:
+            sh_in = (directions + 1.0) / 2.0 if self.implementation == "tcnn" else directions
+            d = self.direction_encoding(sh_in.reshape(-1, 3))
         extra = []
         if self.appearance_embedding is not None:
             assert ray_samples.camera_indices is not None
@@ -226,6 +232,9 @@ class KPlanesField(Field):
 class KPlanesDensityField(Field):
     """Proposal density field: single-scale k-planes (few features) and a tiny MLP, ``sigma = trunc_exp(x - 1)``.
 
+    As in the reference: planes initialised U(0.1, 0.15) (space-time planes 1), a 64-wide MLP with one hidden layer,
+    linear (no ReLU) when ``linear`` (the reference's explicit models).
+
     Unlike nerfstudio's ``Field.density_fn``, :meth:`density_fn` uses the ``times`` it is given, so dynamic
     proposal networks see time.
     """
@@ -238,13 +247,14 @@ class KPlanesDensityField(Field):
         spatial_distortion: Optional[SpatialDistortion] = None,
         hidden_dim: int = 64,
         reduce: Reduce = "product",
+        linear: bool = False,
     ) -> None:
         super().__init__()
         self.register_buffer("aabb", aabb)
         self.dims = len(resolution)
         self.spatial_distortion = spatial_distortion
-        self.encoding = KPlanesEncoding(resolution, num_components, (1,), reduce)
-        self.sigma_net = decoder_mlp(num_components, 2, hidden_dim, 1)
+        self.encoding = KPlanesEncoding(resolution, num_components, (1,), reduce, space_init=(0.1, 0.15))
+        self.sigma_net = decoder_mlp(num_components, 2, hidden_dim, 1, linear=linear)
 
     def density_at(self, positions: Tensor, times: Optional[Tensor] = None) -> Tensor:
         """Density ``[..., 1]`` at world positions (and times)."""

@@ -6,8 +6,9 @@ holds the per-method settings. Pure torch on every device (tinycudann optional).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Tuple, Type
+from typing import Dict, List, Literal, Optional, Tuple, Type
 
 import numpy as np
 import torch
@@ -70,12 +71,17 @@ class KPlanesModelConfig(ModelConfig):
     """Hex-planes over (x, y, z, t); the data must carry per-frame times."""
     appearance_embedding_dim: int = 0
     """Per-image appearance code length (0 disables); feeds colour only."""
-    is_contracted: bool = False
-    """Contract the unbounded scene into the [-2, 2] cube (``SceneContraction(order=inf)``) for unbounded data."""
-    near_plane: float = 2.0
-    """Near plane when contracted (bounded scenes clip rays to the scene box instead)."""
-    far_plane: float = 6.0
-    """Far plane when contracted."""
+    is_contracted: Optional[bool] = None
+    """Contract the unbounded scene into the [-2, 2] cube (``SceneContraction(order=inf)``: identity inside the unit
+    cube). None decides from the data: contracted when at least half of the training cameras lie inside the scene
+    box (an object-on-ground or unbounded capture such as auto-scaled nerfstudio-data) and the parser does not mark
+    the scene bounded, else bounded (rays clipped to the scene box); one line says which was picked."""
+    near_plane: float = 0.05
+    """Near plane when contracted, as nerfacto (bounded scenes clip rays to the scene box instead). Auto-scaled
+    nerfstudio-data puts the cameras about 1 unit from the object, so a near plane such as the NeRF-synthetic 2.0
+    would cut the object away."""
+    far_plane: float = 1000.0
+    """Far plane when contracted (the contraction maps it close to the [-2, 2] cube's surface), as nerfacto."""
     num_proposal_samples: Tuple[int, ...] = (256, 128)
     """Samples per ray at each proposal level."""
     num_samples: int = 48
@@ -136,7 +142,7 @@ class KPlanesModel(Model):
         elif len(resolution) != 3:
             raise ValueError("a static k-planes model takes a 3-entry grid_base_resolution; set dynamic=True for 4D")
         self.time_resolution = resolution[3] if cfg.dynamic else None
-        self._check_bounds(metadata)
+        self.config = cfg = dataclasses.replace(cfg, is_contracted=self._pick_contraction(metadata))
         spatial = SceneContraction(order=float("inf")) if cfg.is_contracted else None
         aabb = self.scene_box.aabb
         self.field = self.make_field(resolution)
@@ -144,7 +150,9 @@ class KPlanesModel(Model):
         for args in cfg.proposal_net_args_list:
             res = list(args["resolution"]) + ([self.time_resolution] if cfg.dynamic else [])
             self.proposal_networks.append(
-                KPlanesDensityField(aabb, res, args["num_output_coords"], spatial, reduce=cfg.reduce)
+                KPlanesDensityField(
+                    aabb, res, args["num_output_coords"], spatial, reduce=cfg.reduce, linear=cfg.decoder == "explicit"
+                )
             )
 
         def update_schedule(step: int) -> int:
@@ -195,19 +203,38 @@ class KPlanesModel(Model):
             implementation=cfg.implementation,
         )
 
-    def _check_bounds(self, metadata: dict) -> None:
-        """Warn when the data looks unbounded (cameras inside the scene box) but the scene is not contracted."""
+    def _pick_contraction(self, metadata: dict) -> bool:
+        """``config.is_contracted``, or when it is None the choice made from the data; prints one line about it."""
+        choice = self.config.is_contracted
         origins = metadata.get("train_camera_origins")
-        if self.config.is_contracted or origins is None or metadata.get("bounded_scene", False):
-            return
-        aabb = self.scene_box.aabb.to(origins)
-        inside = ((origins > aabb[0]) & (origins < aabb[1])).all(dim=-1).float().mean()
-        if inside >= 0.5:
+        inside = None
+        if origins is not None:
+            aabb = self.scene_box.aabb.to(origins)
+            inside = float(((origins > aabb[0]) & (origins < aabb[1])).all(dim=-1).float().mean())
+        unbounded = inside is not None and inside >= 0.5 and not metadata.get("bounded_scene", False)
+        where = f"{100 * inside:.0f}% of the training cameras lie inside the scene box" if inside is not None else ""
+        if choice is None:
+            if unbounded:
+                CONSOLE.print(
+                    f"k-planes: {where}, so the capture is unbounded: contracting the scene (near "
+                    f"{self.config.near_plane:g}, far {self.config.far_plane:g}); --pipeline.model.is-contracted False "
+                    "keeps it bounded"
+                )
+            else:
+                why = (
+                    "the parser marks it bounded" if metadata.get("bounded_scene", False) else where or "no camera data"
+                )
+                CONSOLE.print(
+                    f"k-planes: bounded scene ({why}): rays clipped to the scene box; "
+                    "--pipeline.model.is-contracted True contracts it"
+                )
+            return unbounded
+        if not choice and unbounded:
             CONSOLE.print(
-                f"[yellow]k-planes: {100 * float(inside):.0f}% of the training cameras lie inside the scene box, so the "
-                "scene probably extends beyond it (unbounded capture); without contraction that content is lost. "
-                "Use --pipeline.model.is-contracted True."
+                f"[yellow]k-planes: {where}, so the scene probably extends beyond it (unbounded capture); without "
+                "contraction that content is lost. Leave --pipeline.model.is-contracted unset (or True) to contract it."
             )
+        return bool(choice)
 
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
         return {"proposal_networks": list(self.proposal_networks.parameters()), "fields": list(self.field.parameters())}
