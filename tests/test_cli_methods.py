@@ -24,7 +24,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def _our_methods() -> list[str]:
     eps = entry_points(group="nerfstudio.method_configs")
-    return sorted(ep.name for ep in eps if ep.value.startswith("method_configs."))
+    return sorted(ep.name for ep in eps if ep.value.startswith("prob3d_plugins.method_configs."))
 
 
 METHODS = _our_methods()

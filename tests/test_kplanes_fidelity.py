@@ -98,7 +98,7 @@ def _model(method: str, times: int = 10):
     ],
 )
 def test_converted_regulariser_weights_equal_the_original_sums(method, original):
-    import method_configs.kplanes as presets
+    import prob3d_plugins.method_configs.kplanes as presets
 
     weights = getattr(presets, original)
     model = _model(method)
@@ -123,7 +123,7 @@ def test_converted_regulariser_weights_equal_the_original_sums(method, original)
 
 def test_appearance_tv_factor_is_48_and_proposal_factor_24():
     """The issue's numbers: Phototourism field TV x48 (4 scales x 12), proposal TV x24 (2 networks x 12)."""
-    import method_configs.kplanes as presets
+    import prob3d_plugins.method_configs.kplanes as presets
 
     assert presets.APPEARANCE_LOSSES["plane_tv"] == pytest.approx(48 * 2e-4)
     assert presets.APPEARANCE_LOSSES["plane_tv_proposal_net"] == pytest.approx(24 * 2e-4)

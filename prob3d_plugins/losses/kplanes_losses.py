@@ -15,7 +15,7 @@ space-time planes, and the proposal terms sum over both proposal networks. Ours:
 - :func:`time_smoothness`, :func:`sparse_transients` = mean over scales and space-time planes = original / (3 x scales);
 - proposal-network terms: the mean over the networks (each single-scale) = original / (12 or 3 x networks).
 
-The per-method weights in ``method_configs/kplanes.py`` are the original weights converted with these factors.
+The per-method weights in ``prob3d_plugins/method_configs/kplanes.py`` are the original weights converted with these factors.
 """
 
 from __future__ import annotations
