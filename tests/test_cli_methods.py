@@ -48,6 +48,9 @@ LAYOUTS = {
 FASTER = {
     "nerfbusters": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
     "nerfbusters-small": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
+    "kplanes": ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
+    "kplanes-dynamic": ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
+    "kplanes-appearance": ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
     "disentangled-nerf": ["--pipeline.model.hash-num-levels", "4", "--pipeline.model.hash-max-res", "64"],
 }
 PARSER_LAYOUT = {
