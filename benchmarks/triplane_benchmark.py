@@ -153,11 +153,13 @@ def main(args: Benchmark) -> dict:
                         row[f"prior_{key}"] = data["metrics"].get(key, float("nan"))
             row["scene"] = res.scene
             rows.append(row)
-            print(f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
-                  f"best {row['psnr_best_of_n']:.2f} map {row.get('map', float('nan')):.2f} "
-                  f"nerf {row.get('nerf', float('nan')):.2f} prior {row.get('prior', float('nan')):.2f} "
-                  f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f}",
-                  flush=True)
+            print(
+                f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
+                f"best {row['psnr_best_of_n']:.2f} map {row.get('map', float('nan')):.2f} "
+                f"nerf {row.get('nerf', float('nan')):.2f} prior {row.get('prior', float('nan')):.2f} "
+                f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f}",
+                flush=True,
+            )
         keys = sorted({k for r in rows for k in r if k != "scene"})
         results["levels"][level] = {"per_scene": rows, "mean": {k: _mean(rows, k) for k in keys}}
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -171,12 +173,21 @@ def main(args: Benchmark) -> dict:
     return results
 
 
-KIND_AXES = {"views": ("views", "observed views"), "pixels": ("frac", "fraction of pixels"),
-             "depth": ("n", "depth points"), "noisy": ("noise", "image noise sigma (falling = more information)")}
+KIND_AXES = {
+    "views": ("views", "observed views"),
+    "pixels": ("frac", "fraction of pixels"),
+    "depth": ("n", "depth points"),
+    "noisy": ("noise", "image noise sigma (falling = more information)"),
+}
 
 
-CURVE_LABELS = {"psnr_mean": "posterior mean", "fg_mean_std": "posterior samples", "depth_mean_std": "posterior samples",
-                "map": "MAP (likelihood only)", "nerf": "single-scene NeRF"}
+CURVE_LABELS = {
+    "psnr_mean": "posterior mean",
+    "fg_mean_std": "posterior samples",
+    "depth_mean_std": "posterior samples",
+    "map": "MAP (likelihood only)",
+    "nerf": "single-scene NeRF",
+}
 
 
 def _kind_and_amount(level: str) -> Tuple[str, float]:
@@ -201,9 +212,15 @@ def figure(levels: dict, path: Path) -> Path:
         points = sorted(by_kind[kind], key=lambda p: p[0], reverse=kind == "noisy")
         x = np.arange(len(points))
         labels = [f"{a:g}" for a, _ in points]
-        for ax, (keys, title) in zip(row, [(("fg_mean_std", "prior_fg_mean_std"), "object std"),
-                                           (("depth_mean_std",), "depth std"),
-                                           (("psnr_mean", "map", "nerf"), "PSNR (dB)")], strict=True):
+        for ax, (keys, title) in zip(
+            row,
+            [
+                (("fg_mean_std", "prior_fg_mean_std"), "object std"),
+                (("depth_mean_std",), "depth std"),
+                (("psnr_mean", "map", "nerf"), "PSNR (dB)"),
+            ],
+            strict=True,
+        ):
             for key in keys:
                 ys = [m.get(key, float("nan")) for _, m in points]
                 if key.startswith("prior_"):
@@ -239,15 +256,22 @@ def markdown(results: dict, args: Benchmark) -> str:
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     first = next(iter(results["levels"].values()), {"mean": {}})["mean"]
     if "prior" in first:  # no information: the unconditional prior, the same for every level
-        prior_row = {"psnr_mean": first["prior"], "ssim_mean": first.get("prior_ssim"),
-                     **{k: first.get(f"prior_{k}") for k in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse",
-                                                               "fg_spearman")}}
+        prior_row = {
+            "psnr_mean": first["prior"],
+            "ssim_mean": first.get("prior_ssim"),
+            **{
+                k: first.get(f"prior_{k}")
+                for k in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse", "fg_spearman")
+            },
+        }
         cells = [f"{prior_row[k]:.3f}" if prior_row.get(k) is not None else "-" for k, _ in COLUMNS]
         lines.append("| none (unconditional prior) | 0 | " + " | ".join(cells) + " |")
     for level, data in results["levels"].items():
         m = data["mean"]
-        cells = [f"{m.get(k, float('nan')):.3f}" if k not in ("seconds_per_sample",) else
-                 f"{m.get(k, float('nan')):.1f}" for k, _ in COLUMNS]
+        cells = [
+            f"{m.get(k, float('nan')):.3f}" if k not in ("seconds_per_sample",) else f"{m.get(k, float('nan')):.1f}"
+            for k, _ in COLUMNS
+        ]
         lines.append(f"| `{level}` | {m.get('observed_rays', float('nan')):.0f} | " + " | ".join(cells) + " |")
     notes = [
         f"Held-out scenes: {', '.join(results['scenes'])}; N = {args.num_samples} samples, {args.steps} DDIM steps, "

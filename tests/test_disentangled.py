@@ -69,8 +69,15 @@ def trained(tmp_path_factory, one_torch_thread):
     model = trainer.pipeline.model
     model.eval()
     cams = trainer.pipeline.datamanager.train_dataset.cameras
-    return {"scene": scene, "root": root, "trainer": trainer, "model": model, "cams": cams, "first": first,
-            "config": config.get_base_dir() / "config.yml"}
+    return {
+        "scene": scene,
+        "root": root,
+        "trainer": trainer,
+        "model": model,
+        "cams": cams,
+        "first": first,
+        "config": config.get_base_dir() / "config.yml",
+    }
 
 
 def _rays(model, cams, n: int = 256, seed: int = 0):
@@ -219,8 +226,9 @@ def test_identity_transform_is_a_no_op_and_translation_moves_the_depth():
     torch.testing.assert_close(ident.frustums.get_positions(), samples.frustums.get_positions())
     shift = 0.3
     moved = transform_ray_samples(samples, Similarity.from_params(translation=(0.0, 0.0, shift)))
-    torch.testing.assert_close(moved.frustums.get_positions() + torch.tensor([0.0, 0.0, shift]),
-                               samples.frustums.get_positions())
+    torch.testing.assert_close(
+        moved.frustums.get_positions() + torch.tensor([0.0, 0.0, shift]), samples.frustums.get_positions()
+    )
 
     def fg_depth(s: RaySamples) -> torch.Tensor:
         fg = foreground_volume(_sphere_and_wall(s), _sphere_and_wall(s, with_sphere=False))
@@ -321,8 +329,7 @@ def test_semantic_editing_runs_a_step_with_the_tiny_encoder(trained):
     from prob3d_plugins.manipulation.tasks import semantic
 
     encoder = tiny_clip()
-    result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16,
-                      progress=False)
+    result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16, progress=False)
     assert len(result.losses) == 2 and all(np.isfinite(result.losses))
     img = torch.rand(1, 3, 16, 16)
     terms = semantic_loss(img, img, torch.zeros(1, 1, 16, 16), encoder.encode_image, encoder.encode_text(["x"]))
@@ -360,7 +367,11 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
         report = json.loads((out / "manipulation.json").read_text())
         assert report["frames"] == 2 and report["seconds_per_frame"] > 0
     # scores against the exact ground truth of the scene: removal and the scene's own edit
-    for task, extra in {"remove": [], "transform": ["--scene-edit"], "camouflage": ["--steps", "2", "--rays", "64"]}.items():
+    for task, extra in {
+        "remove": [],
+        "transform": ["--scene-edit"],
+        "camouflage": ["--steps", "2", "--rays", "64"],
+    }.items():
         out = tmp_path / f"{task}_eval"
         argv = [str(config), task, *extra, "--evaluate", "--max-frames", "2", "--output", str(out), "--no-progress"]
         assert main(argv) == 0, task
@@ -412,8 +423,14 @@ def test_inpainting_and_reprojection_consistency(tmp_path):
 
 def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_path):
     config = _config(
-        "disentangled-nerf", trained["scene"], tmp_path, 3, hash_log2_size=14, hash_max_res=256,
-        num_proposal_samples=(32, 16), num_samples=16,
+        "disentangled-nerf",
+        trained["scene"],
+        tmp_path,
+        3,
+        hash_log2_size=14,
+        hash_max_res=256,
+        num_proposal_samples=(32, 16),
+        num_samples=16,
     )
     assert config.pipeline.model.field_type == "nerfacto"
     trainer = config.setup(local_rank=0, world_size=1)
@@ -477,8 +494,9 @@ def test_scene_edit_maps_into_the_model_frame():
 
     world = edit_matrix((0.4, -0.2, 0.1), 30.0, 1.3, (0.1, 0.2, 0.0))
     rot = torch.tensor([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, -0.1], [0.0, 0.0, 1.0, 0.2]])
-    outputs = SimpleNamespace(metadata={"scene_edit": {"matrix": world.tolist()}}, dataparser_transform=rot,
-                              dataparser_scale=0.37)
+    outputs = SimpleNamespace(
+        metadata={"scene_edit": {"matrix": world.tolist()}}, dataparser_transform=rot, dataparser_scale=0.37
+    )
     t = scene_edit_in_model_frame(outputs)
     p = torch.rand(20, 3, dtype=torch.float64)
     to_model = lambda x: 0.37 * (x @ rot[:, :3].double().T + rot[:, 3].double())  # noqa: E731

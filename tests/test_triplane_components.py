@@ -81,11 +81,19 @@ def test_zero_guidance_reproduces_the_unconditional_sampler_exactly():
     obs = _observation(renderer, 0.5 * torch.randn(SHAPE))
     plain = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3))
     again = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3))
-    guided = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3),
-                          guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=0.0)))
+    guided = prior.sample(
+        2,
+        steps=4,
+        generator=torch.Generator().manual_seed(3),
+        guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=0.0)),
+    )
     assert torch.equal(plain, again) and torch.equal(plain, guided)
-    moved = prior.sample(2, steps=4, generator=torch.Generator().manual_seed(3),
-                         guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0)))
+    moved = prior.sample(
+        2,
+        steps=4,
+        generator=torch.Generator().manual_seed(3),
+        guidance=PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1.0)),
+    )
     assert not torch.equal(plain, moved)
 
 
@@ -101,12 +109,14 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
 
     base = error_of(prior(x_t, t))
     probe = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e4, grad_through_unet=through_unet))(
-        prior, x_t, t, 0)
+        prior, x_t, t, 0
+    )
     delta = (prior.predict_x0(x_t, t, probe) - prior.predict_x0(x_t, t, prior(x_t, t))).abs().max()
     assert float(delta) > 0
     scale = 1e4 * 0.02 / float(delta)  # a step of at most 0.02 in x0
     guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=scale, grad_through_unet=through_unet))(
-        prior, x_t, t, 0)
+        prior, x_t, t, 0
+    )
     assert error_of(guided) < base
 
 
@@ -174,16 +184,18 @@ def test_prior_round_trip_and_latent_shape_check(tmp_path):
 
     unet = UNet2DModel.from_pretrained(path, subfolder="unet")
     assert DDPMScheduler.from_pretrained(path, subfolder="scheduler").config.prediction_type == "v_prediction"
-    assert all(torch.equal(a, b) for a, b in zip(unet.state_dict().values(), prior.unet.state_dict().values(),
-                                                  strict=True))
+    assert all(
+        torch.equal(a, b) for a, b in zip(unet.state_dict().values(), prior.unet.state_dict().values(), strict=True)
+    )
     loaded = LatentPrior.load(path, expected_shape=SHAPE)
     assert LatentPrior.from_pretrained(path)[1] == {"step": 30}
     noise = torch.randn(1, *SHAPE)
     assert torch.equal(prior.eval().sample(1, 3, noise=noise), loaded.sample(1, 3, noise=noise))
     legacy = tmp_path / "legacy.pt"  # the single-file format of earlier versions still loads
     torch.save(prior.weights({"step": 30}), legacy)
-    assert torch.equal(LatentPrior.load(legacy, expected_shape=SHAPE).sample(1, 3, noise=noise),
-                       loaded.sample(1, 3, noise=noise))
+    assert torch.equal(
+        LatentPrior.load(legacy, expected_shape=SHAPE).sample(1, 3, noise=noise), loaded.sample(1, 3, noise=noise)
+    )
     with pytest.raises(CheckpointError, match="not a latent-prior folder"):
         prior.save(tmp_path)  # a folder of something else is never overwritten
     with pytest.raises(CheckpointError, match=r"trained on latents of shape \(4, 4, 4\).*\(8, 8, 8\)"):
@@ -209,8 +221,10 @@ def test_ause_is_zero_for_an_oracle_and_positive_for_random():
     ("text", "expected"),
     [
         ("views:k=3", ObservationSpec("views", views=3, sigma=0.05, text="views:k=3")),
-        ("pixels:frac=0.01,views=2,sigma=0.1", ObservationSpec("pixels", views=2, frac=0.01, sigma=0.1,
-                                                                text="pixels:frac=0.01,views=2,sigma=0.1")),
+        (
+            "pixels:frac=0.01,views=2,sigma=0.1",
+            ObservationSpec("pixels", views=2, frac=0.01, sigma=0.1, text="pixels:frac=0.01,views=2,sigma=0.1"),
+        ),
         ("depth:n=200", ObservationSpec("depth", views=1, n=200, sigma=0.02, text="depth:n=200")),
         ("noisy:sigma=0.1,k=3", ObservationSpec("noisy", views=3, noise=0.1, sigma=0.1, text="noisy:sigma=0.1,k=3")),
     ],

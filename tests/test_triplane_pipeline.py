@@ -78,8 +78,14 @@ def run(tmp_path_factory):
     trainer.train()
     after = per_scene_loss()
     config.save_config()
-    return {"root": root, "data": data, "config": config.get_base_dir() / "config.yml", "before": before,
-            "after": after, "trainer": trainer}
+    return {
+        "root": root,
+        "data": data,
+        "config": config.get_base_dir() / "config.yml",
+        "before": before,
+        "after": after,
+        "trainer": trainer,
+    }
 
 
 def test_auto_decoding_two_scenes_lowers_both_losses_and_never_loads_heldout(run):
@@ -115,8 +121,12 @@ def prior_path(run):
 def test_prior_cli_resume_and_errors(run, prior_path, capsys):
     out = prior_path.parent
     assert json.loads((out / "run.json").read_text())["step"] == 20
-    assert train_prior([str(run["config"]), "--out", str(out), "--steps", "25", "--resume", "--num-samples", "0",
-                        *PRIOR_FAST]) == 0
+    assert (
+        train_prior(
+            [str(run["config"]), "--out", str(out), "--steps", "25", "--resume", "--num-samples", "0", *PRIOR_FAST]
+        )
+        == 0
+    )
     assert json.loads((out / "run.json").read_text())["step"] == 25
     capsys.readouterr()
     assert train_prior([str(run["config"]), "--out", str(out), "--steps", "5", *PRIOR_FAST]) == 2
@@ -127,8 +137,13 @@ def test_prior_cli_resume_and_errors(run, prior_path, capsys):
 
 @pytest.mark.parametrize(
     "observe",
-    [["views:k=1"], ["pixels:frac=0.2,views=2"], ["depth:n=4,views=2"], ["noisy:sigma=0.1,k=2"],
-     ["views:k=1", "depth:n=2"]],
+    [
+        ["views:k=1"],
+        ["pixels:frac=0.2,views=2"],
+        ["depth:n=4,views=2"],
+        ["noisy:sigma=0.1,k=2"],
+        ["views:k=1", "depth:n=2"],
+    ],
 )
 def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe):
     out = tmp_path / "post"
@@ -230,8 +245,14 @@ def test_auto_decoder_trains_with_two_gloo_processes(run, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     worker = Path(__file__).with_name("ddp_autodecoder_worker.py")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", str(worker)]
-    done = subprocess.run([*cmd, str(run["data"]), str(out)], env=env, capture_output=True, text=True, timeout=300,
-                          cwd=Path(__file__).parents[1])
+    done = subprocess.run(
+        [*cmd, str(run["data"]), str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).parents[1],
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
     assert [r["owned"] for r in ranks] == [[0], [1]] and all(r["rows"] == 1 for r in ranks)

@@ -42,8 +42,9 @@ class CollectionDataManagerConfig(VanillaDataManagerConfig):
 class CollectionDataManager(VanillaDataManager):
     """Shards the collection's scenes over processes (see the module docstring)."""
 
-    def __init__(self, config: CollectionDataManagerConfig, device="cpu", test_mode="val", world_size=1,
-                 local_rank=0, **kwargs) -> None:
+    def __init__(
+        self, config: CollectionDataManagerConfig, device="cpu", test_mode="val", world_size=1, local_rank=0, **kwargs
+    ) -> None:
         import torch.distributed as dist
 
         if not isinstance(config.dataparser, CollectionDataParserConfig):
@@ -51,9 +52,9 @@ class CollectionDataManager(VanillaDataManager):
         rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else local_rank
         config.dataparser.shard_rank = rank if world_size > 1 else 0
         config.dataparser.shard_world_size = max(1, world_size)
-        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
-                         **kwargs)
+        super().__init__(
+            config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs
+        )
         if world_size > 1:
             self.train_sampler = DistributedSampler(self.train_dataset, num_replicas=1, rank=0)
             self.eval_sampler = DistributedSampler(self.eval_dataset, num_replicas=1, rank=0)
-

@@ -47,8 +47,9 @@ def read_collection(root: Path) -> dict:
     """``collection.json`` of ``root``, checked; :class:`CollectionError` otherwise."""
     path = Path(root) / COLLECTION_FILE
     if not path.is_file():
-        raise CollectionError(f"{root} is not a collection folder (no {COLLECTION_FILE}); make one with "
-                              "`prob3d-make-scene collection`")
+        raise CollectionError(
+            f"{root} is not a collection folder (no {COLLECTION_FILE}); make one with `prob3d-make-scene collection`"
+        )
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as err:

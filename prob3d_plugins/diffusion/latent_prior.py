@@ -94,7 +94,9 @@ def prior_preset(name: str, latent_shape: Tuple[int, int, int]) -> LatentPriorCo
 
 def config_to_dict(config: LatentPriorConfig) -> dict:
     """The config as a plain dict (lists for tuples)."""
-    return {f.name: list(v) if isinstance(v := getattr(config, f.name), tuple) else v for f in dataclasses.fields(config)}
+    return {
+        f.name: list(v) if isinstance(v := getattr(config, f.name), tuple) else v for f in dataclasses.fields(config)
+    }
 
 
 def config_from_dict(data: dict) -> LatentPriorConfig:
@@ -167,8 +169,9 @@ class LatentPrior(nn.Module):
             return noise
         return self.scheduler.get_velocity(x0, noise, t.long())
 
-    def training_loss(self, z: Tensor, generator: Optional[torch.Generator] = None, net: Optional[nn.Module] = None
-                      ) -> Tensor:
+    def training_loss(
+        self, z: Tensor, generator: Optional[torch.Generator] = None, net: Optional[nn.Module] = None
+    ) -> Tensor:
         """``MSE(net(x_t, t), target)`` for latents ``z [B, C, r, r]`` (``net``: e.g. the DDP wrapper)."""
         x0 = self.normalise(z)
         n = x0.shape[0]
@@ -229,8 +232,13 @@ class LatentPrior(nn.Module):
     def weights(self, meta: Optional[dict] = None) -> dict:
         """The weights-file dict."""
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        return {"format": FORMAT, "version": VERSION, "config": config_to_dict(self.config), "state_dict": state,
-                "meta": dict(meta or {})}
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "config": config_to_dict(self.config),
+            "state_dict": state,
+            "meta": dict(meta or {}),
+        }
 
     def save(self, path: Union[str, Path], meta: Optional[dict] = None) -> Path:
         """Write the prior as a diffusers-format folder (:meth:`save_pretrained`)."""
@@ -247,8 +255,12 @@ class LatentPrior(nn.Module):
         try:
             self.unet.save_pretrained(tmp / "unet", safe_serialization=True)
             self.scheduler.save_pretrained(tmp / "scheduler")
-            doc = {"format": FORMAT, "version": PRETRAINED_VERSION, "config": config_to_dict(self.config),
-                   "meta": dict(meta or {})}
+            doc = {
+                "format": FORMAT,
+                "version": PRETRAINED_VERSION,
+                "config": config_to_dict(self.config),
+                "meta": dict(meta or {}),
+            }
             (tmp / PRETRAINED_FILE).write_text(json.dumps(doc, indent=2))
             if directory.exists():
                 shutil.rmtree(directory)

@@ -41,8 +41,9 @@ def ause(error, uncertainty, num_fractions: int = 100) -> float:
     fractions = np.linspace(0.0, 1.0, num_fractions, endpoint=False)
     curve = sparsification_curve(error, uncertainty, fractions)
     oracle = sparsification_curve(error, error, fractions)
-    return float(np.trapezoid(curve - oracle, fractions) if hasattr(np, "trapezoid") else np.trapz(curve - oracle,
-                                                                                                   fractions))
+    return float(
+        np.trapezoid(curve - oracle, fractions) if hasattr(np, "trapezoid") else np.trapz(curve - oracle, fractions)
+    )
 
 
 def gaussian_nll(truth, mean, std, eps: float = 1e-3) -> float:
@@ -79,8 +80,14 @@ def ssim(pred, truth) -> float:
         p, t = p[None], t[None]
     win = min(7, p.shape[1], p.shape[2])
     win -= 1 - win % 2
-    return float(np.mean([structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win)
-                          for a, b in zip(p, t, strict=True)]))
+    return float(
+        np.mean(
+            [
+                structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win)
+                for a, b in zip(p, t, strict=True)
+            ]
+        )
+    )
 
 
 def best_of_n(samples, truth) -> tuple[float, int]:

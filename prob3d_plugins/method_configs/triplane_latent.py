@@ -63,8 +63,9 @@ triplane_latent_method = MethodSpecification(
         "triplane-latent",
         TriplaneLatentModelConfig(
             latent_resolution=16,
-            latent_decoder=LatentDecoderConfig(latent_channels=8, hidden_channels=128, num_upsamples=3,
-                                               plane_features=16),
+            latent_decoder=LatentDecoderConfig(
+                latent_channels=8, hidden_channels=128, num_upsamples=3, plane_features=16
+            ),
             triplane_decoder=TriplaneDecoderConfig(plane_features=16, hidden_dim=64),
             num_samples=96,
         ),
@@ -80,8 +81,9 @@ triplane_latent_small_method = MethodSpecification(
         "triplane-latent-small",
         TriplaneLatentModelConfig(
             latent_resolution=8,
-            latent_decoder=LatentDecoderConfig(latent_channels=8, hidden_channels=32, num_upsamples=2,
-                                               plane_features=8),
+            latent_decoder=LatentDecoderConfig(
+                latent_channels=8, hidden_channels=32, num_upsamples=2, plane_features=8
+            ),
             triplane_decoder=TriplaneDecoderConfig(plane_features=8, hidden_dim=64),
             num_samples=32,
         ),

@@ -99,9 +99,7 @@ class LatentRendererConfig:
 class LatentRenderer(nn.Module):
     """D1 + D2 + sampler + renderers: renders latents at rays (usable without a nerfstudio pipeline)."""
 
-    def __init__(
-        self, d1: LatentDecoder, d2: TriplaneDecoder, config: Optional[LatentRendererConfig] = None
-    ) -> None:
+    def __init__(self, d1: LatentDecoder, d2: TriplaneDecoder, config: Optional[LatentRendererConfig] = None) -> None:
         super().__init__()
         self.d1, self.d2 = d1, d2
         self.config = config or LatentRendererConfig()
@@ -229,7 +227,9 @@ class TriplaneLatentModel(Model):
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
         return {"latents": [self.latents.weight], "decoders": list(self.field.parameters())}
 
-    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+    def get_training_callbacks(
+        self, training_callback_attributes: TrainingCallbackAttributes
+    ) -> List[TrainingCallback]:
         if self.latents.world_size == 1:
             return []
         trainer = training_callback_attributes.trainer
@@ -239,10 +239,13 @@ class TriplaneLatentModel(Model):
                 return
             path = Path(trainer.checkpoint_dir) / f"latents_shard{self.latents.rank}of{self.latents.world_size}.pt"
             path.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({"scenes": self.latents.owned_scenes(), "latents": self.latents.all_latents().detach().cpu()},
-                       path)
+            torch.save(
+                {"scenes": self.latents.owned_scenes(), "latents": self.latents.all_latents().detach().cpu()}, path
+            )
 
-        return [TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], save_shard, update_every_num_iters=1)]
+        return [
+            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], save_shard, update_every_num_iters=1)
+        ]
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Union[Tensor, List]]:
         meta = ray_bundle.metadata or {}

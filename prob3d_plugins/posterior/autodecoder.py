@@ -96,8 +96,9 @@ def load_autodecoder(config_path: Path, collection: Optional[Path] = None) -> Au
         merged = torch.zeros_like(model.latents.weight)
         for path in shards:
             shard = torch.load(path, map_location="cpu", weights_only=True)
-            merged[shard["scenes"]] = torch.atanh(shard["latents"].reshape(len(shard["scenes"]), -1).clamp(-0.999999,
-                                                                                                         0.999999))
+            merged[shard["scenes"]] = torch.atanh(
+                shard["latents"].reshape(len(shard["scenes"]), -1).clamp(-0.999999, 0.999999)
+            )
         state["latents.weight"] = merged
     model.load_state_dict(state)
     model.eval().requires_grad_(False)

@@ -89,8 +89,9 @@ class GuidanceConfig:
     ``rays_per_step`` rays (no U-Net) per trial."""
 
 
-def observation_nlls(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
-                     subsets: Optional[List[Tensor]] = None) -> List[tuple[Observation, Tensor]]:
+def observation_nlls(
+    renderer: LatentRenderer, z: Tensor, observations: List[Observation], subsets: Optional[List[Tensor]] = None
+) -> List[tuple[Observation, Tensor]]:
     """``(observation k, NLL_k)`` of one latent ``z [C, r, r]`` for every observation with rays (optionally only
     its rays ``subsets[k]``); the one place that renders the observed rays."""
     planes = renderer.planes(z[None])
@@ -104,9 +105,14 @@ def observation_nlls(renderer: LatentRenderer, z: Tensor, observations: List[Obs
     return out
 
 
-def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
-                     subsets: Optional[List[Tensor]] = None, reference_rays: Optional[int] = None,
-                     power: float = 0.5) -> Tensor:
+def observation_loss(
+    renderer: LatentRenderer,
+    z: Tensor,
+    observations: List[Observation],
+    subsets: Optional[List[Tensor]] = None,
+    reference_rays: Optional[int] = None,
+    power: float = 0.5,
+) -> Tensor:
     """``sum_k w_k NLL_k`` of one latent ``z [C, r, r]`` (optionally only rays ``subsets[k]`` of observation k;
     ``w_k = (M_k / reference_rays) ** power``, or 1 when ``reference_rays`` is None)."""
     total = z.new_zeros(())
@@ -115,8 +121,9 @@ def observation_loss(renderer: LatentRenderer, z: Tensor, observations: List[Obs
     return total
 
 
-def residual_norm(renderer: LatentRenderer, z: Tensor, observations: List[Observation],
-                  subsets: Optional[List[Tensor]] = None) -> Tensor:
+def residual_norm(
+    renderer: LatentRenderer, z: Tensor, observations: List[Observation], subsets: Optional[List[Tensor]] = None
+) -> Tensor:
     """``||(y - A(z)) / sigma||`` over every observed ray of every observation, estimated from the rays
     ``subsets[k]`` (``sqrt(sum_k 2 M_k NLL_k)``: the subset mean scaled to all ``M_k`` rays); the objective of the
     ``dps`` step rule."""
@@ -138,8 +145,13 @@ def _subsets(observations: List[Observation], budget: int, generator: torch.Gene
 class PosteriorGuidance:
     """The guidance callable for :meth:`LatentPrior.sample` (see the module docstring)."""
 
-    def __init__(self, renderer: LatentRenderer, observations: List[Observation], config: GuidanceConfig,
-                 generator: Optional[torch.Generator] = None) -> None:
+    def __init__(
+        self,
+        renderer: LatentRenderer,
+        observations: List[Observation],
+        config: GuidanceConfig,
+        generator: Optional[torch.Generator] = None,
+    ) -> None:
         self.renderer, self.observations, self.config = renderer, observations, config
         self.generator = generator or torch.Generator().manual_seed(0)
         self.history: List[Dict[str, float]] = []
@@ -177,11 +189,11 @@ class PosteriorGuidance:
         cfg = self.config
         if cfg.step_rule == "dps":
             return residual_norm(self.renderer, z, self.observations, subsets)
-        return observation_loss(self.renderer, z, self.observations, subsets, cfg.reference_rays,
-                                cfg.likelihood_power)
+        return observation_loss(self.renderer, z, self.observations, subsets, cfg.reference_rays, cfg.likelihood_power)
 
-    def _backtrack(self, prior: LatentPrior, x0: Tensor, grad: Tensor, steps: Tensor, before: List[float],
-                   subsets: List[Tensor]) -> Tensor:
+    def _backtrack(
+        self, prior: LatentPrior, x0: Tensor, grad: Tensor, steps: Tensor, before: List[float], subsets: List[Tensor]
+    ) -> Tensor:
         """Halve each sample's step until it lowers that sample's objective (at most ``backtracks`` times; the last
         halving is kept even if it does not)."""
         steps = steps.clone()
@@ -202,9 +214,16 @@ def initial_noise(prior: LatentPrior, n: int, generator: torch.Generator) -> tup
     return seed, torch.randn((n, *prior.latent_shape), generator=generator)
 
 
-def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations: List[Observation], n: int,
-                     steps: int, config: GuidanceConfig, generator: torch.Generator,
-                     callback: Optional[Callable[[int], None]] = None) -> tuple[Tensor, list]:
+def sample_posterior(
+    prior: LatentPrior,
+    renderer: LatentRenderer,
+    observations: List[Observation],
+    n: int,
+    steps: int,
+    config: GuidanceConfig,
+    generator: torch.Generator,
+    callback: Optional[Callable[[int], None]] = None,
+) -> tuple[Tensor, list]:
     """``n`` posterior latents ``[n, C, r, r]`` (DDIM ``steps``; ``callback(i)`` after each); returns (latents,
     per-step history)."""
     seed, noise = initial_noise(prior, n, generator)
@@ -213,10 +232,19 @@ def sample_posterior(prior: LatentPrior, renderer: LatentRenderer, observations:
     return z, guidance.history
 
 
-def finetune_latent(renderer: LatentRenderer, z: Tensor, observations: List[Observation], steps: int,
-                    lr: float = 5e-3, prior: Optional[LatentPrior] = None, prior_weight: float = 1.0,
-                    rays_per_step: int = 2048, generator: Optional[torch.Generator] = None,
-                    reference_rays: Optional[int] = 4096, power: float = 0.5) -> Tensor:
+def finetune_latent(
+    renderer: LatentRenderer,
+    z: Tensor,
+    observations: List[Observation],
+    steps: int,
+    lr: float = 5e-3,
+    prior: Optional[LatentPrior] = None,
+    prior_weight: float = 1.0,
+    rays_per_step: int = 2048,
+    generator: Optional[torch.Generator] = None,
+    reference_rays: Optional[int] = 4096,
+    power: float = 0.5,
+) -> Tensor:
     """Optimise one latent ``z [C, r, r]`` (through ``tanh``, so it stays bounded) for ``steps`` Adam steps on
     ``sum_k NLL_k + prior_weight * diffusion loss`` (no prior term if ``prior`` is None: the MAP / maximum-likelihood
     baseline when started from 0)."""
@@ -228,8 +256,9 @@ def finetune_latent(renderer: LatentRenderer, z: Tensor, observations: List[Obse
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps))
     for _ in range(steps):
         latent = torch.tanh(raw)
-        loss = observation_loss(renderer, latent, observations, _subsets(observations, rays_per_step, gen),
-                                reference_rays, power)
+        loss = observation_loss(
+            renderer, latent, observations, _subsets(observations, rays_per_step, gen), reference_rays, power
+        )
         if prior is not None and prior_weight > 0:
             loss = loss + prior_weight * prior.training_loss(latent[None], generator=gen)
         opt.zero_grad()

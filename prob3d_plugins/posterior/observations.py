@@ -88,15 +88,17 @@ def parse_observation(text: str) -> ObservationSpec:
         if not eq:
             raise ObservationError(f"observation {text!r}: expected key=value, got {item!r}")
         if key not in _KEYS[kind]:
-            raise ObservationError(f"observation {text!r}: unknown key {key!r} for {kind} "
-                                   f"(keys: {', '.join(_KEYS[kind])})")
+            raise ObservationError(
+                f"observation {text!r}: unknown key {key!r} for {kind} (keys: {', '.join(_KEYS[kind])})"
+            )
         if key in values:
             raise ObservationError(f"observation {text!r}: {key} given twice")
         try:
             values[key] = _KEYS[kind][key](raw)
         except ValueError:
-            raise ObservationError(f"observation {text!r}: {key}={raw!r} is not a valid "
-                                   f"{_KEYS[kind][key].__name__}") from None
+            raise ObservationError(
+                f"observation {text!r}: {key}={raw!r} is not a valid {_KEYS[kind][key].__name__}"
+            ) from None
     missing = [k for k in _REQUIRED[kind] if k not in values]
     if missing:
         raise ObservationError(f"observation {text!r}: {kind} needs {', '.join(missing)}")
@@ -111,13 +113,16 @@ def parse_observation(text: str) -> ObservationSpec:
     if kind == "views":
         return ObservationSpec(kind, views=values.get("k", 1), sigma=values.get("sigma", 0.05), text=text)
     if kind == "pixels":
-        return ObservationSpec(kind, views=values.get("views", 1), frac=values["frac"],
-                               sigma=values.get("sigma", 0.05), text=text)
+        return ObservationSpec(
+            kind, views=values.get("views", 1), frac=values["frac"], sigma=values.get("sigma", 0.05), text=text
+        )
     if kind == "depth":
-        return ObservationSpec(kind, views=values.get("views", 1), n=values["n"], sigma=values.get("sigma", 0.02),
-                               text=text)
-    return ObservationSpec(kind, views=values.get("k", 1), noise=values["sigma"],
-                           sigma=values.get("sigma_lik", values["sigma"]), text=text)
+        return ObservationSpec(
+            kind, views=values.get("views", 1), n=values["n"], sigma=values.get("sigma", 0.02), text=text
+        )
+    return ObservationSpec(
+        kind, views=values.get("k", 1), noise=values["sigma"], sigma=values.get("sigma_lik", values["sigma"]), text=text
+    )
 
 
 @dataclass
@@ -167,8 +172,10 @@ def build_observation(spec: ObservationSpec, views: InstanceViews, generator: to
         valid = views.depths[idx] > 0
         count = int(valid.sum())
         if spec.n > count:
-            raise ObservationError(f"observation {spec.text!r} asks for {spec.n} depth points; the first {v} views "
-                                   f"have {count} surface pixels")
+            raise ObservationError(
+                f"observation {spec.text!r} asks for {spec.n} depth points; the first {v} views "
+                f"have {count} surface pixels"
+            )
         flat = torch.nonzero(valid.reshape(-1)).reshape(-1)
         chosen = flat[torch.randperm(len(flat), generator=generator)[: spec.n]]
         mask = torch.zeros(v * h * w, dtype=torch.bool)

@@ -95,8 +95,9 @@ class PosteriorResult:
     """Wall time of guided sampling (and fine-tune) per sample."""
 
 
-def score_samples(rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None,
-                  truth_depth: Optional[Tensor] = None) -> Dict[str, float]:
+def score_samples(
+    rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None, truth_depth: Optional[Tensor] = None
+) -> Dict[str, float]:
     """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``: PSNR/SSIM of the mean, mean and
     best-of-N sample PSNR, and the uncertainty scores of the per-pixel std (mean over RGB of the std over samples)
     against the per-pixel RMSE of the mean: AUSE (RMSE), NLL of the truth under N(mean, std^2), Spearman."""
@@ -134,8 +135,14 @@ def score_samples(rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None,
     return out
 
 
-def fit_single_scene_nerf(renderer: LatentRenderer, latent_shape: tuple, observations: List[Observation], steps: int,
-                          generator: torch.Generator, lr: float = 1e-2) -> tuple[Tensor, LatentRenderer]:
+def fit_single_scene_nerf(
+    renderer: LatentRenderer,
+    latent_shape: tuple,
+    observations: List[Observation],
+    steps: int,
+    generator: torch.Generator,
+    lr: float = 1e-2,
+) -> tuple[Tensor, LatentRenderer]:
     """The ``nerf`` baseline: free planes (shape of D1's output) and a new D2, fitted to the observations only.
     Returns (planes ``[1, 3, F, R, R]``, its renderer)."""
     from prob3d_plugins.losses.triplane_losses import gaussian_nll
@@ -174,8 +181,14 @@ def render_planes_views(renderer: LatentRenderer, planes: Tensor, cameras) -> Di
     return {"rgb": torch.stack(rgb), "z_depth": torch.stack(depth)}
 
 
-def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[ObservationSpec],
-                  settings: PosteriorSettings, query_views: Optional[int] = None) -> PosteriorResult:
+def run_posterior(
+    ad: AutoDecoder,
+    prior: LatentPrior,
+    scene: str,
+    specs: List[ObservationSpec],
+    settings: PosteriorSettings,
+    query_views: Optional[int] = None,
+) -> PosteriorResult:
     """Sample the posterior of a held-out instance given ``specs`` and score it and the baselines on the instance's
     evaluation views (the first ``query_views`` of them, default all)."""
     name = resolve_scene(ad.collection, scene, "heldout")
@@ -193,14 +206,32 @@ def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[O
         sampling = bar.add_task(f"{name}: {settings.num_samples} guided samples", total=settings.steps)
         started = time.perf_counter()
         sample_gen = torch.Generator().manual_seed(settings.seed + 1)
-        latents, history = sample_posterior(prior, renderer, observations, settings.num_samples, settings.steps,
-                                            settings.guidance, sample_gen, callback=lambda i: bar.advance(sampling))
+        latents, history = sample_posterior(
+            prior,
+            renderer,
+            observations,
+            settings.num_samples,
+            settings.steps,
+            settings.guidance,
+            sample_gen,
+            callback=lambda i: bar.advance(sampling),
+        )
         if settings.finetune_steps:
             tuning = bar.add_task(f"{name}: fine-tune", total=settings.num_samples)
             tuned = []
             for z in latents:
-                tuned.append(finetune_latent(renderer, z, observations, settings.finetune_steps, settings.finetune_lr,
-                                             prior, generator=gen, power=settings.finetune_likelihood_power))
+                tuned.append(
+                    finetune_latent(
+                        renderer,
+                        z,
+                        observations,
+                        settings.finetune_steps,
+                        settings.finetune_lr,
+                        prior,
+                        generator=gen,
+                        power=settings.finetune_likelihood_power,
+                    )
+                )
                 bar.advance(tuning)
             latents = torch.stack(tuned)
         seconds = (time.perf_counter() - started) / settings.num_samples
@@ -208,11 +239,18 @@ def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[O
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
     metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths)
     with torch.no_grad():
-        metrics["observation_nll"] = float(np.mean([float(observation_loss(renderer, z, observations))
-                                                    for z in latents]))
-    metrics.update(seconds_per_sample=seconds, num_samples=settings.num_samples, steps=settings.steps,
-                   guidance_scale=settings.guidance.scale, observed_fraction=observed_fraction(observations, captured),
-                   observed_rays=sum(o.num_rays for o in observations), finetune_steps=settings.finetune_steps)
+        metrics["observation_nll"] = float(
+            np.mean([float(observation_loss(renderer, z, observations)) for z in latents])
+        )
+    metrics.update(
+        seconds_per_sample=seconds,
+        num_samples=settings.num_samples,
+        steps=settings.steps,
+        guidance_scale=settings.guidance.scale,
+        observed_fraction=observed_fraction(observations, captured),
+        observed_rays=sum(o.num_rays for o in observations),
+        finetune_steps=settings.finetune_steps,
+    )
     metrics["guidance_history"] = history[:: max(1, len(history) // 10)]
     baselines: Dict[str, Dict] = {}
     bar = _progress(settings.progress)
@@ -224,13 +262,27 @@ def run_posterior(ad: AutoDecoder, prior: LatentPrior, scene: str, specs: List[O
     return PosteriorResult(name, observations, query, latents, renders, metrics, baselines, seconds)
 
 
-def _run_baseline(base: str, renderer: LatentRenderer, prior: LatentPrior, observations: List[Observation],
-                  query: InstanceViews, settings: PosteriorSettings, gen: torch.Generator) -> Dict:
+def _run_baseline(
+    base: str,
+    renderer: LatentRenderer,
+    prior: LatentPrior,
+    observations: List[Observation],
+    query: InstanceViews,
+    settings: PosteriorSettings,
+    gen: torch.Generator,
+) -> Dict:
     """One baseline's renders of the query views and their scores (see the module docstring)."""
     tick = time.perf_counter()
     if base == "map":
-        z = finetune_latent(renderer, torch.zeros(prior.latent_shape), observations, settings.map_steps, lr=5e-2,
-                            prior=None, generator=gen)
+        z = finetune_latent(
+            renderer,
+            torch.zeros(prior.latent_shape),
+            observations,
+            settings.map_steps,
+            lr=5e-2,
+            prior=None,
+            generator=gen,
+        )
         rend = render_views(renderer, z, query.cameras)
         rgb = rend["rgb"][None]
         scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
@@ -274,12 +326,12 @@ def save_std_map(path: Path, std: np.ndarray, vmax: float) -> None:
     plt.close(fig)
 
 
-def write_outputs(result: PosteriorResult, out: Path, rerun_path: Optional[Path] = None,
-                  std_vmax: float = 0.25) -> Dict:
+def write_outputs(
+    result: PosteriorResult, out: Path, rerun_path: Optional[Path] = None, std_vmax: float = 0.25
+) -> Dict:
     """PNG renders (every sample, mean, depth), the std maps (on one colour scale ``[0, std_vmax]`` with a colour bar;
     the values in ``std_<view>.npy``), ``metrics.json`` and optionally a rerun recording."""
     import json
-
 
     out.mkdir(parents=True, exist_ok=True)
     rgb, depth = result.renders["rgb"], result.renders["z_depth"]
@@ -329,10 +381,17 @@ def record_rerun(result: PosteriorResult, path: Path, stride: int = 1) -> None:
         c2w = cams.camera_to_worlds[v].numpy()
         base = f"world/cameras/{name}"
         rec.log(base, rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]), static=True)
-        rec.log(base + "/image", rr.Pinhole(focal_length=[float(cams.fx[v]), float(cams.fy[v])],
-                                            principal_point=[float(cams.cx[v]), float(cams.cy[v])],
-                                            width=int(cams.width[v]), height=int(cams.height[v]),
-                                            camera_xyz=rr.ViewCoordinates.RUB), static=True)
+        rec.log(
+            base + "/image",
+            rr.Pinhole(
+                focal_length=[float(cams.fx[v]), float(cams.fy[v])],
+                principal_point=[float(cams.cx[v]), float(cams.cy[v])],
+                width=int(cams.width[v]),
+                height=int(cams.height[v]),
+                camera_xyz=rr.ViewCoordinates.RUB,
+            ),
+            static=True,
+        )
         rec.log(base + "/image/truth", rr.Image((result.query.images[v].numpy() * 255).astype(np.uint8)), static=True)
     for i in range(result.renders["rgb"].shape[0]):
         points, colors = [], []
@@ -345,11 +404,18 @@ def record_rerun(result: PosteriorResult, path: Path, stride: int = 1) -> None:
             keep = acc > 0.5
             points.append(pts[keep][::stride])
             colors.append(result.renders["rgb"][i, v][keep][::stride])
-            rec.log(f"world/cameras/{result.query.names[v]}/image/sample_{i}",
-                    rr.Image((result.renders["rgb"][i, v].numpy() * 255).astype(np.uint8)), static=True)
+            rec.log(
+                f"world/cameras/{result.query.names[v]}/image/sample_{i}",
+                rr.Image((result.renders["rgb"][i, v].numpy() * 255).astype(np.uint8)),
+                static=True,
+            )
         if points:
-            rec.log(f"world/sample_{i}/points", rr.Points3D(torch.cat(points).numpy(),
-                                                            colors=(torch.cat(colors).numpy() * 255).astype(np.uint8),
-                                                            radii=0.01), static=True)
+            rec.log(
+                f"world/sample_{i}/points",
+                rr.Points3D(
+                    torch.cat(points).numpy(), colors=(torch.cat(colors).numpy() * 255).astype(np.uint8), radii=0.01
+                ),
+                static=True,
+            )
     rec.flush()
     rec.disconnect()

@@ -144,7 +144,13 @@ class ObjectRemovalOptions(SceneOptions):
 
     def specs(self) -> list[kinds.DatasetSpec]:
         return kinds.object_removal_scene(
-            self.mesh, self.resolution, self.num_train, self.num_eval, self.fov, self.seed, self.shadows,
+            self.mesh,
+            self.resolution,
+            self.num_train,
+            self.num_eval,
+            self.fov,
+            self.seed,
+            self.shadows,
             self.scene_edit(),
         )
 

@@ -126,8 +126,10 @@ def write_datasets(
                 records = []
                 for frame in spec.frames:
                     records.append(_write_frame(root, spec, frame, recorder))
-                    rays += frame.camera.width * frame.camera.height * (
-                        1 + int(spec.background_without_foreground) + int(spec.edit is not None)
+                    rays += (
+                        frame.camera.width
+                        * frame.camera.height
+                        * (1 + int(spec.background_without_foreground) + int(spec.edit is not None))
                     )
                     bar.advance(task)
                 _write_transforms(root, spec, records)

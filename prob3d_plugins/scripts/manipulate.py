@@ -136,8 +136,13 @@ class Semantic(Common):
     """Local CLIP checkpoint (else ``$PROB3D_CLIP_WEIGHTS``); nothing is downloaded."""
 
 
-TASKS = {"remove": Remove, "transform": Transform, "camouflage": Camouflage, "non-negative": NonNegative,
-         "semantic": Semantic}
+TASKS = {
+    "remove": Remove,
+    "transform": Transform,
+    "camouflage": Camouflage,
+    "non-negative": NonNegative,
+    "semantic": Semantic,
+}
 """Subcommand name -> options class."""
 TASK_NAMES = {cls: name for name, cls in TASKS.items()}
 Task = Union[Remove, Transform, Camouflage, NonNegative, Semantic]
@@ -227,9 +232,14 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
             transform = Similarity.from_params(task.translation, task.rotation_deg, task.scale, centre)
         outside = T.warn_if_outside(model, transform, bounds)
         composite = task.composite if task.composite is not None else default_composite(transform)
-        info = {"centre": None if centre is None else list(centre), "outside_scene_box": outside,
-                "foreground_bounds": None if bounds is None else bounds.tolist(), "composite": composite,
-                "edit_sampling": task.edit_sampling, "transform_matrix": transform.matrix().tolist()}
+        info = {
+            "centre": None if centre is None else list(centre),
+            "outside_scene_box": outside,
+            "foreground_bounds": None if bounds is None else bounds.tolist(),
+            "composite": composite,
+            "edit_sampling": task.edit_sampling,
+            "transform_matrix": transform.matrix().tolist(),
+        }
         renderer = T.transform_renderer(model, transform, composite, bounds, task.edit_sampling)
         return renderer, None, info
     if isinstance(task, Camouflage):
@@ -242,8 +252,9 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
         from prob3d_plugins.manipulation.clip_model import load_clip
 
         encoder = load_clip(task.clip_model, task.clip_weights, device=str(model.device))
-        res = T.semantic(model, train_cameras, encoder, task.prompt, task.steps, task.resolution, task.lr, seed,
-                         progress)
+        res = T.semantic(
+            model, train_cameras, encoder, task.prompt, task.steps, task.resolution, task.lr, seed, progress
+        )
         return res.renderer, res, {}
     raise T.ManipulationError(f"unknown task {task!r}")
 
@@ -354,15 +365,20 @@ def run(args: ManipulateArgs) -> dict:
             "frames": n,
             "seconds_per_frame": float(np.mean(frame_seconds)),
             "optimise_seconds": optimise_s,
-            "losses": None if edit is None else {"first": edit.losses[0], "last": edit.losses[-1],
-                                                 "steps": len(edit.losses)},
+            "losses": None
+            if edit is None
+            else {"first": edit.losses[0], "last": edit.losses[-1], "steps": len(edit.losses)},
             **info,
         }
         if truth is not None:
             from prob3d_plugins.evaluation.removal import summarise_scores
 
-            report["evaluation"] = {"against": truth.against, "region": truth.region,
-                                    **summarise_scores(scores), "per_frame": scores}
+            report["evaluation"] = {
+                "against": truth.against,
+                "region": truth.region,
+                **summarise_scores(scores),
+                "per_frame": scores,
+            }
         (tmp / "manipulation.json").write_text(json.dumps(report, indent=2, default=str))
         if out.exists():
             shutil.rmtree(out)

@@ -101,15 +101,29 @@ class Posterior:
 def posterior_settings(args: Any) -> PosteriorSettings:
     """The :class:`PosteriorSettings` of parsed arguments that carry the sampling options under the names of
     :class:`Posterior` (this CLI and ``benchmarks/triplane_benchmark.py``)."""
-    guidance = GuidanceConfig(args.guidance_scale, args.rays_per_step, args.grad_through_unet,
-                              likelihood_power=args.likelihood_power, step_rule=args.step_rule,
-                              backtracks=args.backtracks, max_noise_change=args.max_noise_change)
-    return PosteriorSettings(num_samples=args.num_samples, steps=args.steps, guidance=guidance,
-                             finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
-                             finetune_likelihood_power=args.finetune_likelihood_power,
-                             baselines=tuple(args.baselines), map_steps=args.map_steps, nerf_steps=args.nerf_steps,
-                             seed=args.seed, progress=getattr(args, "progress", True),
-                             std_vmax=getattr(args, "std_vmax", 0.25))
+    guidance = GuidanceConfig(
+        args.guidance_scale,
+        args.rays_per_step,
+        args.grad_through_unet,
+        likelihood_power=args.likelihood_power,
+        step_rule=args.step_rule,
+        backtracks=args.backtracks,
+        max_noise_change=args.max_noise_change,
+    )
+    return PosteriorSettings(
+        num_samples=args.num_samples,
+        steps=args.steps,
+        guidance=guidance,
+        finetune_steps=args.finetune_steps,
+        finetune_lr=args.finetune_lr,
+        finetune_likelihood_power=args.finetune_likelihood_power,
+        baselines=tuple(args.baselines),
+        map_steps=args.map_steps,
+        nerf_steps=args.nerf_steps,
+        seed=args.seed,
+        progress=getattr(args, "progress", True),
+        std_vmax=getattr(args, "std_vmax", 0.25),
+    )
 
 
 def run(args: Posterior) -> dict:
@@ -125,8 +139,9 @@ def run(args: Posterior) -> dict:
     if not specs:
         raise CLIError("give at least one --observe spec")
     if (args.out / "metrics.json").exists() and not args.overwrite:
-        raise CLIError(f"{args.out} holds an earlier posterior run; pass --overwrite to replace it or choose another "
-                       "--out")
+        raise CLIError(
+            f"{args.out} holds an earlier posterior run; pass --overwrite to replace it or choose another --out"
+        )
     if args.threads:
         torch.set_num_threads(args.threads)
     ad = load_autodecoder(args.config, args.collection)

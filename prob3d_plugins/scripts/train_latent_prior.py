@@ -135,8 +135,9 @@ def render_samples(ad: AutoDecoder, latents: torch.Tensor, num_views: int) -> np
     rows = []
     with torch.no_grad():
         for z in latents:
-            row = [render_latent(ad.model.field, z, cams.generate_rays(camera_indices=i))["rgb"] for i in
-                   range(len(cams))]
+            row = [
+                render_latent(ad.model.field, z, cams.generate_rays(camera_indices=i))["rgb"] for i in range(len(cams))
+            ]
             rows.append(torch.cat(row, dim=1))
     return torch.cat(rows, dim=0).clamp(0, 1).numpy()
 
@@ -176,13 +177,27 @@ def train(args: TrainLatentPrior) -> dict:
         from torch.nn.parallel import DistributedDataParallel
 
         net = DistributedDataParallel(prior, device_ids=[device.index] if device.type == "cuda" else None)
-    record = {"tool": TOOL, "config": str(args.config), "model": args.model, "latent_shape": list(shape),
-              "num_latents": len(latents), "world_size": world, "batch_size": args.batch_size, "lr": args.lr}
+    record = {
+        "tool": TOOL,
+        "config": str(args.config),
+        "model": args.model,
+        "latent_shape": list(shape),
+        "num_latents": len(latents),
+        "world_size": world,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+    }
     if rank == 0:
         args.out.mkdir(parents=True, exist_ok=True)
     loss_value = float("nan")
-    with Progress(TextColumn("[bold]prior"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
-                  TimeRemainingColumn(), disable=not (args.progress and rank == 0)) as bar:
+    with Progress(
+        TextColumn("[bold]prior"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
+        TimeRemainingColumn(),
+        disable=not (args.progress and rank == 0),
+    ) as bar:
         task = bar.add_task("", total=args.steps, completed=step)
         while step < args.steps:
             gen = torch.Generator().manual_seed(_step_seed(args.seed, rank, step))
@@ -224,8 +239,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     def work() -> None:
         record = train(args)
         if record:
-            print(f"{args.out}: step {record['step']}, loss {record['loss']:.4f} on {record['num_latents']} latents "
-                  f"of shape {tuple(record['latent_shape'])}")
+            print(
+                f"{args.out}: step {record['step']}, loss {record['loss']:.4f} on {record['num_latents']} latents "
+                f"of shape {tuple(record['latent_shape'])}"
+            )
 
     return run_tool(TOOL, work)
 
