@@ -50,9 +50,10 @@ import re  # noqa: E402
 
 SLOW_CALLS = re.compile(
     r"subprocess\.(run|Popen|check_call|check_output)|torch\.distributed\.run|torchrun|train_loop\(|"
-    r"\bTrainer\b|\.setup\(local_rank|trainer\.train\(|\btrainer\.setup\("
+    r"\bTrainer\b|\.setup\(local_rank|trainer\.train\(|\btrainer\.setup\(|nerfstudio\.scripts\.train import"
 )
-"""What makes a test slow: a nerfstudio Trainer (built, set up or run), a subprocess, torchrun."""
+"""What makes a test slow: a nerfstudio Trainer (built, set up or run, also through ns-train's ``main``), a subprocess,
+torchrun. Other slow tests (pycolmap reconstructions, the end-to-end recipe) carry ``@pytest.mark.slow`` themselves."""
 
 
 def _source(func) -> str:

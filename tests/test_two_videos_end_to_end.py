@@ -21,6 +21,8 @@ import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
+pytestmark = pytest.mark.slow  # the whole README recipe, minutes
+
 
 def recipe() -> list[list[str]]:
     """The commands of the README's two-video recipe, split like a shell would."""

@@ -137,6 +137,7 @@ def test_choose_model_says_what_went_wrong():
 # --- pycolmap on the rendered videos ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # pycolmap reconstructions
 def test_sequential_matching_with_per_video_intrinsics_registers_both_videos(scene, tmp_path, capsys):
     out = tmp_path / "data"
     argv = [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--out", str(out), "--num-frames-target", "36"]
@@ -160,6 +161,7 @@ def _write(path: Path, frames: list[np.ndarray]) -> Path:
     return path
 
 
+@pytest.mark.slow  # pycolmap reconstructions
 def test_failures_are_one_line_and_leave_no_dataset(scene, tmp_path, capsys):
     train, evals = _decode(scene / "train.mp4"), _decode(scene / "eval.mp4")
     blank = [np.full_like(train[0], 128) for _ in range(4)]
