@@ -40,7 +40,6 @@ from typing import Any, Callable, Optional
 import numpy as np
 import torch
 from nerfstudio.utils.rich_utils import CONSOLE
-from PIL import Image
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
@@ -352,8 +351,3 @@ def write_eval_json(
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(payload, indent=2, allow_nan=False), "utf8")
     os.replace(tmp, path)
-
-
-def save_png(path: Path, array: np.ndarray) -> None:
-    """Write a uint8 image."""
-    Image.fromarray(array).save(path)

@@ -24,7 +24,8 @@ import numpy as np
 import tyro
 
 from prob3d_plugins.errors import Prob3dError
-from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME, save_png
+from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME
+from prob3d_plugins.files import save_png
 
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("psnr", "PSNR ↑", "{:.2f}"),

@@ -44,17 +44,14 @@ from prob3d_plugins.diffusion.cube_prior import (
     prior_preset,
     read_weights,
 )
-from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.files import save_png
+from prob3d_plugins.scripts.cli import CLIError
 
 TOOL = "prob3d-train-cube-prior"
 RUN_FILE = "run.json"
 LATEST = "latest.pt"
 FINAL = "final.pt"
 TB_DIR = "tb"
-
-
-class CLIError(Prob3dError, ValueError):
-    """Bad command-line input; printed as a one-line error (exit status 2)."""
 
 
 @dataclass
@@ -162,14 +159,6 @@ def validate(
         metrics[f"iou_t{t}_input"], metrics[f"f1_t{t}_input"] = voxel_scores(x_t > 0, target)
         denoised[t] = x0
     return metrics, denoised
-
-
-def _png(path: Path, image: np.ndarray, upscale: int = 4) -> None:
-    from PIL import Image
-
-    data = np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
-    data = data.repeat(upscale, axis=0).repeat(upscale, axis=1)
-    Image.fromarray(data).save(path)
 
 
 def cube_mesh(cube: np.ndarray):
@@ -454,7 +443,7 @@ def sample(args: TrainCubePrior) -> list[Path]:
     gen = torch.Generator().manual_seed(args.seed)
     samples = prior.sample(args.sample, steps=args.sample_steps, method=args.sampler, scale=scale, generator=gen).cpu()
     written = [args.out / "samples.png"]
-    _png(written[0], _slices(samples))
+    save_png(written[0], _slices(samples), upscale=4)
     for i, cube in enumerate(samples[:, 0].numpy()):
         mesh = cube_mesh(cube)
         if mesh is not None:
