@@ -165,14 +165,15 @@ def _write(path: Path, frames: list[np.ndarray]) -> Path:
 def test_failures_are_one_line_and_leave_no_dataset(scene, tmp_path, capsys):
     train, evals = _decode(scene / "train.mp4"), _decode(scene / "eval.mp4")
     blank = [np.full_like(train[0], 128) for _ in range(4)]
-    common = ["--matching", "exhaustive", "--num-threads", "1"]
+    common = ["--matching", "exhaustive", "--mapping-attempts", "1"]
 
-    def check(train_video: Path, eval_video: Path, message: str, *extra: str) -> None:
+    def check(train_video: Path, eval_video: Path, message: str, *extra: str):
         out = tmp_path / f"out_{train_video.stem}_{eval_video.stem}"
         code = process([str(train_video), str(eval_video), "--out", str(out), *common, *extra])
-        err = capsys.readouterr().err
-        assert code == 2 and message in err and err.count("\n") == 1, err
+        printed = capsys.readouterr()
+        assert code == 2 and message in printed.err and printed.err.count("\n") == 1, printed.err
         assert _no_leftovers(out)
+        return printed
 
     good_train = _write(tmp_path / "train.mp4", train)
     good_eval = _write(tmp_path / "eval.mp4", evals)
@@ -189,7 +190,18 @@ def test_failures_are_one_line_and_leave_no_dataset(scene, tmp_path, capsys):
         "2",
     )
     # an evaluation video that shows nothing
-    check(good_train, _write(tmp_path / "eval_blank.mp4", blank * 2), "no frame of the evaluation video registered")
+    # ... mapped again with the next seed before giving up, and the error says which seeds were tried
+    printed = check(
+        good_train,
+        _write(tmp_path / "eval_blank.mp4", blank * 2),
+        "no frame of the evaluation video registered",
+        "--mapping-attempts",
+        "2",
+        "--seed",
+        "3",
+    )
+    assert "mapping with seed 3 failed" in printed.out and "mapping again with seed 4" in printed.out
+    assert printed.err.rstrip().endswith("; mapped with seeds 3-4")
     # a mirrored copy of the training video is a consistent scene of its own that matches nothing of the original
     half = _write(tmp_path / "half.mp4", train[::2])
     mirror = _write(tmp_path / "mirror.mp4", [np.ascontiguousarray(f[:, ::-1]) for f in train[::2]])

@@ -15,7 +15,9 @@ Example: ``prob3d-process-two-videos garden.mp4 garden-eval.mp4 --out data/garde
    ``--sequential-overlap`` frames of its own video, COLMAP's quadratic overlap included, plus every
    ``--cross-video-stride``-th frame of one video with every such frame of the other, which is what ties the two
    videos into one model; ``exhaustive``: all pairs; ``auto``: exhaustive up to ``--exhaustive-max-frames`` frames),
-   then incremental mapping. ``--intrinsics shared`` gives both videos one camera (same device, same zoom),
+   then incremental mapping (with ``--num-threads 1``, the default, the same poses on every run; when the model fails
+   the checks below, the mapper runs again on the same matches with the next seed, ``--mapping-attempts`` in all).
+   ``--intrinsics shared`` gives both videos one camera (same device, same zoom),
    ``per-video`` one camera each. ``--poses colmap`` runs the COLMAP binary instead (when it is on ``PATH``)
    through nerfstudio's ``run_colmap`` with exhaustive matching (nerfstudio's sequential matching downloads a
    vocabulary tree); ``--poses none`` only extracts frames.
@@ -91,9 +93,16 @@ class ProcessTwoVideosArgs:
     min_registered_fraction: float = 0.5
     """Fail when fewer than this fraction of either video's frames register."""
     seed: int = 0
-    """Random seed of COLMAP's RANSAC and mapper (pycolmap), for repeatable poses."""
-    num_threads: int = -1
-    """CPU threads for COLMAP (-1 = all)."""
+    """Random seed of COLMAP's RANSAC and mapper (pycolmap); with ``--num-threads 1`` the poses repeat exactly."""
+    mapping_attempts: int = 3
+    """pycolmap: when the mapper's model fails the checks below (too few frames of a video registered, the videos in
+    separate models), map again from the same matches with the next seed, up to this many times in all. COLMAP's
+    incremental mapping depends on its randomly drawn initial pair; on the README's two-video scene about one seed
+    in six leaves the evaluation video out."""
+    num_threads: int = 1
+    """CPU threads for COLMAP's extraction, matching and mapping. 1 (the default) gives the same poses on every run
+    for a given ``--seed``; more threads (-1 = all cores) are faster on large captures, but COLMAP's multi-threaded
+    RANSAC and bundle adjustment then give different poses from run to run."""
     colmap_cmd: str = "colmap"
     """The COLMAP executable (``--poses colmap``)."""
     gpu: bool = False
@@ -208,8 +217,8 @@ def sequential_pairs(videos: Sequence[Sequence[str]], overlap: int, cross_stride
     return pairs
 
 
-def _estimate_pycolmap(args: ProcessTwoVideosArgs, root: Path, videos: list[list[str]], work: Path) -> dict:
-    """Features, matching and incremental mapping with pycolmap; returns {model index: Reconstruction}."""
+def _match_pycolmap(args: ProcessTwoVideosArgs, root: Path, videos: list[list[str]], work: Path) -> Path:
+    """SIFT features and matching with pycolmap, into ``work/database.db`` (returned)."""
     import pycolmap
 
     pycolmap.set_random_seed(args.seed)
@@ -245,13 +254,21 @@ def _estimate_pycolmap(args: ProcessTwoVideosArgs, root: Path, videos: list[list
         pycolmap.match_image_pairs(
             database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
+    return database
+
+
+def _map_pycolmap(args: ProcessTwoVideosArgs, root: Path, database: Path, work: Path, seed: int) -> dict:
+    """pycolmap's incremental mapping from the matches in ``database``; returns {model index: Reconstruction}."""
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = args.num_threads
-    options.random_seed = args.seed
+    options.random_seed = seed
     options.min_model_size = 3
-    models = work / "sparse"
+    models = work / f"sparse_seed{seed}"
     models.mkdir()
-    return dict(pycolmap.incremental_mapping(database, images, models, options=options))
+    return dict(pycolmap.incremental_mapping(database, root / "images", models, options=options))
 
 
 def _matching_mode(args: ProcessTwoVideosArgs, videos: list[list[str]]) -> str:
@@ -341,6 +358,8 @@ def run(args: ProcessTwoVideosArgs) -> dict:
     out = args.out
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
         raise TwoVideoDataError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
+    if args.mapping_attempts < 1:
+        raise TwoVideoDataError(f"--mapping-attempts must be at least 1, got {args.mapping_attempts}")
     if not 0.0 <= args.min_registered_fraction <= 1.0:
         raise TwoVideoDataError(f"--min-registered-fraction must be in [0, 1], got {args.min_registered_fraction}")
     if args.poses == "colmap":
@@ -375,12 +394,25 @@ def run(args: ProcessTwoVideosArgs) -> dict:
             start = time.perf_counter()
             with tempfile.TemporaryDirectory(prefix="prob3d_colmap_") as work_dir:
                 work = Path(work_dir)
+                totals = [len(n) for n in names]
+                seeds = [args.seed]
                 if args.poses == "pycolmap":
-                    models = _estimate_pycolmap(args, tmp, names, work)
+                    database = _match_pycolmap(args, tmp, names, work)
+                    for attempt in range(args.mapping_attempts):
+                        seed = args.seed + attempt
+                        models = _map_pycolmap(args, tmp, database, work, seed)
+                        try:
+                            best, counts = choose_model(models, totals, args.min_registered_fraction)
+                            break
+                        except TwoVideoDataError as err:
+                            if attempt + 1 == args.mapping_attempts:
+                                tried = f"seeds {args.seed}-{seed}" if attempt else f"seed {seed}"
+                                raise TwoVideoDataError(f"{err}; mapped with {tried}") from err
+                            print(f"mapping with seed {seed} failed ({err}); mapping again with seed {seed + 1}")
+                            seeds.append(seed + 1)
                 else:
                     models = _estimate_colmap_binary(args, tmp, work)
-                totals = [len(n) for n in names]
-                best, counts = choose_model(models, totals, args.min_registered_fraction)
+                    best, counts = choose_model(models, totals, args.min_registered_fraction)
                 seconds["poses"] = time.perf_counter() - start
                 written = write_transforms(models[best], tmp, work)
             manifest["poses"] = {
@@ -389,6 +421,8 @@ def run(args: ProcessTwoVideosArgs) -> dict:
                 "intrinsics": args.intrinsics,
                 "camera_model": args.camera_model,
                 "models": len(models),
+                "seeds": seeds,
+                "mean_reprojection_error_px": float(models[best].compute_mean_reprojection_error()),
                 "registered": counts,
                 "frames": totals,
                 "transforms_frames": written,
