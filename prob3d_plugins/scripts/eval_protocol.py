@@ -13,7 +13,6 @@ evaluates at half resolution, as the released renders. Our own methods give the 
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -21,7 +20,7 @@ from typing import Optional, Sequence
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError
+from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
 
 
 @dataclass
@@ -32,8 +31,9 @@ class EvalProtocolArgs:
     """The ``config.yml`` of a run trained with ``nerfbusters-data``."""
     output_path: Path = Path("protocol.json")
     """Where to write the metrics JSON."""
-    renders: Optional[Path] = None
-    """Also save per-image arrays (render, GT, visibility, mask, depths) here, for ``prob3d-eval-table --panels``."""
+    render_output_path: Optional[Path] = None
+    """Also save per-image arrays (render, GT, visibility, mask, depths) in this folder, for
+    ``prob3d-eval-table --panels`` (``ns-eval``'s option of that name)."""
     lpips: bool = True
     """Compute LPIPS (needs the AlexNet weights on disk; skipped with a warning otherwise)."""
     downscale_factor: int = 1
@@ -47,11 +47,13 @@ def run(args: EvalProtocolArgs) -> dict:
 
     from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME, evaluate_pipeline, write_eval_json
 
-    if not args.load_config.exists():
-        raise TwoVideoDataError(f"{args.load_config}: not found")
-    config, pipeline, checkpoint, _ = eval_setup(args.load_config, test_mode="test")
+    config, pipeline, checkpoint, _ = eval_setup(check_load_config(args.load_config), test_mode="test")
     results = evaluate_pipeline(
-        pipeline, output_path=args.renders, get_std=True, use_lpips=args.lpips, downscale_factor=args.downscale_factor
+        pipeline,
+        output_path=args.render_output_path,
+        get_std=True,
+        use_lpips=args.lpips,
+        downscale_factor=args.downscale_factor,
     )
     meta = pipeline.datamanager.eval_dataset.metadata["two_video_protocol"]
     extra = {
@@ -63,7 +65,7 @@ def run(args: EvalProtocolArgs) -> dict:
         "downscale_factor": args.downscale_factor,
         "metric_definitions": "ssim/lpips: released (images zeroed outside the mask, maps averaged over the mask); "
         "*_in_context: maps of the unmasked images averaged over the mask",
-        "renders_dir": None if args.renders is None else str(args.renders / RENDERS_DIR_NAME),
+        "renders_dir": None if args.render_output_path is None else str(args.render_output_path / RENDERS_DIR_NAME),
     }
     write_eval_json(args.output_path, config.experiment_name, config.method_name, checkpoint, results, extra)
     return results
@@ -72,19 +74,16 @@ def run(args: EvalProtocolArgs) -> dict:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, evaluate, and return the exit status (2 on bad input)."""
     args = tyro.cli(EvalProtocolArgs, args=argv, prog="prob3d-eval-protocol", description=__doc__)
-    try:
+
+    def work() -> None:
         results = run(args)
-    except TwoVideoDataError as err:
-        print(f"prob3d-eval-protocol: error: {err}", file=sys.stderr)
-        return 2
-    shown = ", ".join(f"{k} {results[k]:.4g}" for k in ("psnr", "ssim", "coverage", "depth_mse") if k in results)
-    print(f"{shown}; wrote {args.output_path}")
-    return 0
+        shown = ", ".join(f"{k} {results[k]:.4g}" for k in ("psnr", "ssim", "coverage", "depth_mse") if k in results)
+        print(f"{shown}; wrote {args.output_path}")
+
+    return run_tool("prob3d-eval-protocol", work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":

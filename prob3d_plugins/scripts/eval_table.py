@@ -1,12 +1,12 @@
 """``prob3d-eval-table``: several ``ns-eval`` / ``prob3d-eval-protocol`` JSONs as one table shaped like Table 5.3.
 
-Example: ``prob3d-eval-table nerfacto=runs/a.json nerfbusters=runs/b.json --out table`` writes ``table.md`` and
-``table.csv`` (rows = methods, columns = PSNR, SSIM, LPIPS, depth, disparity, normal angles, coverage). A row is
+Example: ``prob3d-eval-table nerfacto=runs/a.json nerfbusters=runs/b.json --output-path table.md`` writes ``table.md``
+and ``table.csv`` (rows = methods, columns = PSNR, SSIM, LPIPS, depth, disparity, normal angles, coverage). A row is
 named ``NAME=`` or, without it, by the JSON's ``method_name``. Several JSONs with one name (one per scene:
 ``dsds=a/dsds.json dsds=b/dsds.json``) make one row as Table 5.3 does: each JSON already holds the mean over its
 frames, and the row is the mean of those over the scenes (its ``_std`` in the CSV is the spread over scenes, and
 ``scenes`` the count). ``null`` (undefined) values are left out of the mean. ``--panels DIR`` also writes, per evaluation image,
-``render | GT | visibility | error`` PNG panels from the per-image arrays that ``prob3d-eval-protocol --renders`` or
+``render | GT | visibility | error`` PNG panels from the per-image arrays that ``prob3d-eval-protocol --render-output-path`` or
 ``ns-eval --render-output-path`` saved (``renders_dir`` in the JSON, or ``--renders NAME=DIR``).
 """
 
@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
@@ -26,6 +25,7 @@ import tyro
 from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME
 from prob3d_plugins.files import save_png
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("psnr", "PSNR ↑", "{:.2f}"),
@@ -54,8 +54,9 @@ class EvalTableArgs:
 
     runs: tyro.conf.Positional[tuple[str, ...]]
     """Metric JSONs, each ``PATH`` or ``NAME=PATH``."""
-    out: Path = Path("protocol_table")
-    """Output prefix: writes ``OUT.md`` and ``OUT.csv``."""
+    output_path: Path = Path("protocol_table.md")
+    """The Markdown table (``.md`` is added when the name has another suffix or none); the CSV is written beside it
+    with the suffix ``.csv``."""
     panels: Optional[Path] = None
     """Write per-image ``render | GT | visibility | error`` panels into this folder (one sub-folder per row)."""
     renders: tuple[str, ...] = field(default_factory=tuple)
@@ -186,15 +187,22 @@ def write_panels(rows: list[tuple[str, dict]], out: Path, renders: dict[str, Pat
     return written
 
 
+def table_paths(output_path: Path) -> tuple[Path, Path]:
+    """The Markdown and CSV files of ``--output-path`` (``table`` or ``table.md``: ``table.md``, ``table.csv``)."""
+    base = output_path.with_suffix("") if output_path.suffix in (".md", ".csv") else output_path
+    return base.with_name(base.name + ".md"), base.with_name(base.name + ".csv")
+
+
 def run(args: EvalTableArgs) -> str:
     """Build the table (and panels); returns the Markdown."""
     if not args.runs:
         raise TableError("give at least one metrics JSON")
     rows = load_rows(args.runs)
     table = markdown_table(rows)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".md").write_text(table, "utf8")
-    write_csv(rows, args.out.with_suffix(".csv"))
+    markdown, table_csv = table_paths(args.output_path)
+    markdown.parent.mkdir(parents=True, exist_ok=True)
+    markdown.write_text(table, "utf8")
+    write_csv(rows, table_csv)
     if args.panels is not None:
         renders = {n: Path(p) for n, p in (_parse_run(s) for s in args.renders) if n is not None}
         write_panels(rows, args.panels, renders)
@@ -204,15 +212,11 @@ def run(args: EvalTableArgs) -> str:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, write the table, and return the exit status (2 on bad input)."""
     args = tyro.cli(EvalTableArgs, args=argv, prog="prob3d-eval-table", description=__doc__)
-    try:
-        table = run(args)
-    except TableError as err:
-        print(f"prob3d-eval-table: error: {err}", file=sys.stderr)
-        return 2
-    print(table, end="")
-    return 0
+
+    def work() -> None:
+        print(run(args), end="")
+
+    return run_tool("prob3d-eval-table", work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)

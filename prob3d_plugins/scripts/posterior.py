@@ -1,13 +1,13 @@
-"""``prob3d-posterior CONFIG --prior CKPT --scene HELDOUT --observe SPEC [--observe SPEC ...] --num-samples N``:
+"""``prob3d-posterior --load-config CONFIG --prior CKPT --scene HELDOUT --observe SPEC [--observe SPEC ...] --num-samples N``:
 sample the posterior p(Z | y) of a held-out collection instance and render the samples at its evaluation views.
 
-``CONFIG`` is the ``config.yml`` of a ``triplane-latent`` run, ``--prior`` a ``prob3d-train-latent-prior`` weights
+``--load-config`` is the ``config.yml`` of a ``triplane-latent`` run, ``--prior`` a ``prob3d-train-latent-prior`` weights
 folder (``final``), ``--scene`` a held-out instance (``instance_00014`` or ``14``). Observation specs
 (:mod:`prob3d_plugins.posterior.observations`): ``views:k=3``, ``pixels:frac=0.01,views=2``, ``depth:n=200,views=2``,
 ``noisy:sigma=0.1,k=3``; each may set ``sigma=`` (the likelihood std; for ``noisy`` the noise level, with
 ``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.posterior.guidance`.
 
-Writes to ``--out``: ``sampleII_VIEW.png`` and ``sampleII_VIEW_depth.png`` (every sample), ``mean_VIEW.png``,
+Writes to ``--output-dir``: ``sampleII_VIEW.png`` and ``sampleII_VIEW_depth.png`` (every sample), ``mean_VIEW.png``,
 ``std_VIEW.png`` / ``.npy`` (per-pixel std over samples: the uncertainty map), ``truth_VIEW.png``,
 ``baseline_{map,nerf,prior}_VIEW.png``, ``observationK.png``, ``latents.pt`` and ``metrics.json`` (PSNR/SSIM of the
 mean and best-of-N, AUSE, NLL, Spearman, mean std, seconds per sample, the baselines' scores); ``--rerun`` adds
@@ -29,7 +29,7 @@ from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.guidance import GuidanceConfig
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write_outputs
-from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
+from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 TOOL = "prob3d-posterior"
 
@@ -38,7 +38,7 @@ TOOL = "prob3d-posterior"
 class Posterior:
     """Posterior sampling of a held-out instance."""
 
-    config: tyro.conf.Positional[Path]
+    load_config: Path
     """``config.yml`` of the trained triplane-latent run."""
     prior: Path
     """Latent prior weights (``prob3d-train-latent-prior`` ``final`` folder, or an older single-file prior)."""
@@ -80,10 +80,10 @@ class Posterior:
     """Adam steps of the single-scene NeRF baseline."""
     query_views: Optional[int] = None
     """Render only the first this many evaluation views (default all)."""
-    out: Path = Path("posterior")
+    output_dir: Path = Path("posterior")
     """Output folder."""
     overwrite: bool = False
-    """Replace the results of an earlier run in ``--out`` (without it an existing ``metrics.json`` is an error)."""
+    """Replace the results of an earlier run in ``--output-dir`` (without it an existing ``metrics.json`` is an error)."""
     collection: Optional[Path] = None
     """Collection folder (default: the one recorded in the run's config)."""
     rerun: bool = False
@@ -138,17 +138,19 @@ def run(args: Posterior) -> dict:
     specs = [parse_observation(s) for s in args.observe]
     if not specs:
         raise CLIError("give at least one --observe spec")
-    if (args.out / "metrics.json").exists() and not args.overwrite:
+    if (args.output_dir / "metrics.json").exists() and not args.overwrite:
         raise CLIError(
-            f"{args.out} holds an earlier posterior run; pass --overwrite to replace it or choose another --out"
+            f"{args.output_dir} holds an earlier posterior run; pass --overwrite to replace it or choose another "
+            "--output-dir"
         )
     if args.threads:
         torch.set_num_threads(args.threads)
-    ad = load_autodecoder(args.config, args.collection)
+    ad = load_autodecoder(check_load_config(args.load_config), args.collection)
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
     settings = posterior_settings(args)
     result = run_posterior(ad, prior, args.scene, specs, settings, args.query_views)
-    return write_outputs(result, args.out, args.out / "posterior.rrd" if args.rerun else None, args.std_vmax)
+    rrd = args.output_dir / "posterior.rrd" if args.rerun else None
+    return write_outputs(result, args.output_dir, rrd, args.std_vmax)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -162,7 +164,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         summary = {k: round(post[k], 4) for k in keys if k in post}
         summary.update({f"{b}_psnr": round(m["psnr_mean"], 3) for b, m in doc["baselines"].items()})
         print(json.dumps(summary))
-        print(f"wrote {args.out}")
+        print(f"wrote {args.output_dir}")
 
     return run_tool(TOOL, work)
 

@@ -1,6 +1,6 @@
 """``prob3d-process-two-videos``: two captures of one scene -> a ``nerfbusters-data`` dataset, with nothing but pip.
 
-Example: ``prob3d-process-two-videos garden.mp4 garden-eval.mp4 --out data/garden``.
+Example: ``prob3d-process-two-videos garden.mp4 garden-eval.mp4 --output-dir data/garden``.
 
 1. **Frames** are decoded with the ffmpeg inside the PyAV wheel (no system ffmpeg): ``--num-frames-target`` from
    the training video and ``--eval-num-frames-target`` (default: half) from the evaluation video, the counts of
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -49,6 +48,7 @@ import tyro
 from PIL import Image
 
 from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError, video_index
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 MANIFEST = "prob3d_two_videos.json"
 """What this command wrote (videos, frame picks, registration counts, stage times), inside the output folder."""
@@ -64,7 +64,7 @@ class ProcessTwoVideosArgs:
     """The capture to train on (becomes ``frame_XXXXX``)."""
     eval_video: tyro.conf.Positional[Path]
     """The second, different capture to evaluate on (becomes ``frame_1_XXXXX``)."""
-    out: Path = Path("two_videos")
+    output_dir: Path = Path("two_videos")
     """Output dataset folder."""
     num_frames_target: int = 300
     """Frames to take from the training video (the public Nerfbusters layout's 300)."""
@@ -355,7 +355,7 @@ def write_transforms(reconstruction, root: Path, work: Path) -> int:
 
 def run(args: ProcessTwoVideosArgs) -> dict:
     """Extract, name, estimate poses and write the dataset; returns the manifest."""
-    out = args.out
+    out = args.output_dir
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
         raise TwoVideoDataError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
     if args.mapping_attempts < 1:
@@ -440,27 +440,26 @@ def run(args: ProcessTwoVideosArgs) -> dict:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, process, and return the exit status (2 on bad input or a failed reconstruction)."""
     args = tyro.cli(ProcessTwoVideosArgs, args=argv, prog="prob3d-process-two-videos", description=__doc__)
-    try:
+
+    def work() -> None:
         manifest = run(args)
-    except TwoVideoDataError as err:
-        print(f"prob3d-process-two-videos: error: {err}", file=sys.stderr)
-        return 2
-    counts = [len(v["frames"]) for v in manifest["videos"].values()]
-    print(f"wrote {counts[0]} training and {counts[1]} evaluation frames to {args.out / 'images'}")
-    poses = manifest["poses"]
-    if poses is None:
-        print(
-            "poses were not estimated (--poses none); rerun with --overwrite and --poses pycolmap for transforms.json"
-        )
-    else:
-        reg = poses["registered"]
-        print(
-            f"registered {reg[0]}/{counts[0]} training and {reg[1]}/{counts[1]} evaluation frames in one "
-            f"reconstruction ({poses['tool']}, {poses['matching']} matching); wrote {args.out / 'transforms.json'}"
-        )
-    return 0
+        counts = [len(v["frames"]) for v in manifest["videos"].values()]
+        print(f"wrote {counts[0]} training and {counts[1]} evaluation frames to {args.output_dir / 'images'}")
+        poses = manifest["poses"]
+        if poses is None:
+            print(
+                "poses were not estimated (--poses none); rerun with --overwrite and --poses pycolmap for "
+                "transforms.json"
+            )
+        else:
+            reg = poses["registered"]
+            print(
+                f"registered {reg[0]}/{counts[0]} training and {reg[1]}/{counts[1]} evaluation frames in one "
+                f"reconstruction ({poses['tool']}, {poses['matching']} matching); wrote "
+                f"{args.output_dir / 'transforms.json'}"
+            )
+
+    return run_tool("prob3d-process-two-videos", work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)

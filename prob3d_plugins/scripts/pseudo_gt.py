@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,8 @@ import tyro
 
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST, TwoVideoDataError
+from prob3d_plugins.progress import progress_bar
+from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
 
 
 @dataclass
@@ -62,6 +63,8 @@ class PseudoGTArgs:
     """``auto``: keep the exact GT of a toy scene (write nothing); ``pseudo``: make pseudo-GT even so."""
     overwrite: bool = False
     """Replace an existing ``pseudo_gt`` folder."""
+    progress: bool = True
+    """Show a progress bar of the rendered frames (``--no-progress`` for logs)."""
 
 
 PAPER_TRAIN_ARGS = ("--pipeline.model.predict-normals", "True", "--pipeline.model.camera-optimizer.mode", "off")
@@ -129,8 +132,9 @@ def train_pseudo_gt_model(args: PseudoGTArgs, output_dir: Path) -> Path:
 
 
 @torch.no_grad()
-def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool) -> dict:
-    """Render depth/normals (+ visibility of evaluation frames) of a both-videos run into ``out``."""
+def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool, progress: bool = True) -> dict:
+    """Render depth/normals (+ visibility of evaluation frames) of a both-videos run into ``out`` (``progress``: show
+    a progress bar)."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     from prob3d_plugins.evaluation.protocol import camera_rays, is_z_depth_model, model_geometry
@@ -158,11 +162,13 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
         jobs.append((dm.train_dataset, False))
     pipeline.eval()
     frames: list[str] = []
+    todo = []
     for dataset, is_eval in jobs:
         mask = dataset.metadata.get("training_video_mask", [True] * len(dataset))
-        for i in range(len(dataset)):
-            if not is_eval and not mask[i]:
-                continue
+        todo += [(dataset, is_eval, i) for i in range(len(dataset)) if is_eval or mask[i]]
+    with progress_bar(progress) as bar:
+        task = bar.add_task("pseudo-GT frames", total=len(todo))
+        for dataset, is_eval, i in todo:
             origins, directions, norm = camera_rays(dataset.cameras, i)
             camera = dataset.cameras[i : i + 1].to(pipeline.device)
             outputs = pipeline.model.get_outputs_for_camera(camera=camera)
@@ -177,7 +183,7 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
                 counts = torch.where(torch.isfinite(depth[..., 0]), counts, torch.zeros_like(counts))
                 np.save(out / "visibility" / f"{stem}.npy", counts.clamp(max=65535).numpy().astype(np.uint16))
             frames.append(stem)
-            print(f"  {stem}")
+            bar.advance(task)
     manifest = {
         "model": config.method_name,
         "config": str(config_path),
@@ -207,11 +213,10 @@ def run(args: PseudoGTArgs) -> Optional[Path]:
     config = args.load_config
     if config is None:
         config = train_pseudo_gt_model(args, args.data / "pseudo_gt_model")
-    if not config.exists():
-        raise TwoVideoDataError(f"{config}: not found")
+    check_load_config(config)
     tmp = Path(tempfile.mkdtemp(prefix=".pseudo_gt_", dir=args.data))
     try:
-        render_pseudo_gt(config, tmp, args.include_training_frames)
+        render_pseudo_gt(config, tmp, args.include_training_frames, args.progress)
         if target.exists():
             shutil.rmtree(target)
         tmp.rename(target)
@@ -224,16 +229,13 @@ def run(args: PseudoGTArgs) -> Optional[Path]:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, run, and return the exit status (2 on bad input)."""
     args = tyro.cli(PseudoGTArgs, args=argv, prog="prob3d-pseudo-gt", description=__doc__)
-    try:
+
+    def work() -> None:
         target = run(args)
-    except TwoVideoDataError as err:
-        print(f"prob3d-pseudo-gt: error: {err}", file=sys.stderr)
-        return 2
-    if target is not None:
-        print(f"wrote pseudo-ground truth to {target}")
-    return 0
+        if target is not None:
+            print(f"wrote pseudo-ground truth to {target}")
+
+    return run_tool("prob3d-pseudo-gt", work, bad_input=(subprocess.CalledProcessError,))
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)

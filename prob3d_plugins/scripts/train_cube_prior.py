@@ -1,6 +1,6 @@
 """``prob3d-train-cube-prior``: train the Nerfbusters local 3D diffusion prior on occupancy cubes cut from meshes.
 
-Training: ``prob3d-train-cube-prior --out runs/prior --steps 20000 --batch-size 32`` writes into ``--out``:
+Training: ``prob3d-train-cube-prior --output-dir runs/prior --steps 20000 --batch-size 32`` writes into ``--output-dir``:
 ``run.json`` (marks the folder as a run of this tool; arguments, step, latest validation metrics),
 ``latest.pt`` (model, optimizer and step; every ``--checkpoint-every`` steps, written atomically), ``final.pt``
 (weights only, at the end) and TensorBoard logs in ``tb/`` (loss, validation IoU/F1, sample slices).
@@ -8,7 +8,7 @@ Training: ``prob3d-train-cube-prior --out runs/prior --steps 20000 --batch-size 
 value, predicts x0 in one step, thresholds at 0 and compares with the clean cubes (voxel IoU and F1; the same
 scores of the thresholded noisy input are logged as ``*_input`` for reference).
 
-Sampling: ``prob3d-train-cube-prior --out samples --sample 8 --checkpoint runs/prior/final.pt`` writes
+Sampling: ``prob3d-train-cube-prior --output-dir samples --sample 8 --checkpoint runs/prior/final.pt`` writes
 ``samples.png`` (one row of z-slices per sample) and ``sample_XXX.ply`` (marching cubes at 0).
 
 Several processes: launch with ``torchrun --nproc-per-node K`` (any ``WORLD_SIZE > 1``): DistributedDataParallel
@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 import shutil
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ import torch
 import tyro
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from prob3d_plugins.diffusion.cube_data import CubeDataConfig, CubeDataError, CubeStream, evaluation_cubes
+from prob3d_plugins.diffusion.cube_data import CubeDataConfig, CubeStream, evaluation_cubes
 from prob3d_plugins.diffusion.cube_data import occupancy_slices as _slices
 from prob3d_plugins.diffusion.cube_prior import (
     CheckpointError,
@@ -45,7 +44,7 @@ from prob3d_plugins.diffusion.cube_prior import (
     read_weights,
 )
 from prob3d_plugins.files import save_png
-from prob3d_plugins.scripts.cli import CLIError
+from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
 
 TOOL = "prob3d-train-cube-prior"
 RUN_FILE = "run.json"
@@ -58,7 +57,7 @@ TB_DIR = "tb"
 class TrainCubePrior:
     """Train (or, with ``--sample N``, sample from) the cube diffusion prior."""
 
-    out: Path
+    output_dir: Path
     """Run folder (training) or output folder (sampling)."""
     steps: int = 20000
     """Total optimiser steps (a resumed run continues up to this)."""
@@ -74,9 +73,9 @@ class TrainCubePrior:
     max_minutes: Optional[float] = None
     """Also stop (validate, checkpoint, write ``final.pt``) after this much training time in this invocation."""
     resume: bool = False
-    """Continue the run in ``--out`` from its ``latest.pt``."""
+    """Continue the run in ``--output-dir`` from its ``latest.pt``."""
     overwrite: bool = False
-    """Start over in an ``--out`` that holds a previous run (its checkpoints and logs are deleted) or other files."""
+    """Start over in an ``--output-dir`` that holds a previous run (its checkpoints and logs are deleted) or other files."""
     checkpoint_every: int = 500
     """Write ``latest.pt`` every this many steps (and at the end)."""
     eval_every: int = 500
@@ -102,7 +101,7 @@ class TrainCubePrior:
     sample: int = 0
     """Sampling mode: write this many unconditional samples instead of training."""
     checkpoint: Optional[Path] = None
-    """Sampling mode: weights file (default: ``final.pt``, else ``latest.pt``, in ``--out``)."""
+    """Sampling mode: weights file (default: ``final.pt``, else ``latest.pt``, in ``--output-dir``)."""
     sample_steps: int = 50
     """Sampling mode: reverse-diffusion steps."""
     sampler: Literal["ddim", "ddpm"] = "ddim"
@@ -191,17 +190,17 @@ def _read_run(out: Path) -> Optional[dict]:
 
 
 def prepare_out(args: TrainCubePrior) -> Optional[dict]:
-    """Check ``--out``; returns the previous run record when resuming, else None (a fresh start)."""
-    out = args.out
+    """Check ``--output-dir``; returns the previous run record when resuming, else None (a fresh start)."""
+    out = args.output_dir
     if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} exists and is not a folder")
+        raise CLIError(f"--output-dir {out} exists and is not a folder")
     if not out.exists() or not any(out.iterdir()):
         return None
     run = _read_run(out)
     if run is None:
         if args.overwrite:
             return None
-        raise CLIError(f"{out} is not empty and holds no {TOOL} run; choose another --out (or --overwrite)")
+        raise CLIError(f"{out} is not empty and holds no {TOOL} run; choose another --output-dir (or --overwrite)")
     if args.resume:
         if run.get("model") != args.model:
             raise CLIError(f"{out} holds a --model {run.get('model')} run; resume it with --model {run.get('model')}")
@@ -286,9 +285,9 @@ def train(args: TrainCubePrior) -> dict:
     optimizer = torch.optim.Adam(prior.parameters(), lr=args.lr)
     step, seconds = 0, 0.0
     if previous is not None:
-        state = read_weights(args.out / LATEST)
+        state = read_weights(args.output_dir / LATEST)
         if state["config"] != config_to_dict(prior.config):
-            raise CheckpointError(f"{args.out / LATEST} was written for another model configuration")
+            raise CheckpointError(f"{args.output_dir / LATEST} was written for another model configuration")
         prior.load_state_dict(state["state_dict"])
         optimizer.load_state_dict(state["optimizer"])
         for group in optimizer.param_groups:
@@ -309,17 +308,17 @@ def train(args: TrainCubePrior) -> dict:
     record = {}
     if rank == 0:
         if args.resume and previous is None:
-            print(f"nothing to resume in {args.out}; starting a new run")
-        args.out.mkdir(parents=True, exist_ok=True)
-        if previous is None and _read_run(args.out) is not None:
-            _clear_run(args.out)
+            print(f"nothing to resume in {args.output_dir}; starting a new run")
+        args.output_dir.mkdir(parents=True, exist_ok=True)
+        if previous is None and _read_run(args.output_dir) is not None:
+            _clear_run(args.output_dir)
         record = dict(previous or {})
         record.update(
             tool=TOOL, model=args.model, seed=args.seed, batch_size=args.batch_size, world_size=world, lr=args.lr
         )
         record.update(mesh_dir=str(args.mesh_dir) if args.mesh_dir else None, step=step, train_seconds=seconds)
-        _write_run(args.out, record)
-        writer = SummaryWriter(str(args.out / TB_DIR))
+        _write_run(args.output_dir, record)
+        writer = SummaryWriter(str(args.output_dir / TB_DIR))
     eval_set = evaluation_cubes(args.eval_cubes, args.eval_seed, data_config) if rank == 0 else None
     del source
 
@@ -382,9 +381,9 @@ def train(args: TrainCubePrior) -> dict:
                 metrics["train_cubes_per_second"] = (step - start_step) * args.batch_size * world / max(busy, 1e-9)
             if step % args.checkpoint_every == 0 or last:
                 meta = {"step": step, "train_seconds": elapsed, "metrics": metrics}
-                atomic_save({**prior.weights(meta), "optimizer": optimizer.state_dict()}, args.out / LATEST)
+                atomic_save({**prior.weights(meta), "optimizer": optimizer.state_dict()}, args.output_dir / LATEST)
                 record.update(step=step, train_seconds=elapsed, metrics=metrics)
-                _write_run(args.out, record)
+                _write_run(args.output_dir, record)
             if last:
                 break
 
@@ -392,13 +391,13 @@ def train(args: TrainCubePrior) -> dict:
     if rank == 0:
         meta = {"step": step, "train_seconds": elapsed, "metrics": metrics, "model": args.model, "seed": args.seed}
         meta.update(batch_size=args.batch_size, world_size=world, lr=args.lr)
-        prior.save(args.out / FINAL, meta)
+        prior.save(args.output_dir / FINAL, meta)
         record.update(step=step, train_seconds=elapsed, metrics=metrics)
-        _write_run(args.out, record)
+        _write_run(args.output_dir, record)
         writer.close()
     if args.write_state_hash:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"state_hash_rank{rank}.txt").write_text(state_hash(prior) + "\n")
+        args.output_dir.mkdir(parents=True, exist_ok=True)
+        (args.output_dir / f"state_hash_rank{rank}.txt").write_text(state_hash(prior) + "\n")
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
@@ -431,23 +430,23 @@ def sample(args: TrainCubePrior) -> list[Path]:
     """Write ``args.sample`` samples as slice images and meshes; returns the written paths."""
     path = args.checkpoint
     if path is None:
-        path = next((args.out / name for name in (FINAL, LATEST) if (args.out / name).is_file()), None)
+        path = next((args.output_dir / name for name in (FINAL, LATEST) if (args.output_dir / name).is_file()), None)
         if path is None:
-            raise CLIError(f"no --checkpoint given and no {FINAL} or {LATEST} in {args.out}")
+            raise CLIError(f"no --checkpoint given and no {FINAL} or {LATEST} in {args.output_dir}")
     device = _device(args, 0)
     prior = CubePrior.load(path, map_location=device)
-    if args.out.exists() and not args.out.is_dir():
-        raise CLIError(f"--out {args.out} exists and is not a folder")
-    args.out.mkdir(parents=True, exist_ok=True)
+    if args.output_dir.exists() and not args.output_dir.is_dir():
+        raise CLIError(f"--out {args.output_dir} exists and is not a folder")
+    args.output_dir.mkdir(parents=True, exist_ok=True)
     scale = torch.full((args.sample,), args.sample_scale) if prior.config.unet.condition_on_scale else None
     gen = torch.Generator().manual_seed(args.seed)
     samples = prior.sample(args.sample, steps=args.sample_steps, method=args.sampler, scale=scale, generator=gen).cpu()
-    written = [args.out / "samples.png"]
+    written = [args.output_dir / "samples.png"]
     save_png(written[0], _slices(samples), upscale=4)
     for i, cube in enumerate(samples[:, 0].numpy()):
         mesh = cube_mesh(cube)
         if mesh is not None:
-            written.append(args.out / f"sample_{i:03d}.ply")
+            written.append(args.output_dir / f"sample_{i:03d}.ply")
             mesh.export(written[-1])
     return written
 
@@ -455,25 +454,23 @@ def sample(args: TrainCubePrior) -> list[Path]:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, train or sample, and return the exit status (2 on bad input)."""
     args = tyro.cli(TrainCubePrior, args=argv, prog=TOOL, description=__doc__)
-    try:
+
+    def work() -> None:
         if args.sample > 0:
             paths = sample(args)
             meshes = sum(p.suffix == ".ply" for p in paths)
-            print(f"wrote {paths[0]} and {meshes} meshes ({args.sample - meshes} samples were empty) to {args.out}")
+            empty = args.sample - meshes
+            print(f"wrote {paths[0]} and {meshes} meshes ({empty} samples were empty) to {args.output_dir}")
         else:
             record = train(args)
             if record:
                 scores = ", ".join(f"{k} {v:.3f}" for k, v in sorted(record.get("metrics", {}).items()))
-                print(f"{args.out}: step {record['step']} in {record['train_seconds']:.0f} s; {scores}")
-    except (CLIError, CubeDataError, CheckpointError) as err:
-        print(f"{TOOL}: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+                print(f"{args.output_dir}: step {record['step']} in {record['train_seconds']:.0f} s; {scores}")
+
+    return run_tool(TOOL, work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":

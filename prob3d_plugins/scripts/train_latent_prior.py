@@ -1,12 +1,13 @@
-"""``prob3d-train-latent-prior CONFIG``: train the DDPM prior p(Z) on the latents of a trained ``triplane-latent`` run.
+"""``prob3d-train-latent-prior --load-config CONFIG``: train the DDPM prior p(Z) on the latents of a trained ``triplane-latent`` run.
 
-``prob3d-train-latent-prior outputs/.../config.yml --out runs/prior --steps 3000`` writes into ``--out``:
+``prob3d-train-latent-prior --load-config outputs/.../config.yml --output-dir runs/prior --steps 3000`` writes into
+``--output-dir``:
 ``run.json`` (arguments, step, loss), ``latest.pt`` (model + optimizer + step, every ``--checkpoint-every`` steps,
 atomically), ``final/`` (the trained prior in diffusers' format: ``unet/`` + ``scheduler/`` +
 ``prob3d_latent_prior.json``), ``samples.png`` (``--num-samples`` unconditional samples rendered by the auto-decoder at ``--num-views`` cameras of the collection: one row per sample) and ``samples.pt`` (their latents).
 ``--resume`` continues from ``latest.pt``. The prior's latent shape and per-channel normalisation come from the run.
 
-Several processes: ``torchrun --nproc-per-node K -m prob3d_plugins.scripts.train_latent_prior CONFIG ...``
+Several processes: ``torchrun --nproc-per-node K -m prob3d_plugins.scripts.train_latent_prior --load-config CONFIG ...``
 (``WORLD_SIZE > 1``): DistributedDataParallel (NCCL on CUDA, Gloo on CPU); each rank draws its own batch of latents
 seeded from ``(seed, rank, step)``; rank 0 alone writes files. The batch size is per process.
 """
@@ -37,7 +38,7 @@ from prob3d_plugins.diffusion.latent_prior import (
 from prob3d_plugins.files import CheckpointError, atomic_save, save_png
 from prob3d_plugins.models.triplane_latent import render_latent
 from prob3d_plugins.posterior.autodecoder import AutoDecoder, load_autodecoder
-from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
+from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 TOOL = "prob3d-train-latent-prior"
 LATEST, FINAL, RUN_FILE = "latest.pt", "final", "run.json"
@@ -47,9 +48,9 @@ LATEST, FINAL, RUN_FILE = "latest.pt", "final", "run.json"
 class TrainLatentPrior:
     """Train the latent diffusion prior on the latents of a triplane-latent run."""
 
-    config: tyro.conf.Positional[Path]
+    load_config: Path
     """``config.yml`` of the trained triplane-latent run."""
-    out: Path = Path("runs/latent_prior")
+    output_dir: Path = Path("runs/latent_prior")
     """Output folder."""
     steps: int = 3000
     """Optimiser steps (a resumed run continues up to this)."""
@@ -64,9 +65,9 @@ class TrainLatentPrior:
     collection: Optional[Path] = None
     """Collection folder (default: the one recorded in the run's config)."""
     resume: bool = False
-    """Continue from ``--out``/latest.pt."""
+    """Continue from ``--output-dir``/latest.pt."""
     overwrite: bool = False
-    """Start over in an ``--out`` that holds files."""
+    """Start over in an ``--output-dir`` that holds files."""
     checkpoint_every: int = 500
     """Write ``latest.pt`` every this many steps (and at the end)."""
     num_samples: int = 4
@@ -112,9 +113,9 @@ def _check(args: TrainLatentPrior) -> None:
 
 def _prepare_out(args: TrainLatentPrior) -> bool:
     """True when resuming."""
-    out = args.out
+    out = args.output_dir
     if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} exists and is not a folder")
+        raise CLIError(f"--output-dir {out} exists and is not a folder")
     if not out.exists() or not any(out.iterdir()):
         return False
     if args.resume and (out / LATEST).is_file():
@@ -153,8 +154,8 @@ def train(args: TrainLatentPrior) -> dict:
     device = torch.device(args.device or (f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"))
     if args.threads:
         torch.set_num_threads(args.threads)
-    ad = load_autodecoder(args.config, args.collection)
-    resuming = _prepare_out(args) if rank == 0 else (args.resume and (args.out / LATEST).is_file())
+    ad = load_autodecoder(check_load_config(args.load_config), args.collection)
+    resuming = _prepare_out(args) if rank == 0 else (args.resume and (args.output_dir / LATEST).is_file())
     if world > 1:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     latents = ad.latents.to(device)
@@ -166,9 +167,9 @@ def train(args: TrainLatentPrior) -> dict:
     optimizer = torch.optim.Adam(prior.parameters(), lr=args.lr)
     step = 0
     if resuming:
-        state = read_weights(args.out / LATEST)
+        state = read_weights(args.output_dir / LATEST)
         if state["config"] != config_to_dict(config):
-            raise CheckpointError(f"{args.out / LATEST} was written for another prior or other latents")
+            raise CheckpointError(f"{args.output_dir / LATEST} was written for another prior or other latents")
         prior.load_state_dict(state["state_dict"])
         optimizer.load_state_dict(state["optimizer"])
         step = int(state["meta"]["step"])
@@ -179,7 +180,7 @@ def train(args: TrainLatentPrior) -> dict:
         net = DistributedDataParallel(prior, device_ids=[device.index] if device.type == "cuda" else None)
     record = {
         "tool": TOOL,
-        "config": str(args.config),
+        "config": str(args.load_config),
         "model": args.model,
         "latent_shape": list(shape),
         "num_latents": len(latents),
@@ -188,7 +189,7 @@ def train(args: TrainLatentPrior) -> dict:
         "lr": args.lr,
     }
     if rank == 0:
-        args.out.mkdir(parents=True, exist_ok=True)
+        args.output_dir.mkdir(parents=True, exist_ok=True)
     loss_value = float("nan")
     with Progress(
         TextColumn("[bold]prior"),
@@ -212,20 +213,20 @@ def train(args: TrainLatentPrior) -> dict:
             bar.update(task, advance=1, description=f"loss {loss_value:.4f}")
             if rank == 0 and (step % args.checkpoint_every == 0 or step == args.steps):
                 meta = {"step": step, "loss": loss_value}
-                atomic_save({**prior.weights(meta), "optimizer": optimizer.state_dict()}, args.out / LATEST)
+                atomic_save({**prior.weights(meta), "optimizer": optimizer.state_dict()}, args.output_dir / LATEST)
     if rank == 0:
         record.update(step=step, loss=loss_value)
-        prior.save(args.out / FINAL, {"step": step, "loss": loss_value, "autodecoder": str(args.config)})
+        prior.save(args.output_dir / FINAL, {"step": step, "loss": loss_value, "autodecoder": str(args.load_config)})
         if args.num_samples:
             prior.eval()
             gen = torch.Generator().manual_seed(args.seed)
             samples = prior.sample(args.num_samples, steps=args.sample_steps, generator=gen).cpu()
-            torch.save(samples, args.out / "samples.pt")
-            save_png(args.out / "samples.png", render_samples(ad, samples, args.num_views))
-        (args.out / RUN_FILE).write_text(json.dumps(record, indent=2))
+            torch.save(samples, args.output_dir / "samples.pt")
+            save_png(args.output_dir / "samples.png", render_samples(ad, samples, args.num_views))
+        (args.output_dir / RUN_FILE).write_text(json.dumps(record, indent=2))
     if args.write_state_hash:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"state_hash_rank{rank}.txt").write_text(state_hash(prior) + "\n")
+        args.output_dir.mkdir(parents=True, exist_ok=True)
+        (args.output_dir / f"state_hash_rank{rank}.txt").write_text(state_hash(prior) + "\n")
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
@@ -240,7 +241,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         record = train(args)
         if record:
             print(
-                f"{args.out}: step {record['step']}, loss {record['loss']:.4f} on {record['num_latents']} latents "
+                f"{args.output_dir}: step {record['step']}, loss {record['loss']:.4f} on {record['num_latents']} latents "
                 f"of shape {tuple(record['latent_shape'])}"
             )
 

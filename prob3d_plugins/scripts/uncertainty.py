@@ -10,7 +10,6 @@ disentangled-nerf(-small). See :mod:`prob3d_plugins.uncertainty`.
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,9 @@ from typing import Literal, Optional, Sequence, Tuple
 import numpy as np
 import tyro
 
+from prob3d_plugins.files import save_png
+from prob3d_plugins.progress import track
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 from prob3d_plugins.uncertainty.methods import UnsupportedRunError
 
 
@@ -58,6 +60,8 @@ class RenderArgs:
     """Camera indices (default: all)."""
     chunk: int = 1024
     """Rays per forward/backward chunk."""
+    progress: bool = True
+    """Show a progress bar of the rendered cameras (``--no-progress`` for logs)."""
 
 
 def fit(args: FitArgs) -> dict:
@@ -90,15 +94,13 @@ def fit(args: FitArgs) -> dict:
 
 
 def _png(path: Path, image: np.ndarray, vmax: Optional[float] = None) -> None:
+    """``image`` through matplotlib's inferno colour map on ``[0, vmax]`` (default: its maximum), as PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
-    from PIL import Image
-
     v = image.astype(np.float64)
     top = float(np.nanmax(v)) if vmax is None else vmax
-    rgb = matplotlib.colormaps["inferno"](np.clip(v / max(top, 1e-12), 0, 1))[..., :3]
-    Image.fromarray((rgb * 255).round().astype(np.uint8)).save(path)
+    save_png(path, matplotlib.colormaps["inferno"](np.clip(v / max(top, 1e-12), 0, 1))[..., :3])
 
 
 def render(args: RenderArgs) -> list[Path]:
@@ -119,7 +121,8 @@ def render(args: RenderArgs) -> list[Path]:
         raise UnsupportedRunError(f"--indices must index the {len(dataset)} {args.split} cameras")
     args.output_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for i in indices:
+    seconds = 0.0
+    for i in track(indices, f"uncertainty ({args.split} cameras)", enabled=args.progress):
         out = render_uncertainty(model, dataset.cameras[i : i + 1].to(model.device), posterior, chunk=args.chunk)
         arrays = {k: v.numpy() for k, v in out.items()}
         path = args.output_dir / f"{args.split}_{i:04d}.npz"
@@ -127,19 +130,18 @@ def render(args: RenderArgs) -> list[Path]:
         _png(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0])
         _png(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1))
         written.append(path)
-        print(f"{path}: {float(out['seconds']):.1f} s")
+        seconds += float(out["seconds"])
+    print(f"wrote {len(written)} cameras to {args.output_dir} ({seconds / max(len(written), 1):.1f} s per camera)")
     return written
 
 
 def _run(fn, args, prog: str) -> int:
-    try:
+    def work() -> None:
         result = fn(args)
-    except (UnsupportedRunError, FileExistsError) as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
-        return 2
-    if isinstance(result, dict):
-        print(", ".join(f"{k} {v:.4g}" for k, v in result.items()))
-    return 0
+        if isinstance(result, dict):
+            print(", ".join(f"{k} {v:.4g}" for k, v in result.items()))
+
+    return run_tool(prog, work, bad_input=(FileExistsError,))
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -154,14 +156,8 @@ def main_render(argv: Optional[Sequence[str]] = None) -> int:
     return _run(render, args, "prob3d-uncertainty-render")
 
 
-def entrypoint() -> None:
-    """Console-script entry point of ``prob3d-uncertainty``."""
-    sys.exit(main())
-
-
-def entrypoint_render() -> None:
-    """Console-script entry point of ``prob3d-uncertainty-render``."""
-    sys.exit(main_render())
+entrypoint = entrypoint_for(main)
+entrypoint_render = entrypoint_for(main_render)
 
 
 if __name__ == "__main__":

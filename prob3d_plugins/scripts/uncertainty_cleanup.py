@@ -8,13 +8,13 @@ Evaluate it with ``ns-eval --load-config .../cleaned/config.yml``. See :mod:`pro
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
 import tyro
 
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 from prob3d_plugins.uncertainty.methods import UnsupportedRunError
 
 
@@ -58,17 +58,14 @@ def clean(args: CleanArgs) -> Path:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, clean, and return the exit status (2 on bad input)."""
     args = tyro.cli(CleanArgs, args=argv, prog="prob3d-uncertainty-clean", description=__doc__)
-    try:
+
+    def work() -> None:
         clean(args)
-    except (UnsupportedRunError, FileExistsError) as err:
-        print(f"prob3d-uncertainty-clean: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+
+    return run_tool("prob3d-uncertainty-clean", work, bad_input=(FileExistsError,))
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":

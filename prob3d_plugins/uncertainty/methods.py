@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from prob3d_plugins.errors import Prob3dError
+
 SUPPORTED_METHODS = (
     "nerfacto",
     "kplanes",
@@ -18,7 +20,7 @@ SUPPORTED_METHODS = (
 ``model.field`` (plus ``model.bg_field`` for the disentangled model) on per-ray samples."""
 
 
-class UnsupportedRunError(ValueError):
+class UnsupportedRunError(Prob3dError, ValueError):
     """A run the uncertainty commands cannot handle; the message is printed as a one-line error."""
 
 
