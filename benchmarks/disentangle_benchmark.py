@@ -262,7 +262,7 @@ def run_evaluate(cfg: Evaluate) -> str:
     scene = cfg.scene.resolve() if cfg.scene is not None else out / "scene"
     if cfg.scene is None:
         _sh(
-            ["prob3d-make-scene", "object-removal", "--out", str(scene), "--resolution", str(cfg.resolution)]
+            ["prob3d-make-scene", "object-removal", "--output-dir", str(scene), "--resolution", str(cfg.resolution)]
             + ["--num-train", str(cfg.num_train), "--num-eval", str(cfg.num_eval), "--no-progress"]
         )
     runs = out / "runs"
@@ -356,7 +356,9 @@ def run_cost(cfg: Cost) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="dn_cost_"))
     scene = tmp / "scene"
-    make_scene(["object-removal", "--out", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"])
+    make_scene(
+        ["object-removal", "--output-dir", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"]
+    )
     result: dict = {"rays": cfg.rays, "seconds_per_iteration": {}}
     settings = []
     for ft in cfg.field_types:
@@ -409,8 +411,8 @@ def run_render_time(cfg: RenderTime) -> dict:
         task = name.split(" ")[0]
         folder = cfg.out / name.replace(" ", "_").replace("(", "").replace(")", "")
         _sh(
-            ["prob3d-manipulate", str(cfg.config), task, *extra, "--max-frames", str(cfg.frames)]
-            + ["--output", str(folder), "--overwrite", "--no-progress"]
+            ["prob3d-manipulate", task, "--load-config", str(cfg.config), *extra, "--max-frames", str(cfg.frames)]
+            + ["--output-dir", str(folder), "--overwrite", "--no-progress"]
         )
         rep = json.loads((folder / "manipulation.json").read_text())
         out[name] = {"seconds_per_frame": rep["seconds_per_frame"], "optimise_seconds": rep["optimise_seconds"]}

@@ -89,7 +89,7 @@ def _scene(work: Path, resolution: int) -> Path:
 
     out = work / f"static_{resolution}"
     if not out.exists():
-        args = ["static", "--out", str(out), "--resolution", str(resolution), "--no-progress"]
+        args = ["static", "--output-dir", str(out), "--resolution", str(resolution), "--no-progress"]
         if make_scene(args) != 0:
             raise RuntimeError("prob3d-make-scene static failed")
     return out
@@ -229,7 +229,7 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     from prob3d_plugins.scripts.train_latent_prior import main as train_prior
 
     data = work / "collection"
-    args = ["collection", "--out", str(data), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4"]
+    args = ["collection", "--output-dir", str(data), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4"]
     if make_scene([*args, "--num-eval", "1", "--resolution", "64", "--no-progress"]) != 0:
         raise RuntimeError("prob3d-make-scene collection failed")
     config = _method("triplane-latent-small")
@@ -250,11 +250,34 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     prior_dir = work / "latent_prior"
     fast = ["--model", "tiny", "--batch-size", "4", "--num-views", "1", "--sample-steps", "3", "--no-progress"]
     steps = "10" if opts.quick else "200"
-    if train_prior([str(cfg), "--out", str(prior_dir), "--steps", steps, "--num-samples", "0", *fast]) != 0:
+    if (
+        train_prior(
+            ["--load-config", str(cfg), "--output-dir", str(prior_dir), "--steps", steps, "--num-samples", "0", *fast]
+        )
+        != 0
+    ):
         raise RuntimeError("prob3d-train-latent-prior failed")
     out = work / "posterior"
-    argv = [str(cfg), "--prior", str(prior_dir / "final"), "--scene", "instance_00002", "--observe", "views:k=1"]
-    argv += ["--num-samples", "1", "--steps", str(opts.posterior_steps), "--out", str(out), "--baselines", "prior"]
+    argv = [
+        "--load-config",
+        str(cfg),
+        "--prior",
+        str(prior_dir / "final"),
+        "--scene",
+        "instance_00002",
+        "--observe",
+        "views:k=1",
+    ]
+    argv += [
+        "--num-samples",
+        "1",
+        "--steps",
+        str(opts.posterior_steps),
+        "--output-dir",
+        str(out),
+        "--baselines",
+        "prior",
+    ]
     if posterior(argv) != 0:
         raise RuntimeError("prob3d-posterior failed")
     metrics = json.loads((out / "metrics.json").read_text())

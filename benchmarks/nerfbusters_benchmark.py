@@ -165,7 +165,16 @@ def run_reproduce(cfg: Reproduce) -> str:
     for mesh in cfg.meshes if not cfg.eval_only else ():
         scene, runs = out / mesh / "scene", out / mesh / "runs"
         _sh(
-            ["prob3d-make-scene", "static", "--out", str(scene), "--mesh", mesh, "--resolution", str(cfg.resolution)]
+            [
+                "prob3d-make-scene",
+                "static",
+                "--output-dir",
+                str(scene),
+                "--mesh",
+                mesh,
+                "--resolution",
+                str(cfg.resolution),
+            ]
             + ["--num-train", str(cfg.num_train), "--num-eval", str(cfg.num_eval), "--no-progress"]
         )
         base = runs / "toy" / "nerfacto" / "baseline"
@@ -210,7 +219,7 @@ def run_reproduce(cfg: Reproduce) -> str:
                     + ["--downscale-factor", str(cfg.downscale_factor)]
                 )
             specs.append(f"{name}={metrics}")
-    _sh(["prob3d-eval-table", *specs, "--out", str(out / "table")])
+    _sh(["prob3d-eval-table", *specs, "--output-path", str(out / "table.md")])
     return (out / "table.md").read_text()
 
 
@@ -228,7 +237,7 @@ def run_overhead(cfg: Overhead) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="nb_overhead_"))
     scene = tmp / "scene"
-    make_scene(["static", "--out", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"])
+    make_scene(["static", "--output-dir", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"])
     prior = DEFAULT_PRIOR if DEFAULT_PRIOR.is_file() else CubePrior(prior_preset("small")).save(tmp / "prior.pt")
     settings = {"base": dict(use_visibility_loss=False, cube_regulariser="none", num_cubes=0)}
     settings["+vis"] = dict(use_visibility_loss=True, cube_regulariser="none", num_cubes=0)

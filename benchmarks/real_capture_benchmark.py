@@ -261,7 +261,17 @@ def main(args: Args) -> None:
         mesh, seed = spec.split(":")
         scene = args.out / f"scene_{mesh}_{seed}"
         start = time.perf_counter()
-        argv = ["two-videos", "--out", str(scene), "--mesh", mesh, "--seed", seed, "--resolution", str(args.resolution)]
+        argv = [
+            "two-videos",
+            "--output-dir",
+            str(scene),
+            "--mesh",
+            mesh,
+            "--seed",
+            seed,
+            "--resolution",
+            str(args.resolution),
+        ]
         assert (
             make_scene([*argv, "--num-train", str(args.num_train), "--num-eval", str(args.num_eval), "--no-progress"])
             == 0
@@ -272,7 +282,7 @@ def main(args: Args) -> None:
             shutil.rmtree(data, ignore_errors=True)
             start = time.perf_counter()
             code = process(
-                [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--out", str(data), "--matching", mode]
+                [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--output-dir", str(data), "--matching", mode]
                 + ["--num-frames-target", str(args.num_train), "--eval-num-frames-target", str(args.num_eval)]
                 + ["--cross-video-stride", str(args.cross_video_stride), "--num-threads", str(args.threads)]
                 + ["--min-registered-fraction", "0"]

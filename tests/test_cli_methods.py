@@ -128,9 +128,9 @@ def scenes(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for kind in ("static", "dynamic"):
         out[kind] = root / kind
-        assert make_scene([kind, "--out", str(out[kind]), *small]) == 0
+        assert make_scene([kind, "--output-dir", str(out[kind]), *small]) == 0
     out["collection"] = root / "collection"
-    args = ["collection", "--out", str(out["collection"]), "--num-instances", "2", "--num-heldout", "1"]
+    args = ["collection", "--output-dir", str(out["collection"]), "--num-instances", "2", "--num-heldout", "1"]
     assert make_scene([*args, "--num-train", "3", "--num-eval", "1", "--resolution", "16", "--no-progress"]) == 0
     out["phototourism"] = _phototourism(out["static"], root / "phototourism")
     return out

@@ -327,25 +327,36 @@ def _run(args: list[str]) -> int:
 
 def test_cli_train_resume_and_sample(tmp_path, capsys):
     run = tmp_path / "run"
-    assert _run(["--out", str(run), "--steps", "3", "--checkpoint-every", "2", *FAST]) == 0
+    assert _run(["--output-dir", str(run), "--steps", "3", "--checkpoint-every", "2", *FAST]) == 0
     assert {"run.json", "latest.pt", "final.pt", "tb"} <= {p.name for p in run.iterdir()}
     assert read_weights(run / "latest.pt")["meta"]["step"] == 3
     assert "optimizer" not in torch.load(run / "final.pt", weights_only=True)
     # a second start into the same folder is refused unless resumed
-    assert _run(["--out", str(run), "--steps", "5", *FAST]) == 2
+    assert _run(["--output-dir", str(run), "--steps", "5", *FAST]) == 2
     assert "pass --resume" in capsys.readouterr().err
-    assert _run(["--out", str(run), "--steps", "5", "--resume", *FAST]) == 0
+    assert _run(["--output-dir", str(run), "--steps", "5", "--resume", *FAST]) == 0
     record = json.loads((run / "run.json").read_text())
     assert record["step"] == 5 and read_weights(run / "final.pt")["meta"]["step"] == 5
     assert {"iou_t50", "f1_t50", "iou_t200", "f1_t200"} <= set(record["metrics"])
     # resuming continues exactly: the weights equal those of an uninterrupted 5-step run
     straight = tmp_path / "straight"
-    assert _run(["--out", str(straight), "--steps", "5", *FAST]) == 0
+    assert _run(["--output-dir", str(straight), "--steps", "5", *FAST]) == 0
     assert cli.state_hash(CubePrior.load(straight / "final.pt")) == cli.state_hash(CubePrior.load(run / "final.pt"))
     # sampling
     samples = tmp_path / "samples"
     assert (
-        _run(["--out", str(samples), "--sample", "2", "--sample-steps", "2", "--checkpoint", str(run / "final.pt")])
+        _run(
+            [
+                "--output-dir",
+                str(samples),
+                "--sample",
+                "2",
+                "--sample-steps",
+                "2",
+                "--checkpoint",
+                str(run / "final.pt"),
+            ]
+        )
         == 0
     )
     assert (samples / "samples.png").stat().st_size > 0
@@ -355,18 +366,27 @@ def test_cli_train_resume_and_sample(tmp_path, capsys):
 
 def test_cli_one_line_errors(tmp_path, capsys):
     cases = [
-        (["--out", str(tmp_path / "a"), "--mesh-dir", str(tmp_path / "missing"), *FAST], "mesh folder not found"),
-        (["--out", str(tmp_path / "b"), "--mesh-dir", str(tmp_path), *FAST], "no meshes"),
-        (["--out", str(tmp_path / "c"), "--sample", "1", "--checkpoint", str(tmp_path / "nope.pt")], "not found"),
+        (
+            ["--output-dir", str(tmp_path / "a"), "--mesh-dir", str(tmp_path / "missing"), *FAST],
+            "mesh folder not found",
+        ),
+        (["--output-dir", str(tmp_path / "b"), "--mesh-dir", str(tmp_path), *FAST], "no meshes"),
+        (
+            ["--output-dir", str(tmp_path / "c"), "--sample", "1", "--checkpoint", str(tmp_path / "nope.pt")],
+            "not found",
+        ),
     ]
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     cases.append(
-        (["--out", str(tmp_path / "d"), "--sample", "1", "--checkpoint", str(tmp_path / "bad.pt")], "cannot read")
+        (
+            ["--output-dir", str(tmp_path / "d"), "--sample", "1", "--checkpoint", str(tmp_path / "bad.pt")],
+            "cannot read",
+        )
     )
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
-    cases.append((["--out", str(foreign), *FAST], "holds no prob3d-train-cube-prior run"))
+    cases.append((["--output-dir", str(foreign), *FAST], "holds no prob3d-train-cube-prior run"))
     for args, message in cases:
         assert _run(args) == 2, args
         err = capsys.readouterr().err.strip()
@@ -378,7 +398,15 @@ def test_cli_two_processes_with_gloo_end_with_identical_weights(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
-    cmd += ["-m", "prob3d_plugins.scripts.train_cube_prior", "--out", str(out), "--steps", "2", "--write-state-hash"]
+    cmd += [
+        "-m",
+        "prob3d_plugins.scripts.train_cube_prior",
+        "--output-dir",
+        str(out),
+        "--steps",
+        "2",
+        "--write-state-hash",
+    ]
     cmd += [*FAST, "--device", "cpu"]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]

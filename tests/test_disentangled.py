@@ -30,7 +30,15 @@ def _scene(root: Path, resolution: int = 24, num_train: int = 6, num_eval: int =
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
     scene = root / "scene"
-    argv = ["object-removal", "--out", str(scene), "--resolution", str(resolution), "--num-train", str(num_train)]
+    argv = [
+        "object-removal",
+        "--output-dir",
+        str(scene),
+        "--resolution",
+        str(resolution),
+        "--num-train",
+        str(num_train),
+    ]
     assert make_scene([*argv, "--num-eval", str(num_eval), "--no-progress"]) == 0
     return scene
 
@@ -360,7 +368,17 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
     }
     for task, extra in tasks.items():
         out = tmp_path / task
-        argv = [str(config), task, *extra, "--max-frames", "2", "--output", str(out), "--no-progress"]
+        argv = [
+            task,
+            "--load-config",
+            str(config),
+            *extra,
+            "--max-frames",
+            "2",
+            "--output-dir",
+            str(out),
+            "--no-progress",
+        ]
         assert main(argv) == 0, task
         assert sorted(p.name for p in (out / "rgb").iterdir()) == ["00000.png", "00001.png"]
         assert np.load(out / "depth" / "00000.npy").shape == (24, 24)
@@ -373,7 +391,8 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
         "camouflage": ["--steps", "2", "--rays", "64"],
     }.items():
         out = tmp_path / f"{task}_eval"
-        argv = [str(config), task, *extra, "--evaluate", "--max-frames", "2", "--output", str(out), "--no-progress"]
+        argv = [task, "--load-config", str(config), *extra, "--evaluate", "--max-frames", "2"]
+        argv += ["--output-dir", str(out), "--no-progress"]
         assert main(argv) == 0, task
         ev = json.loads((out / "manipulation.json").read_text())["evaluation"]
         assert ev["against"] == ("edited" if task == "transform" else "background")
@@ -381,13 +400,30 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
         assert all(f["region_pixels"] > 0 for f in ev["per_frame"])
     report = json.loads((tmp_path / "transform_eval" / "manipulation.json").read_text())
     assert report["composite"] == "occlusion" and report["edit_sampling"]
-    assert main([str(config), "transform", "--evaluate", "--output", str(tmp_path / "t2"), "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "transform",
+                "--load-config",
+                str(config),
+                "--evaluate",
+                "--output-dir",
+                str(tmp_path / "t2"),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "--scene-edit" in capsys.readouterr().err
-    assert main([str(config), "remove", "--output", str(tmp_path / "remove"), "--no-progress"]) == 2
+    assert (
+        main(["remove", "--load-config", str(config), "--output-dir", str(tmp_path / "remove"), "--no-progress"]) == 2
+    )
     assert "--overwrite" in capsys.readouterr().err
-    assert main([str(config), "explode"]) == 2
+    with pytest.raises(SystemExit) as exit_info:  # tyro: an unknown subcommand is a usage error
+        main(["explode", "--load-config", str(config)])
+    assert exit_info.value.code == 2
     monkeypatch.delenv("PROB3D_CLIP_WEIGHTS", raising=False)
-    assert main([str(config), "semantic", "--prompt", "x", "--output", str(tmp_path / "s2")]) == 2
+    assert main(["semantic", "--load-config", str(config), "--prompt", "x", "--output-dir", str(tmp_path / "s2")]) == 2
     assert "PROB3D_CLIP_WEIGHTS" in capsys.readouterr().err
 
 
@@ -474,7 +510,7 @@ def test_object_removal_scene_renders_the_edit_and_shadows(tmp_path):
         darker = (background - image).mean(axis=-1)[~old]
         assert (darker > 20).sum() > 3
     plain = tmp_path / "plain"
-    argv = ["object-removal", "--out", str(plain), "--resolution", "32", "--num-train", "3", "--num-eval", "1"]
+    argv = ["object-removal", "--output-dir", str(plain), "--resolution", "32", "--num-train", "3", "--num-eval", "1"]
     assert make_scene([*argv, "--no-shadows", "--no-edit", "--no-progress"]) == 0
     meta = json.loads((plain / "transforms.json").read_text())
     assert "edit" not in meta["prob3d"] and "edited_file_path" not in meta["frames"][0]
@@ -483,7 +519,7 @@ def test_object_removal_scene_renders_the_edit_and_shadows(tmp_path):
     image = np.asarray(Image.open(plain / f["file_path"]).convert("RGB")).astype(float)
     background = np.asarray(Image.open(plain / f["background_file_path"]).convert("RGB")).astype(float)
     assert np.abs(background - image)[~old].max() <= 1  # without shadows nothing changes outside the mask
-    assert make_scene([*argv, "--out", str(tmp_path / "x"), "--edit-scale", "0", "--no-progress"]) == 2
+    assert make_scene([*argv, "--output-dir", str(tmp_path / "x"), "--edit-scale", "0", "--no-progress"]) == 2
 
 
 def test_scene_edit_maps_into_the_model_frame():

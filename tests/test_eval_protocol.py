@@ -47,7 +47,18 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 
     root = tmp_path_factory.mktemp("protocol_runs")
     scene = root / "scene"
-    argv = ["static", "--out", str(scene), "--resolution", "24", "--num-train", "6", "--num-eval", "3", "--no-progress"]
+    argv = [
+        "static",
+        "--output-dir",
+        str(scene),
+        "--resolution",
+        "24",
+        "--num-train",
+        "6",
+        "--num-eval",
+        "3",
+        "--no-progress",
+    ]
     assert make_scene(argv) == 0
     runs = {m: _train(m, scene, root) for m in ("nerfacto", "kplanes-small")}
     return {**runs, "scene": scene}
@@ -59,7 +70,8 @@ def test_eval_protocol_on_nerfacto_writes_every_key(runs, tmp_path):
     out = tmp_path / "nerfacto.json"
     assert (
         eval_protocol(
-            ["--load-config", str(runs["nerfacto"]), "--output-path", str(out), "--renders", str(tmp_path / "r")]
+            ["--load-config", str(runs["nerfacto"]), "--output-path", str(out)]
+            + ["--render-output-path", str(tmp_path / "r")]
         )
         == 0
     )
@@ -90,8 +102,15 @@ def test_ns_eval_of_our_method_agrees_with_eval_protocol(runs, tmp_path):
 
     nerfacto_json = tmp_path / "nerfacto.json"
     assert eval_protocol(["--load-config", str(runs["nerfacto"]), "--output-path", str(nerfacto_json)]) == 0
-    table = tmp_path / "table"
-    argv = [f"nerfacto={nerfacto_json}", str(ns_json), "--out", str(table), "--panels", str(tmp_path / "panels")]
+    table = tmp_path / "table.md"
+    argv = [
+        f"nerfacto={nerfacto_json}",
+        str(ns_json),
+        "--output-path",
+        str(table),
+        "--panels",
+        str(tmp_path / "panels"),
+    ]
     assert eval_table([*argv, "--renders", f"kplanes-small={tmp_path / 'ns_r'}"]) == 0
     md = (tmp_path / "table.md").read_text().splitlines()
     assert md[0].startswith("| Method | PSNR ↑ | SSIM ↑ |") and "Coverage ↑" in md[0]
@@ -137,7 +156,7 @@ def test_eval_table_averages_per_frame_then_over_scenes(tmp_path):
     a2 = _json(tmp_path / "a2.json", "x", {"psnr": 20.0, "psnr_std": 2.0, "coverage": 1.0, "ssim": None})
     b1 = _json(tmp_path / "b1.json", "y", {"psnr": 30.0, "coverage": 0.25, "ssim": 0.5})
     out = tmp_path / "table"
-    assert eval_table([f"dsds={a1}", f"dsds={a2}", f"plain={b1}", "--out", str(out)]) == 0
+    assert eval_table([f"dsds={a1}", f"dsds={a2}", f"plain={b1}", "--output-path", str(out)]) == 0
     md = (tmp_path / "table.md").read_text().splitlines()
     assert md[2].startswith("| dsds | 15.00 | – |") and md[3].startswith("| plain | 30.00 | 0.5000 |")
     assert len(md) == 4

@@ -220,7 +220,7 @@ def test_synthetic_presets_use_the_reference_box(method, tmp_path):
         make_scene(
             [
                 "dynamic",
-                "--out",
+                "--output-dir",
                 str(data),
                 "--resolution",
                 "16",

@@ -44,7 +44,7 @@ def scenes(tmp_path_factory) -> dict[str, Path]:
             make_scene(
                 [
                     kind,
-                    "--out",
+                    "--output-dir",
                     str(out[kind]),
                     "--resolution",
                     "24",
@@ -155,9 +155,9 @@ def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes
 
     config.save_config()
     config_path = config.get_base_dir() / "config.yml"
-    pngs = save_time_planes(TimePlanes(load_config=config_path, out=tmp_path / "tp"))
+    pngs = save_time_planes(TimePlanes(load_config=config_path, output_dir=tmp_path / "tp"))
     assert len(pngs) == 3 * len(config.pipeline.model.multiscale_res) and all(p.is_file() for p in pngs)
-    parts = decompose(Decompose(load_config=config_path, out=tmp_path / "dec", max_images=1))
+    parts = decompose(Decompose(load_config=config_path, output_dir=tmp_path / "dec", max_images=1, progress=False))
     assert sorted(p.name for p in parts) == ["0000_rgb.png", "0000_rgb_dynamic_residual.png", "0000_rgb_static.png"]
 
 
@@ -266,7 +266,7 @@ def test_rgba_blender_data_trains_on_random_background_and_evaluates_on_white(tm
     out = tmp_path / "col"
     args = [
         "collection",
-        "--out",
+        "--output-dir",
         str(out),
         "--num-instances",
         "1",

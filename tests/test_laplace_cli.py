@@ -55,8 +55,8 @@ def runs(tmp_path_factory, one_torch_thread) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("laplace_cli")
     static, removal = root / "static", root / "removal"
     small = ["--resolution", "16", "--num-train", "4", "--num-eval", "2", "--no-progress"]
-    assert make_scene(["static", "--out", str(static), *small]) == 0
-    assert make_scene(["object-removal", "--out", str(removal), *small]) == 0
+    assert make_scene(["static", "--output-dir", str(static), *small]) == 0
+    assert make_scene(["object-removal", "--output-dir", str(removal), *small]) == 0
     out = {}
     nb = NerfbustersDataParserConfig
     out["nerfacto"] = _train(

@@ -99,7 +99,18 @@ def toy(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("nb")
     scene = root / "scene"
-    argv = ["static", "--out", str(scene), "--resolution", "24", "--num-train", "6", "--num-eval", "2", "--no-progress"]
+    argv = [
+        "static",
+        "--output-dir",
+        str(scene),
+        "--resolution",
+        "24",
+        "--num-train",
+        "6",
+        "--num-eval",
+        "2",
+        "--no-progress",
+    ]
     assert make_scene(argv) == 0
     config = _run("nerfacto", scene, root, 2)
     trainer = config.setup(local_rank=0, world_size=1)

@@ -39,7 +39,7 @@ def static_dir(tmp_path_factory) -> Path:
         main(
             [
                 "static",
-                "--out",
+                "--output-dir",
                 str(out),
                 "--resolution",
                 str(RES),
@@ -150,9 +150,9 @@ def _digest(folder: Path) -> dict[str, str]:
 
 def test_deterministic_for_a_seed(tmp_path):
     args = ["appearance", "--resolution", "24", "--num-train", "3", "--num-eval", "2", "--no-progress"]
-    assert main(args + ["--out", str(tmp_path / "a")]) == 0
-    assert main(args + ["--out", str(tmp_path / "b")]) == 0
-    assert main(args + ["--out", str(tmp_path / "c"), "--seed", "1"]) == 0
+    assert main(args + ["--output-dir", str(tmp_path / "a")]) == 0
+    assert main(args + ["--output-dir", str(tmp_path / "b")]) == 0
+    assert main(args + ["--output-dir", str(tmp_path / "c"), "--seed", "1"]) == 0
     a, b, c = _digest(tmp_path / "a"), _digest(tmp_path / "b"), _digest(tmp_path / "c")
     assert a == b
     assert a["transforms.json"] != c["transforms.json"]
@@ -168,7 +168,7 @@ def test_object_removal_background(tmp_path):
         main(
             [
                 "object-removal",
-                "--out",
+                "--output-dir",
                 str(out),
                 "--resolution",
                 "32",
@@ -234,7 +234,18 @@ def test_dnerf_parser_reads_dynamic(tmp_path):
     out = tmp_path / "dyn"
     assert (
         main(
-            ["dynamic", "--out", str(out), "--resolution", "24", "--num-train", "5", "--num-eval", "2", "--no-progress"]
+            [
+                "dynamic",
+                "--output-dir",
+                str(out),
+                "--resolution",
+                "24",
+                "--num-train",
+                "5",
+                "--num-eval",
+                "2",
+                "--no-progress",
+            ]
         )
         == 0
     )
@@ -259,7 +270,7 @@ def test_blender_parser_reads_collection(tmp_path):
     out = tmp_path / "col"
     args = [
         "collection",
-        "--out",
+        "--output-dir",
         str(out),
         "--num-instances",
         "3",
@@ -284,7 +295,7 @@ def test_rerun_recording(tmp_path):
         main(
             [
                 "static",
-                "--out",
+                "--output-dir",
                 str(tmp_path / "s"),
                 "--resolution",
                 "16",
@@ -314,7 +325,7 @@ def test_rerun_recording(tmp_path):
     ],
 )
 def test_bad_input_one_line_error(tmp_path, capsys, args, message):
-    assert main(args + ["--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert main(args + ["--output-dir", str(tmp_path / "x"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "x").exists()
@@ -323,13 +334,24 @@ def test_bad_input_one_line_error(tmp_path, capsys, args, message):
 def test_unreadable_mesh(tmp_path, capsys):
     bad = tmp_path / "broken.ply"
     bad.write_bytes(b"ply\nformat nonsense\x00\x01")
-    assert main(["static", "--mesh", str(bad), "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert main(["static", "--mesh", str(bad), "--output-dir", str(tmp_path / "x"), "--no-progress"]) == 2
     assert "cannot read mesh" in capsys.readouterr().err
 
 
 def test_existing_output_rules(tmp_path, capsys):
     out = tmp_path / "d"
-    base = ["static", "--out", str(out), "--resolution", "16", "--num-train", "2", "--num-eval", "1", "--no-progress"]
+    base = [
+        "static",
+        "--output-dir",
+        str(out),
+        "--resolution",
+        "16",
+        "--num-train",
+        "2",
+        "--num-eval",
+        "1",
+        "--no-progress",
+    ]
     assert main(base) == 0
     assert main(base) == 0
     assert "nothing to do" in capsys.readouterr().out
@@ -340,7 +362,7 @@ def test_existing_output_rules(tmp_path, capsys):
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("mine")
-    assert main(["static", "--out", str(other), "--resolution", "16", "--no-progress"]) == 2
+    assert main(["static", "--output-dir", str(other), "--resolution", "16", "--no-progress"]) == 2
     assert (other / "notes.txt").read_text() == "mine"
 
 
@@ -372,7 +394,7 @@ def test_phototourism_parser_reads_the_appearance_scene(tmp_path):
         main(
             [
                 "appearance",
-                "--out",
+                "--output-dir",
                 str(out),
                 "--resolution",
                 "24",

@@ -44,7 +44,7 @@ def run(tmp_path_factory):
     """A tiny collection (2 training + 1 held-out instance, 16 px) and a 60-step auto-decoder run on it."""
     root = tmp_path_factory.mktemp("triplane")
     data = root / "collection"
-    args = ["collection", "--out", str(data), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4"]
+    args = ["collection", "--output-dir", str(data), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4"]
     assert make_scene([*args, "--num-eval", "1", "--resolution", "16", "--no-progress"]) == 0
     config = copy.deepcopy(tl.triplane_latent_small_method.config)
     config.pipeline.datamanager.data = data
@@ -113,7 +113,22 @@ def test_ns_eval_reports_psnr(run, tmp_path):
 @pytest.fixture(scope="module")
 def prior_path(run):
     out = run["root"] / "prior"
-    assert train_prior([str(run["config"]), "--out", str(out), "--steps", "20", "--num-samples", "2", *PRIOR_FAST]) == 0
+    assert (
+        train_prior(
+            [
+                "--load-config",
+                str(run["config"]),
+                "--output-dir",
+                str(out),
+                "--steps",
+                "20",
+                "--num-samples",
+                "2",
+                *PRIOR_FAST,
+            ]
+        )
+        == 0
+    )
     assert (out / "samples.png").is_file() and (out / "latest.pt").is_file()
     return out / "final"
 
@@ -123,15 +138,33 @@ def test_prior_cli_resume_and_errors(run, prior_path, capsys):
     assert json.loads((out / "run.json").read_text())["step"] == 20
     assert (
         train_prior(
-            [str(run["config"]), "--out", str(out), "--steps", "25", "--resume", "--num-samples", "0", *PRIOR_FAST]
+            [
+                "--load-config",
+                str(run["config"]),
+                "--output-dir",
+                str(out),
+                "--steps",
+                "25",
+                "--resume",
+                "--num-samples",
+                "0",
+                *PRIOR_FAST,
+            ]
         )
         == 0
     )
     assert json.loads((out / "run.json").read_text())["step"] == 25
     capsys.readouterr()
-    assert train_prior([str(run["config"]), "--out", str(out), "--steps", "5", *PRIOR_FAST]) == 2
+    assert (
+        train_prior(["--load-config", str(run["config"]), "--output-dir", str(out), "--steps", "5", *PRIOR_FAST]) == 2
+    )
     assert "pass --resume" in capsys.readouterr().err
-    assert train_prior([str(run["root"] / "nope.yml"), "--out", str(run["root"] / "p2"), *PRIOR_FAST]) == 2
+    assert (
+        train_prior(
+            ["--load-config", str(run["root"] / "nope.yml"), "--output-dir", str(run["root"] / "p2"), *PRIOR_FAST]
+        )
+        == 2
+    )
     assert "config not found" in capsys.readouterr().err
 
 
@@ -147,10 +180,17 @@ def test_prior_cli_resume_and_errors(run, prior_path, capsys):
 )
 def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe):
     out = tmp_path / "post"
-    args = [str(run["config"]), "--prior", str(prior_path), "--scene", instance_names(run["data"], "heldout")[0]]
+    args = [
+        "--load-config",
+        str(run["config"]),
+        "--prior",
+        str(prior_path),
+        "--scene",
+        instance_names(run["data"], "heldout")[0],
+    ]
     for spec in observe:
         args += ["--observe", spec]
-    args += ["--num-samples", "2", "--steps", "3", "--map-steps", "3", "--nerf-steps", "3", "--out", str(out)]
+    args += ["--num-samples", "2", "--steps", "3", "--map-steps", "3", "--nerf-steps", "3", "--output-dir", str(out)]
     args += ["--rerun", "--finetune-steps", "2"] if len(observe) == 2 else ["--finetune-steps", "0"]
     assert posterior(args) == 0
     doc = json.loads((out / "metrics.json").read_text())
@@ -191,7 +231,16 @@ def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeyp
 
 
 def test_posterior_cli_bad_input(run, prior_path, tmp_path, capsys):
-    base = [str(run["config"]), "--prior", str(prior_path), "--out", str(tmp_path / "p"), "--steps", "2"]
+    base = [
+        "--load-config",
+        str(run["config"]),
+        "--prior",
+        str(prior_path),
+        "--output-dir",
+        str(tmp_path / "p"),
+        "--steps",
+        "2",
+    ]
     heldout = instance_names(run["data"], "heldout")[0]
     train_scene = instance_names(run["data"], "train")[0]
     other = tmp_path / "other_prior"
@@ -209,14 +258,23 @@ def test_posterior_cli_bad_input(run, prior_path, tmp_path, capsys):
         assert posterior([*base, *extra]) == 2, extra
         err = capsys.readouterr().err.strip()
         assert err.startswith("prob3d-posterior: error:") and message in err and "\n" not in err, err
-    args = [str(run["config"]), "--prior", str(other), "--scene", heldout, "--observe", "views:k=1"]
+    args = ["--load-config", str(run["config"]), "--prior", str(other), "--scene", heldout, "--observe", "views:k=1"]
     assert posterior(args) == 2
     assert "trained on latents of shape (4, 4, 4)" in capsys.readouterr().err
     earlier = tmp_path / "earlier"
     earlier.mkdir()
     (earlier / "metrics.json").write_text("{}")
-    args = [str(run["config"]), "--prior", str(prior_path), "--scene", heldout, "--observe", "views:k=1"]
-    assert posterior([*args, "--out", str(earlier)]) == 2
+    args = [
+        "--load-config",
+        str(run["config"]),
+        "--prior",
+        str(prior_path),
+        "--scene",
+        heldout,
+        "--observe",
+        "views:k=1",
+    ]
+    assert posterior([*args, "--output-dir", str(earlier)]) == 2
     assert "pass --overwrite" in capsys.readouterr().err and (earlier / "metrics.json").read_text() == "{}"
 
 
@@ -224,7 +282,16 @@ def test_prior_trains_with_two_gloo_processes(run, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
-    cmd += ["-m", "prob3d_plugins.scripts.train_latent_prior", str(run["config"]), "--out", str(out), "--steps", "3"]
+    cmd += [
+        "-m",
+        "prob3d_plugins.scripts.train_latent_prior",
+        "--load-config",
+        str(run["config"]),
+        "--output-dir",
+        str(out),
+        "--steps",
+        "3",
+    ]
     cmd += [*PRIOR_FAST, "--num-samples", "0", "--device", "cpu", "--write-state-hash"]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -53,7 +53,7 @@ def test_cli_names_frames_per_layout_and_refuses_to_overwrite(tmp_path, capsys):
     train = _write_video(tmp_path / "train.avi", 12)
     evalv = _write_video(tmp_path / "eval.avi", 9)
     out = tmp_path / "scene"
-    argv = [str(train), str(evalv), "--out", str(out), "--num-frames-target", "6", "--poses", "none"]
+    argv = [str(train), str(evalv), "--output-dir", str(out), "--num-frames-target", "6", "--poses", "none"]
     assert process(argv) == 0
     names = sorted(p.name for p in (out / "images").iterdir())
     assert names[:3] == ["frame_00001.png", "frame_00002.png", "frame_00003.png"]
@@ -73,11 +73,11 @@ def test_unreadable_video_gives_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "broken.mp4"
     bad.write_text("not a video")
     good = _write_video(tmp_path / "good.avi", 4)
-    assert process([str(bad), str(good), "--out", str(tmp_path / "o"), "--poses", "none"]) == 2
+    assert process([str(bad), str(good), "--output-dir", str(tmp_path / "o"), "--poses", "none"]) == 2
     err = capsys.readouterr().err
     assert "broken.mp4: ffmpeg cannot read this file as a video" in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
-    assert process([str(tmp_path / "nope.mp4"), str(good), "--out", str(tmp_path / "o")]) == 2
+    assert process([str(tmp_path / "nope.mp4"), str(good), "--output-dir", str(tmp_path / "o")]) == 2
     assert "nope.mp4: not found" in capsys.readouterr().err
     with pytest.raises(ValueError, match="at least 1"):
         extract_frames(good, tmp_path, "frame_", 0)
@@ -87,7 +87,7 @@ def test_colmap_binary_option_fails_clearly_when_colmap_is_not_on_path(tmp_path,
     monkeypatch.setenv("PATH", str(tmp_path))  # nothing on PATH
     good = _write_video(tmp_path / "good.avi", 4)
     out = tmp_path / "o"
-    assert process([str(good), str(good), "--out", str(out), "--poses", "colmap"]) == 2
+    assert process([str(good), str(good), "--output-dir", str(out), "--poses", "colmap"]) == 2
     err = capsys.readouterr().err
     assert "colmap: not on PATH (use the default --poses pycolmap" in err and err.count("\n") == 1
     assert not out.exists() and not list(tmp_path.glob(".o_*"))

@@ -29,7 +29,7 @@ def scene(tmp_path_factory) -> Path:
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
     out = tmp_path_factory.mktemp("two_videos") / "capture"
-    argv = ["two-videos", "--out", str(out), "--resolution", "96", "--num-train", "36", "--num-eval", "24"]
+    argv = ["two-videos", "--output-dir", str(out), "--resolution", "96", "--num-train", "36", "--num-eval", "24"]
     assert make_scene([*argv, "--blur-samples", "3", "--no-progress"]) == 0
     return out
 
@@ -71,9 +71,9 @@ def test_two_videos_scene_writes_videos_and_exact_truth_of_every_frame(scene):
 def test_two_videos_scene_options_are_checked(tmp_path, capsys):
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
-    assert make_scene(["two-videos", "--out", str(tmp_path / "x"), "--resolution", "33", "--no-progress"]) == 2
+    assert make_scene(["two-videos", "--output-dir", str(tmp_path / "x"), "--resolution", "33", "--no-progress"]) == 2
     assert "--resolution must be even" in capsys.readouterr().err
-    assert make_scene(["two-videos", "--out", str(tmp_path / "x"), "--motion-blur", "2", "--no-progress"]) == 2
+    assert make_scene(["two-videos", "--output-dir", str(tmp_path / "x"), "--motion-blur", "2", "--no-progress"]) == 2
     assert "--motion-blur must be in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
@@ -140,7 +140,7 @@ def test_choose_model_says_what_went_wrong():
 @pytest.mark.slow  # pycolmap reconstructions
 def test_sequential_matching_with_per_video_intrinsics_registers_both_videos(scene, tmp_path, capsys):
     out = tmp_path / "data"
-    argv = [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--out", str(out), "--num-frames-target", "36"]
+    argv = [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--output-dir", str(out), "--num-frames-target", "36"]
     argv += ["--eval-num-frames-target", "24", "--matching", "sequential", "--intrinsics", "per-video"]
     assert process([*argv, "--sequential-overlap", "4", "--cross-video-stride", "2", "--num-threads", "1"]) == 0
     printed = capsys.readouterr().out
@@ -169,7 +169,7 @@ def test_failures_are_one_line_and_leave_no_dataset(scene, tmp_path, capsys):
 
     def check(train_video: Path, eval_video: Path, message: str, *extra: str):
         out = tmp_path / f"out_{train_video.stem}_{eval_video.stem}"
-        code = process([str(train_video), str(eval_video), "--out", str(out), *common, *extra])
+        code = process([str(train_video), str(eval_video), "--output-dir", str(out), *common, *extra])
         printed = capsys.readouterr()
         assert code == 2 and message in printed.err and printed.err.count("\n") == 1, printed.err
         assert _no_leftovers(out)

@@ -7,6 +7,8 @@ from pathlib import Path
 from typing import Optional, Union
 
 import numpy as np
+import tyro
+from typing_extensions import Annotated
 
 from prob3d_plugins.scenes import kinds
 from prob3d_plugins.scenes.errors import SceneError
@@ -20,7 +22,7 @@ MAX_VIEWS = 5000
 class SceneOptions:
     """Options shared by every scene kind."""
 
-    out: Path = Path("scene")
+    out: Annotated[Path, tyro.conf.arg(name="output-dir")] = Path("scene")
     """Output folder. Written atomically; must be empty, absent, or hold the same dataset (see --overwrite)."""
     mesh: str = "bunny"
     """Main object: a short name of a pymeshlab sample mesh (bunny, bunny-hires, airplane, airplane-plain, cow,

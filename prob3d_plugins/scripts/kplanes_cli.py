@@ -9,16 +9,17 @@
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Union
+from typing import Literal, Optional, Sequence, Union
 
-import numpy as np
 import torch
 import tyro
-from PIL import Image
 from typing_extensions import Annotated
+
+from prob3d_plugins.files import save_png
+from prob3d_plugins.progress import track
+from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 
 @dataclass
@@ -27,7 +28,7 @@ class TimePlanes:
 
     load_config: Path
     """config.yml of a trained kplanes-dynamic run."""
-    out: Path = Path("time_planes")
+    output_dir: Path = Path("time_planes")
     """Output folder."""
     upscale: int = 4
     """Nearest-neighbour upscaling of the (small) planes for viewing."""
@@ -39,19 +40,14 @@ class Decompose:
 
     load_config: Path
     """config.yml of a trained kplanes-dynamic run."""
-    out: Path = Path("decomposition")
+    output_dir: Path = Path("decomposition")
     """Output folder."""
     split: Literal["test", "val"] = "test"
     """Which split's cameras to render."""
     max_images: int = 8
     """Render at most this many cameras."""
-
-
-def _save(path: Path, image: np.ndarray, upscale: int = 1) -> None:
-    data = np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
-    if upscale > 1:
-        data = data.repeat(upscale, axis=0).repeat(upscale, axis=1)
-    Image.fromarray(data).save(path)
+    progress: bool = True
+    """Show a progress bar of the rendered cameras (``--no-progress`` for logs)."""
 
 
 def save_time_planes(args: TimePlanes) -> list[Path]:
@@ -60,13 +56,13 @@ def save_time_planes(args: TimePlanes) -> list[Path]:
 
     from prob3d_plugins.models.kplanes import time_plane_images
 
-    _, pipeline, _, _ = eval_setup(args.load_config, test_mode="inference")
-    args.out.mkdir(parents=True, exist_ok=True)
+    _, pipeline, _, _ = eval_setup(check_load_config(args.load_config), test_mode="inference")
+    args.output_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for scale in range(len(pipeline.model.field.encoding.time_planes())):
         for name, image in time_plane_images(pipeline.model, scale).items():
-            path = args.out / f"scale{scale}_{name}.png"
-            _save(path, image, args.upscale)
+            path = args.output_dir / f"scale{scale}_{name}.png"
+            save_png(path, image, upscale=args.upscale)
             written.append(path)
     return written
 
@@ -75,47 +71,45 @@ def decompose(args: Decompose) -> list[Path]:
     """Write rgb / rgb_static / rgb_dynamic_residual PNGs for the split's cameras; returns the written paths."""
     from nerfstudio.utils.eval_utils import eval_setup
 
-    _, pipeline, _, _ = eval_setup(args.load_config, test_mode=args.split)
+    _, pipeline, _, _ = eval_setup(check_load_config(args.load_config), test_mode=args.split)
     model = pipeline.model
     if not model.config.dynamic:
-        raise ValueError("decompose needs a dynamic k-planes run (kplanes-dynamic)")
+        raise CLIError("decompose needs a dynamic k-planes run (kplanes-dynamic)")
     model.config.render_static = True
     dataset = pipeline.datamanager.eval_dataset
-    args.out.mkdir(parents=True, exist_ok=True)
+    args.output_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for i in range(min(args.max_images, len(dataset))):
+    count = min(args.max_images, len(dataset))
+    for i in track(range(count), f"decompose ({args.split} cameras)", enabled=args.progress):
         camera = dataset.cameras[i : i + 1].to(model.device)
         with torch.no_grad():
             outputs = model.get_outputs_for_camera(camera)
         for key in ("rgb", "rgb_static", "rgb_dynamic_residual"):
-            path = args.out / f"{i:04d}_{key}.png"
-            _save(path, outputs[key].cpu().numpy())
+            path = args.output_dir / f"{i:04d}_{key}.png"
+            save_png(path, outputs[key].cpu().numpy())
             written.append(path)
     return written
 
 
-def main() -> int:
-    """Run the chosen subcommand; one-line errors for bad input."""
-    command = tyro.cli(
-        Union[
-            Annotated[TimePlanes, tyro.conf.subcommand("time-planes")],
-            Annotated[Decompose, tyro.conf.subcommand("decompose")],
-        ],
-        prog="prob3d-kplanes",
-        description=__doc__,
-    )
-    try:
+Command = Union[
+    Annotated[TimePlanes, tyro.conf.subcommand("time-planes")],
+    Annotated[Decompose, tyro.conf.subcommand("decompose")],
+]
+"""The subcommands of ``prob3d-kplanes``."""
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the chosen subcommand; returns the exit status (2 on bad input)."""
+    command = tyro.cli(Command, args=argv, prog="prob3d-kplanes", description=__doc__)  # type: ignore[arg-type]
+
+    def work() -> None:
         paths = save_time_planes(command) if isinstance(command, TimePlanes) else decompose(command)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"prob3d-kplanes: error: {err}", file=sys.stderr)
-        return 2
-    print(f"wrote {len(paths)} images to {paths[0].parent if paths else '(nothing)'}")
-    return 0
+        print(f"wrote {len(paths)} images to {paths[0].parent if paths else '(nothing)'}")
+
+    return run_tool("prob3d-kplanes", work)
 
 
-def entrypoint() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":

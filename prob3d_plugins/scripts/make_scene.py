@@ -1,7 +1,7 @@
 """``prob3d-make-scene``: render toy scenes with exact ground truth (depth, normals, masks) from real meshes.
 
 One subcommand per scene kind: ``static``, ``dynamic``, ``appearance``, ``object-removal``, ``collection``.
-Example: ``prob3d-make-scene static --out data/demo --resolution 64 --num-train 24 --num-eval 8``.
+Example: ``prob3d-make-scene static --output-dir data/demo --resolution 64 --num-train 24 --num-eval 8``.
 """
 
 from __future__ import annotations

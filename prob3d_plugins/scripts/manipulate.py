@@ -1,28 +1,29 @@
-"""``prob3d-manipulate CONFIG TASK``: render a manipulation of a trained ``disentangled-nerf`` run (thesis 6.2).
+"""``prob3d-manipulate TASK --load-config CONFIG``: render a manipulation of a trained ``disentangled-nerf`` run
+(thesis 6.2).
 
-Tasks (one subcommand each): ``remove`` (the background alone), ``transform`` (move/rotate/scale the foreground;
-eq 6.3), ``camouflage`` (eq 6.4), ``non-negative`` (eq 6.5) and ``semantic`` (CLIP text prompt; eqs 6.6-6.8).
+Tasks (one tyro subcommand each, as ``prob3d-kplanes``): ``remove`` (the background alone), ``transform``
+(move/rotate/scale the foreground; eq 6.3), ``camouflage`` (eq 6.4), ``non-negative`` (eq 6.5) and ``semantic``
+(CLIP text prompt; eqs 6.6-6.8). ``prob3d-manipulate TASK --help`` lists a task's options.
 
 Examples::
 
-    prob3d-manipulate outputs/scene/disentangled-nerf-small/run/config.yml remove
-    prob3d-manipulate CONFIG transform --translation 0.2 0 0 --rotation-deg 0 0 45 --video
-    prob3d-manipulate CONFIG semantic --prompt "a strawberry" --clip-weights ~/clip/ViT-B-32.bin
-    prob3d-manipulate CONFIG transform --scene-edit --evaluate   # toy scenes: against the exact edited renders
+    prob3d-manipulate remove --load-config outputs/scene/disentangled-nerf-small/run/config.yml
+    prob3d-manipulate transform --load-config CONFIG --translation 0.2 0 0 --rotation-deg 0 0 45 --video
+    prob3d-manipulate semantic --load-config CONFIG --prompt "a strawberry" --clip-weights ~/clip/ViT-B-32.bin
+    prob3d-manipulate transform --load-config CONFIG --scene-edit --evaluate   # toy scenes: the exact edited renders
 
 It renders the evaluation cameras (``--cameras train`` for the training ones, or ``--camera-path`` with an
-``ns-render``/viewer camera path JSON) into ``--output`` (default: ``RUN/manipulations/TASK``): ``rgb/NNNNN.png``,
-``depth/NNNNN.npy`` (the model's depth units), ``disparity/NNNNN.png``, extra outputs (foreground, residual) as PNGs,
-``rgb.mp4`` with ``--video``, ``edit.pt`` (the optimised field of camouflage / non-negative / semantic) and
-``manipulation.json`` (parameters, losses, seconds per frame). Existing outputs are not overwritten without
-``--overwrite``.
+``ns-render``/viewer camera path JSON) into ``--output-dir`` (default: ``RUN/manipulations/TASK``):
+``rgb/NNNNN.png``, ``depth/NNNNN.npy`` (the model's depth units), ``disparity/NNNNN.png``, extra outputs
+(foreground, residual) as PNGs, ``rgb.mp4`` with ``--video``, ``edit.pt`` (the optimised field of camouflage /
+non-negative / semantic) and ``manipulation.json`` (parameters, losses, seconds per frame). Existing outputs are not
+overwritten without ``--overwrite``.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
-import sys
 import tempfile
 import time
 import warnings
@@ -33,15 +34,22 @@ from typing import Literal, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 import tyro
+from typing_extensions import Annotated
 
-from prob3d_plugins import compat
+from prob3d_plugins.files import save_png
+from prob3d_plugins.progress import progress_bar
+from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
+
+TOOL = "prob3d-manipulate"
 
 
 @dataclass
 class Common:
     """Options shared by every task (they follow the task name on the command line)."""
 
-    output: Optional[Path] = None
+    load_config: Path
+    """The ``config.yml`` of a trained disentangled-nerf run."""
+    output_dir: Optional[Path] = None
     """Output folder (default: RUN/manipulations/TASK)."""
     cameras: Literal["eval", "train"] = "eval"
     """Which dataset cameras to render (ignored with --camera-path)."""
@@ -58,7 +66,7 @@ class Common:
     overwrite: bool = False
     """Replace an existing output folder."""
     progress: bool = True
-    """Show progress bars."""
+    """Show progress bars (the edit's optimisation and the frame loop; ``--no-progress`` for logs)."""
     evaluate: bool = False
     """Score the renders against the scene's exact ground truth (toy ``object-removal`` scenes): PSNR/SSIM inside
     the object's mask (``remove``, ``camouflage``: against the background renders) or inside the union of the old
@@ -146,59 +154,45 @@ TASKS = {
 """Subcommand name -> options class."""
 TASK_NAMES = {cls: name for name, cls in TASKS.items()}
 Task = Union[Remove, Transform, Camouflage, NonNegative, Semantic]
-
-USAGE = """usage: prob3d-manipulate CONFIG TASK [OPTIONS]
-
-Render a manipulation of a trained disentangled-nerf run (config.yml).
-TASK is one of: remove, transform, camouflage, non-negative, semantic.
-Run `prob3d-manipulate CONFIG TASK --help` for the task's options."""
-
-
-@dataclass
-class ManipulateArgs:
-    """Parsed arguments: the run's config and the task with its options."""
-
-    config: Path
-    """The ``config.yml`` of a disentangled-nerf run."""
-    task: Task
-    """The task and its options."""
+"""A parsed task (its class says which, its fields hold the options)."""
+Command = Union[
+    Annotated[Remove, tyro.conf.subcommand("remove")],
+    Annotated[Transform, tyro.conf.subcommand("transform")],
+    Annotated[Camouflage, tyro.conf.subcommand("camouflage")],
+    Annotated[NonNegative, tyro.conf.subcommand("non-negative")],
+    Annotated[Semantic, tyro.conf.subcommand("semantic")],
+]
+"""The subcommands of ``prob3d-manipulate`` (the names of :data:`TASKS`)."""
 
 
-def parse(argv: Sequence[str]) -> ManipulateArgs:
-    """``CONFIG TASK [OPTIONS]`` -> :class:`ManipulateArgs` (the options are parsed by tyro for the task's class)."""
-    from prob3d_plugins.manipulation.tasks import ManipulationError
+def parse(argv: Optional[Sequence[str]] = None) -> Task:
+    """``TASK --load-config CONFIG [OPTIONS]`` -> the task's options (tyro; exits with status 2 on a bad option)."""
+    return tyro.cli(Command, args=argv, prog=TOOL, description=__doc__)  # type: ignore[arg-type]
 
-    argv = list(argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE)
-        raise SystemExit(0)
-    if len(argv) < 2 or argv[1] not in TASKS:
-        got = argv[1] if len(argv) > 1 else "nothing"
-        raise ManipulationError(f"expected CONFIG TASK with TASK one of {', '.join(TASKS)}; got {got}")
-    cls = TASKS[argv[1]]
-    task = tyro.cli(cls, args=argv[2:], prog=f"prob3d-manipulate CONFIG {argv[1]}")
-    return ManipulateArgs(Path(argv[0]), task)
+
+def output_dir(task: Task) -> Path:
+    """Where ``task`` writes: ``--output-dir``, or ``RUN/manipulations/TASK`` beside the run's config."""
+    return (
+        task.output_dir
+        if task.output_dir is not None
+        else task.load_config.parent / "manipulations" / TASK_NAMES[type(task)]
+    )
 
 
 def _load(config: Path):
-    compat.apply()
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.manipulation.tasks import ManipulationError
-
-    if not config.exists():
-        raise ManipulationError(f"{config}: not found")
-    _, pipeline, _, _ = eval_setup(config, test_mode="test")
+    _, pipeline, _, _ = eval_setup(check_load_config(config), test_mode="test")
     pipeline.eval()
     return pipeline
 
 
-def _render_cameras(args: ManipulateArgs, pipeline):
+def _render_cameras(task: Task, pipeline):
     from nerfstudio.cameras.camera_paths import get_path_from_json
 
-    if args.task.camera_path is not None:
-        cams = get_path_from_json(json.loads(args.task.camera_path.read_text()))
-    elif args.task.cameras == "train":
+    if task.camera_path is not None:
+        cams = get_path_from_json(json.loads(task.camera_path.read_text()))
+    elif task.cameras == "train":
         cams = pipeline.datamanager.train_dataset.cameras
     else:
         cams = pipeline.datamanager.eval_dataset.cameras
@@ -259,12 +253,11 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
     raise T.ManipulationError(f"unknown task {task!r}")
 
 
-def _ground_truth(args: ManipulateArgs, pipeline):
+def _ground_truth(task: Task, pipeline):
     """The exact ground truth of the task on the chosen dataset cameras (``--evaluate``)."""
     from prob3d_plugins.evaluation.removal import EditTruth
     from prob3d_plugins.manipulation.tasks import ManipulationError
 
-    task = args.task
     if task.camera_path is not None:
         raise ManipulationError("--evaluate needs dataset cameras (--cameras eval|train), not --camera-path")
     if isinstance(task, Transform):
@@ -279,46 +272,39 @@ def _ground_truth(args: ManipulateArgs, pipeline):
     return EditTruth.from_metadata(dataset._dataparser_outputs.metadata, kind)
 
 
-def _save_png(path: Path, image: np.ndarray) -> None:
-    from PIL import Image
-
-    Image.fromarray((np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8).squeeze()).save(path)
-
-
-def run(args: ManipulateArgs) -> dict:
+def run(task: Task) -> dict:
     """Render the task for the chosen cameras; returns the ``manipulation.json`` content."""
     from nerfstudio.utils import colormaps
 
     from prob3d_plugins.manipulation.tasks import ManipulationError, render_image
 
-    name = TASK_NAMES[type(args.task)]
-    out = args.task.output if args.task.output is not None else args.config.parent / "manipulations" / name
-    if out.exists() and any(out.iterdir()) and not args.task.overwrite:
+    name = TASK_NAMES[type(task)]
+    out = output_dir(task)
+    check_load_config(task.load_config)
+    if out.exists() and any(out.iterdir()) and not task.overwrite:
         raise ManipulationError(f"{out} already holds outputs; pass --overwrite to replace them")
-    if isinstance(args.task, Semantic):  # fail before loading the run
+    if isinstance(task, Semantic):  # fail before loading the run
         from prob3d_plugins.manipulation.clip_model import TINY, resolve_weights
 
-        if not args.task.prompt.strip():
+        if not task.prompt.strip():
             raise ManipulationError("semantic editing needs a non-empty --prompt")
-        if args.task.clip_model != TINY:
-            resolve_weights(args.task.clip_weights, args.task.clip_model)
-    pipeline = _load(args.config)
+        if task.clip_model != TINY:
+            resolve_weights(task.clip_weights, task.clip_model)
+    pipeline = _load(task.load_config)
     model = pipeline.model
-    cams = _render_cameras(args, pipeline).to(model.device)
+    cams = _render_cameras(task, pipeline).to(model.device)
     train_cams = pipeline.datamanager.train_dataset.cameras.to(model.device)
     from prob3d_plugins.evaluation.removal import scene_edit_in_model_frame
 
     dp_outputs = pipeline.datamanager.train_dataparser_outputs
     scene_edit = scene_edit_in_model_frame(dp_outputs)
     truth = None
-    if args.task.evaluate:
-        truth = _ground_truth(args, pipeline)
+    if task.evaluate:
+        truth = _ground_truth(task, pipeline)
     t0 = time.perf_counter()
-    renderer, edit, info = build_renderer(
-        args.task, model, train_cams, args.task.seed, args.task.progress, scene_edit=scene_edit
-    )
+    renderer, edit, info = build_renderer(task, model, train_cams, task.seed, task.progress, scene_edit=scene_edit)
     optimise_s = time.perf_counter() - t0
-    n = len(cams) if args.task.max_frames is None else min(len(cams), args.task.max_frames)
+    n = len(cams) if task.max_frames is None else min(len(cams), task.max_frames)
     if n == 0:
         raise ManipulationError("no cameras to render")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -329,29 +315,32 @@ def run(args: ManipulateArgs) -> dict:
     try:
         for sub in ("rgb", "depth", "disparity"):
             (tmp / sub).mkdir(parents=True)
-        for i in range(n):
-            t = time.perf_counter()
-            with torch.no_grad():
-                img = render_image(renderer, model, cams, i)
-            frame_seconds.append(time.perf_counter() - t)
-            rgb = img["rgb"].cpu().numpy()
-            depth = img["depth"].cpu().numpy()[..., 0]
-            _save_png(tmp / "rgb" / f"{i:05d}.png", rgb)
-            np.save(tmp / "depth" / f"{i:05d}.npy", depth.astype(np.float32))
-            disp = colormaps.apply_depth_colormap(img["depth"].cpu(), accumulation=img["accumulation"].cpu())
-            _save_png(tmp / "disparity" / f"{i:05d}.png", disp.numpy())
-            for key in ("rgb_foreground", "rgb_residual"):
-                if key in img:
-                    (tmp / key).mkdir(exist_ok=True)
-                    _save_png(tmp / key / f"{i:05d}.png", img[key].cpu().numpy())
-            frames.append((rgb * 255).astype(np.uint8))
-            if truth is not None:
-                scores.append(truth.score(i, rgb))
-        if args.task.video:
+        with progress_bar(task.progress) as bar:
+            frames_task = bar.add_task(f"{name} frames", total=n)
+            for i in range(n):
+                t = time.perf_counter()
+                with torch.no_grad():
+                    img = render_image(renderer, model, cams, i)
+                frame_seconds.append(time.perf_counter() - t)
+                rgb = img["rgb"].cpu().numpy()
+                depth = img["depth"].cpu().numpy()[..., 0]
+                save_png(tmp / "rgb" / f"{i:05d}.png", rgb)
+                np.save(tmp / "depth" / f"{i:05d}.npy", depth.astype(np.float32))
+                disp = colormaps.apply_depth_colormap(img["depth"].cpu(), accumulation=img["accumulation"].cpu())
+                save_png(tmp / "disparity" / f"{i:05d}.png", disp.numpy())
+                for key in ("rgb_foreground", "rgb_residual"):
+                    if key in img:
+                        (tmp / key).mkdir(exist_ok=True)
+                        save_png(tmp / key / f"{i:05d}.png", img[key].cpu().numpy())
+                frames.append((rgb * 255).astype(np.uint8))
+                if truth is not None:
+                    scores.append(truth.score(i, rgb))
+                bar.advance(frames_task)
+        if task.video:
             import cv2
 
             h, w = frames[0].shape[:2]
-            writer = cv2.VideoWriter(str(tmp / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), args.task.fps, (w, h))
+            writer = cv2.VideoWriter(str(tmp / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), task.fps, (w, h))
             for f in frames:
                 writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
             writer.release()
@@ -359,9 +348,9 @@ def run(args: ManipulateArgs) -> dict:
             torch.save(edit.field.state_dict(), tmp / "edit.pt")
         report = {
             "task": name,
-            "parameters": asdict(args.task),
-            "config": str(args.config),
-            "cameras": str(args.task.camera_path) if args.task.camera_path else args.task.cameras,
+            "parameters": asdict(task),
+            "config": str(task.load_config),
+            "cameras": str(task.camera_path) if task.camera_path else task.cameras,
             "frames": n,
             "seconds_per_frame": float(np.mean(frame_seconds)),
             "optimise_seconds": optimise_s,
@@ -390,23 +379,20 @@ def run(args: ManipulateArgs) -> dict:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    from prob3d_plugins.errors import Prob3dError
+    """Parse the subcommand, render, print a summary; returns the exit status (2 on bad input)."""
+    task = parse(argv)
 
-    try:
-        args = parse(sys.argv[1:] if argv is None else argv)
+    def work() -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("always")
-            report = run(args)
-    except (Prob3dError, ValueError) as err:  # every prob3d error (ClipWeightsMissing, ClipUnavailableError, ...)
-        print(f"prob3d-manipulate: error: {err}", file=sys.stderr)
-        return 2
-    out = args.task.output if args.task.output is not None else args.config.parent / "manipulations" / report["task"]
-    print(f"{report['task']}: {report['frames']} frames in {out} ({report['seconds_per_frame']:.2f} s per frame)")
-    return 0
+            report = run(task)
+        seconds = report["seconds_per_frame"]
+        print(f"{report['task']}: {report['frames']} frames in {output_dir(task)} ({seconds:.2f} s per frame)")
+
+    return run_tool(TOOL, work)
 
 
-def entrypoint() -> None:
-    sys.exit(main())
+entrypoint = entrypoint_for(main)
 
 
 if __name__ == "__main__":
