@@ -16,6 +16,8 @@ import torch
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils import profiler
 
+from prob3d_plugins.progress import progress_bar
+
 
 @dataclass
 class AppearanceEvalPipelineConfig(VanillaPipelineConfig):
@@ -74,18 +76,22 @@ class AppearanceEvalPipeline(VanillaPipeline):
             return super().get_average_eval_image_metrics(step, output_path, get_std)
         self.eval()
         per_image: list[dict[str, float]] = []
-        for camera, batch in self.datamanager.fixed_indices_eval_dataloader:
-            image = batch["image"]
-            code = self.fit_appearance(camera, image)
-            model.field.set_test_appearance(code)
-            with torch.no_grad():
-                outputs = model.get_outputs_for_camera(camera=camera)
-            model.field.set_test_appearance(None)
-            half = image.shape[1] // 2
-            right_out = {k: v[:, half:] for k, v in outputs.items() if torch.is_tensor(v) and v.dim() == 3}
-            right_batch = {**batch, "image": image[:, half:]}
-            metrics, _ = model.get_image_metrics_and_images(right_out, right_batch)
-            per_image.append(metrics)
+        loader = self.datamanager.fixed_indices_eval_dataloader
+        with progress_bar(transient=True) as bar:  # as nerfstudio's own evaluation loop
+            task = bar.add_task("[green]Appearance codes (left half), metrics (right half)...", total=len(loader))
+            for camera, batch in loader:
+                image = batch["image"]
+                code = self.fit_appearance(camera, image)
+                model.field.set_test_appearance(code)
+                with torch.no_grad():
+                    outputs = model.get_outputs_for_camera(camera=camera)
+                model.field.set_test_appearance(None)
+                half = image.shape[1] // 2
+                right_out = {k: v[:, half:] for k, v in outputs.items() if torch.is_tensor(v) and v.dim() == 3}
+                right_batch = {**batch, "image": image[:, half:]}
+                metrics, _ = model.get_image_metrics_and_images(right_out, right_batch)
+                per_image.append(metrics)
+                bar.advance(task)
         self.train()
         keys = per_image[0].keys()
         result = {}
