@@ -173,7 +173,7 @@ class NerfbustersModel(NerfactoModel):
             path = Path(given) if given is not None else data_root() / CUBE_PRIOR
             if not path.is_file():
                 raise PriorMissingError(
-                    f"{path}: no cube prior; make one with `prob3d-train-cube-prior --out DIR` and pass "
+                    f"{path}: no cube prior; make one with `prob3d-train-cube-prior --output-dir DIR` and pass "
                     "--pipeline.model.prior-checkpoint DIR/final.pt"
                 )
             prior = CubePrior.load(path, map_location="cpu").eval()

@@ -106,7 +106,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         paths = save_time_planes(command) if isinstance(command, TimePlanes) else decompose(command)
         print(f"wrote {len(paths)} images to {paths[0].parent if paths else '(nothing)'}")
 
-    return run_tool("prob3d-kplanes", work)
+    return run_tool("prob3d-kplanes", work, bad_input=(ValueError, FileNotFoundError))
 
 
 entrypoint = entrypoint_for(main)

@@ -389,7 +389,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         seconds = report["seconds_per_frame"]
         print(f"{report['task']}: {report['frames']} frames in {output_dir(task)} ({seconds:.2f} s per frame)")
 
-    return run_tool(TOOL, work)
+    # ValueError: the geometry and evaluation helpers' bad-input errors (a zero --scale, --evaluate on a scene
+    # without exact renders, an unknown --clip-model), printed as one line as before
+    return run_tool(TOOL, work, bad_input=(ValueError,))
 
 
 entrypoint = entrypoint_for(main)

@@ -436,7 +436,7 @@ def sample(args: TrainCubePrior) -> list[Path]:
     device = _device(args, 0)
     prior = CubePrior.load(path, map_location=device)
     if args.output_dir.exists() and not args.output_dir.is_dir():
-        raise CLIError(f"--out {args.output_dir} exists and is not a folder")
+        raise CLIError(f"--output-dir {args.output_dir} exists and is not a folder")
     args.output_dir.mkdir(parents=True, exist_ok=True)
     scale = torch.full((args.sample,), args.sample_scale) if prior.config.unet.condition_on_scale else None
     gen = torch.Generator().manual_seed(args.seed)
