@@ -6,7 +6,6 @@ from __future__ import annotations
 import importlib
 import re
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -15,7 +14,17 @@ from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.scripts.cli import BAD_INPUT_STATUS, CLIError, check_load_config, run_tool
 
 REPO = Path(__file__).resolve().parents[1]
-SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+
+
+def _console_scripts() -> dict[str, str]:
+    """``[project.scripts]`` of pyproject.toml (read by hand: ``tomllib`` needs Python 3.11, we support 3.10)."""
+    text = (REPO / "pyproject.toml").read_text()
+    section = re.search(r"^\[project\.scripts\]\n(.*?)(?=^\[|\Z)", text, re.S | re.M)
+    assert section is not None, "pyproject.toml has no [project.scripts]"
+    return dict(re.findall(r'^([\w-]+)\s*=\s*"([^"]+)"', section.group(1), re.M))
+
+
+SCRIPTS = _console_scripts()
 
 HELP = {
     # console script: (argv that shows the options, flags its help must name)
@@ -135,7 +144,7 @@ def test_bad_load_config_is_a_one_line_error(tmp_path, capsys):
     for tool, main, argv in cases:
         assert main(argv) == BAD_INPUT_STATUS, tool
         err = _one_line_error(capsys, tool, str(missing))
-        assert "--load-config" in err or "config not found" in err, err
+        assert f"--load-config {missing}: not found" in err, err
     # a run folder instead of its config.yml: the error names the file to give
     run = tmp_path / "run"
     run.mkdir()

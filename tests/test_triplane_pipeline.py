@@ -165,7 +165,7 @@ def test_prior_cli_resume_and_errors(run, prior_path, capsys):
         )
         == 2
     )
-    assert "config not found" in capsys.readouterr().err
+    assert "--load-config" in (err := capsys.readouterr().err) and "nope.yml: not found" in err
 
 
 @pytest.mark.parametrize(

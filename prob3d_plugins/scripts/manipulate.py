@@ -182,6 +182,9 @@ def output_dir(task: Task) -> Path:
 def _load(config: Path):
     from nerfstudio.utils.eval_utils import eval_setup
 
+    from prob3d_plugins import compat
+
+    compat.apply()  # also when run() is called as a library function, not through main()
     _, pipeline, _, _ = eval_setup(check_load_config(config), test_mode="test")
     pipeline.eval()
     return pipeline
