@@ -51,7 +51,7 @@ from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibilit
 Z_DEPTH_MODELS = ("SplatfactoModel",)
 """Model classes (and subclasses) whose ``depth`` output is camera z-depth instead of a distance along the ray."""
 RENDERS_DIR_NAME = "protocol_renders"
-"""Sub-folder of an ``ns-eval --render-output-path`` / ``prob3d-eval-protocol --renders`` folder with per-image data."""
+"""Sub-folder of an ``ns-eval --render-output-path`` / ``prob3d-eval-protocol --render-output-path`` folder with per-image data."""
 
 
 def spatial_lpips(device: torch.device | str) -> Optional[Callable[[Tensor, Tensor], Tensor]]:
