@@ -46,6 +46,7 @@ from torch import Tensor
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError
 from prob3d_plugins.evaluation import protocol_metrics
+from prob3d_plugins.files import save_png
 from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
 
 Z_DEPTH_MODELS = ("SplatfactoModel",)
@@ -254,6 +255,45 @@ class ProtocolEvaluator:
         return metrics, arrays
 
 
+IMAGE_PREFIX = "eval"
+"""Prefix of the PNGs under ``--render-output-path``: ``eval_<key>_<index:04d>.png``, as nerfstudio's
+``VanillaPipeline.get_average_image_metrics`` names them."""
+
+
+def protocol_images(arrays: dict[str, np.ndarray], accumulation: Optional[Tensor] = None) -> dict[str, np.ndarray]:
+    """The per-image pictures ``ns-eval --render-output-path`` writes, from :meth:`ProtocolEvaluator.evaluate_image`'s
+    arrays: ``img`` (GT | render, nerfstudio's order), ``depth`` (GT | model on one turbo scale from the GT's nearest to
+    farthest surface; black: no surface), ``visibility`` (training views seeing each pixel, 0 = black), ``mask`` (the
+    pixels the metrics count) and, when the model renders it, ``accumulation``. Values are floats in [0, 1], [H, W, 3].
+    """
+    from nerfstudio.utils import colormaps
+
+    images: dict[str, np.ndarray] = {
+        "img": np.concatenate([arrays["gt_rgb"], arrays["rgb"]], axis=1).astype(np.float32) / 255.0
+    }
+    gt_depth, depth = arrays["gt_depth"], arrays["depth"]
+    surface = np.isfinite(gt_depth) & (gt_depth > 0)
+    near = float(gt_depth[surface].min()) if surface.any() else 0.0
+    far = float(gt_depth[surface].max()) if surface.any() else 1.0
+    far = far if far > near else near + 1.0
+
+    def coloured_depth(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        d = torch.from_numpy(np.where(valid, d, far).astype(np.float32))[..., None].clamp(near, far)
+        rgb = colormaps.apply_depth_colormap(d, near_plane=near, far_plane=far).numpy()
+        return np.where(valid[..., None], rgb, 0.0)
+
+    model_valid = np.isfinite(depth) & (depth > 0)
+    images["depth"] = np.concatenate([coloured_depth(gt_depth, surface), coloured_depth(depth, model_valid)], axis=1)
+    vis = torch.from_numpy(arrays["visibility"].astype(np.float32))[..., None]
+    vis_rgb = colormaps.apply_colormap(vis / max(float(vis.max()), 1.0), colormaps.ColormapOptions("viridis"))
+    images["visibility"] = np.where(arrays["visibility"][..., None] > 0, vis_rgb.numpy(), 0.0)
+    images["mask"] = np.repeat(arrays["mask"].astype(np.float32)[..., None], 3, axis=-1)
+    if accumulation is not None:
+        acc = accumulation.detach().float().cpu().reshape(*arrays["mask"].shape, 1).clamp(0, 1)
+        images["accumulation"] = colormaps.apply_colormap(acc, colormaps.ColormapOptions("gray")).numpy()
+    return images
+
+
 def is_z_depth_model(model: Any) -> bool:
     """True for models whose ``depth`` output is camera z-depth (see :data:`Z_DEPTH_MODELS`)."""
     return any(cls.__name__ in Z_DEPTH_MODELS for cls in type(model).__mro__)
@@ -266,13 +306,16 @@ def evaluate_pipeline(
     get_std: bool = True,
     use_lpips: bool = True,
     downscale_factor: int = 1,
+    save_images: bool = True,
+    save_arrays: bool = True,
 ) -> dict[str, float]:
     """Protocol metrics of a trained pipeline over the evaluation video, in ``ns-eval``'s layout.
 
     Renders every evaluation camera with ``pipeline.model.get_outputs_for_camera`` (at 1/``downscale_factor``
-    resolution; the released renders use 2). When ``output_path`` is given,
-    per-image arrays (render, GT, visibility, mask, depths) go to ``output_path/protocol_renders/<frame>.npz`` for
-    ``prob3d-eval-table --panels``.
+    resolution; the released renders use 2). When ``output_path`` is given (``ns-eval --render-output-path``), it
+    writes, as nerfstudio does, PNGs ``output_path/eval_<key>_<index:04d>.png`` for each picture of
+    :func:`protocol_images` (``save_images``), and the per-image arrays (render, GT, visibility, mask, depths) to
+    ``output_path/protocol_renders/<frame>.npz`` for ``prob3d-eval-table --panels`` (``save_arrays``).
     """
     datamanager = pipeline.datamanager
     dataset = datamanager.eval_dataset
@@ -280,8 +323,10 @@ def evaluate_pipeline(
     z_depth = is_z_depth_model(pipeline.model)
     renders = None
     if output_path is not None:
-        renders = Path(output_path) / RENDERS_DIR_NAME
-        renders.mkdir(parents=True, exist_ok=True)
+        Path(output_path).mkdir(parents=True, exist_ok=True)
+        if save_arrays:
+            renders = Path(output_path) / RENDERS_DIR_NAME
+            renders.mkdir(parents=True, exist_ok=True)
     was_training = pipeline.training
     pipeline.eval()
     per_image: list[dict[str, float]] = []
@@ -298,7 +343,7 @@ def evaluate_pipeline(
     ):
         warnings.simplefilter("ignore", UserWarning)
         task = progress.add_task("[green]Two-video protocol...", total=len(loader))
-        for camera, batch in loader:
+        for count, (camera, batch) in enumerate(loader):
             index = int(batch["image_idx"])
             if evaluator.downscale_factor > 1:
                 camera = evaluator.camera(index).to(pipeline.device)
@@ -312,6 +357,9 @@ def evaluate_pipeline(
             per_image.append(metrics)
             if renders is not None:
                 np.savez_compressed(renders / f"{Path(dataset.image_filenames[index]).stem}.npz", **arrays)
+            if output_path is not None and save_images:
+                for key, image in protocol_images(arrays, outputs.get("accumulation")).items():
+                    save_png(Path(output_path) / f"{IMAGE_PREFIX}_{key}_{count:04d}.png", image)
             progress.advance(task)
     pipeline.train(was_training)
     result = protocol_metrics.aggregate(per_image, get_std=get_std)

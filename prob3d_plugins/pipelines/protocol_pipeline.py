@@ -29,6 +29,10 @@ class ProtocolPipelineConfig(VanillaPipelineConfig):
 
     _target: Type = field(default_factory=lambda: ProtocolPipeline)
     """Target class to instantiate."""
+    eval_save_arrays: bool = True
+    """With ``ns-eval --render-output-path DIR`` on ``nerfbusters-data``: besides the PNGs (``DIR/eval_<key>_<i>.png``,
+    as nerfstudio writes), also save each image's arrays (render, GT, visibility, mask, depths) to
+    ``DIR/protocol_renders/<frame>.npz``, which ``prob3d-eval-table --panels`` draws."""
 
 
 class ProtocolPipeline(VanillaPipeline):
@@ -40,7 +44,9 @@ class ProtocolPipeline(VanillaPipeline):
     def get_average_eval_image_metrics(
         self, step: Optional[int] = None, output_path: Optional[Path] = None, get_std: bool = False
     ) -> dict[str, float]:
-        """Protocol metrics on ``nerfbusters-data`` (per-image arrays under ``output_path``), else nerfstudio's."""
+        """Protocol metrics on ``nerfbusters-data`` (PNGs, and the per-image arrays if ``eval_save_arrays``, under
+        ``output_path``), else nerfstudio's."""
         if uses_two_video_protocol(self):
-            return evaluate_pipeline(self, output_path=output_path, get_std=get_std)
+            save_arrays = getattr(self.config, "eval_save_arrays", True)
+            return evaluate_pipeline(self, output_path=output_path, get_std=get_std, save_arrays=save_arrays)
         return super().get_average_eval_image_metrics(step, output_path, get_std)

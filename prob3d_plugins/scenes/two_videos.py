@@ -253,22 +253,11 @@ def render_video_frame(objects: list[SceneObject], frame: VideoFrame) -> np.ndar
 
 
 def encode_video(path: Path, images: list[np.ndarray], fps: float, crf: int = 18) -> str:
-    """Write uint8 RGB frames as an H.264 ``.mp4`` with PyAV's bundled ffmpeg; returns the codec used."""
-    import av
+    """Write uint8 RGB frames as a browser-playable H.264 ``.mp4`` (yuv420p) with PyAV; returns the encoder used."""
+    from prob3d_plugins.video import h264_encoder, write_h264
 
-    codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream(codec, rate=int(round(fps)))
-        stream.width, stream.height = images[0].shape[1], images[0].shape[0]
-        stream.pix_fmt = "yuv420p"
-        if codec == "libx264":
-            stream.options = {"crf": str(crf), "preset": "medium"}
-        for image in images:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return codec
+    write_h264(path, images, fps, crf=crf)
+    return h264_encoder()
 
 
 def two_videos_scene(

@@ -143,25 +143,41 @@ def write_csv(rows: list[tuple[str, dict]], path: Path) -> None:
             writer.writerow([name] + cells + [data.get("scenes", 1), data["_path"]])
 
 
-def _colour(values: np.ndarray, vmax: float) -> np.ndarray:
-    """Grey-to-red ramp of a non-negative map as uint8 RGB."""
-    t = np.clip(values / max(vmax, 1e-9), 0.0, 1.0)
-    rgb = np.stack([t, 1.0 - np.abs(2 * t - 1.0) * 0.5 - 0.5 * t, 1.0 - t], axis=-1)
-    return (rgb * 255).astype(np.uint8)
+VISIBILITY_LABEL = "training views seeing the pixel"
+"""Colour-bar label of a panel's visibility map."""
+ERROR_LABEL = "|render - GT| (RGB mean, 0-1)"
+"""Colour-bar label of a panel's error map (grey: outside the evaluation mask)."""
+ERROR_VMAX = 0.5
+"""Top of the error colour bar (an absolute colour difference of half the range)."""
 
 
-def panel(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """``render | GT | visibility | error`` side by side (outside the evaluation mask is darkened)."""
+def panel_figure(arrays: dict[str, np.ndarray]):  # -> matplotlib.figure.Figure (matplotlib imported lazily)
+    """``render | GT | visibility | error`` side by side, the two maps with labelled colour bars (a matplotlib figure);
+    error outside the evaluation mask is grey."""
+    import matplotlib
+
+    from prob3d_plugins.figures import MAP_HEIGHT_PX, new_figure, show_map
+
     rgb, gt, vis, mask = arrays["rgb"], arrays["gt_rgb"], arrays["visibility"], arrays["mask"].astype(bool)
-    vis_img = _colour(vis.astype(np.float32), float(max(vis.max(), 1)))
     err = np.abs(rgb.astype(np.float32) - gt.astype(np.float32)).mean(axis=-1) / 255.0
-    err_img = _colour(err, 0.5)
-    err_img[~mask] //= 4
-    return np.concatenate([rgb, gt, vis_img, err_img], axis=1)
+    height, width = rgb.shape[:2]
+    h_in = max(MAP_HEIGHT_PX, height) / 100
+    w_in = h_in * width / max(height, 1)
+    fig = new_figure(4 * w_in + 2 * 1.3, h_in + 0.4)
+    axes = fig.subplots(1, 4)
+    show_map(fig, axes[0], rgb, title="render")
+    show_map(fig, axes[1], gt, title="ground truth")
+    vmax = float(max(vis.max(), 1))
+    show_map(fig, axes[2], vis.astype(np.float32), VISIBILITY_LABEL, "viridis", 0.0, vmax, "visibility")
+    cmap = matplotlib.colormaps["inferno"].with_extremes(bad="0.5")
+    show_map(fig, axes[3], np.ma.masked_array(err, ~mask), ERROR_LABEL, cmap, 0.0, ERROR_VMAX, "error (in mask)")
+    return fig
 
 
 def write_panels(rows: list[tuple[str, dict]], out: Path, renders: dict[str, Path]) -> int:
     """Panels for every row that has per-image arrays; returns how many were written."""
+    from prob3d_plugins.figures import figure_array
+
     written = 0
     for name, data in rows:
         if "_group" in data:
@@ -181,7 +197,7 @@ def write_panels(rows: list[tuple[str, dict]], out: Path, renders: dict[str, Pat
         target.mkdir(parents=True, exist_ok=True)
         for f in files:
             with np.load(f) as arrays:
-                save_png(target / f"{f.stem}.png", panel(dict(arrays)))
+                save_png(target / f"{f.stem}.png", figure_array(panel_figure(dict(arrays))))
             written += 1
     return written
 

@@ -50,7 +50,7 @@ class Common:
     max_frames: Optional[int] = None
     """Render at most this many frames."""
     video: bool = False
-    """Also write rgb.mp4 (opencv)."""
+    """Also write rgb.mp4 (H.264, browser-playable)."""
     fps: float = 10.0
     """Video frame rate."""
     seed: int = 0
@@ -348,13 +348,9 @@ def run(args: ManipulateArgs) -> dict:
             if truth is not None:
                 scores.append(truth.score(i, rgb))
         if args.task.video:
-            import cv2
+            from prob3d_plugins.video import write_h264
 
-            h, w = frames[0].shape[:2]
-            writer = cv2.VideoWriter(str(tmp / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), args.task.fps, (w, h))
-            for f in frames:
-                writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-            writer.release()
+            write_h264(tmp / "rgb.mp4", frames, args.task.fps)
         if edit is not None:
             torch.save(edit.field.state_dict(), tmp / "edit.pt")
         report = {

@@ -4,7 +4,7 @@
 the training rays' colour likelihood with respect to the grid offsets, the noise variance, and the prior precision
 (``--prior-precision`` or, by default, chosen on the even-indexed images of the run's eval split).
 ``prob3d-uncertainty-render --load-config RUN/config.yml --laplace laplace.pt --output-dir DIR`` renders per-camera
-``depth_std`` / ``rgb_std`` (npz + png). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
+``depth_std`` / ``rgb_std`` (npz, and PNG maps with a labelled colour bar). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
 disentangled-nerf(-small). See :mod:`prob3d_plugins.uncertainty`.
 """
 
@@ -103,9 +103,10 @@ def _png(path: Path, image: np.ndarray, vmax: Optional[float] = None) -> None:
 
 def render(args: RenderArgs) -> list[Path]:
     """Render the chosen cameras with their uncertainty; return the npz files."""
+    from prob3d_plugins.figures import save_map
     from prob3d_plugins.uncertainty.methods import load_pipeline
     from prob3d_plugins.uncertainty.posterior import LaplacePosterior
-    from prob3d_plugins.uncertainty.render import render_uncertainty
+    from prob3d_plugins.uncertainty.render import DEPTH_STD_LABEL, RGB_STD_LABEL, render_uncertainty
 
     _, pipeline, _ = load_pipeline(args.load_config)
     model = pipeline.model
@@ -124,8 +125,8 @@ def render(args: RenderArgs) -> list[Path]:
         arrays = {k: v.numpy() for k, v in out.items()}
         path = args.output_dir / f"{args.split}_{i:04d}.npz"
         np.savez_compressed(path, **arrays)
-        _png(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0])
-        _png(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1))
+        save_map(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0], DEPTH_STD_LABEL)
+        save_map(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1), RGB_STD_LABEL)
         written.append(path)
         print(f"{path}: {float(out['seconds']):.1f} s")
     return written

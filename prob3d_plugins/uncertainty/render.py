@@ -27,6 +27,11 @@ from prob3d_plugins.uncertainty.jacobians import ray_jacobians
 from prob3d_plugins.uncertainty.laplace import linearised_variance
 from prob3d_plugins.uncertainty.posterior import LaplacePosterior
 
+DEPTH_STD_LABEL = "depth std (scene units, along the ray)"
+"""Colour-bar label of a ``depth_std`` map: nerfstudio's normalised scene units."""
+RGB_STD_LABEL = "colour std (RGB mean, 0-1 scale)"
+"""Colour-bar label of an ``rgb_std`` map (the per-channel std averaged over r, g, b; colours are in [0, 1])."""
+
 
 def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 1024) -> Dict[str, Tensor]:
     """Render one camera (a ``Cameras`` of one camera, on the model's device) with its uncertainty.
