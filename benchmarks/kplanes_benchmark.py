@@ -11,6 +11,11 @@ Subcommands (each prints a markdown table and writes ``<out>/<name>.json`` and `
 - ``throughput``: points/s of forward+backward of our KPlanesEncoding, nerfstudio's KPlanesEncoding and our
   KPlanesField.
 - ``all``: everything, in sequence (``ablation`` reuses the product runs of ``peers``).
+- ``figure``: redraw the equal-time figure (:func:`training_figure`) of ``peers`` / ``ablation`` / ``dynamic`` from a
+  results Markdown file (``benchmarks/results/kplanes_cpu_2026-12-12.md``); no training.
+
+``peers``, ``ablation`` and ``dynamic`` also write ``<out>/<name>.png``: test PSNR and iterations reached per method at
+the equal wall-clock budget.
 
 Every training run happens in a fresh child process (``run-one``), so peak RSS and timings are not polluted by the
 previous runs. A training callback (AFTER_TRAIN_ITERATION) stops the Trainer once ``--budget-s`` seconds of training
@@ -492,6 +497,8 @@ def emit(name: str, args: argparse.Namespace, tables: Sequence[str], payload: di
     (out / f"{name}.md").write_text(text)
     payload = {"settings": {k: str(v) for k, v in vars(args).items() if k != "func"}, **payload}
     (out / f"{name}.json").write_text(json.dumps(payload, indent=2))
+    if name in TRAINING_FIGURES:
+        training_figure({name: list(payload["results"].values())}, out / f"{name}.png", header.lstrip("# "))
 
 
 # --- subcommands -----------------------------------------------------------------------------------------------------
@@ -741,6 +748,82 @@ def plot_suite(results: dict[str, dict[str, dict]], runs: Sequence[str], path: P
     tmp.replace(path)
 
 
+TRAINING_FIGURES = ("peers", "ablation", "dynamic")
+"""Equal-time training benchmarks that :func:`emit` draws with :func:`training_figure`."""
+
+
+def training_figure(sections: dict[str, Sequence[dict[str, Any]]], path: Path, title: str = "") -> Path:
+    """Equal wall-clock time, per benchmark section (a column): test PSNR per method (top, annotated with SSIM) and
+    the training iterations it reached in the budget (bottom). ``sections`` is ``{name: [result, ...]}`` with the
+    ``run``, ``psnr``, ``ssim``, ``iterations`` and ``train_s`` of :func:`run_one`'s results."""
+    from prob3d_plugins.figures import new_figure, save_figure
+
+    sections = {k: list(v) for k, v in sections.items() if v}
+    if not sections:
+        raise SystemExit("no results to draw")
+    fig = new_figure(0.6 + sum(1.0 + 0.75 * len(v) for v in sections.values()), 6.0)
+    axes = fig.subplots(2, len(sections), squeeze=False)
+    for col, (name, results) in enumerate(sections.items()):
+        runs = [r["run"] for r in results]
+        x = range(len(runs))
+        colours = [f"C{i % 10}" for i in x]
+        psnr = [float("nan") if r.get("psnr") is None else float(r["psnr"]) for r in results]
+        bars = axes[0, col].bar(x, psnr, color=colours)
+        axes[0, col].bar_label(
+            bars,
+            labels=[
+                f"{p:.1f}" + ("" if r.get("ssim") is None else f"\n{r['ssim']:.3f}")
+                for p, r in zip(psnr, results, strict=True)
+            ],
+            fontsize=6,
+        )
+        seconds = [r.get("train_s") for r in results if r.get("train_s") is not None]
+        budget = f", {min(seconds):.0f}+ s each" if seconds else ""
+        axes[0, col].set_title(f"{name}{budget}", fontsize=9)
+        axes[0, col].set_ylabel("test PSNR (dB); label: PSNR, SSIM", fontsize=7)
+        axes[0, col].set_xticks(list(x), [])
+        axes[0, col].margins(y=0.18)
+        iters = [float("nan") if r.get("iterations") is None else float(r["iterations"]) for r in results]
+        axes[1, col].bar(x, iters, color=colours)
+        axes[1, col].set_ylabel("iterations in the budget", fontsize=7)
+        axes[1, col].set_xticks(list(x), runs, rotation=45, ha="right", fontsize=7)
+        for ax in axes[:, col]:
+            ax.grid(axis="y", alpha=0.3)
+            ax.tick_params(axis="y", labelsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_figure(fig, path)
+
+
+def sections_from_markdown(text: str) -> dict[str, list[dict[str, Any]]]:
+    """The per-method training tables of a results Markdown file written by :func:`emit` (``## peers (...)`` etc.;
+    the first table under each such heading), as :func:`training_figure`'s ``sections``."""
+    from prob3d_plugins.figures import cell_number, markdown_tables
+
+    columns = {"method": "run", "PSNR": "psnr", "SSIM": "ssim", "iters": "iterations", "train s": "train_s"}
+    sections: dict[str, list[dict[str, Any]]] = {}
+    for heading, rows in markdown_tables(text):
+        name = (heading or "").split(" ")[0]
+        if name not in TRAINING_FIGURES or name in sections or not rows or "method" not in rows[0]:
+            continue
+        sections[name] = [
+            {key: (r[col] if key == "run" else cell_number(r.get(col))) for col, key in columns.items()} for r in rows
+        ]
+    return sections
+
+
+def cmd_figure(args: argparse.Namespace) -> Path:
+    """Redraw :func:`training_figure` from a results Markdown file (no training)."""
+    table = Path(args.table)
+    if not table.is_file():
+        raise SystemExit(f"{table}: no such file")
+    sections = sections_from_markdown(table.read_text())
+    out = Path(args.output_path) if args.output_path else table.with_suffix(".png")
+    title = args.title if args.title is not None else f"K-Planes at equal training wall time ({table.name})"
+    print(f"wrote {training_figure(sections, out, title)}", flush=True)
+    return out
+
+
 def cmd_all(args: argparse.Namespace) -> None:
     """Everything in sequence; writes ``<out>/all.md`` with every table and the total wall time."""
     t0 = time.perf_counter()
@@ -811,6 +894,11 @@ def parser() -> argparse.ArgumentParser:
         for k in kinds:
             k(sp)
         sp.set_defaults(func=func)
+    fig = sub.add_parser("figure", help=(cmd_figure.__doc__ or "").splitlines()[0])
+    fig.add_argument("--table", default="benchmarks/results/kplanes_cpu_2026-12-12.md", help="results Markdown")
+    fig.add_argument("--output-path", default=None, help="the PNG (default: the table's path with .png)")
+    fig.add_argument("--title", default=None, help="figure title")
+    fig.set_defaults(func=cmd_figure)
     one = sub.add_parser("run-one", help="(internal) train and evaluate one run in this process")
     common(one)
     one.add_argument("--run", required=True, choices=sorted({*STATIC_RUNS, *ABLATION_RUNS, *DYNAMIC_RUNS}))

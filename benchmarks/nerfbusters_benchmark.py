@@ -10,13 +10,17 @@
   nerfstudio's ``nerfacto`` on it (``ns-train``), fine-tunes that checkpoint with each row (``ns-train
   nerfbusters-small``: plain, +vis, +vis+DSDS (released form), our noised DSDS, released TV and sparsity, RegNeRF,
   our TV and sparsity; same steps, same settings), scores each with ``prob3d-eval-protocol`` and builds the table
-  with ``prob3d-eval-table`` (averaged per frame, then over scenes). Every command is printed before it runs.
+  with ``prob3d-eval-table`` (averaged per frame, then over scenes), and draws it as bars (``OUT/table.png``, see
+  ``figure``). Every command is printed before it runs.
+- ``figure``: Table 5.3's bars (masked PSNR, SSIM, depth MSE, mean normal error, coverage; one bar per row) from a
+  table that ``reproduce`` / ``prob3d-eval-table`` wrote (``.md``, e.g. one in ``benchmarks/results/``, or ``.csv``).
 
 Examples::
 
     python benchmarks/nerfbusters_benchmark.py overhead --cubes 1 4 40
     python benchmarks/nerfbusters_benchmark.py reproduce --out runs/nerfbusters_toy --meshes bunny cow airplane
     python benchmarks/nerfbusters_benchmark.py prior-activity --load-config runs/nerfbusters_toy/bunny/runs/toy/nerfacto/baseline/config.yml
+    python benchmarks/nerfbusters_benchmark.py figure --table benchmarks/results/nerfbusters_cpu_2026-12-12.md
 """
 
 from __future__ import annotations
@@ -134,11 +138,35 @@ class PriorActivity:
     """Also: held-out prior cubes (``evaluation_cubes``) with 1% of their empty voxels made isolated floaters."""
 
 
+@dataclass
+class Figure:
+    """Table 5.3's bars from a table written by ``reproduce`` / ``prob3d-eval-table``."""
+
+    table: Path = Path("benchmarks/results/nerfbusters_cpu_2026-12-12.md")
+    """A ``.md`` file holding the table (its first table with a ``Method`` column, see ``--index``) or a ``.csv``."""
+    index: int = 0
+    """Which of the file's ``Method`` tables to draw (0: the first)."""
+    output_path: Optional[Path] = None
+    """The PNG (default: the table's path with ``.png``)."""
+    title: Optional[str] = None
+    """Figure title (default: the heading above the table)."""
+
+
 Command = Union[
     Annotated[Overhead, tyro.conf.subcommand("overhead")],
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
     Annotated[PriorActivity, tyro.conf.subcommand("prior-activity")],
+    Annotated[Figure, tyro.conf.subcommand("figure")],
 ]
+
+TABLE53_PANELS: tuple[tuple[str, str, bool], ...] = (
+    ("psnr", "PSNR in mask (dB) ↑", False),
+    ("ssim", "SSIM in mask ↑", False),
+    ("depth_mse", "depth MSE (normalised units²) ↓", True),
+    ("normals_mean", "mean normal error (°) ↓", False),
+    ("coverage", "coverage (fraction of visible pixels) ↑", False),
+)
+"""(result key, axis label, log scale) of the panels of :func:`table53_figure`, Table 5.3's headline columns."""
 
 
 def _sh(cmd: list[str]) -> None:
@@ -323,6 +351,61 @@ def run_prior_activity(cfg: PriorActivity) -> dict:
     return out
 
 
+def table53_figure(rows: dict[str, dict[str, Optional[float]]], path: Path, title: str = "") -> Path:
+    """Table 5.3 as bars: one panel per headline metric (:data:`TABLE53_PANELS`), one bar per row, the rows in the
+    table's order; ``rows`` is ``{row name: results}`` (``ns-eval``'s result keys; None or missing: no bar)."""
+    from prob3d_plugins.figures import new_figure, save_figure
+
+    if not rows:
+        raise SystemExit("no rows to draw")
+    names = list(rows)
+    fig = new_figure(3.0 * len(TABLE53_PANELS), 1.6 + 0.22 * max(len(n) for n in names))
+    axes = fig.subplots(1, len(TABLE53_PANELS))
+    colours = [f"C{i % 10}" for i in range(len(names))]
+    for ax, (key, label, log) in zip(axes, TABLE53_PANELS, strict=True):
+        values = [rows[n].get(key) for n in names]
+        shown = [float("nan") if v is None else float(v) for v in values]
+        bars = ax.bar(range(len(names)), shown, color=colours)
+        ax.bar_label(bars, labels=["-" if v is None else f"{v:.3g}" for v in values], fontsize=6)
+        ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
+        ax.set_title(label, fontsize=8)
+        ax.tick_params(axis="y", which="both", labelsize=7)
+        if log:
+            ax.set_yscale("log")
+        ax.grid(axis="y", alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_figure(fig, path)
+
+
+def table_rows(path: Path, index: int = 0) -> tuple[dict[str, dict[str, Optional[float]]], Optional[str]]:
+    """``({row name: results}, heading)`` of a table that ``prob3d-eval-table`` wrote: its ``.csv``, or the
+    ``index``-th table with a ``Method`` column of a Markdown file (headers mapped back to the result keys)."""
+    import csv
+
+    from prob3d_plugins.figures import cell_number, markdown_tables
+    from prob3d_plugins.scripts.eval_table import COLUMNS
+
+    if not path.is_file():
+        raise SystemExit(f"{path}: no such table")
+    if path.suffix == ".csv":
+        with path.open(newline="") as f:
+            return {r["method"]: {k: cell_number(v) for k, v in r.items()} for r in csv.DictReader(f)}, None
+    keys = {header: key for key, header, _ in COLUMNS}
+    tables = [(h, rows) for h, rows in markdown_tables(path.read_text()) if rows and "Method" in rows[0]]
+    if index >= len(tables):
+        raise SystemExit(f"{path}: has {len(tables)} table(s) with a 'Method' column, not {index + 1}")
+    heading, rows = tables[index]
+    return {r["Method"]: {keys[h]: cell_number(c) for h, c in r.items() if h in keys} for r in rows}, heading
+
+
+def run_figure(cfg: Figure) -> Path:
+    """Draw :func:`table53_figure` from ``cfg.table``."""
+    rows, heading = table_rows(cfg.table, cfg.index)
+    out = cfg.output_path if cfg.output_path is not None else cfg.table.with_suffix(".png")
+    return table53_figure(rows, out, cfg.title if cfg.title is not None else (heading or "").replace("`", ""))
+
+
 def main(command: Optional[Command] = None) -> None:
     """Run one benchmark and print its result."""
     cfg = command if command is not None else tyro.cli(Command)  # type: ignore[arg-type]
@@ -330,8 +413,14 @@ def main(command: Optional[Command] = None) -> None:
         print(json.dumps(run_overhead(cfg), indent=2))
     elif isinstance(cfg, PriorActivity):
         print(json.dumps(run_prior_activity(cfg), indent=2))
+    elif isinstance(cfg, Figure):
+        print(f"wrote {run_figure(cfg)}")
     else:
         print(run_reproduce(cfg))
+        if not cfg.train_only:  # the table's bars next to it
+            rows, _ = table_rows(cfg.out / "table.csv")
+            title = f"Table 5.3, toy scenes {', '.join(cfg.meshes)} (exact GT), {cfg.finetune_steps} fine-tune steps"
+            print(f"figure: {table53_figure(rows, cfg.out / 'table.png', title)}")
 
 
 if __name__ == "__main__":

@@ -20,8 +20,13 @@ Writes ``<out>/uncertainty.json``, ``<out>/uncertainty.md`` and per scene/method
 (sparsification curves of the depth error: ours, baselines, oracle; and the depth-error map next to the depth-std
 map of the scored view with the most unseen surface).
 
+Also ``<out>/uncertainty_summary.png``, the headline as bars: depth AUSE and Spearman of every uncertainty on every
+scene/method (:func:`summary_figure`); ``--figure-only`` redraws it from ``<out>/uncertainty.json`` without running.
+
 ``python benchmarks/uncertainty_benchmark.py --runs outputs/bench/runs --scenes demo cow airplane
 --methods kplanes-small --out benchmarks/results/uncertainty``
+
+``python benchmarks/uncertainty_benchmark.py --figure-only --out benchmarks/results/uncertainty``
 """
 
 from __future__ import annotations
@@ -211,15 +216,58 @@ def figure(path: Path, title: str, fig_data: dict) -> None:
     axes[1].set_title(f"ground truth, eval view {fig_data['index']}", fontsize=9)
     im = axes[2].imshow(fig_data["err_map"], cmap="inferno")
     axes[2].set_title("|depth error|", fontsize=9)
-    fig.colorbar(im, ax=axes[2], fraction=0.046)
+    fig.colorbar(im, ax=axes[2], fraction=0.046, label="scene units")
     im = axes[3].imshow(fig_data["std_map"], cmap="inferno")
     axes[3].set_title("Laplace depth std (ours)", fontsize=9)
-    fig.colorbar(im, ax=axes[3], fraction=0.046)
+    fig.colorbar(im, ax=axes[3], fraction=0.046, label="scene units")
     for ax in axes[1:]:
         ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+SUMMARY_PANELS = (
+    ("ause", "depth AUSE (RMSE, scene units) ↓"),
+    ("spearman", "Spearman(uncertainty, |depth error|) ↑"),
+)
+"""(metric, axis label) of the panels of :func:`summary_figure`."""
+
+
+def summary_figure(results: dict, path: Path) -> Path:
+    """The headline of ``uncertainty.json`` as grouped bars: per panel (:data:`SUMMARY_PANELS`), one group per
+    scene/method and one bar per depth uncertainty (ours first, then the baselines; ``ensembleN`` as ``ensemble``)."""
+    from prob3d_plugins.figures import new_figure, save_figure
+
+    if not results:
+        raise SystemExit("no results to draw")
+    groups = list(results)
+
+    def kind(name: str) -> str:
+        return "ensemble" if name.startswith("ensemble") else name
+
+    kinds: list[str] = []
+    for r in results.values():
+        kinds += [kind(n) for n in r["depth"] if kind(n) not in kinds]
+    fig = new_figure(4.5 * len(SUMMARY_PANELS) + 1.5, 3.6)
+    axes = fig.subplots(1, len(SUMMARY_PANELS))
+    width = 0.8 / len(kinds)
+    for ax, (metric, label) in zip(axes, SUMMARY_PANELS, strict=True):
+        for j, k in enumerate(kinds):
+            values = []
+            for g in groups:
+                rows = {kind(n): row for n, row in results[g]["depth"].items()}
+                values.append(float(rows[k][metric]) if k in rows and metric in rows[k] else float("nan"))
+            x = np.arange(len(groups)) + (j - (len(kinds) - 1) / 2) * width
+            ax.bar(x, values, width, label=k, color=f"C{j % 10}")
+        ax.set_xticks(np.arange(len(groups)), groups, fontsize=7, rotation=15)
+        ax.set_title(label, fontsize=9)
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.grid(axis="y", alpha=0.3)
+        ax.tick_params(axis="y", labelsize=7)
+    axes[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle("Deduced (Laplace) depth uncertainty against exact GT, scored eval views", fontsize=9)
+    return save_figure(fig, path)
 
 
 def table(results: dict) -> str:
@@ -256,13 +304,22 @@ def table(results: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", type=Path, required=True)
-    parser.add_argument("--scenes", nargs="+", required=True)
+    parser.add_argument("--runs", type=Path)
+    parser.add_argument("--scenes", nargs="+")
     parser.add_argument("--methods", nargs="+", default=["kplanes-small"])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--resolution", type=int, default=32)
     parser.add_argument("--num-batches", type=int, default=20)
+    parser.add_argument(
+        "--figure-only", action="store_true", help="redraw the summary figure from <out>/uncertainty.json"
+    )
     args = parser.parse_args()
+    if args.figure_only:
+        results = json.loads((args.out / "uncertainty.json").read_text())
+        print(f"wrote {summary_figure(results, args.out / 'uncertainty_summary.png')}")
+        return
+    if args.runs is None or not args.scenes:
+        parser.error("--runs and --scenes are required (unless --figure-only)")
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "uncertainty.json"
@@ -279,6 +336,7 @@ def main() -> None:
             results[key] = r
             path.write_text(json.dumps(results, indent=1, default=float))
             (args.out / "uncertainty.md").write_text(table(results) + "\n")
+            summary_figure(results, args.out / "uncertainty_summary.png")
             print(table({key: r}), flush=True)
 
 

@@ -85,7 +85,7 @@ def map_figure(
     """A 2D map with a labelled colour bar on ``[vmin, vmax]`` (default: its finite maximum)."""
     height, width = np.asarray(image).shape[:2]
     h_in = max(MAP_HEIGHT_PX, height) / DPI
-    fig = new_figure(h_in * width / max(height, 1) + 1.4, h_in + (0.3 if title else 0.0))
+    fig = new_figure(h_in * width / max(height, 1) + 1.1, h_in + (0.3 if title else 0.0))
     ax = fig.add_subplot(1, 1, 1)
     show_map(fig, ax, image, label=label, cmap=cmap, vmin=vmin, vmax=vmax, title=title)
     return fig
@@ -117,3 +117,38 @@ def save_map(
 ) -> Path:
     """:func:`map_figure` written to ``path``."""
     return save_figure(map_figure(image, label, cmap=cmap, vmin=vmin, vmax=vmax, title=title), path)
+
+
+def markdown_tables(text: str) -> list[tuple[Optional[str], list[dict[str, str]]]]:
+    """Every pipe table of a Markdown text (the tables the benchmarks and ``prob3d-eval-table`` write), with the
+    nearest ``#`` heading above it: ``(heading, rows)``, each row ``{header: cell}`` (cells stripped of ``**``)."""
+    tables: list[tuple[Optional[str], list[dict[str, str]]]] = []
+    heading: Optional[str] = None
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i].strip()
+        if line.startswith("#"):
+            heading = line.lstrip("#").strip()
+        is_rule = i + 1 < len(lines) and set(lines[i + 1].strip()) <= set("|-: ") and "-" in lines[i + 1]
+        if line.startswith("|") and is_rule:
+            headers = [c.strip() for c in line.strip("|").split("|")]
+            rows, i = [], i + 2
+            while i < len(lines) and lines[i].strip().startswith("|"):
+                cells = [c.strip().replace("**", "") for c in lines[i].strip().strip("|").split("|")]
+                rows.append(dict(zip(headers, cells, strict=False)))
+                i += 1
+            tables.append((heading, rows))
+            continue
+        i += 1
+    return tables
+
+
+def cell_number(cell: Optional[str]) -> Optional[float]:
+    """The number in a table cell (``1,234``, ``13.05``, ``9.38e+04``); None for ``-``, empty or text."""
+    if cell is None:
+        return None
+    try:
+        return float(cell.replace(",", "").strip())
+    except ValueError:
+        return None

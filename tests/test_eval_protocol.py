@@ -102,7 +102,8 @@ def test_ns_eval_of_our_method_agrees_with_eval_protocol(runs, tmp_path):
     assert len(panels) == 3  # nerfacto's row has no per-image arrays: skipped with a message
     from PIL import Image
 
-    assert Image.open(panels[0]).size == (4 * 24, 24)
+    width, height = Image.open(panels[0]).size
+    assert width > 4 * height  # four square maps side by side, two of them with a colour bar
     assert eval_table([str(tmp_path / "missing.json")]) == 2
 
 

@@ -101,6 +101,10 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     assert arrays["depth_std"].shape == (16, 16, 1) and arrays["rgb_std"].shape == (16, 16, 3)
     assert np.isfinite(arrays["depth_std"]).all() and (arrays["depth_std"] > 0).any()
     assert (out / "test_0001_depth_std.png").is_file()
+    from PIL import Image
+
+    width, height = Image.open(out / "test_0001_depth_std.png").size
+    assert width > height  # a 16 x 16 map with its colour bar beside it
 
 
 def test_unsupported_method_gives_one_line_error_naming_the_supported_ones(tmp_path, capsys):
