@@ -182,3 +182,90 @@ def test_ns_eval_render_output_path_writes_pngs_as_nerfstudio_does(tmp_path, one
     assert [p.stem for p in arrays] == ["frame_eval_00000", "frame_eval_00001"]
     with np.load(arrays[0]) as a:
         assert a["depth"].shape == (24, 24) and a["rgb"].shape == (24, 24, 3)
+
+
+# ---- benchmark figures from their results ---------------------------------------------------------------------------
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _benchmark(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    return module
+
+
+def _bar_heights(ax) -> list[float]:
+    return [p.get_height() for p in ax.patches]
+
+
+def test_table53_figure_from_a_fake_table(tmp_path, monkeypatch):
+    bench = _benchmark("nerfbusters_benchmark")
+    drawn = {}
+    monkeypatch.setattr("prob3d_plugins.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path)
+    rows = {
+        "nerfacto": {"psnr": 13.0, "ssim": 0.4, "depth_mse": 0.3, "normals_mean": 80.0, "coverage": 0.7},
+        "+vis+DSDS": {"psnr": 16.5, "ssim": 0.55, "depth_mse": 0.01, "normals_mean": 50.0, "coverage": None},
+    }
+    bench.table53_figure(rows, tmp_path / "t.png", "fake")
+    axes = drawn["fig"].axes
+    assert [ax.get_title() for ax in axes] == [label for _, label, _ in bench.TABLE53_PANELS]
+    assert _bar_heights(axes[0]) == [13.0, 16.5] and axes[2].get_yscale() == "log"
+    assert _bar_heights(axes[4])[0] == 0.7 and np.isnan(_bar_heights(axes[4])[1])  # None: no bar
+
+
+def test_table53_figure_reads_the_tables_eval_table_writes(tmp_path):
+    bench = _benchmark("nerfbusters_benchmark")
+    md = tmp_path / "results.md"
+    md.write_text(
+        "# run\n\n| Method | PSNR ↑ | SSIM ↑ | Depth ↓ | Coverage ↑ |\n| --- | ---: | ---: | ---: | ---: |\n"
+        "| nerfacto | 13.05 | 0.4048 | 0.2843 | 0.690 |\n| +vis | 12.32 | - | 0.3223 | 0.718 |\n"
+    )
+    rows, heading = bench.table_rows(md)
+    assert heading == "run" and list(rows) == ["nerfacto", "+vis"]
+    assert rows["nerfacto"] == {"psnr": 13.05, "ssim": 0.4048, "depth_mse": 0.2843, "coverage": 0.69}
+    assert rows["+vis"]["ssim"] is None
+    out = bench.run_figure(bench.Figure(table=md))
+    assert out == md.with_suffix(".png") and Image.open(out).size[0] > Image.open(out).size[1]
+    with pytest.raises(SystemExit, match="1 table"):
+        bench.table_rows(md, index=1)
+
+
+def test_kplanes_training_figure_from_fake_results_and_markdown(tmp_path):
+    bench = _benchmark("kplanes_benchmark")
+    text = (
+        "## peers (device cpu, budget 100.0 s, rays 1024)\n\n"
+        "| method | PSNR | SSIM | iters | it/s | train s |\n|---|---|---|---|---|---|\n"
+        "| kplanes-explicit | 34.21 | 0.9923 | 889 | 8.87 | 100.06 |\n| nerfacto | 19.32 | - | 44 | 0.4296 | 100.10 |\n\n"
+        "## throughput (device cpu)\n\n| what | points/s |\n|---|---|\n| ours | 9.38e+04 |\n"
+    )
+    sections = bench.sections_from_markdown(text)
+    assert list(sections) == ["peers"]
+    assert sections["peers"][0] == {
+        "run": "kplanes-explicit",
+        "psnr": 34.21,
+        "ssim": 0.9923,
+        "iterations": 889.0,
+        "train_s": 100.06,
+    }
+    assert sections["peers"][1]["ssim"] is None
+    path = bench.training_figure(sections, tmp_path / "peers.png", "fake")
+    assert Image.open(path).size[0] > 100
+
+
+def test_uncertainty_summary_figure_from_a_fake_results_dict(tmp_path, monkeypatch):
+    bench = _benchmark("uncertainty_benchmark")
+    drawn = {}
+    monkeypatch.setattr("prob3d_plugins.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path)
+    results = {
+        "a / m": {"depth": {"ours": {"ause": 0.05, "spearman": 0.4}, "ensemble2": {"ause": 0.09, "spearman": 0.1}}},
+        "b / m": {"depth": {"ours": {"ause": 0.1, "spearman": 0.2}, "ensemble3": {"ause": 0.11, "spearman": -0.1}}},
+    }
+    bench.summary_figure(results, tmp_path / "s.png")
+    ause, spearman = drawn["fig"].axes[:2]
+    assert ause.get_legend_handles_labels()[1] == ["ours", "ensemble"]  # ensembleN of any size is one bar kind
+    assert _bar_heights(ause) == [0.05, 0.1, 0.09, 0.11] and _bar_heights(spearman) == [0.4, 0.2, 0.1, -0.1]
