@@ -65,6 +65,35 @@ def test_two_video_scene_encoder_writes_h264(tmp_path):
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p" and info["frames"] == 4
 
 
+def test_manipulate_video_is_h264(tmp_path, one_torch_thread):
+    """``prob3d-manipulate ... --video`` writes a browser-playable rgb.mp4 (it was OpenCV's mp4v before)."""
+    from nerfstudio.configs.method_configs import all_methods
+
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+    from prob3d_plugins.scripts.manipulate import main as manipulate
+
+    scene = tmp_path / "scene"
+    argv = ["object-removal", "--out", str(scene), "--resolution", "22", "--num-train", "4", "--num-eval", "3"]
+    assert make_scene([*argv, "--no-progress"]) == 0
+    config = copy.deepcopy(all_methods["disentangled-nerf-small"])
+    config.pipeline.datamanager.data = scene
+    config.pipeline.datamanager.train_num_rays_per_batch = config.pipeline.datamanager.eval_num_rays_per_batch = 128
+    config.max_num_iterations = config.steps_per_save = 2
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
+    config.machine.device_type, config.vis, config.output_dir = "cpu", "tensorboard", tmp_path / "runs"
+    config.set_timestamp()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    config.save_config()
+    out = tmp_path / "remove"
+    argv = [str(config.get_base_dir() / "config.yml"), "remove", "--video", "--fps", "12"]
+    assert manipulate([*argv, "--max-frames", "3", "--output", str(out), "--no-progress"]) == 0
+    info = _video_info(out / "rgb.mp4")
+    assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p"
+    assert info["frames"] == 3 and info["size"] == (22, 22) and float(info["rate"]) == 12.0
+
+
 # ---- colour bars ----------------------------------------------------------------------------------------------------
 
 
