@@ -69,12 +69,11 @@ def test_manipulate_video_is_h264(tmp_path, one_torch_thread):
     """``prob3d-manipulate ... --video`` writes a browser-playable rgb.mp4 (it was OpenCV's mp4v before)."""
     from nerfstudio.configs.method_configs import all_methods
 
-    from prob3d_plugins.scripts.make_scene import main as make_scene
-    from prob3d_plugins.scripts.manipulate import main as manipulate
+    from prob3d_plugins.scenes.generate import ObjectRemovalOptions, generate
+    from prob3d_plugins.scripts import manipulate
 
     scene = tmp_path / "scene"
-    argv = ["object-removal", "--out", str(scene), "--resolution", "22", "--num-train", "4", "--num-eval", "3"]
-    assert make_scene([*argv, "--no-progress"]) == 0
+    generate(ObjectRemovalOptions(out=scene, resolution=22, num_train=4, num_eval=3, progress=False))
     config = copy.deepcopy(all_methods["disentangled-nerf-small"])
     config.pipeline.datamanager.data = scene
     config.pipeline.datamanager.train_num_rays_per_batch = config.pipeline.datamanager.eval_num_rays_per_batch = 128
@@ -86,9 +85,12 @@ def test_manipulate_video_is_h264(tmp_path, one_torch_thread):
     trainer.setup()
     trainer.train()
     config.save_config()
-    out = tmp_path / "remove"
-    argv = [str(config.get_base_dir() / "config.yml"), "remove", "--video", "--fps", "12"]
-    assert manipulate([*argv, "--max-frames", "3", "--output", str(out), "--no-progress"]) == 0
+    out, run = tmp_path / "remove", str(config.get_base_dir() / "config.yml")
+    if hasattr(manipulate, "ManipulateArgs"):  # `CONFIG TASK --output` (before issue 14's one CLI style)
+        argv = [run, "remove", "--output", str(out)]
+    else:  # tyro subcommands: `TASK --load-config CONFIG --output-dir`
+        argv = ["remove", "--load-config", run, "--output-dir", str(out)]
+    assert manipulate.main([*argv, "--video", "--fps", "12", "--max-frames", "3", "--no-progress"]) == 0
     info = _video_info(out / "rgb.mp4")
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p"
     assert info["frames"] == 3 and info["size"] == (22, 22) and float(info["rate"]) == 12.0
@@ -189,11 +191,10 @@ def _train_tiny(data: Path, out: Path) -> Path:
 
 
 def test_ns_eval_render_output_path_writes_pngs_as_nerfstudio_does(tmp_path, one_torch_thread):
-    from prob3d_plugins.scripts.make_scene import main as make_scene
+    from prob3d_plugins.scenes.generate import StaticOptions, generate
 
     scene = tmp_path / "scene"
-    argv = ["static", "--out", str(scene), "--resolution", "24", "--num-train", "4", "--num-eval", "2", "--no-progress"]
-    assert make_scene(argv) == 0
+    generate(StaticOptions(out=scene, resolution=24, num_train=4, num_eval=2, progress=False))
     config = _train_tiny(scene, tmp_path / "runs")
     renders, metrics = tmp_path / "renders", tmp_path / "eval.json"
     ns_eval = Path(sys.executable).with_name("ns-eval")
@@ -210,7 +211,18 @@ def test_ns_eval_render_output_path_writes_pngs_as_nerfstudio_does(tmp_path, one
     arrays = sorted((renders / "protocol_renders").glob("*.npz"))  # the arrays, for prob3d-eval-table --panels
     assert [p.stem for p in arrays] == ["frame_eval_00000", "frame_eval_00001"]
     with np.load(arrays[0]) as a:
-        assert a["depth"].shape == (24, 24) and a["rgb"].shape == (24, 24, 3)
+        img = np.asarray(Image.open(renders / "eval_img_0000.png"))
+        assert (img[:, :24] == a["gt_rgb"]).all() and (img[:, 24:] == a["rgb"]).all()
+        mask = np.asarray(Image.open(renders / "eval_mask_0000.png"))
+        assert ((mask[..., 0] == 255) == a["mask"]).all()
+
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(config, test_mode="test")
+    pipeline.config.eval_save_arrays = False  # PNGs only
+    assert pipeline.get_average_eval_image_metrics(output_path=tmp_path / "pngs", get_std=True)["coverage"] >= 0
+    assert len(list((tmp_path / "pngs").glob("eval_*.png"))) == 10
+    assert not (tmp_path / "pngs" / "protocol_renders").exists()
 
 
 # ---- benchmark figures from their results ---------------------------------------------------------------------------
