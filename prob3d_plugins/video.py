@@ -52,7 +52,8 @@ def even_frame(image: np.ndarray) -> np.ndarray:
 def write_h264(
     path: Union[str, Path], frames: Union[Sequence[np.ndarray], Iterable[np.ndarray]], fps: float, crf: int = 18
 ) -> Path:
-    """Write uint8 RGB frames as a browser-playable H.264 ``.mp4`` (``yuv420p``, even dimensions), atomically.
+    """Write uint8 RGB frames as a browser-playable H.264 ``.mp4`` (``yuv420p``, even dimensions, the index at the
+    front so that playback starts while it loads), atomically.
 
     Args:
         path: the ``.mp4`` to write (its folder is created; written to a temporary file and renamed into place).
@@ -72,7 +73,7 @@ def write_h264(
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix or '.mp4'}")
     count, size = 0, None
     try:
-        with av.open(str(tmp), "w", format="mp4") as container:
+        with av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"}) as container:
             stream = None
             for frame in frames:
                 frame = even_frame(frame)

@@ -41,6 +41,8 @@ def test_write_h264_is_browser_playable_even_for_odd_sizes(tmp_path):
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p"
     assert info["size"] == (22, 16) and info["frames"] == 6 and float(info["rate"]) == 7.5
     assert sorted(p.name for p in path.parent.iterdir()) == ["v.mp4"]  # no temporary file left
+    data = path.read_bytes()
+    assert 0 < data.find(b"moov") < data.find(b"mdat")  # the index first: a browser plays it while it loads
 
 
 def test_write_h264_rejects_bad_input_in_one_line(tmp_path):
