@@ -4,7 +4,7 @@
 the training rays' colour likelihood with respect to the grid offsets, the noise variance, and the prior precision
 (``--prior-precision`` or, by default, chosen on the even-indexed images of the run's eval split).
 ``prob3d-uncertainty-render --load-config RUN/config.yml --laplace laplace.pt --output-dir DIR`` renders per-camera
-``depth_std`` / ``rgb_std`` (npz + png). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
+``depth_std`` / ``rgb_std`` (npz, and PNG maps with a labelled colour bar). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
 disentangled-nerf(-small). See :mod:`prob3d_plugins.uncertainty`.
 """
 
@@ -18,7 +18,6 @@ from typing import Literal, Optional, Sequence, Tuple
 import numpy as np
 import tyro
 
-from prob3d_plugins.files import save_png
 from prob3d_plugins.progress import track
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 from prob3d_plugins.uncertainty.methods import UnsupportedRunError
@@ -93,21 +92,12 @@ def fit(args: FitArgs) -> dict:
     }
 
 
-def _png(path: Path, image: np.ndarray, vmax: Optional[float] = None) -> None:
-    """``image`` through matplotlib's inferno colour map on ``[0, vmax]`` (default: its maximum), as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    v = image.astype(np.float64)
-    top = float(np.nanmax(v)) if vmax is None else vmax
-    save_png(path, matplotlib.colormaps["inferno"](np.clip(v / max(top, 1e-12), 0, 1))[..., :3])
-
-
 def render(args: RenderArgs) -> list[Path]:
     """Render the chosen cameras with their uncertainty; return the npz files."""
+    from prob3d_plugins.figures import save_map
     from prob3d_plugins.uncertainty.methods import load_pipeline
     from prob3d_plugins.uncertainty.posterior import LaplacePosterior
-    from prob3d_plugins.uncertainty.render import render_uncertainty
+    from prob3d_plugins.uncertainty.render import DEPTH_STD_LABEL, RGB_STD_LABEL, render_uncertainty
 
     _, pipeline, _ = load_pipeline(args.load_config)
     model = pipeline.model
@@ -127,8 +117,8 @@ def render(args: RenderArgs) -> list[Path]:
         arrays = {k: v.numpy() for k, v in out.items()}
         path = args.output_dir / f"{args.split}_{i:04d}.npz"
         np.savez_compressed(path, **arrays)
-        _png(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0])
-        _png(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1))
+        save_map(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0], DEPTH_STD_LABEL)
+        save_map(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1), RGB_STD_LABEL)
         written.append(path)
         seconds += float(out["seconds"])
     print(f"wrote {len(written)} cameras to {args.output_dir} ({seconds / max(len(written), 1):.1f} s per camera)")
