@@ -22,8 +22,9 @@ __all__ = ["DATA_ENV_VAR", "AssetMissingError", "CUBE_PRIOR", "DEMO_SCENE", "ass
 
 DATA_ENV_VAR = "PROB3D_DATA"
 """Environment variable naming a folder to use instead of the installed assets."""
-CUBE_PRIOR = "cube_prior/cube_prior.pt"
-"""The shipped Nerfbusters cube prior, relative to the assets folder."""
+CUBE_PRIOR = "cube_prior"
+"""The shipped Nerfbusters cube prior, relative to the assets folder: a diffusers-format folder
+(:meth:`prob3d_plugins.diffusion.cube_prior.CubePrior.save_pretrained`)."""
 DEMO_SCENE = "demo"
 """The shipped two-video demo scene, relative to the assets folder."""
 

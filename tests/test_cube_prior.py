@@ -26,7 +26,7 @@ from prob3d_plugins.diffusion.cube_data import (
     random_rotation,
     voxelize_triangles,
 )
-from prob3d_plugins.diffusion.cube_prior import CubePrior, CubePriorConfig, prior_preset, read_weights
+from prob3d_plugins.diffusion.cube_prior import CubePrior, CubePriorConfig, config_to_dict, prior_preset, read_weights
 from prob3d_plugins.diffusion.unet3d import count_parameters, unet_preset
 from prob3d_plugins.scripts import train_cube_prior as cli
 
@@ -279,17 +279,83 @@ def test_training_loss_decreases():
     assert after < 0.8 * before, (before, after)
 
 
-def test_save_load_round_trip(tmp_path):
+def test_save_load_round_trip_in_diffusers_format_without_pickle(tmp_path, monkeypatch):
+    from diffusers import DDPMScheduler
+
+    from prob3d_plugins.diffusion.unet3d import UNet3D
+    from prob3d_plugins.files import CheckpointError
+
     prior = _randomised(CubePrior(prior_preset("tiny")), seed=4).eval()
-    path = prior.save(tmp_path / "prior.pt", meta={"step": 7})
-    raw = torch.load(path, weights_only=True)
-    assert raw["meta"]["step"] == 7 and isinstance(raw["config"]["unet"]["channel_mults"], list)
-    loaded = CubePrior.load(path)
+    folder = prior.save_pretrained(tmp_path / "prior", meta={"step": 7})
+    names = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+    assert names == {
+        "prob3d_cube_prior.json",
+        "unet/config.json",
+        "unet/diffusion_pytorch_model.safetensors",
+        "scheduler/scheduler_config.json",
+    }
+    assert json.loads((folder / "unet" / "config.json").read_text())["channel_mults"] == [1, 2, 4]
+
+    def no_pickle(*args, **kwargs):
+        raise AssertionError("torch.load called")
+
+    monkeypatch.setattr(torch, "load", no_pickle)
+    loaded = CubePrior.load(folder)
+    assert CubePrior.from_pretrained(folder)[1] == {"step": 7}
     x_t = torch.randn(1, 1, 32, 32, 32)
     a, b = prior.single_step_denoise(x_t, 20), loaded.single_step_denoise(x_t, 20)
     assert torch.equal(a, b) and a.abs().sum() > 0
-    assert loaded.config.unet == prior.config.unet
+    assert loaded.config == prior.config
     assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())  # frozen for DSDS
+    # the parts are what a diffusers user expects
+    unet = UNet3D.from_pretrained(folder, subfolder="unet")
+    assert torch.equal(unet(x_t, 20), prior(x_t, 20))
+    scheduler = DDPMScheduler.from_pretrained(folder, subfolder="scheduler")
+    assert scheduler.config.beta_end == 0.05 and scheduler.config.prediction_type == "epsilon"
+    # saving again replaces the folder; a folder that is not a prior is refused
+    prior.save_pretrained(folder, meta={"step": 8})
+    assert CubePrior.from_pretrained(folder)[1] == {"step": 8}
+    other = tmp_path / "other"
+    other.mkdir()
+    with pytest.raises(CheckpointError, match="not a cube-prior folder"):
+        prior.save_pretrained(other)
+    (folder / "unet" / "diffusion_pytorch_model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="cannot read the U-Net") as err:
+        CubePrior.load(folder)
+    assert "\n" not in str(err.value)
+
+
+def _old_format_file(path: Path) -> tuple[CubePrior, Path]:
+    """A random-init tiny prior written as the single-file ``torch.save`` dict of earlier versions."""
+    from prob3d_plugins.files import atomic_save
+
+    prior = _randomised(CubePrior(prior_preset("tiny")), seed=5).eval()
+    state = {k: v.detach().cpu() for k, v in prior.state_dict().items()}
+    old = {"format": "prob3d-cube-prior", "version": 1, "config": config_to_dict(prior.config)}
+    old.update(state_dict=state, meta={"step": 3, "metrics": {"iou_t50": 0.5}})
+    return prior, atomic_save(old, path)
+
+
+def test_old_single_file_checkpoints_load_and_convert(tmp_path, capsys):
+    prior, old = _old_format_file(tmp_path / "old.pt")
+    x_t = torch.randn(2, 1, 32, 32, 32, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor([10, 200])
+    expected = prior.single_step_denoise(x_t, t)
+    assert torch.equal(CubePrior.load(old).single_step_denoise(x_t, t), expected)  # still loads
+    new = tmp_path / "new"
+    assert _run(["--convert", str(old), "--out", str(new)]) == 0
+    converted, meta = CubePrior.from_pretrained(new)
+    assert torch.equal(converted.single_step_denoise(x_t, t), expected)
+    assert cli.state_hash(converted) == cli.state_hash(prior)
+    assert meta == {"step": 3, "metrics": {"iou_t50": 0.5}, "converted_from": "old.pt"}
+    capsys.readouterr()
+    assert _run(["--convert", str(old), "--out", str(new)]) == 2  # no silent overwrite
+    err = capsys.readouterr().err.strip()
+    assert "exists" in err and "--overwrite" in err and "\n" not in err
+    assert _run(["--convert", str(old), "--out", str(new), "--overwrite"]) == 0
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    assert _run(["--convert", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "x")]) == 2
+    assert "cannot read checkpoint" in capsys.readouterr().err and not (tmp_path / "x").exists()
 
 
 class _Oracle(torch.nn.Module):
@@ -328,24 +394,25 @@ def _run(args: list[str]) -> int:
 def test_cli_train_resume_and_sample(tmp_path, capsys):
     run = tmp_path / "run"
     assert _run(["--out", str(run), "--steps", "3", "--checkpoint-every", "2", *FAST]) == 0
-    assert {"run.json", "latest.pt", "final.pt", "tb"} <= {p.name for p in run.iterdir()}
+    assert {"run.json", "latest.pt", "final", "tb"} <= {p.name for p in run.iterdir()}
     assert read_weights(run / "latest.pt")["meta"]["step"] == 3
-    assert "optimizer" not in torch.load(run / "final.pt", weights_only=True)
+    assert (run / "final" / "unet" / "diffusion_pytorch_model.safetensors").is_file()
+    assert CubePrior.from_pretrained(run / "final")[1]["step"] == 3
     # a second start into the same folder is refused unless resumed
     assert _run(["--out", str(run), "--steps", "5", *FAST]) == 2
     assert "pass --resume" in capsys.readouterr().err
     assert _run(["--out", str(run), "--steps", "5", "--resume", *FAST]) == 0
     record = json.loads((run / "run.json").read_text())
-    assert record["step"] == 5 and read_weights(run / "final.pt")["meta"]["step"] == 5
+    assert record["step"] == 5 and CubePrior.from_pretrained(run / "final")[1]["step"] == 5
     assert {"iou_t50", "f1_t50", "iou_t200", "f1_t200"} <= set(record["metrics"])
     # resuming continues exactly: the weights equal those of an uninterrupted 5-step run
     straight = tmp_path / "straight"
     assert _run(["--out", str(straight), "--steps", "5", *FAST]) == 0
-    assert cli.state_hash(CubePrior.load(straight / "final.pt")) == cli.state_hash(CubePrior.load(run / "final.pt"))
+    assert cli.state_hash(CubePrior.load(straight / "final")) == cli.state_hash(CubePrior.load(run / "final"))
     # sampling
     samples = tmp_path / "samples"
     assert (
-        _run(["--out", str(samples), "--sample", "2", "--sample-steps", "2", "--checkpoint", str(run / "final.pt")])
+        _run(["--out", str(samples), "--sample", "2", "--sample-steps", "2", "--checkpoint", str(run / "final")])
         == 0
     )
     assert (samples / "samples.png").stat().st_size > 0
@@ -387,20 +454,41 @@ def test_cli_two_processes_with_gloo_end_with_identical_weights(tmp_path):
     assert json.loads((out / "run.json").read_text())["world_size"] == 2
     torch.manual_seed(0)  # the run's initial weights (seed 0): training must have changed them
     assert cli.state_hash(CubePrior(prior_preset("tiny"))) != hashes[0]
-    assert cli.state_hash(CubePrior.load(out / "final.pt")) == hashes[0]
+    assert cli.state_hash(CubePrior.load(out / "final")) == hashes[0]
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # the shipped prior
 
-SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior.pt"
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior"
+OLD_SHIPPED_STATE_HASH = "c7844a2a0bc0c5afe832a81b1acc823afe1e93156229897d4a91e0b9d6532bbc"
+"""``state_hash`` of the single-file ``data/cube_prior/cube_prior.pt`` that the shipped folder was converted from."""
+
+
+def test_shipped_prior_is_the_converted_single_file_checkpoint():
+    """The folder holds the very weights of the old ``cube_prior.pt`` and denoises as it did (values measured with
+    the old file on this input before it was converted and removed), so DSDS numbers do not change."""
+    prior = CubePrior.load(SHIPPED)
+    assert cli.state_hash(prior) == OLD_SHIPPED_STATE_HASH
+    gen = torch.Generator().manual_seed(0)
+    x = (torch.rand(2, 1, 32, 32, 32, generator=gen) > 0.7).float() * 2 - 1
+    t = torch.tensor([10, 200])
+    with torch.no_grad():
+        eps, x0 = prior(x, t), prior.single_step_denoise(x, t)
+    assert float(x0.sum()) == pytest.approx(-38214.77734375, rel=1e-5)
+    assert float(x0.abs().sum()) == pytest.approx(54038.9140625, rel=1e-5)
+    assert float(eps.sum()) == pytest.approx(-177.99688720703125, rel=1e-4)
+    assert float(eps.abs().sum()) == pytest.approx(59397.39453125, rel=1e-5)
+    assert float(eps[0, 0, 5, 6, 7]) == pytest.approx(1.464982509613037, abs=1e-5)
+    assert float(eps[1, 0, 20, 3, 11]) == pytest.approx(1.3352487087249756, abs=1e-5)
+    assert CubePrior.from_pretrained(SHIPPED)[1]["converted_from"] == "cube_prior.pt"
 
 
 def test_shipped_prior_deletes_floaters_and_keeps_a_surface():
     from prob3d_plugins.losses.nerfbusters_losses import NOISED_DSDS, RELEASED_DSDS, THESIS_DSDS, dsds_targets
 
     prior = CubePrior.load(SHIPPED)
-    assert torch.load(SHIPPED, weights_only=True)["meta"]["model"] == "small"
+    assert CubePrior.from_pretrained(SHIPPED)[1]["model"] == "small"
     density = torch.zeros(2, 32, 32, 32)
     density[:, :, :, 14:16] = 1.0  # a sheet two voxels thick
     rng = np.random.default_rng(0)

@@ -23,7 +23,7 @@ from prob3d_plugins.losses.nerfbusters_losses import (
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior.pt"
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior"
 
 
 # ------------------------------------------------------------------------------------------------------------------

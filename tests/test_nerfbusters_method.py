@@ -107,7 +107,7 @@ def toy(tmp_path_factory):
     trainer.train()
     config.save_config()
     torch.manual_seed(0)
-    prior_path = CubePrior(prior_preset("tiny")).save(root / "tiny_prior.pt")
+    prior_path = CubePrior(prior_preset("tiny")).save(root / "tiny_prior")
     return {"scene": scene, "root": root, "nerfacto": config.get_base_dir(), "prior": prior_path}
 
 
@@ -174,7 +174,7 @@ def test_bad_checkpoints_and_missing_prior(toy, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior" / "cube_prior.pt"
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior"
 
 
 def _sphere_shell(radius: float = 11.0) -> torch.Tensor:

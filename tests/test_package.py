@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_assets_resolve_in_the_checkout_and_through_the_env_var(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     monkeypatch.delenv(assets.DATA_ENV_VAR, raising=False)
-    assert assets.asset_path(assets.CUBE_PRIOR).resolve() == (REPO / "data" / "cube_prior" / "cube_prior.pt").resolve()
+    assert assets.asset_path(assets.CUBE_PRIOR).resolve() == (REPO / "data" / "cube_prior").resolve()
     assert (assets.asset_path(assets.DEMO_SCENE) / "transforms.json").is_file()
     monkeypatch.setenv(assets.DATA_ENV_VAR, str(tmp_path))
     with pytest.raises(assets.AssetMissingError, match="PROB3D_DATA") as err:
@@ -35,7 +35,10 @@ def test_wheel_holds_the_assets_and_the_installed_package_finds_them(tmp_path: P
     (wheel,) = wheels.glob("prob3d-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in (
-        "prob3d_plugins/data/cube_prior/cube_prior.pt",
+        "prob3d_plugins/data/cube_prior/prob3d_cube_prior.json",
+        "prob3d_plugins/data/cube_prior/unet/config.json",
+        "prob3d_plugins/data/cube_prior/unet/diffusion_pytorch_model.safetensors",
+        "prob3d_plugins/data/cube_prior/scheduler/scheduler_config.json",
         "prob3d_plugins/data/demo/transforms.json",
         "prob3d_plugins/data/README.md",
         "prob3d_plugins/assets.py",
@@ -59,8 +62,9 @@ def test_wheel_holds_the_assets_and_the_installed_package_finds_them(tmp_path: P
     )
     assert found.returncode == 0, found.stderr[-2000:]
     path = Path(found.stdout.strip())
-    assert path.is_file() and path.resolve().is_relative_to(target.resolve())
-    assert path.read_bytes() == (REPO / "data" / "cube_prior" / "cube_prior.pt").read_bytes()
+    assert path.is_dir() and path.resolve().is_relative_to(target.resolve())
+    weights = Path("unet") / "diffusion_pytorch_model.safetensors"
+    assert (path / weights).read_bytes() == (REPO / "data" / "cube_prior" / weights).read_bytes()
 
 
 def test_saved_nerfbusters_config_records_no_install_path() -> None:
@@ -69,5 +73,5 @@ def test_saved_nerfbusters_config_records_no_install_path() -> None:
     from prob3d_plugins.method_configs.nerfbusters import nerfbusters_small_method
 
     text = yaml.dump(nerfbusters_small_method.config)
-    assert "cube_prior.pt" not in text and str(REPO) not in text
+    assert "cube_prior" not in text and str(REPO) not in text
     assert nerfbusters_small_method.config.pipeline.model.prior_checkpoint is None  # the shipped prior, by name

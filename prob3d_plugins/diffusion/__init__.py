@@ -1,8 +1,9 @@
 """The diffusion priors: Nerfbusters' local 3D cube prior (thesis sec. 5.6) and the triplane-latent prior (poster).
 
 - :mod:`.cube_data`: cubes cut online from meshes (``CubeSource``, ``CubeStream``, ``evaluation_cubes``);
-- :mod:`.unet3d`: the cube prior's noise-prediction network (``UNet3D``, presets ``small`` and ``paper``);
-- :mod:`.cube_prior`: ``CubePrior`` (loss, one-step denoising for DSDS, sampling, weights files);
+- :mod:`.unet3d`: the cube prior's noise-prediction network (``UNet3D``, a diffusers ``ModelMixin``; presets ``small``
+  and ``paper``);
+- :mod:`.cube_prior`: ``CubePrior`` (loss, one-step denoising for DSDS, sampling; saved in diffusers' format);
 - :mod:`.latent_prior`: ``LatentPrior``, a DDPM over auto-decoded triplane latents (diffusers ``UNet2DModel``).
 
 The DSDS loss itself is in :mod:`prob3d_plugins.losses.nerfbusters_losses`, posterior guidance with the latent prior

@@ -7,16 +7,27 @@ noise target). :meth:`CubePrior.single_step_denoise` is the one reverse step tha
 ``x0 = (x_t - sqrt(1 - alpha_bar_t) eps_theta) / sqrt(alpha_bar_t)``, clipped to [-1, 1] as diffusers'
 ``DDPMScheduler.step(...).pred_original_sample`` does, but with one timestep per cube.
 
-Weights files are plain ``torch.save`` dicts readable with ``torch.load(weights_only=True)``: ``format``,
-``version``, ``config`` (nested dict of str/int/float/bool/list), ``state_dict`` and ``meta`` (training step,
-validation metrics, ...). Training checkpoints of ``prob3d-train-cube-prior`` add optimizer and RNG state and load
-here too.
+Trained priors are saved in diffusers' own format (:meth:`CubePrior.save_pretrained`, as the latent prior): a folder
+with ``unet/`` (:class:`~prob3d_plugins.diffusion.unet3d.UNet3D` is a diffusers ``ModelMixin``/``ConfigMixin``:
+``config.json`` + ``diffusion_pytorch_model.safetensors``), ``scheduler/`` (``DDPMScheduler.save_pretrained``) and
+``prob3d_cube_prior.json`` (the prior's config and the run's meta data: training step, validation metrics, ...), so
+no pickle is loaded and a diffusers user reads the parts with ``UNet3D.from_pretrained(folder, subfolder="unet")``
+and ``DDPMScheduler.from_pretrained(folder, subfolder="scheduler")``. The shipped prior (``data/cube_prior/``) is
+such a folder.
+
+:meth:`CubePrior.load` reads such a folder, and still reads the single-file ``torch.save`` dicts of earlier versions
+(``format``, ``version``, ``config``, ``state_dict``, ``meta``; ``torch.load(weights_only=True)``), which also remain
+the resumable training checkpoints of ``prob3d-train-cube-prior`` (``latest.pt``, with the optimiser state).
+:func:`convert_checkpoint` (``prob3d-train-cube-prior --convert OLD.pt --out NEW``) turns such a file into a folder.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import json
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional, Type, Union
@@ -28,12 +39,16 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
 from prob3d_plugins.diffusion.unet3d import UNet3DConfig, unet_preset
-from prob3d_plugins.files import CheckpointError, atomic_save
+from prob3d_plugins.files import CheckpointError, atomic_save  # noqa: F401 (atomic_save: re-exported for the trainer)
 
 FORMAT = "prob3d-cube-prior"
 """Value of the ``format`` key of every weights file."""
 VERSION = 1
-"""Weights-file layout version."""
+"""Single-file layout version (training checkpoints and priors of earlier versions)."""
+PRETRAINED_FILE = "prob3d_cube_prior.json"
+"""The prior's own part of a :meth:`CubePrior.save_pretrained` folder."""
+PRETRAINED_VERSION = 2
+"""Folder layout version."""
 
 
 @dataclass
@@ -207,22 +222,116 @@ class CubePrior(nn.Module):
         }
 
     def save(self, path: Union[str, Path], meta: Optional[dict] = None) -> Path:
-        """Write the weights file atomically (temporary file, then ``os.replace``)."""
-        return atomic_save(self.weights(meta), path)
+        """Write the prior as a diffusers-format folder (:meth:`save_pretrained`)."""
+        return self.save_pretrained(path, meta)
+
+    def save_pretrained(self, directory: Union[str, Path], meta: Optional[dict] = None) -> Path:
+        """Write ``unet/``, ``scheduler/`` and ``prob3d_cube_prior.json`` into ``directory`` (see the module
+        docstring); written to a temporary folder next to it and moved into place when complete. An existing
+        ``directory`` is replaced only when it is a cube-prior folder."""
+        directory = Path(directory)
+        if directory.exists() and not (directory / PRETRAINED_FILE).is_file():
+            raise CheckpointError(f"{directory} exists and is not a cube-prior folder; not overwriting it")
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+        try:
+            self.unet.save_pretrained(tmp / "unet", safe_serialization=True)
+            self.scheduler.save_pretrained(tmp / "scheduler")
+            doc = {
+                "format": FORMAT,
+                "version": PRETRAINED_VERSION,
+                "config": config_to_dict(self.config),
+                "meta": dict(meta or {}),
+            }
+            (tmp / PRETRAINED_FILE).write_text(json.dumps(doc, indent=2) + "\n")
+            if directory.exists():
+                shutil.rmtree(directory)
+            tmp.rename(directory)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        return directory
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
+    ) -> tuple[CubePrior, dict]:
+        """A prior and its meta data from a :meth:`save_pretrained` folder (the U-Net through
+        ``UNet3D.from_pretrained``, safetensors; nothing is unpickled)."""
+        from prob3d_plugins.diffusion.unet3d import UNet3D
+
+        directory = Path(directory)
+        try:
+            doc = json.loads((directory / PRETRAINED_FILE).read_text())
+        except (OSError, ValueError) as err:
+            raise CheckpointError(f"cannot read cube-prior folder {directory}: {err}") from None
+        if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("version") != PRETRAINED_VERSION:
+            raise CheckpointError(f"{directory / PRETRAINED_FILE} is not a {FORMAT} v{PRETRAINED_VERSION} file")
+        prior = cls(config_from_dict(doc.get("config", {})))
+        try:
+            unet = UNet3D.from_pretrained(directory, subfolder="unet", low_cpu_mem_usage=False)
+        except (OSError, ValueError, RuntimeError, TypeError) as err:
+            first = (str(err).strip().splitlines() or [""])[0][:200]
+            raise CheckpointError(f"cannot read the U-Net of {directory}: {first}") from None
+        try:
+            prior.unet.load_state_dict(unet.state_dict())
+        except RuntimeError as err:
+            raise CheckpointError(f"{directory}: U-Net does not match its config: {str(err).splitlines()[0]}") from None
+        return prior.to(map_location), dict(doc.get("meta", {}))
 
     @classmethod
     def load(cls, path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> CubePrior:
-        """Load a weights file (or a training checkpoint) for inference: eval mode, parameters frozen.
+        """Load for inference (eval mode, parameters frozen) from a :meth:`save_pretrained` folder, or from a
+        single-file weights dict of an earlier version (or a training checkpoint).
 
-        Raises :class:`CheckpointError` if ``path`` is not a cube-prior file.
+        Raises :class:`CheckpointError` if ``path`` is not a cube prior.
         """
-        data = read_weights(path, map_location)
-        prior = cls(config_from_dict(data["config"]))
-        try:
-            prior.load_state_dict(data["state_dict"])
-        except RuntimeError as err:
-            raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
+        path = Path(path)
+        if path.is_dir():
+            prior, _ = cls.from_pretrained(path, map_location)
+        else:
+            prior, _ = _from_weights_file(cls, path, map_location)
         return prior.requires_grad_(False).to(map_location).eval()
+
+
+def _from_weights_file(
+    cls: type[CubePrior], path: Path, map_location: Union[str, torch.device] = "cpu"
+) -> tuple[CubePrior, dict]:
+    data = read_weights(path, map_location)
+    prior = cls(config_from_dict(data["config"]))
+    try:
+        prior.load_state_dict(data["state_dict"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
+    return prior, dict(data.get("meta", {}))
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with anything JSON cannot hold (tensors, paths, ...) as plain numbers, lists or strings."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if torch.is_tensor(value):
+        return value.tolist()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def convert_checkpoint(old: Union[str, Path], new: Union[str, Path], overwrite: bool = False) -> Path:
+    """Write the single-file cube prior (or training checkpoint) ``old`` as a :meth:`CubePrior.save_pretrained`
+    folder ``new``, with the same weights and meta data (plus ``converted_from``: the old file's name).
+
+    ``new`` must not exist unless ``overwrite`` is set (and it is then replaced only when it is a cube-prior folder).
+    """
+    old, new = Path(old), Path(new)
+    if new.exists() and not overwrite:
+        raise CheckpointError(f"{new} exists; choose another output folder (or pass --overwrite)")
+    prior, meta = _from_weights_file(CubePrior, old)
+    meta = _json_safe(meta)
+    meta["converted_from"] = old.name
+    return prior.save_pretrained(new, meta)
 
 
 def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> dict:

@@ -1,4 +1,5 @@
-"""A small 3D U-Net for epsilon prediction on occupancy cubes (Nerfbusters' local prior, thesis sec. 5.6).
+"""A small 3D U-Net for epsilon prediction on occupancy cubes (Nerfbusters' local prior, thesis sec. 5.6), as a
+diffusers model (``ModelMixin`` + ``ConfigMixin``: ``save_pretrained`` / ``from_pretrained``, safetensors).
 
 Layout (our own implementation of the architecture described in ``../shared/ANCHORS.md``):
 
@@ -20,12 +21,15 @@ parameters, trainable on a CPU); ``tiny`` (base 4) exists for tests and smoke ru
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Optional, Tuple, Type, Union
 
 import torch
 import torch.nn.functional as F
+from diffusers import ConfigMixin, ModelMixin
+from diffusers.configuration_utils import register_to_config
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
@@ -57,6 +61,11 @@ class UNet3DConfig(InstantiateConfig):
     scale_embedding_factor: float = 1000.0
     """The scale is multiplied by this before its sinusoidal embedding (so 1-10 % map to 10-100, like timesteps).
     The released model embeds the raw scale with max_period=1, which makes every frequency 1; we do not copy that."""
+
+    def setup(self, **kwargs) -> UNet3D:
+        """The network, built from this config's fields (``kwargs`` override them)."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "_target"}
+        return self._target(**{**fields, **kwargs})
 
 
 PRESETS = ("tiny", "small", "paper")
@@ -167,32 +176,50 @@ class _Stage(nn.Module):
         return self.resample(self.attn(self.res(x, emb)))
 
 
-class UNet3D(nn.Module):
-    """3D U-Net predicting the noise of a noised cube ``x_t`` (N, C, R, R, R) at timesteps ``t`` (N,)."""
+class UNet3D(ModelMixin, ConfigMixin):
+    """3D U-Net predicting the noise of a noised cube ``x_t`` (N, C, R, R, R) at timesteps ``t`` (N,).
 
-    def __init__(self, config: UNet3DConfig) -> None:
+    A diffusers model: the constructor's arguments (the fields of :class:`UNet3DConfig`) are its ``config``, so
+    ``save_pretrained(folder)`` writes ``config.json`` + ``diffusion_pytorch_model.safetensors`` and
+    ``UNet3D.from_pretrained(folder)`` rebuilds it (no pickle involved).
+    """
+
+    @register_to_config
+    def __init__(
+        self,
+        resolution: int = 32,
+        in_channels: int = 1,
+        base_channels: int = 16,
+        channel_mults: Tuple[int, ...] = (1, 2, 2),
+        num_res_blocks: int = 1,
+        attention_resolutions: Tuple[int, ...] = (8,),
+        dropout: float = 0.0,
+        norm_groups: int = 32,
+        condition_on_scale: bool = False,
+        scale_embedding_factor: float = 1000.0,
+    ) -> None:
         super().__init__()
-        self.config = config
-        levels = len(config.channel_mults)
-        if config.resolution % (2 ** (levels - 1)):
-            raise ValueError(f"resolution {config.resolution} is not divisible by 2^{levels - 1}")
-        base, groups, drop = config.base_channels, config.norm_groups, config.dropout
+        channel_mults, attention_resolutions = tuple(channel_mults), tuple(attention_resolutions)
+        levels = len(channel_mults)
+        if resolution % (2 ** (levels - 1)):
+            raise ValueError(f"resolution {resolution} is not divisible by 2^{levels - 1}")
+        base, groups, drop = base_channels, norm_groups, dropout
         emb_ch = 4 * base
         self.time_mlp = nn.Sequential(nn.Linear(base, emb_ch), nn.SiLU(), nn.Linear(emb_ch, emb_ch))
         self.scale_mlp = (
             nn.Sequential(nn.Linear(base, emb_ch), nn.SiLU(), nn.Linear(emb_ch, emb_ch))
-            if config.condition_on_scale
+            if condition_on_scale
             else None
         )
-        self.conv_in = nn.Conv3d(config.in_channels, base, 3, padding=1)
+        self.conv_in = nn.Conv3d(in_channels, base, 3, padding=1)
 
         skip_channels = [base]
-        ch, size = base, config.resolution
+        ch, size = base, resolution
         self.down = nn.ModuleList()
         self.downsample = nn.ModuleList()
-        for level, mult in enumerate(config.channel_mults):
-            for _ in range(config.num_res_blocks):
-                attn = SelfAttention3D(mult * base, groups) if size in config.attention_resolutions else None
+        for level, mult in enumerate(channel_mults):
+            for _ in range(num_res_blocks):
+                attn = SelfAttention3D(mult * base, groups) if size in attention_resolutions else None
                 self.down.append(_Stage(ResBlock(ch, mult * base, emb_ch, groups, drop), attn))
                 ch = mult * base
                 skip_channels.append(ch)
@@ -205,17 +232,17 @@ class UNet3D(nn.Module):
         self.mid2 = ResBlock(ch, ch, emb_ch, groups, drop)
 
         self.up = nn.ModuleList()
-        for level, mult in reversed(list(enumerate(config.channel_mults))):
-            for i in range(config.num_res_blocks + 1):
-                attn = SelfAttention3D(mult * base, groups) if size in config.attention_resolutions else None
-                upsample = Upsample(mult * base) if level > 0 and i == config.num_res_blocks else None
+        for level, mult in reversed(list(enumerate(channel_mults))):
+            for i in range(num_res_blocks + 1):
+                attn = SelfAttention3D(mult * base, groups) if size in attention_resolutions else None
+                upsample = Upsample(mult * base) if level > 0 and i == num_res_blocks else None
                 self.up.append(
                     _Stage(ResBlock(ch + skip_channels.pop(), mult * base, emb_ch, groups, drop), attn, upsample)
                 )
                 ch = mult * base
             size *= 2
         self.norm_out = nn.GroupNorm(_groups(ch, groups), ch)
-        self.conv_out = _zero(nn.Conv3d(ch, config.in_channels, 3, padding=1))
+        self.conv_out = _zero(nn.Conv3d(ch, in_channels, 3, padding=1))
 
     def embed(self, t: Tensor, scale: Optional[Tensor] = None) -> Tensor:
         """Time (and scale) embedding, (N, 4 * base_channels)."""

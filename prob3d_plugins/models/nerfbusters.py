@@ -171,10 +171,10 @@ class NerfbustersModel(NerfactoModel):
 
             given = self.config.prior_checkpoint
             path = Path(given) if given is not None else data_root() / CUBE_PRIOR
-            if not path.is_file():
+            if not path.exists():
                 raise PriorMissingError(
                     f"{path}: no cube prior; make one with `prob3d-train-cube-prior --out DIR` and pass "
-                    "--pipeline.model.prior-checkpoint DIR/final.pt"
+                    "--pipeline.model.prior-checkpoint DIR/final"
                 )
             prior = CubePrior.load(path, map_location="cpu").eval()
             for p in prior.parameters():

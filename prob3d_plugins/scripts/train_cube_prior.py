@@ -2,19 +2,23 @@
 
 Training: ``prob3d-train-cube-prior --out runs/prior --steps 20000 --batch-size 32`` writes into ``--out``:
 ``run.json`` (marks the folder as a run of this tool; arguments, step, latest validation metrics),
-``latest.pt`` (model, optimizer and step; every ``--checkpoint-every`` steps, written atomically), ``final.pt``
-(weights only, at the end) and TensorBoard logs in ``tb/`` (loss, validation IoU/F1, sample slices).
+``latest.pt`` (model, optimizer and step; every ``--checkpoint-every`` steps, written atomically), ``final/``
+(the trained prior in diffusers' format, at the end: ``unet/`` + ``scheduler/`` + ``prob3d_cube_prior.json``, see
+:mod:`prob3d_plugins.diffusion.cube_prior`) and TensorBoard logs in ``tb/`` (loss, validation IoU/F1, sample slices).
 ``--resume`` continues from ``latest.pt``. Validation noises a fixed set of cubes to each ``--eval-timesteps``
 value, predicts x0 in one step, thresholds at 0 and compares with the clean cubes (voxel IoU and F1; the same
 scores of the thresholded noisy input are logged as ``*_input`` for reference).
 
-Sampling: ``prob3d-train-cube-prior --out samples --sample 8 --checkpoint runs/prior/final.pt`` writes
+Sampling: ``prob3d-train-cube-prior --out samples --sample 8 --checkpoint runs/prior/final`` writes
 ``samples.png`` (one row of z-slices per sample) and ``sample_XXX.ply`` (marching cubes at 0).
 
 Several processes: launch with ``torchrun --nproc-per-node K`` (any ``WORLD_SIZE > 1``): DistributedDataParallel
 (NCCL on CUDA, Gloo on CPU), per-rank data streams, rank 0 alone writes logs and checkpoints. The batch size is
 per process. Every random draw of step ``s`` on rank ``r`` is seeded from ``(seed, r, s)``, so a resumed run
 continues exactly as an uninterrupted one would.
+
+Converting: ``prob3d-train-cube-prior --convert OLD.pt --out NEW`` writes the single-file prior ``OLD.pt`` of an
+earlier version (or a ``latest.pt``) as the diffusers-format folder ``NEW``, with the same weights.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from prob3d_plugins.diffusion.cube_prior import (
     CubePrior,
     atomic_save,
     config_to_dict,
+    convert_checkpoint,
     prior_preset,
     read_weights,
 )
@@ -50,7 +55,7 @@ from prob3d_plugins.scripts.cli import CLIError
 TOOL = "prob3d-train-cube-prior"
 RUN_FILE = "run.json"
 LATEST = "latest.pt"
-FINAL = "final.pt"
+FINAL = "final"
 TB_DIR = "tb"
 
 
@@ -72,7 +77,7 @@ class TrainCubePrior:
     mesh_dir: Optional[Path] = None
     """Extra folder of meshes (.obj/.ply/.off/.stl, searched recursively) added to the built-in sources."""
     max_minutes: Optional[float] = None
-    """Also stop (validate, checkpoint, write ``final.pt``) after this much training time in this invocation."""
+    """Also stop (validate, checkpoint, write ``final/``) after this much training time in this invocation."""
     resume: bool = False
     """Continue the run in ``--out`` from its ``latest.pt``."""
     overwrite: bool = False
@@ -102,7 +107,7 @@ class TrainCubePrior:
     sample: int = 0
     """Sampling mode: write this many unconditional samples instead of training."""
     checkpoint: Optional[Path] = None
-    """Sampling mode: weights file (default: ``final.pt``, else ``latest.pt``, in ``--out``)."""
+    """Sampling mode: weights file (default: ``final/``, else ``latest.pt``, in ``--out``)."""
     sample_steps: int = 50
     """Sampling mode: reverse-diffusion steps."""
     sampler: Literal["ddim", "ddpm"] = "ddim"
@@ -111,6 +116,8 @@ class TrainCubePrior:
     """Sampling mode: cube scale for priors conditioned on it."""
     progress: bool = True
     """Show a progress bar."""
+    convert: Optional[Path] = None
+    """Conversion mode: write this single-file prior of an earlier version as a diffusers-format folder ``--out``."""
     write_state_hash: bool = False
     """Diagnostics: at the end every rank writes ``state_hash_rank{r}.txt`` (SHA-256 of its weights)."""
 
@@ -212,8 +219,9 @@ def prepare_out(args: TrainCubePrior) -> Optional[dict]:
 
 
 def _clear_run(out: Path) -> None:
-    for name in (LATEST, FINAL, RUN_FILE):
+    for name in (LATEST, RUN_FILE):
         (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / FINAL, ignore_errors=True)
     shutil.rmtree(out / TB_DIR, ignore_errors=True)
     for stale in out.glob("state_hash_rank*.txt"):
         stale.unlink()
@@ -431,7 +439,7 @@ def sample(args: TrainCubePrior) -> list[Path]:
     """Write ``args.sample`` samples as slice images and meshes; returns the written paths."""
     path = args.checkpoint
     if path is None:
-        path = next((args.out / name for name in (FINAL, LATEST) if (args.out / name).is_file()), None)
+        path = next((args.out / name for name in (FINAL, LATEST) if (args.out / name).exists()), None)
         if path is None:
             raise CLIError(f"no --checkpoint given and no {FINAL} or {LATEST} in {args.out}")
     device = _device(args, 0)
@@ -456,7 +464,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, train or sample, and return the exit status (2 on bad input)."""
     args = tyro.cli(TrainCubePrior, args=argv, prog=TOOL, description=__doc__)
     try:
-        if args.sample > 0:
+        if args.convert is not None:
+            print(f"wrote {convert_checkpoint(args.convert, args.out, overwrite=args.overwrite)}")
+        elif args.sample > 0:
             paths = sample(args)
             meshes = sum(p.suffix == ".ply" for p in paths)
             print(f"wrote {paths[0]} and {meshes} meshes ({args.sample - meshes} samples were empty) to {args.out}")
