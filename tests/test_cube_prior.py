@@ -412,8 +412,7 @@ def test_cli_train_resume_and_sample(tmp_path, capsys):
     # sampling
     samples = tmp_path / "samples"
     assert (
-        _run(["--out", str(samples), "--sample", "2", "--sample-steps", "2", "--checkpoint", str(run / "final")])
-        == 0
+        _run(["--out", str(samples), "--sample", "2", "--sample-steps", "2", "--checkpoint", str(run / "final")]) == 0
     )
     assert (samples / "samples.png").stat().st_size > 0
     plys = sorted(samples.glob("sample_*.ply"))

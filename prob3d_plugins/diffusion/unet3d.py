@@ -207,9 +207,7 @@ class UNet3D(ModelMixin, ConfigMixin):
         emb_ch = 4 * base
         self.time_mlp = nn.Sequential(nn.Linear(base, emb_ch), nn.SiLU(), nn.Linear(emb_ch, emb_ch))
         self.scale_mlp = (
-            nn.Sequential(nn.Linear(base, emb_ch), nn.SiLU(), nn.Linear(emb_ch, emb_ch))
-            if condition_on_scale
-            else None
+            nn.Sequential(nn.Linear(base, emb_ch), nn.SiLU(), nn.Linear(emb_ch, emb_ch)) if condition_on_scale else None
         )
         self.conv_in = nn.Conv3d(in_channels, base, 3, padding=1)
 
