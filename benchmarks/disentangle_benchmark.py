@@ -43,6 +43,8 @@ from typing import Annotated, Optional, Union
 import numpy as np
 import tyro
 
+from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
+
 
 @dataclass
 class Evaluate:
@@ -531,8 +533,8 @@ def run_edits(cfg: Edits) -> str:
                 err_photo.append(np.mean((rgb[shadow] - photo[shadow]) ** 2) * shadow.sum())
                 n += int(shadow.sum())
             if n:
-                res[f"{split}_shadow_psnr_vs_truth"] = float(-10 * np.log10(sum(err_gt) / n))
-                res[f"{split}_shadow_psnr_vs_photo"] = float(-10 * np.log10(sum(err_photo) / n))
+                res[f"{split}_shadow_psnr_vs_truth"] = psnr_from_mse(sum(err_gt) / n)
+                res[f"{split}_shadow_psnr_vs_photo"] = psnr_from_mse(sum(err_photo) / n)
                 res[f"{split}_shadow_pixels"] = n
         return res
 

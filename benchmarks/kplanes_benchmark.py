@@ -300,6 +300,8 @@ def dynamic_decomposition(pipeline: Any, data: Path) -> dict[str, float]:
     import torch
     from PIL import Image
 
+    from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
+
     frames = json.loads((data / "transforms_test.json").read_text())["frames"]
     model = pipeline.model
     model.eval()
@@ -331,7 +333,7 @@ def dynamic_decomposition(pipeline: Any, data: Path) -> dict[str, float]:
         "inside_outside_ratio": inside / max(outside, 1e-12),
         "residual_energy_fraction_inside": inside_sum / max(inside_sum + outside_sum, 1e-12),
         "mask_fraction": inside_n / max(inside_n + outside_n, 1),
-        "static_psnr_outside_mask": float(-10 * np.log10(max(static_err_out / max(outside_n, 1), 1e-12))),
+        "static_psnr_outside_mask": psnr_from_mse(static_err_out / max(outside_n, 1), min_mse=1e-12),
     }
 
 

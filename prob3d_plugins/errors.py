@@ -16,7 +16,7 @@ import sys
 from types import TracebackType
 from typing import Optional
 
-__all__ = ["TRACEBACK_ENV_VAR", "Prob3dError", "find_prob3d_error", "install_one_line_errors"]
+__all__ = ["TRACEBACK_ENV_VAR", "Prob3dError", "TwoVideoDataError", "find_prob3d_error", "install_one_line_errors"]
 
 TRACEBACK_ENV_VAR = "PROB3D_TRACEBACK"
 """Environment variable that, when set to 1/true, shows the full traceback of prob3d errors."""
@@ -26,6 +26,13 @@ _HOOK_MARK = "_prob3d_one_line_errors"
 
 class Prob3dError(Exception):
     """Base class of prob3d's errors about bad input: the message is one line that says what to do."""
+
+
+class TwoVideoDataError(Prob3dError, ValueError):
+    """Bad two-video data (the Nerfbusters protocol's layout): the message names the file and is printed as a one-line
+    error by our CLIs. Raised by the ``nerfbusters-data`` parser, ``prob3d-process-two-videos``,
+    ``prob3d-pseudo-gt`` and the protocol evaluation; also importable from
+    :mod:`prob3d_plugins.dataparsers.nerfbusters_data`."""
 
 
 def find_prob3d_error(error: Optional[BaseException]) -> Optional[Prob3dError]:

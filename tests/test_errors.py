@@ -13,8 +13,8 @@ import pytest
 
 from prob3d_plugins import errors
 from prob3d_plugins.dataparsers.masked_scene import MaskError
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError
 from prob3d_plugins.diffusion.cube_prior import CheckpointError
+from prob3d_plugins.errors import TwoVideoDataError
 
 DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
 

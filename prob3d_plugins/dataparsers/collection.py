@@ -31,12 +31,11 @@ from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserCo
 from nerfstudio.data.scene_box import SceneBox
 from PIL import Image
 
+from prob3d_plugins.constants import SCENE_BOUND
 from prob3d_plugins.errors import Prob3dError
 
 COLLECTION_FILE = "collection.json"
 """Name of the collection's index file."""
-SCENE_BOUND = 0.75
-"""Half side of the axis-aligned box that holds every object of a toy collection."""
 
 
 class CollectionError(Prob3dError, ValueError):

@@ -39,7 +39,7 @@ from nerfstudio.data.dataparsers import nerfstudio_dataparser
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
 from prob3d_plugins.dataparsers.prob3d_scene import Prob3dScene, Prob3dSceneDataParserConfig
-from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.errors import TwoVideoDataError  # defined there; importable from here as before
 
 PSEUDO_GT_DIR = "pseudo_gt"
 """Folder (inside the dataset) that ``prob3d-pseudo-gt`` writes."""
@@ -48,10 +48,6 @@ PSEUDO_GT_MANIFEST = "pseudo_gt.json"
 
 _PUBLIC = re.compile(r"^frame_(?:(\d+)_)?(\d+)$")
 _OURS = re.compile(r"^frame_(train|eval)_(\d+)$")
-
-
-class TwoVideoDataError(Prob3dError, ValueError):
-    """Bad two-video data: the message names the file and is printed as a one-line error by our CLIs."""
 
 
 def video_index(path: Path | str) -> int:

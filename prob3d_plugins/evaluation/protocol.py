@@ -44,7 +44,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError
+from prob3d_plugins.errors import TwoVideoDataError
 from prob3d_plugins.evaluation import protocol_metrics
 from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
 

@@ -29,6 +29,9 @@ import torch
 from torch import Tensor
 from torchmetrics.functional.image import structural_similarity_index_measure
 
+from prob3d_plugins.evaluation.image_metrics import psnr as image_psnr
+from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
+
 NORMAL_THRESHOLDS_DEG = (11.25, 22.5, 30.0)
 """Thresholds of the normal-accuracy fractions (Table 5.3)."""
 PROTOCOL_KEYS = (
@@ -68,16 +71,21 @@ def coverage(mask: Tensor, visible: Tensor) -> float:
 
 
 def masked_psnr(pred: Tensor, gt: Tensor, mask: Tensor) -> float:
-    """PSNR of each colour channel over the masked pixels, averaged over channels (images in [0, 1])."""
+    """PSNR of each colour channel over the masked pixels, averaged over channels (images in [0, 1]).
+
+    Not :func:`prob3d_plugins.evaluation.image_metrics.psnr` with a mask: the Nerfbusters protocol averages the three
+    per-channel PSNRs (``mean_c -10 log10(MSE_c)``), which is at least the PSNR of the pooled MSE (Jensen) and equal
+    to it only when the channels' errors are equal; its reported numbers use this definition."""
     if not bool(mask.any()):
         return NAN
-    err = ((pred[mask] - gt[mask]) ** 2).mean(dim=0).clamp_min(1e-10)  # (3,) per-channel MSE
-    return float((-10.0 * torch.log10(err)).mean())
+    err = ((pred[mask] - gt[mask]) ** 2).mean(dim=0)  # (3,) per-channel MSE
+    return float(psnr_from_mse(err).mean())
 
 
 def psnr(pred: Tensor, gt: Tensor) -> float:
-    """Plain PSNR over all pixels and channels (nerfstudio's definition), for ``psnr_unmasked``."""
-    return float(-10.0 * torch.log10(((pred - gt) ** 2).mean().clamp_min(1e-10)))
+    """Plain PSNR over all pixels and channels (nerfstudio's definition), for ``psnr_unmasked``
+    (:func:`prob3d_plugins.evaluation.image_metrics.psnr`)."""
+    return float(image_psnr(pred, gt))
 
 
 def ssim_map(pred: Tensor, gt: Tensor) -> Tensor:

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 
+from prob3d_plugins.evaluation.image_metrics import psnr
 from prob3d_plugins.evaluation.protocol_metrics import masked_lpips, masked_psnr, masked_ssim
 
 InpaintMethod = Literal["telea", "ns"]
@@ -218,8 +219,7 @@ class EditTruth:
                 mask = cv2.resize(mask.astype(np.uint8), region.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
             region |= mask
         out = region_metrics(pred, gt, region)
-        mse = float(np.mean((np.clip(pred, 0, 1) - gt) ** 2))
-        out["psnr_image"] = -10.0 * math.log10(max(mse, 1e-10))
+        out["psnr_image"] = psnr(np.clip(pred, 0, 1), gt)
         out["region_pixels"] = int(region.sum())
         return out
 

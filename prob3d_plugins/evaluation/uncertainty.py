@@ -13,6 +13,8 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from prob3d_plugins.evaluation.image_metrics import psnr as image_psnr
+
 
 def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
@@ -65,10 +67,8 @@ def spearman(uncertainty, error) -> float:
 
 
 def psnr(pred, truth, mask: Optional[np.ndarray] = None) -> float:
-    """PSNR (data range 1) of images ``[..., 3]``."""
-    p, t = _np(pred).astype(np.float64), _np(truth).astype(np.float64)
-    mse = float(np.mean((p - t) ** 2)) if mask is None else float(np.mean(((p - t) ** 2)[mask]))
-    return float(-10 * np.log10(max(mse, 1e-10)))
+    """PSNR (data range 1, in float64) of images ``[..., 3]`` (:func:`prob3d_plugins.evaluation.image_metrics.psnr`)."""
+    return float(image_psnr(_np(pred).astype(np.float64), _np(truth).astype(np.float64), mask))
 
 
 def ssim(pred, truth) -> float:

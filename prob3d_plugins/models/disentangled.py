@@ -30,6 +30,7 @@ from nerfstudio.model_components.losses import distortion_loss, interlevel_loss
 from nerfstudio.utils import colormaps
 from torch import Tensor, nn
 
+from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
 from prob3d_plugins.evaluation.protocol_metrics import masked_psnr, masked_ssim
 from prob3d_plugins.fields.kplanes_field import KPlanesField
 from prob3d_plugins.geometry.volume_mixing import Foreground, Volume, foreground_volume, render_foreground
@@ -200,7 +201,7 @@ class DisentangledModel(KPlanesModel):
         if "rgb_background" in outputs and "fg_mask" in batch:
             pred, gt = self._background_pair(outputs, batch)
             mse = masked_rgb_loss(pred, gt, batch["fg_mask"].to(pred))
-            metrics["psnr_background_unmasked"] = -10.0 * torch.log10(mse.clamp_min(1e-10))
+            metrics["psnr_background_unmasked"] = psnr_from_mse(mse)
         return metrics
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:

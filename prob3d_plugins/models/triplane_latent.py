@@ -42,7 +42,8 @@ from nerfstudio.utils import colormaps
 from torch import Tensor, nn
 from torchmetrics.functional import structural_similarity_index_measure
 
-from prob3d_plugins.dataparsers.collection import SCENE_BOUND
+from prob3d_plugins.constants import SCENE_BOUND
+from prob3d_plugins.evaluation.image_metrics import psnr
 from prob3d_plugins.fields.triplane_field import (
     LatentDecoder,
     LatentDecoderConfig,
@@ -260,8 +261,7 @@ class TriplaneLatentModel(Model):
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         image = batch["image"].to(self.device)[..., :3]
-        mse = torch.mean((outputs["rgb"] - image) ** 2)
-        return {"psnr": -10.0 * torch.log10(mse.clamp_min(1e-10))}
+        return {"psnr": psnr(outputs["rgb"], image)}
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         image = batch["image"].to(self.device)[..., :3]
@@ -274,11 +274,10 @@ class TriplaneLatentModel(Model):
     def get_image_metrics_and_images(self, outputs, batch) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         image = batch["image"].to(self.device)[..., :3]
         rgb = outputs["rgb"]
-        mse = torch.mean((rgb - image) ** 2)
         a = torch.moveaxis(image, -1, 0)[None]
         b = torch.moveaxis(rgb, -1, 0)[None]
         metrics = {
-            "psnr": float(-10.0 * torch.log10(mse.clamp_min(1e-10))),
+            "psnr": float(psnr(rgb, image)),
             "ssim": float(structural_similarity_index_measure(b, a, data_range=1.0)),
         }
         images = {

@@ -12,7 +12,8 @@ import yaml
 from nerfstudio.data.scene_box import SceneBox
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.collection import SCENE_BOUND, CollectionError, instance_names, read_collection
+from prob3d_plugins.constants import SCENE_BOUND
+from prob3d_plugins.dataparsers.collection import CollectionError, instance_names, read_collection
 from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.models.triplane_latent import TriplaneLatentModel, TriplaneLatentModelConfig
 

@@ -11,6 +11,7 @@ from typing import Literal, Optional
 
 import numpy as np
 
+from prob3d_plugins.constants import COLLECTION_HEIGHT_RANGE
 from prob3d_plugins.scenes.cameras import Camera, handheld_arc, make_camera, sphere_views
 from prob3d_plugins.scenes.meshes import Material, SceneObject, load_mesh_object, primitive, similarity
 
@@ -300,7 +301,7 @@ def collection_scene(
     for k in range(num_instances):
         name = meshes[int(rng.integers(len(meshes)))]
         base = loaded[name]
-        height = float(rng.uniform(0.7, 1.0))
+        height = float(rng.uniform(*COLLECTION_HEIGHT_RANGE))
         hue = rng.uniform(0.2, 1.0, 3)
         material = Material(
             kind=base.material.kind,

@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError
+from prob3d_plugins.errors import TwoVideoDataError
 
 
 @dataclass

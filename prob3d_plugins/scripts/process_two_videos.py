@@ -48,7 +48,8 @@ import numpy as np
 import tyro
 from PIL import Image
 
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError, video_index
+from prob3d_plugins.dataparsers.nerfbusters_data import video_index
+from prob3d_plugins.errors import TwoVideoDataError
 
 MANIFEST = "prob3d_two_videos.json"
 """What this command wrote (videos, frame picks, registration counts, stage times), inside the output folder."""

@@ -35,7 +35,8 @@ import torch
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST, TwoVideoDataError
+from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST
+from prob3d_plugins.errors import TwoVideoDataError
 
 
 @dataclass
