@@ -229,7 +229,7 @@ def run_overhead(cfg: Overhead) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="nb_overhead_"))
     scene = tmp / "scene"
     make_scene(["static", "--out", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"])
-    prior = DEFAULT_PRIOR if DEFAULT_PRIOR.is_file() else CubePrior(prior_preset("small")).save(tmp / "prior.pt")
+    prior = DEFAULT_PRIOR if DEFAULT_PRIOR.exists() else CubePrior(prior_preset("small")).save(tmp / "prior")
     settings = {"base": dict(use_visibility_loss=False, cube_regulariser="none", num_cubes=0)}
     settings["+vis"] = dict(use_visibility_loss=True, cube_regulariser="none", num_cubes=0)
     for n in cfg.cubes:

@@ -37,16 +37,18 @@ def atomic_save(obj: Any, path: Union[str, Path]) -> Path:
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
-    """A float image in [0, 1] (clipped) as uint8; uint8 input is returned unchanged."""
+    """A float image in [0, 1] (clipped) as uint8; a boolean mask as 0/255; uint8 input is returned unchanged."""
     image = np.asarray(image)
     if image.dtype == np.uint8:
         return image
+    if image.dtype == bool:
+        return image.astype(np.uint8) * 255
     return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def save_png(path: Union[str, Path], image: np.ndarray, upscale: int = 1) -> Path:
-    """Write an ``[H, W]``, ``[H, W, 1]``, ``[H, W, 3]`` or ``[H, W, 4]`` image (float in [0, 1], or uint8) as PNG,
-    optionally enlarged ``upscale`` times (nearest neighbour)."""
+    """Write an ``[H, W]``, ``[H, W, 1]``, ``[H, W, 3]`` or ``[H, W, 4]`` image (float in [0, 1], bool, or uint8) as
+    PNG, optionally enlarged ``upscale`` times (nearest neighbour). The one PNG writer of the library."""
     from PIL import Image
 
     data = to_uint8(image)

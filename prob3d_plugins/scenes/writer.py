@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-from PIL import Image
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from prob3d_plugins.files import save_png
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.kinds import DatasetSpec, FrameSpec
 from prob3d_plugins.scenes.render import RenderOutput, render
@@ -165,15 +165,6 @@ def _apply_appearance(rgb: np.ndarray, appearance: Optional[dict]) -> np.ndarray
     return np.clip(rgb * gain + np.asarray(appearance["tint"], np.float32), 0.0, 1.0)
 
 
-def _save_png(path: Path, array: np.ndarray) -> None:
-    """Save a float image in [0, 1] (or a bool mask) as an 8-bit PNG."""
-    if array.dtype == bool:
-        data = array.astype(np.uint8) * 255
-    else:
-        data = np.round(np.clip(array, 0, 1) * 255).astype(np.uint8)
-    Image.fromarray(data).save(path)
-
-
 def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Optional[RerunLog]) -> dict:
     """Render one frame, write its files and return its transforms entry."""
     background = (1.0, 1.0, 1.0)
@@ -192,10 +183,10 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
     for rel in paths.values():
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
     image = np.concatenate([rgb, result.alpha[..., None].astype(np.float32)], axis=-1) if spec.rgba else rgb
-    _save_png(root / paths["image"], image)
+    save_png(root / paths["image"], image)
     np.save(root / paths["depth"], result.depth)
     np.save(root / paths["normal"], result.normal)
-    _save_png(root / paths["mask"], result.mask_of(frame.objects))
+    save_png(root / paths["mask"], result.mask_of(frame.objects))
     entry: dict[str, Any] = {
         "file_path": paths["image"] if spec.layout == "nerfstudio" else "./" + paths["image"][: -len(".png")],
         "transform_matrix": frame.camera.c2w.tolist(),
@@ -220,7 +211,7 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
         ):
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             entry[key] = rel
-        _save_png(root / entry["background_file_path"], bg.rgb)
+        save_png(root / entry["background_file_path"], bg.rgb)
         np.save(root / entry["background_depth_file_path"], bg.depth)
     if spec.edit is not None:
         edited_objects = spec.edit.apply(frame.objects)
@@ -232,9 +223,9 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
         ):
             (root / rel).parent.mkdir(parents=True, exist_ok=True)
             entry[key] = rel
-        _save_png(root / entry["edited_file_path"], _apply_appearance(ed.rgb, frame.appearance))
+        save_png(root / entry["edited_file_path"], _apply_appearance(ed.rgb, frame.appearance))
         np.save(root / entry["edited_depth_file_path"], ed.depth)
-        _save_png(root / entry["edited_mask_path"], ed.mask_of(edited_objects))
+        save_png(root / entry["edited_mask_path"], ed.mask_of(edited_objects))
     if recorder is not None:
         recorder.log_frame(spec.subdir, frame, rgb, result)
     return entry
