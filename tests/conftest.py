@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import pytest
 
@@ -96,3 +97,72 @@ def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
         if item.get_closest_marker("slow") is None and _is_slow(item):
             item.add_marker(pytest.mark.slow)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Tiny training configs: one factory for the tests that train a method for a few steps on a toy scene.
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _tiny_config(
+    method,
+    data: Path,
+    out: Path,
+    iterations: int,
+    *,
+    dataparser=None,
+    rays: int = 256,
+    eval_rays: Optional[int] = -1,
+    eval_chunk: Optional[int] = 4096,
+    torch_implementation: bool = True,
+    camera_optimizer_mode: Optional[str] = None,
+    mixed_precision: Optional[bool] = False,
+    experiment_name: Optional[str] = "toy",
+    **model,
+):
+    """A copy of ``method`` (a registered method name or a ``TrainerConfig``) that trains ``iterations`` steps on the
+    CPU on ``data``, writing under ``out``: ``rays`` rays per training batch (``eval_rays`` per evaluation batch; -1:
+    the same, None: the method's), no intermediate evaluation, TensorBoard logging. ``eval_chunk`` rays per chunk of
+    a full-image render and ``mixed_precision`` (None: the method's); ``torch_implementation`` picks the pure-torch
+    hash grids of models that have an ``implementation`` field; ``camera_optimizer_mode`` sets the model's camera
+    optimiser mode (None: the method's). Other keywords set fields of the model config."""
+    import copy
+
+    from nerfstudio.configs.method_configs import all_methods
+
+    config = copy.deepcopy(all_methods[method] if isinstance(method, str) else method)
+    dm = config.pipeline.datamanager
+    if dataparser is not None:
+        dm.dataparser = copy.deepcopy(dataparser)
+    dm.data = data
+    dm.train_num_rays_per_batch = rays
+    if eval_rays is not None:
+        dm.eval_num_rays_per_batch = rays if eval_rays == -1 else eval_rays
+    model_config = config.pipeline.model
+    if torch_implementation and hasattr(model_config, "implementation"):
+        model_config.implementation = "torch"
+    if eval_chunk is not None:
+        model_config.eval_num_rays_per_chunk = eval_chunk
+    if camera_optimizer_mode is not None:
+        model_config.camera_optimizer.mode = camera_optimizer_mode
+    for key, value in model.items():
+        if not hasattr(model_config, key):
+            raise AttributeError(f"{type(model_config).__name__} has no field {key!r}")
+        setattr(model_config, key, value)
+    config.max_num_iterations = config.steps_per_save = iterations
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    if mixed_precision is not None:
+        config.mixed_precision = mixed_precision
+    config.output_dir = out
+    if experiment_name is not None:
+        config.experiment_name = experiment_name
+    config.set_timestamp()
+    return config
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    """The tiny-config factory :func:`_tiny_config`: ``tiny_config("nerfacto", data, out, 2, rays=128, ...)``."""
+    return _tiny_config

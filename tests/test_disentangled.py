@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import json
 import warnings
 from pathlib import Path
@@ -11,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 from nerfstudio.cameras.rays import Frustums, RaySamples
-from nerfstudio.configs.method_configs import all_methods
 from PIL import Image
 
 from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig, MaskError
@@ -35,32 +33,12 @@ def _scene(root: Path, resolution: int = 24, num_train: int = 6, num_eval: int =
     return scene
 
 
-def _config(method: str, data: Path, out: Path, iterations: int, **model):
-    config = copy.deepcopy(all_methods[method])
-    dm = config.pipeline.datamanager
-    dm.data = data
-    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 256
-    config.pipeline.model.implementation = "torch"
-    config.pipeline.model.eval_num_rays_per_chunk = 4096
-    for key, value in model.items():
-        setattr(config.pipeline.model, key, value)
-    config.max_num_iterations = config.steps_per_save = iterations
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.mixed_precision = False
-    config.output_dir = out
-    config.experiment_name = "toy"
-    config.set_timestamp()
-    return config
-
-
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, one_torch_thread):
+def trained(tmp_path_factory, one_torch_thread, tiny_config):
     """A disentangled-nerf-small run of 40 steps on a 24 px object-removal scene (through nerfstudio's Trainer)."""
     root = tmp_path_factory.mktemp("dn")
     scene = _scene(root)
-    config = _config("disentangled-nerf-small", scene, root, 40)
+    config = tiny_config("disentangled-nerf-small", scene, root, 40)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     first = trainer.pipeline.get_train_loss_dict(0)[1]
@@ -421,8 +399,8 @@ def test_inpainting_and_reprojection_consistency(tmp_path):
     assert truth < 0.1 and sequence_reprojection_error(noisy, masks, depths, c2ws, intr) > truth + 0.03
 
 
-def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_path):
-    config = _config(
+def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_path, tiny_config):
+    config = tiny_config(
         "disentangled-nerf",
         trained["scene"],
         tmp_path,

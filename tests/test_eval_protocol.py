@@ -4,13 +4,11 @@ prob3d-pseudo-gt."""
 
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 from pathlib import Path
 
 import pytest
-from nerfstudio.configs.method_configs import all_methods
 
 from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.evaluation.protocol_metrics import PROTOCOL_KEYS
@@ -18,22 +16,8 @@ from prob3d_plugins.evaluation.protocol_metrics import PROTOCOL_KEYS
 KEYS = [k for k in PROTOCOL_KEYS if not k.startswith("lpips")]  # no LPIPS backbone offline
 
 
-def _train(method: str, data: Path, out: Path, iterations: int = 2) -> Path:
-    config = copy.deepcopy(all_methods[method])
-    dm = config.pipeline.datamanager
-    dm.dataparser, dm.data = NerfbustersDataParserConfig(), data
-    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 256
-    if method == "nerfacto":
-        config.pipeline.model.implementation = "torch"
-        config.pipeline.model.eval_num_rays_per_chunk = 4096
-    config.max_num_iterations = iterations
-    config.steps_per_save = iterations
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.output_dir = out
-    config.experiment_name = "demo"
-    config.set_timestamp()
+def _train(config) -> Path:
+    """Train ``config`` to the end and save its ``config.yml``; returns that file."""
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     trainer.train()
@@ -42,14 +26,21 @@ def _train(method: str, data: Path, out: Path, iterations: int = 2) -> Path:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> dict[str, Path]:
+def runs(tmp_path_factory, tiny_config) -> dict[str, Path]:
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
     root = tmp_path_factory.mktemp("protocol_runs")
     scene = root / "scene"
     argv = ["static", "--out", str(scene), "--resolution", "24", "--num-train", "6", "--num-eval", "3", "--no-progress"]
     assert make_scene(argv) == 0
-    runs = {m: _train(m, scene, root) for m in ("nerfacto", "kplanes-small")}
+    parser = NerfbustersDataParserConfig()
+    options = dict(dataparser=parser, mixed_precision=None, experiment_name="demo")
+    runs = {
+        "nerfacto": _train(tiny_config("nerfacto", scene, root, 2, **options)),
+        "kplanes-small": _train(
+            tiny_config("kplanes-small", scene, root, 2, **options, eval_chunk=None, torch_implementation=False)
+        ),
+    }
     return {**runs, "scene": scene}
 
 

@@ -21,23 +21,21 @@ def orbit(tmp_path_factory) -> Path:
     return out
 
 
-def _config(data: Path, out: Path, iterations: int, contracted):
-    from nerfstudio.configs.method_configs import all_methods
+@pytest.fixture
+def contraction_config(tiny_config):
+    """``contraction_config(data, out, iterations, contracted)``: the shared tiny config of ``kplanes-small`` on an
+    orbit scene read by nerfstudio's own parser, with ``is_contracted`` set (None: picked from the data)."""
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
-    config = copy.deepcopy(all_methods["kplanes-small"])
-    config.pipeline.datamanager.dataparser = NerfstudioDataParserConfig(eval_mode="filename")
-    config.pipeline.datamanager.data = data
-    config.pipeline.datamanager.train_num_rays_per_batch = 256
-    config.pipeline.model.is_contracted = contracted
-    config.max_num_iterations = iterations
-    config.steps_per_save = 10_000
-    config.steps_per_eval_batch = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.output_dir = out
-    config.set_timestamp()
-    return config
+    def make(data: Path, out: Path, iterations: int, contracted):
+        parser = NerfstudioDataParserConfig(eval_mode="filename")
+        options = dict(eval_rays=None, eval_chunk=None, torch_implementation=False, mixed_precision=None)
+        options.update(experiment_name=None)
+        return tiny_config(
+            "kplanes-small", data, out, iterations, dataparser=parser, **options, is_contracted=contracted
+        )
+
+    return make
 
 
 def _loss(pipeline, bundle, batch) -> float:
@@ -48,10 +46,10 @@ def _loss(pipeline, bundle, batch) -> float:
     return float(loss)
 
 
-def test_contraction_is_picked_from_the_data_and_said(orbit, tmp_path, capsys):
+def test_contraction_is_picked_from_the_data_and_said(orbit, tmp_path, capsys, contraction_config):
     from nerfstudio.data.scene_box import SceneBox
 
-    trainer = _config(orbit, tmp_path, 1, None).setup(local_rank=0, world_size=1)
+    trainer = contraction_config(orbit, tmp_path, 1, None).setup(local_rank=0, world_size=1)
     trainer.setup()
     out = " ".join(capsys.readouterr().out.split())
     assert trainer.pipeline.model.config.is_contracted is True
@@ -72,20 +70,22 @@ def test_contraction_is_picked_from_the_data_and_said(orbit, tmp_path, capsys):
         capsys.readouterr().out.split()
     )
     # an explicit False on unbounded data keeps the warning, whose advice is the default
-    trainer = _config(orbit, tmp_path, 1, False).setup(local_rank=0, world_size=1)
+    trainer = contraction_config(orbit, tmp_path, 1, False).setup(local_rank=0, world_size=1)
     trainer.setup()
     out = " ".join(capsys.readouterr().out.split())
     assert trainer.pipeline.model.config.is_contracted is False and "unbounded capture" in out
 
 
 @pytest.mark.parametrize("contracted", [None, False])
-def test_both_settings_lower_the_loss_and_contracted_samples_stay_in_the_box(orbit, tmp_path, contracted):
+def test_both_settings_lower_the_loss_and_contracted_samples_stay_in_the_box(
+    orbit, tmp_path, contracted, contraction_config
+):
     from nerfstudio.field_components.spatial_distortions import SceneContraction
 
     from prob3d_plugins.fields.kplanes_field import kplanes_inputs
 
     torch.manual_seed(0)
-    trainer = _config(orbit, tmp_path, 40, contracted).setup(local_rank=0, world_size=1)
+    trainer = contraction_config(orbit, tmp_path, 40, contracted).setup(local_rank=0, world_size=1)
     trainer.setup()
     pipeline = trainer.pipeline
     bundle, batch = pipeline.datamanager.next_train(0)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 
@@ -60,12 +59,12 @@ def scenes(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
-def _tiny(config: TrainerConfig, data: Path, dataparser, out: Path, iterations: int) -> TrainerConfig:
-    config = copy.deepcopy(config)
-    config.pipeline.datamanager.dataparser = dataparser
-    config.pipeline.datamanager.data = data
-    config.pipeline.datamanager.train_num_rays_per_batch = 256
-    config.pipeline.datamanager.eval_num_rays_per_batch = 256
+KP = dict(eval_chunk=None, torch_implementation=False, mixed_precision=None, experiment_name=None)
+"""Options of the tiny configs of this module: the presets' render chunk, implementation, precision and experiment name."""
+
+
+def _shrink(config: TrainerConfig) -> TrainerConfig:
+    """Smaller grids and fewer samples for the K-Planes models of these tests."""
     model = config.pipeline.model
     model.grid_base_resolution = tuple(16 for _ in model.grid_base_resolution[:3])
     model.proposal_net_args_list = [
@@ -74,16 +73,17 @@ def _tiny(config: TrainerConfig, data: Path, dataparser, out: Path, iterations: 
     ]
     model.num_proposal_samples = (32, 16)
     model.num_samples = 16
-    config.max_num_iterations = iterations
-    config.steps_per_save = iterations
-    config.steps_per_eval_batch = 10_000
-    config.steps_per_eval_image = 10_000
-    config.steps_per_eval_all_images = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.output_dir = out
-    config.set_timestamp()
     return config
+
+
+@pytest.fixture
+def tiny_kplanes(tiny_config):
+    """``tiny_kplanes(method_config, data, dataparser, out, iterations)``: the shared tiny config, K-Planes sized."""
+
+    def make(config: TrainerConfig, data: Path, dataparser, out: Path, iterations: int) -> TrainerConfig:
+        return _shrink(tiny_config(config, data, out, iterations, dataparser=dataparser, **KP))
+
+    return make
 
 
 def _fixed_batch_loss(pipeline, batch_rays) -> float:
@@ -96,10 +96,10 @@ def _fixed_batch_loss(pipeline, batch_rays) -> float:
     return float(loss)
 
 
-def test_static_training_lowers_loss_and_ns_eval_writes_psnr(scenes, tmp_path):
+def test_static_training_lowers_loss_and_ns_eval_writes_psnr(scenes, tmp_path, tiny_kplanes):
     from nerfstudio.scripts.eval import ComputePSNR
 
-    config = _tiny(
+    config = tiny_kplanes(
         kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=40
     )
     trainer = config.setup(local_rank=0, world_size=1)
@@ -122,8 +122,8 @@ def test_static_training_lowers_loss_and_ns_eval_writes_psnr(scenes, tmp_path):
 
 
 @pytest.mark.parametrize("decoder", ["explicit", "hybrid"])
-def test_decoders_train(scenes, tmp_path, decoder):
-    config = _tiny(
+def test_decoders_train(scenes, tmp_path, decoder, tiny_kplanes):
+    config = tiny_kplanes(
         kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=3
     )
     config.pipeline.model.decoder = decoder
@@ -133,8 +133,8 @@ def test_decoders_train(scenes, tmp_path, decoder):
     assert (config.get_checkpoint_dir() / "step-000000002.ckpt").is_file()
 
 
-def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes, tmp_path):
-    config = _tiny(
+def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes, tmp_path, tiny_kplanes):
+    config = tiny_kplanes(
         kp.kplanes_dynamic_small_method.config, scenes["dynamic"], DNeRFDataParserConfig(), tmp_path, iterations=3
     )
     trainer = config.setup(local_rank=0, world_size=1)
@@ -161,8 +161,8 @@ def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes
     assert sorted(p.name for p in parts) == ["0000_rgb.png", "0000_rgb_dynamic_residual.png", "0000_rgb_static.png"]
 
 
-def test_dynamic_method_on_static_data_errors(scenes, tmp_path):
-    config = _tiny(
+def test_dynamic_method_on_static_data_errors(scenes, tmp_path, tiny_kplanes):
+    config = tiny_kplanes(
         kp.kplanes_dynamic_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=2
     )
     trainer = config.setup(local_rank=0, world_size=1)
@@ -170,8 +170,8 @@ def test_dynamic_method_on_static_data_errors(scenes, tmp_path):
         trainer.setup()
 
 
-def test_appearance_training(scenes, tmp_path):
-    config = _tiny(
+def test_appearance_training(scenes, tmp_path, tiny_kplanes):
+    config = tiny_kplanes(
         kp.kplanes_appearance_small_method.config,
         scenes["appearance"],
         Prob3dSceneDataParserConfig(),
@@ -186,9 +186,9 @@ def test_appearance_training(scenes, tmp_path):
     assert trainer.pipeline.model.config.is_contracted
 
 
-def test_left_half_appearance_protocol_fits_the_test_exposure(scenes, tmp_path):
+def test_left_half_appearance_protocol_fits_the_test_exposure(scenes, tmp_path, tiny_kplanes):
     """The test image's code is fitted on its left half: it lowers the left-half error against the mean code."""
-    config = _tiny(
+    config = tiny_kplanes(
         kp.kplanes_appearance_small_method.config,
         scenes["appearance"],
         Prob3dSceneDataParserConfig(),
@@ -223,17 +223,17 @@ def test_left_half_appearance_protocol_fits_the_test_exposure(scenes, tmp_path):
     assert left_mse(code) < left_mse(None)
 
 
-def test_unbounded_data_is_contracted_by_default_and_said(scenes, tmp_path, capsys):
+def test_unbounded_data_is_contracted_by_default_and_said(scenes, tmp_path, capsys, tiny_kplanes):
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
     # nerfstudio-data scales the cameras into the unit box, as for a real (unbounded) capture
     parser = NerfstudioDataParserConfig(eval_mode="filename")
-    config = _tiny(kp.kplanes_small_method.config, scenes["static"], parser, tmp_path, iterations=1)
+    config = tiny_kplanes(kp.kplanes_small_method.config, scenes["static"], parser, tmp_path, iterations=1)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     out = " ".join(capsys.readouterr().out.split())
     assert trainer.pipeline.model.config.is_contracted and "contracting the scene" in out
-    ours = _tiny(
+    ours = tiny_kplanes(
         kp.kplanes_small_method.config, scenes["static"], Prob3dSceneDataParserConfig(), tmp_path, iterations=1
     )
     trainer = ours.setup(local_rank=0, world_size=1)
@@ -242,10 +242,10 @@ def test_unbounded_data_is_contracted_by_default_and_said(scenes, tmp_path, caps
     assert "bounded scene (the parser marks it bounded)" in " ".join(capsys.readouterr().out.split())
 
 
-def test_appearance_method_on_phototourism_data(scenes, tmp_path):
+def test_appearance_method_on_phototourism_data(scenes, tmp_path, tiny_kplanes):
     from nerfstudio.data.dataparsers.phototourism_dataparser import PhototourismDataParserConfig
 
-    config = _tiny(
+    config = tiny_kplanes(
         kp.kplanes_appearance_small_method.config,
         scenes["appearance"],
         PhototourismDataParserConfig(),
@@ -260,7 +260,7 @@ def test_appearance_method_on_phototourism_data(scenes, tmp_path):
     )
 
 
-def test_rgba_blender_data_trains_on_random_background_and_evaluates_on_white(tmp_path):
+def test_rgba_blender_data_trains_on_random_background_and_evaluates_on_white(tmp_path, tiny_kplanes):
     from nerfstudio.data.dataparsers.blender_dataparser import BlenderDataParserConfig
 
     out = tmp_path / "col"
@@ -278,7 +278,7 @@ def test_rgba_blender_data_trains_on_random_background_and_evaluates_on_white(tm
         "1",
     ]
     assert make_scene(args + ["--resolution", "24", "--no-progress"]) == 0
-    config = _tiny(
+    config = tiny_kplanes(
         kp.kplanes_method.config,
         out / "instance_00000",
         BlenderDataParserConfig(alpha_color=None),

@@ -3,7 +3,6 @@ higher uncertainty where no training camera looked (on the shipped demo scene)."
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import numpy as np
@@ -81,23 +80,8 @@ def test_grid_corners_are_trilinear_weights():
 # ---- on a trained K-Planes run of the demo scene --------------------------------------------------------------------
 
 
-def _train_kplanes(out: Path, iterations: int) -> Path:
-    from nerfstudio.configs.method_configs import all_methods
-
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-
-    config = copy.deepcopy(all_methods["kplanes-small"])
-    dm = config.pipeline.datamanager
-    dm.dataparser, dm.data = NerfbustersDataParserConfig(), DEMO
-    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 512
-    config.max_num_iterations = iterations
-    config.steps_per_save = iterations
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.output_dir = out
-    config.experiment_name = "demo"
-    config.set_timestamp()
+def _train(config) -> Path:
+    """Train ``config`` to the end and save its ``config.yml``; returns that file."""
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     trainer.train()
@@ -106,11 +90,15 @@ def _train_kplanes(out: Path, iterations: int) -> Path:
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, one_torch_thread):
+def trained(tmp_path_factory, one_torch_thread, tiny_config):
     from nerfstudio.utils.eval_utils import eval_setup
 
     root = tmp_path_factory.mktemp("laplace_run")
-    config_path = _train_kplanes(root, iterations=100)
+    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+
+    options = dict(eval_chunk=None, torch_implementation=False, mixed_precision=None, experiment_name="demo")
+    parser = NerfbustersDataParserConfig()
+    config_path = _train(tiny_config("kplanes-small", DEMO, root, 100, dataparser=parser, rays=512, **options))
     _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
     return config_path, pipeline
 

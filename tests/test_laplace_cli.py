@@ -15,29 +15,6 @@ from prob3d_plugins.scripts.uncertainty import main, main_render
 from prob3d_plugins.uncertainty.methods import SUPPORTED_METHODS
 
 
-def _config(method: str, data: Path, out: Path, dataparser=None, iterations: int = 2, **model):
-    config = copy.deepcopy(all_methods[method])
-    dm = config.pipeline.datamanager
-    if dataparser is not None:
-        dm.dataparser = dataparser
-    dm.data = data
-    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 128
-    if hasattr(config.pipeline.model, "implementation"):
-        config.pipeline.model.implementation = "torch"
-    config.pipeline.model.eval_num_rays_per_chunk = 4096
-    for key, value in model.items():
-        setattr(config.pipeline.model, key, value)
-    config.max_num_iterations = config.steps_per_save = iterations
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.mixed_precision = False
-    config.output_dir = out
-    config.experiment_name = "toy"
-    config.set_timestamp()
-    return config
-
-
 def _train(config) -> Path:
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
@@ -47,7 +24,7 @@ def _train(config) -> Path:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, one_torch_thread) -> dict[str, Path]:
+def runs(tmp_path_factory, one_torch_thread, tiny_config) -> dict[str, Path]:
     from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
     from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
     from prob3d_plugins.scripts.make_scene import main as make_scene
@@ -58,19 +35,19 @@ def runs(tmp_path_factory, one_torch_thread) -> dict[str, Path]:
     assert make_scene(["static", "--out", str(static), *small]) == 0
     assert make_scene(["object-removal", "--out", str(removal), *small]) == 0
     out = {}
-    nb = NerfbustersDataParserConfig
+    nb = dict(dataparser=NerfbustersDataParserConfig(), rays=128)
     out["nerfacto"] = _train(
-        _config("nerfacto", static, root / "a", nb(), camera_optimizer=_off(), predict_normals=True)
+        tiny_config("nerfacto", static, root / "a", 2, **nb, camera_optimizer=_off(), predict_normals=True)
     )
-    out["kplanes-small"] = _train(_config("kplanes-small", static, root / "b", nb()))
+    out["kplanes-small"] = _train(tiny_config("kplanes-small", static, root / "b", 2, **nb))
     torch.manual_seed(0)
     prior = CubePrior(prior_preset("tiny")).save(root / "tiny_prior.pt")
-    config = _config(
-        "nerfbusters-small", static, root / "c", nb(), 3, prior_checkpoint=prior, num_cubes=2, camera_optimizer=_off()
+    config = tiny_config(
+        "nerfbusters-small", static, root / "c", 3, **nb, prior_checkpoint=prior, num_cubes=2, camera_optimizer=_off()
     )
     config.pipeline.init_checkpoint = out["nerfacto"].parent
     out["nerfbusters-small"] = _train(config)
-    out["disentangled-nerf-small"] = _train(_config("disentangled-nerf-small", removal, root / "d"))
+    out["disentangled-nerf-small"] = _train(tiny_config("disentangled-nerf-small", removal, root / "d", 2, rays=128))
     return out
 
 

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import pytest
 import torch
-from nerfstudio.configs.method_configs import all_methods
 
 from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
 from prob3d_plugins.geometry.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
@@ -70,30 +68,12 @@ def test_visibility_loss_zero_inside_frustums_positive_outside():
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def _run(method: str, data: Path, out: Path, iterations: int, **model) -> object:
-    config = copy.deepcopy(all_methods[method])
-    dm = config.pipeline.datamanager
-    dm.dataparser, dm.data = NerfbustersDataParserConfig(), data
-    dm.train_num_rays_per_batch = dm.eval_num_rays_per_batch = 128
-    config.pipeline.model.implementation = "torch"
-    config.pipeline.model.eval_num_rays_per_chunk = 4096
-    config.pipeline.model.camera_optimizer.mode = "off"
-    config.pipeline.model.predict_normals = True
-    for key, value in model.items():
-        setattr(config.pipeline.model, key, value)
-    config.max_num_iterations = config.steps_per_save = iterations
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10_000
-    config.machine.device_type = "cpu"
-    config.vis = "tensorboard"
-    config.mixed_precision = False
-    config.output_dir = out
-    config.experiment_name = "toy"
-    config.set_timestamp()
-    return config
+NB = dict(dataparser=NerfbustersDataParserConfig(), rays=128, camera_optimizer_mode="off", predict_normals=True)
+"""Options of the tiny configs of this module: the two-video parser, normals, no camera optimisation."""
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory):
+def toy(tmp_path_factory, tiny_config):
     from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
@@ -101,7 +81,7 @@ def toy(tmp_path_factory):
     scene = root / "scene"
     argv = ["static", "--out", str(scene), "--resolution", "24", "--num-train", "6", "--num-eval", "2", "--no-progress"]
     assert make_scene(argv) == 0
-    config = _run("nerfacto", scene, root, 2)
+    config = tiny_config("nerfacto", scene, root, 2, **NB)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     trainer.train()
@@ -111,8 +91,10 @@ def toy(tmp_path_factory):
     return {"scene": scene, "root": root, "nerfacto": config.get_base_dir(), "prior": prior_path}
 
 
-def test_fine_tune_loads_nerfacto_and_adds_both_losses(toy, tmp_path):
-    config = _run("nerfbusters-small", toy["scene"], tmp_path, 3, prior_checkpoint=toy["prior"], num_cubes=2)
+def test_fine_tune_loads_nerfacto_and_adds_both_losses(toy, tmp_path, tiny_config):
+    config = tiny_config(
+        "nerfbusters-small", toy["scene"], tmp_path, 3, **NB, prior_checkpoint=toy["prior"], num_cubes=2
+    )
     config.pipeline.init_checkpoint = toy["nerfacto"]
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
@@ -135,8 +117,10 @@ def test_fine_tune_loads_nerfacto_and_adds_both_losses(toy, tmp_path):
 
 
 @pytest.mark.parametrize("regulariser", ["sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"])
-def test_ablation_switches(toy, tmp_path, regulariser):
-    config = _run("nerfbusters-small", toy["scene"], tmp_path, 1, cube_regulariser=regulariser, num_cubes=1)
+def test_ablation_switches(toy, tmp_path, tiny_config, regulariser):
+    config = tiny_config(
+        "nerfbusters-small", toy["scene"], tmp_path, 1, **NB, cube_regulariser=regulariser, num_cubes=1
+    )
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     bundle, batch = trainer.pipeline.datamanager.next_train(0)
@@ -151,14 +135,14 @@ def test_ablation_switches(toy, tmp_path, regulariser):
         assert losses[key].requires_grad == (regulariser != "sparsity-released")
 
 
-def test_bad_checkpoints_and_missing_prior(toy, tmp_path):
+def test_bad_checkpoints_and_missing_prior(toy, tmp_path, tiny_config):
     from prob3d_plugins.models.nerfbusters import PriorMissingError
 
-    config = _run("nerfbusters-small", toy["scene"], tmp_path, 1)
+    config = tiny_config("nerfbusters-small", toy["scene"], tmp_path, 1, **NB)
     config.pipeline.init_checkpoint = tmp_path / "nowhere.ckpt"
     with pytest.raises(InitCheckpointError, match="nowhere.ckpt: checkpoint not found"):
         config.setup(local_rank=0, world_size=1).setup()
-    kp = _run("nerfbusters-small", toy["scene"], tmp_path, 1)
+    kp = tiny_config("nerfbusters-small", toy["scene"], tmp_path, 1, **NB)
     fake = tmp_path / "kp" / "nerfstudio_models"
     fake.mkdir(parents=True)
     (tmp_path / "kp" / "config.yml").write_text("method_name: kplanes-small\n")
@@ -166,7 +150,7 @@ def test_bad_checkpoints_and_missing_prior(toy, tmp_path):
     kp.pipeline.init_checkpoint = tmp_path / "kp"
     with pytest.raises(InitCheckpointError, match="a 'kplanes-small' checkpoint"):
         kp.setup(local_rank=0, world_size=1).setup()
-    missing = _run("nerfbusters-small", toy["scene"], tmp_path, 1, prior_checkpoint=tmp_path / "none.pt")
+    missing = tiny_config("nerfbusters-small", toy["scene"], tmp_path, 1, **NB, prior_checkpoint=tmp_path / "none.pt")
     trainer = missing.setup(local_rank=0, world_size=1)
     trainer.setup()
     with pytest.raises(PriorMissingError, match="prob3d-train-cube-prior"):
