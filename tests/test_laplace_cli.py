@@ -41,7 +41,7 @@ def runs(tmp_path_factory, one_torch_thread, tiny_config) -> dict[str, Path]:
     )
     out["kplanes-small"] = _train(tiny_config("kplanes-small", static, root / "b", 2, **nb))
     torch.manual_seed(0)
-    prior = CubePrior(prior_preset("tiny")).save(root / "tiny_prior.pt")
+    prior = CubePrior(prior_preset("tiny")).save(root / "tiny_prior")
     config = tiny_config(
         "nerfbusters-small", static, root / "c", 3, **nb, prior_checkpoint=prior, num_cubes=2, camera_optimizer=_off()
     )

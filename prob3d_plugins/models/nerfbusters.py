@@ -138,7 +138,8 @@ class NerfbustersModelConfig(NerfactoModelConfig):
     """RegNeRF: which depth is smoothed. ``expected`` (RegNeRF's own; differentiable) or ``median`` (the released
     code's ``depth`` output, which carries no gradient to the densities)."""
     prior_checkpoint: Optional[Path] = None
-    """The cube prior (``prob3d-train-cube-prior`` output); None: the prior shipped with prob3d
+    """The cube prior: the ``final`` folder of a ``prob3d-train-cube-prior`` run (diffusers' format), or a single-file
+    prior of an earlier version; None: the prior shipped with prob3d
     (:mod:`prob3d_plugins.assets`), found wherever the package is installed."""
 
 
