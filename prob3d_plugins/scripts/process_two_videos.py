@@ -47,7 +47,8 @@ import numpy as np
 import tyro
 from PIL import Image
 
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError, video_index
+from prob3d_plugins.dataparsers.nerfbusters_data import video_index
+from prob3d_plugins.errors import TwoVideoDataError
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 MANIFEST = "prob3d_two_videos.json"

@@ -34,7 +34,8 @@ import torch
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST, TwoVideoDataError
+from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST
+from prob3d_plugins.errors import TwoVideoDataError
 from prob3d_plugins.progress import progress_bar
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
 
