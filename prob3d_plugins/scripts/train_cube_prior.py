@@ -116,7 +116,7 @@ class TrainCubePrior:
     progress: bool = True
     """Show a progress bar."""
     convert: Optional[Path] = None
-    """Conversion mode: write this single-file prior of an earlier version as a diffusers-format folder ``--out``."""
+    """Conversion mode: write this single-file prior of an earlier version as a diffusers-format folder ``--output-dir``."""
     write_state_hash: bool = False
     """Diagnostics: at the end every rank writes ``state_hash_rank{r}.txt`` (SHA-256 of its weights)."""
 
