@@ -1,6 +1,8 @@
 """Triplane-latent posterior benchmark: every observation kind at increasing information on the held-out instances of
 a collection; posterior mean / best-of-N against the MAP, single-scene NeRF and unconditional-prior baselines, plus
-the uncertainty scores of the sample std (AUSE, NLL, Spearman) and the time per posterior sample.
+the uncertainty scores of the sample std (AUSE, normalised AUSE, NLL, Spearman), the calibration of the samples
+(fraction of true values inside their 50% / 90% central intervals, on all pixels, on the object and for depth) and
+the time per posterior sample, for one ``--sampler``.
 
     OMP_NUM_THREADS=1 python benchmarks/triplane_benchmark.py CONFIG PRIOR --out benchmarks/results/triplane.json \
         --markdown benchmarks/results/triplane_cpu_2026-12-12.md
@@ -31,6 +33,7 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import run_posterior
+from prob3d_plugins.posterior.samplers import SamplerName
 from prob3d_plugins.scripts.posterior import posterior_settings
 
 DEFAULT_LEVELS = (
@@ -49,17 +52,25 @@ COLUMNS = (
     ("psnr_mean", "post. mean PSNR"),
     ("ssim_mean", "post. mean SSIM"),
     ("psnr_best_of_n", "best-of-N PSNR"),
-    ("map", "MAP PSNR"),
+    ("max-likelihood", "max-lik. PSNR"),
     ("nerf", "NeRF PSNR"),
     ("prior", "prior PSNR"),
     ("mean_std", "mean std"),
     ("ause_rmse", "AUSE"),
+    ("ause_rmse_norm", "AUSE (norm.)"),
     ("nll", "NLL"),
     ("spearman", "Spearman"),
+    ("coverage50", "cov. 50%"),
+    ("coverage90", "cov. 90%"),
     ("fg_mean_std", "object std"),
-    ("fg_ause_rmse", "object AUSE"),
+    ("fg_ause_rmse_norm", "object AUSE (norm.)"),
+    ("fg_nll", "object NLL"),
     ("fg_spearman", "object Spearman"),
+    ("fg_coverage50", "object cov. 50%"),
+    ("fg_coverage90", "object cov. 90%"),
     ("depth_mean_std", "depth std"),
+    ("depth_coverage50", "depth cov. 50%"),
+    ("depth_coverage90", "depth cov. 90%"),
     ("seconds_per_sample", "s/sample"),
 )
 
@@ -94,18 +105,34 @@ class Benchmark:
     """Exponent of the fine-tune's likelihood weight (1: exact product likelihood)."""
     likelihood_power: float = 1.0
     """Exponent of the guidance steps' likelihood weight."""
-    step_rule: Literal["nll", "dps"] = "nll"
-    """Guidance step rule (see ``GuidanceConfig.step_rule``)."""
+    step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
+    """Guidance step rule of the ``guided*`` samplers (see ``GuidanceConfig.step_rule``)."""
+    sampler: SamplerName = "guided-finetune"
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`)."""
+    temperature: float = 1.0
+    """Likelihood temperature of the ``tweedie*`` samplers."""
+    corrector_steps: int = 2
+    """``tweedie-langevin``: corrector steps per DDIM step."""
+    corrector_delta: float = 0.1
+    """``tweedie-langevin``: the corrector's delta."""
+    ula_delta: float = 0.1
+    """``tweedie-ula``: delta of the Langevin fine-tune."""
+    ula_timestep: int = 20
+    """``tweedie-ula``: timestep of the prior score."""
+    ula_max_drift: float = 1.0
+    """``tweedie-ula``: drift clip in units of the noise RMS (0: off)."""
+    device: Optional[str] = None
+    """Torch device (default: cuda when available)."""
     backtracks: int = 0
     """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
     max_noise_change: float = 0.5
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     map_steps: int = 200
-    """MAP baseline steps."""
+    """Maximum-likelihood baseline steps."""
     nerf_steps: int = 200
     """Single-scene NeRF baseline steps."""
-    baselines: Tuple[str, ...] = ("map", "nerf", "prior")
-    """Baselines."""
+    baselines: Tuple[str, ...] = ("max-likelihood", "nerf", "prior")
+    """Baselines (``map`` is an alias of ``max-likelihood``)."""
     seed: int = 0
     """Seed."""
     out: Path = Path("benchmarks/results/triplane.json")
@@ -155,9 +182,11 @@ def main(args: Benchmark) -> dict:
             rows.append(row)
             print(
                 f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
-                f"best {row['psnr_best_of_n']:.2f} map {row.get('map', float('nan')):.2f} "
+                f"best {row['psnr_best_of_n']:.2f} max-lik {row.get('max-likelihood', float('nan')):.2f} "
                 f"nerf {row.get('nerf', float('nan')):.2f} prior {row.get('prior', float('nan')):.2f} "
-                f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f}",
+                f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f} "
+                f"object cov50/90 {row.get('fg_coverage50', float('nan')):.2f}/"
+                f"{row.get('fg_coverage90', float('nan')):.2f}",
                 flush=True,
             )
         keys = sorted({k for r in rows for k in r if k != "scene"})
@@ -185,7 +214,7 @@ CURVE_LABELS = {
     "psnr_mean": "posterior mean",
     "fg_mean_std": "posterior samples",
     "depth_mean_std": "posterior samples",
-    "map": "MAP (likelihood only)",
+    "max-likelihood": "max. likelihood (no prior)",
     "nerf": "single-scene NeRF",
 }
 
@@ -217,12 +246,16 @@ def figure(levels: dict, path: Path) -> Path:
             [
                 (("fg_mean_std", "prior_fg_mean_std"), "object std"),
                 (("depth_mean_std",), "depth std"),
-                (("psnr_mean", "map", "nerf"), "PSNR (dB)"),
+                (("psnr_mean", "max-likelihood", "nerf"), "PSNR (dB)"),
             ],
             strict=True,
         ):
             for key in keys:
-                ys = [m.get(key, float("nan")) for _, m in points]
+                # results written before 2026-12-16 file the maximum-likelihood baseline under "map"
+                ys = [
+                    m.get(key, m.get("map", float("nan")) if key == "max-likelihood" else float("nan"))
+                    for _, m in points
+                ]
                 if key.startswith("prior_"):
                     ax.axhline(np.nanmean(ys), color="grey", ls="--", label="prior (no observation)")
                 else:
@@ -274,9 +307,10 @@ def markdown(results: dict, args: Benchmark) -> str:
         ]
         lines.append(f"| `{level}` | {m.get('observed_rays', float('nan')):.0f} | " + " | ".join(cells) + " |")
     notes = [
-        f"Held-out scenes: {', '.join(results['scenes'])}; N = {args.num_samples} samples, {args.steps} DDIM steps, "
+        f"Held-out scenes: {', '.join(results['scenes'])}; sampler {args.sampler} (temperature {args.temperature}); "
+        f"N = {args.num_samples} samples, {args.steps} DDIM steps, "
         f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, fine-tune "
-        f"{args.finetune_steps} steps; MAP {args.map_steps} "
+        f"{args.finetune_steps} steps; max-likelihood {args.map_steps} "
         f"steps; single-scene NeRF {args.nerf_steps} steps; total {results['total_seconds']:.0f} s.",
         *args.extra,
     ]

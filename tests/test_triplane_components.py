@@ -120,11 +120,11 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
     assert error_of(guided) < base
 
 
-def test_dps_step_rule_lowers_the_observation_error():
+def test_residual_norm_step_rule_lowers_the_observation_error():
     prior, renderer, obs = _guidance_problem(1)
     x_t, t = torch.randn(1, *SHAPE), 500
     base = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, prior(x_t, t)))[0], [obs]))
-    guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e-3, step_rule="dps"))(prior, x_t, t, 0)
+    guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e-3, step_rule="residual-norm"))(prior, x_t, t, 0)
     after = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, guided))[0], [obs]))
     assert after < base
 

@@ -158,7 +158,7 @@ def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe
     post = doc["posterior"]
     for key in ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "seconds_per_sample"):
         assert key in post
-    assert set(doc["baselines"]) == {"map", "nerf", "prior"}
+    assert set(doc["baselines"]) == {"max-likelihood", "nerf", "prior"}
     assert (out / "std_frame_eval_00000.png").is_file() and (out / "sample01_frame_eval_00000_depth.png").is_file()
     assert (out / "posterior.rrd").is_file() == (len(observe) == 2)
     std_png = imageio.imread(out / "std_frame_eval_00000.png")

@@ -13,6 +13,22 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from prob3d_plugins.evaluation.image_metrics import ssim
+
+__all__ = [
+    "ause",
+    "ause_normalised",
+    "best_of_n",
+    "gaussian_nll",
+    "interval_coverage",
+    "psnr",
+    "sample_interval_coverage",
+    "sparsification_curve",
+    "sparsification_curves",
+    "spearman",
+    "ssim",
+]
+
 
 def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
@@ -46,9 +62,24 @@ def ause(error, uncertainty, num_fractions: int = 100) -> float:
     )
 
 
-def gaussian_nll(truth, mean, std, eps: float = 1e-3) -> float:
+def ause_normalised(error, uncertainty, num_fractions: int = 100) -> float:
+    """AUSE normalised as Ilg et al. (ECCV 2018, sec. 4.1): both sparsification curves (RMSE, as :func:`ause`) are
+    divided by the error of the full set (their common value at fraction 0), so each starts at 1 and the area
+    compares across images and methods whatever their error level. 0 for an oracle; NaN if the error is all 0."""
+    fractions = np.linspace(0.0, 1.0, num_fractions, endpoint=False)
+    curve = sparsification_curve(error, uncertainty, fractions)
+    oracle = sparsification_curve(error, error, fractions)
+    if not curve[0] > 0:
+        return float("nan")
+    diff = (curve - oracle) / curve[0]
+    return float(np.trapezoid(diff, fractions) if hasattr(np, "trapezoid") else np.trapz(diff, fractions))
+
+
+def gaussian_nll(truth, mean, std, eps: float = 1e-12) -> float:
     """Mean negative log-likelihood of ``truth`` under ``N(mean, std^2 + eps)`` per element:
-    ``0.5 log(2 pi s^2) + (truth - mean)^2 / (2 s^2)`` (S-NeRF / CF-NeRF's NLL)."""
+    ``0.5 log(2 pi s^2) + (truth - mean)^2 / (2 s^2)`` (S-NeRF / CF-NeRF's NLL). ``eps`` is a numerical guard only
+    (a zero variance would divide by zero); it decides nothing: a pixel whose samples all agree but are wrong scores a
+    huge NLL, as it should. (Before 2026-12-16 the default was 1e-3, a floor of std 0.03 that set the result.)"""
     t, m, s = _np(truth).astype(np.float64), _np(mean).astype(np.float64), _np(std).astype(np.float64)
     var = s**2 + eps
     return float(np.mean(0.5 * np.log(2 * np.pi * var) + (t - m) ** 2 / (2 * var)))
@@ -69,25 +100,6 @@ def psnr(pred, truth, mask: Optional[np.ndarray] = None) -> float:
     p, t = _np(pred).astype(np.float64), _np(truth).astype(np.float64)
     mse = float(np.mean((p - t) ** 2)) if mask is None else float(np.mean(((p - t) ** 2)[mask]))
     return float(-10 * np.log10(max(mse, 1e-10)))
-
-
-def ssim(pred, truth) -> float:
-    """Mean SSIM (skimage, data range 1, channel axis last) over images ``[N, H, W, 3]`` or one ``[H, W, 3]``."""
-    from skimage.metrics import structural_similarity
-
-    p, t = _np(pred), _np(truth)
-    if p.ndim == 3:
-        p, t = p[None], t[None]
-    win = min(7, p.shape[1], p.shape[2])
-    win -= 1 - win % 2
-    return float(
-        np.mean(
-            [
-                structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win)
-                for a, b in zip(p, t, strict=True)
-            ]
-        )
-    )
 
 
 def best_of_n(samples, truth) -> tuple[float, int]:
@@ -115,3 +127,24 @@ def sparsification_curves(error, uncertainties: dict, num_fractions: int = 20) -
     out["oracle"] = sparsification_curve(error, error, fractions)
     out["fractions"] = fractions
     return out
+
+
+def sample_interval_coverage(samples, truth, level: float, mask=None) -> float:
+    """Fraction of ``truth`` inside the samples' central ``level`` interval: between the empirical
+    ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles (numpy's linear interpolation) of ``samples [N, ...]``
+    over the first axis, element by element (e.g. per pixel and channel). ``mask`` (broadcastable to ``truth``, e.g.
+    ``[V, H, W, 1]`` for RGB) restricts it to some elements (the object's pixels). Calibrated samples give about
+    ``level``; too narrow samples less, too wide more. With N samples the interval cannot be wider than their range,
+    so the coverage of even perfectly calibrated samples is at most about ``(N - 1) / (N + 1)``."""
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    s = _np(samples).astype(np.float64)
+    t = _np(truth).astype(np.float64)
+    lo, hi = np.quantile(s, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    inside = (t >= lo) & (t <= hi)
+    if mask is not None:
+        keep = np.broadcast_to(_np(mask).astype(bool), inside.shape)
+        if not keep.any():
+            return float("nan")
+        return float(inside[keep].mean())
+    return float(inside.mean())

@@ -26,7 +26,16 @@ normalised space, ``ab = alphas_cumprod[t]``):
 1``: weight ``M / 4096``, and ``1 / sigma^2``) takes steps that leave ``x_{t-1}`` off the noise level the U-Net was
 trained on, and the samples then spread *more* as the observations get stronger (12 views, sigma = 0.03); with it a
 stronger likelihood moves the samples at most as far as the sampler can follow. Two alternatives are kept for
-comparison: ``step_rule = "dps"`` (DPS's residual-norm step) and ``backtracks`` (a line search on the fit).
+comparison: ``step_rule = "residual-norm"`` (DPS's objective in this x0 step) and ``backtracks`` (a line search on
+the fit). The trust region also applies to ``tweedie`` when on; each step's ``history`` records the fraction of
+samples it clipped, so a run shows where the step is no longer the Tweedie-consistent one.
+
+**Step rules** (``step_rule``): ``nll`` above is ours (a tempered step; ``scale`` sets it, not a temperature);
+``tweedie`` is the step DPS's approximation implies for the posterior score at temperature ``T``,
+``eps' = eps + sqrt(1 - ab) d(NLL / T)/dx_t``, i.e. ``x0' = x0 - (1 - ab) / sqrt(ab) d(NLL / T)/dx_t`` with the
+exact NLL summed over every observed ray; ``dps`` is DPS's own update on ``x_{t-1}`` (Chung et al. 2023, Alg. 1 with
+the released code's non-squared norm). Samplers that combine these with a Langevin corrector or a Langevin
+fine-tune: :mod:`prob3d_plugins.posterior.samplers`.
 
 **Step-size schedule**: ``lambda_t = scale * sqrt(1 - ab_t)`` (monotone in t, from ~``scale`` at t = T to
 ``scale * 0.01`` at t = 0 for the linear 1e-4..2e-2 schedule). SSDNeRF's ``guidance_gain = 3.2 * 2^14`` multiplies a
@@ -42,7 +51,7 @@ the latent with the likelihood plus the diffusion loss as the prior term).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Literal, Optional
+from typing import Dict, List, Literal, Optional
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
@@ -72,11 +81,28 @@ class GuidanceConfig:
     """Exponent of that weight: 1 (default) is the exact product likelihood (the sum over rays); 0.5 tempers it,
     0 weighs every observation alike (``step_rule="nll"`` only). Without the trust region below the exact weight
     overshoots at 12 views and sigma = 0.03 on the toy collection."""
-    step_rule: Literal["nll", "dps"] = "nll"
-    """``nll``: the gradient of the weighted NLL (above). ``dps``: the gradient of the whitened residual norm
-    ``||(y - A(x0)) / sigma||`` over *all* observed rays (estimated from the drawn subset), DPS's step
-    ``zeta_t = zeta / ||y - A(x0)||`` (Chung et al. 2023, Alg. 1): its size cannot blow up with ``1 / sigma^2`` or
-    the number of rays, and a residual dominated by observation noise (large sigma) guides weakly."""
+    step_rule: Literal["nll", "tweedie", "residual-norm", "dps"] = "nll"
+    """``nll`` (ours, the default): ``x0' = x0 - scale sqrt(1 - ab) dL/dx_t`` with the weighted NLL ``L`` above; a
+    tempered step whose size is set by ``scale`` (10 by default: 1e-5 to 1e-2 of the ``tweedie`` step over most of
+    the schedule). ``tweedie``: the step that DPS's approximation ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the
+    posterior score, ``x0' = x0 - (1 - ab) / sqrt(ab) * d(NLL / temperature)/dx_t`` with the exact NLL (the sum over
+    every observed ray, estimated from the drawn rays); ``scale`` is unused, ``temperature`` sets it.
+    ``residual-norm`` (ours; called ``dps`` before 2026-12-16): the ``nll`` step on the whitened residual norm
+    ``||(y - A(x0)) / sigma||`` over all observed rays, DPS's objective in SSDNeRF's x0 step. ``dps``: DPS's own
+    update (Chung et al. 2023, Alg. 1 as released: the non-squared norm), ``x_{t-1} = DDIM(x_t) - scale *
+    d||(y - A(x0_hat))/sigma||/dx_t`` applied to ``x_{t-1}`` after the DDIM step (``scale`` is DPS's zeta, 0.3-1
+    in the paper); the whitening by ``sigma`` is ours (it combines observation kinds; for one kind it is DPS with
+    ``zeta / sigma``)."""
+    temperature: float = 1.0
+    """Temperature ``T`` of the likelihood for ``tweedie`` and the Langevin steps: the target is
+    ``p(x) p(y | x)^(1 / T)`` (1: the exact posterior; larger: broader samples; smaller: sharper)."""
+    corrector_steps: int = 0
+    """Langevin corrector steps after each DDIM step (0: none), SSDNeRF's ``p_sample_langevin``:
+    ``x <- x - 0.5 delta sigma eps'(x) + sqrt(delta) sigma z`` at the next timestep, ``sigma = sqrt(1 - ab)`` and
+    ``eps'`` the guided noise, i.e. ``x <- x + e score + sqrt(2 e) z`` with ``e = delta sigma^2 / 2`` and
+    ``score = prior score - grad NLL / T`` (for ``tweedie``). See :func:`prob3d_plugins.posterior.samplers.ddim_sample`."""
+    corrector_delta: float = 0.1
+    """``delta`` of the corrector (SSDNeRF's ``langevin_delta``, default 0.1 there too)."""
     max_noise_change: float = 0.5
     """Trust region (0: off): clip each sample's step so that the noise it implies for the DDIM update,
     ``eps' = (x_t - sqrt(ab) x0') / sqrt(1 - ab)``, changes by at most this RMS (``eps`` itself has RMS 1). A larger
@@ -97,7 +123,7 @@ def observation_nlls(
     planes = renderer.planes(z[None])
     out = []
     for k, obs in enumerate(observations):
-        idx = subsets[k] if subsets is not None else None
+        idx = subsets[k].to(obs.target.device) if subsets is not None else None
         rays = obs.rays[idx] if idx is not None else obs.rays
         target = obs.target[idx] if idx is not None else obs.target
         if len(target) > 0:
@@ -126,7 +152,7 @@ def residual_norm(
 ) -> Tensor:
     """``||(y - A(z)) / sigma||`` over every observed ray of every observation, estimated from the rays
     ``subsets[k]`` (``sqrt(sum_k 2 M_k NLL_k)``: the subset mean scaled to all ``M_k`` rays); the objective of the
-    ``dps`` step rule."""
+    ``residual-norm`` and ``dps`` step rules."""
     total = z.new_zeros(())
     for obs, nll in observation_nlls(renderer, z, observations, subsets):
         total = total + 2.0 * obs.num_rays * nll
@@ -155,6 +181,8 @@ class PosteriorGuidance:
         self.renderer, self.observations, self.config = renderer, observations, config
         self.generator = generator or torch.Generator().manual_seed(0)
         self.history: List[Dict[str, float]] = []
+        self.pending: Optional[Tensor] = None
+        """``dps`` only: the correction to add to ``x_{t-1}`` after the DDIM step of the last call."""
 
     def __call__(self, prior: LatentPrior, x_t: Tensor, t: int, step: int) -> Tensor:
         cfg = self.config
@@ -171,24 +199,46 @@ class PosteriorGuidance:
             loss = sum(losses)
             grad = torch.autograd.grad(loss, x if cfg.grad_through_unet else x0)[0]
         ab = prior.alphas_cumprod[int(t)]
-        step_size = cfg.scale * float((1 - ab).sqrt())
-        steps = torch.full((len(x0),), step_size)
-        if cfg.max_noise_change > 0 and cfg.scale != 0:
+        # d/dx_t when the gradient was taken at x0 only: dx0/dx_t = sqrt(ab) with the network output held fixed
+        # (v-prediction; exact for a unit-variance Gaussian prior at any noise level)
+        jacobian = 1.0 if cfg.grad_through_unet else float(ab.sqrt())
+        if cfg.step_rule == "dps":
+            # DPS: the correction acts on x_{t-1} after the DDIM step (see samplers.ddim_sample)
+            self.pending = -cfg.scale * jacobian * grad.detach()
+            self.history.append({"t": int(t), "nll": float(loss.detach()) / len(z), "step_size": cfg.scale})
+            return out.detach()
+        if cfg.step_rule == "tweedie":
+            step_size = float((1 - ab) / ab.sqrt()) * jacobian / cfg.temperature
+        else:
+            step_size = cfg.scale * float((1 - ab).sqrt())
+        steps = torch.full((len(x0),), step_size, device=x0.device)
+        unclipped = steps.clone()
+        active = cfg.scale != 0 or cfg.step_rule == "tweedie"
+        if cfg.max_noise_change > 0 and active:
             # rms(d eps) = sqrt(ab) / sqrt(1 - ab) * step * rms(g) <= max_noise_change
             rms = grad.detach().flatten(1).square().mean(1).sqrt().clamp_min(1e-12)
             bound = cfg.max_noise_change * float((1 - ab).sqrt() / ab.sqrt()) / rms
             steps = torch.minimum(steps, bound)
-        if cfg.backtracks > 0 and cfg.scale != 0:
+        if cfg.backtracks > 0 and active:
             steps = self._backtrack(prior, x0.detach(), grad, steps, [float(v.detach()) for v in losses], subsets)
-        self.history.append({"t": int(t), "nll": float(loss.detach()) / len(z), "step_size": float(steps.mean())})
+        self.history.append(
+            {
+                "t": int(t),
+                "nll": float(loss.detach()) / len(z),
+                "step_size": float(steps.mean()),
+                "clipped": float((steps < unclipped * (1 - 1e-6)).float().mean()),
+            }
+        )
         x0_new = x0.detach() - steps.view(-1, *([1] * (grad.dim() - 1))) * grad
-        return prior.output_for_x0(x_t.detach(), t, x0_new) if cfg.scale != 0 else out.detach()
+        return prior.output_for_x0(x_t.detach(), t, x0_new) if active else out.detach()
 
     def _objective(self, z: Tensor, subsets: List[Tensor]) -> Tensor:
         """The guidance objective of one latent on the drawn rays (``step_rule``)."""
         cfg = self.config
-        if cfg.step_rule == "dps":
+        if cfg.step_rule in ("dps", "residual-norm"):
             return residual_norm(self.renderer, z, self.observations, subsets)
+        if cfg.step_rule == "tweedie":  # the exact NLL: sum over every observed ray (each kind's mean times M_k)
+            return observation_loss(self.renderer, z, self.observations, subsets, reference_rays=1, power=1.0)
         return observation_loss(self.renderer, z, self.observations, subsets, cfg.reference_rays, cfg.likelihood_power)
 
     def _backtrack(
@@ -212,24 +262,6 @@ def initial_noise(prior: LatentPrior, n: int, generator: torch.Generator) -> tup
     subsets, then the DDIM start noise ``[n, C, r, r]``. The ``prior`` baseline draws the same noise this way."""
     seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
     return seed, torch.randn((n, *prior.latent_shape), generator=generator)
-
-
-def sample_posterior(
-    prior: LatentPrior,
-    renderer: LatentRenderer,
-    observations: List[Observation],
-    n: int,
-    steps: int,
-    config: GuidanceConfig,
-    generator: torch.Generator,
-    callback: Optional[Callable[[int], None]] = None,
-) -> tuple[Tensor, list]:
-    """``n`` posterior latents ``[n, C, r, r]`` (DDIM ``steps``; ``callback(i)`` after each); returns (latents,
-    per-step history)."""
-    seed, noise = initial_noise(prior, n, generator)
-    guidance = PosteriorGuidance(renderer, observations, config, torch.Generator().manual_seed(seed))
-    z = prior.sample(n, steps=steps, guidance=guidance, noise=noise, callback=callback)
-    return z, guidance.history
 
 
 def finetune_latent(

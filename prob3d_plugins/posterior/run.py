@@ -2,8 +2,9 @@
 
 Baselines (same observations, same query cameras):
 
-- ``map``: maximum likelihood over Z with no prior (Adam on ``tanh``-bounded Z from 0, :func:`finetune_latent`
-  without prior term): what auto-decoding alone gives;
+- ``max-likelihood`` (``map`` is accepted as an alias; results are filed under ``max-likelihood``): maximum
+  likelihood over Z with no prior term (Adam on ``tanh``-bounded Z from 0, :func:`finetune_latent` without prior
+  term): what auto-decoding alone gives. It is not a MAP estimate;
 - ``nerf``: a single-scene NeRF of ours fitted to the observation alone: free triplanes of D1's output size plus a
   freshly initialised D2 MLP, same renderer and likelihood, no shared decoder and no prior (cheaper than training
   ``kplanes-small`` through ns-train per experiment, and it accepts every observation kind, sparse pixels and depth
@@ -13,6 +14,7 @@ Baselines (same observations, same query cameras):
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +27,7 @@ from torch import Tensor
 
 from prob3d_plugins.dataparsers.collection import InstanceViews, load_instance_views, resolve_scene
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
+from prob3d_plugins.errors import Prob3dError
 from prob3d_plugins.evaluation import uncertainty as U
 from prob3d_plugins.fields.triplane_field import TriplaneDecoder
 from prob3d_plugins.files import save_png
@@ -36,9 +39,49 @@ from prob3d_plugins.posterior.guidance import (
     initial_noise,
     observation_loss,
     render_views,
-    sample_posterior,
 )
 from prob3d_plugins.posterior.observations import Observation, ObservationSpec, build_observation, observed_fraction
+from prob3d_plugins.posterior.samplers import (
+    SAMPLERS,
+    SamplerName,
+    finetune_kind,
+    langevin_finetune,
+    sample_posterior,
+    sampler_guidance,
+)
+
+BASELINES = ("max-likelihood", "nerf", "prior")
+"""Baseline names (module docstring)."""
+BASELINE_ALIASES = {"map": "max-likelihood"}
+"""Older names still accepted."""
+
+
+class DeviceError(Prob3dError, ValueError):
+    """A device that this machine does not have."""
+
+
+def resolve_device(name: Optional[str] = None) -> torch.device:
+    """``name`` as a torch device; None: CUDA when available, else the CPU. A CUDA device without CUDA, or an
+    unknown name, is a :class:`DeviceError` with a one-line message."""
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise DeviceError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise DeviceError(f"device {name!r} asked for, but CUDA is not available on this machine (use --device cpu)")
+    if device.type not in ("cpu", "cuda"):
+        raise DeviceError(f"unsupported device {name!r}; use cpu, cuda or cuda:N")
+    return device
+
+
+def canonical_baseline(name: str) -> str:
+    """The baseline's name in results (``map`` -> ``max-likelihood``); ValueError if unknown."""
+    name = BASELINE_ALIASES.get(name, name)
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)} (or map)")
+    return name
 
 
 @dataclass
@@ -51,17 +94,29 @@ class PosteriorSettings:
     """DDIM steps."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     """Guidance step."""
+    sampler: SamplerName = "guided-finetune"
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``guided-finetune`` (ours; the default, not yet compared
+    with the others on validation instances), ``guided``, ``tweedie``, ``tweedie-langevin``, ``tweedie-ula``."""
     finetune_steps: int = 40
-    """Optional latent fine-tune after sampling (Adam steps per sample; 0: none)."""
+    """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample;
+    ``tweedie-ula``: Langevin steps; 0: none)."""
     finetune_lr: float = 1e-2
     """Latent fine-tune learning rate."""
     finetune_likelihood_power: float = 1.0
     """Exponent of the fine-tune's likelihood weight ``(M / 4096) ** p``: 1 is the exact product likelihood, so the
     more is observed, the more the samples are pulled to agree with it."""
-    baselines: tuple[str, ...] = ("map", "nerf", "prior")
-    """Baselines to run."""
+    ula_delta: float = 0.1
+    """``tweedie-ula``: ``delta`` of the Langevin step ``e = delta (1 - ab_t) / 2`` (:func:`langevin_finetune`)."""
+    ula_timestep: int = 20
+    """``tweedie-ula``: the diffusion timestep whose network score stands for the prior's."""
+    ula_max_drift: float = 1.0
+    """``tweedie-ula``: clip each drift to this many times the noise's RMS (0: plain ULA)."""
+    baselines: tuple[str, ...] = ("max-likelihood", "nerf", "prior")
+    """Baselines to run (``map`` is an alias of ``max-likelihood``)."""
+    device: Optional[str] = None
+    """Torch device of the sampling and the baselines (None: CUDA when available, else the CPU)."""
     map_steps: int = 200
-    """Adam steps of the MAP baseline."""
+    """Adam steps of the maximum-likelihood baseline."""
     nerf_steps: int = 300
     """Adam steps of the single-scene NeRF baseline."""
     seed: int = 0
@@ -98,15 +153,28 @@ class PosteriorResult:
 def score_samples(
     rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None, truth_depth: Optional[Tensor] = None
 ) -> Dict[str, float]:
-    """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``: PSNR/SSIM of the mean, mean and
-    best-of-N sample PSNR, and the uncertainty scores of the per-pixel std (mean over RGB of the std over samples)
-    against the per-pixel RMSE of the mean: AUSE (RMSE), NLL of the truth under N(mean, std^2), Spearman."""
+    """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``.
+
+    - PSNR/SSIM of the mean (SSIM: :func:`prob3d_plugins.evaluation.image_metrics.ssim`, ns-eval's definition), mean
+      and best-of-N sample PSNR;
+    - with N > 1, the uncertainty of the per-pixel std (mean over RGB of the std over samples) against the per-pixel
+      RMSE of the mean: AUSE (RMSE; ``ause_rmse_norm`` normalised as Ilg et al.), Spearman, NLL of the truth under
+      ``N(mean, std^2)`` per channel (no floor: :func:`~prob3d_plugins.evaluation.uncertainty.gaussian_nll`), and
+      calibration: ``coverage50`` / ``coverage90``, the fraction of true values (per pixel and channel) inside the
+      samples' central 50% / 90% intervals (empirical quantiles; nominal 0.5 / 0.9);
+    - ``fg_*``: the same on the object's pixels alone (true depth > 0), where the background (white and certain in
+      every sample) cannot dominate;
+    - ``depth_*``: the z-depth of the samples on the object's pixels (RMSE of the mean, std, AUSE, NLL, Spearman,
+      50% / 90% coverage).
+    """
     mean = rgb.mean(0)
     out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
     per = [U.psnr(s, truth) for s in rgb]
     out["psnr_samples_mean"] = float(np.mean(per))
     out["psnr_best_of_n"] = float(np.max(per))
     out["ssim_best_of_n"] = U.ssim(rgb[int(np.argmax(per))], truth)
+    fg = truth_depth > 0 if truth_depth is not None else None
+    has_fg = fg is not None and bool(fg.any())
     if rgb.shape[0] > 1:
         std_rgb = rgb.std(0, unbiased=False)
         std = std_rgb.mean(-1)
@@ -114,24 +182,39 @@ def score_samples(
         out.update(
             mean_std=float(std.mean()),
             ause_rmse=U.ause(err, std),
+            ause_rmse_norm=U.ause_normalised(err, std),
             nll=U.gaussian_nll(truth, mean, std_rgb),
             spearman=U.spearman(std, err),
+            coverage50=U.sample_interval_coverage(rgb, truth, 0.5),
+            coverage90=U.sample_interval_coverage(rgb, truth, 0.9),
         )
-    if depth is not None and truth_depth is not None:
-        fg = truth_depth > 0
-        if bool(fg.any()):
-            dmean = depth.mean(0)
-            out["depth_rmse_mean"] = float((dmean - truth_depth)[fg].square().mean().sqrt())
-            if depth.shape[0] > 1:
-                dstd = depth.std(0, unbiased=False)
-                out["depth_mean_std"] = float(dstd[fg].mean())
-                out["depth_ause_rmse"] = U.ause((dmean - truth_depth).abs()[fg], dstd[fg])
-        if bool(fg.any()) and rgb.shape[0] > 1:
+        if has_fg:
             # on the object alone: the background is white and certain in every sample, so the all-pixel scores
             # mostly separate object from background
-            out["fg_mean_std"] = float(std[fg].mean())
-            out["fg_ause_rmse"] = U.ause(err[fg], std[fg])
-            out["fg_spearman"] = U.spearman(std[fg], err[fg])
+            out.update(
+                fg_mean_std=float(std[fg].mean()),
+                fg_ause_rmse=U.ause(err[fg], std[fg]),
+                fg_ause_rmse_norm=U.ause_normalised(err[fg], std[fg]),
+                fg_nll=U.gaussian_nll(truth[fg], mean[fg], std_rgb[fg]),
+                fg_spearman=U.spearman(std[fg], err[fg]),
+                fg_coverage50=U.sample_interval_coverage(rgb, truth, 0.5, fg[..., None]),
+                fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
+            )
+    if depth is not None and has_fg:
+        dmean = depth.mean(0)
+        derr = (dmean - truth_depth).abs()
+        out["depth_rmse_mean"] = float(derr[fg].square().mean().sqrt())
+        if depth.shape[0] > 1:
+            dstd = depth.std(0, unbiased=False)
+            out.update(
+                depth_mean_std=float(dstd[fg].mean()),
+                depth_ause_rmse=U.ause(derr[fg], dstd[fg]),
+                depth_ause_rmse_norm=U.ause_normalised(derr[fg], dstd[fg]),
+                depth_nll=U.gaussian_nll(truth_depth[fg], dmean[fg], dstd[fg]),
+                depth_spearman=U.spearman(dstd[fg], derr[fg]),
+                depth_coverage50=U.sample_interval_coverage(depth, truth_depth, 0.5, fg),
+                depth_coverage90=U.sample_interval_coverage(depth, truth_depth, 0.9, fg),
+            )
     return out
 
 
@@ -148,20 +231,22 @@ def fit_single_scene_nerf(
     from prob3d_plugins.losses.triplane_losses import gaussian_nll
     from prob3d_plugins.posterior.guidance import _subsets
 
+    device = _device_of(renderer)
     with torch.no_grad():
-        planes_shape = renderer.planes(torch.zeros(1, *latent_shape)).shape
+        planes_shape = renderer.planes(torch.zeros(1, *latent_shape, device=device)).shape
     torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
     d1 = renderer.d1
-    planes = (0.1 * torch.randn(planes_shape)).requires_grad_(True)
-    d2 = TriplaneDecoder(renderer.d2.config)
+    planes = (0.1 * torch.randn(planes_shape)).to(device).requires_grad_(True)
+    d2 = TriplaneDecoder(renderer.d2.config).to(device)
     single = LatentRenderer(d1, d2, renderer.config)
     opt = torch.optim.Adam([planes, *d2.parameters()], lr=lr)
     for _ in range(steps):
         subsets = _subsets(observations, 2048, generator)
         loss = planes.new_zeros(())
         for k, obs in enumerate(observations):
-            out = single.render_planes(planes, obs.rays[subsets[k]])
-            loss = loss + gaussian_nll(out[obs.channel], obs.target[subsets[k]], obs.sigma)
+            idx = subsets[k].to(device)
+            out = single.render_planes(planes, obs.rays[idx])
+            loss = loss + gaussian_nll(out[obs.channel], obs.target[idx], obs.sigma)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -169,8 +254,9 @@ def fit_single_scene_nerf(
 
 
 def render_planes_views(renderer: LatentRenderer, planes: Tensor, cameras) -> Dict[str, Tensor]:
-    """Like :func:`render_views` for explicit planes."""
+    """Like :func:`render_views` for explicit planes (renders on the planes' device, returned on the CPU)."""
     rgb, depth = [], []
+    cameras = cameras.to(planes.device)
     with torch.no_grad():
         for i in range(len(cameras)):
             bundle = cameras.generate_rays(camera_indices=i)
@@ -178,7 +264,22 @@ def render_planes_views(renderer: LatentRenderer, planes: Tensor, cameras) -> Di
             parts = [renderer.render_planes(planes, flat[j : j + 4096]) for j in range(0, len(flat), 4096)]
             rgb.append(torch.cat([p["rgb"] for p in parts]).reshape(*bundle.shape, 3))
             depth.append(torch.cat([p["z_depth"] for p in parts]).reshape(*bundle.shape))
-    return {"rgb": torch.stack(rgb), "z_depth": torch.stack(depth)}
+    return {"rgb": torch.stack(rgb).cpu(), "z_depth": torch.stack(depth).cpu()}
+
+
+def _device_of(module: torch.nn.Module) -> torch.device:
+    return next(module.parameters()).device
+
+
+def _observation_to(obs: Observation, device: torch.device) -> Observation:
+    """The observation with its rays and targets on ``device`` (masks and images stay on the CPU for figures)."""
+    return dataclasses.replace(obs, rays=obs.rays.to(device), target=obs.target.to(device))
+
+
+def render_cpu(renderer: LatentRenderer, z: Tensor, cameras) -> Dict[str, Tensor]:
+    """:func:`render_views` on the renderer's device, returned on the CPU."""
+    device = _device_of(renderer)
+    return {k: v.cpu() for k, v in render_views(renderer, z.to(device), cameras.to(device)).items()}
 
 
 def run_posterior(
@@ -189,8 +290,13 @@ def run_posterior(
     settings: PosteriorSettings,
     query_views: Optional[int] = None,
 ) -> PosteriorResult:
-    """Sample the posterior of a held-out instance given ``specs`` and score it and the baselines on the instance's
-    evaluation views (the first ``query_views`` of them, default all)."""
+    """Sample the posterior of a held-out instance given ``specs`` with ``settings.sampler`` and score it and the
+    baselines on the instance's evaluation views (the first ``query_views`` of them, default all). Sampling and the
+    baselines run on ``settings.device``; renders, latents and scores come back on the CPU."""
+    if settings.sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {settings.sampler!r}; choose from {', '.join(SAMPLERS)}")
+    baselines_run = [canonical_baseline(b) for b in settings.baselines]
+    device = resolve_device(settings.device)
     name = resolve_scene(ad.collection, scene, "heldout")
     captured = load_instance_views(ad.collection, name, "train")
     query = load_instance_views(ad.collection, name, "test")
@@ -198,12 +304,15 @@ def run_posterior(
         n = min(query_views, len(query.names))
         query = InstanceViews(query.cameras[:n], query.images[:n], query.alpha[:n], query.depths[:n], query.names[:n])
     gen = torch.Generator().manual_seed(settings.seed)
-    observations = [build_observation(s, captured, gen) for s in specs]
-    renderer = ad.model.field
-    prior = prior.to("cpu")
+    built = [build_observation(s, captured, gen) for s in specs]
+    observations = [_observation_to(o, device) for o in built]
+    renderer = ad.model.field.to(device)
+    prior = prior.to(device)
+    guidance = sampler_guidance(settings.sampler, settings.guidance)
+    tune = finetune_kind(settings.sampler) if settings.finetune_steps > 0 else None
     bar = _progress(settings.progress)
     with bar:
-        sampling = bar.add_task(f"{name}: {settings.num_samples} guided samples", total=settings.steps)
+        sampling = bar.add_task(f"{name}: {settings.num_samples} {settings.sampler} samples", total=settings.steps)
         started = time.perf_counter()
         sample_gen = torch.Generator().manual_seed(settings.seed + 1)
         latents, history = sample_posterior(
@@ -212,12 +321,13 @@ def run_posterior(
             observations,
             settings.num_samples,
             settings.steps,
-            settings.guidance,
+            guidance,
             sample_gen,
             callback=lambda i: bar.advance(sampling),
         )
-        if settings.finetune_steps:
-            tuning = bar.add_task(f"{name}: fine-tune", total=settings.num_samples)
+        finetune_history: List[Dict[str, float]] = []
+        if tune == "adam":
+            tuning = bar.add_task(f"{name}: fine-tune (Adam)", total=settings.num_samples)
             tuned = []
             for z in latents:
                 tuned.append(
@@ -234,8 +344,26 @@ def run_posterior(
                 )
                 bar.advance(tuning)
             latents = torch.stack(tuned)
+        elif tune == "ula":
+            tuning = bar.add_task(f"{name}: fine-tune (Langevin)", total=settings.finetune_steps)
+            latents = langevin_finetune(
+                prior,
+                renderer,
+                latents,
+                observations,
+                settings.finetune_steps,
+                gen,
+                temperature=guidance.temperature,
+                delta=settings.ula_delta,
+                timestep=settings.ula_timestep,
+                max_drift=settings.ula_max_drift,
+                history=finetune_history,
+                callback=lambda i: bar.advance(tuning),
+            )
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         seconds = (time.perf_counter() - started) / settings.num_samples
-    per = [render_views(renderer, z, query.cameras) for z in latents]
+    per = [render_cpu(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
     metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths)
     with torch.no_grad():
@@ -243,23 +371,33 @@ def run_posterior(
             np.mean([float(observation_loss(renderer, z, observations)) for z in latents])
         )
     metrics.update(
+        sampler=settings.sampler,
+        device=str(device),
         seconds_per_sample=seconds,
         num_samples=settings.num_samples,
         steps=settings.steps,
         guidance_scale=settings.guidance.scale,
-        observed_fraction=observed_fraction(observations, captured),
+        step_rule=guidance.step_rule,
+        temperature=guidance.temperature,
+        corrector_steps=guidance.corrector_steps,
+        observed_fraction=observed_fraction(built, captured),
         observed_rays=sum(o.num_rays for o in observations),
-        finetune_steps=settings.finetune_steps,
+        finetune_steps=settings.finetune_steps if tune else 0,
     )
+    clipped = [h["clipped"] for h in history if "clipped" in h]
+    if clipped:
+        metrics["guidance_clipped_fraction"] = float(np.mean(clipped))
+    if finetune_history:
+        metrics["finetune_clipped_fraction"] = float(np.mean([h["clipped"] for h in finetune_history]))
     metrics["guidance_history"] = history[:: max(1, len(history) // 10)]
     baselines: Dict[str, Dict] = {}
     bar = _progress(settings.progress)
     with bar:
-        baseline_task = bar.add_task(f"{name}: baselines", total=len(settings.baselines))
-        for base in settings.baselines:
+        baseline_task = bar.add_task(f"{name}: baselines", total=len(baselines_run))
+        for base in baselines_run:
             baselines[base] = _run_baseline(base, renderer, prior, observations, query, settings, gen)
             bar.advance(baseline_task)
-    return PosteriorResult(name, observations, query, latents, renders, metrics, baselines, seconds)
+    return PosteriorResult(name, built, query, latents.cpu(), renders, metrics, baselines, seconds)
 
 
 def _run_baseline(
@@ -273,17 +411,19 @@ def _run_baseline(
 ) -> Dict:
     """One baseline's renders of the query views and their scores (see the module docstring)."""
     tick = time.perf_counter()
-    if base == "map":
+    base = canonical_baseline(base)
+    device = _device_of(renderer)
+    if base == "max-likelihood":
         z = finetune_latent(
             renderer,
-            torch.zeros(prior.latent_shape),
+            torch.zeros(prior.latent_shape, device=device),
             observations,
             settings.map_steps,
             lr=5e-2,
             prior=None,
             generator=gen,
         )
-        rend = render_views(renderer, z, query.cameras)
+        rend = render_cpu(renderer, z, query.cameras)
         rgb = rend["rgb"][None]
         scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
     elif base == "nerf":
@@ -291,14 +431,12 @@ def _run_baseline(
         rend = render_planes_views(single, planes, query.cameras)
         rgb = rend["rgb"][None]
         scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
-    elif base == "prior":
+    else:  # prior
         _, noise = initial_noise(prior, settings.num_samples, torch.Generator().manual_seed(settings.seed + 1))
         z = prior.sample(settings.num_samples, steps=settings.steps, noise=noise)  # the posterior's own noise
-        per = [render_views(renderer, zi, query.cameras) for zi in z]
+        per = [render_cpu(renderer, zi, query.cameras) for zi in z]
         rgb = torch.stack([p["rgb"] for p in per])
         scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths)
-    else:
-        raise ValueError(f"unknown baseline {base!r}; choose from map, nerf, prior")
     scores["seconds"] = time.perf_counter() - tick
     return {"metrics": scores, "rgb": rgb}
 

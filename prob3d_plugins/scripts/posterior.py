@@ -9,8 +9,9 @@ folder (``final``), ``--scene`` a held-out instance (``instance_00014`` or ``14`
 
 Writes to ``--out``: ``sampleII_VIEW.png`` and ``sampleII_VIEW_depth.png`` (every sample), ``mean_VIEW.png``,
 ``std_VIEW.png`` / ``.npy`` (per-pixel std over samples: the uncertainty map), ``truth_VIEW.png``,
-``baseline_{map,nerf,prior}_VIEW.png``, ``observationK.png``, ``latents.pt`` and ``metrics.json`` (PSNR/SSIM of the
-mean and best-of-N, AUSE, NLL, Spearman, mean std, seconds per sample, the baselines' scores); ``--rerun`` adds
+``baseline_{max-likelihood,nerf,prior}_VIEW.png``, ``observationK.png``, ``latents.pt`` and ``metrics.json`` (PSNR/SSIM of the
+mean and best-of-N, AUSE, NLL, Spearman, 50%/90% interval coverage, on all pixels and on the object, the same for
+depth, mean std, seconds per sample, the baselines' scores); ``--rerun`` adds
 ``posterior.rrd`` (cameras, truth and every sample's coloured point cloud).
 """
 
@@ -28,7 +29,15 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.guidance import GuidanceConfig
 from prob3d_plugins.posterior.observations import parse_observation
-from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior, write_outputs
+from prob3d_plugins.posterior.run import (
+    BASELINE_ALIASES,
+    BASELINES,
+    PosteriorSettings,
+    resolve_device,
+    run_posterior,
+    write_outputs,
+)
+from prob3d_plugins.posterior.samplers import SamplerName
 from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
 
 TOOL = "prob3d-posterior"
@@ -63,17 +72,38 @@ class Posterior:
     """Learning rate of the fine-tune (cosine-decayed to 0)."""
     likelihood_power: float = 1.0
     """Guidance: an observation of M rays weighs (M / 4096) ** p (0: every observation alike; 1: exact)."""
-    step_rule: Literal["nll", "dps"] = "nll"
-    """Guidance step: gradient of the weighted NLL, or DPS's gradient of the whitened residual norm over all
-    observed rays (bounded whatever sigma and the number of rays)."""
+    step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
+    """Guidance step of the ``guided*`` samplers: ``nll`` (ours: the weighted NLL's gradient, step set by
+    ``--guidance-scale``), ``residual-norm`` (ours: the same step on the whitened residual norm; named ``dps``
+    before 2026-12-16) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
+    samplers always use the Tweedie-consistent step (``GuidanceConfig.step_rule``)."""
+    sampler: SamplerName = "guided-finetune"
+    """``guided-finetune`` (ours, the default: guidance then an Adam fine-tune), ``guided``, ``tweedie`` (the
+    Tweedie-consistent likelihood step at ``--temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin
+    corrector), ``tweedie-ula`` (plus a Langevin fine-tune); see :mod:`prob3d_plugins.posterior.samplers`. The
+    default has not been chosen on validation instances yet."""
+    temperature: float = 1.0
+    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior)."""
+    corrector_steps: int = 2
+    """``tweedie-langevin``: Langevin corrector steps after each DDIM step."""
+    corrector_delta: float = 0.1
+    """``tweedie-langevin``: the corrector's delta (step delta (1 - alpha_bar) / 2; SSDNeRF's langevin_delta)."""
+    ula_delta: float = 0.1
+    """``tweedie-ula``: delta of the Langevin fine-tune's step."""
+    ula_timestep: int = 20
+    """``tweedie-ula``: diffusion timestep whose network score stands for the prior's."""
+    ula_max_drift: float = 1.0
+    """``tweedie-ula``: clip each Langevin drift to this many times the noise's RMS (0: plain ULA)."""
+    device: Optional[str] = None
+    """Torch device (default: cuda when available, else cpu)."""
     backtracks: int = 0
     """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
     max_noise_change: float = 0.5
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     finetune_likelihood_power: float = 1.0
     """Fine-tune: the same exponent (1: the exact product likelihood)."""
-    baselines: Tuple[str, ...] = ("map", "nerf", "prior")
-    """Baselines to run (any of map, nerf, prior; none: ``--baselines``)."""
+    baselines: Tuple[str, ...] = ("max-likelihood", "nerf", "prior")
+    """Baselines to run (any of max-likelihood (alias map), nerf, prior; none: ``--baselines``)."""
     map_steps: int = 200
     """Adam steps of the MAP baseline."""
     nerf_steps: int = 300
@@ -109,6 +139,9 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         step_rule=args.step_rule,
         backtracks=args.backtracks,
         max_noise_change=args.max_noise_change,
+        temperature=getattr(args, "temperature", 1.0),
+        corrector_steps=getattr(args, "corrector_steps", 2),
+        corrector_delta=getattr(args, "corrector_delta", 0.1),
     )
     return PosteriorSettings(
         num_samples=args.num_samples,
@@ -117,6 +150,11 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         finetune_steps=args.finetune_steps,
         finetune_lr=args.finetune_lr,
         finetune_likelihood_power=args.finetune_likelihood_power,
+        sampler=getattr(args, "sampler", "guided-finetune"),
+        ula_delta=getattr(args, "ula_delta", 0.1),
+        ula_timestep=getattr(args, "ula_timestep", 20),
+        ula_max_drift=getattr(args, "ula_max_drift", 1.0),
+        device=getattr(args, "device", None),
         baselines=tuple(args.baselines),
         map_steps=args.map_steps,
         nerf_steps=args.nerf_steps,
@@ -132,9 +170,12 @@ def run(args: Posterior) -> dict:
         raise CLIError("--num-samples, --steps and --rays-per-step must be at least 1")
     if args.guidance_scale < 0:
         raise CLIError("--guidance-scale must be >= 0")
-    unknown = set(args.baselines) - {"map", "nerf", "prior"}
+    unknown = set(args.baselines) - set(BASELINES) - set(BASELINE_ALIASES)
     if unknown:
-        raise CLIError(f"unknown baselines {sorted(unknown)}; choose from map, nerf, prior")
+        raise CLIError(f"unknown baselines {sorted(unknown)}; choose from {', '.join(BASELINES)} (alias map)")
+    if not args.temperature > 0:
+        raise CLIError("--temperature must be > 0")
+    resolve_device(args.device)
     specs = [parse_observation(s) for s in args.observe]
     if not specs:
         raise CLIError("give at least one --observe spec")
@@ -158,7 +199,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     def work() -> None:
         doc = run(args)
         post = doc["posterior"]
-        keys = ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "seconds_per_sample")
+        keys = ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "fg_coverage50")
+        keys += ("fg_coverage90", "seconds_per_sample")
         summary = {k: round(post[k], 4) for k in keys if k in post}
         summary.update({f"{b}_psnr": round(m["psnr_mean"], 3) for b, m in doc["baselines"].items()})
         print(json.dumps(summary))
