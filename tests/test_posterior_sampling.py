@@ -1,0 +1,311 @@
+"""Posterior samplers and their calibration scores: the Langevin corrector's stationary law on a known Gaussian score,
+DPS's update and the Tweedie step against re-implementations of their formulas, every sampler's shapes, the interval
+coverage of an oracle Gaussian, the un-floored NLL, Ilg et al.'s normalised AUSE, the one SSIM, the device option,
+and on a tiny trained collection: posterior std below the prior's on the observed views, query views disjoint from
+them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from diffusers import DDPMScheduler
+from test_triplane_components import SHAPE, _guidance_problem  # the tiny prior, renderer and one observed view
+from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
+
+from prob3d_plugins.dataparsers.collection import instance_names, load_instance_views
+from prob3d_plugins.evaluation import uncertainty as U
+from prob3d_plugins.evaluation.image_metrics import ssim
+from prob3d_plugins.posterior.guidance import GuidanceConfig, PosteriorGuidance, initial_noise
+from prob3d_plugins.posterior.run import DeviceError, canonical_baseline, resolve_device
+from prob3d_plugins.posterior.samplers import (
+    SAMPLERS,
+    ddim_sample,
+    finetune_kind,
+    langevin_corrector,
+    langevin_finetune,
+    sample_posterior,
+    sampler_guidance,
+)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _alphas_cumprod() -> torch.Tensor:
+    sched = DDPMScheduler(num_train_timesteps=1000, beta_start=1e-4, beta_end=2e-2, beta_schedule="linear")
+    return torch.as_tensor(sched.alphas_cumprod, dtype=torch.float32)
+
+
+@pytest.mark.parametrize("t", [300, 600])
+def test_langevin_corrector_keeps_and_reaches_a_gaussians_variance(t):
+    """Data N(0, s^2) noised to level t is N(0, ab s^2 + 1 - ab), whose exact noise prediction is
+    ``eps(x) = sigma x / var_t``; with zero likelihood the corrector must keep chains started in that law there and
+    bring chains started 3x too wide to it (ULA's bias at this step size is ~2%)."""
+    ab = _alphas_cumprod()
+    s2 = 0.25
+    var_t = float(ab[t] * s2 + 1 - ab[t])
+    sigma = float((1 - ab[t]).sqrt())
+
+    def eps_fn(x, _t):
+        return sigma * x / var_t
+
+    gen = torch.Generator().manual_seed(0)
+    start = torch.randn((4000, 2, 2, 2), generator=gen) * var_t**0.5
+    kept = langevin_corrector(start, t, eps_fn, ab, delta=0.1, steps=100, generator=gen)
+    assert float(kept.var()) == pytest.approx(var_t, rel=0.06)
+    wide = langevin_corrector(3 * start, t, eps_fn, ab, delta=0.1, steps=300, generator=gen)
+    assert float(wide.var()) == pytest.approx(var_t, rel=0.06)
+    assert float(wide.mean()) == pytest.approx(0.0, abs=0.03)
+    frozen = langevin_corrector(3 * start, t, eps_fn, ab, delta=0.1, steps=0, generator=gen)
+    assert float(frozen.var()) > 5 * var_t  # no steps: nothing moves (the checks above can fail)
+
+
+def test_dps_step_rule_is_dpss_update():
+    """``dps``: ``x_{t-1} = DDIM(x_t) - zeta d||(y - A(x0_hat(x_t))) / sigma|| / dx_t`` (Chung et al. Alg. 1 with the
+    released code's non-squared norm), re-implemented here step by step with every observed ray."""
+    prior, renderer, obs = _guidance_problem(4)
+    zeta = 0.5
+    noise = torch.randn(2, *SHAPE, generator=torch.Generator().manual_seed(1))
+    cfg = GuidanceConfig(scale=zeta, step_rule="dps", rays_per_step=10**6, max_noise_change=0.0)
+    ours = ddim_sample(prior, noise, 3, PosteriorGuidance(renderer, [obs], cfg), torch.Generator().manual_seed(2))
+
+    sched = prior.ddim(3)
+    x = noise.clone()
+    for t in sched.timesteps:
+        t = int(t)
+        x = x.detach().requires_grad_(True)
+        out = prior(x, t)
+        z = prior.denormalise(prior.predict_x0(x, t, out))
+        norms = []
+        for zi in z:
+            pred = renderer.render_planes(renderer.planes(zi[None]), obs.rays)["rgb"]
+            norms.append((((obs.target - pred) / obs.sigma) ** 2).sum().sqrt())
+        grad = torch.autograd.grad(sum(norms), x)[0]
+        x = sched.step(out.detach(), t, x.detach(), eta=0.0).prev_sample - zeta * grad
+    assert torch.allclose(ours, prior.denormalise(x.detach()), atol=1e-4)
+    plain = ddim_sample(
+        prior, noise, 3, PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=0.0)), torch.Generator()
+    )
+    assert not torch.allclose(ours, plain, atol=1e-3)
+
+
+@pytest.mark.parametrize("temperature", [1.0, 4.0])
+def test_tweedie_step_is_the_posterior_score_step(temperature):
+    """``tweedie``: ``x0' = x0 - (1 - ab) / sqrt(ab) * d(NLL / T)/dx_t``, NLL the exact sum over every observed ray
+    ``||y - A||^2 / (2 sigma^2)``, re-implemented here."""
+    prior, renderer, obs = _guidance_problem(5)
+    x_t, t = torch.randn(2, *SHAPE, generator=torch.Generator().manual_seed(3)), 900
+    cfg = GuidanceConfig(step_rule="tweedie", temperature=temperature, rays_per_step=10**6, max_noise_change=0.0)
+    guided = prior.predict_x0(x_t, t, PosteriorGuidance(renderer, [obs], cfg)(prior, x_t, t, 0))
+
+    x = x_t.clone().requires_grad_(True)
+    x0 = prior.predict_x0(x, t, prior(x, t))
+    nll = 0.0
+    for zi in prior.denormalise(x0):
+        pred = renderer.render_planes(renderer.planes(zi[None]), obs.rays)["rgb"]
+        nll = nll + ((obs.target - pred) ** 2).sum() / (2 * obs.sigma**2)
+    grad = torch.autograd.grad(nll, x)[0]
+    ab = prior.alphas_cumprod[t]
+    expected = -(1 - ab) / ab.sqrt() * grad / temperature
+    step = guided - x0.detach()
+    assert float(step.abs().max()) > 1e-4 / temperature  # not vanishingly small: the comparison means something
+    assert torch.allclose(step, expected, rtol=1e-3, atol=1e-3 * float(expected.abs().max()))
+
+
+@pytest.mark.parametrize("sampler", SAMPLERS)
+def test_every_sampler_runs_and_returns_latents_of_the_prior_shape(sampler):
+    prior, renderer, obs = _guidance_problem(6)
+    cfg = sampler_guidance(sampler, GuidanceConfig(rays_per_step=32, corrector_steps=1))
+    assert (cfg.step_rule == "tweedie") == sampler.startswith("tweedie")
+    assert cfg.corrector_steps == (1 if sampler == "tweedie-langevin" else 0)
+    z, history = sample_posterior(prior, renderer, [obs], 2, 3, cfg, torch.Generator().manual_seed(0))
+    assert z.shape == (2, *SHAPE) and torch.isfinite(z).all() and z.abs().max() <= 1.0
+    # one history entry per DDIM step, plus one per corrector step (not after the last DDIM step)
+    assert len(history) == 3 + (2 * cfg.corrector_steps if sampler == "tweedie-langevin" else 0)
+    if finetune_kind(sampler) == "ula":
+        steps = []
+        tuned = langevin_finetune(prior, renderer, z, [obs], 3, torch.Generator().manual_seed(1), history=steps)
+        assert tuned.shape == z.shape and torch.isfinite(tuned).all() and not torch.equal(tuned, z)
+        assert len(steps) == 3 and all(0.0 <= h["clipped"] <= 1.0 for h in steps)
+    with pytest.raises(ValueError, match="unknown sampler"):
+        sampler_guidance("annealed", cfg)
+
+
+def test_ula_finetune_with_zero_prior_and_likelihood_weight_is_a_random_walk_of_the_right_size():
+    """ULA noise at the target temperature: with ``max_drift`` 0 and ``T`` huge the likelihood vanishes, so the step
+    is the prior drift plus ``sqrt(2 e)`` noise, ``e = delta (1 - ab_t) / 2``; a huge ``delta`` at a small drift clip
+    shows the clip bounds the drift."""
+    prior, renderer, obs = _guidance_problem(7)
+    z = 0.1 * torch.randn(64, *SHAPE, generator=torch.Generator().manual_seed(0))
+    delta, t = 0.1, 20
+    e = 0.5 * delta * float(1 - prior.alphas_cumprod[t])
+    one = langevin_finetune(prior, renderer, z, [obs], 1, torch.Generator(), 1e12, delta, t, max_drift=0.0)
+    moved = (prior.normalise(one) - prior.normalise(z)).flatten()
+    drift = -e * prior(prior.normalise(z), t) / float(1 - prior.alphas_cumprod[t]) ** 0.5
+    assert float((moved - drift.flatten()).std()) == pytest.approx((2 * e) ** 0.5, rel=0.05)
+
+
+def test_oracle_gaussian_samples_cover_their_nominal_intervals():
+    """Samples drawn from the true predictive distribution N(mu, s^2) of each pixel cover the truth (a draw from the
+    same law) at the nominal rate within sampling error; samples 3x too narrow cover far less."""
+    rng = np.random.default_rng(0)
+    pixels, n = 20000, 200
+    mu = rng.random((pixels, 3))
+    s = 0.02 + 0.1 * rng.random((pixels, 3))
+    truth = mu + s * rng.standard_normal((pixels, 3))
+    samples = mu + s * rng.standard_normal((n, pixels, 3))
+    for level in (0.5, 0.9):
+        # the standard error of a coverage over 60000 values is < 0.003; N = 200 quantiles cost < 0.01
+        assert U.sample_interval_coverage(samples, truth, level) == pytest.approx(level, abs=0.015)
+    narrow = mu + (s / 3) * rng.standard_normal((n, pixels, 3))
+    assert U.sample_interval_coverage(narrow, truth, 0.5) < 0.25
+    assert U.sample_interval_coverage(narrow, truth, 0.9) < 0.6
+    wide = mu + 3 * s * rng.standard_normal((n, pixels, 3))
+    assert U.sample_interval_coverage(wide, truth, 0.5) > 0.9
+    # a mask picks the object's pixels: narrow there, oracle elsewhere
+    mask = np.zeros((pixels, 1), dtype=bool)
+    mask[: pixels // 2] = True
+    mixed = np.where(mask[None], narrow, samples)
+    assert U.sample_interval_coverage(mixed, truth, 0.5, mask) < 0.25
+    assert U.sample_interval_coverage(mixed, truth, 0.5, ~mask) == pytest.approx(0.5, abs=0.02)
+    with pytest.raises(ValueError, match="level"):
+        U.sample_interval_coverage(samples, truth, 1.0)
+
+
+def test_nll_has_no_floor_that_decides_it():
+    truth = np.zeros(100)
+    # certain and wrong: a huge NLL (a variance floor of 1e-3 would have given ~ 4.7)
+    assert U.gaussian_nll(truth, truth + 0.1, np.zeros(100)) > 1e6
+    # the oracle scores the Gaussian's entropy 0.5 log(2 pi e s^2) on average
+    rng = np.random.default_rng(1)
+    t = rng.normal(0.0, 0.05, 200000)
+    expected = 0.5 * np.log(2 * np.pi * np.e * 0.05**2)
+    assert U.gaussian_nll(t, np.zeros_like(t), np.full_like(t, 0.05)) == pytest.approx(expected, abs=0.01)
+
+
+def test_normalised_ause_is_ilg_et_al():
+    """Ilg et al.: both sparsification curves divided by the full-set error, so the area is invariant to the error's
+    scale; re-implemented on the fractions 0, 0.01, ..., 0.99 of removed pixels."""
+    rng = np.random.default_rng(2)
+    err = rng.random(5000)
+    unc = err + 0.5 * rng.random(5000)
+    assert U.ause_normalised(err, err) == pytest.approx(0.0, abs=1e-12)
+    value = U.ause_normalised(err, unc)
+    assert value > 0 and U.ause_normalised(10 * err, unc) == pytest.approx(value)
+
+    fractions = np.linspace(0, 1, 100, endpoint=False)
+
+    def curve(order):
+        kept = err[np.argsort(-order, kind="stable")]
+        return np.array([np.sqrt(np.mean(kept[int(round(f * len(kept))) :] ** 2)) for f in fractions])
+
+    full = np.sqrt(np.mean(err**2))
+    diff = (curve(unc) - curve(err)) / full
+    reference = float(np.sum((diff[1:] + diff[:-1]) / 2 * np.diff(fractions)))
+    assert value == pytest.approx(reference, rel=1e-9)
+
+
+def test_ssim_is_the_11px_gaussian_of_wang_et_al():
+    """ns-eval's SSIM (torchmetrics) against scikit-image configured as Wang et al. 2004 (11-px Gaussian window,
+    sigma 1.5, population covariance), not its default 7-px uniform window."""
+    from scipy.ndimage import gaussian_filter
+    from skimage.metrics import structural_similarity
+
+    rng = np.random.default_rng(3)
+    truth = gaussian_filter(rng.random((2, 32, 32, 3)), (0, 2, 2, 0))
+    truth = ((truth - truth.min()) / (truth.max() - truth.min())).astype(np.float32)  # smooth images in [0, 1]
+    pred = np.clip(truth + 0.05 * rng.standard_normal(truth.shape), 0, 1).astype(np.float32)
+    ours = ssim(pred, truth)
+    wang = [
+        structural_similarity(
+            a, b, data_range=1.0, channel_axis=-1, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
+        )
+        for a, b in zip(pred, truth, strict=True)
+    ]
+    box7 = [structural_similarity(a, b, data_range=1.0, channel_axis=-1) for a, b in zip(pred, truth, strict=True)]
+    # torchmetrics pads and crops the border differently from scikit-image: ~0.005 on 32^2 images
+    assert ours == pytest.approx(float(np.mean(wang)), abs=0.01)
+    assert abs(ours - float(np.mean(box7))) > 0.03  # the 7-px uniform window gives another number
+    assert ssim(torch.from_numpy(truth[0]), torch.from_numpy(truth[0])) == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match="11 px"):
+        ssim(truth[:, :8, :8], truth[:, :8, :8])
+
+
+def test_device_option_and_baseline_names(capsys):
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device(None).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(DeviceError, match="unknown device"):
+        resolve_device("gpu0")
+    assert canonical_baseline("map") == "max-likelihood" and canonical_baseline("nerf") == "nerf"
+    with pytest.raises(ValueError, match="unknown baseline"):
+        canonical_baseline("mle")
+    if not torch.cuda.is_available():
+        from prob3d_plugins.scripts.posterior import main as posterior
+
+        with pytest.raises(DeviceError, match="CUDA is not available"):
+            resolve_device("cuda")
+        args = ["missing.yml", "--prior", "p", "--scene", "1", "--observe", "views:k=1", "--device", "cuda"]
+        assert posterior(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("prob3d-posterior: error:") and "CUDA is not available" in err and "\n" not in err
+
+
+# ---- on the tiny trained collection of tests/test_triplane_pipeline.py ---------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained(run, prior_path):  # noqa: F811
+    from prob3d_plugins.diffusion.latent_prior import LatentPrior
+    from prob3d_plugins.posterior.autodecoder import load_autodecoder
+
+    ad = load_autodecoder(run["config"])
+    prior = LatentPrior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
+    return ad, prior, instance_names(run["data"], "heldout")[0]
+
+
+def _std_at(renderer, latents, cameras) -> float:
+    from prob3d_plugins.posterior.run import render_cpu
+
+    rgb = torch.stack([render_cpu(renderer, z, cameras)["rgb"] for z in latents])
+    return float(rgb.std(0, unbiased=False).mean())
+
+
+@pytest.mark.parametrize("sampler", ["guided-finetune", "tweedie-ula"])
+def test_posterior_std_is_below_the_prior_std_on_the_observed_views(trained, sampler):
+    from prob3d_plugins.posterior.observations import build_observation, parse_observation
+    from prob3d_plugins.posterior.run import PosteriorSettings, finetune_latent
+
+    ad, prior, heldout = trained
+    captured = load_instance_views(ad.collection, heldout, "train")
+    obs = build_observation(parse_observation("views:k=2,sigma=0.05"), captured, torch.Generator().manual_seed(0))
+    renderer = ad.model.field
+    settings = PosteriorSettings(num_samples=4, steps=6, sampler=sampler)
+    cfg = sampler_guidance(sampler, settings.guidance)
+    latents, _ = sample_posterior(prior, renderer, [obs], 4, 6, cfg, torch.Generator().manual_seed(1))
+    if finetune_kind(sampler) == "adam":
+        latents = torch.stack([finetune_latent(renderer, z, [obs], 20, 1e-2, prior) for z in latents])
+    else:
+        latents = langevin_finetune(prior, renderer, latents, [obs], 20, torch.Generator().manual_seed(2))
+    _, noise = initial_noise(prior, 4, torch.Generator().manual_seed(1))
+    unconditional = prior.sample(4, steps=6, noise=noise)
+    observed = captured.cameras[:2]
+    assert _std_at(renderer, latents, observed) < _std_at(renderer, unconditional, observed)
+
+
+def test_query_views_are_disjoint_from_the_observed_views(trained):
+    from prob3d_plugins.posterior.observations import parse_observation
+    from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+
+    ad, prior, heldout = trained
+    settings = PosteriorSettings(num_samples=2, steps=2, finetune_steps=0, baselines=("map",), progress=False)
+    result = run_posterior(ad, prior, heldout, [parse_observation("views:k=4")], settings)
+    captured = load_instance_views(ad.collection, heldout, "train")
+    observed = {captured.names[i] for o in result.observations for i in o.view_indices}
+    assert observed and result.query.names and not observed & set(result.query.names)
+    observed_poses = captured.cameras.camera_to_worlds[sorted(result.observations[0].view_indices)]
+    for pose in result.query.cameras.camera_to_worlds:
+        assert (observed_poses - pose).abs().flatten(1).max(1).values.min() > 1e-3  # no query camera was observed
+    assert set(result.baselines) == {"max-likelihood"}  # "map" is the alias
+    for key in ("coverage50", "fg_coverage90", "depth_coverage50", "fg_nll", "ause_rmse_norm", "fg_spearman"):
+        assert key in result.metrics, key
+    assert result.metrics["device"] == "cpu" and result.metrics["sampler"] == "guided-finetune"
