@@ -1,8 +1,8 @@
 """Posterior samplers and their calibration scores: the Langevin corrector's stationary law on a known Gaussian score,
 DPS's update and the Tweedie step against re-implementations of their formulas, every sampler's shapes, the interval
 coverage of an oracle Gaussian, the un-floored NLL, Ilg et al.'s normalised AUSE, the one SSIM, the device option,
-and on a tiny trained collection: posterior std below the prior's on the observed views, query views disjoint from
-them."""
+every sampler's std below the prior's on the observed view (toy renderer), and on the tiny trained collection: query
+views disjoint from the observed views and the new scores in the results."""
 
 from __future__ import annotations
 
@@ -250,6 +250,41 @@ def test_device_option_and_baseline_names(capsys):
         assert err.startswith("prob3d-posterior: error:") and "CUDA is not available" in err and "\n" not in err
 
 
+@pytest.mark.parametrize("sampler", SAMPLERS)
+def test_posterior_std_is_below_the_prior_std_on_the_observed_view(sampler):
+    """Every sampler's samples agree more than the prior's (same initial noise) where the observation is. A toy
+    problem: the tiny trained collection's 60-step auto-decoder renders empty space (accumulation 0) for every
+    latent, so its std is 0 with or without observations; here D1's weights are scaled x5 so the render depends on
+    the latent (std ~0.05 between prior samples)."""
+    from test_triplane_components import _camera, _observation, _renderer
+
+    from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
+    from prob3d_plugins.posterior.guidance import finetune_latent, render_views
+
+    torch.manual_seed(8)
+    prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
+    renderer = _renderer().requires_grad_(False)
+    with torch.no_grad():
+        for param in renderer.d1.parameters():
+            param.mul_(5.0)
+    obs = _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
+
+    def std(latents) -> float:
+        rgb = torch.stack([render_views(renderer, z, _camera())["rgb"] for z in latents])
+        return float(rgb.std(0, unbiased=False).mean())
+
+    _, noise = initial_noise(prior, 6, torch.Generator().manual_seed(1))
+    unconditional = prior.sample(6, steps=6, noise=noise)
+    cfg = sampler_guidance(sampler, GuidanceConfig(corrector_steps=2))
+    latents, _ = sample_posterior(prior, renderer, [obs], 6, 6, cfg, torch.Generator().manual_seed(1))
+    if finetune_kind(sampler) == "adam":
+        latents = torch.stack([finetune_latent(renderer, z, [obs], 20, 1e-2, prior) for z in latents])
+    elif finetune_kind(sampler) == "ula":
+        latents = langevin_finetune(prior, renderer, latents, [obs], 20, torch.Generator().manual_seed(2))
+    assert std(unconditional) > 0.03  # the prior's samples do differ at this view
+    assert std(latents) < 0.9 * std(unconditional)
+
+
 # ---- on the tiny trained collection of tests/test_triplane_pipeline.py ---------------------------------------------
 
 
@@ -261,35 +296,6 @@ def trained(run, prior_path):  # noqa: F811
     ad = load_autodecoder(run["config"])
     prior = LatentPrior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
     return ad, prior, instance_names(run["data"], "heldout")[0]
-
-
-def _std_at(renderer, latents, cameras) -> float:
-    from prob3d_plugins.posterior.run import render_cpu
-
-    rgb = torch.stack([render_cpu(renderer, z, cameras)["rgb"] for z in latents])
-    return float(rgb.std(0, unbiased=False).mean())
-
-
-@pytest.mark.parametrize("sampler", ["guided-finetune", "tweedie-ula"])
-def test_posterior_std_is_below_the_prior_std_on_the_observed_views(trained, sampler):
-    from prob3d_plugins.posterior.observations import build_observation, parse_observation
-    from prob3d_plugins.posterior.run import PosteriorSettings, finetune_latent
-
-    ad, prior, heldout = trained
-    captured = load_instance_views(ad.collection, heldout, "train")
-    obs = build_observation(parse_observation("views:k=2,sigma=0.05"), captured, torch.Generator().manual_seed(0))
-    renderer = ad.model.field
-    settings = PosteriorSettings(num_samples=4, steps=6, sampler=sampler)
-    cfg = sampler_guidance(sampler, settings.guidance)
-    latents, _ = sample_posterior(prior, renderer, [obs], 4, 6, cfg, torch.Generator().manual_seed(1))
-    if finetune_kind(sampler) == "adam":
-        latents = torch.stack([finetune_latent(renderer, z, [obs], 20, 1e-2, prior) for z in latents])
-    else:
-        latents = langevin_finetune(prior, renderer, latents, [obs], 20, torch.Generator().manual_seed(2))
-    _, noise = initial_noise(prior, 4, torch.Generator().manual_seed(1))
-    unconditional = prior.sample(4, steps=6, noise=noise)
-    observed = captured.cameras[:2]
-    assert _std_at(renderer, latents, observed) < _std_at(renderer, unconditional, observed)
 
 
 def test_query_views_are_disjoint_from_the_observed_views(trained):
