@@ -248,6 +248,17 @@ def test_device_option_and_baseline_names(capsys):
         assert posterior(args) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("prob3d-posterior: error:") and "CUDA is not available" in err and "\n" not in err
+    from prob3d_plugins.scripts.posterior import main as posterior
+
+    base = ["missing.yml", "--prior", "p", "--scene", "1", "--observe", "views:k=1", "--device", "cpu"]
+    for extra, message in [
+        (["--temperature", "0"], "--temperature"),
+        (["--ula-timestep", "1000"], "--ula-timestep"),
+        (["--baselines", "mle"], "unknown baselines"),
+    ]:
+        assert posterior([*base, *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("prob3d-posterior: error:") and message in err and "\n" not in err, err
 
 
 @pytest.mark.parametrize("sampler", SAMPLERS)

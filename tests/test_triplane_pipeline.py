@@ -168,6 +168,7 @@ def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe
 
 def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeypatch):
     from prob3d_plugins.diffusion.latent_prior import LatentPrior as Prior
+    from prob3d_plugins.posterior import samplers
     from prob3d_plugins.posterior.autodecoder import load_autodecoder
     from prob3d_plugins.posterior.observations import parse_observation
     from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
@@ -175,18 +176,23 @@ def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeyp
     ad = load_autodecoder(run["config"])
     prior = Prior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
     seen = []
-    original = Prior.sample
+    original_sample, original_ddim = Prior.sample, samplers.ddim_sample
 
     def recording(self, n, steps=50, generator=None, guidance=None, noise=None, callback=None):
-        seen.append((guidance is not None, noise.clone()))
-        return original(self, n, steps=steps, generator=generator, guidance=guidance, noise=noise, callback=callback)
+        seen.append(("prior", guidance is not None, noise.clone()))
+        return original_sample(self, n, steps, generator, guidance, noise, callback)
+
+    def recording_ddim(prior, noise, steps, guidance, generator, callback=None):
+        seen.append(("posterior", guidance is not None, noise.clone()))
+        return original_ddim(prior, noise, steps, guidance, generator, callback)
 
     monkeypatch.setattr(Prior, "sample", recording)
+    monkeypatch.setattr(samplers, "ddim_sample", recording_ddim)
     settings = PosteriorSettings(num_samples=2, steps=2, finetune_steps=0, baselines=("prior",), progress=False)
     heldout = instance_names(run["data"], "heldout")[0]
     run_posterior(ad, prior, heldout, [parse_observation("views:k=1")], settings, query_views=1)
-    (guided, posterior_noise), (unguided, prior_noise) = seen
-    assert guided and not unguided and posterior_noise.shape[0] == 2
+    (kind, guided, posterior_noise), (base, unguided, prior_noise) = seen
+    assert (kind, base) == ("posterior", "prior") and guided and not unguided and posterior_noise.shape[0] == 2
     assert torch.equal(posterior_noise, prior_noise)
 
 

@@ -186,6 +186,8 @@ def langevin_finetune(
     observed ray, estimated from ``rays_per_step`` drawn rays). ``max_drift > 0`` clips each sample's drift
     ``e (s - grad NLL / T)`` to an RMS of ``max_drift * sqrt(2 e)`` (the noise's RMS): a stabiliser for stiff
     likelihoods, not part of ULA (0: plain ULA); ``history`` gets the fraction clipped per step."""
+    if not 0 <= int(timestep) < len(prior.alphas_cumprod):
+        raise ValueError(f"timestep {timestep} outside the prior's schedule [0, {len(prior.alphas_cumprod)})")
     sigma2 = float(1 - prior.alphas_cumprod[int(timestep)])
     step = 0.5 * delta * sigma2
     x = prior.normalise(z.detach())

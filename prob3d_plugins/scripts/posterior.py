@@ -173,8 +173,10 @@ def run(args: Posterior) -> dict:
     unknown = set(args.baselines) - set(BASELINES) - set(BASELINE_ALIASES)
     if unknown:
         raise CLIError(f"unknown baselines {sorted(unknown)}; choose from {', '.join(BASELINES)} (alias map)")
-    if not args.temperature > 0:
-        raise CLIError("--temperature must be > 0")
+    if not (args.temperature > 0 and args.corrector_delta > 0 and args.ula_delta > 0):
+        raise CLIError("--temperature, --corrector-delta and --ula-delta must be > 0")
+    if args.corrector_steps < 0 or args.ula_max_drift < 0 or not 0 <= args.ula_timestep < 1000:
+        raise CLIError("--corrector-steps and --ula-max-drift must be >= 0 and --ula-timestep in [0, 1000)")
     resolve_device(args.device)
     specs = [parse_observation(s) for s in args.observe]
     if not specs:
