@@ -11,7 +11,8 @@ normalised space, ``ab = alphas_cumprod[t]``):
    ``A`` = volume rendering of ``Z = denormalise(x0)`` at ``rays_per_step`` random rays drawn from all observed rays
    (each observation kind keeps its own sigma and its share of the rays);
 3. ``g = dL/dx_t`` back-propagated **through the U-Net** (SSDNeRF ``grad_through_unet``; ``grad_through_unet=False``
-   takes ``dL/dx0`` instead, the cheaper DPS-free variant);
+   takes ``dL/dx0`` instead, the cheaper DPS-free variant; ``tweedie`` and ``dps``, which need ``d/dx_t``, then use
+   ``sqrt(ab) dL/dx0``, the Jacobian with the network output held fixed);
 4. ``x0' = x0 - lambda_t * g`` with ``lambda_t = scale * sqrt(1 - ab_t)`` (clipped by the trust region below):
    SSDNeRF's rule ``g * sqrt(1-ab)^(2-2w) * sqrt(ab)^(2w-1)`` with ``w = 0.5``; the step shrinks with the noise
    level, so late (low-noise) steps make small corrections;
@@ -40,8 +41,9 @@ fine-tune: :mod:`prob3d_plugins.posterior.samplers`.
 **Step-size schedule**: ``lambda_t = scale * sqrt(1 - ab_t)`` (monotone in t, from ~``scale`` at t = T to
 ``scale * 0.01`` at t = 0 for the linear 1e-4..2e-2 schedule). SSDNeRF's ``guidance_gain = 3.2 * 2^14`` multiplies a
 *mean* MSE over 2^14 rays, i.e. it is ~3.2 per ray of a *sum*; our NLL is a per-ray mean divided by ``2 sigma^2``,
-so ``scale ~ 3.2 * 2 sigma^2`` would be SSDNeRF's setting for its ray count; the default is tuned on the toy
-collections (``benchmarks/triplane_benchmark.py``). With ``scale = 0`` every step returns the network output
+so ``scale ~ 3.2 * 2 sigma^2`` would be SSDNeRF's setting for its ray count; the default was tuned on the toy
+collection's held-out instances that the benchmark also reports (``benchmarks/triplane_benchmark.py``; no separate
+validation instances yet). With ``scale = 0`` every step returns the network output
 unchanged, so the sampler reproduces the unconditional one exactly for the same noise.
 
 :func:`finetune_latent` is the optional short latent fine-tune after sampling (SSDNeRF ``guide_optim``: Adam on
@@ -68,7 +70,8 @@ class GuidanceConfig:
     """Settings of the guidance step."""
 
     scale: float = 10.0
-    """``scale`` of the step size ``scale * sqrt(1 - ab_t)`` (0: unconditional)."""
+    """``nll`` / ``residual-norm``: ``scale`` of the step size ``scale * sqrt(1 - ab_t)`` (0: unconditional);
+    ``dps``: DPS's ``zeta``; unused by ``tweedie`` (its step is set by ``temperature``)."""
     rays_per_step: int = 1024
     """Observed rays rendered per step (drawn at random from all observations; all if fewer)."""
     grad_through_unet: bool = True
