@@ -74,6 +74,14 @@ COLUMNS = (
     ("seconds_per_sample", "s/sample"),
 )
 
+PRIOR_KEYS = tuple(
+    k
+    for k, _ in COLUMNS
+    if k not in ("psnr_mean", "ssim_mean", "seconds_per_sample", "max-likelihood", "nerf", "prior")
+) + ("fg_ause_rmse",)
+"""Scores of the unconditional prior kept per level (its row of the table: the uncertainty and calibration of no
+information)."""
+
 
 @dataclass
 class Benchmark:
@@ -176,7 +184,7 @@ def main(args: Benchmark) -> dict:
                 row[base] = data["metrics"]["psnr_mean"]
                 row[f"{base}_ssim"] = data["metrics"]["ssim_mean"]
                 if base == "prior":
-                    for key in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse", "fg_spearman"):
+                    for key in PRIOR_KEYS:
                         row[f"prior_{key}"] = data["metrics"].get(key, float("nan"))
             row["scene"] = res.scene
             rows.append(row)
@@ -292,10 +300,7 @@ def markdown(results: dict, args: Benchmark) -> str:
         prior_row = {
             "psnr_mean": first["prior"],
             "ssim_mean": first.get("prior_ssim"),
-            **{
-                k: first.get(f"prior_{k}")
-                for k in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse", "fg_spearman")
-            },
+            **{k: first.get(f"prior_{k}") for k in PRIOR_KEYS},
         }
         cells = [f"{prior_row[k]:.3f}" if prior_row.get(k) is not None else "-" for k, _ in COLUMNS]
         lines.append("| none (unconditional prior) | 0 | " + " | ".join(cells) + " |")
