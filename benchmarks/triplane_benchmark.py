@@ -8,8 +8,8 @@ the time per posterior sample, for one ``--sampler``.
         --markdown benchmarks/results/triplane_cpu_2026-12-12.md
 
 ``CONFIG``: ``config.yml`` of a ``triplane-latent`` run; ``PRIOR``: its ``prob3d-train-latent-prior`` ``final`` folder`.
-The run also writes ``<out>.png``: object std, depth std and PSNR (posterior mean, MAP, single-scene NeRF) against
-the amount of information, one curve per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
+The run also writes ``<out>.png``: object std, depth std, PSNR (posterior mean, maximum likelihood, single-scene
+NeRF) and the object's 50% / 90% interval coverage against the amount of information, one row per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
 [B.json ...] --out FIG.png`` draws it from earlier result files (levels merged in order).
 Scores are averaged over the held-out instances (``--scenes``, default all). Levels (``--levels``) are observation
 specs; a level may combine specs with ``+``.
@@ -223,6 +223,8 @@ CURVE_LABELS = {
     "fg_mean_std": "posterior samples",
     "depth_mean_std": "posterior samples",
     "max-likelihood": "max. likelihood (no prior)",
+    "fg_coverage50": "50% interval (nominal 0.5)",
+    "fg_coverage90": "90% interval (nominal 0.9)",
     "nerf": "single-scene NeRF",
 }
 
@@ -233,7 +235,8 @@ def _kind_and_amount(level: str) -> Tuple[str, float]:
 
 
 def figure(levels: dict, path: Path) -> Path:
-    """Object std, depth std and PSNR against information, one row per observation kind (matplotlib PNG)."""
+    """Object std, depth std, PSNR and the object's interval coverage (with the nominal 0.5 / 0.9 dotted) against
+    information, one row per observation kind (matplotlib PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -244,7 +247,7 @@ def figure(levels: dict, path: Path) -> Path:
         kind, amount = _kind_and_amount(level)
         by_kind.setdefault(kind, []).append((amount, data["mean"]))
     kinds = [k for k in KIND_AXES if k in by_kind]
-    fig, axes = plt.subplots(len(kinds), 3, figsize=(11, 2.6 * len(kinds)), squeeze=False)
+    fig, axes = plt.subplots(len(kinds), 4, figsize=(14.5, 2.6 * len(kinds)), squeeze=False)
     for row, kind in zip(axes, kinds, strict=True):
         points = sorted(by_kind[kind], key=lambda p: p[0], reverse=kind == "noisy")
         x = np.arange(len(points))
@@ -255,6 +258,7 @@ def figure(levels: dict, path: Path) -> Path:
                 (("fg_mean_std", "prior_fg_mean_std"), "object std"),
                 (("depth_mean_std",), "depth std"),
                 (("psnr_mean", "max-likelihood", "nerf"), "PSNR (dB)"),
+                (("fg_coverage50", "fg_coverage90"), "object interval coverage"),
             ],
             strict=True,
         ):
@@ -268,6 +272,10 @@ def figure(levels: dict, path: Path) -> Path:
                     ax.axhline(np.nanmean(ys), color="grey", ls="--", label="prior (no observation)")
                 else:
                     ax.plot(x, ys, "o-", label=CURVE_LABELS.get(key, key))
+            if "fg_coverage50" in keys:
+                for nominal in (0.5, 0.9):
+                    ax.axhline(nominal, color="grey", ls=":", lw=1)
+                ax.set_ylim(0, 1)
             ax.set_xticks(x, labels)
             ax.set_xlabel(KIND_AXES[kind][1])
             ax.set_title(f"{kind}: {title}")
