@@ -326,3 +326,23 @@ def test_query_views_are_disjoint_from_the_observed_views(trained):
     for key in ("coverage50", "fg_coverage90", "depth_coverage50", "fg_nll", "ause_rmse_norm", "fg_spearman"):
         assert key in result.metrics, key
     assert result.metrics["device"] == "cpu" and result.metrics["sampler"] == "guided-finetune"
+
+
+@pytest.mark.parametrize("sampler", ["tweedie-langevin", "tweedie-ula"])
+def test_run_posterior_with_each_langevin_sampler(trained, sampler):
+    from prob3d_plugins.posterior.observations import parse_observation
+    from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+
+    ad, prior, heldout = trained
+    settings = PosteriorSettings(
+        num_samples=2, steps=3, sampler=sampler, finetune_steps=2, baselines=(), progress=False, device="cpu"
+    )
+    settings.guidance.corrector_steps = 1
+    result = run_posterior(ad, prior, heldout, [parse_observation("views:k=1")], settings, query_views=1)
+    assert result.latents.shape == (2, *ad.latents.shape[1:]) and result.renders["rgb"].shape[:2] == (2, 1)
+    metrics = result.metrics
+    assert metrics["sampler"] == sampler and metrics["step_rule"] == "tweedie"
+    assert metrics["corrector_steps"] == (1 if sampler == "tweedie-langevin" else 0)
+    assert metrics["finetune_steps"] == (2 if sampler == "tweedie-ula" else 0)
+    assert ("finetune_clipped_fraction" in metrics) == (sampler == "tweedie-ula")
+    assert 0.0 <= metrics["guidance_clipped_fraction"] <= 1.0
