@@ -1,13 +1,15 @@
 """Triplane-latent posterior benchmark: every observation kind at increasing information on the held-out instances of
 a collection; posterior mean / best-of-N against the MAP, single-scene NeRF and unconditional-prior baselines, plus
-the uncertainty scores of the sample std (AUSE, NLL, Spearman) and the time per posterior sample.
+the uncertainty scores of the sample std (AUSE, normalised AUSE, NLL, Spearman), the calibration of the samples
+(fraction of true values inside their 50% / 90% central intervals, on all pixels, on the object and for depth) and
+the time per posterior sample, for one ``--sampler``.
 
     OMP_NUM_THREADS=1 python benchmarks/triplane_benchmark.py CONFIG PRIOR --out benchmarks/results/triplane.json \
         --markdown benchmarks/results/triplane_cpu_2026-12-12.md
 
 ``CONFIG``: ``config.yml`` of a ``triplane-latent`` run; ``PRIOR``: its ``prob3d-train-latent-prior`` ``final`` folder`.
-The run also writes ``<out>.png``: object std, depth std and PSNR (posterior mean, MAP, single-scene NeRF) against
-the amount of information, one curve per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
+The run also writes ``<out>.png``: object std, depth std, PSNR (posterior mean, maximum likelihood, single-scene
+NeRF) and the object's 50% / 90% interval coverage against the amount of information, one row per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
 [B.json ...] --out FIG.png`` draws it from earlier result files (levels merged in order).
 Scores are averaged over the held-out instances (``--scenes``, default all). Levels (``--levels``) are observation
 specs; a level may combine specs with ``+``.
@@ -31,6 +33,7 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import run_posterior
+from prob3d_plugins.posterior.samplers import SamplerName
 from prob3d_plugins.scripts.posterior import posterior_settings
 
 DEFAULT_LEVELS = (
@@ -49,19 +52,35 @@ COLUMNS = (
     ("psnr_mean", "post. mean PSNR"),
     ("ssim_mean", "post. mean SSIM"),
     ("psnr_best_of_n", "best-of-N PSNR"),
-    ("map", "MAP PSNR"),
+    ("max-likelihood", "max-lik. PSNR"),
     ("nerf", "NeRF PSNR"),
     ("prior", "prior PSNR"),
     ("mean_std", "mean std"),
     ("ause_rmse", "AUSE"),
+    ("ause_rmse_norm", "AUSE (norm.)"),
     ("nll", "NLL"),
     ("spearman", "Spearman"),
+    ("coverage50", "cov. 50%"),
+    ("coverage90", "cov. 90%"),
     ("fg_mean_std", "object std"),
-    ("fg_ause_rmse", "object AUSE"),
+    ("fg_ause_rmse_norm", "object AUSE (norm.)"),
+    ("fg_nll", "object NLL"),
     ("fg_spearman", "object Spearman"),
+    ("fg_coverage50", "object cov. 50%"),
+    ("fg_coverage90", "object cov. 90%"),
     ("depth_mean_std", "depth std"),
+    ("depth_coverage50", "depth cov. 50%"),
+    ("depth_coverage90", "depth cov. 90%"),
     ("seconds_per_sample", "s/sample"),
 )
+
+PRIOR_KEYS = tuple(
+    k
+    for k, _ in COLUMNS
+    if k not in ("psnr_mean", "ssim_mean", "seconds_per_sample", "max-likelihood", "nerf", "prior")
+) + ("fg_ause_rmse",)
+"""Scores of the unconditional prior kept per level (its row of the table: the uncertainty and calibration of no
+information)."""
 
 
 @dataclass
@@ -94,18 +113,34 @@ class Benchmark:
     """Exponent of the fine-tune's likelihood weight (1: exact product likelihood)."""
     likelihood_power: float = 1.0
     """Exponent of the guidance steps' likelihood weight."""
-    step_rule: Literal["nll", "dps"] = "nll"
-    """Guidance step rule (see ``GuidanceConfig.step_rule``)."""
+    step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
+    """Guidance step rule of the ``guided*`` samplers (see ``GuidanceConfig.step_rule``)."""
+    sampler: SamplerName = "guided-finetune"
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`)."""
+    temperature: float = 1.0
+    """Likelihood temperature of the ``tweedie*`` samplers."""
+    corrector_steps: int = 2
+    """``tweedie-langevin``: corrector steps per DDIM step."""
+    corrector_delta: float = 0.1
+    """``tweedie-langevin``: the corrector's delta."""
+    ula_delta: float = 0.1
+    """``tweedie-ula``: delta of the Langevin fine-tune."""
+    ula_timestep: int = 20
+    """``tweedie-ula``: timestep of the prior score."""
+    ula_max_drift: float = 1.0
+    """``tweedie-ula``: drift clip in units of the noise RMS (0: off)."""
+    device: Optional[str] = None
+    """Torch device (default: cuda when available)."""
     backtracks: int = 0
     """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
     max_noise_change: float = 0.5
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     map_steps: int = 200
-    """MAP baseline steps."""
+    """Maximum-likelihood baseline steps."""
     nerf_steps: int = 200
     """Single-scene NeRF baseline steps."""
-    baselines: Tuple[str, ...] = ("map", "nerf", "prior")
-    """Baselines."""
+    baselines: Tuple[str, ...] = ("max-likelihood", "nerf", "prior")
+    """Baselines (``map`` is an alias of ``max-likelihood``)."""
     seed: int = 0
     """Seed."""
     out: Path = Path("benchmarks/results/triplane.json")
@@ -149,15 +184,17 @@ def main(args: Benchmark) -> dict:
                 row[base] = data["metrics"]["psnr_mean"]
                 row[f"{base}_ssim"] = data["metrics"]["ssim_mean"]
                 if base == "prior":
-                    for key in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse", "fg_spearman"):
+                    for key in PRIOR_KEYS:
                         row[f"prior_{key}"] = data["metrics"].get(key, float("nan"))
             row["scene"] = res.scene
             rows.append(row)
             print(
                 f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
-                f"best {row['psnr_best_of_n']:.2f} map {row.get('map', float('nan')):.2f} "
+                f"best {row['psnr_best_of_n']:.2f} max-lik {row.get('max-likelihood', float('nan')):.2f} "
                 f"nerf {row.get('nerf', float('nan')):.2f} prior {row.get('prior', float('nan')):.2f} "
-                f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f}",
+                f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f} "
+                f"object cov50/90 {row.get('fg_coverage50', float('nan')):.2f}/"
+                f"{row.get('fg_coverage90', float('nan')):.2f}",
                 flush=True,
             )
         keys = sorted({k for r in rows for k in r if k != "scene"})
@@ -185,7 +222,9 @@ CURVE_LABELS = {
     "psnr_mean": "posterior mean",
     "fg_mean_std": "posterior samples",
     "depth_mean_std": "posterior samples",
-    "map": "MAP (likelihood only)",
+    "max-likelihood": "max. likelihood (no prior)",
+    "fg_coverage50": "50% interval (nominal 0.5)",
+    "fg_coverage90": "90% interval (nominal 0.9)",
     "nerf": "single-scene NeRF",
 }
 
@@ -196,7 +235,8 @@ def _kind_and_amount(level: str) -> Tuple[str, float]:
 
 
 def figure(levels: dict, path: Path) -> Path:
-    """Object std, depth std and PSNR against information, one row per observation kind (matplotlib PNG)."""
+    """Object std, depth std, PSNR and the object's interval coverage (with the nominal 0.5 / 0.9 dotted) against
+    information, one row per observation kind (matplotlib PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -207,7 +247,7 @@ def figure(levels: dict, path: Path) -> Path:
         kind, amount = _kind_and_amount(level)
         by_kind.setdefault(kind, []).append((amount, data["mean"]))
     kinds = [k for k in KIND_AXES if k in by_kind]
-    fig, axes = plt.subplots(len(kinds), 3, figsize=(11, 2.6 * len(kinds)), squeeze=False)
+    fig, axes = plt.subplots(len(kinds), 4, figsize=(14.5, 2.6 * len(kinds)), squeeze=False)
     for row, kind in zip(axes, kinds, strict=True):
         points = sorted(by_kind[kind], key=lambda p: p[0], reverse=kind == "noisy")
         x = np.arange(len(points))
@@ -217,16 +257,25 @@ def figure(levels: dict, path: Path) -> Path:
             [
                 (("fg_mean_std", "prior_fg_mean_std"), "object std"),
                 (("depth_mean_std",), "depth std"),
-                (("psnr_mean", "map", "nerf"), "PSNR (dB)"),
+                (("psnr_mean", "max-likelihood", "nerf"), "PSNR (dB)"),
+                (("fg_coverage50", "fg_coverage90"), "object interval coverage"),
             ],
             strict=True,
         ):
             for key in keys:
-                ys = [m.get(key, float("nan")) for _, m in points]
+                # results written before 2026-12-16 file the maximum-likelihood baseline under "map"
+                ys = [
+                    m.get(key, m.get("map", float("nan")) if key == "max-likelihood" else float("nan"))
+                    for _, m in points
+                ]
                 if key.startswith("prior_"):
                     ax.axhline(np.nanmean(ys), color="grey", ls="--", label="prior (no observation)")
                 else:
                     ax.plot(x, ys, "o-", label=CURVE_LABELS.get(key, key))
+            if "fg_coverage50" in keys:
+                for nominal in (0.5, 0.9):
+                    ax.axhline(nominal, color="grey", ls=":", lw=1)
+                ax.set_ylim(0, 1)
             ax.set_xticks(x, labels)
             ax.set_xlabel(KIND_AXES[kind][1])
             ax.set_title(f"{kind}: {title}")
@@ -259,10 +308,7 @@ def markdown(results: dict, args: Benchmark) -> str:
         prior_row = {
             "psnr_mean": first["prior"],
             "ssim_mean": first.get("prior_ssim"),
-            **{
-                k: first.get(f"prior_{k}")
-                for k in ("mean_std", "ause_rmse", "fg_mean_std", "fg_ause_rmse", "fg_spearman")
-            },
+            **{k: first.get(f"prior_{k}") for k in PRIOR_KEYS},
         }
         cells = [f"{prior_row[k]:.3f}" if prior_row.get(k) is not None else "-" for k, _ in COLUMNS]
         lines.append("| none (unconditional prior) | 0 | " + " | ".join(cells) + " |")
@@ -274,9 +320,10 @@ def markdown(results: dict, args: Benchmark) -> str:
         ]
         lines.append(f"| `{level}` | {m.get('observed_rays', float('nan')):.0f} | " + " | ".join(cells) + " |")
     notes = [
-        f"Held-out scenes: {', '.join(results['scenes'])}; N = {args.num_samples} samples, {args.steps} DDIM steps, "
+        f"Held-out scenes: {', '.join(results['scenes'])}; sampler {args.sampler} (temperature {args.temperature}); "
+        f"N = {args.num_samples} samples, {args.steps} DDIM steps, "
         f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, fine-tune "
-        f"{args.finetune_steps} steps; MAP {args.map_steps} "
+        f"{args.finetune_steps} steps; max-likelihood {args.map_steps} "
         f"steps; single-scene NeRF {args.nerf_steps} steps; total {results['total_seconds']:.0f} s.",
         *args.extra,
     ]

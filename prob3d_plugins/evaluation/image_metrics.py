@@ -1,4 +1,8 @@
-"""The one PSNR of prob3d: ``-10 log10(MSE / data_range^2)`` over all pixels and channels (nerfstudio's and
+"""The image metrics of prob3d, one definition each.
+
+:func:`ssim`: torchmetrics' SSIM with its defaults, the one ``ns-eval`` reports.
+
+:func:`psnr`: the one PSNR of prob3d: ``-10 log10(MSE / data_range^2)`` over all pixels and channels (nerfstudio's and
 torchmetrics' definition), optionally restricted to a pixel mask.
 
 Every module that reports a PSNR (the removal and uncertainty evaluations, the protocol's ``psnr_unmasked``, the
@@ -16,8 +20,9 @@ from typing import Optional, Union
 import numpy as np
 import torch
 from torch import Tensor
+from torchmetrics.functional.image import structural_similarity_index_measure
 
-__all__ = ["MIN_MSE", "psnr", "psnr_from_mse"]
+__all__ = ["MIN_MSE", "psnr", "psnr_from_mse", "ssim"]
 
 MIN_MSE = 1e-10
 """Floor of the mean squared error (a perfect image scores ``-10 log10(1e-10)`` = 100 dB at data range 1)."""
@@ -52,3 +57,17 @@ def psnr(
     if mask is not None:
         err = err[np.asarray(mask, dtype=bool)]
     return psnr_from_mse(float(np.mean(err)), data_range)
+
+
+def ssim(pred, truth) -> float:
+    """Mean SSIM of images ``[N, H, W, 3]`` or one ``[H, W, 3]`` (numpy or torch, data range 1): torchmetrics'
+    ``structural_similarity_index_measure`` with its defaults (11-px Gaussian window, sigma 1.5), as the models'
+    ``get_image_metrics_and_images`` compute it for ``ns-eval`` (``models/kplanes.py``, ``models/triplane_latent.py``).
+    Images need at least 11 px a side."""
+    p = torch.as_tensor(np.asarray(pred) if not isinstance(pred, torch.Tensor) else pred).detach().float().cpu()
+    t = torch.as_tensor(np.asarray(truth) if not isinstance(truth, torch.Tensor) else truth).detach().float().cpu()
+    if p.dim() == 3:
+        p, t = p[None], t[None]
+    if min(p.shape[1], p.shape[2]) < 11:
+        raise ValueError(f"ssim needs images of at least 11 px a side (the 11-px window), got {tuple(p.shape[1:3])}")
+    return float(structural_similarity_index_measure(p.permute(0, 3, 1, 2), t.permute(0, 3, 1, 2), data_range=1.0))
