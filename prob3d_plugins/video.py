@@ -84,7 +84,10 @@ def write_h264(
                     stream.height, stream.width = size
                     stream.pix_fmt = "yuv420p"
                     if codec == "libx264":
-                        stream.options = {"crf": str(int(crf)), "preset": "medium"}
+                        # mbtree=0: with x264's macroblock-tree rate control the bitstream, and so the decoded
+                        # pixels the real-capture path reads, differed from run to run on identical frames (measured
+                        # on the 96 px two-video scene: 5 encodes, 4 different results; with mbtree=0, 5 identical)
+                        stream.options = {"crf": str(int(crf)), "preset": "medium", "x264-params": "mbtree=0"}
                 elif frame.shape[:2] != size:
                     raise VideoError(f"video frame {count} is {frame.shape[:2]}, the first frame {size}")
                 for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
