@@ -126,11 +126,23 @@ class ObjectRemovalOptions(SceneOptions):
     """Centre of the edit's rotation and scale (the object stands on the floor at the origin)."""
     edit_colour: Optional[tuple[float, float, float]] = None
     """A solid RGB albedo in [0, 1] for the edited object (default: keep its material)."""
+    num_objects: int = 1
+    """Foreground objects (1 to 3): more than one adds solid primitives beside the main object and writes per-frame
+    id masks (``object_masks/``, value k = object k) and renders without each object (``object_backgrounds/``);
+    the edit then moves the main object only."""
 
     kind = "object-removal"
 
+    def manifest(self) -> dict:
+        out = super().manifest()
+        if self.num_objects == 1:  # one object: the manifest (and every file) of scenes made before the option
+            out["params"].pop("num_objects")
+        return out
+
     def validate(self) -> None:
         super().validate()
+        if not 1 <= self.num_objects <= kinds.MAX_OBJECTS:
+            raise SceneError(f"--num-objects must be in [1, {kinds.MAX_OBJECTS}], got {self.num_objects}")
         if self.edit_scale <= 0:
             raise SceneError(f"--edit-scale must be > 0, got {self.edit_scale}")
         if self.edit_colour is not None and not all(0.0 <= c <= 1.0 for c in self.edit_colour):
@@ -154,6 +166,7 @@ class ObjectRemovalOptions(SceneOptions):
             self.seed,
             self.shadows,
             self.scene_edit(),
+            self.num_objects,
         )
 
 

@@ -45,12 +45,15 @@ class SceneEdit:
     """4x4 world-space similarity (rotation, uniform scale, translation)."""
     colour: Optional[np.ndarray] = None
     """RGB albedo in [0, 1] of the edited objects, or None to keep their materials."""
+    objects: Optional[tuple[str, ...]] = None
+    """Names of the foreground objects the edit applies to (None: every foreground object)."""
 
     def apply(self, objects: list[SceneObject]) -> list[SceneObject]:
-        """The objects with the foreground ones edited (background objects unchanged)."""
+        """The objects with the foreground ones edited (background objects and foreground objects not named in
+        ``objects`` unchanged)."""
         out = []
         for o in objects:
-            if not o.foreground:
+            if not o.foreground or (self.objects is not None and o.name not in self.objects):
                 out.append(o)
                 continue
             material = o.material if self.colour is None else Material(kind="solid", color=np.asarray(self.colour))
@@ -63,6 +66,7 @@ class SceneEdit:
             "matrix": self.matrix.tolist(),
             "colour": None if self.colour is None else np.asarray(self.colour).tolist(),
             "space": "world (the transforms' frame); applied as matrix @ pose to the foreground objects",
+            **({} if self.objects is None else {"objects": list(self.objects)}),
         }
 
 
@@ -101,6 +105,10 @@ class DatasetSpec:
     edit: Optional[SceneEdit] = None
     """Also render every frame with the foreground objects edited (moved, optionally recoloured): exact ground truth
     of the transform manipulation (object-removal scenes)."""
+    object_names: tuple[str, ...] = ()
+    """Several-object scenes: the foreground objects in id order (object k is ``object_names[k - 1]``). Each frame
+    then also gets an id mask (pixel value k = object k, 0 = background) and a render without each object. Empty:
+    the single-object layout."""
 
 
 def frame_name(split: Split, index: int) -> str:
@@ -173,6 +181,34 @@ def main_object(mesh: str, height: float = 1.0) -> SceneObject:
     return load_mesh_object(mesh, name="object", height=height)
 
 
+MAX_OBJECTS = 3
+"""Foreground objects of a several-object ``object-removal`` scene: the main one and up to two more."""
+
+
+def extra_objects(count: int) -> list[SceneObject]:
+    """The foreground objects 2.. of a several-object scene: solid primitives on the floor beside the main object,
+    in front of the training capture (a red sphere, then a yellow box)."""
+    pieces = [
+        primitive(
+            "sphere",
+            "object_2",
+            0.45,
+            Material(color=np.array([0.85, 0.15, 0.1])),
+            similarity((0.55, -0.5, 0.0)),
+            foreground=True,
+        ),
+        primitive(
+            "box",
+            "object_3",
+            0.35,
+            Material(color=np.array([0.9, 0.8, 0.1])),
+            similarity((-0.45, 0.6, 0.0), 0.3),
+            foreground=True,
+        ),
+    ]
+    return pieces[:count]
+
+
 # --- kinds ---------------------------------------------------------------------------------------------------------
 
 
@@ -216,10 +252,24 @@ def object_removal_scene(
     seed: int,
     shadows: bool = False,
     edit: Optional[SceneEdit] = None,
+    num_objects: int = 1,
 ) -> list[DatasetSpec]:
     """The static scene, plus per-frame renders of the same cameras without the foreground object, optionally with
-    shadows and with renders of the object edited by ``edit`` (moved / recoloured)."""
+    shadows and with renders of the object edited by ``edit`` (moved / recoloured).
+
+    ``num_objects`` > 1 adds foreground objects (:func:`extra_objects`); every frame then also gets an id mask and a
+    render without each object, and ``edit`` moves the main object only."""
+    if not 1 <= num_objects <= MAX_OBJECTS:
+        raise ValueError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
     (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
+    if num_objects > 1:
+        extra = extra_objects(num_objects - 1)
+        for frame in spec.frames:
+            frame.objects = [frame.objects[0], *extra, *frame.objects[1:]]
+        spec.object_names = ("object", *(o.name for o in extra))
+        spec.meta = {**spec.meta, "num_objects": num_objects, "objects": list(spec.object_names)}
+        if edit is not None:
+            edit = SceneEdit(edit.matrix, edit.colour, objects=("object",))
     spec.background_without_foreground = True
     spec.shadows = shadows
     spec.edit = edit

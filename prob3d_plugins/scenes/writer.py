@@ -11,7 +11,10 @@ Files per frame (``NAME`` = ``frame_train_XXXXX`` or ``frame_eval_XXXXX``):
   foreground objects), under ``background_file_path`` / ``background_depth_file_path``; with an edit, also
   ``edited/NAME.png``, ``edited_depths/NAME.npy`` and ``edited_masks/NAME.png`` (the same camera with the foreground
   moved/recoloured by the edit recorded under ``prob3d.edit``), under ``edited_file_path`` /
-  ``edited_depth_file_path`` / ``edited_mask_path``.
+  ``edited_depth_file_path`` / ``edited_mask_path``;
+- several-object scenes (``--num-objects`` > 1) only: ``object_masks/NAME.png`` (uint8 id mask: value k = object k,
+  0 = background) under ``object_mask_path``, and ``object_backgrounds/NAME_k.png`` (the same camera without object
+  k) under ``object_background_file_paths`` (a list, object 1 first).
 
 With nerfstudio-data, read depth with ``--depth-unit-scale-factor 1`` (its default 1e-3 assumes millimetres); the
 parser then rescales it together with the poses. A dataset is written to a temporary sibling folder and moved into
@@ -30,6 +33,7 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
+from PIL import Image
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from prob3d_plugins.files import save_png
@@ -131,7 +135,12 @@ def write_datasets(
                     rays += (
                         frame.camera.width
                         * frame.camera.height
-                        * (1 + int(spec.background_without_foreground) + int(spec.edit is not None))
+                        * (
+                            1
+                            + int(spec.background_without_foreground)
+                            + int(spec.edit is not None)
+                            + len(spec.object_names)
+                        )
                     )
                     bar.advance(task)
                 _write_transforms(root, spec, records)
@@ -215,6 +224,8 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
             entry[key] = rel
         save_png(root / entry["background_file_path"], bg.rgb)
         np.save(root / entry["background_depth_file_path"], bg.depth)
+    if spec.object_names:
+        _write_objects(root, spec, frame, result, entry, background)
     if spec.edit is not None:
         edited_objects = spec.edit.apply(frame.objects)
         ed = render(edited_objects, frame.camera, background=background, shadows=spec.shadows)
@@ -231,6 +242,30 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
     if recorder is not None:
         recorder.log_frame(spec.subdir, frame, rgb, result)
     return entry
+
+
+def _write_objects(
+    root: Path, spec: DatasetSpec, frame: FrameSpec, result: RenderOutput, entry: dict[str, Any], background: tuple
+) -> None:
+    """Several-object scenes: the id mask (``object_masks/NAME.png``, uint8, value k = object k, 0 = background) and
+    one render per object without it (``object_backgrounds/NAME_k.png``)."""
+    names = {o.name: i for i, o in enumerate(frame.objects)}
+    ids = np.zeros(result.object_id.shape, np.uint8)
+    for k, name in enumerate(spec.object_names, start=1):
+        ids[result.object_id == names[name]] = k
+    rel = f"object_masks/{frame.name}.png"
+    (root / rel).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(ids).save(root / rel)
+    entry["object_mask_path"] = rel
+    entry["object_background_file_paths"] = []
+    for k, name in enumerate(spec.object_names, start=1):
+        without = render(
+            [o for o in frame.objects if o.name != name], frame.camera, background=background, shadows=spec.shadows
+        )
+        rel = f"object_backgrounds/{frame.name}_{k}.png"
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        save_png(root / rel, _apply_appearance(without.rgb, frame.appearance))
+        entry["object_background_file_paths"].append(rel)
 
 
 def _write_transforms(root: Path, spec: DatasetSpec, records: list[dict]) -> None:
