@@ -1,6 +1,7 @@
 """Foreground masks in the batch: a dataset that loads them next to each image, and the datamanager that uses it.
 
-The dataset adds ``fg_mask`` (``[H, W, 1]`` float, 1 = object) to every image's data. nerfstudio's pixel sampler
+The dataset adds ``fg_mask`` (``[H, W, K]`` float, 1 = object; K = 1 for one object, else one channel per object
+of a several-object scene, channel k-1 = object k) to every image's data. nerfstudio's pixel sampler
 collates every per-pixel key, so each training ray's batch entry carries its mask value and the model applies the
 masked loss itself (eq 6.1). Unlike nerfstudio's ``mask``, it never changes which pixels are sampled.
 """
@@ -15,9 +16,10 @@ import torch
 import torch.nn.functional as F
 from nerfstudio.data.datasets.base_dataset import InputDataset
 from PIL import Image
+from torch import Tensor
 
 from prob3d_plugins.datamanagers.camera_metadata import CameraMetadataDataManager, CameraMetadataDataManagerConfig
-from prob3d_plugins.dataparsers.masked_scene import MaskError, check_mask_size, read_mask
+from prob3d_plugins.dataparsers.masked_scene import MaskError, check_mask_size, read_mask, read_object_mask
 
 
 class ForegroundMaskDataset(InputDataset):
@@ -34,21 +36,41 @@ class ForegroundMaskDataset(InputDataset):
         super().__init__(dataparser_outputs, scale_factor)
         self.mask_filenames = self.metadata.get("foreground_mask_filenames")
         self.mask_threshold = float(self.metadata.get("foreground_mask_threshold", 0.5))
-        if self.mask_filenames is None:
+        self.object_sources = self.metadata.get("object_mask_sources")
+        """Several objects: per frame, each object's mask source (see ``prob3d-masked``); None for one object."""
+        if self.mask_filenames is None and self.object_sources is None:
             raise MaskError(
                 "this dataset has no foreground masks: use the prob3d-masked data parser (frames need "
                 "'foreground_mask_path', or pass --mask-dir)"
             )
 
+    @property
+    def num_objects(self) -> int:
+        """K, the channels of ``fg_mask``."""
+        return 1 if self.object_sources is None else len(self.object_sources[0])
+
+    def _scaled(self, mask: np.ndarray, name: str, hw: tuple[int, int]) -> Tensor:
+        out = torch.from_numpy(mask.astype(np.float32))
+        if out.shape != hw:
+            check_mask_size(name, tuple(out.shape), hw)
+            out = F.interpolate(out[None, None], size=hw, mode="nearest")[0, 0]
+        return out
+
     def get_metadata(self, data: Dict) -> Dict:
         idx = data["image_idx"]
-        path = self.mask_filenames[idx]
-        mask = torch.from_numpy(read_mask(path, self.mask_threshold).astype(np.float32))
         h, w = data["image"].shape[:2]
-        if mask.shape != (h, w):
-            check_mask_size(path.name, tuple(mask.shape), (h, w))
-            mask = F.interpolate(mask[None, None], size=(h, w), mode="nearest")[0, 0]
-        out = {"fg_mask": mask[..., None]}
+        if self.object_sources is None:
+            path = self.mask_filenames[idx]
+            mask = self._scaled(read_mask(path, self.mask_threshold), path.name, (h, w))[..., None]
+        else:
+            mask = torch.stack(
+                [
+                    self._scaled(read_object_mask(src, self.mask_threshold), src[0].name, (h, w))
+                    for src in self.object_sources[idx]
+                ],
+                dim=-1,
+            )
+        out = {"fg_mask": mask}
         backgrounds = self.metadata.get("background_filenames")
         if self.load_background_truth and backgrounds is not None:
             with Image.open(backgrounds[idx]) as im:
