@@ -27,7 +27,8 @@ class ForegroundMaskDataset(InputDataset):
 
     With ``load_background_truth`` (set by the datamanager for the evaluation split) and a scene that has
     object-removal ground truth (``background_filenames``), items also hold ``background_image``, so ``ns-eval``
-    can score the object removal."""
+    can score the object removal; several-object scenes also give ``object_background_image_k`` (the render without
+    object k)."""
 
     load_background_truth: bool = False
     """Also load the ground-truth background image of each frame (evaluation only)."""
@@ -73,10 +74,20 @@ class ForegroundMaskDataset(InputDataset):
         out = {"fg_mask": mask}
         backgrounds = self.metadata.get("background_filenames")
         if self.load_background_truth and backgrounds is not None:
-            with Image.open(backgrounds[idx]) as im:
-                bg = im.convert("RGB").resize((w, h), Image.BILINEAR) if im.size != (w, h) else im.convert("RGB")
-                out["background_image"] = torch.from_numpy(np.asarray(bg).astype(np.float32) / 255.0)
+            out["background_image"] = _load_rgb(backgrounds[idx], (h, w))
+        per_object = self.metadata.get("object_background_filenames")
+        if self.load_background_truth and per_object is not None:  # several objects: the render without object k
+            for k, path in enumerate(per_object[idx], start=1):
+                out[f"object_background_image_{k}"] = _load_rgb(path, (h, w))
         return out
+
+
+def _load_rgb(path, hw: tuple[int, int]) -> Tensor:
+    """An RGB image as ``[H, W, 3]`` floats in [0, 1], resized (bilinear) to ``hw`` when needed."""
+    h, w = hw
+    with Image.open(path) as im:
+        rgb = im.convert("RGB").resize((w, h), Image.BILINEAR) if im.size != (w, h) else im.convert("RGB")
+        return torch.from_numpy(np.asarray(rgb).astype(np.float32) / 255.0)
 
 
 @dataclass

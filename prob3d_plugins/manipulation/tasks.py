@@ -4,6 +4,9 @@ camouflage (eq 6.4), non-negative inpainting (eq 6.5) and semantic editing (eqs 
 Every task is a *renderer*: a callable ``ray_bundle -> {"rgb", "depth", "accumulation", ...}`` over rays that have
 been through the model's collider. Optimising tasks (camouflage, non-negative, semantic) first fit a small field
 (``prob3d_plugins/fields/edit_fields.py``) on rays of the training cameras; the trained volumes stay frozen.
+
+Several objects: every task edits the model's *active* object (``model.set_active_object(k)``; the CLI's
+``--object``), whose foreground is the full volume minus that object's background volume.
 """
 
 from __future__ import annotations
@@ -226,7 +229,7 @@ def foreground_bounds(
     for s in range(0, len(points), chunk):
         p = points[s : s + chunk]
         full = model.field.density_fn(p).reshape(-1)
-        bg = model.bg_field.density_fn(p).reshape(-1)  # type: ignore[union-attr]
+        bg = model.background_field().density_fn(p).reshape(-1)
         keep.append((1.0 - torch.exp(-full * cell) > opacity) & (full - bg > own * full))
     occupied = points[torch.cat(keep)]
     if len(occupied) == 0:

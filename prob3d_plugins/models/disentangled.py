@@ -12,6 +12,14 @@ ray samples; the foreground is their volumetric difference.
 - Named outputs for the viewer and ``ns-render``: ``rgb_full``, ``rgb_background``, ``rgb_foreground``, and
   ``depth_*`` / ``accumulation_*`` of each (``rgb``/``depth``/``accumulation`` are the full volume's). The foreground
   follows eqs 6.2-6.3 in ``prob3d_plugins/geometry/volume_mixing.py`` (negative weights explained there).
+- **Several objects** (Fig. 6.8): with K objects (``num_objects``, by default the data's: ``fg_mask`` then has one
+  channel per object), there is one background volume per object, each trained without *its* object's pixels
+  (eq 6.1 with mask channel k), all on the same shared samples; the foreground of object k is the full volume minus
+  background k (eq 6.2). Object 1's background is ``bg_field`` and its outputs keep the one-object names
+  (``rgb_background``, ``rgb_foreground``, losses ``rgb_background``, ...); object k > 1's are in
+  ``more_bg_fields[k - 2]`` and carry the suffix ``_k`` (``rgb_background_2``, ``rgb_foreground_2``, ...). One
+  object gives exactly the one-object model (same modules, outputs and checkpoint keys). ``set_active_object(k)``
+  picks the background that :meth:`DisentangledModel.volumes` returns (the manipulations' ``--object``).
 - ``background_volume=False`` gives the single-volume model with the same field and sampler (the baseline for
   training cost and for the NeRF fitted to 2D-inpainted frames).
 """
@@ -54,6 +62,9 @@ class DisentangledModelConfig(KPlanesModelConfig):
     """Train the background volume next to the full one. False gives the single-volume baseline."""
     background_loss_mult: float = 1.0
     """Weight of the background volume's masked loss (eq 6.1) relative to the full volume's MSE."""
+    num_objects: Optional[int] = None
+    """Objects to disentangle, one background volume each (None: the training data's ``num_objects``, 1 when it has
+    none)."""
     hash_num_levels: int = 16
     """nerfacto field: hash-grid levels."""
     hash_max_res: int = 2048
@@ -75,9 +86,19 @@ class DisentangledModel(KPlanesModel):
         if self.config.dynamic:
             raise ValueError("disentangled-nerf is for static scenes (dynamic=False)")
         super().populate_modules()  # proposal sampler, renderers and the full volume (self.field)
-        self.bg_field: Optional[nn.Module] = (
-            self.make_field(list(self.config.grid_base_resolution)) if self.config.background_volume else None
+        k = self.config.num_objects
+        if k is None:
+            k = int((self.kwargs.get("metadata") or {}).get("num_objects", 1))
+        if k < 1:
+            raise ValueError(f"num_objects must be >= 1, got {k}")
+        res = list(self.config.grid_base_resolution)
+        self.bg_field: Optional[nn.Module] = self.make_field(res) if self.config.background_volume else None
+        self.more_bg_fields = nn.ModuleList(
+            [self.make_field(res) for _ in range(k - 1)] if self.config.background_volume else []
         )
+        """The background volumes of objects 2..K (empty for one object)."""
+        self.active_object = 1
+        """The object whose background :meth:`volumes` returns by default (see :meth:`set_active_object`)."""
 
     def make_field(self, resolution: List[int]) -> nn.Module:
         """One volume's field: k-planes (the parent's) or nerfstudio's nerfacto hash field."""
@@ -100,10 +121,41 @@ class DisentangledModel(KPlanesModel):
             )
         raise ValueError(f"unknown field_type {cfg.field_type!r}; choose kplanes or nerfacto")
 
+    # ---- objects ---------------------------------------------------------------------------------------------------
+
+    def background_fields(self) -> List[nn.Module]:
+        """The background volumes, object 1 first (empty for the single-volume model)."""
+        if self.bg_field is None:
+            return []
+        return [self.bg_field, *getattr(self, "more_bg_fields", [])]
+
+    @property
+    def num_objects(self) -> int:
+        """K, the objects this model disentangles (0 for the single-volume model)."""
+        return len(self.background_fields())
+
+    def background_field(self, object_id: Optional[int] = None) -> nn.Module:
+        """The background volume of object ``object_id`` (1-based; None: the active object)."""
+        k = getattr(self, "active_object", 1) if object_id is None else object_id
+        fields = self.background_fields()
+        if not 1 <= k <= len(fields):
+            raise ValueError(f"object {k} does not exist: this model disentangles {len(fields)} object(s) (ids 1..)")
+        return fields[k - 1]
+
+    def set_active_object(self, object_id: int) -> None:
+        """Make :meth:`volumes` (and so every manipulation) use object ``object_id``'s background volume."""
+        self.background_field(object_id)  # range check
+        self.active_object = object_id
+
+    @staticmethod
+    def object_suffix(object_id: int) -> str:
+        """Output/loss name suffix of an object: none for object 1 (the one-object names), ``_k`` otherwise."""
+        return "" if object_id == 1 else f"_{object_id}"
+
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
         fields = list(self.field.parameters())
-        if self.bg_field is not None:
-            fields += list(self.bg_field.parameters())
+        for bg in self.background_fields():
+            fields += list(bg.parameters())
         return {"proposal_networks": list(self.proposal_networks.parameters()), "fields": fields}
 
     # ---- the two volumes on shared samples -------------------------------------------------------------------------
@@ -127,10 +179,11 @@ class DisentangledModel(KPlanesModel):
         density = out[FieldHeadNames.DENSITY]
         return Volume(ray_samples.get_weights(density), out[FieldHeadNames.RGB]), density
 
-    def volumes(self, ray_samples: RaySamples) -> Tuple[Volume, Optional[Volume]]:
-        """The full and background volumes on the same samples (background None for the single-volume model)."""
+    def volumes(self, ray_samples: RaySamples, object_id: Optional[int] = None) -> Tuple[Volume, Optional[Volume]]:
+        """The full volume and object ``object_id``'s background volume (None: the active object's) on the same
+        samples (background None for the single-volume model)."""
         full, _ = self.evaluate(self.field, ray_samples)
-        background = None if self.bg_field is None else self.evaluate(self.bg_field, ray_samples)[0]
+        background = None if self.bg_field is None else self.evaluate(self.background_field(object_id), ray_samples)[0]
         return full, background
 
     def _render(self, volume_weights: Tensor, rgb: Tensor, ray_samples: RaySamples) -> Dict[str, Tensor]:
@@ -142,7 +195,7 @@ class DisentangledModel(KPlanesModel):
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | List]:
         ray_samples, weights_list, ray_samples_list = self.sample(ray_bundle)
-        full, background = self.volumes(ray_samples)
+        full, _ = self.evaluate(self.field, ray_samples)
         self.renderer_rgb.background_color = (
             self.config.background_color if self.training else self.config.eval_background_color
         )
@@ -151,22 +204,24 @@ class DisentangledModel(KPlanesModel):
         for key, value in rendered.items():
             outputs[key] = value
             outputs[f"{key}_full"] = value
-        if background is not None:
+        if self.training:
+            outputs["weights_list"] = weights_list + [full.weights]
+            outputs["ray_samples_list"] = ray_samples_list + [ray_samples]
+        for k, bg_field in enumerate(self.background_fields(), start=1):
+            sfx = self.object_suffix(k)
+            background, _ = self.evaluate(bg_field, ray_samples)
             rendered = self._render(
                 background.weights, self.renderer_rgb(rgb=background.colours, weights=background.weights), ray_samples
             )
             for key, value in rendered.items():
-                outputs[f"{key}_background"] = value
+                outputs[f"{key}_background{sfx}"] = value
             fg: Foreground = foreground_volume(full, background)
             shown = render_foreground(fg)
-            outputs["rgb_foreground"] = shown["rgb"]
-            outputs["accumulation_foreground"] = shown["accumulation"]
-            outputs["depth_foreground"] = self.renderer_depth(weights=shown["weights"], ray_samples=ray_samples)
-        if self.training:
-            outputs["weights_list"] = weights_list + [full.weights]
-            outputs["ray_samples_list"] = ray_samples_list + [ray_samples]
-            if background is not None:
-                outputs["weights_list_background"] = weights_list + [background.weights]
+            outputs[f"rgb_foreground{sfx}"] = shown["rgb"]
+            outputs[f"accumulation_foreground{sfx}"] = shown["accumulation"]
+            outputs[f"depth_foreground{sfx}"] = self.renderer_depth(weights=shown["weights"], ray_samples=ray_samples)
+            if self.training:
+                outputs[f"weights_list_background{sfx}"] = weights_list + [background.weights]
         for i in range(len(self.proposal_networks)):
             outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
         return outputs
@@ -176,7 +231,7 @@ class DisentangledModel(KPlanesModel):
     def regularisers(self) -> Dict[str, Tensor]:
         """Plane TV of the k-planes fields (both volumes) and of the proposal networks (unweighted)."""
         terms: Dict[str, Tensor] = {}
-        fields = [f for f in (self.field, self.bg_field) if isinstance(f, KPlanesField)]
+        fields = [f for f in (self.field, *self.background_fields()) if isinstance(f, KPlanesField)]
         if fields:
             terms["plane_tv"] = torch.stack(
                 [plane_tv(f.encoding.space_planes(), f.encoding.time_planes()) for f in fields]
@@ -188,20 +243,34 @@ class DisentangledModel(KPlanesModel):
             ).mean()
         return terms
 
-    def _background_pair(self, outputs, batch) -> Tuple[Tensor, Tensor]:
-        view = {"rgb": outputs["rgb_background"], "accumulation": outputs["accumulation_background"]}
+    def _background_pair(self, outputs, batch, object_id: int = 1) -> Tuple[Tensor, Tensor]:
+        sfx = self.object_suffix(object_id)
+        view = {"rgb": outputs[f"rgb_background{sfx}"], "accumulation": outputs[f"accumulation_background{sfx}"]}
         return self._prediction_and_target(view, batch)
+
+    def object_mask(self, batch, object_id: int, like: Tensor) -> Tensor:
+        """Object ``object_id``'s mask channel of the batch's ``fg_mask`` (``[..., 1]``); one-line error when the
+        data has fewer objects than the model."""
+        masks = batch["fg_mask"]
+        if masks.shape[-1] < object_id:
+            raise ValueError(
+                f"the model disentangles {self.num_objects} objects but the batch's fg_mask has {masks.shape[-1]} "
+                "channel(s): train on data with that many object masks (or set --pipeline.model.num-objects)"
+            )
+        return masks[..., object_id - 1 : object_id].to(like)
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         metrics = super().get_metrics_dict(outputs, batch)
-        if self.training and "weights_list_background" in outputs:
-            metrics["distortion_background"] = distortion_loss(
-                outputs["weights_list_background"], outputs["ray_samples_list"]
-            )
-        if "rgb_background" in outputs and "fg_mask" in batch:
-            pred, gt = self._background_pair(outputs, batch)
-            mse = masked_rgb_loss(pred, gt, batch["fg_mask"].to(pred))
-            metrics["psnr_background_unmasked"] = psnr_from_mse(mse)
+        for k in range(1, self.num_objects + 1):
+            sfx = self.object_suffix(k)
+            if self.training and f"weights_list_background{sfx}" in outputs:
+                metrics[f"distortion_background{sfx}"] = distortion_loss(
+                    outputs[f"weights_list_background{sfx}"], outputs["ray_samples_list"]
+                )
+            if f"rgb_background{sfx}" in outputs and "fg_mask" in batch:
+                pred, gt = self._background_pair(outputs, batch, k)
+                mse = masked_rgb_loss(pred, gt, self.object_mask(batch, k, pred))
+                metrics[f"psnr_background_unmasked{sfx}"] = psnr_from_mse(mse)
         return metrics
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
@@ -214,28 +283,41 @@ class DisentangledModel(KPlanesModel):
                 "parser and the ForegroundMaskDataManager"
             )
         coef = self.config.loss_coefficients
-        pred, gt = self._background_pair(outputs, batch)
-        losses["rgb_background"] = self.config.background_loss_mult * masked_rgb_loss(
-            pred, gt, batch["fg_mask"].to(pred)
-        )
-        if self.training:
-            assert metrics_dict is not None
-            losses["interlevel_background"] = coef.get("interlevel", 1.0) * interlevel_loss(
-                outputs["weights_list_background"], outputs["ray_samples_list"]
+        for k in range(1, self.num_objects + 1):  # background k: eq 6.1 on object k's mask
+            sfx = self.object_suffix(k)
+            pred, gt = self._background_pair(outputs, batch, k)
+            losses[f"rgb_background{sfx}"] = self.config.background_loss_mult * masked_rgb_loss(
+                pred, gt, self.object_mask(batch, k, pred)
             )
-            losses["distortion_background"] = coef.get("distortion", 0.0) * metrics_dict["distortion_background"]
+            if self.training:
+                assert metrics_dict is not None
+                losses[f"interlevel_background{sfx}"] = coef.get("interlevel", 1.0) * interlevel_loss(
+                    outputs[f"weights_list_background{sfx}"], outputs["ray_samples_list"]
+                )
+                losses[f"distortion_background{sfx}"] = (
+                    coef.get("distortion", 0.0) * metrics_dict[f"distortion_background{sfx}"]
+                )
         return losses
 
     def get_image_metrics_and_images(
         self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
     ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
-        if "rgb_background" in outputs and "background_image" in batch and "fg_mask" in batch:
+        if self.num_objects == 1 and "rgb_background" in outputs and "background_image" in batch and "fg_mask" in batch:
             # object removal against exact ground truth (toy object-removal scenes): inside the object's mask
             inside = batch["fg_mask"][..., 0].to(self.device) > 0.5
             truth = batch["background_image"].to(self.device)
             metrics["psnr_removal"] = masked_psnr(outputs["rgb_background"], truth, inside)
             metrics["ssim_removal"] = masked_ssim(outputs["rgb_background"], truth, inside)
+        for k in range(1, self.num_objects + 1 if self.num_objects > 1 else 1):
+            # several objects: removal of object k against the exact render without it, inside object k's mask
+            sfx = self.object_suffix(k)
+            key = f"object_background_image_{k}"
+            if key in batch and "fg_mask" in batch and f"rgb_background{sfx}" in outputs:
+                inside = batch["fg_mask"][..., k - 1].to(self.device) > 0.5
+                truth = batch[key].to(self.device)
+                metrics[f"psnr_removal{sfx}"] = masked_psnr(outputs[f"rgb_background{sfx}"], truth, inside)
+                metrics[f"ssim_removal{sfx}"] = masked_ssim(outputs[f"rgb_background{sfx}"], truth, inside)
         if "rgb_background" in outputs:
             images["full_background_foreground"] = torch.cat(
                 [outputs["rgb_full"], outputs["rgb_background"], outputs["rgb_foreground"]], dim=1

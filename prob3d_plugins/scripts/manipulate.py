@@ -11,6 +11,7 @@ Examples::
     prob3d-manipulate transform --load-config CONFIG --translation 0.2 0 0 --rotation-deg 0 0 45 --video
     prob3d-manipulate semantic --load-config CONFIG --prompt "a strawberry" --clip-weights ~/clip/ViT-B-32.bin
     prob3d-manipulate transform --load-config CONFIG --scene-edit --evaluate   # toy scenes: the exact edited renders
+    prob3d-manipulate remove --load-config CONFIG --object 2   # several objects: remove object 2 only
 
 It renders the evaluation cameras (``--cameras train`` for the training ones, or ``--camera-path`` with an
 ``ns-render``/viewer camera path JSON) into ``--output-dir`` (default: ``RUN/manipulations/TASK``):
@@ -67,6 +68,9 @@ class Common:
     """Replace an existing output folder."""
     progress: bool = True
     """Show progress bars (the edit's optimisation and the frame loop; ``--no-progress`` for logs)."""
+    object: int = 1
+    """Which object to edit (several-object scenes, ids from 1): its foreground is the full volume minus the
+    background volume trained without that object's pixels."""
     evaluate: bool = False
     """Score the renders against the scene's exact ground truth (toy ``object-removal`` scenes): PSNR/SSIM inside
     the object's mask (``remove``, ``camouflage``: against the background renders) or inside the union of the old
@@ -272,7 +276,67 @@ def _ground_truth(task: Task, pipeline):
     else:
         raise ManipulationError(f"--evaluate is for remove, transform and camouflage, not {TASK_NAMES[type(task)]}")
     dataset = pipeline.datamanager.train_dataset if task.cameras == "train" else pipeline.datamanager.eval_dataset
-    return EditTruth.from_metadata(dataset._dataparser_outputs.metadata, kind)
+    metadata = dataset._dataparser_outputs.metadata
+    if int(metadata.get("num_objects", 1)) > 1:
+        if kind != "background":
+            raise ManipulationError(
+                "--evaluate on a several-object scene scores remove and camouflage (the scene's edit renders move "
+                "object 1 only and are not scored per object)"
+            )
+        return ObjectRemovalTruth.from_metadata(metadata, task.object)
+    return EditTruth.from_metadata(metadata, kind)
+
+
+@dataclass
+class ObjectRemovalTruth:
+    """Several-object scenes: the exact renders without object k, scored inside object k's mask."""
+
+    images: list
+    """Per camera, the render without the object."""
+    sources: list
+    """Per camera, the object's mask source (``prob3d-masked``'s ``(path, id)``)."""
+    against: str = "background without the object"
+    """What the renders are compared with."""
+    region: str = "the object's mask"
+    """The scored region."""
+
+    @classmethod
+    def from_metadata(cls, metadata: dict, object_id: int) -> ObjectRemovalTruth:
+        """From a several-object ``prob3d-masked`` parser's metadata; ValueError naming what the scene lacks."""
+        images = metadata.get("object_background_filenames")
+        if images is None:
+            raise ValueError(
+                "--evaluate: this scene has no renders without each object (make it with prob3d-make-scene "
+                "object-removal --num-objects K)"
+            )
+        return cls(
+            [per[object_id - 1] for per in images], [per[object_id - 1] for per in metadata["object_mask_sources"]]
+        )
+
+    def score(self, index: int, pred: np.ndarray) -> dict:
+        """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the object's mask of camera ``index``, and whole-image
+        PSNR."""
+        import cv2
+        from PIL import Image
+
+        from prob3d_plugins.dataparsers.masked_scene import read_object_mask
+        from prob3d_plugins.evaluation.image_metrics import psnr
+        from prob3d_plugins.evaluation.removal import region_metrics
+
+        with Image.open(self.images[index]) as im:
+            gt = np.asarray(im.convert("RGB")).astype(np.float32) / 255.0
+        if gt.shape != pred.shape:
+            raise ValueError(
+                f"{Path(self.images[index]).name}: ground truth is {gt.shape[1]}x{gt.shape[0]} but the render is "
+                f"{pred.shape[1]}x{pred.shape[0]} (evaluate at the scene's resolution)"
+            )
+        region = read_object_mask(self.sources[index])
+        if region.shape != gt.shape[:2]:
+            region = cv2.resize(region.astype(np.uint8), gt.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+        out = region_metrics(pred, gt, region)
+        out["psnr_image"] = psnr(np.clip(pred, 0, 1), gt)
+        out["region_pixels"] = int(region.sum())
+        return out
 
 
 def run(task: Task) -> dict:
@@ -295,6 +359,13 @@ def run(task: Task) -> dict:
             resolve_weights(task.clip_weights, task.clip_model)
     pipeline = _load(task.load_config)
     model = pipeline.model
+    from prob3d_plugins.manipulation.tasks import check_model
+
+    check_model(model)
+    try:
+        model.set_active_object(task.object)
+    except ValueError as err:
+        raise ManipulationError(f"--object {task.object}: {err}") from err
     cams = _render_cameras(task, pipeline).to(model.device)
     train_cams = pipeline.datamanager.train_dataset.cameras.to(model.device)
     from prob3d_plugins.evaluation.removal import scene_edit_in_model_frame

@@ -1,0 +1,283 @@
+"""Several objects (thesis Fig. 6.8): per-object masks, one background volume per object, ``--object ID`` edits."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig, MaskError
+
+
+def _make(out: Path, *extra: str, resolution: int = 32, num_train: int = 4, num_eval: int = 1) -> Path:
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+
+    argv = ["object-removal", "--output-dir", str(out), "--resolution", str(resolution)]
+    argv += ["--num-train", str(num_train), "--num-eval", str(num_eval), "--no-progress", *extra]
+    assert make_scene(argv) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def scene2(tmp_path_factory) -> Path:
+    """A 32 px object-removal scene with two foreground objects (4 training views, 1 evaluation view)."""
+    return _make(tmp_path_factory.mktemp("two") / "scene", "--num-objects", "2", "--no-shadows", "--no-edit")
+
+
+def _copy(scene: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "scene"
+    shutil.copytree(scene, dst)
+    return dst
+
+
+def _parse(scene: Path, split: str = "train", **opts):
+    return MaskedSceneDataParserConfig(data=scene, **opts).setup().get_dataparser_outputs(split)
+
+
+def _dataset(outputs):
+    from prob3d_plugins.datamanagers.foreground_masks import ForegroundMaskDataset
+
+    return ForegroundMaskDataset(outputs)
+
+
+def _frames(scene: Path) -> list:
+    return json.loads((scene / "transforms.json").read_text())["frames"]
+
+
+# ---- scene --------------------------------------------------------------------------------------------------------
+
+
+def test_two_object_scene_writes_id_masks_and_renders_without_each_object(scene2):
+    meta = json.loads((scene2 / "transforms.json").read_text())
+    assert meta["prob3d"]["num_objects"] == 2 and meta["prob3d"]["objects"] == ["object", "object_2"]
+    for frame in meta["frames"]:
+        ids = np.asarray(Image.open(scene2 / frame["object_mask_path"]))
+        union = np.asarray(Image.open(scene2 / frame["foreground_mask_path"])) > 127
+        assert ids.dtype == np.uint8 and set(np.unique(ids)) <= {0, 1, 2}
+        assert np.array_equal(ids > 0, union)  # the id mask splits the union mask
+        assert (ids == 1).any() and (ids == 2).any()
+        full = np.asarray(Image.open(scene2 / frame["file_path"]).convert("RGB")).astype(int)
+        for k, rel in enumerate(frame["object_background_file_paths"], start=1):
+            without = np.asarray(Image.open(scene2 / rel).convert("RGB")).astype(int)
+            changed = np.abs(full - without).sum(-1) > 0
+            # removing object k changes its own pixels (and what it occluded), not the other object's
+            assert changed[ids == k].mean() > 0.5, k
+            assert not changed[ids == 3 - k].any(), k
+
+
+def test_num_objects_is_checked_and_the_default_manifest_has_no_new_key(tmp_path):
+    from prob3d_plugins.scenes.errors import SceneError
+    from prob3d_plugins.scenes.generate import ObjectRemovalOptions, generate
+
+    with pytest.raises(SceneError, match=r"--num-objects must be in \[1, 3\], got 4"):
+        generate(ObjectRemovalOptions(out=tmp_path / "x", num_objects=4))
+    assert "num_objects" not in ObjectRemovalOptions().manifest()["params"]
+    assert ObjectRemovalOptions(num_objects=2).manifest()["params"]["num_objects"] == 2
+
+
+# ---- parser and dataset ---------------------------------------------------------------------------------------------
+
+
+def test_id_masks_give_one_mask_channel_per_object(scene2):
+    outputs = _parse(scene2)
+    assert outputs.metadata["num_objects"] == 2
+    assert len(outputs.metadata["object_background_filenames"][0]) == 2
+    ds = _dataset(outputs)
+    assert ds.num_objects == 2
+    for i in range(len(ds)):
+        mask = ds[i]["fg_mask"]
+        ids = np.asarray(Image.open(outputs.metadata["object_mask_sources"][i][0][0]))
+        assert mask.shape == (32, 32, 2) and mask.dtype == torch.float32
+        for k in (1, 2):
+            assert torch.equal(mask[..., k - 1], torch.from_numpy((ids == k).astype(np.float32)))
+
+
+def test_one_folder_per_object_gives_the_same_tensors(scene2, tmp_path):
+    outputs = _parse(scene2)
+    for k in (1, 2):
+        (tmp_path / f"obj{k}").mkdir()
+    for image, sources in zip(outputs.image_filenames, outputs.metadata["object_mask_sources"], strict=True):
+        ids = np.asarray(Image.open(sources[0][0]))
+        for k in (1, 2):
+            Image.fromarray(((ids == k) * 255).astype(np.uint8)).save(tmp_path / f"obj{k}" / f"{image.stem}.png")
+    dirs = (tmp_path / "obj1", tmp_path / "obj2")
+    a, b = _dataset(outputs), _dataset(_parse(scene2, object_mask_dirs=dirs))
+    for i in range(len(a)):
+        assert torch.equal(a[i]["fg_mask"], b[i]["fg_mask"])
+
+
+def test_one_object_reads_exactly_as_before(tmp_path):
+    scene = _make(tmp_path / "one", "--no-shadows", "--no-edit", resolution=24, num_train=2)
+    outputs = _parse(scene)
+    assert "num_objects" not in outputs.metadata and "object_mask_sources" not in outputs.metadata
+    mask = _dataset(outputs)[0]["fg_mask"]
+    truth = np.asarray(Image.open(outputs.metadata["foreground_mask_filenames"][0])) > 127
+    assert mask.shape == (24, 24, 1) and torch.equal(mask[..., 0], torch.from_numpy(truth.astype(np.float32)))
+
+
+def test_inconsistent_object_masks_are_one_line_errors(scene2, tmp_path):
+    # a frame without an id mask while the others have one
+    scene = _copy(scene2, tmp_path)
+    meta = json.loads((scene / "transforms.json").read_text())
+    del meta["frames"][1]["object_mask_path"]
+    (scene / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(MaskError, match=r"frame frame_train_00001.png: no id mask .*1 of 4 frames") as err:
+        _parse(scene)
+    assert "\n" not in str(err.value)
+    # more ids than objects
+    with pytest.raises(MaskError, match="holds id 2 but the scene has 1 objects"):
+        _parse(scene2, num_objects=1)
+    # an object missing from a frame
+    with pytest.raises(MaskError, match="object 3 has no pixel"):
+        _parse(scene2, num_objects=3)
+    # one folder per object: a missing frame, and masks of different sizes
+    outputs = _parse(scene2)
+    for k in (1, 2):
+        (tmp_path / f"o{k}").mkdir()
+    for i, image in enumerate(outputs.image_filenames):
+        ids = np.asarray(Image.open(outputs.metadata["object_mask_sources"][i][0][0]))
+        Image.fromarray(((ids == 1) * 255).astype(np.uint8)).save(tmp_path / "o1" / f"{image.stem}.png")
+        other = Image.fromarray(((ids == 2) * 255).astype(np.uint8))
+        if i == 2:
+            other = other.resize((16, 16))
+        if i != 3:
+            other.save(tmp_path / "o2" / f"{image.stem}.png")
+    dirs = (tmp_path / "o1", tmp_path / "o2")
+    with pytest.raises(MaskError, match=r"frame frame_train_00003.png: no mask frame_train_00003"):
+        _parse(scene2, object_mask_dirs=dirs)
+    Image.fromarray(np.zeros((32, 32), np.uint8)).save(tmp_path / "o2" / "frame_train_00003.png")
+    with pytest.raises(MaskError, match=r"frame frame_train_00002.png: object 2's mask .* is 16x16 but object 1's"):
+        _parse(scene2, object_mask_dirs=dirs)
+
+
+# ---- model ------------------------------------------------------------------------------------------------------
+
+
+def _model(num_objects: int):
+    from nerfstudio.data.scene_box import SceneBox
+
+    from prob3d_plugins.method_configs.disentangled import disentangled_model
+
+    torch.manual_seed(0)
+    config = disentangled_model(small=True)
+    box = SceneBox(aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    return config.setup(scene_box=box, num_train_data=4, metadata={"num_objects": num_objects})
+
+
+def _bundle(n: int = 64):
+    from nerfstudio.cameras.rays import RayBundle
+
+    g = torch.Generator().manual_seed(1)
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    return RayBundle(
+        origins=torch.tensor([0.0, 0.0, 2.5]).expand(n, 3).clone(),
+        directions=d,
+        pixel_area=torch.full((n, 1), 1e-4),
+        camera_indices=torch.zeros(n, 1, dtype=torch.long),
+    )
+
+
+def test_one_object_keeps_the_modules_and_names_and_k_objects_add_backgrounds(one_torch_thread):
+    one = _model(1)
+    assert one.num_objects == 1 and len(one.more_bg_fields) == 0
+    assert not any(k.startswith("more_bg_fields") for k in one.state_dict())
+    assert one.background_field() is one.bg_field
+    two = _model(2)
+    assert two.num_objects == 2 and two.background_field(2) is two.more_bg_fields[0]
+    with pytest.raises(ValueError, match=r"object 3 does not exist: this model disentangles 2 object\(s\)"):
+        two.set_active_object(3)
+    two.train()
+    out = two(_bundle())
+    for key in ("rgb_background", "rgb_background_2", "rgb_foreground", "rgb_foreground_2", "depth_background_2"):
+        assert out[key].shape[0] == 64, key
+    assert "rgb_background_3" not in out
+
+
+def test_background_k_gets_no_gradient_from_object_k_pixels(one_torch_thread):
+    """Eq 6.1 per object: background k's loss ignores the rays inside object k's mask, and only moves background k."""
+    model = _model(2)
+    model.train()
+    out = model(_bundle())
+    for key in ("rgb_background", "rgb_background_2"):
+        out[key].retain_grad()
+    g = torch.Generator().manual_seed(2)
+    masks = (torch.rand(64, 2, generator=g) > 0.6).float()
+    batch = {"image": torch.rand(64, 3, generator=g), "fg_mask": masks}
+    metrics = model.get_metrics_dict(out, batch)
+    losses = model.get_loss_dict(out, batch, metrics)
+    assert {"rgb_background", "rgb_background_2", "interlevel_background_2"} <= set(losses)
+    with pytest.raises(ValueError, match="fg_mask has 1 channel"):
+        model.get_loss_dict(out, {**batch, "fg_mask": masks[:, :1]}, metrics)
+    losses["rgb_background_2"].backward(retain_graph=True)
+    grad2 = out["rgb_background_2"].grad.abs().sum(-1)
+    assert float(grad2[masks[:, 1] > 0].abs().max()) == 0.0
+    assert bool((grad2[masks[:, 1] == 0] > 0).all())
+    assert out["rgb_background"].grad is None  # object 2's loss does not reach object 1's background
+    assert all(p.grad is None or float(p.grad.abs().max()) == 0.0 for p in model.bg_field.parameters())
+    losses["rgb_background"].backward()
+    grad1 = out["rgb_background"].grad.abs().sum(-1)
+    assert float(grad1[masks[:, 0] > 0].max()) == 0.0 and bool((grad1[masks[:, 0] == 0] > 0).all())
+
+
+# ---- trained two-object scene -------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained2(scene2, tmp_path_factory, one_torch_thread, tiny_config):
+    """disentangled-nerf-small on the two-object scene, 150 steps (through nerfstudio's Trainer)."""
+    root = tmp_path_factory.mktemp("dn2")
+    config = tiny_config("disentangled-nerf-small", scene2, root, 150)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    config.save_config()
+    model = trainer.pipeline.model
+    model.eval()
+    return {"trainer": trainer, "model": model, "config": config.get_base_dir() / "config.yml", "root": root}
+
+
+def test_removing_object_k_changes_its_own_pixels(trained2):
+    """Removing object 1 and removing object 2 change different pixels: each removal changes the pixels inside its
+    own object's mask more than those inside the other object's."""
+    from prob3d_plugins.manipulation.tasks import recombination_renderer, removal_renderer, render_image
+
+    model = trained2["model"]
+    assert model.num_objects == 2
+    ds = trained2["trainer"].pipeline.datamanager.train_dataset
+    cams = ds.cameras.to(model.device)
+    change = {}
+    with torch.no_grad():
+        for k in (1, 2):
+            model.set_active_object(k)
+            diffs = []
+            for i in range(len(cams)):
+                full = render_image(recombination_renderer(model), model, cams, i)["rgb"]
+                removed = render_image(removal_renderer(model), model, cams, i)["rgb"]
+                diffs.append(((full - removed).abs().mean(-1), ds[i]["fg_mask"]))
+            change[k] = [
+                float(torch.cat([d[m[..., j] > 0.5] for d, m in diffs]).mean()) for j in range(2)
+            ]  # mean change inside object 1's and object 2's masks
+    model.set_active_object(1)
+    assert change[1][0] > 2 * change[1][1], change
+    assert change[2][1] > 2 * change[2][0], change
+
+
+def test_manipulate_object_option(trained2, tmp_path, capsys):
+    from prob3d_plugins.scripts.manipulate import main
+
+    out = tmp_path / "remove2"
+    argv = ["remove", "--load-config", str(trained2["config"]), "--output-dir", str(out), "--no-progress"]
+    assert main([*argv, "--object", "2", "--evaluate"]) == 0
+    report = json.loads((out / "manipulation.json").read_text())
+    assert report["parameters"]["object"] == 2
+    assert report["evaluation"]["region"] == "the object's mask" and np.isfinite(report["evaluation"]["psnr"])
+    assert len(list((out / "rgb").glob("*.png"))) == 1
+    capsys.readouterr()
+    assert main([*argv, "--object", "3", "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "--object 3: object 3 does not exist" in err and len(err.strip().splitlines()) == 1
