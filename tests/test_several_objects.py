@@ -120,6 +120,11 @@ def test_one_object_reads_exactly_as_before(tmp_path):
     assert mask.shape == (24, 24, 1) and torch.equal(mask[..., 0], torch.from_numpy(truth.astype(np.float32)))
 
 
+def test_an_empty_id_mask_key_reads_the_union_as_one_object(scene2):
+    outputs = _parse(scene2, id_mask_key="")
+    assert "num_objects" not in outputs.metadata and _dataset(outputs)[0]["fg_mask"].shape == (32, 32, 1)
+
+
 def test_inconsistent_object_masks_are_one_line_errors(scene2, tmp_path):
     # a frame without an id mask while the others have one
     scene = _copy(scene2, tmp_path)

@@ -130,7 +130,8 @@ class MaskedSceneDataParserConfig(Prob3dSceneDataParserConfig):
     """Decode every mask at parse time to reject empty or full ones (cheap for small scenes; turn off for huge ones)."""
     id_mask_key: str = "object_mask_path"
     """Per-frame transforms.json key of an id mask (value k = object k, 0 = background): several objects. Used when
-    the frames have it; otherwise one object is read from ``mask_key`` / ``--mask-dir``."""
+    the frames have it and ``--mask-dir`` is not given; otherwise one object is read from ``mask_key`` /
+    ``--mask-dir``. An empty key reads a several-object scene's union masks as one object."""
     id_mask_dir: Optional[Path] = None
     """Folder of id masks named like the images (same stem); overrides ``id_mask_key``."""
     object_mask_dirs: Tuple[Path, ...] = ()
@@ -202,6 +203,8 @@ class MaskedScene(Prob3dScene):
         cfg = self.config
         if cfg.id_mask_dir is not None:
             return self._by_stem(cfg.id_mask_dir, image_filenames, "--id-mask-dir")
+        if cfg.mask_dir is not None or not cfg.id_mask_key:  # one object, as asked
+            return None
         frames = {Path(f["file_path"]).name: f for f in self._meta().get("frames", [])}
         entries = [frames.get(img.name, {}).get(cfg.id_mask_key) for img in image_filenames]
         if all(e is None for e in entries):
