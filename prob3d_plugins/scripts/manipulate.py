@@ -278,12 +278,12 @@ def _ground_truth(task: Task, pipeline):
     dataset = pipeline.datamanager.train_dataset if task.cameras == "train" else pipeline.datamanager.eval_dataset
     metadata = dataset._dataparser_outputs.metadata
     if int(metadata.get("num_objects", 1)) > 1:
-        if kind != "background":
+        if kind == "background":
+            return ObjectRemovalTruth.from_metadata(metadata, task.object)
+        if task.object != 1:
             raise ManipulationError(
-                "--evaluate on a several-object scene scores remove and camouflage (the scene's edit renders move "
-                "object 1 only and are not scored per object)"
+                f"transform --evaluate --object {task.object}: the scene's edited renders move object 1 only"
             )
-        return ObjectRemovalTruth.from_metadata(metadata, task.object)
     return EditTruth.from_metadata(metadata, kind)
 
 
