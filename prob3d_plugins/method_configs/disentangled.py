@@ -2,7 +2,8 @@
 slowly) and ``disentangled-nerf-small`` (k-planes fields, a CPU preset for toy object-removal scenes).
 
 Both read ``prob3d-masked`` data (per-frame foreground masks) through the ``ForegroundMaskDataManager``, so each
-training ray carries its mask value. Importing this module applies :mod:`prob3d_plugins.compat`.
+training ray carries its mask value. On several-object data (id masks or one mask folder per object) the model
+trains one background volume per object (``--pipeline.model.num-objects`` overrides the data's count). Importing this module applies :mod:`prob3d_plugins.compat`.
 """
 
 from __future__ import annotations
