@@ -286,3 +286,34 @@ def test_manipulate_object_option(trained2, tmp_path, capsys):
     assert main([*argv, "--object", "3", "--overwrite"]) == 2
     err = capsys.readouterr().err
     assert "--object 3: object 3 does not exist" in err and len(err.strip().splitlines()) == 1
+
+
+def test_moving_one_object_leaves_the_other_in_place(trained2):
+    """Fig. 6.8: objects are edited separately. Moving object k (its foreground lifted by the occlusion composite)
+    changes the pixels of its old place more than those of the other object."""
+    from prob3d_plugins.geometry.volume_mixing import Similarity
+    from prob3d_plugins.manipulation.tasks import (
+        foreground_bounds,
+        recombination_renderer,
+        render_image,
+        transform_renderer,
+    )
+
+    model = trained2["model"]
+    ds = trained2["trainer"].pipeline.datamanager.train_dataset
+    cams = ds.cameras.to(model.device)
+    change = {}
+    with torch.no_grad():
+        for k in (1, 2):
+            model.set_active_object(k)
+            lift = Similarity.from_params(translation=(0.0, 0.0, 0.25))
+            renderer = transform_renderer(model, lift, bounds=foreground_bounds(model))
+            diffs = []
+            for i in range(len(cams)):
+                full = render_image(recombination_renderer(model), model, cams, i)["rgb"]
+                moved = render_image(renderer, model, cams, i)["rgb"]
+                diffs.append(((full - moved).abs().mean(-1), ds[i]["fg_mask"]))
+            change[k] = [float(torch.cat([d[m[..., j] > 0.5] for d, m in diffs]).mean()) for j in range(2)]
+    model.set_active_object(1)
+    assert change[1][0] > 1.5 * change[1][1], change
+    assert change[2][1] > 1.5 * change[2][0], change
