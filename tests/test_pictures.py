@@ -67,6 +67,26 @@ def test_two_video_scene_encoder_writes_h264(tmp_path):
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p" and info["frames"] == 4
 
 
+def test_identical_frames_encode_to_identical_videos(tmp_path):
+    """The real-capture path reads the decoded pixels, so poses repeat only if the encoder does: 36 hand-held frames
+    of the two-video scene (96 px) encoded three times decode to the same pixels (x264's macroblock-tree rate
+    control, on by default, gave a different result on most encodes)."""
+    import av
+
+    from prob3d_plugins.scenes import two_videos
+
+    effects = two_videos.CaptureEffects(blur_samples=3)
+    objects, videos, _ = two_videos.two_videos_scene("bunny", 96, 36, 4, 50.0, 0, 30.0, effects)
+    frames = [two_videos.render_video_frame(objects, f) for f in videos[0]]
+    decoded = []
+    for k in range(3):
+        path = write_h264(tmp_path / f"v{k}.mp4", frames, 30.0)
+        with av.open(str(path)) as container:
+            decoded.append(np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)]))
+    assert decoded[0].shape == (36, 96, 96, 3)
+    assert all(np.array_equal(decoded[0], d) for d in decoded[1:])
+
+
 def test_manipulate_video_is_h264(tmp_path, one_torch_thread):
     """``prob3d-manipulate ... --video`` writes a browser-playable rgb.mp4 (it was OpenCV's mp4v before)."""
     from nerfstudio.configs.method_configs import all_methods

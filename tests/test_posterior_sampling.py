@@ -244,7 +244,18 @@ def test_device_option_and_baseline_names(capsys):
 
         with pytest.raises(DeviceError, match="CUDA is not available"):
             resolve_device("cuda")
-        args = ["--load-config", "missing.yml", "--prior", "p", "--scene", "1", "--observe", "views:k=1", "--device", "cuda"]
+        args = [
+            "--load-config",
+            "missing.yml",
+            "--prior",
+            "p",
+            "--scene",
+            "1",
+            "--observe",
+            "views:k=1",
+            "--device",
+            "cuda",
+        ]
         assert posterior(args) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("prob3d-posterior: error:") and "CUDA is not available" in err and "\n" not in err
