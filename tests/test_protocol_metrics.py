@@ -245,3 +245,25 @@ def test_downscale_factor_evaluates_at_half_resolution(demo_protocol):
     assert float(gt["depth"][i, j, 0]) == pytest.approx(float(expected), rel=1e-5)
     with pytest.raises(Exception, match="downscale factor"):
         ProtocolEvaluator(dataset, "cpu", use_lpips=False, downscale_factor=0)
+
+
+def test_ns_eval_gets_null_for_undefined_metrics_and_the_trainer_keeps_floats(monkeypatch, capsys):
+    """``ns-eval`` (no step) dumps the pipeline's dict with ``json.dumps``: undefined metrics must be None, and one line
+    says why; the Trainer (with a step) logs floats, so it keeps NaN."""
+    import json
+    import math
+
+    from prob3d_plugins.pipelines import protocol_pipeline
+
+    undefined = {"psnr": float("nan"), "psnr_std": float("nan"), "coverage": 0.0}
+    monkeypatch.setattr(protocol_pipeline, "uses_two_video_protocol", lambda pipeline: True)
+    monkeypatch.setattr(protocol_pipeline, "evaluate_pipeline", lambda pipeline, **kw: dict(undefined))
+    pipeline = protocol_pipeline.ProtocolPipeline.__new__(protocol_pipeline.ProtocolPipeline)
+    pipeline.config = protocol_pipeline.ProtocolPipelineConfig()
+    for_ns_eval = pipeline.get_average_eval_image_metrics(get_std=True)
+    assert for_ns_eval == {"psnr": None, "psnr_std": None, "coverage": 0.0}
+    json.dumps({"results": for_ns_eval}, allow_nan=False)  # valid JSON
+    printed = capsys.readouterr().out
+    assert "null: psnr undefined because no evaluation pixel was covered" in " ".join(printed.split())
+    for_trainer = pipeline.get_average_eval_image_metrics(step=10)
+    assert math.isnan(for_trainer["psnr"]) and for_trainer["coverage"] == 0.0

@@ -370,6 +370,28 @@ def evaluate_pipeline(
     return result
 
 
+def undefined_note(results: dict) -> Optional[str]:
+    """One line naming the metrics of ``results`` that are undefined (NaN: no evaluation pixel was covered), or None."""
+    undefined = sorted(
+        k for k, v in results.items() if isinstance(v, float) and math.isnan(v) and not k.endswith("_std")
+    )
+    if not undefined:
+        return None
+    return (
+        f"null: {', '.join(undefined)} undefined because no evaluation pixel was covered (on every image, no "
+        "visible pixel had a model depth below the threshold)"
+    )
+
+
+def ns_eval_results(results: dict) -> dict:
+    """``results`` as ``ns-eval`` should write them: NaN (not valid JSON) becomes None (``null``), and one console line
+    says which metrics are undefined and why (``ns-eval`` itself calls ``json.dumps`` with NaN allowed)."""
+    note = undefined_note(results)
+    if note is not None:
+        CONSOLE.print(f"two-video protocol: {note}")
+    return protocol_metrics.json_safe(results)
+
+
 def write_eval_json(
     path: Path, experiment_name: str, method_name: str, checkpoint: Optional[Path], results: dict, extra: dict
 ) -> None:
@@ -379,14 +401,9 @@ def write_eval_json(
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     extra = dict(extra)
-    undefined = sorted(
-        k for k, v in results.items() if isinstance(v, float) and math.isnan(v) and not k.endswith("_std")
-    )
-    if undefined:
-        extra["note"] = (
-            f"null: {', '.join(undefined)} undefined because no evaluation pixel was covered (on every image, no "
-            "visible pixel had a model depth below the threshold)"
-        )
+    note = undefined_note(results)
+    if note is not None:
+        extra["note"] = note
     payload = protocol_metrics.json_safe(
         {
             "experiment_name": experiment_name,

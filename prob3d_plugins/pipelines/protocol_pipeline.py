@@ -14,7 +14,7 @@ from typing import Optional, Type
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils import profiler
 
-from prob3d_plugins.evaluation.protocol import evaluate_pipeline
+from prob3d_plugins.evaluation.protocol import evaluate_pipeline, ns_eval_results
 
 
 def uses_two_video_protocol(pipeline: VanillaPipeline) -> bool:
@@ -48,5 +48,7 @@ class ProtocolPipeline(VanillaPipeline):
         ``output_path``), else nerfstudio's."""
         if uses_two_video_protocol(self):
             save_arrays = getattr(self.config, "eval_save_arrays", True)
-            return evaluate_pipeline(self, output_path=output_path, get_std=get_std, save_arrays=save_arrays)
+            results = evaluate_pipeline(self, output_path=output_path, get_std=get_std, save_arrays=save_arrays)
+            # the Trainer passes its step and logs floats (NaN included); ns-eval passes no step and writes JSON
+            return results if step is not None else ns_eval_results(results)
         return super().get_average_eval_image_metrics(step, output_path, get_std)
