@@ -44,6 +44,7 @@ import numpy as np
 import tyro
 
 from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
+from prob3d_plugins.files import save_png
 
 
 @dataclass
@@ -171,7 +172,6 @@ def _frames(scene: Path) -> dict:
 
 def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     """A copy of ``scene`` whose *training* images are inpainted in 2D (evaluation images untouched)."""
-    from PIL import Image
 
     from prob3d_plugins.evaluation.removal import inpaint_frames
 
@@ -185,7 +185,7 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     images = [_read_rgb(scene / f["file_path"]) for f in train]
     masks = [_read_mask(scene / f["foreground_mask_path"]) for f in train]
     for f, img in zip(train, inpaint_frames(images, masks, method), strict=True):
-        Image.fromarray((img * 255 + 0.5).astype(np.uint8)).save(tmp / f["file_path"])
+        save_png(tmp / f["file_path"], (img * 255 + 0.5).astype(np.uint8))  # this rounding, as before
     (tmp / "prob3d_scene.json").unlink(missing_ok=True)
     tmp.rename(out)
     return out
@@ -194,7 +194,6 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
 def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: int = 0) -> Path:
     """A copy of ``scene`` whose *training* masks are corrupted by :func:`noisy_mask` (``dilate``, ``erode`` or
     ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched."""
-    from PIL import Image
 
     from prob3d_plugins.evaluation.removal import noisy_mask
 
@@ -211,7 +210,7 @@ def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: 
         if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
             ys, xs = np.nonzero(_read_mask(scene / f["foreground_mask_path"]))
             m[ys[len(ys) // 2], xs[len(xs) // 2]] = True
-        Image.fromarray(m.astype(np.uint8) * 255).save(tmp / f["foreground_mask_path"])
+        save_png(tmp / f["foreground_mask_path"], m.astype(np.uint8) * 255)
     (tmp / "prob3d_scene.json").unlink(missing_ok=True)
     tmp.rename(out)
     return out

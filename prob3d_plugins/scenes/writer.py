@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-from PIL import Image
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from prob3d_plugins.files import save_png
@@ -254,8 +253,7 @@ def _write_objects(
     for k, name in enumerate(spec.object_names, start=1):
         ids[result.object_id == names[name]] = k
     rel = f"object_masks/{frame.name}.png"
-    (root / rel).parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(ids).save(root / rel)
+    save_png(root / rel, ids)  # uint8 ids are written as they are
     entry["object_mask_path"] = rel
     entry["object_background_file_paths"] = []
     for k, name in enumerate(spec.object_names, start=1):

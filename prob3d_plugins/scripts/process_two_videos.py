@@ -45,10 +45,10 @@ from typing import Literal, Optional, Sequence
 import cv2
 import numpy as np
 import tyro
-from PIL import Image
 
 from prob3d_plugins.dataparsers.nerfbusters_data import video_index
 from prob3d_plugins.errors import TwoVideoDataError
+from prob3d_plugins.files import save_png
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 MANIFEST = "prob3d_two_videos.json"
@@ -195,7 +195,7 @@ def extract_frames(
     for k in sorted(best):
         _, index, frame = best[k]
         name = f"{prefix}{len(picks) + 1:05d}.png"
-        Image.fromarray(_resize(frame, max_side)).save(out_dir / name)
+        save_png(out_dir / name, _resize(frame, max_side))
         picks.append({"file": name, "video_frame": index})
     return picks
 
