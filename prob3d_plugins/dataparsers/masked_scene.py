@@ -148,20 +148,10 @@ class MaskedScene(Prob3dScene):
 
     def _mask_paths(self, image_filenames: List[Path]) -> List[Path]:
         cfg = self.config
-        root = cfg.data if cfg.data.is_dir() else cfg.data.parent
         if cfg.mask_dir is not None:
-            folder = cfg.mask_dir if cfg.mask_dir.is_absolute() else root / cfg.mask_dir
-            if not folder.is_dir():
-                raise MaskError(f"--mask-dir {folder} is not a folder")
-            paths = []
-            for img in image_filenames:
-                found = [folder / f"{img.stem}{s}" for s in MASK_SUFFIXES if (folder / f"{img.stem}{s}").exists()]
-                if not found:
-                    raise MaskError(f"frame {img.name}: no mask {img.stem}{{{','.join(MASK_SUFFIXES)}}} in {folder}")
-                paths.append(found[0])
-            return paths
-        meta_path = cfg.data if cfg.data.suffix == ".json" else root / "transforms.json"
-        frames = {Path(f["file_path"]).name: f for f in json.loads(meta_path.read_text())["frames"]}
+            return self._by_stem(cfg.mask_dir, image_filenames, "--mask-dir")
+        root = self._root()
+        frames = {Path(f["file_path"]).name: f for f in self._meta().get("frames", [])}
         paths = []
         missing = [img.name for img in image_filenames if frames.get(img.name, {}).get(cfg.mask_key) is None]
         if missing:

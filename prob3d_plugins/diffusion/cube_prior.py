@@ -25,9 +25,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional, Type, Union
@@ -39,7 +36,13 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
 from prob3d_plugins.diffusion.unet3d import UNet3DConfig, unet_preset
-from prob3d_plugins.files import CheckpointError, atomic_save  # noqa: F401 (atomic_save: re-exported for the trainer)
+from prob3d_plugins.files import (  # noqa: F401 (atomic_save: re-exported for the trainer)
+    CheckpointError,
+    atomic_save,
+    load_pretrained_unet,
+    read_pretrained_doc,
+    save_pretrained_folder,
+)
 
 FORMAT = "prob3d-cube-prior"
 """Value of the ``format`` key of every weights file."""
@@ -229,28 +232,13 @@ class CubePrior(nn.Module):
         """Write ``unet/``, ``scheduler/`` and ``prob3d_cube_prior.json`` into ``directory`` (see the module
         docstring); written to a temporary folder next to it and moved into place when complete. An existing
         ``directory`` is replaced only when it is a cube-prior folder."""
-        directory = Path(directory)
-        if directory.exists() and not (directory / PRETRAINED_FILE).is_file():
-            raise CheckpointError(f"{directory} exists and is not a cube-prior folder; not overwriting it")
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-        try:
-            self.unet.save_pretrained(tmp / "unet", safe_serialization=True)
-            self.scheduler.save_pretrained(tmp / "scheduler")
-            doc = {
-                "format": FORMAT,
-                "version": PRETRAINED_VERSION,
-                "config": config_to_dict(self.config),
-                "meta": dict(meta or {}),
-            }
-            (tmp / PRETRAINED_FILE).write_text(json.dumps(doc, indent=2) + "\n")
-            if directory.exists():
-                shutil.rmtree(directory)
-            tmp.rename(directory)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
-        return directory
+        doc = {
+            "format": FORMAT,
+            "version": PRETRAINED_VERSION,
+            "config": config_to_dict(self.config),
+            "meta": dict(meta or {}),
+        }
+        return save_pretrained_folder(directory, "cube-prior", self.unet, self.scheduler, PRETRAINED_FILE, doc)
 
     @classmethod
     def from_pretrained(
@@ -260,23 +248,9 @@ class CubePrior(nn.Module):
         ``UNet3D.from_pretrained``, safetensors; nothing is unpickled)."""
         from prob3d_plugins.diffusion.unet3d import UNet3D
 
-        directory = Path(directory)
-        try:
-            doc = json.loads((directory / PRETRAINED_FILE).read_text())
-        except (OSError, ValueError) as err:
-            raise CheckpointError(f"cannot read cube-prior folder {directory}: {err}") from None
-        if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("version") != PRETRAINED_VERSION:
-            raise CheckpointError(f"{directory / PRETRAINED_FILE} is not a {FORMAT} v{PRETRAINED_VERSION} file")
+        doc = read_pretrained_doc(directory, "cube-prior", PRETRAINED_FILE, FORMAT, PRETRAINED_VERSION)
         prior = cls(config_from_dict(doc.get("config", {})))
-        try:
-            unet = UNet3D.from_pretrained(directory, subfolder="unet", low_cpu_mem_usage=False)
-        except (OSError, ValueError, RuntimeError, TypeError) as err:
-            first = (str(err).strip().splitlines() or [""])[0][:200]
-            raise CheckpointError(f"cannot read the U-Net of {directory}: {first}") from None
-        try:
-            prior.unet.load_state_dict(unet.state_dict())
-        except RuntimeError as err:
-            raise CheckpointError(f"{directory}: U-Net does not match its config: {str(err).splitlines()[0]}") from None
+        load_pretrained_unet(Path(directory), UNet3D, prior.unet)
         return prior.to(map_location), dict(doc.get("meta", {}))
 
     @classmethod

@@ -25,9 +25,6 @@ shape.
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Optional, Tuple, Union
@@ -37,7 +34,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
 from torch import Tensor, nn
 
-from prob3d_plugins.files import CheckpointError
+from prob3d_plugins.files import CheckpointError, load_pretrained_unet, read_pretrained_doc, save_pretrained_folder
 
 FORMAT = "prob3d-latent-prior"
 """Value of the ``format`` key of every weights file."""
@@ -247,28 +244,13 @@ class LatentPrior(nn.Module):
     def save_pretrained(self, directory: Union[str, Path], meta: Optional[dict] = None) -> Path:
         """Write ``unet/``, ``scheduler/`` and ``prob3d_latent_prior.json`` into ``directory`` (see the module
         docstring); written to a temporary folder next to it and moved into place when complete."""
-        directory = Path(directory)
-        if directory.exists() and not (directory / PRETRAINED_FILE).is_file():
-            raise CheckpointError(f"{directory} exists and is not a latent-prior folder; not overwriting it")
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-        try:
-            self.unet.save_pretrained(tmp / "unet", safe_serialization=True)
-            self.scheduler.save_pretrained(tmp / "scheduler")
-            doc = {
-                "format": FORMAT,
-                "version": PRETRAINED_VERSION,
-                "config": config_to_dict(self.config),
-                "meta": dict(meta or {}),
-            }
-            (tmp / PRETRAINED_FILE).write_text(json.dumps(doc, indent=2))
-            if directory.exists():
-                shutil.rmtree(directory)
-            tmp.rename(directory)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
-        return directory
+        doc = {
+            "format": FORMAT,
+            "version": PRETRAINED_VERSION,
+            "config": config_to_dict(self.config),
+            "meta": dict(meta or {}),
+        }
+        return save_pretrained_folder(directory, "latent-prior", self.unet, self.scheduler, PRETRAINED_FILE, doc)
 
     @classmethod
     def from_pretrained(
@@ -276,22 +258,9 @@ class LatentPrior(nn.Module):
     ) -> tuple[LatentPrior, dict]:
         """A prior and its meta data from a :meth:`save_pretrained` folder (the U-Net through
         ``UNet2DModel.from_pretrained``, safetensors; nothing is unpickled)."""
-        directory = Path(directory)
-        try:
-            doc = json.loads((directory / PRETRAINED_FILE).read_text())
-        except (OSError, ValueError) as err:
-            raise CheckpointError(f"cannot read prior folder {directory}: {err}") from None
-        if doc.get("format") != FORMAT or doc.get("version") != PRETRAINED_VERSION:
-            raise CheckpointError(f"{directory / PRETRAINED_FILE} is not a {FORMAT} v{PRETRAINED_VERSION} file")
-        prior = cls(config_from_dict(doc["config"]))
-        try:
-            unet = UNet2DModel.from_pretrained(directory, subfolder="unet", low_cpu_mem_usage=False)
-        except (OSError, ValueError, RuntimeError) as err:
-            raise CheckpointError(f"cannot read the U-Net of {directory}: {str(err).splitlines()[0][:200]}") from None
-        try:
-            prior.unet.load_state_dict(unet.state_dict())
-        except RuntimeError as err:
-            raise CheckpointError(f"{directory}: U-Net does not match its config: {str(err).splitlines()[0]}") from None
+        doc = read_pretrained_doc(directory, "latent-prior", PRETRAINED_FILE, FORMAT, PRETRAINED_VERSION)
+        prior = cls(config_from_dict(doc.get("config", {})))
+        load_pretrained_unet(Path(directory), UNet2DModel, prior.unet)
         return prior.to(map_location), dict(doc.get("meta", {}))
 
     @classmethod
