@@ -750,6 +750,77 @@ def plot_suite(results: dict[str, dict[str, dict]], runs: Sequence[str], path: P
     tmp.replace(path)
 
 
+def cmd_suite_merge(args: argparse.Namespace) -> dict[str, Any]:
+    """Merge suite result JSONs (runs of one budget split over several processes, and several budgets) into one table
+    per budget and one PNG of mean test PSNR against training time over every budget (no training)."""
+    by_budget: dict[str, dict[str, dict[str, dict]]] = {}
+    runs: list[str] = []
+    for name in args.inputs:
+        path = Path(name)
+        if not path.is_file():
+            raise SystemExit(f"{path}: no such file")
+        payload = json.loads(path.read_text())
+        budget = f"{float(payload['settings']['budget_s']):g}"
+        for scene, by_run in payload["results"].items():
+            by_budget.setdefault(budget, {}).setdefault(scene, {}).update(by_run)
+            runs.extend(r for r in by_run if r not in runs)
+    out = Path(args.output_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tables = []
+    for budget, results in sorted(by_budget.items(), key=lambda kv: float(kv[0])):
+        tables.append(f"## Budget {budget} s ({len(results)} scenes)\n\n{suite_table(results, runs)}")
+    merged_results = {
+        f"{scene} @ {budget} s": by_run for budget, results in by_budget.items() for scene, by_run in results.items()
+    }
+    png = out.with_suffix(".png")
+    plot_budgets(by_budget, runs, png, args.title)
+    tables.append(f"Mean test PSNR against training wall time, every budget: `{png}`")
+    out.with_suffix(".md").write_text("\n\n".join(tables) + "\n")
+    out.with_suffix(".json").write_text(
+        json.dumps({"inputs": list(args.inputs), "by_budget": by_budget, "png": str(png)}, indent=2)
+    )
+    print(f"wrote {out.with_suffix('.md')}, {png}", flush=True)
+    return merged_results
+
+
+def plot_budgets(by_budget: dict[str, dict[str, dict[str, dict]]], runs: Sequence[str], path: Path, title: str) -> None:
+    """Mean test PSNR over the scenes that every method completed, against training wall time: each budget's
+    curve points (thin, one segment per budget) and its final point (thick line through the budgets)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colors = dict(zip(runs, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    for run in runs:
+        finals = []
+        for _budget, results in sorted(by_budget.items(), key=lambda kv: float(kv[0])):
+            complete = [s for s, by_run in results.items() if all(r in by_run for r in runs)]
+            curves = [results[s][run].get("curve") or [] for s in complete]
+            if curves and all(curves) and len({len(c) for c in curves}) == 1:
+                t = np.mean([[p["train_s"] for p in c] for c in curves], axis=0)
+                v = np.mean([[p["psnr"] for p in c] for c in curves], axis=0)
+                ax.plot(t, v, ":", color=colors[run], lw=1)
+            if complete:
+                t_end = float(np.mean([results[s][run]["train_s"] for s in complete]))
+                finals.append((t_end, float(np.mean([results[s][run]["psnr"] for s in complete])), len(complete)))
+        if finals:
+            label = f"{run} (mean of {'/'.join(str(n) for *_, n in finals)} scenes)"
+            ax.plot([f[0] for f in finals], [f[1] for f in finals], "o-", color=colors[run], lw=2.5, label=label)
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel("mean test PSNR (dB)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
 TRAINING_FIGURES = ("peers", "ablation", "dynamic")
 """Equal-time training benchmarks that :func:`emit` draws with :func:`training_figure`."""
 
@@ -896,6 +967,11 @@ def parser() -> argparse.ArgumentParser:
         for k in kinds:
             k(sp)
         sp.set_defaults(func=func)
+    merge = sub.add_parser("suite-merge", help=(cmd_suite_merge.__doc__ or "").splitlines()[0])
+    merge.add_argument("--inputs", nargs="+", required=True, help="suite result JSONs (suite-b*.json or *partial.json)")
+    merge.add_argument("--output-path", required=True, help="merged table path (.md; the .json and .png beside it)")
+    merge.add_argument("--title", default="K-Planes held-out suite: mean test PSNR against training time")
+    merge.set_defaults(func=cmd_suite_merge)
     fig = sub.add_parser("figure", help=(cmd_figure.__doc__ or "").splitlines()[0])
     fig.add_argument("--table", default="benchmarks/results/kplanes_cpu_2026-12-12.md", help="results Markdown")
     fig.add_argument("--output-path", default=None, help="the PNG (default: the table's path with .png)")

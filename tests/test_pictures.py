@@ -329,3 +329,36 @@ def test_uncertainty_summary_figure_from_a_fake_results_dict(tmp_path, monkeypat
     ause, spearman = drawn["fig"].axes[:2]
     assert ause.get_legend_handles_labels()[1] == ["ours", "ensemble"]  # ensembleN of any size is one bar kind
     assert _bar_heights(ause) == [0.05, 0.1, 0.09, 0.11] and _bar_heights(spearman) == [0.4, 0.2, 0.1, -0.1]
+
+
+def test_kplanes_suite_merge_joins_processes_and_budgets(tmp_path):
+    bench = _benchmark("kplanes_benchmark")
+
+    def result(psnr: float, train_s: float) -> dict:
+        curve = [{"train_s": train_s / 2, "psnr": psnr - 1}, {"train_s": train_s, "psnr": psnr}]
+        return {"psnr": psnr, "ssim": 0.5, "iterations": 10, "train_s": train_s, "curve": curve}
+
+    def payload(budget: float, scenes: dict) -> dict:
+        return {"settings": {"budget_s": str(budget)}, "results": scenes}
+
+    files = []
+    for i, (budget, scenes) in enumerate(
+        [
+            (100.0, {"s1": {"a": result(20, 100), "b": result(18, 100)}}),
+            (100.0, {"s2": {"a": result(10, 100), "b": result(14, 100)}}),
+            (450.0, {"s1": {"a": result(25, 450), "b": result(20, 450)}, "s2": {"a": result(12, 450)}}),
+        ]
+    ):
+        files.append(tmp_path / f"in{i}.json")
+        files[-1].write_text(json.dumps(payload(budget, scenes)))
+    out = tmp_path / "merged" / "suite.md"
+    bench.main(["suite-merge", "--inputs", *map(str, files), "--output-path", str(out)])
+    text = out.read_text()
+    budget100, budget450 = text.split("## Budget 450 s")
+    assert "| **mean of 2** | 15.00 / 0.500 | 16.00 / 0.500 |" in budget100
+    assert "| scenes won (PSNR) | 1 | 1 |" in budget100
+    # s2 lacks method b at 450 s, so the mean covers s1 only
+    assert "| **mean of 1** | 25.00 / 0.500 | 20.00 / 0.500 |" in budget450
+    assert Image.open(out.with_suffix(".png")).size[0] > 100
+    merged = json.loads(out.with_suffix(".json").read_text())
+    assert sorted(merged["by_budget"]) == ["100", "450"]
