@@ -720,6 +720,22 @@ def suite_table(results: dict[str, dict[str, dict]], runs: Sequence[str]) -> str
     return markdown(headers, rows)
 
 
+def _save_psnr_time_axes(fig: Any, ax: Any, path: Path, ylabel: str, title: str) -> None:
+    """Label a PSNR-against-training-time axes and write the figure to ``path`` atomically."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
 def plot_suite(results: dict[str, dict[str, dict]], runs: Sequence[str], path: Path, title: str) -> None:
     """PSNR against training wall time: one thin curve per method and scene, a thick one for the mean over scenes."""
     import matplotlib
@@ -738,16 +754,7 @@ def plot_suite(results: dict[str, dict[str, dict]], runs: Sequence[str], path: P
             t = np.mean([[p["train_s"] for p in c] for c in curves], axis=0)
             v = np.mean([[p["psnr"] for p in c] for c in curves], axis=0)
             ax.plot(t, v, "o-", color=colors[run], lw=2.5, label=f"{run} (mean of {len(curves)})")
-    ax.set_xlabel("training wall time (s)")
-    ax.set_ylabel("test PSNR (dB)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_psnr_time_axes(fig, ax, path, "test PSNR (dB)", title)
 
 
 def cmd_suite_merge(args: argparse.Namespace) -> dict[str, Any]:
@@ -809,16 +816,7 @@ def plot_budgets(by_budget: dict[str, dict[str, dict[str, dict]]], runs: Sequenc
         if finals:
             label = f"{run} (mean of {'/'.join(str(n) for *_, n in finals)} scenes)"
             ax.plot([f[0] for f in finals], [f[1] for f in finals], "o-", color=colors[run], lw=2.5, label=label)
-    ax.set_xlabel("training wall time (s)")
-    ax.set_ylabel("mean test PSNR (dB)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_psnr_time_axes(fig, ax, path, "mean test PSNR (dB)", title)
 
 
 TRAINING_FIGURES = ("peers", "ablation", "dynamic")
