@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -214,17 +215,28 @@ def build_config(run: str, data: Path, rays: int, device: str, out: Path, layout
 
 # --- one training run (child process) -------------------------------------------------------------------------------
 class BudgetCallback:
-    """Times training, samples the process RSS and stops the trainer after ``budget_s`` seconds.
+    """Times training, samples the process RSS and stops the trainer after ``budget_s`` seconds, or after exactly
+    ``max_iterations`` iterations when that is given (equal work instead of equal time: immune to machine load).
 
     The first iteration (lazy initialisation, first-batch data loading) is done by every method but is not charged
     to the budget: the clock starts when it ends. Its duration is reported separately.
     """
 
-    def __init__(self, trainer: Any, budget_s: float, curve_points: int = 1, tie_schedules: bool = True) -> None:
+    def __init__(
+        self,
+        trainer: Any,
+        budget_s: float,
+        curve_points: int = 1,
+        tie_schedules: bool = True,
+        max_iterations: int = 0,
+    ) -> None:
         import psutil
 
         self.trainer = trainer
-        self.budget_s = budget_s
+        self.max_iterations = int(max_iterations)
+        self.budget_s = math.inf if self.max_iterations else budget_s
+        if self.max_iterations:
+            curve_points = 1  # curve points are placed in time
         self.tie_schedules = tie_schedules
         self.curve_at = [budget_s * (i + 1) / curve_points for i in range(curve_points - 1)]
         self.curve: list[dict[str, float]] = []
@@ -254,6 +266,9 @@ class BudgetCallback:
         self.elapsed = now - self.t0
         if self.tie_schedules and self.timed_iterations % 25 == 0:
             self.retime_schedules()
+        if self.max_iterations and self.iterations >= self.max_iterations:
+            self.trainer.stop_training = True
+            return
         if self.curve_at and self.elapsed >= self.curve_at[0]:
             self.curve_at.pop(0)
             self.curve.append(self.evaluate())
@@ -267,8 +282,11 @@ class BudgetCallback:
         Registered presets decay over their iteration count; under a time budget that count is unknown, so the
         estimate ``iterations + speed x remaining seconds`` is refreshed every 25 iterations, for every method alike.
         """
-        rate = self.timed_iterations / max(self.elapsed, 1e-9)
-        total = int(self.iterations + rate * max(self.budget_s - self.elapsed, 0.0)) + 1
+        if self.max_iterations:
+            total = self.max_iterations
+        else:
+            rate = self.timed_iterations / max(self.elapsed, 1e-9)
+            total = int(self.iterations + rate * max(self.budget_s - self.elapsed, 0.0)) + 1
         for group in self.trainer.optimizers.config.values():
             sched = group.get("scheduler")
             if sched is not None and hasattr(sched, "max_steps"):
@@ -359,7 +377,13 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup(test_mode="test")  # eval dataset = the test split (transforms_test.json)
     config.save_config()
-    budget = BudgetCallback(trainer, args.budget_s, getattr(args, "curve_points", 1), not args.fixed_schedules)
+    budget = BudgetCallback(
+        trainer,
+        args.budget_s,
+        getattr(args, "curve_points", 1),
+        not args.fixed_schedules,
+        getattr(args, "iterations", 0),
+    )
     trainer.callbacks.append(
         TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], budget.before, update_every_num_iters=1)
     )
@@ -440,7 +464,11 @@ def launch(run: str, scene: Path, args: argparse.Namespace, layout: str = "blend
     ]
     if getattr(args, "fixed_schedules", False):
         cmd.append("--fixed-schedules")
-    print(f"[bench] {name}: training {args.budget_s:g} s on {scene.name} ...", flush=True)
+    iterations = int(getattr(args, "iterations", 0) or 0)
+    if iterations:
+        cmd += ["--iterations", str(iterations)]
+    amount = f"{iterations} iterations" if iterations else f"{args.budget_s:g} s"
+    print(f"[bench] {name}: training {amount} on {scene.name} ...", flush=True)
     t0 = time.perf_counter()
     with open(out / "logs" / f"{name}.log", "w") as log:
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, check=False)
@@ -493,7 +521,10 @@ def emit(name: str, args: argparse.Namespace, tables: Sequence[str], payload: di
     """Print the tables and write ``<out>/<name>.md`` and ``<out>/<name>.json``."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    header = f"## {name} (device {args.device}, budget {getattr(args, 'budget_s', '-')} s, rays {args.rays})"
+    amount = (
+        f"{args.iterations} iterations" if getattr(args, "iterations", 0) else f"{getattr(args, 'budget_s', '-')} s"
+    )
+    header = f"## {name} (device {args.device}, budget {amount}, rays {args.rays})"
     text = header + "\n\n" + "\n\n".join(tables) + "\n"
     print(text, flush=True)
     (out / f"{name}.md").write_text(text)
@@ -926,6 +957,13 @@ def parser() -> argparse.ArgumentParser:
     def training(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--budget-s", type=float, default=100.0, help="training wall-clock seconds per method")
         sp.add_argument(
+            "--iterations",
+            type=int,
+            default=0,
+            help="train exactly this many iterations per method instead of the time budget (equal work, for "
+            "ablations of one model on a machine whose load varies; 0 = the time budget)",
+        )
+        sp.add_argument(
             "--fixed-schedules",
             action="store_true",
             help="keep each preset's own learning-rate schedule length instead of ending it with the budget",
@@ -984,6 +1022,7 @@ def parser() -> argparse.ArgumentParser:
     one.add_argument("--layout", default="blender", choices=["blender", "nerfstudio"])
     one.add_argument("--curve-points", type=int, default=1)
     one.add_argument("--fixed-schedules", action="store_true")
+    one.add_argument("--iterations", type=int, default=0)
     one.set_defaults(func=run_one)
     return p
 
