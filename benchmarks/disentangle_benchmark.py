@@ -115,6 +115,8 @@ class Edits:
     """Score the transform variants only (no removal, camouflage)."""
     only_removal: bool = False
     """Score removal only (every run; e.g. runs trained on noisy masks)."""
+    edit_samples: int = 32
+    """Samples added across the moved box per ray (``prob3d-manipulate transform --edit-samples``)."""
     mask_scene: Optional[Path] = None
     """Take the scoring masks from this scene (matched by image name): the clean scene, for runs trained on
     noisy masks, so that every run is scored inside the true object mask."""
@@ -471,14 +473,54 @@ def _legacy_camouflage(model, train_cams, steps: int):
     return legacy_render, losses
 
 
+def _legacy_max_density_renderer(model, transform, composite: str, bounds):
+    """Transform rendered with the edit sampling before this benchmark's fix (for comparison only): every
+    proposal level sees ``max(density(p), density(T^-1 p) / s)``, the moved part gated to ``bounds`` grown by 5 %,
+    with the per-ray sample count unchanged (samples are moved, not added)."""
+    import torch
+
+    from prob3d_plugins.geometry.volume_mixing import foreground_volume, recombine, recombine_weights
+    from prob3d_plugins.geometry.volume_mixing import transform_ray_samples as moved_samples
+    from prob3d_plugins.manipulation import tasks as T
+
+    pad = 0.05 * (bounds[1] - bounds[0]).clamp_min(1e-3)
+    lo, hi = bounds[0] - pad, bounds[1] + pad
+
+    def edited(fn):
+        def density(x, *args, **kwargs):
+            src = transform.inverse_apply(x)
+            moved = fn(src, *args, **kwargs) / transform.scale
+            inside = ((src >= lo.to(src)) & (src <= hi.to(src))).all(dim=-1, keepdim=True)
+            return torch.maximum(fn(x, *args, **kwargs), torch.where(inside, moved, torch.zeros_like(moved)))
+
+        return density
+
+    def render(ray_bundle):
+        fns = [edited(fn) for fn in model.proposal_density_fns(ray_bundle)]
+        sv = T.sample_volumes(model, ray_bundle, fns)
+        full_m, bg_m = model.volumes(moved_samples(sv.ray_samples, transform))
+        fg = foreground_volume(full_m, bg_m)
+        rgb = recombine(sv.background, fg.weights, fg.light, composite)
+        return T._finish(model, rgb, recombine_weights(sv.background.weights, fg.weights, composite), sv.ray_samples)
+
+    return render
+
+
 def run_edits(cfg: Edits) -> str:
     """Score transform variants, camouflage (ours and the old composite) and removal against exact renders."""
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
 
     from prob3d_plugins import compat
-    from prob3d_plugins.evaluation.removal import EditTruth, _load_mask, _load_rgb, scene_edit_in_model_frame
+    from prob3d_plugins.evaluation.removal import (
+        EditTruth,
+        _load_mask,
+        _load_rgb,
+        region_metrics,
+        scene_edit_in_model_frame,
+    )
     from prob3d_plugins.manipulation import tasks as T
+    from prob3d_plugins.manipulation.bounds import mask_hull_bounds, training_masks
 
     compat.apply()
     if not cfg.runs:
@@ -501,17 +543,30 @@ def run_edits(cfg: Edits) -> str:
             out.append((split, ds.cameras.to(pipeline.model.device), list(range(0, len(ds.cameras), stride)), md))
         return out
 
-    def score(model, renderer, kind: str, cams) -> dict:
+    def score(model, renderer, kind: str, cams, transform=None, box=None) -> dict:
+        """Mean scores per split; with ``transform`` and ``box`` also the PSNR outside the scored region and the
+        share of pixels whose rays cross the moved box (the only ones edit sampling may change)."""
         res = {}
         for split, cameras, idx, md in cams:
             truth = EditTruth.from_metadata(md, kind)  # type: ignore[arg-type]
-            scores = []
+            scores, crossed = [], []
             for i in idx:
                 with torch.no_grad():
                     rgb = T.render_image(renderer, model, cameras, i)["rgb"].cpu().numpy()
-                scores.append(truth.score(i, rgb))
-            for key in ("psnr", "ssim", "psnr_image"):
+                one = truth.score(i, rgb)
+                region = np.zeros(rgb.shape[:2], dtype=bool)
+                for m in truth.masks[i]:
+                    region |= _load_mask(m)
+                one["psnr_outside"] = region_metrics(rgb, _load_rgb(truth.images[i]), ~region)["psnr"]
+                scores.append(one)
+                if transform is not None and box is not None:
+                    rays = model.collider(cameras.generate_rays(camera_indices=i).flatten().to(model.device))
+                    t_in, t_out = T.box_intervals(rays, transform, box)
+                    crossed.append(float((t_out > t_in).float().mean()))
+            for key in ("psnr", "ssim", "psnr_image", "psnr_outside"):
                 res[f"{split}_{key}"] = float(np.nanmean([s_[key] for s_ in scores]))
+            if crossed:
+                res[f"{split}_pixels_in_moved_box"] = float(np.mean(crossed))
         return res
 
     def shadow_score(model, cams) -> dict:
@@ -571,21 +626,36 @@ def run_edits(cfg: Edits) -> str:
             dp = copy.copy(dp)
             dp.metadata = {**dp.metadata, **_other_edit(cfg.truth_scene, dp.image_filenames)}
         edit = scene_edit_in_model_frame(dp)
-        bounds = T.foreground_bounds(model)
+        fg_box = T.foreground_bounds(model)
+        hull_box = mask_hull_bounds(
+            dm.train_dataset.cameras, training_masks(dm.train_dataset, 1), model.scene_box.aabb.to(model.device)
+        )
+        boxes = {"foreground-density box": fg_box, "mask-hull box": hull_box}
+        print(json.dumps({"run": name, **{k: None if b is None else b.tolist() for k, b in boxes.items()}}))
         ident = T.transform_renderer(model, T.Similarity.from_params(), "signed")
         rows.append(
             {"run": name, "task": "no edit (full render) vs edited truth", **score(model, ident, "edited", cams)}
         )
         print(json.dumps(rows[-1]), flush=True)
         for composite in ("signed", "occlusion"):
-            for sampling in (False, True):
+            variants = {
+                "edit sampling off": T.transform_renderer(model, edit, composite, None, False),
+                "max-density sampling, foreground-density box (before)": _legacy_max_density_renderer(
+                    model, edit, composite, fg_box
+                ),
+                "max-density sampling, mask-hull box": _legacy_max_density_renderer(model, edit, composite, hull_box),
+                "added samples, mask-hull box (now)": T.transform_renderer(
+                    model, edit, composite, hull_box, True, cfg.edit_samples
+                ),
+            }
+            for label, renderer in variants.items():
                 start = time.perf_counter()
-                renderer = T.transform_renderer(model, edit, composite, bounds, sampling)
+                box = hull_box if "mask-hull" in label else fg_box if "foreground" in label else None
                 rows.append(
                     {
                         "run": name,
-                        "task": f"transform, {composite}, edit sampling {'on' if sampling else 'off'}",
-                        **score(model, renderer, "edited", cams),
+                        "task": f"transform, {composite}, {label}",
+                        **score(model, renderer, "edited", cams, edit, box),
                         "seconds": time.perf_counter() - start,
                     }
                 )
@@ -625,9 +695,12 @@ def run_edits(cfg: Edits) -> str:
         "PSNR region, train",
         "SSIM, train",
         "PSNR image, train",
+        "PSNR outside, train",
         "PSNR region, novel",
         "SSIM, novel",
         "PSNR image, novel",
+        "PSNR outside, novel",
+        "pixels in moved box, train / novel",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -637,7 +710,10 @@ def run_edits(cfg: Edits) -> str:
                 f"{r.get(f'{split}_psnr', float('nan')):.2f}",
                 f"{r.get(f'{split}_ssim', float('nan')):.3f}",
                 f"{r.get(f'{split}_psnr_image', float('nan')):.2f}",
+                f"{r.get(f'{split}_psnr_outside', float('nan')):.2f}",
             ]
+        crossed = [r.get(f"{split}_pixels_in_moved_box") for split in ("train", "eval")]
+        cells.append(" / ".join("-" if c is None else f"{100 * c:.1f} %" for c in crossed))
         lines.append("| " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     (cfg.out / "edits_table.md").write_text(table + "\n")

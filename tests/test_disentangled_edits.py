@@ -118,6 +118,12 @@ def _inside(xs, ys, centre=(0.0, 0.0), r: float = SPHERE_RADIUS) -> torch.Tensor
 AABB = torch.tensor([[-1.0, -1.0, -2.5], [1.0, 1.0, 2.5]])
 
 
+def _sphere_box(centre=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    """The sphere's axis-aligned box (the object's bounds that edit sampling needs)."""
+    c = torch.tensor(centre)
+    return torch.stack([c - SPHERE_RADIUS, c + SPHERE_RADIUS])
+
+
 def test_recoloured_light_keeps_the_hidden_background_cancellation():
     scene = AnalyticScene()
     rays, xs, ys = _grid(8, 8)
@@ -195,10 +201,11 @@ def test_moved_red_object_keeps_its_colour_in_front_of_another_wall():
     scene = AnalyticScene(centre=(-0.35, 0.0, 0.0), wall_colour=_wall_colour_split)  # in front of the light half
     move = Similarity.from_params(translation=(0.7, 0.0, 0.0))  # to the front of the dark half
     assert default_composite(move) == "occlusion"
+    box = _sphere_box((-0.35, 0.0, 0.0))
     rays, xs, ys = _grid(12, 24, x0=-0.7, x1=0.7, y0=-0.3, y1=0.3)
     with torch.no_grad():
-        occ = transform_composite(scene, rays, move)
-        signed = transform_composite(scene, rays, move, composite="signed")
+        occ = transform_composite(scene, rays, move, bounds=box)
+        signed = transform_composite(scene, rays, move, composite="signed", bounds=box)
         wall = sample_volumes(scene, rays).background.light.sum(dim=-2)
     new_place, old_place = _inside(xs, ys, (0.35, 0.0), 0.15), _inside(xs, ys, (-0.35, 0.0), 0.15)
     assert occ["composite"] == "occlusion"
@@ -229,7 +236,7 @@ def test_moved_object_is_sampled_as_densely_as_in_place(scale):
     its accumulation inside its new mask matches the in-place one; with the unmoved scene's samples it has holes."""
     scene = AnalyticScene()
     move = Similarity.from_params(translation=(0.6, 0.0, 0.0), scale=scale)
-    bounds = torch.tensor([[-0.2, -0.2, -0.2], [0.2, 0.2, 0.2]])
+    bounds = _sphere_box()
     rays, xs, ys = _grid(16, 32, x0=-0.4, x1=1.0, y0=-0.35, y1=0.35)
     with torch.no_grad():
         in_place = transform_composite(scene, rays, Similarity.from_params())

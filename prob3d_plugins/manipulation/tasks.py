@@ -14,7 +14,7 @@ from __future__ import annotations
 import copy
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Optional, Tuple
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
@@ -75,7 +75,7 @@ def sample_volumes(
     model: DisentangledModel, ray_bundle: RayBundle, density_fns: Optional[list] = None
 ) -> SampledVolumes:
     """Sample once and evaluate both volumes (the rays must have nears/fars: pass them through ``model.collider``).
-    ``density_fns`` replaces the proposal density functions (see :func:`edited_density_fns`).
+    ``density_fns`` replaces the proposal density functions.
 
     ``model`` only needs ``sample(ray_bundle, density_fns)`` and ``volumes(ray_samples)`` (a
     :class:`DisentangledModel`, or an analytic scene in the tests)."""
@@ -125,32 +125,49 @@ def recombination_renderer(model: DisentangledModel, composite: Composite = "sig
     return transform_renderer(model, Similarity.from_params(), composite)
 
 
-def edited_density_fns(
-    density_fns: list, transform: Similarity, bounds: Optional[Tensor] = None, margin: float = 0.05
-) -> list:
-    """Proposal density functions of the edited scene: at x, the max of the proposal density at x (the scene as
-    trained, which holds the background behind the object's old place) and at ``T^-1(x)`` (the moved object),
-    the latter divided by the scale s (a scaled object keeps its optical thickness) and, when ``bounds``
-    (``[2, 3]``, the foreground's box) is given, kept only where ``T^-1(x)`` lies in the box grown by ``margin``
-    of its size, so the rest of the moved scene (floor, walls) does not draw samples."""
-    lo = hi = None
-    if bounds is not None:
-        pad = margin * (bounds[1] - bounds[0]).clamp_min(1e-3)
-        lo, hi = bounds[0] - pad, bounds[1] + pad
+def box_intervals(ray_bundle: RayBundle, transform: Similarity, box: Tensor) -> Tuple[Tensor, Tensor]:
+    """Where each ray crosses the moved box ``T(box)`` (``box`` ``[2, 3]``, axis-aligned in the object's own
+    coordinates, so ``T(box)`` is an oriented box): the distances ``t_in``, ``t_out`` ``[..., 1]`` along the ray,
+    clipped to its nears/fars. A ray misses the box when ``t_out <= t_in``.
 
-    def edited(fn):
-        def density(x: Tensor, *args, **kwargs) -> Tensor:
-            here = fn(x, *args, **kwargs)
-            src = transform.inverse_apply(x)
-            moved = fn(src, *args, **kwargs) / transform.scale
-            if lo is not None:
-                inside = ((src >= lo.to(src)) & (src <= hi.to(src))).all(dim=-1, keepdim=True)
-                moved = torch.where(inside, moved, torch.zeros_like(moved))
-            return torch.maximum(here, moved)
+    The slab test runs on the ray mapped by ``T^-1`` (origin ``T^-1(o)``, direction ``R^T d / s``), which keeps the
+    ray's parameter: ``T^-1(o + t d) = T^-1(o) + t R^T d / s``."""
+    origins = transform.inverse_apply(ray_bundle.origins)
+    directions = (ray_bundle.directions @ transform.rotation.to(origins)) / transform.scale
+    tiny = torch.full_like(directions, 1e-12)
+    safe = torch.where(directions.abs() < 1e-12, torch.where(directions < 0, -tiny, tiny), directions)
+    lo, hi = box[0].to(origins), box[1].to(origins)
+    a, b = (lo - origins) / safe, (hi - origins) / safe
+    t_in = torch.minimum(a, b).max(dim=-1, keepdim=True).values
+    t_out = torch.maximum(a, b).min(dim=-1, keepdim=True).values
+    if ray_bundle.nears is not None:
+        t_in = torch.maximum(t_in, ray_bundle.nears)
+    if ray_bundle.fars is not None:
+        t_out = torch.minimum(t_out, ray_bundle.fars)
+    return t_in, t_out
 
-        return density
 
-    return [edited(fn) for fn in density_fns]
+def edited_ray_samples(
+    model: DisentangledModel, ray_bundle: RayBundle, transform: Similarity, box: Tensor, num_samples: int = 32
+) -> RaySamples:
+    """Samples of the edited scene: the proposal sampler's samples of the scene as trained, *plus* ``num_samples``
+    evenly spaced bins across the part of each ray inside the moved box ``T(box)`` (:func:`box_intervals`), merged
+    into one partition of the ray (all bin edges, sorted). The proposal samples stay where they were (the
+    background, the surfaces behind the object's old place); the added ones give the moved object, which the
+    proposal networks never saw there, as many samples as the box needs. A ray that misses the box gets
+    zero-length bins at its far end (zero weight). Rays need nears/fars (pass them through ``model.collider``)."""
+    if num_samples < 1:
+        raise ValueError(f"edit sampling needs at least one added sample, got {num_samples}")
+    base, _, _ = model.sample(ray_bundle)
+    t_in, t_out = box_intervals(ray_bundle, transform, box)
+    far = base.frustums.ends[..., -1, :]
+    hit = t_out > t_in
+    t_in, t_out = torch.where(hit, t_in, far), torch.where(hit, t_out, far)
+    u = torch.linspace(0.0, 1.0, num_samples + 1, device=t_in.device, dtype=t_in.dtype)
+    added = t_in + (t_out - t_in) * u
+    edges = torch.cat([base.frustums.starts[..., 0], far], dim=-1)
+    merged = torch.sort(torch.cat([edges, added], dim=-1), dim=-1).values[..., None]
+    return ray_bundle.get_ray_samples(bin_starts=merged[..., :-1, :], bin_ends=merged[..., 1:, :])
 
 
 def transform_composite(
@@ -160,26 +177,29 @@ def transform_composite(
     composite: Optional[Composite] = None,
     bounds: Optional[Tensor] = None,
     edit_sampling: bool = True,
+    edit_samples: int = 32,
 ) -> Dict:
     """The moved foreground (both volumes at ``T^-1(p)``, then eq 6.2) recombined with the untouched background by
     eq 6.3 on shared samples. ``composite`` None picks :func:`default_composite` (``occlusion`` unless T is the
-    identity). ``edit_sampling``: the proposal sampler sees the original and the moved foreground
-    (:func:`edited_density_fns`; ``bounds`` gates the moved part); otherwise the samples are those of the unmoved
-    scene. Returns ``rgb`` (no background colour blended), per-sample ``weights``, ``ray_samples`` and the moved
-    ``foreground``."""
+    identity). ``edit_sampling`` with ``bounds`` (``[2, 3]``, the object's box before the move): the samples are
+    :func:`edited_ray_samples` (the proposal samples plus ``edit_samples`` across the moved box); otherwise (or
+    without ``bounds``, or for the identity) the samples of the unmoved scene. Returns ``rgb`` (no background colour
+    blended), per-sample ``weights``, ``ray_samples`` and the moved ``foreground``."""
     composite = default_composite(transform) if composite is None else composite
-    fns = None
-    if edit_sampling and not transform.is_identity():
-        fns = edited_density_fns(model.proposal_density_fns(ray_bundle), transform, bounds)
-    sv = sample_volumes(model, ray_bundle, fns)
-    moved = transform_ray_samples(sv.ray_samples, transform)
+    if edit_sampling and bounds is not None and not transform.is_identity():
+        samples = edited_ray_samples(model, ray_bundle, transform, bounds, edit_samples)
+    else:
+        samples, _, _ = model.sample(ray_bundle)
+    _, background = model.volumes(samples)
+    assert background is not None
+    moved = transform_ray_samples(samples, transform)
     full_m, bg_m = model.volumes(moved)
     assert bg_m is not None
     fg = foreground_volume(full_m, bg_m)
     return {
-        "rgb": recombine(sv.background, fg.weights, fg.light, composite),
-        "weights": recombine_weights(sv.background.weights, fg.weights, composite),
-        "ray_samples": sv.ray_samples,
+        "rgb": recombine(background, fg.weights, fg.light, composite),
+        "weights": recombine_weights(background.weights, fg.weights, composite),
+        "ray_samples": samples,
         "foreground": fg,
         "composite": composite,
     }
@@ -191,15 +211,34 @@ def transform_renderer(
     composite: Optional[Composite] = None,
     bounds: Optional[Tensor] = None,
     edit_sampling: bool = True,
+    edit_samples: int = 32,
 ) -> Renderer:
     """Object transformation (see :func:`transform_composite`; ``composite`` None = ``occlusion`` unless T is the
-    identity). Also returns the moved foreground alone (``*_foreground``)."""
-    check_model(model)
+    identity). Also returns the moved foreground alone (``*_foreground``).
 
-    def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
-        res = transform_composite(model, ray_bundle, transform, composite, bounds, edit_sampling)
+    Edit sampling (with ``bounds``, the object's box) changes only the rays that cross the moved box: every ray is
+    rendered on the unmoved scene's samples, and the rays through ``T(bounds)`` are rendered again on the edited
+    samples, which replace them. Every other pixel is exactly the render without edit sampling."""
+    check_model(model)
+    edited = edit_sampling and bounds is not None and not transform.is_identity()
+
+    def one(ray_bundle: RayBundle, sampling: bool) -> Dict[str, Tensor]:
+        res = transform_composite(model, ray_bundle, transform, composite, bounds, sampling, edit_samples)
         out = _finish(model, res["rgb"], res["weights"], res["ray_samples"])
         out.update(_foreground_outputs(model, res["foreground"], res["ray_samples"]))
+        return out
+
+    def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        out = one(ray_bundle, False)
+        if edited:
+            assert bounds is not None
+            t_in, t_out = box_intervals(ray_bundle, transform, bounds)
+            hit = (t_out > t_in)[..., 0]
+            if bool(hit.any()):
+                again = one(ray_bundle[hit], True)
+                for key, value in again.items():
+                    out[key] = out[key].clone()
+                    out[key][hit] = value
         return out
 
     return render

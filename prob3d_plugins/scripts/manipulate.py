@@ -102,8 +102,10 @@ class Transform(Common):
     new place; ``signed`` (the default for the identity): eq 6.3 as written, exact for the object in place. See
     ``prob3d_plugins/geometry/volume_mixing.py``."""
     edit_sampling: bool = True
-    """Let the proposal sampler see the moved foreground too (max of the proposal densities at p and T^-1(p), inside
-    the moved foreground's box), so a moved object is sampled as densely as in place."""
+    """Add samples where rays cross the moved object's box (its training masks' visual hull, moved by T), so a
+    moved object is sampled as densely as in place; pixels whose rays miss that box are the same as without it."""
+    edit_samples: int = 32
+    """Samples added per ray across the moved box (with --edit-sampling)."""
 
 
 @dataclass
@@ -206,10 +208,11 @@ def _render_cameras(task: Task, pipeline):
     return cams
 
 
-def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True, scene_edit=None):
+def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True, scene_edit=None, object_box=None):
     """The renderer of a task (and, for optimised edits, its EditResult). Library entry point of the CLI.
     ``scene_edit``: the scene's recorded edit in model coordinates (a ``Similarity``), for ``transform
-    --scene-edit``."""
+    --scene-edit``. ``object_box``: ``(box, source)`` of the edited object (``manipulation.bounds.object_bounds``;
+    default: the trained volumes' ``foreground_bounds``)."""
     from prob3d_plugins.geometry.volume_mixing import Similarity
     from prob3d_plugins.manipulation import tasks as T
 
@@ -219,7 +222,11 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
     if isinstance(task, Transform):
         from prob3d_plugins.geometry.volume_mixing import default_composite
 
-        bounds = T.foreground_bounds(model)
+        bounds, bounds_from = (
+            object_box if object_box is not None else (T.foreground_bounds(model), "foreground density")
+        )
+        if task.edit_samples < 1:
+            raise T.ManipulationError(f"--edit-samples must be >= 1, got {task.edit_samples}")
         if task.scene_edit:
             if scene_edit is None:
                 raise T.ManipulationError(
@@ -236,12 +243,14 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
         info = {
             "centre": None if centre is None else list(centre),
             "outside_scene_box": outside,
-            "foreground_bounds": None if bounds is None else bounds.tolist(),
+            "object_bounds": None if bounds is None else bounds.tolist(),
+            "object_bounds_from": bounds_from,
             "composite": composite,
             "edit_sampling": task.edit_sampling,
+            "edit_samples": task.edit_samples,
             "transform_matrix": transform.matrix().tolist(),
         }
-        renderer = T.transform_renderer(model, transform, composite, bounds, task.edit_sampling)
+        renderer = T.transform_renderer(model, transform, composite, bounds, task.edit_sampling, task.edit_samples)
         return renderer, None, info
     if isinstance(task, Camouflage):
         res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
@@ -375,8 +384,15 @@ def run(task: Task) -> dict:
     truth = None
     if task.evaluate:
         truth = _ground_truth(task, pipeline)
+    object_box = None
+    if isinstance(task, Transform):
+        from prob3d_plugins.manipulation.bounds import object_bounds
+
+        object_box = object_bounds(model, pipeline.datamanager.train_dataset, task.object)
     t0 = time.perf_counter()
-    renderer, edit, info = build_renderer(task, model, train_cams, task.seed, task.progress, scene_edit=scene_edit)
+    renderer, edit, info = build_renderer(
+        task, model, train_cams, task.seed, task.progress, scene_edit=scene_edit, object_box=object_box
+    )
     optimise_s = time.perf_counter() - t0
     n = len(cams) if task.max_frames is None else min(len(cams), task.max_frames)
     if n == 0:

@@ -1,0 +1,94 @@
+"""Edit sampling of a moved object (``transform --edit-sampling``) on the analytic sphere-and-wall scene of
+``test_disentangled_edits.py``, rendered through ``transform_renderer`` as the CLI does.
+
+Edit sampling adds samples across the moved object's box and keeps the proposal samples of the scene as trained.
+So pixels whose rays miss the moved box are exactly the render without it, and the wall behind the moved box keeps
+its samples even when the box is loose and holds a slab of the wall (as a box found on a trained scene holds floor).
+The edit sampling before (every proposal level saw ``max(density(p), density(T^-1 p))``, sample count fixed) moved
+the wall's samples to the moved slab, so the wall behind it lost them."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+from nerfstudio.model_components.renderers import DepthRenderer
+from test_disentangled_edits import RED, SPHERE_RADIUS, AnalyticScene, _grid, _inside, _sphere_box
+
+from prob3d_plugins.geometry.volume_mixing import Similarity
+from prob3d_plugins.manipulation.tasks import box_intervals, edited_ray_samples, transform_renderer
+from prob3d_plugins.models.disentangled import DisentangledModel
+
+
+def _as_model(scene: AnalyticScene) -> DisentangledModel:
+    """A DisentangledModel shell that renders the analytic scene (what ``transform_renderer`` reads of a model)."""
+    model = DisentangledModel.__new__(DisentangledModel)
+    torch.nn.Module.__init__(model)
+    model.scene = scene
+    model.bg_field = torch.nn.Identity()  # only checked for presence
+    model.config = SimpleNamespace(eval_background_color="black")
+    model.renderer_depth = DepthRenderer(method="expected")
+    model.sample = scene.sample  # type: ignore[method-assign]
+    model.volumes = scene.volumes  # type: ignore[method-assign]
+    model.proposal_density_fns = scene.proposal_density_fns  # type: ignore[method-assign]
+    return model
+
+
+def test_box_intervals_of_a_moved_box():
+    box = torch.tensor([[-0.1, -0.1, -0.1], [0.1, 0.1, 0.1]])
+    move = Similarity.from_params(translation=(0.5, 0.0, 0.0), rotation_deg=(0.0, 0.0, 45.0), scale=2.0)
+    rays, xs, _ = _grid(1, 5, x0=0.0, x1=1.0, y0=0.0, y1=0.0)  # along +z from z = -2, at x = 0, .25, .5, .75, 1
+    t_in, t_out = box_intervals(rays, move, box)
+    hit = (t_out > t_in)[:, 0]
+    # the moved box is 0.4 wide, turned 45 deg about z: it spans x in 0.5 -/+ 0.2 sqrt(2) and z in [-0.2, 0.2]
+    assert hit.tolist() == [False, True, True, True, False]
+    assert float(t_in[2]) == pytest.approx(1.8, abs=1e-5) and float(t_out[2]) == pytest.approx(2.2, abs=1e-5)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.5])
+def test_rays_that_miss_the_moved_box_render_as_without_edit_sampling(scale):
+    scene = AnalyticScene()
+    model = _as_model(scene)
+    move = Similarity.from_params(translation=(0.6, 0.0, 0.0), scale=scale)
+    box = _sphere_box()
+    rays, xs, ys = _grid(16, 32, x0=-0.4, x1=1.0, y0=-0.35, y1=0.35)
+    with torch.no_grad():
+        on = transform_renderer(model, move, bounds=box)(rays)
+        off = transform_renderer(model, move, bounds=box, edit_sampling=False)(rays)
+    t_in, t_out = box_intervals(rays, move, box)
+    hit = (t_out > t_in)[:, 0]
+    assert 0 < int(hit.sum()) < len(hit) // 2
+    assert set(on) == set(off)
+    for key in on:  # bit for bit: those rays are rendered on the unmoved scene's samples either way
+        assert torch.equal(on[key][~hit], off[key][~hit]), key
+    # the moved sphere is whole with edit sampling and full of holes without it
+    new_mask = _inside(xs, ys, (0.6, 0.0), 0.9 * SPHERE_RADIUS * scale)
+    assert float(on["accumulation_foreground"][new_mask].min()) > 0.95
+    assert float(off["accumulation_foreground"][new_mask].min()) < 0.5
+    torch.testing.assert_close(on["rgb"][new_mask], RED.expand(int(new_mask.sum()), 3), atol=0.03, rtol=0)
+
+
+def test_a_loose_box_does_not_take_the_samples_of_the_wall_behind_it():
+    """The box also holds a slab of the wall (z up to 1.05); the sphere moves 0.6 towards the camera, so the moved
+    slab floats at z <= 0.45 in front of the real wall. Where the moved sphere is not, the wall must render as
+    without edit sampling (the foreground there is full - background = 0, so only the samples can differ)."""
+    scene = AnalyticScene()
+    model = _as_model(scene)
+    move = Similarity.from_params(translation=(0.0, 0.0, -0.6))
+    box = torch.tensor([[-0.3, -0.3, -0.3], [0.3, 0.3, 1.05]])
+    rays, xs, ys = _grid(16, 16, x0=-0.5, x1=0.5, y0=-0.5, y1=0.5)
+    with torch.no_grad():
+        on = transform_renderer(model, move, bounds=box)(rays)
+        off = transform_renderer(model, move, bounds=box, edit_sampling=False)(rays)
+        samples = edited_ray_samples(model, rays, move, box, 32)
+    t_in, t_out = box_intervals(rays, move, box)
+    crossed = (t_out > t_in)[:, 0]
+    wall_only = crossed & ~_inside(xs, ys, r=1.1 * SPHERE_RADIUS)
+    assert int(wall_only.sum()) > 20
+    assert float(off["accumulation"][wall_only].min()) > 0.99  # the wall, opaque, on the proposal samples
+    torch.testing.assert_close(on["rgb"][wall_only], off["rgb"][wall_only], atol=1e-3, rtol=0)
+    torch.testing.assert_close(on["accumulation"][wall_only], off["accumulation"][wall_only], atol=1e-3, rtol=0)
+    # the samples were added, not moved: the proposal's 24 are still there, plus 32 + 1 edges across the box
+    assert samples.frustums.starts.shape[-2] == 24 + 33
+    assert float(on["accumulation_foreground"][_inside(xs, ys, r=0.8 * SPHERE_RADIUS)].min()) > 0.95
