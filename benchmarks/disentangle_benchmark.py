@@ -639,18 +639,28 @@ def run_edits(cfg: Edits) -> str:
         print(json.dumps(rows[-1]), flush=True)
         for composite in ("signed", "occlusion"):
             variants = {
-                "edit sampling off": T.transform_renderer(model, edit, composite, None, False),
-                "max-density sampling, foreground-density box (before)": _legacy_max_density_renderer(
-                    model, edit, composite, fg_box
+                "edit sampling off, whole foreground moved": T.transform_renderer(
+                    model, edit, composite, hull_box, False, confine=False
                 ),
-                "max-density sampling, mask-hull box": _legacy_max_density_renderer(model, edit, composite, hull_box),
-                "added samples, mask-hull box (now)": T.transform_renderer(
+                "max-density sampling, foreground-density box, whole foreground moved (before)": (
+                    _legacy_max_density_renderer(model, edit, composite, fg_box)
+                ),
+                "max-density sampling, mask-hull box, whole foreground moved": _legacy_max_density_renderer(
+                    model, edit, composite, hull_box
+                ),
+                "added samples, mask-hull box, whole foreground moved": T.transform_renderer(
+                    model, edit, composite, hull_box, True, cfg.edit_samples, confine=False
+                ),
+                "edit sampling off, confined to the mask-hull box": T.transform_renderer(
+                    model, edit, composite, hull_box, False
+                ),
+                "added samples, confined to the mask-hull box (now)": T.transform_renderer(
                     model, edit, composite, hull_box, True, cfg.edit_samples
                 ),
             }
             for label, renderer in variants.items():
                 start = time.perf_counter()
-                box = hull_box if "mask-hull" in label else fg_box if "foreground" in label else None
+                box = fg_box if "foreground-density" in label else hull_box
                 rows.append(
                     {
                         "run": name,

@@ -205,7 +205,7 @@ def test_moved_red_object_keeps_its_colour_in_front_of_another_wall():
     rays, xs, ys = _grid(12, 24, x0=-0.7, x1=0.7, y0=-0.3, y1=0.3)
     with torch.no_grad():
         occ = transform_composite(scene, rays, move, bounds=box)
-        signed = transform_composite(scene, rays, move, composite="signed", bounds=box)
+        signed = transform_composite(scene, rays, move, composite="signed", bounds=box, confine=False)
         wall = sample_volumes(scene, rays).background.light.sum(dim=-2)
     new_place, old_place = _inside(xs, ys, (0.35, 0.0), 0.15), _inside(xs, ys, (-0.35, 0.0), 0.15)
     assert occ["composite"] == "occlusion"

@@ -1,11 +1,16 @@
-"""Edit sampling of a moved object (``transform --edit-sampling``) on the analytic sphere-and-wall scene of
-``test_disentangled_edits.py``, rendered through ``transform_renderer`` as the CLI does.
+"""Edit sampling of a moved object (``transform --edit-sampling``) and the edit confined to the object's box
+(``--confine``) on the analytic sphere-and-wall scene of ``test_disentangled_edits.py``, rendered through
+``transform_renderer`` as the CLI does.
 
 Edit sampling adds samples across the moved object's box and keeps the proposal samples of the scene as trained.
 So pixels whose rays miss the moved box are exactly the render without it, and the wall behind the moved box keeps
 its samples even when the box is loose and holds a slab of the wall (as a box found on a trained scene holds floor).
 The edit sampling before (every proposal level saw ``max(density(p), density(T^-1 p))``, sample count fixed) moved
-the wall's samples to the moved slab, so the wall behind it lost them."""
+the wall's samples to the moved slab, so the wall behind it lost them.
+
+Confined, only the foreground inside the object's box moves, and pixels whose rays cross neither the box nor the
+moved box are the full render. Unconfined (as before), everything the full volume holds and the background does
+not (a floater here) moves with the object."""
 
 from __future__ import annotations
 
@@ -17,7 +22,13 @@ from nerfstudio.model_components.renderers import DepthRenderer
 from test_disentangled_edits import RED, SPHERE_RADIUS, AnalyticScene, _grid, _inside, _sphere_box
 
 from prob3d_plugins.geometry.volume_mixing import Similarity
-from prob3d_plugins.manipulation.tasks import box_intervals, edited_ray_samples, transform_renderer
+from prob3d_plugins.manipulation.tasks import (
+    box_intervals,
+    crosses_box,
+    edited_ray_samples,
+    sample_volumes,
+    transform_renderer,
+)
 from prob3d_plugins.models.disentangled import DisentangledModel
 
 
@@ -92,3 +103,59 @@ def test_a_loose_box_does_not_take_the_samples_of_the_wall_behind_it():
     # the samples were added, not moved: the proposal's 24 are still there, plus 32 + 1 edges across the box
     assert samples.frustums.starts.shape[-2] == 24 + 33
     assert float(on["accumulation_foreground"][_inside(xs, ys, r=0.8 * SPHERE_RADIUS)].min()) > 0.95
+
+
+GREEN = torch.tensor([0.1, 0.8, 0.2])
+FLOATER = (torch.tensor([-0.3, 0.3, 0.3]), 0.08)
+"""A small green blob that only the full volume holds, away from the sphere (what a fitted full volume has and the
+background volume does not: it is part of eq 6.2's foreground, not of the object)."""
+
+
+class FloaterScene(AnalyticScene):
+    """The analytic scene with :data:`FLOATER` in the full volume (and the proposal density) only."""
+
+    def floater(self, p: torch.Tensor) -> torch.Tensor:
+        centre, radius = FLOATER
+        return ((p - centre.to(p)).norm(dim=-1, keepdim=True) < radius).float()
+
+    def full_density(self, p: torch.Tensor) -> torch.Tensor:
+        return (super().full_density(p) + 60.0 * self.floater(p)).clamp(max=60.0)
+
+    def proposal_density(self, p: torch.Tensor) -> torch.Tensor:
+        return super().proposal_density(p) + 20.0 * self.floater(p)
+
+    def volumes(self, samples):
+        full, background = super().volumes(samples)
+        p = samples.frustums.get_positions()
+        colours = torch.where(self.floater(p) > 0, GREEN.to(p), full.colours)
+        return type(full)(samples.get_weights(self.full_density(p)), colours), background
+
+
+def test_the_confined_edit_moves_the_object_and_leaves_the_rest_as_the_full_render():
+    scene = FloaterScene()
+    model = _as_model(scene)
+    move = Similarity.from_params(translation=(0.6, 0.0, 0.0))
+    box = _sphere_box()
+    rays, xs, ys = _grid(20, 36, x0=-0.45, x1=1.0, y0=-0.35, y1=0.45)
+    with torch.no_grad():
+        confined = transform_renderer(model, move, bounds=box)(rays)
+        whole = transform_renderer(model, move, bounds=box, confine=False)(rays)
+        full = sample_volumes(scene, rays).full.light.sum(dim=-2)
+    untouched = ~(crosses_box(rays, move, box) | crosses_box(rays, Similarity.identity(), box))
+    floater_here = _inside(xs, ys, (-0.3, 0.3), 0.05)
+    floater_moved = _inside(xs, ys, (0.3, 0.3), 0.05)
+    assert bool(untouched[floater_here].all()) and bool(untouched[floater_moved].all())
+    # confined: every pixel off both boxes is the full render (the floater where it was, no copy of it)
+    torch.testing.assert_close(confined["rgb"][untouched], full[untouched], atol=1e-6, rtol=0)
+    assert float(confined["accumulation_foreground"][untouched].abs().max()) == 0.0
+    torch.testing.assert_close(
+        confined["rgb"][floater_here], GREEN.expand(int(floater_here.sum()), 3), atol=0.03, rtol=0
+    )
+    # the whole foreground moved (before): the floater left its place with the sphere (its moved copy floats in
+    # front of the wall where no sample of the unmoved scene sees it)
+    left = (whole["rgb"][floater_here] - GREEN).abs().max(dim=-1).values
+    assert float(left.min()) > 0.3
+    # both move the sphere itself
+    new_mask = _inside(xs, ys, (0.6, 0.0), 0.9 * SPHERE_RADIUS)
+    for out in (confined, whole):
+        torch.testing.assert_close(out["rgb"][new_mask], RED.expand(int(new_mask.sum()), 3), atol=0.03, rtol=0)

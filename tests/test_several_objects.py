@@ -25,8 +25,9 @@ def _make(out: Path, *extra: str, resolution: int = 32, num_train: int = 4, num_
 
 @pytest.fixture(scope="module")
 def scene2(tmp_path_factory) -> Path:
-    """A 32 px object-removal scene with two foreground objects (4 training views, 1 evaluation view)."""
-    return _make(tmp_path_factory.mktemp("two") / "scene", "--num-objects", "2", "--no-shadows", "--no-edit")
+    """A 32 px object-removal scene with two foreground objects (4 training views, 1 evaluation view); its edit (the
+    default move) is of object 2."""
+    return _make(tmp_path_factory.mktemp("two") / "scene", "--num-objects", "2", "--no-shadows", "--edit-object", "2")
 
 
 def _copy(scene: Path, tmp_path: Path) -> Path:
@@ -70,13 +71,30 @@ def test_two_object_scene_writes_id_masks_and_renders_without_each_object(scene2
             assert not changed[ids == 3 - k].any(), k
 
 
+def test_the_edit_of_object_2_moves_it_alone_and_its_edited_masks_hold_it_alone(scene2):
+    meta = json.loads((scene2 / "transforms.json").read_text())
+    assert meta["prob3d"]["edit"]["object_ids"] == [2] and meta["prob3d"]["edit"]["objects"] == ["object_2"]
+    for frame in meta["frames"]:
+        ids = np.asarray(Image.open(scene2 / frame["object_mask_path"]))
+        edited = np.asarray(Image.open(scene2 / frame["edited_file_path"]).convert("RGB")).astype(int)
+        full = np.asarray(Image.open(scene2 / frame["file_path"]).convert("RGB")).astype(int)
+        new_mask = np.asarray(Image.open(scene2 / frame["edited_mask_path"])) > 127
+        changed = np.abs(full - edited).sum(-1) > 0
+        assert changed[ids == 2].mean() > 0.5  # object 2 left its place
+        assert not (changed & (ids == 1) & ~new_mask).any()  # object 1 stays unless object 2 now hides it
+        assert not (new_mask & (ids == 1) & ~changed).any()  # the edited mask is object 2's, not object 1's
+
+
 def test_num_objects_is_checked_and_the_default_manifest_has_no_new_key(tmp_path):
     from prob3d_plugins.scenes.errors import SceneError
     from prob3d_plugins.scenes.generate import ObjectRemovalOptions, generate
 
     with pytest.raises(SceneError, match=r"--num-objects must be in \[1, 3\], got 4"):
         generate(ObjectRemovalOptions(out=tmp_path / "x", num_objects=4))
+    with pytest.raises(SceneError, match=r"--edit-object must be in \[1, 2\] \(--num-objects\), got 3"):
+        generate(ObjectRemovalOptions(out=tmp_path / "y", num_objects=2, edit_object=3))
     assert "num_objects" not in ObjectRemovalOptions().manifest()["params"]
+    assert "edit_object" not in ObjectRemovalOptions(num_objects=2).manifest()["params"]
     assert ObjectRemovalOptions(num_objects=2).manifest()["params"]["num_objects"] == 2
 
 
@@ -288,6 +306,69 @@ def test_manipulate_object_option(trained2, tmp_path, capsys):
     assert "--object 3: object 3 does not exist" in err and len(err.strip().splitlines()) == 1
 
 
+def test_transform_scene_edit_of_object_2_is_scored_inside_object_2s_masks(trained2, tmp_path, capsys):
+    from prob3d_plugins.scripts.manipulate import main
+
+    out = tmp_path / "move2"
+    argv = ["transform", "--load-config", str(trained2["config"]), "--scene-edit", "--evaluate", "--no-progress"]
+    argv += ["--cameras", "train", "--max-frames", "2", "--output-dir", str(out)]
+    assert main([*argv, "--object", "2"]) == 0
+    report = json.loads((out / "manipulation.json").read_text())
+    ev = report["evaluation"]
+    assert ev["against"] == "edited" and ev["region"] == "union of the object's old and new masks"
+    assert np.isfinite(ev["psnr"]) and np.isfinite(ev["psnr_image"]) and len(ev["per_frame"]) == 2
+    # the region is object 2's old and new masks (not object 1's)
+    ds = trained2["trainer"].pipeline.datamanager.train_dataset
+    for i, frame in enumerate(ev["per_frame"]):
+        old = ds[i]["fg_mask"][..., 1].numpy() > 0.5
+        new = np.asarray(Image.open(ds.metadata["edited_mask_filenames"][i])) > 127
+        assert frame["region_pixels"] == int((old | new).sum()) > 0
+    assert report["object_bounds_from"] == "mask hull" and report["confine"]
+    capsys.readouterr()
+    assert main([*argv, "--object", "1", "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "the scene's edit moves object(s) 2" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_moved_object_changes_only_the_pixels_through_its_boxes(trained2):
+    """Confined to the object's box (its masks' visual hull), a move leaves every pixel whose ray crosses neither
+    the box nor the moved box as the full render; moving all of eq 6.2's foreground (before) changed them too."""
+    from prob3d_plugins.geometry.volume_mixing import Similarity
+    from prob3d_plugins.manipulation.bounds import object_bounds
+    from prob3d_plugins.manipulation.tasks import crosses_box, recombination_renderer, render_image, transform_renderer
+
+    model = trained2["model"]
+    ds = trained2["trainer"].pipeline.datamanager.train_dataset
+    cams = ds.cameras.to(model.device)
+    lift = Similarity.from_params(translation=(0.0, 0.0, 0.25))
+    with torch.no_grad():
+        for k in (1, 2):
+            model.set_active_object(k)
+            box, source = object_bounds(model, ds, k)
+            assert source == "mask hull"
+            confined, whole = (
+                transform_renderer(model, lift, bounds=box),
+                transform_renderer(model, lift, bounds=box, confine=False),
+            )
+            untouched_pixels, changed_before = 0, 0.0
+            for i in range(len(cams)):
+                rays = cams.generate_rays(camera_indices=i, keep_shape=True).to(model.device)
+                hit = crosses_box(model.collider(rays.flatten()), lift, box) | crosses_box(
+                    model.collider(rays.flatten()), Similarity.identity(), box
+                )
+                untouched = ~hit.reshape(rays.shape)
+                full = render_image(recombination_renderer(model), model, cams, i)["rgb"]
+                torch.testing.assert_close(
+                    render_image(confined, model, cams, i)["rgb"][untouched], full[untouched], atol=1e-5, rtol=0
+                )
+                diff = (render_image(whole, model, cams, i)["rgb"] - full).abs().max(dim=-1).values
+                changed_before = max(changed_before, float(diff[untouched].max()))
+                untouched_pixels += int(untouched.sum())
+            assert untouched_pixels > 0.3 * len(cams) * 32 * 32, k
+            assert changed_before > 0.05, k
+    model.set_active_object(1)
+
+
 def test_moving_one_object_leaves_the_other_in_place(trained2):
     """Fig. 6.8: objects are edited separately. Moving object k (its foreground lifted by the occlusion composite)
     changes the pixels of its old place more than those of the other object."""
@@ -317,3 +398,16 @@ def test_moving_one_object_leaves_the_other_in_place(trained2):
     model.set_active_object(1)
     assert change[1][0] > 1.5 * change[1][1], change
     assert change[2][1] > 1.5 * change[2][0], change
+
+
+def test_the_perturbation_reaches_every_background(one_torch_thread):
+    """Bayes' Rays' perturbation (``uncertainty/jacobians.py``) moves the samples of every volume the model
+    evaluates, so with two objects object 2's background too."""
+    from prob3d_plugins.uncertainty.jacobians import SamplePerturbation, perturbed_fields
+
+    model = _model(2)
+    model.eval()
+    assert perturbed_fields(model) == [model.field, model.bg_field, model.more_bg_fields[0]]
+    with torch.no_grad(), SamplePerturbation(model, offsets_fn=torch.zeros_like) as pert:
+        model(_bundle(8))
+    assert [len(calls) for calls in pert.calls] == [1, 1, 1]

@@ -200,6 +200,11 @@ class Similarity:
         m[:3, 3] = self.translation.double()
         return m
 
+    @classmethod
+    def identity(cls) -> Similarity:
+        """The identity transform."""
+        return cls(rotation=torch.eye(3), translation=torch.zeros(3), scale=1.0)
+
     def is_identity(self, atol: float = 1e-6) -> bool:
         """True when T is the identity (within ``atol``)."""
         return bool((self.matrix() - torch.eye(4, dtype=torch.float64)).abs().max() <= atol)

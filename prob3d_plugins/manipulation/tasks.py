@@ -170,6 +170,17 @@ def edited_ray_samples(
     return ray_bundle.get_ray_samples(bin_starts=merged[..., :-1, :], bin_ends=merged[..., 1:, :])
 
 
+def crosses_box(ray_bundle: RayBundle, transform: Similarity, box: Tensor) -> Tensor:
+    """``[...]`` bool: the rays that cross the moved box ``T(box)`` (:func:`box_intervals`)."""
+    t_in, t_out = box_intervals(ray_bundle, transform, box)
+    return (t_out > t_in)[..., 0]
+
+
+def inside_box(points: Tensor, box: Tensor) -> Tensor:
+    """``[..., 1]`` bool: the points ``[..., 3]`` inside the axis-aligned ``box`` ``[2, 3]``."""
+    return ((points >= box[0].to(points)) & (points <= box[1].to(points))).all(dim=-1, keepdim=True)
+
+
 def transform_composite(
     model: DisentangledModel,
     ray_bundle: RayBundle,
@@ -178,24 +189,50 @@ def transform_composite(
     bounds: Optional[Tensor] = None,
     edit_sampling: bool = True,
     edit_samples: int = 32,
+    confine: bool = True,
 ) -> Dict:
     """The moved foreground (both volumes at ``T^-1(p)``, then eq 6.2) recombined with the untouched background by
     eq 6.3 on shared samples. ``composite`` None picks :func:`default_composite` (``occlusion`` unless T is the
-    identity). ``edit_sampling`` with ``bounds`` (``[2, 3]``, the object's box before the move): the samples are
-    :func:`edited_ray_samples` (the proposal samples plus ``edit_samples`` across the moved box); otherwise (or
-    without ``bounds``, or for the identity) the samples of the unmoved scene. Returns ``rgb`` (no background colour
-    blended), per-sample ``weights``, ``ray_samples`` and the moved ``foreground``."""
+    identity).
+
+    With ``bounds`` (``[2, 3]``, the object's box before the move) and T not the identity:
+
+    - ``edit_sampling``: the samples are :func:`edited_ray_samples` (the proposal samples plus ``edit_samples``
+      across the moved box); otherwise the samples of the unmoved scene.
+    - ``confine`` (our variant, not in the thesis): only the foreground inside the box moves. The moved foreground
+      is zero at samples whose source ``T^-1(p)`` lies outside the box, and rays that cross neither the box nor the
+      moved box render the full volume, unedited. The foreground of eq 6.2 is the difference of two fitted volumes,
+      so it is not zero away from the object (floaters, the floor where the two volumes disagree); moving all of it
+      moves that too, and on a trained toy scene that costs more whole-image PSNR than anything else (see the
+      README's disentanglement section).
+
+    Returns ``rgb`` (no background colour blended), per-sample ``weights``, ``ray_samples`` and the moved
+    ``foreground``."""
     composite = default_composite(transform) if composite is None else composite
-    if edit_sampling and bounds is not None and not transform.is_identity():
+    edited = bounds is not None and not transform.is_identity()
+    if edit_sampling and edited:
+        assert bounds is not None
         samples = edited_ray_samples(model, ray_bundle, transform, bounds, edit_samples)
     else:
         samples, _, _ = model.sample(ray_bundle)
-    _, background = model.volumes(samples)
+    full, background = model.volumes(samples)
     assert background is not None
     moved = transform_ray_samples(samples, transform)
     full_m, bg_m = model.volumes(moved)
     assert bg_m is not None
     fg = foreground_volume(full_m, bg_m)
+    if confine and edited:
+        assert bounds is not None
+        keep = inside_box(moved.frustums.get_positions(), bounds)
+        untouched = ~(
+            crosses_box(ray_bundle, transform, bounds) | crosses_box(ray_bundle, Similarity.identity(), bounds)
+        )
+        keep = keep & ~untouched[..., None, None]
+        fg = Foreground(torch.where(keep, fg.weights, 0.0), torch.where(keep, fg.light, 0.0))
+        ray = untouched[..., None, None]
+        background = Volume(
+            torch.where(ray, full.weights, background.weights), torch.where(ray, full.colours, background.colours)
+        )
     return {
         "rgb": recombine(background, fg.weights, fg.light, composite),
         "weights": recombine_weights(background.weights, fg.weights, composite),
@@ -212,18 +249,20 @@ def transform_renderer(
     bounds: Optional[Tensor] = None,
     edit_sampling: bool = True,
     edit_samples: int = 32,
+    confine: bool = True,
 ) -> Renderer:
     """Object transformation (see :func:`transform_composite`; ``composite`` None = ``occlusion`` unless T is the
     identity). Also returns the moved foreground alone (``*_foreground``).
 
     Edit sampling (with ``bounds``, the object's box) changes only the rays that cross the moved box: every ray is
     rendered on the unmoved scene's samples, and the rays through ``T(bounds)`` are rendered again on the edited
-    samples, which replace them. Every other pixel is exactly the render without edit sampling."""
+    samples, which replace them. Every other pixel is exactly the render without edit sampling; with ``confine``,
+    the pixels whose rays cross neither box are exactly the full render."""
     check_model(model)
     edited = edit_sampling and bounds is not None and not transform.is_identity()
 
     def one(ray_bundle: RayBundle, sampling: bool) -> Dict[str, Tensor]:
-        res = transform_composite(model, ray_bundle, transform, composite, bounds, sampling, edit_samples)
+        res = transform_composite(model, ray_bundle, transform, composite, bounds, sampling, edit_samples, confine)
         out = _finish(model, res["rgb"], res["weights"], res["ray_samples"])
         out.update(_foreground_outputs(model, res["foreground"], res["ray_samples"]))
         return out
@@ -232,8 +271,7 @@ def transform_renderer(
         out = one(ray_bundle, False)
         if edited:
             assert bounds is not None
-            t_in, t_out = box_intervals(ray_bundle, transform, bounds)
-            hit = (t_out > t_in)[..., 0]
+            hit = crosses_box(ray_bundle, transform, bounds)
             if bool(hit.any()):
                 again = one(ray_bundle[hit], True)
                 for key, value in again.items():

@@ -129,7 +129,9 @@ class ObjectRemovalOptions(SceneOptions):
     num_objects: int = 1
     """Foreground objects (1 to 3): more than one adds solid primitives beside the main object and writes per-frame
     id masks (``object_masks/``, value k = object k) and renders without each object (``object_backgrounds/``);
-    the edit then moves the main object only."""
+    the edit then moves the main object only (or ``--edit-object``)."""
+    edit_object: int = 1
+    """Several objects: which one the edit moves (1 = the main object); its edited masks hold that object only."""
 
     kind = "object-removal"
 
@@ -137,12 +139,18 @@ class ObjectRemovalOptions(SceneOptions):
         out = super().manifest()
         if self.num_objects == 1:  # one object: the manifest (and every file) of scenes made before the option
             out["params"].pop("num_objects")
+        if self.edit_object == 1:  # likewise for the edited object
+            out["params"].pop("edit_object")
         return out
 
     def validate(self) -> None:
         super().validate()
         if not 1 <= self.num_objects <= kinds.MAX_OBJECTS:
             raise SceneError(f"--num-objects must be in [1, {kinds.MAX_OBJECTS}], got {self.num_objects}")
+        if not 1 <= self.edit_object <= self.num_objects:
+            raise SceneError(
+                f"--edit-object must be in [1, {self.num_objects}] (--num-objects), got {self.edit_object}"
+            )
         if self.edit_scale <= 0:
             raise SceneError(f"--edit-scale must be > 0, got {self.edit_scale}")
         if self.edit_colour is not None and not all(0.0 <= c <= 1.0 for c in self.edit_colour):
@@ -167,6 +175,7 @@ class ObjectRemovalOptions(SceneOptions):
             self.shadows,
             self.scene_edit(),
             self.num_objects,
+            self.edit_object,
         )
 
 

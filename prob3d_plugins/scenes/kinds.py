@@ -253,14 +253,18 @@ def object_removal_scene(
     shadows: bool = False,
     edit: Optional[SceneEdit] = None,
     num_objects: int = 1,
+    edit_object: int = 1,
 ) -> list[DatasetSpec]:
     """The static scene, plus per-frame renders of the same cameras without the foreground object, optionally with
     shadows and with renders of the object edited by ``edit`` (moved / recoloured).
 
     ``num_objects`` > 1 adds foreground objects (:func:`extra_objects`); every frame then also gets an id mask and a
-    render without each object, and ``edit`` moves the main object only."""
+    render without each object, and ``edit`` moves object ``edit_object`` only (1 = the main object; recorded as
+    ``object_ids`` in the edit's metadata; its edited masks hold that object only)."""
     if not 1 <= num_objects <= MAX_OBJECTS:
         raise ValueError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
+    if not 1 <= edit_object <= num_objects:
+        raise ValueError(f"edit_object must be in [1, {num_objects}], got {edit_object}")
     (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
     if num_objects > 1:
         extra = extra_objects(num_objects - 1)
@@ -269,12 +273,13 @@ def object_removal_scene(
         spec.object_names = ("object", *(o.name for o in extra))
         spec.meta = {**spec.meta, "num_objects": num_objects, "objects": list(spec.object_names)}
         if edit is not None:
-            edit = SceneEdit(edit.matrix, edit.colour, objects=("object",))
+            edit = SceneEdit(edit.matrix, edit.colour, objects=(spec.object_names[edit_object - 1],))
     spec.background_without_foreground = True
     spec.shadows = shadows
     spec.edit = edit
     if edit is not None:
-        spec.meta = {**spec.meta, "edit": edit.to_json()}
+        ids = {"object_ids": [edit_object]} if num_objects > 1 else {}
+        spec.meta = {**spec.meta, "edit": {**edit.to_json(), **ids}}
     spec.meta = {**spec.meta, "shadows": shadows}
     return [spec]
 

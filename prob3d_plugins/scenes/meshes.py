@@ -115,9 +115,12 @@ class SceneObject:
     foreground: bool = False
     """Whether this object counts as foreground in the foreground masks."""
 
-    def placed(self, pose: np.ndarray) -> SceneObject:
-        """The same object (sharing its mesh and ray-casting structure) with another pose."""
-        return SceneObject(self.name, self.mesh, self.material, pose, self.foreground)
+    def placed(self, pose: np.ndarray, foreground: Optional[bool] = None) -> SceneObject:
+        """The same object (sharing its mesh and ray-casting structure) with another pose (and, when given, another
+        ``foreground`` flag)."""
+        return SceneObject(
+            self.name, self.mesh, self.material, pose, self.foreground if foreground is None else foreground
+        )
 
 
 def _up_rotation(up: UpAxis) -> np.ndarray:

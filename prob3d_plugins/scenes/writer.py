@@ -237,7 +237,9 @@ def _write_frame(root: Path, spec: DatasetSpec, frame: FrameSpec, recorder: Opti
             entry[key] = rel
         save_png(root / entry["edited_file_path"], _apply_appearance(ed.rgb, frame.appearance))
         np.save(root / entry["edited_depth_file_path"], ed.depth)
-        save_png(root / entry["edited_mask_path"], ed.mask_of(edited_objects))
+        named = spec.edit.objects  # several objects: the edited masks hold the edited object(s) only
+        shown = [o if named is None or o.name in named else o.placed(o.pose, foreground=False) for o in edited_objects]
+        save_png(root / entry["edited_mask_path"], ed.mask_of(shown))
     if recorder is not None:
         recorder.log_frame(spec.subdir, frame, rgb, result)
     return entry

@@ -106,6 +106,9 @@ class Transform(Common):
     moved object is sampled as densely as in place; pixels whose rays miss that box are the same as without it."""
     edit_samples: int = 32
     """Samples added per ray across the moved box (with --edit-sampling)."""
+    confine: bool = True
+    """Move only the foreground inside the object's box, and leave the pixels whose rays cross neither the box nor
+    the moved box exactly as the full render (``--no-confine``: move all of eq 6.2's foreground, floaters too)."""
 
 
 @dataclass
@@ -248,9 +251,12 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
             "composite": composite,
             "edit_sampling": task.edit_sampling,
             "edit_samples": task.edit_samples,
+            "confine": task.confine,
             "transform_matrix": transform.matrix().tolist(),
         }
-        renderer = T.transform_renderer(model, transform, composite, bounds, task.edit_sampling, task.edit_samples)
+        renderer = T.transform_renderer(
+            model, transform, composite, bounds, task.edit_sampling, task.edit_samples, task.confine
+        )
         return renderer, None, info
     if isinstance(task, Camouflage):
         res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
@@ -288,30 +294,29 @@ def _ground_truth(task: Task, pipeline):
     metadata = dataset._dataparser_outputs.metadata
     if int(metadata.get("num_objects", 1)) > 1:
         if kind == "background":
-            return ObjectRemovalTruth.from_metadata(metadata, task.object)
-        if task.object != 1:
-            raise ManipulationError(
-                f"transform --evaluate --object {task.object}: the scene's edited renders move object 1 only"
-            )
+            return ObjectTruth.removal(metadata, task.object)
+        return ObjectTruth.edit(metadata, task.object)
     return EditTruth.from_metadata(metadata, kind)
 
 
 @dataclass
-class ObjectRemovalTruth:
-    """Several-object scenes: the exact renders without object k, scored inside object k's mask."""
+class ObjectTruth:
+    """Several-object scenes: exact renders scored inside one object's masks (``remove``/``camouflage`` of object
+    k: the render without it, inside its mask; ``transform --scene-edit`` of object k: the render with it edited,
+    inside the union of its old and new masks)."""
 
     images: list
-    """Per camera, the render without the object."""
-    sources: list
-    """Per camera, the object's mask source (``prob3d-masked``'s ``(path, id)``)."""
+    """Per camera, the exact render."""
+    regions: list
+    """Per camera, the masks whose union is scored: ``prob3d-masked``'s ``(path, id)`` sources or mask paths."""
     against: str = "background without the object"
     """What the renders are compared with."""
     region: str = "the object's mask"
     """The scored region."""
 
     @classmethod
-    def from_metadata(cls, metadata: dict, object_id: int) -> ObjectRemovalTruth:
-        """From a several-object ``prob3d-masked`` parser's metadata; ValueError naming what the scene lacks."""
+    def removal(cls, metadata: dict, object_id: int) -> ObjectTruth:
+        """The renders without object ``object_id``; ValueError naming what the scene lacks."""
         images = metadata.get("object_background_filenames")
         if images is None:
             raise ValueError(
@@ -319,16 +324,41 @@ class ObjectRemovalTruth:
                 "object-removal --num-objects K)"
             )
         return cls(
-            [per[object_id - 1] for per in images], [per[object_id - 1] for per in metadata["object_mask_sources"]]
+            [per[object_id - 1] for per in images], [[per[object_id - 1]] for per in metadata["object_mask_sources"]]
+        )
+
+    @classmethod
+    def edit(cls, metadata: dict, object_id: int) -> ObjectTruth:
+        """The renders with the scene's edit, when it moves object ``object_id``; ValueError otherwise."""
+        from prob3d_plugins.manipulation.tasks import ManipulationError
+
+        edit = metadata.get("scene_edit")
+        images, new = metadata.get("edited_filenames"), metadata.get("edited_mask_filenames")
+        if edit is None or images is None or new is None:
+            raise ValueError(
+                "--evaluate: this scene has no exact renders of the edited object (make it with prob3d-make-scene "
+                "object-removal, whose --edit is on by default)"
+            )
+        moved = list(edit.get("object_ids", [1]))
+        if object_id not in moved:
+            raise ManipulationError(
+                f"transform --evaluate --object {object_id}: the scene's edit moves object(s) "
+                f"{', '.join(map(str, moved))} (make the scene with --edit-object {object_id})"
+            )
+        old = [per[object_id - 1] for per in metadata["object_mask_sources"]]
+        return cls(
+            list(images),
+            [[a, b] for a, b in zip(old, new, strict=True)],
+            "edited",
+            "union of the object's old and new masks",
         )
 
     def score(self, index: int, pred: np.ndarray) -> dict:
-        """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the object's mask of camera ``index``, and whole-image
-        PSNR."""
+        """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the region of camera ``index``, and whole-image PSNR."""
         import cv2
         from PIL import Image
 
-        from prob3d_plugins.dataparsers.masked_scene import read_object_mask
+        from prob3d_plugins.dataparsers.masked_scene import read_mask, read_object_mask
         from prob3d_plugins.evaluation.image_metrics import psnr
         from prob3d_plugins.evaluation.removal import region_metrics
 
@@ -339,9 +369,12 @@ class ObjectRemovalTruth:
                 f"{Path(self.images[index]).name}: ground truth is {gt.shape[1]}x{gt.shape[0]} but the render is "
                 f"{pred.shape[1]}x{pred.shape[0]} (evaluate at the scene's resolution)"
             )
-        region = read_object_mask(self.sources[index])
-        if region.shape != gt.shape[:2]:
-            region = cv2.resize(region.astype(np.uint8), gt.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+        region = np.zeros(gt.shape[:2], dtype=bool)
+        for source in self.regions[index]:
+            mask = read_object_mask(source) if isinstance(source, tuple) else read_mask(Path(source))
+            if mask.shape != region.shape:
+                mask = cv2.resize(mask.astype(np.uint8), gt.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+            region |= mask
         out = region_metrics(pred, gt, region)
         out["psnr_image"] = psnr(np.clip(pred, 0, 1), gt)
         out["region_pixels"] = int(region.sum())

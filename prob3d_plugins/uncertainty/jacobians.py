@@ -1,7 +1,8 @@
 """Per-ray Jacobians of a nerfstudio model's rendered colour and depth with respect to the perturbation grid.
 
 :class:`SamplePerturbation` is a context in which the model's radiance field(s) (``model.field`` and, for the
-disentangled model, ``model.bg_field``) see perturbed sample positions: it wraps the instances' ``forward`` (no
+disentangled model, every object's background volume: ``bg_field`` and, with several objects, ``more_bg_fields``)
+see perturbed sample positions: it wraps the instances' ``forward`` (no
 model file is edited) and sets ``ray_samples.frustums.offsets`` for the duration of the call. Without an offset
 function every call gets zero offsets as fresh autograd leaves (Bayes' Rays' device): one backward pass of an
 output summed over the rays then gives every ray's gradient with respect to its own samples' offsets, because a
@@ -30,11 +31,14 @@ OUTPUT_NAMES = ("r", "g", "b", "depth")
 
 
 def perturbed_fields(model: nn.Module) -> list[nn.Module]:
-    """The radiance fields of a model that the perturbation applies to (the first renders the model's ``rgb``)."""
+    """The radiance fields of a model that the perturbation applies to (the first renders the model's ``rgb``): the
+    field, then the disentangled model's background volumes, object 1 first (all K of a several-object run)."""
     fields = [model.field]
-    bg = getattr(model, "bg_field", None)
-    if bg is not None:
-        fields.append(bg)
+    backgrounds = getattr(model, "background_fields", None)
+    if callable(backgrounds):
+        fields.extend(backgrounds())
+    elif getattr(model, "bg_field", None) is not None:
+        fields.append(model.bg_field)
     return fields
 
 
