@@ -79,6 +79,10 @@ class Cost:
     """Rays per step (same for every model)."""
     field_types: tuple[str, ...] = ("kplanes", "nerfacto")
     """Field types to time."""
+    backgrounds: tuple[int, ...] = (1, 0)
+    """Background volumes of the timed models: 0 = the single-volume model, 1 = one object, K = K objects (the
+    scene then has K objects: ``prob3d-make-scene object-removal --num-objects K``; fewer backgrounds train on its
+    first objects' masks)."""
 
 
 @dataclass
@@ -193,9 +197,33 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     return out
 
 
+def noisy_id_mask(ids: np.ndarray, kind: str, pixels: int, rng: np.random.Generator) -> np.ndarray:
+    """An id mask (``[H, W]`` ints, k = object k, 0 = background) with each object's mask corrupted by
+    :func:`~prob3d_plugins.evaluation.removal.noisy_mask` on its own (a jitter shifts each object its own way). A
+    pixel keeps its object when that object's noisy mask still holds it; pixels that two dilated objects claim go
+    to the lower id. An object eroded away keeps its central pixel (the parser refuses an object with no pixel)."""
+    from prob3d_plugins.evaluation.removal import noisy_mask
+
+    out = np.zeros_like(ids)
+    noisy = {int(k): noisy_mask(ids == k, kind, pixels, rng) for k in np.unique(ids) if k > 0}  # type: ignore[arg-type]
+    for k, m in noisy.items():
+        out[m & (ids == k)] = k
+    for k, m in noisy.items():
+        out[m & (out == 0)] = k
+    for k in noisy:
+        if not (out == k).any():
+            ys, xs = np.nonzero(ids == k)
+            out[ys[len(ys) // 2], xs[len(xs) // 2]] = k
+    return out
+
+
 def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: int = 0) -> Path:
     """A copy of ``scene`` whose *training* masks are corrupted by :func:`noisy_mask` (``dilate``, ``erode`` or
-    ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched."""
+    ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched. Several-object scenes: each object
+    of the id masks (``object_mask_path``) is corrupted on its own (:func:`noisy_id_mask`) and the union masks are
+    rewritten from them."""
+
+    from PIL import Image
 
     from prob3d_plugins.evaluation.removal import noisy_mask
 
@@ -207,6 +235,12 @@ def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: 
     rng = np.random.default_rng(seed)
     for f in _frames(scene).values():
         if f.get("split") != "train":
+            continue
+        if f.get("object_mask_path"):
+            with Image.open(scene / f["object_mask_path"]) as im:
+                ids = noisy_id_mask(np.asarray(im), kind, pixels, rng)
+            save_png(tmp / f["object_mask_path"], ids.astype(np.uint8))
+            save_png(tmp / f["foreground_mask_path"], (ids > 0).astype(np.uint8) * 255)
             continue
         m = noisy_mask(_read_mask(scene / f["foreground_mask_path"]), kind, pixels, rng)  # type: ignore[arg-type]
         if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
@@ -359,21 +393,25 @@ def run_cost(cfg: Cost) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="dn_cost_"))
     scene = tmp / "scene"
+    objects = max(1, *cfg.backgrounds)
     make_scene(
         ["object-removal", "--output-dir", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"]
+        + (["--num-objects", str(objects)] if objects > 1 else [])
     )
     result: dict = {"rays": cfg.rays, "seconds_per_iteration": {}}
-    settings = []
-    for ft in cfg.field_types:
-        for two in (True, False):
-            settings.append((f"{ft}, {'two volumes' if two else 'one volume'}", ft, two))
+
+    def label(k: int) -> str:
+        return {0: "one volume", 1: "two volumes"}.get(k, f"{k + 1} volumes ({k} objects)")
+
+    settings = [(f"{ft}, {label(k)}", ft, k) for ft in cfg.field_types for k in cfg.backgrounds]
     trainers = {}
-    for name, ft, two in settings:
+    for name, ft, k in settings:
         config = copy.deepcopy(all_methods["disentangled-nerf-small"])
         config.pipeline.datamanager.data = scene
         config.pipeline.datamanager.train_num_rays_per_batch = cfg.rays
         config.pipeline.model.field_type = ft
-        config.pipeline.model.background_volume = two
+        config.pipeline.model.background_volume = k > 0
+        config.pipeline.model.num_objects = max(k, 1)
         if ft == "nerfacto":
             config.pipeline.model.implementation = "torch"
             config.pipeline.model.hash_log2_size = 17
@@ -395,7 +433,13 @@ def run_cost(cfg: Cost) -> dict:
         result["seconds_per_iteration"][name] = statistics.median(times[name][3:])
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
     secs = result["seconds_per_iteration"]
-    result["two_over_one"] = {ft: secs[f"{ft}, two volumes"] / secs[f"{ft}, one volume"] for ft in cfg.field_types}
+    if {0, 1} <= set(cfg.backgrounds):
+        result["two_over_one"] = {ft: secs[f"{ft}, {label(1)}"] / secs[f"{ft}, {label(0)}"] for ft in cfg.field_types}
+    for k in cfg.backgrounds:
+        if k > 1 and 1 in cfg.backgrounds:
+            result[f"{k}_objects_over_1"] = {
+                ft: secs[f"{ft}, {label(k)}"] / secs[f"{ft}, {label(1)}"] for ft in cfg.field_types
+            }
     return result
 
 

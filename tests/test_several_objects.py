@@ -178,6 +178,45 @@ def test_inconsistent_object_masks_are_one_line_errors(scene2, tmp_path):
         _parse(scene2, object_mask_dirs=dirs)
 
 
+def _benchmark():
+    import importlib.util
+    import sys
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "disentangle_benchmark.py"
+    spec = importlib.util.spec_from_file_location("bench_disentangle", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("kind", ["dilate", "erode", "jitter"])
+def test_noisy_training_masks_of_a_two_object_scene(scene2, tmp_path, kind):
+    """``disentangle_benchmark.py noisy-masks`` on a two-object scene corrupts each object's training mask on its
+    own, keeps the union masks in step and leaves the evaluation masks alone; the parser reads the copy."""
+    noisy = _benchmark().make_noisy_mask_scene(scene2, tmp_path / kind, kind, 1)
+    clean_frames, noisy_frames = _frames(scene2), _frames(noisy)
+    changed = 0
+    for a, b in zip(clean_frames, noisy_frames, strict=True):
+        ids = np.asarray(Image.open(scene2 / a["object_mask_path"]))
+        new = np.asarray(Image.open(noisy / b["object_mask_path"]))
+        union = np.asarray(Image.open(noisy / b["foreground_mask_path"])) > 127
+        assert np.array_equal(union, new > 0)
+        if a["split"] != "train":
+            assert np.array_equal(ids, new)
+            continue
+        for k in (1, 2):
+            assert (new == k).any()
+            if kind == "dilate":
+                assert (new == k).sum() >= (ids == k).sum() and not ((ids == k) & (new == 0)).any()
+            if kind == "erode":
+                assert not ((new == k) & (ids != k)).any()
+        changed += int((ids != new).sum())
+    assert changed > 0
+    ds = _dataset(_parse(noisy))
+    assert ds.num_objects == 2 and ds[0]["fg_mask"].shape == (32, 32, 2)
+
+
 # ---- model ------------------------------------------------------------------------------------------------------
 
 
