@@ -29,7 +29,9 @@ def _cameras(n: int = 12, size: int = 48) -> Cameras:
     poses = []
     for i in range(n):
         az, el = 2 * np.pi * i / n, (0.5 if i % 2 else -0.3)
-        poses.append(_look_at(3.0 * torch.tensor([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]).float()))
+        poses.append(
+            _look_at(3.0 * torch.tensor([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]).float())
+        )
     return Cameras(
         camera_to_worlds=torch.stack(poses).float(),
         fx=60.0,
