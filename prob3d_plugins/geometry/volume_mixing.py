@@ -29,7 +29,8 @@ background whatever ``cbar`` is, so the eq 6.4 loss would be ~0 for any colour f
 **Composites (which to use).** ``signed`` is eq 6.3 as written; it is exact for the foreground *in place* (the
 identity transform and recolouring). ``occlusion`` is the default for every other transform: the negative weights
 belong to the background behind the object's *old* place, so after a move they would darken the new place and
-brighten nothing; instead the moved object occludes what is behind its new place.
+brighten nothing; instead the moved object occludes what is behind its new place. ``prob3d_plugins/manipulation/
+tasks.py`` also confines a move to the object's box by default (``transform_composite(confine=True)``; our variant).
 """
 
 from __future__ import annotations

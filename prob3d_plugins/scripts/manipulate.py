@@ -93,7 +93,7 @@ class Transform(Common):
     scale: float = 1.0
     """Uniform scale s."""
     centre: Optional[Tuple[float, float, float]] = None
-    """Centre c of rotation and scaling; default: the centre of the foreground's bounds."""
+    """Centre c of rotation and scaling; default: the centre of the object's box (its training masks' visual hull)."""
     scene_edit: bool = False
     """Use the edit the scene recorded (``prob3d.edit`` of a toy ``object-removal`` scene, mapped into the model's
     coordinates) instead of --translation/--rotation-deg/--scale/--centre; needed for --evaluate."""
