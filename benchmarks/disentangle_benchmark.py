@@ -121,6 +121,9 @@ class Edits:
     """Score removal only (every run; e.g. runs trained on noisy masks)."""
     edit_samples: int = 32
     """Samples added across the moved box per ray (``prob3d-manipulate transform --edit-samples``)."""
+    box_margins: tuple[float, ...] = ()
+    """Also score the occlusion composite with added samples, confined and not, with the mask-hull box grown by
+    each of these shares of its size on every side."""
     mask_scene: Optional[Path] = None
     """Take the scoring masks from this scene (matched by image name): the clean scene, for runs trained on
     noisy masks, so that every run is scored inside the true object mask."""
@@ -682,6 +685,7 @@ def run_edits(cfg: Edits) -> str:
         )
         print(json.dumps(rows[-1]), flush=True)
         for composite in ("signed", "occlusion"):
+            boxes_of: dict = {}  # label -> the box whose moved copy the score's "pixels in moved box" counts
             variants = {
                 "edit sampling off, whole foreground moved": T.transform_renderer(
                     model, edit, composite, hull_box, False, confine=False
@@ -702,9 +706,19 @@ def run_edits(cfg: Edits) -> str:
                     model, edit, composite, hull_box, True, cfg.edit_samples
                 ),
             }
+            for margin in cfg.box_margins if composite == "occlusion" and hull_box is not None else ():
+                pad = margin * (hull_box[1] - hull_box[0])
+                grown = torch.stack([hull_box[0] - pad, hull_box[1] + pad])
+                for confine in (False, True):
+                    how = "confined to" if confine else "whole foreground moved, with"
+                    label = f"added samples, {how} the mask-hull box grown by {100 * margin:g} %"
+                    variants[label] = T.transform_renderer(
+                        model, edit, composite, grown, True, cfg.edit_samples, confine
+                    )
+                    boxes_of[label] = grown
             for label, renderer in variants.items():
                 start = time.perf_counter()
-                box = fg_box if "foreground-density" in label else hull_box
+                box = boxes_of.get(label, fg_box if "foreground-density" in label else hull_box)
                 rows.append(
                     {
                         "run": name,
