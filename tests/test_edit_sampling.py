@@ -138,7 +138,7 @@ def test_the_confined_edit_moves_the_object_and_leaves_the_rest_as_the_full_rend
     box = _sphere_box()
     rays, xs, ys = _grid(20, 36, x0=-0.45, x1=1.0, y0=-0.35, y1=0.45)
     with torch.no_grad():
-        confined = transform_renderer(model, move, bounds=box)(rays)
+        confined = transform_renderer(model, move, bounds=box, confine=True)(rays)
         whole = transform_renderer(model, move, bounds=box, confine=False)(rays)
         full = sample_volumes(scene, rays).full.light.sum(dim=-2)
     untouched = ~(crosses_box(rays, move, box) | crosses_box(rays, Similarity.identity(), box))

@@ -362,7 +362,7 @@ def test_transform_scene_edit_of_object_2_is_scored_inside_object_2s_masks(train
         old = ds[i]["fg_mask"][..., 1].numpy() > 0.5
         new = np.asarray(Image.open(ds.metadata["edited_mask_filenames"][i])) > 127
         assert frame["region_pixels"] == int((old | new).sum()) > 0
-    assert report["object_bounds_from"] == "mask hull" and report["confine"]
+    assert report["object_bounds_from"] == "mask hull" and not report["confine"]  # the thesis' move by default
     capsys.readouterr()
     assert main([*argv, "--object", "1", "--overwrite"]) == 2
     err = capsys.readouterr().err
@@ -386,7 +386,7 @@ def test_a_moved_object_changes_only_the_pixels_through_its_boxes(trained2):
             box, source = object_bounds(model, ds, k)
             assert source == "mask hull"
             confined, whole = (
-                transform_renderer(model, lift, bounds=box),
+                transform_renderer(model, lift, bounds=box, confine=True),
                 transform_renderer(model, lift, bounds=box, confine=False),
             )
             untouched_pixels, changed_before = 0, 0.0

@@ -30,7 +30,8 @@ background whatever ``cbar`` is, so the eq 6.4 loss would be ~0 for any colour f
 identity transform and recolouring). ``occlusion`` is the default for every other transform: the negative weights
 belong to the background behind the object's *old* place, so after a move they would darken the new place and
 brighten nothing; instead the moved object occludes what is behind its new place. ``prob3d_plugins/manipulation/
-tasks.py`` also confines a move to the object's box by default (``transform_composite(confine=True)``; our variant).
+tasks.py`` can also confine a move to the object's box (``transform_composite(confine=True)``, ``--confine``; our
+variant, off by default).
 """
 
 from __future__ import annotations

@@ -189,7 +189,7 @@ def transform_composite(
     bounds: Optional[Tensor] = None,
     edit_sampling: bool = True,
     edit_samples: int = 32,
-    confine: bool = True,
+    confine: bool = False,
 ) -> Dict:
     """The moved foreground (both volumes at ``T^-1(p)``, then eq 6.2) recombined with the untouched background by
     eq 6.3 on shared samples. ``composite`` None picks :func:`default_composite` (``occlusion`` unless T is the
@@ -199,7 +199,8 @@ def transform_composite(
 
     - ``edit_sampling``: the samples are :func:`edited_ray_samples` (the proposal samples plus ``edit_samples``
       across the moved box); otherwise the samples of the unmoved scene.
-    - ``confine`` (our variant, not in the thesis): only the foreground inside the box moves. The moved foreground
+    - ``confine`` (our variant, not in the thesis; off by default, so the default is the thesis' move of all of
+      eq 6.2's foreground): only the foreground inside the box moves. The moved foreground
       is zero at samples whose source ``T^-1(p)`` lies outside the box, and rays that cross neither the box nor the
       moved box render the full volume, unedited. The foreground of eq 6.2 is the difference of two fitted volumes,
       so it is not zero away from the object (floaters, the floor where the two volumes disagree); moving all of it
@@ -249,7 +250,7 @@ def transform_renderer(
     bounds: Optional[Tensor] = None,
     edit_sampling: bool = True,
     edit_samples: int = 32,
-    confine: bool = True,
+    confine: bool = False,
 ) -> Renderer:
     """Object transformation (see :func:`transform_composite`; ``composite`` None = ``occlusion`` unless T is the
     identity). Also returns the moved foreground alone (``*_foreground``).

@@ -106,9 +106,11 @@ class Transform(Common):
     moved object is sampled as densely as in place; pixels whose rays miss that box are the same as without it."""
     edit_samples: int = 32
     """Samples added per ray across the moved box (with --edit-sampling)."""
-    confine: bool = True
-    """Move only the foreground inside the object's box, and leave the pixels whose rays cross neither the box nor
-    the moved box exactly as the full render (``--no-confine``: move all of eq 6.2's foreground, floaters too)."""
+    confine: bool = False
+    """Our variant, not the thesis': move only the foreground inside the object's box, and leave the pixels whose
+    rays cross neither the box nor the moved box exactly as the full render. Off by default: the thesis moves all of
+    eq 6.2's foreground, floaters and volume disagreements too (on a trained toy scene confining gains 0.5 dB on the
+    whole image and loses 0.36 dB inside the object's region with the occlusion composite; see the README)."""
 
 
 @dataclass
