@@ -79,6 +79,10 @@ class Cost:
     """Rays per step (same for every model)."""
     field_types: tuple[str, ...] = ("kplanes", "nerfacto")
     """Field types to time."""
+    backgrounds: tuple[int, ...] = (1, 0)
+    """Background volumes of the timed models: 0 = the single-volume model, 1 = one object, K = K objects (the
+    scene then has K objects: ``prob3d-make-scene object-removal --num-objects K``; fewer backgrounds train on its
+    first objects' masks)."""
 
 
 @dataclass
@@ -115,6 +119,11 @@ class Edits:
     """Score the transform variants only (no removal, camouflage)."""
     only_removal: bool = False
     """Score removal only (every run; e.g. runs trained on noisy masks)."""
+    edit_samples: int = 32
+    """Samples added across the moved box per ray (``prob3d-manipulate transform --edit-samples``)."""
+    box_margins: tuple[float, ...] = ()
+    """Also score the occlusion composite with added samples, confined and not, with the mask-hull box grown by
+    each of these shares of its size on every side."""
     mask_scene: Optional[Path] = None
     """Take the scoring masks from this scene (matched by image name): the clean scene, for runs trained on
     noisy masks, so that every run is scored inside the true object mask."""
@@ -191,9 +200,33 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     return out
 
 
+def noisy_id_mask(ids: np.ndarray, kind: str, pixels: int, rng: np.random.Generator) -> np.ndarray:
+    """An id mask (``[H, W]`` ints, k = object k, 0 = background) with each object's mask corrupted by
+    :func:`~prob3d_plugins.evaluation.removal.noisy_mask` on its own (a jitter shifts each object its own way). A
+    pixel keeps its object when that object's noisy mask still holds it; pixels that two dilated objects claim go
+    to the lower id. An object eroded away keeps its central pixel (the parser refuses an object with no pixel)."""
+    from prob3d_plugins.evaluation.removal import noisy_mask
+
+    out = np.zeros_like(ids)
+    noisy = {int(k): noisy_mask(ids == k, kind, pixels, rng) for k in np.unique(ids) if k > 0}  # type: ignore[arg-type]
+    for k, m in noisy.items():
+        out[m & (ids == k)] = k
+    for k, m in noisy.items():
+        out[m & (out == 0)] = k
+    for k in noisy:
+        if not (out == k).any():
+            ys, xs = np.nonzero(ids == k)
+            out[ys[len(ys) // 2], xs[len(xs) // 2]] = k
+    return out
+
+
 def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: int = 0) -> Path:
     """A copy of ``scene`` whose *training* masks are corrupted by :func:`noisy_mask` (``dilate``, ``erode`` or
-    ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched."""
+    ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched. Several-object scenes: each object
+    of the id masks (``object_mask_path``) is corrupted on its own (:func:`noisy_id_mask`) and the union masks are
+    rewritten from them."""
+
+    from PIL import Image
 
     from prob3d_plugins.evaluation.removal import noisy_mask
 
@@ -205,6 +238,12 @@ def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: 
     rng = np.random.default_rng(seed)
     for f in _frames(scene).values():
         if f.get("split") != "train":
+            continue
+        if f.get("object_mask_path"):
+            with Image.open(scene / f["object_mask_path"]) as im:
+                ids = noisy_id_mask(np.asarray(im), kind, pixels, rng)
+            save_png(tmp / f["object_mask_path"], ids.astype(np.uint8))
+            save_png(tmp / f["foreground_mask_path"], (ids > 0).astype(np.uint8) * 255)
             continue
         m = noisy_mask(_read_mask(scene / f["foreground_mask_path"]), kind, pixels, rng)  # type: ignore[arg-type]
         if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
@@ -357,21 +396,25 @@ def run_cost(cfg: Cost) -> dict:
 
     tmp = Path(tempfile.mkdtemp(prefix="dn_cost_"))
     scene = tmp / "scene"
+    objects = max(1, *cfg.backgrounds)
     make_scene(
         ["object-removal", "--output-dir", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"]
+        + (["--num-objects", str(objects)] if objects > 1 else [])
     )
     result: dict = {"rays": cfg.rays, "seconds_per_iteration": {}}
-    settings = []
-    for ft in cfg.field_types:
-        for two in (True, False):
-            settings.append((f"{ft}, {'two volumes' if two else 'one volume'}", ft, two))
+
+    def label(k: int) -> str:
+        return {0: "one volume", 1: "two volumes"}.get(k, f"{k + 1} volumes ({k} objects)")
+
+    settings = [(f"{ft}, {label(k)}", ft, k) for ft in cfg.field_types for k in cfg.backgrounds]
     trainers = {}
-    for name, ft, two in settings:
+    for name, ft, k in settings:
         config = copy.deepcopy(all_methods["disentangled-nerf-small"])
         config.pipeline.datamanager.data = scene
         config.pipeline.datamanager.train_num_rays_per_batch = cfg.rays
         config.pipeline.model.field_type = ft
-        config.pipeline.model.background_volume = two
+        config.pipeline.model.background_volume = k > 0
+        config.pipeline.model.num_objects = max(k, 1)
         if ft == "nerfacto":
             config.pipeline.model.implementation = "torch"
             config.pipeline.model.hash_log2_size = 17
@@ -393,7 +436,13 @@ def run_cost(cfg: Cost) -> dict:
         result["seconds_per_iteration"][name] = statistics.median(times[name][3:])
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
     secs = result["seconds_per_iteration"]
-    result["two_over_one"] = {ft: secs[f"{ft}, two volumes"] / secs[f"{ft}, one volume"] for ft in cfg.field_types}
+    if {0, 1} <= set(cfg.backgrounds):
+        result["two_over_one"] = {ft: secs[f"{ft}, {label(1)}"] / secs[f"{ft}, {label(0)}"] for ft in cfg.field_types}
+    for k in cfg.backgrounds:
+        if k > 1 and 1 in cfg.backgrounds:
+            result[f"{k}_objects_over_1"] = {
+                ft: secs[f"{ft}, {label(k)}"] / secs[f"{ft}, {label(1)}"] for ft in cfg.field_types
+            }
     return result
 
 
@@ -471,14 +520,54 @@ def _legacy_camouflage(model, train_cams, steps: int):
     return legacy_render, losses
 
 
+def _legacy_max_density_renderer(model, transform, composite: str, bounds):
+    """Transform rendered with the edit sampling before this benchmark's fix (for comparison only): every
+    proposal level sees ``max(density(p), density(T^-1 p) / s)``, the moved part gated to ``bounds`` grown by 5 %,
+    with the per-ray sample count unchanged (samples are moved, not added)."""
+    import torch
+
+    from prob3d_plugins.geometry.volume_mixing import foreground_volume, recombine, recombine_weights
+    from prob3d_plugins.geometry.volume_mixing import transform_ray_samples as moved_samples
+    from prob3d_plugins.manipulation import tasks as T
+
+    pad = 0.05 * (bounds[1] - bounds[0]).clamp_min(1e-3)
+    lo, hi = bounds[0] - pad, bounds[1] + pad
+
+    def edited(fn):
+        def density(x, *args, **kwargs):
+            src = transform.inverse_apply(x)
+            moved = fn(src, *args, **kwargs) / transform.scale
+            inside = ((src >= lo.to(src)) & (src <= hi.to(src))).all(dim=-1, keepdim=True)
+            return torch.maximum(fn(x, *args, **kwargs), torch.where(inside, moved, torch.zeros_like(moved)))
+
+        return density
+
+    def render(ray_bundle):
+        fns = [edited(fn) for fn in model.proposal_density_fns(ray_bundle)]
+        sv = T.sample_volumes(model, ray_bundle, fns)
+        full_m, bg_m = model.volumes(moved_samples(sv.ray_samples, transform))
+        fg = foreground_volume(full_m, bg_m)
+        rgb = recombine(sv.background, fg.weights, fg.light, composite)
+        return T._finish(model, rgb, recombine_weights(sv.background.weights, fg.weights, composite), sv.ray_samples)
+
+    return render
+
+
 def run_edits(cfg: Edits) -> str:
     """Score transform variants, camouflage (ours and the old composite) and removal against exact renders."""
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
 
     from prob3d_plugins import compat
-    from prob3d_plugins.evaluation.removal import EditTruth, _load_mask, _load_rgb, scene_edit_in_model_frame
+    from prob3d_plugins.evaluation.removal import (
+        EditTruth,
+        _load_mask,
+        _load_rgb,
+        region_metrics,
+        scene_edit_in_model_frame,
+    )
     from prob3d_plugins.manipulation import tasks as T
+    from prob3d_plugins.manipulation.bounds import mask_hull_bounds, training_masks
 
     compat.apply()
     if not cfg.runs:
@@ -501,17 +590,30 @@ def run_edits(cfg: Edits) -> str:
             out.append((split, ds.cameras.to(pipeline.model.device), list(range(0, len(ds.cameras), stride)), md))
         return out
 
-    def score(model, renderer, kind: str, cams) -> dict:
+    def score(model, renderer, kind: str, cams, transform=None, box=None) -> dict:
+        """Mean scores per split; with ``transform`` and ``box`` also the PSNR outside the scored region and the
+        share of pixels whose rays cross the moved box (the only ones edit sampling may change)."""
         res = {}
         for split, cameras, idx, md in cams:
             truth = EditTruth.from_metadata(md, kind)  # type: ignore[arg-type]
-            scores = []
+            scores, crossed = [], []
             for i in idx:
                 with torch.no_grad():
                     rgb = T.render_image(renderer, model, cameras, i)["rgb"].cpu().numpy()
-                scores.append(truth.score(i, rgb))
-            for key in ("psnr", "ssim", "psnr_image"):
+                one = truth.score(i, rgb)
+                region = np.zeros(rgb.shape[:2], dtype=bool)
+                for m in truth.masks[i]:
+                    region |= _load_mask(m)
+                one["psnr_outside"] = region_metrics(rgb, _load_rgb(truth.images[i]), ~region)["psnr"]
+                scores.append(one)
+                if transform is not None and box is not None:
+                    rays = model.collider(cameras.generate_rays(camera_indices=i).flatten().to(model.device))
+                    t_in, t_out = T.box_intervals(rays, transform, box)
+                    crossed.append(float((t_out > t_in).float().mean()))
+            for key in ("psnr", "ssim", "psnr_image", "psnr_outside"):
                 res[f"{split}_{key}"] = float(np.nanmean([s_[key] for s_ in scores]))
+            if crossed:
+                res[f"{split}_pixels_in_moved_box"] = float(np.mean(crossed))
         return res
 
     def shadow_score(model, cams) -> dict:
@@ -571,21 +673,57 @@ def run_edits(cfg: Edits) -> str:
             dp = copy.copy(dp)
             dp.metadata = {**dp.metadata, **_other_edit(cfg.truth_scene, dp.image_filenames)}
         edit = scene_edit_in_model_frame(dp)
-        bounds = T.foreground_bounds(model)
+        fg_box = T.foreground_bounds(model)
+        hull_box = mask_hull_bounds(
+            dm.train_dataset.cameras, training_masks(dm.train_dataset, 1), model.scene_box.aabb.to(model.device)
+        )
+        boxes = {"foreground-density box": fg_box, "mask-hull box": hull_box}
+        print(json.dumps({"run": name, **{k: None if b is None else b.tolist() for k, b in boxes.items()}}))
         ident = T.transform_renderer(model, T.Similarity.from_params(), "signed")
         rows.append(
             {"run": name, "task": "no edit (full render) vs edited truth", **score(model, ident, "edited", cams)}
         )
         print(json.dumps(rows[-1]), flush=True)
         for composite in ("signed", "occlusion"):
-            for sampling in (False, True):
+            boxes_of: dict = {}  # label -> the box whose moved copy the score's "pixels in moved box" counts
+            variants = {
+                "edit sampling off, whole foreground moved": T.transform_renderer(
+                    model, edit, composite, hull_box, False, confine=False
+                ),
+                "max-density sampling, foreground-density box, whole foreground moved (before)": (
+                    _legacy_max_density_renderer(model, edit, composite, fg_box)
+                ),
+                "max-density sampling, mask-hull box, whole foreground moved": _legacy_max_density_renderer(
+                    model, edit, composite, hull_box
+                ),
+                "added samples, mask-hull box, whole foreground moved": T.transform_renderer(
+                    model, edit, composite, hull_box, True, cfg.edit_samples, confine=False
+                ),
+                "edit sampling off, confined to the mask-hull box": T.transform_renderer(
+                    model, edit, composite, hull_box, False
+                ),
+                "added samples, confined to the mask-hull box (now)": T.transform_renderer(
+                    model, edit, composite, hull_box, True, cfg.edit_samples
+                ),
+            }
+            for margin in cfg.box_margins if composite == "occlusion" and hull_box is not None else ():
+                pad = margin * (hull_box[1] - hull_box[0])
+                grown = torch.stack([hull_box[0] - pad, hull_box[1] + pad])
+                for confine in (False, True):
+                    how = "confined to" if confine else "whole foreground moved, with"
+                    label = f"added samples, {how} the mask-hull box grown by {100 * margin:g} %"
+                    variants[label] = T.transform_renderer(
+                        model, edit, composite, grown, True, cfg.edit_samples, confine
+                    )
+                    boxes_of[label] = grown
+            for label, renderer in variants.items():
                 start = time.perf_counter()
-                renderer = T.transform_renderer(model, edit, composite, bounds, sampling)
+                box = boxes_of.get(label, fg_box if "foreground-density" in label else hull_box)
                 rows.append(
                     {
                         "run": name,
-                        "task": f"transform, {composite}, edit sampling {'on' if sampling else 'off'}",
-                        **score(model, renderer, "edited", cams),
+                        "task": f"transform, {composite}, {label}",
+                        **score(model, renderer, "edited", cams, edit, box),
                         "seconds": time.perf_counter() - start,
                     }
                 )
@@ -625,9 +763,12 @@ def run_edits(cfg: Edits) -> str:
         "PSNR region, train",
         "SSIM, train",
         "PSNR image, train",
+        "PSNR outside, train",
         "PSNR region, novel",
         "SSIM, novel",
         "PSNR image, novel",
+        "PSNR outside, novel",
+        "pixels in moved box, train / novel",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -637,7 +778,10 @@ def run_edits(cfg: Edits) -> str:
                 f"{r.get(f'{split}_psnr', float('nan')):.2f}",
                 f"{r.get(f'{split}_ssim', float('nan')):.3f}",
                 f"{r.get(f'{split}_psnr_image', float('nan')):.2f}",
+                f"{r.get(f'{split}_psnr_outside', float('nan')):.2f}",
             ]
+        crossed = [r.get(f"{split}_pixels_in_moved_box") for split in ("train", "eval")]
+        cells.append(" / ".join("-" if c is None else f"{100 * c:.1f} %" for c in crossed))
         lines.append("| " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     (cfg.out / "edits_table.md").write_text(table + "\n")

@@ -29,7 +29,9 @@ background whatever ``cbar`` is, so the eq 6.4 loss would be ~0 for any colour f
 **Composites (which to use).** ``signed`` is eq 6.3 as written; it is exact for the foreground *in place* (the
 identity transform and recolouring). ``occlusion`` is the default for every other transform: the negative weights
 belong to the background behind the object's *old* place, so after a move they would darken the new place and
-brighten nothing; instead the moved object occludes what is behind its new place.
+brighten nothing; instead the moved object occludes what is behind its new place. ``prob3d_plugins/manipulation/
+tasks.py`` can also confine a move to the object's box (``transform_composite(confine=True)``, ``--confine``; our
+variant, off by default).
 """
 
 from __future__ import annotations
@@ -199,6 +201,11 @@ class Similarity:
         m[:3, :3] = self.scale * self.rotation.double()
         m[:3, 3] = self.translation.double()
         return m
+
+    @classmethod
+    def identity(cls) -> Similarity:
+        """The identity transform."""
+        return cls(rotation=torch.eye(3), translation=torch.zeros(3), scale=1.0)
 
     def is_identity(self, atol: float = 1e-6) -> bool:
         """True when T is the identity (within ``atol``)."""

@@ -93,7 +93,7 @@ class Transform(Common):
     scale: float = 1.0
     """Uniform scale s."""
     centre: Optional[Tuple[float, float, float]] = None
-    """Centre c of rotation and scaling; default: the centre of the foreground's bounds."""
+    """Centre c of rotation and scaling; default: the centre of the object's box (its training masks' visual hull)."""
     scene_edit: bool = False
     """Use the edit the scene recorded (``prob3d.edit`` of a toy ``object-removal`` scene, mapped into the model's
     coordinates) instead of --translation/--rotation-deg/--scale/--centre; needed for --evaluate."""
@@ -102,8 +102,15 @@ class Transform(Common):
     new place; ``signed`` (the default for the identity): eq 6.3 as written, exact for the object in place. See
     ``prob3d_plugins/geometry/volume_mixing.py``."""
     edit_sampling: bool = True
-    """Let the proposal sampler see the moved foreground too (max of the proposal densities at p and T^-1(p), inside
-    the moved foreground's box), so a moved object is sampled as densely as in place."""
+    """Add samples where rays cross the moved object's box (its training masks' visual hull, moved by T), so a
+    moved object is sampled as densely as in place; pixels whose rays miss that box are the same as without it."""
+    edit_samples: int = 32
+    """Samples added per ray across the moved box (with --edit-sampling)."""
+    confine: bool = False
+    """Our variant, not the thesis': move only the foreground inside the object's box, and leave the pixels whose
+    rays cross neither the box nor the moved box exactly as the full render. Off by default: the thesis moves all of
+    eq 6.2's foreground, floaters and volume disagreements too (on a trained toy scene confining gains 0.5 dB on the
+    whole image and loses 0.36 dB inside the object's region with the occlusion composite; see the README)."""
 
 
 @dataclass
@@ -206,10 +213,11 @@ def _render_cameras(task: Task, pipeline):
     return cams
 
 
-def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True, scene_edit=None):
+def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = True, scene_edit=None, object_box=None):
     """The renderer of a task (and, for optimised edits, its EditResult). Library entry point of the CLI.
     ``scene_edit``: the scene's recorded edit in model coordinates (a ``Similarity``), for ``transform
-    --scene-edit``."""
+    --scene-edit``. ``object_box``: ``(box, source)`` of the edited object (``manipulation.bounds.object_bounds``;
+    default: the trained volumes' ``foreground_bounds``)."""
     from prob3d_plugins.geometry.volume_mixing import Similarity
     from prob3d_plugins.manipulation import tasks as T
 
@@ -219,7 +227,11 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
     if isinstance(task, Transform):
         from prob3d_plugins.geometry.volume_mixing import default_composite
 
-        bounds = T.foreground_bounds(model)
+        bounds, bounds_from = (
+            object_box if object_box is not None else (T.foreground_bounds(model), "foreground density")
+        )
+        if task.edit_samples < 1:
+            raise T.ManipulationError(f"--edit-samples must be >= 1, got {task.edit_samples}")
         if task.scene_edit:
             if scene_edit is None:
                 raise T.ManipulationError(
@@ -236,12 +248,17 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
         info = {
             "centre": None if centre is None else list(centre),
             "outside_scene_box": outside,
-            "foreground_bounds": None if bounds is None else bounds.tolist(),
+            "object_bounds": None if bounds is None else bounds.tolist(),
+            "object_bounds_from": bounds_from,
             "composite": composite,
             "edit_sampling": task.edit_sampling,
+            "edit_samples": task.edit_samples,
+            "confine": task.confine,
             "transform_matrix": transform.matrix().tolist(),
         }
-        renderer = T.transform_renderer(model, transform, composite, bounds, task.edit_sampling)
+        renderer = T.transform_renderer(
+            model, transform, composite, bounds, task.edit_sampling, task.edit_samples, task.confine
+        )
         return renderer, None, info
     if isinstance(task, Camouflage):
         res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
@@ -279,30 +296,29 @@ def _ground_truth(task: Task, pipeline):
     metadata = dataset._dataparser_outputs.metadata
     if int(metadata.get("num_objects", 1)) > 1:
         if kind == "background":
-            return ObjectRemovalTruth.from_metadata(metadata, task.object)
-        if task.object != 1:
-            raise ManipulationError(
-                f"transform --evaluate --object {task.object}: the scene's edited renders move object 1 only"
-            )
+            return ObjectTruth.removal(metadata, task.object)
+        return ObjectTruth.edit(metadata, task.object)
     return EditTruth.from_metadata(metadata, kind)
 
 
 @dataclass
-class ObjectRemovalTruth:
-    """Several-object scenes: the exact renders without object k, scored inside object k's mask."""
+class ObjectTruth:
+    """Several-object scenes: exact renders scored inside one object's masks (``remove``/``camouflage`` of object
+    k: the render without it, inside its mask; ``transform --scene-edit`` of object k: the render with it edited,
+    inside the union of its old and new masks)."""
 
     images: list
-    """Per camera, the render without the object."""
-    sources: list
-    """Per camera, the object's mask source (``prob3d-masked``'s ``(path, id)``)."""
+    """Per camera, the exact render."""
+    regions: list
+    """Per camera, the masks whose union is scored: ``prob3d-masked``'s ``(path, id)`` sources or mask paths."""
     against: str = "background without the object"
     """What the renders are compared with."""
     region: str = "the object's mask"
     """The scored region."""
 
     @classmethod
-    def from_metadata(cls, metadata: dict, object_id: int) -> ObjectRemovalTruth:
-        """From a several-object ``prob3d-masked`` parser's metadata; ValueError naming what the scene lacks."""
+    def removal(cls, metadata: dict, object_id: int) -> ObjectTruth:
+        """The renders without object ``object_id``; ValueError naming what the scene lacks."""
         images = metadata.get("object_background_filenames")
         if images is None:
             raise ValueError(
@@ -310,16 +326,41 @@ class ObjectRemovalTruth:
                 "object-removal --num-objects K)"
             )
         return cls(
-            [per[object_id - 1] for per in images], [per[object_id - 1] for per in metadata["object_mask_sources"]]
+            [per[object_id - 1] for per in images], [[per[object_id - 1]] for per in metadata["object_mask_sources"]]
+        )
+
+    @classmethod
+    def edit(cls, metadata: dict, object_id: int) -> ObjectTruth:
+        """The renders with the scene's edit, when it moves object ``object_id``; ValueError otherwise."""
+        from prob3d_plugins.manipulation.tasks import ManipulationError
+
+        edit = metadata.get("scene_edit")
+        images, new = metadata.get("edited_filenames"), metadata.get("edited_mask_filenames")
+        if edit is None or images is None or new is None:
+            raise ValueError(
+                "--evaluate: this scene has no exact renders of the edited object (make it with prob3d-make-scene "
+                "object-removal, whose --edit is on by default)"
+            )
+        moved = list(edit.get("object_ids", [1]))
+        if object_id not in moved:
+            raise ManipulationError(
+                f"transform --evaluate --object {object_id}: the scene's edit moves object(s) "
+                f"{', '.join(map(str, moved))} (make the scene with --edit-object {object_id})"
+            )
+        old = [per[object_id - 1] for per in metadata["object_mask_sources"]]
+        return cls(
+            list(images),
+            [[a, b] for a, b in zip(old, new, strict=True)],
+            "edited",
+            "union of the object's old and new masks",
         )
 
     def score(self, index: int, pred: np.ndarray) -> dict:
-        """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the object's mask of camera ``index``, and whole-image
-        PSNR."""
+        """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the region of camera ``index``, and whole-image PSNR."""
         import cv2
         from PIL import Image
 
-        from prob3d_plugins.dataparsers.masked_scene import read_object_mask
+        from prob3d_plugins.dataparsers.masked_scene import read_mask, read_object_mask
         from prob3d_plugins.evaluation.image_metrics import psnr
         from prob3d_plugins.evaluation.removal import region_metrics
 
@@ -330,9 +371,12 @@ class ObjectRemovalTruth:
                 f"{Path(self.images[index]).name}: ground truth is {gt.shape[1]}x{gt.shape[0]} but the render is "
                 f"{pred.shape[1]}x{pred.shape[0]} (evaluate at the scene's resolution)"
             )
-        region = read_object_mask(self.sources[index])
-        if region.shape != gt.shape[:2]:
-            region = cv2.resize(region.astype(np.uint8), gt.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+        region = np.zeros(gt.shape[:2], dtype=bool)
+        for source in self.regions[index]:
+            mask = read_object_mask(source) if isinstance(source, tuple) else read_mask(Path(source))
+            if mask.shape != region.shape:
+                mask = cv2.resize(mask.astype(np.uint8), gt.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+            region |= mask
         out = region_metrics(pred, gt, region)
         out["psnr_image"] = psnr(np.clip(pred, 0, 1), gt)
         out["region_pixels"] = int(region.sum())
@@ -375,8 +419,15 @@ def run(task: Task) -> dict:
     truth = None
     if task.evaluate:
         truth = _ground_truth(task, pipeline)
+    object_box = None
+    if isinstance(task, Transform):
+        from prob3d_plugins.manipulation.bounds import object_bounds
+
+        object_box = object_bounds(model, pipeline.datamanager.train_dataset, task.object)
     t0 = time.perf_counter()
-    renderer, edit, info = build_renderer(task, model, train_cams, task.seed, task.progress, scene_edit=scene_edit)
+    renderer, edit, info = build_renderer(
+        task, model, train_cams, task.seed, task.progress, scene_edit=scene_edit, object_box=object_box
+    )
     optimise_s = time.perf_counter() - t0
     n = len(cams) if task.max_frames is None else min(len(cams), task.max_frames)
     if n == 0:
