@@ -190,8 +190,27 @@ class CollectionOptions(SceneOptions):
     """Horizontal field of view in degrees."""
     mesh: str = field(default="", repr=False)
     """Unused by collections (see --meshes)."""
+    families: tuple[str, ...] = ()
+    """Shape families the instances are drawn from, uniformly: ``mesh`` (the --meshes pool), ``primitive`` (a
+    trimesh box, sphere, cylinder, cone or torus of random proportions), ``composed`` (2-3 primitives stacked or
+    side by side), the last two with random solid, checker or procedural materials. Empty (default): every instance
+    is a --meshes mesh, exactly as before this option."""
+    num_validation: int = 0
+    """Of the --num-heldout held-out instances, the first this many are validation instances (``"role":
+    "validation"`` in collection.json: for choosing settings), the others test instances (``"role": "test"``:
+    reported only). 0 (default): no roles are written."""
 
     kind = "collection"
+
+    def manifest(self) -> dict:
+        """As :meth:`SceneOptions.manifest`, without the options added later while they hold their defaults (so
+        a collection made with the defaults is byte-identical to one made before they existed)."""
+        doc = super().manifest()
+        if not doc["params"]["families"]:
+            doc["params"].pop("families")
+        if doc["params"]["num_validation"] == 0:
+            doc["params"].pop("num_validation")
+        return doc
 
     def validate(self) -> None:
         super().validate()
@@ -201,6 +220,15 @@ class CollectionOptions(SceneOptions):
             raise SceneError(f"--num-heldout must be in [0, num_instances), got {self.num_heldout}")
         if not self.meshes:
             raise SceneError("--meshes must name at least one mesh")
+        if not 0 <= self.num_validation <= self.num_heldout:
+            raise SceneError(
+                f"--num-validation must be in [0, num_heldout={self.num_heldout}], got {self.num_validation}"
+            )
+        for family in self.families:
+            if family not in kinds.COLLECTION_FAMILIES:
+                raise SceneError(
+                    f"unknown --families entry {family!r}; choose from {', '.join(kinds.COLLECTION_FAMILIES)}"
+                )
 
     def specs(self) -> list[kinds.DatasetSpec]:
         return kinds.collection_scene(
@@ -212,6 +240,8 @@ class CollectionOptions(SceneOptions):
             self.seed,
             self.num_instances,
             self.num_heldout,
+            tuple(self.families),
+            self.num_validation,
         )
 
 

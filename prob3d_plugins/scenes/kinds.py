@@ -13,6 +13,7 @@ import numpy as np
 
 from prob3d_plugins.constants import COLLECTION_HEIGHT_RANGE
 from prob3d_plugins.scenes.cameras import Camera, handheld_arc, make_camera, sphere_views
+from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.meshes import Material, SceneObject, load_mesh_object, primitive, similarity
 
 Split = Literal["train", "eval"]
@@ -341,14 +342,49 @@ def collection_scene(
     seed: int,
     num_instances: int,
     num_heldout: int,
+    families: tuple[str, ...] = (),
+    num_validation: int = 0,
 ) -> list[DatasetSpec]:
     """SRN style: ``num_instances`` objects (mesh, scale, yaw, colour and pattern variations), each in its own Blender
     folder with ``num_train`` + ``num_eval`` views on a sphere of radius 2.6 around it. The last ``num_heldout``
-    instances are marked held out (never to be trained on by a multi-scene model)."""
+    instances are marked held out (never to be trained on by a multi-scene model); with ``num_validation > 0`` the
+    first ``num_validation`` of them get ``"role": "validation"`` (for choosing settings) and the others
+    ``"role": "test"`` (reported only).
+
+    ``families`` (empty: every instance is a mesh of ``meshes``, drawn exactly as before the option existed) draws
+    each instance's shape family uniformly from :data:`COLLECTION_FAMILIES`: ``mesh`` (one of ``meshes``),
+    ``primitive`` (a trimesh box, sphere, cylinder, cone or torus of random proportions) or ``composed`` (two or
+    three primitives stacked or side by side), each with a random solid, checker or procedural material."""
+    for family in families:
+        if family not in COLLECTION_FAMILIES:
+            raise SceneError(f"unknown shape family {family!r}; choose from {', '.join(COLLECTION_FAMILIES)}")
     rng = np.random.default_rng(seed)
-    loaded = {m: load_mesh_object(m, name=m) for m in dict.fromkeys(meshes)}
+    loaded = (
+        {m: load_mesh_object(m, name=m) for m in dict.fromkeys(meshes)} if "mesh" in families or not families else {}
+    )
     specs = []
     for k in range(num_instances):
+        family = families[int(rng.integers(len(families)))] if families else "mesh"
+        if family != "mesh":
+            height = float(rng.uniform(*COLLECTION_HEIGHT_RANGE))
+            objects, name = family_objects(family, rng, height, yaw=float(rng.uniform(0, 2 * np.pi)))
+            meta = {"instance": k, "family": family, "mesh": name, "height": height}
+            specs.append(
+                _collection_instance(
+                    k,
+                    objects,
+                    meta,
+                    rng,
+                    resolution,
+                    num_train,
+                    num_eval,
+                    fov,
+                    num_instances,
+                    num_heldout,
+                    num_validation,
+                )
+            )
+            continue
         name = meshes[int(rng.integers(len(meshes)))]
         base = loaded[name]
         height = float(rng.uniform(*COLLECTION_HEIGHT_RANGE))
@@ -382,5 +418,111 @@ def collection_scene(
         ]
         split = "heldout" if k >= num_instances - num_heldout else "train"
         meta = {"instance": k, "mesh": name, "height": height, "color": hue.tolist(), "split": split}
+        if families:
+            meta = {"instance": k, "family": "mesh", **{k2: v for k2, v in meta.items() if k2 != "instance"}}
+        if num_validation and split == "heldout":
+            meta["role"] = heldout_role(k, num_instances, num_heldout, num_validation)
         specs.append(DatasetSpec("blender", frames, subdir=f"instance_{k:05d}", rgba=True, meta=meta))
     return specs
+
+
+COLLECTION_FAMILIES = ("mesh", "primitive", "composed")
+"""Shape families of ``prob3d-make-scene collection --families``."""
+PRIMITIVE_KINDS = ("box", "sphere", "cylinder", "cone", "torus")
+"""The trimesh primitives of the ``primitive`` and ``composed`` families."""
+
+
+def heldout_role(k: int, num_instances: int, num_heldout: int, num_validation: int) -> str:
+    """``validation`` for the first ``num_validation`` held-out instances, ``test`` for the others."""
+    return "validation" if k < num_instances - num_heldout + num_validation else "test"
+
+
+def random_material(rng: np.random.Generator) -> Material:
+    """A solid, checker or procedural material of random colours and pattern scale."""
+    kind = ("solid", "checker", "procedural")[int(rng.integers(3))]
+    return Material(
+        kind=kind,
+        color=rng.uniform(0.15, 0.95, 3),
+        color2=rng.uniform(0.1, 0.9, 3),
+        scale=float(rng.uniform(0.12, 0.3)),
+    )
+
+
+def _random_primitive(rng: np.random.Generator, name: str, size: float) -> SceneObject:
+    kind = PRIMITIVE_KINDS[int(rng.integers(len(PRIMITIVE_KINDS)))]
+    dims = size * rng.uniform(0.45, 1.0, 3)
+    shape = tuple(float(d) for d in dims) if kind in ("box", "cylinder", "cone") else float(dims.max())
+    if kind in ("cylinder", "cone"):
+        shape = (shape[0], shape[0], shape[2])
+    obj = primitive(kind, name, shape, random_material(rng), foreground=True)
+    obj.mesh.metadata["kind"] = kind
+    return obj
+
+
+def family_objects(family: str, rng: np.random.Generator, height: float, yaw: float) -> tuple[list[SceneObject], str]:
+    """The posed foreground objects of one ``primitive`` or ``composed`` instance, scaled together so that their
+    largest extent is ``height``, centred on the origin and turned by ``yaw`` about z; and a name of the shape."""
+    if family == "primitive":
+        parts = [_random_primitive(rng, "object", 1.0)]
+    elif family == "composed":
+        count = int(rng.integers(2, 4))
+        parts, offset = [], np.zeros(3)
+        stacked = bool(rng.integers(2))
+        for i in range(count):
+            part = _random_primitive(rng, f"part{i}", 0.6)
+            lo, hi = part.mesh.bounds
+            if stacked:  # on top of the previous part
+                pose = similarity((offset[0], offset[1], offset[2] - lo[2]))
+                offset = offset + np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), hi[2] - lo[2]])
+            else:  # side by side along x
+                pose = similarity((offset[0] - lo[0], 0.0, -lo[2]))
+                offset = offset + np.array([hi[0] - lo[0], 0.0, 0.0])
+            parts.append(part.placed(pose))
+    else:
+        raise SceneError(f"family_objects builds primitive or composed shapes, not {family!r}")
+    corners = np.concatenate([_world_bounds(p) for p in parts])
+    lo, hi = corners.min(0), corners.max(0)
+    scale = height / float(np.max(hi - lo))
+    centre = (lo + hi) / 2
+    normalise = similarity(-scale * centre, scale=scale)
+    place = similarity(yaw=yaw) @ normalise
+    name = "+".join(p.mesh.metadata["kind"] for p in parts)
+    return [p.placed(place @ p.pose) for p in parts], name
+
+
+def _world_bounds(obj: SceneObject) -> np.ndarray:
+    """The 8 corners of ``obj``'s local bounding box under its pose (an enclosing box of the posed mesh)."""
+    lo, hi = obj.mesh.bounds
+    corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return (obj.pose @ corners.T).T[:, :3]
+
+
+def _collection_instance(
+    k: int,
+    objects: list[SceneObject],
+    meta: dict,
+    rng: np.random.Generator,
+    resolution: int,
+    num_train: int,
+    num_eval: int,
+    fov: float,
+    num_instances: int,
+    num_heldout: int,
+    num_validation: int,
+) -> DatasetSpec:
+    """One instance folder of a collection: the views on the sphere of radius 2.6 and the split (and role)."""
+    cams = sphere_views(num_train + num_eval, rng, 2.6, np.zeros(3), min_elevation_deg=-10.0)
+    frames = [
+        FrameSpec(
+            frame_name("train" if i < num_train else "eval", i if i < num_train else i - num_train),
+            "train" if i < num_train else "eval",
+            make_camera(c, resolution, fov),
+            objects,
+        )
+        for i, c in enumerate(cams)
+    ]
+    split = "heldout" if k >= num_instances - num_heldout else "train"
+    meta = {**meta, "split": split}
+    if num_validation and split == "heldout":
+        meta["role"] = heldout_role(k, num_instances, num_heldout, num_validation)
+    return DatasetSpec("blender", frames, subdir=f"instance_{k:05d}", rgba=True, meta=meta)
