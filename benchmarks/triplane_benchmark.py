@@ -11,12 +11,22 @@ the time per posterior sample, for one ``--sampler``.
 The run also writes ``<out>.png``: object std, depth std, PSNR (posterior mean, maximum likelihood, single-scene
 NeRF) and the object's 50% / 90% interval coverage against the amount of information, one row per observation kind. ``python benchmarks/triplane_benchmark.py figure A.json
 [B.json ...] --out FIG.png`` draws it from earlier result files (levels merged in order).
-Scores are averaged over the held-out instances (``--scenes``, default all). Levels (``--levels``) are observation
-specs; a level may combine specs with ``+``.
+Instances: ``--split test`` (default: the collection's test instances, reported only), ``validation`` (the instances
+every default is chosen on) or ``heldout`` (all held-out instances, for collections made without
+``--num-validation``; then nothing in the table is a test result); ``--scenes`` picks some of the split. Every table
+cell is the mean over the instances +- their standard deviation (the JSON has min, max and every instance's row).
+Levels (``--levels``) are observation specs; a level may combine specs with ``+``.
+
+``python benchmarks/triplane_benchmark.py choose-default CONFIG PRIOR --candidates guided-finetune guided tweedie:T=1
+...`` scores samplers on the **validation** instances only (it refuses the test split) by the object pixels'
+interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` averaged over levels and instances, and names
+the best; that result sets the ``--sampler`` / ``--temperature`` defaults of ``prob3d-posterior`` and this
+benchmark.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -28,12 +38,12 @@ import torch
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.collection import instance_names
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import run_posterior
-from prob3d_plugins.posterior.samplers import SamplerName
+from prob3d_plugins.posterior.samplers import SAMPLERS, SamplerName
+from prob3d_plugins.posterior.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
 from prob3d_plugins.scripts.posterior import posterior_settings
 
 DEFAULT_LEVELS = (
@@ -93,9 +103,12 @@ class Benchmark:
     """Latent prior weights."""
     levels: Tuple[str, ...] = DEFAULT_LEVELS
     """Observation levels (specs; ``+`` combines several)."""
+    split: HeldoutSplit = "test"
+    """Held-out instances to run: ``test`` (reported only), ``validation`` (for choosing defaults) or ``heldout``
+    (all of them; for collections without validation/test roles)."""
     scenes: Optional[Tuple[str, ...]] = None
-    """Held-out instances (default all)."""
-    num_samples: int = 4
+    """Instances of ``--split`` (default all of them)."""
+    num_samples: int = 16
     """Posterior samples per experiment."""
     steps: int = 50
     """DDIM steps."""
@@ -153,9 +166,60 @@ class Benchmark:
     """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
 
 
+def _finite(rows: List[dict], key: str) -> List[float]:
+    return [float(r[key]) for r in rows if isinstance(r.get(key), (int, float)) and np.isfinite(r[key])]
+
+
 def _mean(rows: List[dict], key: str) -> float:
-    vals = [r[key] for r in rows if key in r and r[key] is not None and np.isfinite(r[key])]
+    vals = _finite(rows, key)
     return float(np.mean(vals)) if vals else float("nan")
+
+
+def summarise(rows: List[dict]) -> dict:
+    """Per score: the mean over instances, their standard deviation (``ddof`` 1; 0 for one instance), min and max."""
+    keys = sorted({k for r in rows for k in r if k != "scene" and isinstance(r[k], (int, float))})
+    out: dict = {"mean": {}, "std": {}, "min": {}, "max": {}}
+    for k in keys:
+        vals = _finite(rows, k)
+        out["mean"][k] = float(np.mean(vals)) if vals else float("nan")
+        out["std"][k] = float(np.std(vals, ddof=1)) if len(vals) > 1 else (0.0 if vals else float("nan"))
+        out["min"][k] = float(np.min(vals)) if vals else float("nan")
+        out["max"][k] = float(np.max(vals)) if vals else float("nan")
+    return out
+
+
+def resolve_scenes(ad, split: HeldoutSplit, scenes: Optional[Tuple[str, ...]]) -> List[str]:
+    """The instances to run: ``scenes`` (each checked to be in ``split``) or every instance of ``split``."""
+    if scenes:
+        return check_scenes_in_split(ad.collection, list(scenes), split)
+    return heldout_instances(ad.collection, split)
+
+
+def run_level(ad, prior, scenes: List[str], level: str, settings, started: float) -> List[dict]:
+    """One level on every scene: a row of scores per scene (baselines' PSNR/SSIM and the prior's scores merged)."""
+    specs = [parse_observation(s) for s in level.split("+")]
+    rows = []
+    for scene in scenes:
+        res = run_posterior(ad, prior, scene, specs, settings)
+        row = {k: v for k, v in res.metrics.items() if isinstance(v, (int, float))}
+        for base, data in res.baselines.items():
+            row[base] = data["metrics"]["psnr_mean"]
+            row[f"{base}_ssim"] = data["metrics"]["ssim_mean"]
+            if base == "prior":
+                for key in PRIOR_KEYS:
+                    row[f"prior_{key}"] = data["metrics"].get(key, float("nan"))
+        row["scene"] = res.scene
+        rows.append(row)
+        print(
+            f"[{time.perf_counter() - started:6.0f} s] {settings.sampler} T={settings.guidance.temperature:g} "
+            f"{level} {scene}: post {row['psnr_mean']:.2f} best {row['psnr_best_of_n']:.2f} "
+            f"max-lik {row.get('max-likelihood', float('nan')):.2f} nerf {row.get('nerf', float('nan')):.2f} "
+            f"prior {row.get('prior', float('nan')):.2f} std {row.get('mean_std', float('nan')):.4f} "
+            f"object cov50/90 {row.get('fg_coverage50', float('nan')):.2f}/"
+            f"{row.get('fg_coverage90', float('nan')):.2f}",
+            flush=True,
+        )
+    return rows
 
 
 def main(args: Benchmark) -> dict:
@@ -164,41 +228,30 @@ def main(args: Benchmark) -> dict:
     torch.set_num_threads(1)
     ad = load_autodecoder(args.config)
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
-    scenes = list(args.scenes or instance_names(ad.collection, "heldout"))
+    scenes = resolve_scenes(ad, args.split, args.scenes)
     settings = posterior_settings(args)
-    results = {"config": str(args.config), "prior": str(args.prior), "scenes": scenes, "levels": {}}
+    results = {
+        "config": str(args.config),
+        "prior": str(args.prior),
+        "split": args.split,
+        "scenes": scenes,
+        "num_samples": args.num_samples,
+        "sampler": args.sampler,
+        "temperature": args.temperature,
+        "levels": {},
+    }
     if args.keep_existing and args.out.is_file():
         previous = json.loads(args.out.read_text())
+        if previous.get("split", "heldout") != args.split or previous.get("scenes") != scenes:
+            raise SystemExit(f"--keep-existing: {args.out} holds other instances ({previous.get('split')})")
         results["levels"] = {k: v for k, v in previous["levels"].items() if k in args.levels}
         results["previous_seconds"] = previous.get("total_seconds", previous.get("previous_seconds", 0.0))
     started = time.perf_counter()
     for level in args.levels:
         if level in results["levels"]:
             continue
-        specs = [parse_observation(s) for s in level.split("+")]
-        rows = []
-        for scene in scenes:
-            res = run_posterior(ad, prior, scene, specs, settings)
-            row = {k: v for k, v in res.metrics.items() if isinstance(v, (int, float))}
-            for base, data in res.baselines.items():
-                row[base] = data["metrics"]["psnr_mean"]
-                row[f"{base}_ssim"] = data["metrics"]["ssim_mean"]
-                if base == "prior":
-                    for key in PRIOR_KEYS:
-                        row[f"prior_{key}"] = data["metrics"].get(key, float("nan"))
-            row["scene"] = res.scene
-            rows.append(row)
-            print(
-                f"[{time.perf_counter() - started:6.0f} s] {level} {scene}: post {row['psnr_mean']:.2f} "
-                f"best {row['psnr_best_of_n']:.2f} max-lik {row.get('max-likelihood', float('nan')):.2f} "
-                f"nerf {row.get('nerf', float('nan')):.2f} prior {row.get('prior', float('nan')):.2f} "
-                f"std {row.get('mean_std', float('nan')):.4f} ause {row.get('ause_rmse', float('nan')):.4f} "
-                f"object cov50/90 {row.get('fg_coverage50', float('nan')):.2f}/"
-                f"{row.get('fg_coverage90', float('nan')):.2f}",
-                flush=True,
-            )
-        keys = sorted({k for r in rows for k in r if k != "scene"})
-        results["levels"][level] = {"per_scene": rows, "mean": {k: _mean(rows, k) for k in keys}}
+        rows = run_level(ad, prior, scenes, level, settings, started)
+        results["levels"][level] = {"per_scene": rows, **summarise(rows)}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))
     results["total_seconds"] = time.perf_counter() - started + results.get("previous_seconds", 0.0)
@@ -299,28 +352,47 @@ class Figure:
     """PNG to write."""
 
 
+SPLIT_NOTES = {
+    "test": "test instances (reported only; no default was chosen on them)",
+    "validation": "validation instances (the instances defaults are chosen on; not a test result)",
+    "heldout": "all held-out instances of a collection without validation/test roles (not a test result: "
+    "earlier defaults were chosen on them)",
+}
+
+
+def _cell(data: dict, key: str, digits: int = 3) -> str:
+    mean = data["mean"].get(key, float("nan"))
+    spread = data.get("std", {}).get(key)
+    if spread is None or not np.isfinite(mean):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {spread:.{digits}f}"
+
+
 def markdown(results: dict, args: Benchmark) -> str:
-    """The averaged table."""
+    """The table: mean over instances +- their standard deviation."""
     head = "| observation | observed rays | " + " | ".join(c[1] for c in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
-    first = next(iter(results["levels"].values()), {"mean": {}})["mean"]
-    if "prior" in first:  # no information: the unconditional prior, the same for every level
-        prior_row = {
-            "psnr_mean": first["prior"],
-            "ssim_mean": first.get("prior_ssim"),
-            **{k: first.get(f"prior_{k}") for k in PRIOR_KEYS},
-        }
-        cells = [f"{prior_row[k]:.3f}" if prior_row.get(k) is not None else "-" for k, _ in COLUMNS]
+    first = next(iter(results["levels"].values()), {"mean": {}})
+    if "prior" in first["mean"]:  # no information: the unconditional prior, the same for every level
+        prior_row = {"mean": {}, "std": {}}
+        for stat in ("mean", "std"):
+            part = first.get(stat, {})
+            prior_row[stat] = {
+                "psnr_mean": part.get("prior"),
+                "ssim_mean": part.get("prior_ssim"),
+                **{k: part.get(f"prior_{k}") for k in PRIOR_KEYS},
+            }
+        cells = [_cell(prior_row, k) if prior_row["mean"].get(k) is not None else "-" for k, _ in COLUMNS]
         lines.append("| none (unconditional prior) | 0 | " + " | ".join(cells) + " |")
     for level, data in results["levels"].items():
-        m = data["mean"]
-        cells = [
-            f"{m.get(k, float('nan')):.3f}" if k not in ("seconds_per_sample",) else f"{m.get(k, float('nan')):.1f}"
-            for k, _ in COLUMNS
-        ]
-        lines.append(f"| `{level}` | {m.get('observed_rays', float('nan')):.0f} | " + " | ".join(cells) + " |")
+        cells = [_cell(data, k, 1 if k == "seconds_per_sample" else 3) for k, _ in COLUMNS]
+        rays = data["mean"].get("observed_rays", float("nan"))
+        lines.append(f"| `{level}` | {rays:.0f} | " + " | ".join(cells) + " |")
+    split = results.get("split", "heldout")
     notes = [
-        f"Held-out scenes: {', '.join(results['scenes'])}; sampler {args.sampler} (temperature {args.temperature}); "
+        f"Instances: {SPLIT_NOTES[split]}: {', '.join(results['scenes'])}. Cells: mean over the instances ± their "
+        f"standard deviation.",
+        f"Sampler {args.sampler} (temperature {args.temperature}); "
         f"N = {args.num_samples} samples, {args.steps} DDIM steps, "
         f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, fine-tune "
         f"{args.finetune_steps} steps; max-likelihood {args.map_steps} "
@@ -330,10 +402,144 @@ def markdown(results: dict, args: Benchmark) -> str:
     return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
 
 
+DEFAULT_CANDIDATES = (
+    "guided-finetune",
+    "guided",
+    "tweedie:T=1",
+    "tweedie:T=4",
+    "tweedie:T=16",
+    "tweedie-langevin:T=4",
+)
+SELECTION_LEVELS = ("views:k=1", "views:k=3", "pixels:frac=0.01,views=3")
+
+
+def parse_candidate(text: str) -> Tuple[str, float]:
+    """``sampler`` or ``sampler:T=temperature`` -> (sampler, temperature); ValueError with a one-line message."""
+    name, _, rest = text.partition(":")
+    if name not in SAMPLERS:
+        raise ValueError(f"unknown sampler {name!r} in candidate {text!r}; choose from {', '.join(SAMPLERS)}")
+    if not rest:
+        return name, 1.0
+    key, _, value = rest.partition("=")
+    try:
+        temperature = float(value)
+    except ValueError:
+        temperature = float("nan")
+    if key != "T" or not temperature > 0:
+        raise ValueError(f"candidate {text!r}: write sampler:T=<positive temperature>, e.g. tweedie:T=4")
+    return name, temperature
+
+
+def coverage_error(metrics: dict) -> float:
+    """The object pixels' interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` (0: calibrated)."""
+    return abs(metrics["fg_coverage50"] - 0.5) + abs(metrics["fg_coverage90"] - 0.9)
+
+
+@dataclass
+class ChooseDefault(Benchmark):
+    """Score sampler candidates on the validation instances by object-pixel interval coverage; name the best."""
+
+    split: HeldoutSplit = "validation"
+    """Must be ``validation`` (or ``heldout`` for a collection without roles, saying so); never ``test``."""
+    candidates: Tuple[str, ...] = DEFAULT_CANDIDATES
+    """Samplers to compare, ``name`` or ``name:T=temperature``."""
+    levels: Tuple[str, ...] = SELECTION_LEVELS
+    """Observation levels the score is averaged over."""
+    baselines: Tuple[str, ...] = ()
+    """Baselines (none by default: the choice uses only the samples' own scores)."""
+    out: Path = Path("benchmarks/results/triplane_choose_default.json")
+    """All results (per candidate, level and scene) and the choice."""
+
+
+def choose_default(args: ChooseDefault) -> dict:
+    """Run every candidate at every level on the validation instances; rank them by :func:`coverage_error` (mean
+    over levels and instances; ties broken by posterior-mean PSNR). Returns and writes the results document."""
+    if args.split == "test":
+        raise SystemExit("choose-default: defaults are chosen on validation instances, never on --split test")
+    candidates = [parse_candidate(c) for c in args.candidates]
+    compat.apply()
+    torch.set_num_threads(1)
+    ad = load_autodecoder(args.config)
+    prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
+    scenes = resolve_scenes(ad, args.split, args.scenes)
+    doc: dict = {
+        "config": str(args.config),
+        "prior": str(args.prior),
+        "split": args.split,
+        "scenes": scenes,
+        "levels": list(args.levels),
+        "num_samples": args.num_samples,
+        "steps": args.steps,
+        "score": "mean over levels and instances of |fg_coverage50 - 0.5| + |fg_coverage90 - 0.9|",
+        "candidates": {},
+    }
+    started = time.perf_counter()
+    for text, (sampler, temperature) in zip(args.candidates, candidates, strict=True):
+        settings = posterior_settings(dataclasses.replace(args, sampler=sampler, temperature=temperature))
+        per_level = {}
+        for level in args.levels:
+            rows = run_level(ad, prior, scenes, level, settings, started)
+            for row in rows:
+                row["coverage_error"] = coverage_error(row)
+            per_level[level] = {"per_scene": rows, **summarise(rows)}
+        errors = [r["coverage_error"] for v in per_level.values() for r in v["per_scene"]]
+        psnrs = [r["psnr_mean"] for v in per_level.values() for r in v["per_scene"]]
+        doc["candidates"][text] = {
+            "sampler": sampler,
+            "temperature": temperature,
+            "coverage_error": float(np.mean(errors)),
+            "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
+            "worst_level_coverage_error": max(v["mean"]["coverage_error"] for v in per_level.values()),
+            "psnr_mean": float(np.mean(psnrs)),
+            "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
+            "levels": per_level,
+        }
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(doc, indent=2))
+    ranking = sorted(
+        doc["candidates"], key=lambda c: (doc["candidates"][c]["coverage_error"], -doc["candidates"][c]["psnr_mean"])
+    )
+    doc["ranking"] = ranking
+    doc["chosen"] = {k: doc["candidates"][ranking[0]][k] for k in ("sampler", "temperature")}
+    doc["total_seconds"] = time.perf_counter() - started
+    args.out.write_text(json.dumps(doc, indent=2))
+    if args.markdown:
+        args.markdown.write_text(choice_markdown(doc))
+    print(f"chosen on {args.split} instances {', '.join(scenes)}: {ranking[0]}", flush=True)
+    return doc
+
+
+def choice_markdown(doc: dict) -> str:
+    """The ranking table of :func:`choose_default`."""
+    levels = doc["levels"]
+    head = "| candidate | coverage error (mean ± sd) | " + " | ".join(f"`{lv}` cov50 / cov90" for lv in levels)
+    lines = [head + " | post. mean PSNR | s/sample |", "|" + "---|" * (len(levels) + 4)]
+    for name in doc["ranking"]:
+        c = doc["candidates"][name]
+        cells = [
+            f"{c['levels'][lv]['mean']['fg_coverage50']:.2f} / {c['levels'][lv]['mean']['fg_coverage90']:.2f}"
+            for lv in levels
+        ]
+        lines.append(
+            f"| `{name}` | {c['coverage_error']:.3f} ± {c['coverage_error_std']:.3f} | "
+            + " | ".join(cells)
+            + f" | {c['psnr_mean']:.2f} | {c['seconds_per_sample']:.1f} |"
+        )
+    notes = [
+        f"Instances: {SPLIT_NOTES[doc['split']]}: {', '.join(doc['scenes'])}.",
+        f"Score: {doc['score']} (object pixels: true z-depth > 0); N = {doc['num_samples']} samples, "
+        f"{doc['steps']} DDIM steps; total {doc['total_seconds']:.0f} s.",
+        f"Chosen: `{doc['ranking'][0]}`.",
+    ]
+    return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+
+
 if __name__ == "__main__":
     import sys
 
-    if sys.argv[1:2] == ["figure"]:
+    if sys.argv[1:2] == ["choose-default"]:
+        choose_default(tyro.cli(ChooseDefault, args=sys.argv[2:]))
+    elif sys.argv[1:2] == ["figure"]:
         fig_args = tyro.cli(Figure, args=sys.argv[2:])
         merged: dict = {}
         for result in fig_args.results:

@@ -1,0 +1,152 @@
+"""Validation and test instances (issue 16, item 3) and the bigger collection's shape families (item 4): the
+collection's roles, the defaults' byte-identical output, the benchmark's split handling, spread over instances and the
+default-choosing score; on the tiny trained collection, ``choose-default`` end to end."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
+
+from prob3d_plugins.posterior.splits import SplitError, check_scenes_in_split, heldout_instances
+from prob3d_plugins.scenes.errors import SceneError
+from prob3d_plugins.scenes.generate import CollectionOptions
+from prob3d_plugins.scripts.make_scene import main as make_scene
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--num-train", "1", "--num-eval", "1", "--resolution", "16", "--no-progress"]
+
+
+def _benchmark():
+    spec = importlib.util.spec_from_file_location("bench_triplane", REPO / "benchmarks" / "triplane_benchmark.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def families(tmp_path_factory) -> Path:
+    """12 instances of the primitive and composed families, 4 held out of which 2 are validation instances."""
+    out = tmp_path_factory.mktemp("families") / "col"
+    args = ["collection", "--output-dir", str(out), "--num-instances", "12", "--num-heldout", "4"]
+    assert make_scene([*args, "--num-validation", "2", "--families", "primitive", "composed", *TINY]) == 0
+    return out
+
+
+def test_validation_and_test_roles_and_the_shape_families(families):
+    entries = json.loads((families / "collection.json").read_text())["instances"]
+    assert [e["split"] for e in entries] == ["train"] * 8 + ["heldout"] * 4
+    assert [e.get("role") for e in entries] == [None] * 8 + ["validation"] * 2 + ["test"] * 2
+    assert {e["family"] for e in entries} == {"primitive", "composed"}
+    composed = [e for e in entries if e["family"] == "composed"]
+    assert composed and all(2 <= len(e["mesh"].split("+")) <= 3 for e in composed)
+    assert heldout_instances(families, "validation") == ["instance_00008", "instance_00009"]
+    assert heldout_instances(families, "test") == ["instance_00010", "instance_00011"]
+    assert len(heldout_instances(families, "heldout")) == 4
+    assert check_scenes_in_split(families, ["9"], "validation") == ["instance_00009"]
+    with pytest.raises(SplitError, match="not a validation instance"):
+        check_scenes_in_split(families, ["instance_00010"], "validation")
+    with pytest.raises(SplitError, match="not a test instance"):
+        check_scenes_in_split(families, ["instance_00000"], "test")  # a training instance
+
+
+def test_every_shape_fits_the_collection_box_and_is_seen(families):
+    """Objects of every family stand inside SCENE_BOUND (the auto-decoder's box) and cover part of every image."""
+    import imageio.v3 as iio
+
+    from prob3d_plugins.constants import COLLECTION_HEIGHT_RANGE, SCENE_BOUND
+    from prob3d_plugins.scenes import kinds
+
+    rng = np.random.default_rng(5)
+    for family in ("primitive", "composed"):
+        for _ in range(20):
+            height = float(rng.uniform(*COLLECTION_HEIGHT_RANGE))
+            yaw = float(rng.uniform(0, 2 * np.pi))
+            state = rng.bit_generator.state
+            for angle, check in ((0.0, "extent"), (yaw, "bound")):
+                rng.bit_generator.state = state  # the same shape, unturned and turned
+                objects, _ = kinds.family_objects(family, rng, height, yaw=angle)
+                points = np.concatenate([o.mesh.vertices @ o.pose[:3, :3].T + o.pose[:3, 3] for o in objects])
+                if check == "extent":  # normalised like the meshes: the largest extent is the height
+                    assert float((points.max(0) - points.min(0)).max()) == pytest.approx(height, rel=1e-6)
+                    assert np.allclose(points.max(0) + points.min(0), 0.0, atol=1e-6)  # centred on the origin
+                else:
+                    assert float(np.abs(points).max()) < SCENE_BOUND
+    for folder in sorted(families.glob("instance_*")):
+        alpha = iio.imread(next((folder / "train").glob("*.png")))[..., 3]
+        assert (alpha > 0).mean() > 0.02
+
+
+def test_default_collection_is_unchanged_by_the_new_options(tmp_path):
+    """Without --families / --num-validation the manifest and collection.json carry no trace of them (so the files
+    are byte-identical to those made before the options existed), and bad values fail with one-line errors."""
+    manifest = CollectionOptions().manifest()
+    assert "families" not in manifest["params"] and "num_validation" not in manifest["params"]
+    assert "num_validation" in CollectionOptions(num_validation=1).manifest()["params"]
+    out = tmp_path / "col"
+    assert (
+        make_scene(["collection", "--output-dir", str(out), "--num-instances", "2", "--num-heldout", "1", *TINY]) == 0
+    )
+    entries = json.loads((out / "collection.json").read_text())["instances"]
+    assert all(set(e) == {"path", "instance", "mesh", "height", "color", "split"} for e in entries)
+    with pytest.raises(SplitError, match="no validation/test roles"):
+        heldout_instances(out, "test")
+    assert heldout_instances(out, "heldout") == ["instance_00001"]
+    with pytest.raises(SceneError, match="--num-validation"):
+        CollectionOptions(num_heldout=1, num_validation=2).validate()
+    with pytest.raises(SceneError, match="--families"):
+        CollectionOptions(families=("blob",)).validate()
+
+
+def test_benchmark_spread_candidates_and_score():
+    bench = _benchmark()
+    rows = [{"scene": "a", "x": 1.0, "y": float("nan")}, {"scene": "b", "x": 3.0, "y": 2.0}]
+    summary = bench.summarise(rows)
+    assert summary["mean"]["x"] == 2.0 and summary["std"]["x"] == pytest.approx(np.sqrt(2.0))
+    assert (summary["min"]["x"], summary["max"]["x"]) == (1.0, 3.0)
+    assert summary["mean"]["y"] == 2.0 and summary["std"]["y"] == 0.0  # one finite value: no spread
+    assert bench.parse_candidate("tweedie:T=4") == ("tweedie", 4.0)
+    assert bench.parse_candidate("guided") == ("guided", 1.0)
+    for bad, message in (("annealed", "unknown sampler"), ("tweedie:T=0", "positive"), ("tweedie:x=1", "T=")):
+        with pytest.raises(ValueError, match=message):
+            bench.parse_candidate(bad)
+    assert bench.coverage_error({"fg_coverage50": 0.5, "fg_coverage90": 0.9}) == 0.0
+    assert bench.coverage_error({"fg_coverage50": 0.3, "fg_coverage90": 1.0}) == pytest.approx(0.3)
+    assert (
+        bench.Benchmark(Path("c"), Path("p")).num_samples >= 16
+        and bench.Benchmark(Path("c"), Path("p")).split == "test"
+    )
+    with pytest.raises(SystemExit, match="never on --split test"):
+        bench.choose_default(bench.ChooseDefault(Path("c"), Path("p"), split="test"))
+
+
+def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tmp_path):  # noqa: F811
+    """The tiny collection has no roles: its held-out instance is usable only as ``heldout``, and the table says that
+    it is not a test result; choose-default ranks every candidate by the object coverage error."""
+    bench = _benchmark()
+    args = bench.ChooseDefault(
+        run["config"],
+        prior_path,
+        split="heldout",
+        candidates=("guided", "tweedie:T=4"),
+        levels=("views:k=1",),
+        num_samples=2,
+        steps=2,
+        rays_per_step=64,
+        out=tmp_path / "choice.json",
+        markdown=tmp_path / "choice.md",
+    )
+    doc = bench.choose_default(args)
+    assert set(doc["ranking"]) == {"guided", "tweedie:T=4"} and doc["split"] == "heldout"
+    errors = [doc["candidates"][c]["coverage_error"] for c in doc["ranking"]]
+    assert errors == sorted(errors) and all(0.0 <= e <= 1.4 for e in errors)
+    assert doc["chosen"]["sampler"] == doc["candidates"][doc["ranking"][0]]["sampler"]
+    assert "not a test result" in (tmp_path / "choice.md").read_text()
+    with pytest.raises(SplitError, match="no validation/test roles"):
+        bench.main(bench.Benchmark(run["config"], prior_path, num_samples=2, steps=2, out=tmp_path / "t.json"))
