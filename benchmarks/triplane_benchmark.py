@@ -431,7 +431,10 @@ def parse_candidate(text: str) -> Tuple[str, float]:
 
 
 def coverage_error(metrics: dict) -> float:
-    """The object pixels' interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` (0: calibrated)."""
+    """The object pixels' interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` (0: calibrated; NaN
+    when the query views show no object pixel)."""
+    if "fg_coverage50" not in metrics or "fg_coverage90" not in metrics:
+        return float("nan")
     return abs(metrics["fg_coverage50"] - 0.5) + abs(metrics["fg_coverage90"] - 0.9)
 
 
@@ -483,6 +486,7 @@ def choose_default(args: ChooseDefault) -> dict:
                 row["coverage_error"] = coverage_error(row)
             per_level[level] = {"per_scene": rows, **summarise(rows)}
         errors = [r["coverage_error"] for v in per_level.values() for r in v["per_scene"]]
+        errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
         psnrs = [r["psnr_mean"] for v in per_level.values() for r in v["per_scene"]]
         doc["candidates"][text] = {
             "sampler": sampler,
