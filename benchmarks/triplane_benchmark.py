@@ -164,6 +164,8 @@ class Benchmark:
     """Notes appended to the markdown."""
     keep_existing: bool = False
     """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
+    progress: bool = True
+    """Progress bars over the DDIM steps, fine-tunes and baselines (``--no-progress`` for logs)."""
 
 
 def _finite(rows: List[dict], key: str) -> List[float]:
@@ -403,13 +405,18 @@ def markdown(results: dict, args: Benchmark) -> str:
 
 
 DEFAULT_CANDIDATES = (
-    "guided-finetune",
     "guided",
     "tweedie:T=1",
-    "tweedie:T=4",
-    "tweedie:T=16",
-    "tweedie-langevin:T=4",
+    "tweedie:T=100",
+    "tweedie:T=1000",
+    "tweedie:T=10000",
+    "tweedie-langevin:T=1000",
+    "guided-finetune",
 )
+"""Samplers compared by ``choose-default``. The temperatures span 1 to 1e4 because with the default trust region
+(``--max-noise-change 0.5``) the ``tweedie`` step at T = 1 to 16 is clipped at every step on the 64^2 collection
+(clipped fraction 1.0 with one view: T = 1 and T = 4 gave identical samples, 2026-12-16), so only T of order 1e2 and
+more lets the temperature matter; ``guided``'s tempered step is about that of T ~ 400 at mid-schedule."""
 SELECTION_LEVELS = ("views:k=1", "views:k=3", "pixels:frac=0.01,views=3")
 
 
@@ -476,8 +483,16 @@ def choose_default(args: ChooseDefault) -> dict:
         "score": "mean over levels and instances of |fg_coverage50 - 0.5| + |fg_coverage90 - 0.9|",
         "candidates": {},
     }
+    if args.keep_existing and args.out.is_file():  # candidates already scored with the same instances and sizes
+        previous = json.loads(args.out.read_text())
+        same = ("split", "scenes", "levels", "num_samples", "steps")
+        if any(previous.get(k) != doc[k] for k in same):
+            raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)}")
+        doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
     started = time.perf_counter()
     for text, (sampler, temperature) in zip(args.candidates, candidates, strict=True):
+        if text in doc["candidates"]:
+            continue
         settings = posterior_settings(dataclasses.replace(args, sampler=sampler, temperature=temperature))
         per_level = {}
         for level in args.levels:
@@ -500,6 +515,7 @@ def choose_default(args: ChooseDefault) -> dict:
         }
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2))
+    doc["candidates"] = {c: doc["candidates"][c] for c in args.candidates}
     ranking = sorted(
         doc["candidates"], key=lambda c: (doc["candidates"][c]["coverage_error"], -doc["candidates"][c]["psnr_mean"])
     )
