@@ -42,7 +42,7 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import run_posterior
-from prob3d_plugins.posterior.samplers import SAMPLERS, SamplerName
+from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE, SAMPLERS, SamplerName
 from prob3d_plugins.posterior.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
 from prob3d_plugins.scripts.posterior import posterior_settings
 
@@ -128,9 +128,9 @@ class Benchmark:
     """Exponent of the guidance steps' likelihood weight."""
     step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
     """Guidance step rule of the ``guided*`` samplers (see ``GuidanceConfig.step_rule``)."""
-    sampler: SamplerName = "guided-finetune"
-    """Sampler (:mod:`prob3d_plugins.posterior.samplers`)."""
-    temperature: float = 1.0
+    sampler: SamplerName = DEFAULT_SAMPLER
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`; the default was chosen by ``choose-default``)."""
+    temperature: float = DEFAULT_TEMPERATURE
     """Likelihood temperature of the ``tweedie*`` samplers."""
     corrector_steps: int = 2
     """``tweedie-langevin``: corrector steps per DDIM step."""

@@ -19,6 +19,8 @@ from prob3d_plugins.evaluation.image_metrics import ssim
 from prob3d_plugins.posterior.guidance import GuidanceConfig, PosteriorGuidance, initial_noise
 from prob3d_plugins.posterior.run import DeviceError, canonical_baseline, resolve_device
 from prob3d_plugins.posterior.samplers import (
+    DEFAULT_SAMPLER,
+    DEFAULT_TEMPERATURE,
     SAMPLERS,
     ddim_sample,
     finetune_kind,
@@ -336,7 +338,8 @@ def test_query_views_are_disjoint_from_the_observed_views(trained):
     assert set(result.baselines) == {"max-likelihood"}  # "map" is the alias
     for key in ("coverage50", "fg_coverage90", "depth_coverage50", "fg_nll", "ause_rmse_norm", "fg_spearman"):
         assert key in result.metrics, key
-    assert result.metrics["device"] == "cpu" and result.metrics["sampler"] == "guided-finetune"
+    assert result.metrics["device"] == "cpu" and result.metrics["sampler"] == DEFAULT_SAMPLER
+    assert result.metrics["temperature"] == DEFAULT_TEMPERATURE
 
 
 @pytest.mark.parametrize("sampler", ["tweedie-langevin", "tweedie-ula"])

@@ -150,3 +150,22 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert "not a test result" in (tmp_path / "choice.md").read_text()
     with pytest.raises(SplitError, match="no validation/test roles"):
         bench.main(bench.Benchmark(run["config"], prior_path, num_samples=2, steps=2, out=tmp_path / "t.json"))
+
+
+def test_the_defaults_are_the_validation_choice():
+    """prob3d-posterior, the library settings and the benchmark share one default, the one the committed
+    choose-default run on the validation instances picked."""
+    from prob3d_plugins.posterior.run import PosteriorSettings
+    from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
+    from prob3d_plugins.scripts.posterior import Posterior
+
+    bench = _benchmark()
+    choice = json.loads((REPO / "benchmarks/results/triplane_col112_choose_default_2026-12-16.json").read_text())
+    assert choice["split"] == "validation" and choice["num_samples"] >= 16
+    assert (choice["chosen"]["sampler"], choice["chosen"]["temperature"]) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    settings = PosteriorSettings()
+    assert (settings.sampler, settings.guidance.temperature) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    cli = Posterior(Path("c"), Path("p"), "1")
+    assert (cli.sampler, cli.temperature) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    b = bench.Benchmark(Path("c"), Path("p"))
+    assert (b.sampler, b.temperature) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)

@@ -42,6 +42,8 @@ from prob3d_plugins.posterior.guidance import (
 )
 from prob3d_plugins.posterior.observations import Observation, ObservationSpec, build_observation, observed_fraction
 from prob3d_plugins.posterior.samplers import (
+    DEFAULT_SAMPLER,
+    DEFAULT_TEMPERATURE,
     SAMPLERS,
     SamplerName,
     finetune_kind,
@@ -92,11 +94,12 @@ class PosteriorSettings:
     """Posterior samples N."""
     steps: int = 50
     """DDIM steps."""
-    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
-    """Guidance step."""
-    sampler: SamplerName = "guided-finetune"
-    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``guided-finetune`` (ours; the default, not yet compared
-    with the others on validation instances), ``guided``, ``tweedie``, ``tweedie-langevin``, ``tweedie-ula``."""
+    guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(temperature=DEFAULT_TEMPERATURE))
+    """Guidance step (temperature: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_TEMPERATURE`)."""
+    sampler: SamplerName = DEFAULT_SAMPLER
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``tweedie`` (the default, chosen on validation instances:
+    :data:`~prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided-finetune`` (ours), ``guided``,
+    ``tweedie-langevin``, ``tweedie-ula``."""
     finetune_steps: int = 40
     """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample;
     ``tweedie-ula``: Langevin steps; 0: none)."""

@@ -4,14 +4,13 @@ corrector after each DDIM step or a Langevin fine-tune after the last one.
 ====================  =========================================================================================
 sampler               what it does
 ====================  =========================================================================================
-``guided-finetune``   (ours; the default, unchanged since 2026-12-12 because no sampler has yet been compared on
-                      validation instances) DDIM with the ``step_rule`` given (``nll`` by default: a tempered
+``guided-finetune``   (ours; the default until 2026-12-16) DDIM with the ``step_rule`` given (``nll`` by default: a tempered
                       step whose size ``scale`` sets), then ``finetune_steps`` Adam steps per sample on the exact
                       likelihood plus the diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The
                       fine-tune is an optimiser: with dense observations it is a per-sample maximum-likelihood
                       fit, so the spread of its samples is not a posterior spread.
 ``guided``            the same guidance without the fine-tune.
-``tweedie``           DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
+``tweedie``           (the default, at ``T = 1e4``: :data:`DEFAULT_SAMPLER`) DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
                       ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the posterior score at temperature ``T``
                       (``GuidanceConfig.temperature``, 1: the exact posterior under that approximation).
 ``tweedie-langevin``  ``tweedie`` plus ``corrector_steps`` Langevin corrector steps after each DDIM step, in
@@ -53,6 +52,15 @@ SAMPLERS = ("guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie
 """Names of the samplers (module docstring)."""
 SamplerName = Literal["guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie-ula"]
 """Type of a sampler name."""
+DEFAULT_SAMPLER: SamplerName = "tweedie"
+DEFAULT_TEMPERATURE = 1.0e4
+"""The default sampler and temperature of ``prob3d-posterior`` and the benchmark: the best of 7 candidates on 3
+validation instances of the 112-instance collection by object-pixel interval coverage error
+(``benchmarks/triplane_benchmark.py choose-default``, 2026-12-16:
+``benchmarks/results/triplane_col112_choose_default_2026-12-16.md``): 0.93 +- 0.20 against 0.99 +- 0.16 for
+``guided`` and 1.08 +- 0.15 for ``guided-finetune`` (0 is calibrated), i.e. within the spread over instances, and
+no candidate is calibrated (object coverage 0.10-0.17 / 0.25-0.41 for the nominal 0.5 / 0.9). The library's own
+:class:`~.guidance.GuidanceConfig` keeps ``temperature = 1`` (the posterior under DPS's approximation)."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:

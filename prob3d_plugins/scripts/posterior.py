@@ -37,7 +37,7 @@ from prob3d_plugins.posterior.run import (
     run_posterior,
     write_outputs,
 )
-from prob3d_plugins.posterior.samplers import SamplerName
+from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE, SamplerName
 from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 TOOL = "prob3d-posterior"
@@ -77,13 +77,14 @@ class Posterior:
     ``--guidance-scale``), ``residual-norm`` (ours: the same step on the whitened residual norm; named ``dps``
     before 2026-12-16) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
     samplers always use the Tweedie-consistent step (``GuidanceConfig.step_rule``)."""
-    sampler: SamplerName = "guided-finetune"
-    """``guided-finetune`` (ours, the default: guidance then an Adam fine-tune), ``guided``, ``tweedie`` (the
-    Tweedie-consistent likelihood step at ``--temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin
-    corrector), ``tweedie-ula`` (plus a Langevin fine-tune); see :mod:`prob3d_plugins.posterior.samplers`. The
-    default has not been chosen on validation instances yet."""
-    temperature: float = 1.0
-    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior)."""
+    sampler: SamplerName = DEFAULT_SAMPLER
+    """``tweedie`` (the default, chosen on validation instances by object-pixel interval coverage, 2026-12-16: see
+    :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`; no sampler is calibrated yet), ``guided-finetune``
+    (ours, the default before: guidance then an Adam fine-tune), ``guided``, ``tweedie-langevin`` (plus SSDNeRF's
+    Langevin corrector), ``tweedie-ula`` (plus a Langevin fine-tune); see :mod:`prob3d_plugins.posterior.samplers`."""
+    temperature: float = DEFAULT_TEMPERATURE
+    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior; the default
+    1e4 was chosen with the sampler)."""
     corrector_steps: int = 2
     """``tweedie-langevin``: Langevin corrector steps after each DDIM step."""
     corrector_delta: float = 0.1
@@ -139,7 +140,7 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         step_rule=args.step_rule,
         backtracks=args.backtracks,
         max_noise_change=args.max_noise_change,
-        temperature=getattr(args, "temperature", 1.0),
+        temperature=getattr(args, "temperature", DEFAULT_TEMPERATURE),
         corrector_steps=getattr(args, "corrector_steps", 2),
         corrector_delta=getattr(args, "corrector_delta", 0.1),
     )
@@ -150,7 +151,7 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         finetune_steps=args.finetune_steps,
         finetune_lr=args.finetune_lr,
         finetune_likelihood_power=args.finetune_likelihood_power,
-        sampler=getattr(args, "sampler", "guided-finetune"),
+        sampler=getattr(args, "sampler", DEFAULT_SAMPLER),
         ula_delta=getattr(args, "ula_delta", 0.1),
         ula_timestep=getattr(args, "ula_timestep", 20),
         ula_max_drift=getattr(args, "ula_max_drift", 1.0),
