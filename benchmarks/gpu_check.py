@@ -224,6 +224,7 @@ def check_dsds(opts: GpuCheck, device: torch.device, work: Path) -> dict:
 def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     """Seconds per posterior sample with ``--posterior-steps`` DDIM steps on a tiny trained collection."""
     from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
+    from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
     from prob3d_plugins.scripts.make_scene import main as make_scene
     from prob3d_plugins.scripts.posterior import main as posterior
     from prob3d_plugins.scripts.train_latent_prior import main as train_prior
@@ -277,6 +278,8 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
         str(out),
         "--baselines",
         "prior",
+        "--device",
+        device.type,
     ]
     if posterior(argv) != 0:
         raise RuntimeError("prob3d-posterior failed")
@@ -286,7 +289,7 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
         "ddim_steps": opts.posterior_steps,
         "seconds_per_sample": post.get("seconds_per_sample"),
         "psnr_mean": post.get("psnr_mean"),
-        "note": "prob3d-posterior samples on the CPU whatever --device is (it has no device option yet; issue 16)",
+        "sampler": f"{DEFAULT_SAMPLER} (prob3d-posterior's default) at T = {DEFAULT_TEMPERATURE:g}",
         "ok": post.get("seconds_per_sample") is not None,
     }
 
