@@ -798,7 +798,10 @@ def cmd_suite_merge(args: argparse.Namespace) -> dict[str, Any]:
         if not path.is_file():
             raise SystemExit(f"{path}: no such file")
         payload = json.loads(path.read_text())
-        budget = f"{float(payload['settings']['budget_s']):g}"
+        budget_s = payload.get("settings", {}).get("budget_s")  # suite-b*.json; *partial.json: each run's own
+        if budget_s is None:
+            budget_s = next(r["budget_s"] for by_run in payload["results"].values() for r in by_run.values())
+        budget = f"{float(budget_s):g}"
         for scene, by_run in payload["results"].items():
             by_budget.setdefault(budget, {}).setdefault(scene, {}).update(by_run)
             runs.extend(r for r in by_run if r not in runs)

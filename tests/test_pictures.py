@@ -339,6 +339,8 @@ def test_kplanes_suite_merge_joins_processes_and_budgets(tmp_path):
         return {"psnr": psnr, "ssim": 0.5, "iterations": 10, "train_s": train_s, "curve": curve}
 
     def payload(budget: float, scenes: dict) -> dict:
+        if budget == 450.0:  # a suite-b*-partial.json: no settings, each run holds its budget
+            return {"results": {s: {m: dict(r, budget_s=budget) for m, r in rs.items()} for s, rs in scenes.items()}}
         return {"settings": {"budget_s": str(budget)}, "results": scenes}
 
     files = []
