@@ -12,7 +12,7 @@ Subcommands (each prints a markdown table and writes ``<out>/<name>.json`` and `
   KPlanesField.
 - ``all``: everything, in sequence (``ablation`` reuses the product runs of ``peers``).
 - ``figure``: redraw the equal-time figure (:func:`training_figure`) of ``peers`` / ``ablation`` / ``dynamic`` from a
-  results Markdown file (``benchmarks/results/kplanes_cpu_2026-12-12.md``); no training.
+  results Markdown file (``benchmarks/results/kplanes_cpu_2026-12-16.md``); no training.
 
 ``peers``, ``ablation`` and ``dynamic`` also write ``<out>/<name>.png``: test PSNR and iterations reached per method at
 the equal wall-clock budget.
@@ -825,8 +825,9 @@ def cmd_suite_merge(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def plot_budgets(by_budget: dict[str, dict[str, dict[str, dict]]], runs: Sequence[str], path: Path, title: str) -> None:
-    """Mean test PSNR over the scenes that every method completed, against training wall time: each budget's
-    curve points (thin, one segment per budget) and its final point (thick line through the budgets)."""
+    """Mean test PSNR over the scenes that every method completed at every budget (one set of scenes for the whole
+    figure), against training wall time: each budget's curve points (dotted, one segment per budget) and its final
+    point (thick line through the budgets)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -835,10 +836,13 @@ def plot_budgets(by_budget: dict[str, dict[str, dict[str, dict]]], runs: Sequenc
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     colors = dict(zip(runs, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    common = set.intersection(
+        *({s for s, by_run in results.items() if all(r in by_run for r in runs)} for results in by_budget.values())
+    )
     for run in runs:
         finals = []
         for _budget, results in sorted(by_budget.items(), key=lambda kv: float(kv[0])):
-            complete = [s for s, by_run in results.items() if all(r in by_run for r in runs)]
+            complete = sorted(common)
             curves = [results[s][run].get("curve") or [] for s in complete]
             if curves and all(curves) and len({len(c) for c in curves}) == 1:
                 t = np.mean([[p["train_s"] for p in c] for c in curves], axis=0)
@@ -848,7 +852,7 @@ def plot_budgets(by_budget: dict[str, dict[str, dict[str, dict]]], runs: Sequenc
                 t_end = float(np.mean([results[s][run]["train_s"] for s in complete]))
                 finals.append((t_end, float(np.mean([results[s][run]["psnr"] for s in complete])), len(complete)))
         if finals:
-            label = f"{run} (mean of {'/'.join(str(n) for *_, n in finals)} scenes)"
+            label = f"{run} (mean of the {finals[0][2]} scenes run at every budget)"
             ax.plot([f[0] for f in finals], [f[1] for f in finals], "o-", color=colors[run], lw=2.5, label=label)
     _save_psnr_time_axes(fig, ax, path, "mean test PSNR (dB)", title)
 
@@ -1012,7 +1016,7 @@ def parser() -> argparse.ArgumentParser:
     merge.add_argument("--title", default="K-Planes held-out suite: mean test PSNR against training time")
     merge.set_defaults(func=cmd_suite_merge)
     fig = sub.add_parser("figure", help=(cmd_figure.__doc__ or "").splitlines()[0])
-    fig.add_argument("--table", default="benchmarks/results/kplanes_cpu_2026-12-12.md", help="results Markdown")
+    fig.add_argument("--table", default="benchmarks/results/kplanes_cpu_2026-12-16.md", help="results Markdown")
     fig.add_argument("--output-path", default=None, help="the PNG (default: the table's path with .png)")
     fig.add_argument("--title", default=None, help="figure title")
     fig.set_defaults(func=cmd_figure)

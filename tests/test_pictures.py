@@ -364,3 +364,24 @@ def test_kplanes_suite_merge_joins_processes_and_budgets(tmp_path):
     assert Image.open(out.with_suffix(".png")).size[0] > 100
     merged = json.loads(out.with_suffix(".json").read_text())
     assert sorted(merged["by_budget"]) == ["100", "450"]
+    # the cross-budget figure averages the scenes complete at every budget (s1 only), not 2 scenes then 1
+    import matplotlib.pyplot as plt
+
+    seen = {}
+    real_savefig = plt.Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        seen.update(
+            {line.get_label(): list(line.get_ydata()) for line in fig.axes[0].lines if line.get_marker() == "o"}
+        )
+        return real_savefig(fig, *args, **kwargs)
+
+    plt.Figure.savefig = spy
+    try:
+        bench.plot_budgets(merged["by_budget"], ["a", "b"], tmp_path / "p.png", "t")
+    finally:
+        plt.Figure.savefig = real_savefig
+    assert seen == {
+        "a (mean of the 1 scenes run at every budget)": [20.0, 25.0],
+        "b (mean of the 1 scenes run at every budget)": [18.0, 20.0],
+    }
