@@ -411,23 +411,14 @@ def collection_scene(
             similarity((0, 0, -height / 2), yaw=float(rng.uniform(0, 2 * np.pi)), scale=height),
             True,
         )
-        cams = sphere_views(num_train + num_eval, rng, 2.6, np.zeros(3), min_elevation_deg=-10.0)
-        frames = [
-            FrameSpec(
-                frame_name("train" if i < num_train else "eval", i if i < num_train else i - num_train),
-                "train" if i < num_train else "eval",
-                make_camera(c, resolution, fov),
-                [obj],
-            )
-            for i, c in enumerate(cams)
-        ]
-        split = "heldout" if k >= num_instances - num_heldout else "train"
-        meta = {"instance": k, "mesh": name, "height": height, "color": hue.tolist(), "split": split}
+        meta = {"instance": k, "mesh": name, "height": height, "color": hue.tolist()}
         if families:
-            meta = {"instance": k, "family": "mesh", **{k2: v for k2, v in meta.items() if k2 != "instance"}}
-        if num_validation and split == "heldout":
-            meta["role"] = heldout_role(k, num_instances, num_heldout, num_validation)
-        specs.append(DatasetSpec("blender", frames, subdir=f"instance_{k:05d}", rgba=True, meta=meta))
+            meta = {"instance": k, "family": "mesh", "mesh": name, "height": height, "color": hue.tolist()}
+        specs.append(
+            _collection_instance(
+                k, [obj], meta, rng, resolution, num_train, num_eval, fov, num_instances, num_heldout, num_validation
+            )
+        )
     return specs
 
 
