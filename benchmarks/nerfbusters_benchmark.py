@@ -11,7 +11,12 @@
   nerfbusters-small``: plain, +vis, +vis+DSDS (released form), our noised DSDS, released TV and sparsity, RegNeRF,
   our TV and sparsity; same steps, same settings), scores each with ``prob3d-eval-protocol`` and builds the table
   with ``prob3d-eval-table`` (averaged per frame, then over scenes), and draws it as bars (``OUT/table.png``, see
-  ``figure``). Every command is printed before it runs.
+  ``figure``). With ``--pseudo-gt-steps N`` it also trains the protocol's pseudo-GT (nerfacto on both videos), scores
+  every row against it too, and scores the pseudo-GT model against the exact GT. Every command is printed before it
+  runs.
+- ``compare-priors``: cube priors side by side on held-out cubes: one-step denoising IoU at t = 10 and 50, and one
+  released DSDS step on cubes with isolated floaters (floaters deleted, surface kept); the test a retrained prior
+  must pass before it replaces the shipped one.
 - ``figure``: Table 5.3's bars (masked PSNR, SSIM, depth MSE, mean normal error, coverage; one bar per row) from a
   table that ``reproduce`` / ``prob3d-eval-table`` wrote (``.md``, e.g. one in ``benchmarks/results/``, or ``.csv``).
 
@@ -19,7 +24,9 @@ Examples::
 
     python benchmarks/nerfbusters_benchmark.py overhead --cubes 1 4 40
     python benchmarks/nerfbusters_benchmark.py reproduce --out runs/nerfbusters_toy --meshes bunny cow airplane
+    python benchmarks/nerfbusters_benchmark.py reproduce --out runs/nerfbusters_toy --pseudo-gt-steps 600 --eval-only
     python benchmarks/nerfbusters_benchmark.py prior-activity --load-config runs/nerfbusters_toy/bunny/runs/toy/nerfacto/baseline/config.yml
+    python benchmarks/nerfbusters_benchmark.py compare-priors --priors prob3d_plugins/data/cube_prior runs/prior/final
     python benchmarks/nerfbusters_benchmark.py figure --table benchmarks/results/nerfbusters_cpu_2026-12-12.md
 """
 
@@ -122,6 +129,10 @@ class Reproduce:
     """Evaluate again even where a JSON exists."""
     downscale_factor: int = 1
     """Evaluation downscale (``prob3d-eval-protocol --downscale-factor``; the released renders use 2)."""
+    pseudo_gt_steps: int = 0
+    """Iterations of the pseudo-GT nerfacto, trained on both videos with the toy settings (normals on, poses not
+    refined); every row is then also scored against its pseudo-GT (``OUT/table_pseudo.md``) and the pseudo-GT model
+    itself against the exact GT (``OUT/pseudo_gt_vs_exact.md``). 0: exact GT only."""
 
 
 @dataclass
@@ -136,6 +147,25 @@ class PriorActivity:
     """Seed of the cube placement and of the noised form's noise."""
     held_out_cubes: int = 16
     """Also: held-out prior cubes (``evaluation_cubes``) with 1% of their empty voxels made isolated floaters."""
+
+
+@dataclass
+class ComparePriors:
+    """Cube priors side by side on held-out cubes (item 8's criteria for shipping a retrained prior)."""
+
+    priors: tuple[Path, ...] = (Path("prob3d_plugins/data/cube_prior"),)
+    """Prior folders (``final/`` of ``prob3d-train-cube-prior``, or the shipped ``data/cube_prior``)."""
+    cubes: int = 128
+    """Held-out cubes (``evaluation_cubes`` at ``--seed``: a stream no training step draws from)."""
+    seed: int = 4321
+    """Seed of the held-out set, its noise and its floaters (not the trainer's validation seed 1234)."""
+    timesteps: tuple[int, ...] = (10, 50, 200)
+    """Noise levels of the one-step denoising IoU (x_t from the clean cube plus noise; at t = 10 the noisy input is
+    already exact, so 50 and 200 tell priors apart)."""
+    floater_fraction: float = 0.01
+    """Fraction of each cube's empty voxels turned into isolated floaters for the DSDS test."""
+    output_path: Optional[Path] = None
+    """Also write the results as JSON here."""
 
 
 @dataclass
@@ -156,6 +186,7 @@ Command = Union[
     Annotated[Overhead, tyro.conf.subcommand("overhead")],
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
     Annotated[PriorActivity, tyro.conf.subcommand("prior-activity")],
+    Annotated[ComparePriors, tyro.conf.subcommand("compare-priors")],
     Annotated[Figure, tyro.conf.subcommand("figure")],
 ]
 
@@ -214,6 +245,10 @@ def run_reproduce(cfg: Reproduce) -> str:
                 + [*_rays(cfg), "nerfbusters-data", "--data", str(scene)]
             )
             timings[f"{mesh}/baseline_train_s"] = time.time() - start
+        if cfg.pseudo_gt_steps > 0:
+            make_pseudo_gt(cfg, scene, runs, timings, mesh)
+        timings_path.parent.mkdir(parents=True, exist_ok=True)
+        timings_path.write_text(json.dumps(timings, indent=2))
     # rows outermost: a run cut short still has complete rows over every scene
     for name in cfg.variants if not cfg.eval_only else ():
         for mesh in cfg.meshes:
@@ -233,22 +268,59 @@ def run_reproduce(cfg: Reproduce) -> str:
                 timings_path.write_text(json.dumps(timings, indent=2))
     if cfg.train_only:
         return "trained every run (--train-only)\n"
-    specs = []
+    pseudo = cfg.pseudo_gt_steps > 0
+    specs: dict[str, list[str]] = {"exact": [], "pseudo": []}
     for name in cfg.variants:
         for mesh in cfg.meshes:
             run = out / mesh / "runs" / "toy" / "nerfbusters-small" / _stamp(name)
-            metrics = out / mesh / f"{_stamp(name)}.json"
             if not list((run / "nerfstudio_models").glob("step-*.ckpt")):
                 print(f"skipping {mesh} / {name}: not trained", flush=True)
                 continue
-            if cfg.re_eval or not metrics.exists():
-                _sh(
-                    ["prob3d-eval-protocol", "--load-config", str(run / "config.yml"), "--output-path", str(metrics)]
-                    + ["--downscale-factor", str(cfg.downscale_factor)]
-                )
-            specs.append(f"{name}={metrics}")
-    _sh(["prob3d-eval-table", *specs, "--output-path", str(out / "table.md")])
-    return (out / "table.md").read_text()
+            for gt in ("exact", "pseudo") if pseudo else ("exact",):
+                metrics = out / mesh / (f"{_stamp(name)}.json" if gt == "exact" else f"{_stamp(name)}.pseudo.json")
+                _evaluate(cfg, run / "config.yml", metrics, gt)
+                specs[gt].append(f"{name}={metrics}")
+    _sh(["prob3d-eval-table", *specs["exact"], "--output-path", str(out / "table.md")])
+    text = (out / "table.md").read_text()
+    if pseudo:
+        _sh(["prob3d-eval-table", *specs["pseudo"], "--output-path", str(out / "table_pseudo.md")])
+        own = []
+        for mesh in cfg.meshes:
+            metrics = out / mesh / "pseudo_gt_vs_exact.json"
+            _evaluate(cfg, out / mesh / "runs" / "toy" / "nerfacto" / "pseudo_gt" / "config.yml", metrics, "exact")
+            own.append(f"pseudo-GT nerfacto={metrics}")
+        _sh(["prob3d-eval-table", *own, "--output-path", str(out / "pseudo_gt_vs_exact.md")])
+        text += "\n## Against the pseudo-GT\n\n" + (out / "table_pseudo.md").read_text()
+        text += "\n## The pseudo-GT model against the exact GT\n\n" + (out / "pseudo_gt_vs_exact.md").read_text()
+    return text
+
+
+def _evaluate(cfg: Reproduce, config: Path, metrics: Path, ground_truth: str) -> None:
+    """``prob3d-eval-protocol`` of one run against ``ground_truth`` (skipped when ``metrics`` exists)."""
+    if cfg.re_eval or not metrics.exists():
+        _sh(
+            ["prob3d-eval-protocol", "--load-config", str(config), "--output-path", str(metrics)]
+            + ["--downscale-factor", str(cfg.downscale_factor), "--ground-truth", ground_truth]
+        )
+
+
+def make_pseudo_gt(cfg: Reproduce, scene: Path, runs: Path, timings: dict[str, float], mesh: str) -> None:
+    """The protocol's pseudo-GT for ``scene``: nerfacto trained on both videos (``TOY_NERFACTO``: normals predicted,
+    poses not refined, as the paper's), rendered by ``prob3d-pseudo-gt`` into ``scene/pseudo_gt``."""
+    run = runs / "toy" / "nerfacto" / "pseudo_gt"
+    if not (run / "nerfstudio_models").is_dir():
+        start = time.time()
+        _sh(
+            ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy"]
+            + ["--timestamp", "pseudo_gt", "--max-num-iterations", str(cfg.pseudo_gt_steps), *TOY_NERFACTO]
+            + [*_rays(cfg), "nerfbusters-data", "--data", str(scene), "--train-videos", "0", "1"]
+        )
+        timings[f"{mesh}/pseudo_gt_train_s"] = time.time() - start
+    if not (scene / "pseudo_gt" / "pseudo_gt.json").exists():
+        start = time.time()
+        _sh(["prob3d-pseudo-gt", "--data", str(scene), "--load-config", str(run / "config.yml")]
+            + ["--ground-truth", "pseudo", "--no-progress"])  # fmt: skip
+        timings[f"{mesh}/pseudo_gt_render_s"] = time.time() - start
 
 
 def run_overhead(cfg: Overhead) -> dict:
@@ -360,6 +432,51 @@ def run_prior_activity(cfg: PriorActivity) -> dict:
     return out
 
 
+def run_compare_priors(cfg: ComparePriors) -> dict:
+    """Per prior, on the same held-out cubes: one-step denoising IoU/F1 at each t (and the noisy input's), and one
+    released DSDS step (un-noised binary cube at t = 10) on the cubes with isolated floaters added: floaters deleted,
+    surface voxels kept, voxels flipped."""
+    import torch
+
+    from prob3d_plugins.diffusion.cube_data import evaluation_cubes
+    from prob3d_plugins.diffusion.cube_prior import CubePrior
+    from prob3d_plugins.losses.nerfbusters_losses import RELEASED_DSDS, dsds_targets
+    from prob3d_plugins.scripts.train_cube_prior import validate
+
+    cubes, scales = evaluation_cubes(cfg.cubes, seed=cfg.seed)
+    clean = cubes[:, 0] > 0
+    floaters = (
+        torch.rand(clean.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.floater_fraction
+    ) & ~clean
+    held = torch.where(clean | floaters, 1.0, 0.0)
+    kwargs = {k: v for k, v in RELEASED_DSDS.items() if k != "w"}
+    out: dict = {"cubes": cfg.cubes, "seed": cfg.seed, "floaters": int(floaters.sum()), "priors": {}}
+    for path in cfg.priors:
+        prior, meta = CubePrior.from_pretrained(path)
+        prior.eval()
+        with torch.no_grad():
+            scores, _ = validate(prior, cubes, scales, cfg.timesteps, cfg.seed)
+            x0 = torch.cat(
+                [
+                    dsds_targets(prior, held[i : i + 16], generator=torch.Generator().manual_seed(cfg.seed),
+                                 scale=scales[i : i + 16], **kwargs)
+                    for i in range(0, len(held), 16)
+                ]
+            )  # fmt: skip
+        out["priors"][str(path)] = {
+            "step": meta.get("step"),
+            "cubes_seen": (meta.get("step") or 0) * (meta.get("batch_size") or 8) * (meta.get("world_size") or 1),
+            **scores,
+            "floaters_deleted": float((x0[floaters] < 0).float().mean()),
+            "surface_kept": float((x0[clean] > 0).float().mean()),
+            "flipped_fraction": float(((x0 > 0) != (clean | floaters)).float().mean()),
+        }
+    if cfg.output_path is not None:
+        cfg.output_path.parent.mkdir(parents=True, exist_ok=True)
+        cfg.output_path.write_text(json.dumps(out, indent=2))
+    return out
+
+
 def table53_figure(rows: dict[str, dict[str, Optional[float]]], path: Path, title: str = "") -> Path:
     """Table 5.3 as bars: one panel per headline metric (:data:`TABLE53_PANELS`), one bar per row, the rows in the
     table's order; ``rows`` is ``{row name: results}`` (``ns-eval``'s result keys; None or missing: no bar)."""
@@ -422,6 +539,8 @@ def main(command: Optional[Command] = None) -> None:
         print(json.dumps(run_overhead(cfg), indent=2))
     elif isinstance(cfg, PriorActivity):
         print(json.dumps(run_prior_activity(cfg), indent=2))
+    elif isinstance(cfg, ComparePriors):
+        print(json.dumps(run_compare_priors(cfg), indent=2))
     elif isinstance(cfg, Figure):
         print(f"wrote {run_figure(cfg)}")
     else:

@@ -420,6 +420,35 @@ def test_cli_train_resume_and_sample(tmp_path, capsys):
     assert plys and len(trimesh.load(plys[0]).faces) > 0
 
 
+def test_cli_init_weights_continues_a_saved_prior_from_its_step(tmp_path, capsys):
+    """``--init-weights`` starts from a saved prior's weights and step (a prior without its ``latest.pt``, like the
+    shipped one): at that step it is unchanged, beyond it it trains on, and another preset is a one-line error."""
+    first = tmp_path / "first"
+    assert _run(["--output-dir", str(first), "--steps", "3", *FAST]) == 0
+    source = cli.state_hash(CubePrior.load(first / "final"))
+    same = tmp_path / "same"
+    assert _run(["--output-dir", str(same), "--steps", "3", "--init-weights", str(first / "final"), *FAST]) == 0
+    assert cli.state_hash(CubePrior.load(same / "final")) == source
+    more = tmp_path / "more"
+    assert _run(["--output-dir", str(more), "--steps", "5", "--init-weights", str(first / "final"), *FAST]) == 0
+    record = json.loads((more / "run.json").read_text())
+    assert (
+        record["step"] == 5 and record["init_step"] == 3 and CubePrior.from_pretrained(more / "final")[1]["step"] == 5
+    )
+    assert cli.state_hash(CubePrior.load(more / "final")) != source
+    fresh = tmp_path / "fresh"
+    assert _run(["--output-dir", str(fresh), "--steps", "2", *FAST]) == 0
+    assert cli.state_hash(CubePrior.load(fresh / "final")) != cli.state_hash(CubePrior.load(more / "final"))
+    small = [a if a != "tiny" else "small" for a in FAST]
+    assert (
+        _run(["--output-dir", str(tmp_path / "x"), "--steps", "4", "--init-weights", str(first / "final"), *small]) == 2
+    )
+    err = capsys.readouterr().err.strip()
+    assert "not the --model preset's" in err and "\n" not in err
+    assert _run(["--output-dir", str(tmp_path / "y"), "--init-weights", str(tmp_path / "nope"), *FAST]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
 def test_cli_one_line_errors(tmp_path, capsys):
     cases = [
         (

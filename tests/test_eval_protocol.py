@@ -134,6 +134,27 @@ def test_pseudo_gt_keeps_exact_gt_and_renders_pseudo_gt_on_request(runs, tmp_pat
     assert "already exists" in capsys.readouterr().err
 
 
+def test_eval_protocol_scores_one_run_against_exact_or_pseudo_gt_on_request(runs, tmp_path, capsys):
+    """``--ground-truth pseudo`` overrides the run's own choice (exact on a toy scene); without a pseudo-GT folder
+    it is a one-line error, and ``exact`` keeps the exact GT even when a pseudo-GT folder exists."""
+    from prob3d_plugins.scripts.eval_protocol import main as eval_protocol
+    from prob3d_plugins.scripts.pseudo_gt import main as pseudo_gt
+
+    scene, config = runs["scene"], str(runs["nerfacto"])
+    out = tmp_path / "p.json"
+    assert eval_protocol(["--load-config", config, "--output-path", str(out), "--ground-truth", "pseudo"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no pseudo-ground truth" in err[0] and "prob3d-pseudo-gt" in err[0]
+    try:
+        argv = ["--data", str(scene), "--ground-truth", "pseudo", "--load-config", config, "--no-progress"]
+        assert pseudo_gt(argv) == 0
+        for choice, source in (("pseudo", "pseudo (nerfacto)"), ("exact", "exact"), ("config", "exact")):
+            assert eval_protocol(["--load-config", config, "--output-path", str(out), "--ground-truth", choice]) == 0
+            assert json.loads(out.read_text())["protocol"]["ground_truth"] == source
+    finally:
+        shutil.rmtree(scene / "pseudo_gt", ignore_errors=True)
+
+
 def _json(path: Path, method: str, results: dict) -> Path:
     path.write_text(json.dumps({"method_name": method, "results": results}))
     return path

@@ -8,19 +8,20 @@ normals_30, psnr_unmasked, ssim_in_context, lpips_in_context (each with ``_std``
 ``ssim``/``lpips`` are the released definitions (images zeroed outside the mask first), the ``*_in_context`` keys
 ours. Metrics that no covered pixel defines are ``null``, with a ``protocol.note`` saying so. ``--downscale-factor 2``
 evaluates at half resolution, as the released renders. Our own methods give the same numbers through ``ns-eval``
-(at full resolution).
+(at full resolution). ``--ground-truth exact|pseudo`` scores the run against that ground truth instead of the one its
+dataparser chose (``auto``: exact where the frames have it, else pseudo-GT), so one run can be scored both ways.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Any, Callable, Literal, Optional, Sequence
 
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
+from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 
 @dataclass
@@ -38,6 +39,27 @@ class EvalProtocolArgs:
     """Compute LPIPS (needs the AlexNet weights on disk; skipped with a warning otherwise)."""
     downscale_factor: int = 1
     """Evaluate at 1/f resolution (the released renders use ``--downscale-factor 2``)."""
+    ground_truth: Literal["config", "exact", "pseudo"] = "config"
+    """Ground truth to score against: the run's own ``nerfbusters-data --ground-truth`` choice (``config``), the
+    frames' exact depth/normals (``exact``), or the ``prob3d-pseudo-gt`` folder of the dataset (``pseudo``)."""
+
+
+def _ground_truth_callback(choice: str) -> Callable[[Any], Any]:
+    """An ``eval_setup`` callback that sets the run's two-video parser to ``choice`` ground truth."""
+
+    def update(config: Any) -> Any:
+        if choice == "config":
+            return config
+        parser = config.pipeline.datamanager.dataparser
+        if not hasattr(parser, "ground_truth"):
+            raise CLIError(
+                f"--ground-truth {choice}: the run's dataparser ({type(parser).__name__}) has no ground-truth choice; "
+                "train on nerfbusters-data"
+            )
+        parser.ground_truth = choice
+        return config
+
+    return update
 
 
 def run(args: EvalProtocolArgs) -> dict:
@@ -47,7 +69,11 @@ def run(args: EvalProtocolArgs) -> dict:
 
     from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME, evaluate_pipeline, write_eval_json
 
-    config, pipeline, checkpoint, _ = eval_setup(check_load_config(args.load_config), test_mode="test")
+    config, pipeline, checkpoint, _ = eval_setup(
+        check_load_config(args.load_config),
+        test_mode="test",
+        update_config_callback=_ground_truth_callback(args.ground_truth),
+    )
     results = evaluate_pipeline(
         pipeline,
         output_path=args.render_output_path,

@@ -79,6 +79,10 @@ class TrainCubePrior:
     """Also stop (validate, checkpoint, write ``final/``) after this much training time in this invocation."""
     resume: bool = False
     """Continue the run in ``--output-dir`` from its ``latest.pt``."""
+    init_weights: Optional[Path] = None
+    """Start a new run from a saved prior's weights (a ``final/`` folder such as the shipped ``data/cube_prior``, or a
+    weights file) and its step, with a fresh optimiser: a prior whose ``latest.pt`` is gone goes on with the cubes
+    it has not seen (the data stream is indexed by step). Its U-Net must be the ``--model`` preset."""
     overwrite: bool = False
     """Start over in an ``--output-dir`` that holds a previous run (its checkpoints and logs are deleted) or other files."""
     checkpoint_every: int = 500
@@ -266,6 +270,23 @@ def _device(args: TrainCubePrior, local_rank: int) -> torch.device:
     return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
 
 
+def _init_from(prior: CubePrior, path: Path) -> Tuple[int, float]:
+    """Load ``path``'s weights into ``prior``; returns the step and training seconds its meta data records."""
+    from prob3d_plugins.diffusion.cube_prior import _from_weights_file
+
+    path = Path(path)
+    if not path.exists():
+        raise CLIError(f"--init-weights {path}: not found (give a prior folder such as data/cube_prior, or a .pt file)")
+    if path.is_dir():
+        source, meta = CubePrior.from_pretrained(path)
+    else:
+        source, meta = _from_weights_file(CubePrior, path)
+    if config_to_dict(source.config) != config_to_dict(prior.config):
+        raise CLIError(f"--init-weights {path}: its U-Net is not the --model preset's; pass the --model it was trained as")
+    prior.load_state_dict(source.state_dict())
+    return int(meta.get("step", 0)), float(meta.get("train_seconds", 0.0))
+
+
 def _step_seed(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, rank, step, 0x7EA1]).generate_state(1, dtype=np.uint64)[0] >> 1)
 
@@ -292,6 +313,8 @@ def train(args: TrainCubePrior) -> dict:
     prior = CubePrior(prior_preset(args.model))
     optimizer = torch.optim.Adam(prior.parameters(), lr=args.lr)
     step, seconds = 0, 0.0
+    if previous is None and args.init_weights is not None:
+        step, seconds = _init_from(prior, args.init_weights)
     if previous is not None:
         state = read_weights(args.output_dir / LATEST)
         if state["config"] != config_to_dict(prior.config):
@@ -325,6 +348,8 @@ def train(args: TrainCubePrior) -> dict:
             tool=TOOL, model=args.model, seed=args.seed, batch_size=args.batch_size, world_size=world, lr=args.lr
         )
         record.update(mesh_dir=str(args.mesh_dir) if args.mesh_dir else None, step=step, train_seconds=seconds)
+        if previous is None and args.init_weights is not None:
+            record.update(init_weights=str(args.init_weights), init_step=step)
         _write_run(args.output_dir, record)
         writer = SummaryWriter(str(args.output_dir / TB_DIR))
     eval_set = evaluation_cubes(args.eval_cubes, args.eval_seed, data_config) if rank == 0 else None
