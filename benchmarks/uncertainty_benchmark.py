@@ -128,6 +128,7 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
             "ours",
             "ours_lin",
             "rgb_std",
+            "ours_pred",
             "wstd",
             "acc",
             "ens",
@@ -146,6 +147,7 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         cols["ours"].append(r["depth_std"][..., 0][surface])
         cols["ours_lin"].append(r["depth_std_linearised"][..., 0][surface])
         cols["rgb_std"].append(r["rgb_std"].mean(-1)[surface])
+        cols["ours_pred"].append(r["depth_std_predictive"][..., 0][surface])
         cols["wstd"].append(r["weight_std"][..., 0][surface])
         cols["acc"].append(1.0 - r["accumulation"][..., 0][surface])
         cols["vis"].append(gt["visibility"][surface])
@@ -155,7 +157,12 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
             cols["ens"].append(d.std(0)[surface])
             cols["ens_rgb"].append(c.std(0).mean(-1)[surface])
     a = {k: torch.cat(v).numpy() for k, v in cols.items() if v}
-    depth_stds = {"ours": a["ours"], "ours_linearised": a["ours_lin"], "weight_std": a["wstd"]}
+    depth_stds = {
+        "ours": a["ours"],
+        "ours_linearised": a["ours_lin"],
+        "ours_predictive": a["ours_pred"],
+        "weight_std": a["wstd"],
+    }
     ens_name = f"ensemble{len(ensemble) + 1}"
     if "ens" in a:
         depth_stds[ens_name] = a["ens"]

@@ -160,6 +160,10 @@ def test_unseen_regions_get_higher_std_than_regions_every_camera_saw(trained, de
     std = out["depth_std"]
     assert std.shape == (*out["rgb"].shape[:2], 1) and torch.isfinite(std).all() and (std > 0).all()
     assert float(std.max()) <= posterior.prior_precision**-0.5 * (1 + 1e-4)  # along a unit ray: <= prior std
+    # the predictive std (eq 2.1, law of total variance): the posterior's spread plus the ray-termination spread
+    pred, wstd = out["depth_std_predictive"], out["weight_std"]
+    torch.testing.assert_close(pred**2, std**2 + wstd**2, rtol=1e-4, atol=1e-8)
+    assert bool((pred >= std).all()) and bool((pred >= wstd).all()) and float((pred - std).max()) > 0
     assert np.isfinite(posterior.noise_var) and posterior.num_rays == 16 * 512
 
 

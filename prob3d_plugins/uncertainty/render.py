@@ -10,6 +10,12 @@ Two depth uncertainties, both from the posterior ``N(0, diag(1 / (h + lambda)))`
   ``sqrt(sum_j (d depth_r / d theta_j)^2 / (h_j + lambda))``. It is small wherever the field is smooth, however
   unconstrained (a blurry blob has a small depth gradient), which is why it is not the default.
 
+``depth_std_predictive``: the predictive std of the depth (thesis eq 2.1, ``p(y|x) = int p(y|x, theta) p(theta|D)``),
+by the law of total variance ``Var[y] = E_theta[Var(y|x, theta)] + Var_theta[E(y|x, theta)]``: the first term is the
+ray-termination variance at the trained parameters (the ``weight_std`` baseline squared: where along the ray the
+rendering weights put the surface), the second the posterior's ``depth_std`` squared. ``depth_std`` alone is the
+spread of the surface over parameters only, so its intervals miss the surface's own extent along the ray.
+
 ``rgb_std``: linearised, ``sqrt(sum_j (d c_r / d theta_j)^2 / (h_j + lambda))`` per channel (the model part; the
 likelihood noise ``sigma_n`` is ``LaplacePosterior.noise_var``). Cost per image: one forward and four backward passes
 of the model per ray chunk (r, g, b, expected depth), a sparse scatter and one grid look-up per sample; no sampling.
@@ -37,7 +43,8 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
     """Render one camera (a ``Cameras`` of one camera, on the model's device) with its uncertainty.
 
     Returns ``[H, W, C]`` CPU tensors: ``rgb``, ``depth`` (the model's), ``expected_depth``, ``depth_std``,
-    ``depth_std_linearised`` (of the expected ray distance), ``rgb_std`` (per channel), ``weight_std`` (root of the rays' weight variance),
+    ``depth_std_linearised`` (of the expected ray distance), ``depth_std_predictive``, ``rgb_std`` (per channel),
+    ``weight_std`` (root of the rays' weight variance),
     ``accumulation``; and ``seconds`` (a 0-d tensor)."""
     model.eval()
     bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
@@ -72,6 +79,7 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
         "expected_depth": cat["expected_depth"],
         "depth_std": cat["depth_var"].clamp_min(0).sqrt(),
         "depth_std_linearised": cat["depth_var_lin"].clamp_min(0).sqrt(),
+        "depth_std_predictive": (cat["depth_var"].clamp_min(0) + cat["wvar"].clamp_min(0)).sqrt(),
         "rgb_std": cat["rgb_var"].clamp_min(0).sqrt(),
         "weight_std": cat["wvar"].clamp_min(0).sqrt(),
         "accumulation": cat["acc"],
