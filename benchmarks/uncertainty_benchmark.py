@@ -27,6 +27,15 @@ scene/method (:func:`summary_figure`); ``--figure-only`` redraws it from ``<out>
 --methods kplanes-small --out benchmarks/results/uncertainty``
 
 ``python benchmarks/uncertainty_benchmark.py --figure-only --out benchmarks/results/uncertainty``
+
+Clean-up against Nerfbusters (``--cleanup-runs``): on the runs of ``nerfbusters_benchmark.py reproduce`` (``NB``,
+one-sided training capture, exact GT), fits ``prob3d-uncertainty`` on each scene's untouched nerfacto checkpoint,
+writes ``prob3d-uncertainty-clean`` runs at each ``--thresholds`` value, scores them and the untouched checkpoint
+with ``prob3d-eval-protocol`` (``--downscale-factor`` as the reproduce table), and puts them beside that benchmark's
+``+vis+DSDS`` fine-tune of the same checkpoint, with the time each took (fit + clean against the fine-tune's
+``ns-train``): ``<out>/cleanup.md``, ``<out>/cleanup.json``.
+
+``python benchmarks/uncertainty_benchmark.py --cleanup-runs runs/nb --meshes bunny cow airplane --out DIR``
 """
 
 from __future__ import annotations
@@ -309,6 +318,82 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _sh(cmd: list[str]) -> float:
+    """Run ``cmd`` (printed first); returns its wall time in seconds."""
+    import shlex
+    import subprocess
+
+    print("+ " + shlex.join(cmd), flush=True)
+    start = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    return time.perf_counter() - start
+
+
+def cleanup_vs_dsds(
+    nb: Path, meshes: list[str], out: Path, thresholds: list[float], num_batches: int, downscale: int
+) -> str:
+    """The clean-up comparison of ``--cleanup-runs`` (see the module docstring); returns the Markdown table."""
+    out = out.resolve()
+    nb = nb.resolve()
+    timings = json.loads((nb / "timings.json").read_text()) if (nb / "timings.json").is_file() else {}
+    rows: dict[str, list[str]] = {}
+    seconds: dict[str, dict[str, float]] = {}
+    record_path = out / "cleanup.json"
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    for mesh in meshes:
+        base = nb / mesh / "runs" / "toy" / "nerfacto" / "baseline" / "config.yml"
+        dsds = nb / mesh / "plus_vis_plus_DSDS.json"
+        if not base.is_file():
+            print(f"skip {mesh}: no nerfacto baseline in {nb / mesh}")
+            continue
+        mine = out / mesh
+        mine.mkdir(parents=True, exist_ok=True)
+        laplace = mine / "laplace.pt"
+        fit_key = f"{mesh}/fit_s"
+        if not laplace.is_file():
+            record[fit_key] = _sh(
+                ["prob3d-uncertainty", "--load-config", str(base), "--output-path", str(laplace)]
+                + ["--num-batches", str(num_batches)]
+            )
+        untouched = mine / "untouched.json"
+        if not untouched.is_file():
+            _sh(["prob3d-eval-protocol", "--load-config", str(base), "--output-path", str(untouched)]
+                + ["--downscale-factor", str(downscale)])  # fmt: skip
+        rows.setdefault("nerfacto (untouched)", []).append(str(untouched))
+        for thr in thresholds:
+            name = f"cleaned_t{thr:g}"
+            configs = list((mine / "runs").rglob(f"{name}/config.yml"))
+            if not configs:
+                record[f"{mesh}/{name}_s"] = _sh(
+                    ["prob3d-uncertainty-clean", "--load-config", str(base), "--laplace", str(laplace)]
+                    + ["--output-dir", str(mine / "runs"), "--name", name, "--threshold", f"{thr:g}"]
+                )
+                configs = list((mine / "runs").rglob(f"{name}/config.yml"))
+            metrics = mine / f"{name}.json"
+            if not metrics.is_file():
+                _sh(["prob3d-eval-protocol", "--load-config", str(configs[0]), "--output-path", str(metrics)]
+                    + ["--downscale-factor", str(downscale)])  # fmt: skip
+            rows.setdefault(f"Laplace clean-up (threshold {thr:g})", []).append(str(metrics))
+            seconds.setdefault(f"Laplace clean-up (threshold {thr:g})", {})[mesh] = record.get(
+                fit_key, 0.0
+            ) + record.get(f"{mesh}/{name}_s", 0.0)
+        if dsds.is_file():
+            rows.setdefault("+vis+DSDS fine-tune", []).append(str(dsds))
+            if f"{mesh}/+vis+DSDS_train_s" in timings:
+                seconds.setdefault("+vis+DSDS fine-tune", {})[mesh] = timings[f"{mesh}/+vis+DSDS_train_s"]
+        record_path.write_text(json.dumps(record, indent=2))
+    specs = [f"{row}={path}" for row, paths in rows.items() for path in paths]
+    _sh(["prob3d-eval-table", *specs, "--output-path", str(out / "cleanup.md")])
+    lines = ["", "| row | wall time per scene, s (" + ", ".join(meshes) + ") |", "| --- | --- |"]
+    for row, per in seconds.items():
+        lines.append(f"| {row} | " + " / ".join(f"{per[m]:.0f}" if m in per else "-" for m in meshes) + " |")
+    record["seconds"] = seconds
+    record_path.write_text(json.dumps(record, indent=2))
+    text = (out / "cleanup.md").read_text() + "\n".join(lines) + "\n"
+    (out / "cleanup.md").write_text(text)
+    return text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=Path)
@@ -320,7 +405,15 @@ def main() -> None:
     parser.add_argument(
         "--figure-only", action="store_true", help="redraw the summary figure from <out>/uncertainty.json"
     )
+    parser.add_argument("--cleanup-runs", type=Path, help="runs of nerfbusters_benchmark.py reproduce (--out)")
+    parser.add_argument("--meshes", nargs="+", default=["bunny", "cow", "airplane"])
+    parser.add_argument("--thresholds", nargs="+", type=float, default=[0.9, 0.7])
+    parser.add_argument("--downscale-factor", type=int, default=2)
     args = parser.parse_args()
+    if args.cleanup_runs is not None:
+        print(cleanup_vs_dsds(args.cleanup_runs, args.meshes, args.out, args.thresholds, args.num_batches,
+                              args.downscale_factor))  # fmt: skip
+        return
     if args.figure_only:
         results = json.loads((args.out / "uncertainty.json").read_text())
         print(f"wrote {summary_figure(results, args.out / 'uncertainty_summary.png')}")
