@@ -342,7 +342,7 @@ def cleanup_vs_dsds(
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
     for mesh in meshes:
         base = nb / mesh / "runs" / "toy" / "nerfacto" / "baseline" / "config.yml"
-        dsds = nb / mesh / "plus_vis_plus_DSDS.json"
+        dsds = nb / mesh / "plus_visplus_DSDS.json"  # nerfbusters_benchmark._stamp("+vis+DSDS")
         if not base.is_file():
             print(f"skip {mesh}: no nerfacto baseline in {nb / mesh}")
             continue
