@@ -75,7 +75,7 @@ VARIANTS = {
     "+vis+RegNeRF": _reg("regnerf"),
     "+vis+TV (ours)": _reg("tv"),
     "+vis+sparsity (ours)": _reg("sparsity"),
-    "+vis+DSDS (thesis w=0.01)": _reg("dsds", "--pipeline.model.dsds-form", "thesis"),
+    "+vis+DSDS (thesis w 0.01)": _reg("dsds", "--pipeline.model.dsds-form", "thesis"),
 }
 """Table 5.3's rows as switches of ``nerfbusters-small`` (``nerfacto`` = the same fine-tune with both losses off). Every
 regulariser runs at its default weight (:data:`prob3d_plugins.models.nerfbusters.RELEASED_WEIGHTS`: the released
