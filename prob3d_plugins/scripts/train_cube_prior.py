@@ -282,7 +282,9 @@ def _init_from(prior: CubePrior, path: Path) -> Tuple[int, float]:
     else:
         source, meta = _from_weights_file(CubePrior, path)
     if config_to_dict(source.config) != config_to_dict(prior.config):
-        raise CLIError(f"--init-weights {path}: its U-Net is not the --model preset's; pass the --model it was trained as")
+        raise CLIError(
+            f"--init-weights {path}: its U-Net is not the --model preset's; pass the --model it was trained as"
+        )
     prior.load_state_dict(source.state_dict())
     return int(meta.get("step", 0)), float(meta.get("train_seconds", 0.0))
 
