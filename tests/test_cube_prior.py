@@ -432,9 +432,8 @@ def test_cli_init_weights_continues_a_saved_prior_from_its_step(tmp_path, capsys
     more = tmp_path / "more"
     assert _run(["--output-dir", str(more), "--steps", "5", "--init-weights", str(first / "final"), *FAST]) == 0
     record = json.loads((more / "run.json").read_text())
-    assert (
-        record["step"] == 5 and record["init_step"] == 3 and CubePrior.from_pretrained(more / "final")[1]["step"] == 5
-    )
+    meta = CubePrior.from_pretrained(more / "final")[1]
+    assert record["step"] == 5 and record["init_step"] == 3 and meta["step"] == 5 and meta["init_step"] == 3
     assert cli.state_hash(CubePrior.load(more / "final")) != source
     fresh = tmp_path / "fresh"
     assert _run(["--output-dir", str(fresh), "--steps", "2", *FAST]) == 0
@@ -507,27 +506,22 @@ def test_cli_two_processes_with_gloo_end_with_identical_weights(tmp_path):
 # the shipped prior
 
 SHIPPED = Path(__file__).resolve().parents[1] / "data" / "cube_prior"
-OLD_SHIPPED_STATE_HASH = "c7844a2a0bc0c5afe832a81b1acc823afe1e93156229897d4a91e0b9d6532bbc"
-"""``state_hash`` of the single-file ``data/cube_prior/cube_prior.pt`` that the shipped folder was converted from."""
+SHIPPED_STATE_HASH = "2c008e21da246c00b2f82deb335d8b5d561df0ad33a3a05eb14f8328db65806b"
+"""``state_hash`` of the shipped 1265-step prior."""
 
 
-def test_shipped_prior_is_the_converted_single_file_checkpoint():
-    """The folder holds the very weights of the old ``cube_prior.pt`` and denoises as it did (values measured with
-    the old file on this input before it was converted and removed), so DSDS numbers do not change."""
-    prior = CubePrior.load(SHIPPED)
-    assert cli.state_hash(prior) == OLD_SHIPPED_STATE_HASH
-    gen = torch.Generator().manual_seed(0)
-    x = (torch.rand(2, 1, 32, 32, 32, generator=gen) > 0.7).float() * 2 - 1
-    t = torch.tensor([10, 200])
-    with torch.no_grad():
-        eps, x0 = prior(x, t), prior.single_step_denoise(x, t)
-    assert float(x0.sum()) == pytest.approx(-38214.77734375, rel=1e-5)
-    assert float(x0.abs().sum()) == pytest.approx(54038.9140625, rel=1e-5)
-    assert float(eps.sum()) == pytest.approx(-177.99688720703125, rel=1e-4)
-    assert float(eps.abs().sum()) == pytest.approx(59397.39453125, rel=1e-5)
-    assert float(eps[0, 0, 5, 6, 7]) == pytest.approx(1.464982509613037, abs=1e-5)
-    assert float(eps[1, 0, 20, 3, 11]) == pytest.approx(1.3352487087249756, abs=1e-5)
-    assert CubePrior.from_pretrained(SHIPPED)[1]["converted_from"] == "cube_prior.pt"
+def test_shipped_prior_is_the_continued_run_and_denoises_better_than_its_input():
+    """The shipped prior is the 1265-step continuation (``--init-weights``) of the 419-step prior converted from
+    ``cube_prior.pt`` (its exact weights), and its one-step x0 from t = 200 recovers held-out cubes far better than
+    thresholding the noisy input (the criterion it was shipped on, ``compare-priors``)."""
+    from prob3d_plugins.diffusion.cube_data import evaluation_cubes
+
+    prior, meta = CubePrior.from_pretrained(SHIPPED)
+    assert cli.state_hash(prior) == SHIPPED_STATE_HASH
+    assert meta["step"] == 1265 and meta["init_step"] == 419 and meta["model"] == "small"
+    cubes, scales = evaluation_cubes(8, seed=4321)
+    scores, _ = cli.validate(prior.eval(), cubes, scales, (200,), seed=4321)
+    assert scores["iou_t200"] > 0.85 and scores["iou_t200"] > scores["iou_t200_input"] + 0.4
 
 
 def test_shipped_prior_deletes_floaters_and_keeps_a_surface():

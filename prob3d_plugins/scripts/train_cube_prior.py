@@ -426,6 +426,8 @@ def train(args: TrainCubePrior) -> dict:
     if rank == 0:
         meta = {"step": step, "train_seconds": elapsed, "metrics": metrics, "model": args.model, "seed": args.seed}
         meta.update(batch_size=args.batch_size, world_size=world, lr=args.lr)
+        if "init_weights" in record:
+            meta.update(init_weights=record["init_weights"], init_step=record["init_step"])
         prior.save(args.output_dir / FINAL, meta)
         record.update(step=step, train_seconds=elapsed, metrics=metrics)
         _write_run(args.output_dir, record)
