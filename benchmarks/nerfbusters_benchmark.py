@@ -238,13 +238,7 @@ def run_reproduce(cfg: Reproduce) -> str:
         )
         base = runs / "toy" / "nerfacto" / "baseline"
         if not (base / "nerfstudio_models").is_dir():
-            start = time.time()
-            _sh(
-                ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy"]
-                + ["--timestamp", "baseline", "--max-num-iterations", str(cfg.baseline_steps), *TOY_NERFACTO]
-                + [*_rays(cfg), "nerfbusters-data", "--data", str(scene)]
-            )
-            timings[f"{mesh}/baseline_train_s"] = time.time() - start
+            timings[f"{mesh}/baseline_train_s"] = _train_nerfacto(cfg, scene, runs, "baseline", cfg.baseline_steps)
         if cfg.pseudo_gt_steps > 0:
             make_pseudo_gt(cfg, scene, runs, timings, mesh)
         timings_path.parent.mkdir(parents=True, exist_ok=True)
@@ -295,6 +289,17 @@ def run_reproduce(cfg: Reproduce) -> str:
     return text
 
 
+def _train_nerfacto(cfg: Reproduce, scene: Path, runs: Path, timestamp: str, steps: int, *parser_args: str) -> float:
+    """``ns-train nerfacto`` with the toy settings into ``runs/toy/nerfacto/<timestamp>``; returns its wall time."""
+    start = time.time()
+    _sh(
+        ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy"]
+        + ["--timestamp", timestamp, "--max-num-iterations", str(steps), *TOY_NERFACTO]
+        + [*_rays(cfg), "nerfbusters-data", "--data", str(scene), *parser_args]
+    )
+    return time.time() - start
+
+
 def _evaluate(cfg: Reproduce, config: Path, metrics: Path, ground_truth: str) -> None:
     """``prob3d-eval-protocol`` of one run against ``ground_truth`` (skipped when ``metrics`` exists)."""
     if cfg.re_eval or not metrics.exists():
@@ -309,13 +314,9 @@ def make_pseudo_gt(cfg: Reproduce, scene: Path, runs: Path, timings: dict[str, f
     poses not refined, as the paper's), rendered by ``prob3d-pseudo-gt`` into ``scene/pseudo_gt``."""
     run = runs / "toy" / "nerfacto" / "pseudo_gt"
     if not (run / "nerfstudio_models").is_dir():
-        start = time.time()
-        _sh(
-            ["ns-train", "nerfacto", "--output-dir", str(runs), "--experiment-name", "toy"]
-            + ["--timestamp", "pseudo_gt", "--max-num-iterations", str(cfg.pseudo_gt_steps), *TOY_NERFACTO]
-            + [*_rays(cfg), "nerfbusters-data", "--data", str(scene), "--train-videos", "0", "1"]
+        timings[f"{mesh}/pseudo_gt_train_s"] = _train_nerfacto(
+            cfg, scene, runs, "pseudo_gt", cfg.pseudo_gt_steps, "--train-videos", "0", "1"
         )
-        timings[f"{mesh}/pseudo_gt_train_s"] = time.time() - start
     if not (scene / "pseudo_gt" / "pseudo_gt.json").exists():
         start = time.time()
         _sh(["prob3d-pseudo-gt", "--data", str(scene), "--load-config", str(run / "config.yml")]
@@ -416,20 +417,34 @@ def run_prior_activity(cfg: PriorActivity) -> dict:
     from prob3d_plugins.diffusion.cube_data import evaluation_cubes
 
     cubes, cube_scales = evaluation_cubes(cfg.held_out_cubes, seed=1234)
-    clean = cubes[:, 0] > 0
-    floaters = (torch.rand(clean.shape, generator=torch.Generator().manual_seed(cfg.seed)) < 0.01) & ~clean
-    held = torch.where(clean | floaters, 1.0, 0.0)
+    clean, floaters, held = _with_floaters(cubes, cfg.seed, 0.01)
     out["held_out"] = {"cubes": cfg.held_out_cubes, "floaters": int(floaters.sum()), "forms": {}}
     for name, form in DSDS_FORMS.items():
         kwargs = {k: v for k, v in form.items() if k != "w"}
         x0 = dsds_targets(prior, held, generator=torch.Generator().manual_seed(cfg.seed), scale=cube_scales, **kwargs)
-        out["held_out"]["forms"][name] = {
-            "flipped_fraction": float(((x0 > 0) != clean.logical_or(floaters)).float().mean()),
-            "floaters_deleted": float((x0[floaters] < 0).float().mean()),
-            "surface_kept": float((x0[clean] > 0).float().mean()),
-            "dsds_loss": float(dsds_loss(held, x0, form["w"])),
-        }
+        scores = _floater_scores(x0, clean, floaters)
+        out["held_out"]["forms"][name] = {**scores, "dsds_loss": float(dsds_loss(held, x0, form["w"]))}
     return out
+
+
+def _with_floaters(cubes, seed: int, fraction: float):
+    """``(clean, floaters, held)`` of binary cubes ``(N, 1, R, R, R)``: the occupied voxels, ``fraction`` of the empty
+    ones drawn (``seed``) as isolated floaters, and the density cube with both at 1 (the DSDS input)."""
+    import torch
+
+    clean = cubes[:, 0] > 0
+    floaters = (torch.rand(clean.shape, generator=torch.Generator().manual_seed(seed)) < fraction) & ~clean
+    return clean, floaters, torch.where(clean | floaters, 1.0, 0.0)
+
+
+def _floater_scores(x0, clean, floaters) -> dict[str, float]:
+    """What one DSDS step's ``x0`` does to :func:`_with_floaters` cubes: voxels whose occupancy it flips, floaters it
+    calls empty, surface voxels it keeps."""
+    return {
+        "flipped_fraction": float(((x0 > 0) != (clean | floaters)).float().mean()),
+        "floaters_deleted": float((x0[floaters] < 0).float().mean()),
+        "surface_kept": float((x0[clean] > 0).float().mean()),
+    }
 
 
 def run_compare_priors(cfg: ComparePriors) -> dict:
@@ -444,11 +459,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
     from prob3d_plugins.scripts.train_cube_prior import validate
 
     cubes, scales = evaluation_cubes(cfg.cubes, seed=cfg.seed)
-    clean = cubes[:, 0] > 0
-    floaters = (
-        torch.rand(clean.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.floater_fraction
-    ) & ~clean
-    held = torch.where(clean | floaters, 1.0, 0.0)
+    clean, floaters, held = _with_floaters(cubes, cfg.seed, cfg.floater_fraction)
     kwargs = {k: v for k, v in RELEASED_DSDS.items() if k != "w"}
     out: dict = {"cubes": cfg.cubes, "seed": cfg.seed, "floaters": int(floaters.sum()), "priors": {}}
     for path in cfg.priors:
@@ -467,9 +478,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
             "step": meta.get("step"),
             "cubes_seen": (meta.get("step") or 0) * (meta.get("batch_size") or 8) * (meta.get("world_size") or 1),
             **scores,
-            "floaters_deleted": float((x0[floaters] < 0).float().mean()),
-            "surface_kept": float((x0[clean] > 0).float().mean()),
-            "flipped_fraction": float(((x0 > 0) != (clean | floaters)).float().mean()),
+            **_floater_scores(x0, clean, floaters),
         }
     if cfg.output_path is not None:
         cfg.output_path.parent.mkdir(parents=True, exist_ok=True)

@@ -260,12 +260,19 @@ class CubePrior(nn.Module):
 
         Raises :class:`CheckpointError` if ``path`` is not a cube prior.
         """
+        prior, _ = cls.load_with_meta(path, map_location)
+        return prior.requires_grad_(False).to(map_location).eval()
+
+    @classmethod
+    def load_with_meta(
+        cls, path: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
+    ) -> tuple[CubePrior, dict]:
+        """A prior (trainable, as saved) and its meta data from a :meth:`save_pretrained` folder or a single-file
+        weights dict (what :meth:`load` reads)."""
         path = Path(path)
         if path.is_dir():
-            prior, _ = cls.from_pretrained(path, map_location)
-        else:
-            prior, _ = _from_weights_file(cls, path, map_location)
-        return prior.requires_grad_(False).to(map_location).eval()
+            return cls.from_pretrained(path, map_location)
+        return _from_weights_file(cls, path, map_location)
 
 
 def _from_weights_file(

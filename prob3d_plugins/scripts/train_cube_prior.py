@@ -272,15 +272,10 @@ def _device(args: TrainCubePrior, local_rank: int) -> torch.device:
 
 def _init_from(prior: CubePrior, path: Path) -> Tuple[int, float]:
     """Load ``path``'s weights into ``prior``; returns the step and training seconds its meta data records."""
-    from prob3d_plugins.diffusion.cube_prior import _from_weights_file
-
     path = Path(path)
     if not path.exists():
         raise CLIError(f"--init-weights {path}: not found (give a prior folder such as data/cube_prior, or a .pt file)")
-    if path.is_dir():
-        source, meta = CubePrior.from_pretrained(path)
-    else:
-        source, meta = _from_weights_file(CubePrior, path)
+    source, meta = CubePrior.load_with_meta(path)
     if config_to_dict(source.config) != config_to_dict(prior.config):
         raise CLIError(
             f"--init-weights {path}: its U-Net is not the --model preset's; pass the --model it was trained as"
