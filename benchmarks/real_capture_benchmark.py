@@ -8,32 +8,40 @@ between two exact camera centres), mean and median; and the wall time of each st
 
 With ``--protocol`` (the first matching mode's dataset), also, for the evaluation frames:
 
-- the pseudo-GT (``prob3d-pseudo-gt`` on a ``--method`` run trained on both videos for ``--pgt-steps``) against the
-  exact depth and normals, inside the pseudo-GT's visibility mask (depth brought to truth units with the fitted
-  scale, normals rotated with the fitted rotation): depth absolute relative error and normal angle;
-- Table 5.3 for ``--method`` trained ``--steps`` on the training video, scored three ways with
+- the pseudo-GT: the protocol's nerfacto (``TOY_NERFACTO``: normals predicted, poses not refined) trained on both
+  videos for ``--pgt-steps`` and rendered by ``prob3d-pseudo-gt``, against the exact depth and normals inside its
+  visibility mask (depth brought to truth units with the fitted scale, normals rotated with the fitted rotation):
+  depth absolute relative error and normal angle; and the same model scored by ``prob3d-eval-protocol`` against the
+  exact GT;
+- Table 5.3's ``--rows`` (default nerfacto, +vis, +vis+DSDS as ``nerfbusters_benchmark.py``'s fine-tunes of one
+  nerfacto baseline, and kplanes-small) trained on the training video and scored three ways with
   ``prob3d-eval-protocol``: exact GT + exact poses (the decoded frames with their exact cameras), exact GT +
-  estimated poses (exact depth/normals converted into the estimated frame), pseudo-GT + estimated poses.
+  estimated poses (exact depth/normals converted into the estimated frame), pseudo-GT + estimated poses. The table
+  (``<result-name>_table53.md``) gives the mean over scenes, each step's change, and per metric whether the order
+  of the rows survives each step (Spearman's rho against exact GT + exact poses).
 
 Example::
 
-    python benchmarks/real_capture_benchmark.py --out /tmp/rc --scenes bunny:0 cow:1 --resolution 128 \\
-        --num-train 90 --num-eval 60 --protocol
+    python benchmarks/real_capture_benchmark.py --out /tmp/rc --scenes bunny:0 cow:1 --resolution 96 \\
+        --num-train 60 --num-eval 30 --matching sequential --protocol
 """
 
 from __future__ import annotations
 
-import copy
 import json
+import shlex
 import shutil
+import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Optional, Sequence
 
 import numpy as np
 import tyro
-import yaml
+
+# this script's folder is on sys.path when it runs: the Table 5.3 rows are the Nerfbusters benchmark's
+from nerfbusters_benchmark import TOY_NERFACTO, VARIANTS, _stamp
 
 from prob3d_plugins.evaluation.pose_error import pose_errors
 
@@ -57,24 +65,31 @@ class Args:
     cross_video_stride: int = 5
     """Sequential matching's cross-video stride."""
     protocol: bool = False
-    """Also score pseudo-GT and a three-way Table 5.3 (first matching mode)."""
-    method: str = "kplanes-small"
-    """Method for the pseudo-GT model and the table row."""
-    pgt_steps: int = 300
-    """Training steps of the pseudo-GT model (both videos)."""
+    """Also score the pseudo-GT and a three-way Table 5.3 (first matching mode)."""
+    rows: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
+    """Table 5.3 rows: keys of ``nerfbusters_benchmark.VARIANTS`` (fine-tunes of one nerfacto baseline) or a method
+    name trained from scratch for ``--steps``."""
+    pgt_steps: int = 600
+    """Iterations of the pseudo-GT nerfacto (both videos; ``TOY_NERFACTO``: normals predicted, poses not refined)."""
+    baseline_steps: int = 300
+    """Iterations of the nerfacto baseline the fine-tune rows start from."""
+    finetune_steps: int = 30
+    """Fine-tune iterations of each ``VARIANTS`` row."""
     steps: int = 300
-    """Training steps of the evaluated method (training video)."""
+    """Iterations of each row trained from scratch (``kplanes-small``)."""
+    rays: int = 512
+    """Rays per batch of the nerfacto runs (the Nerfbusters benchmark's)."""
+    num_cubes: int = 4
+    """Cubes per step of the DSDS rows."""
+    downscale_factor: int = 2
+    """Evaluation downscale (``prob3d-eval-protocol --downscale-factor``; the released renders use 2)."""
+    reuse: bool = False
+    """Keep a processed dataset that exists (``data_<mesh>_<seed>_<mode>``) instead of processing again; runs and
+    metric JSONs that exist are always kept."""
     threads: int = 2
     """COLMAP threads."""
     result_name: str = field(default="real_capture")
     """Base name of the result files in ``out``."""
-
-
-def _ns_train(argv: list[str]) -> None:
-    from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
-    from nerfstudio.scripts.train import main as train
-
-    train(tyro.cli(AnnotatedBaseConfigUnion, args=argv))
 
 
 def _truth(scene: Path) -> dict[str, dict]:
@@ -196,59 +211,200 @@ def pseudo_gt_error(scene: Path, data: Path) -> dict:
     }
 
 
-def _eval(config: Path, ground_truth: str, out: Path) -> dict:
-    """prob3d-eval-protocol on ``config`` with the parser's ground truth forced to ``ground_truth``."""
-    from prob3d_plugins.scripts.eval_protocol import main as eval_protocol
+ROWS: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
+"""Table 5.3 rows of the three-way table: the first three are ``nerfbusters_benchmark.py``'s fine-tunes of one nerfacto
+baseline (:data:`nerfbusters_benchmark.VARIANTS`), ``kplanes-small`` is trained from scratch for ``--steps``."""
 
-    cfg = yaml.load(config.read_text(), Loader=yaml.Loader)
-    cfg = copy.deepcopy(cfg)
-    cfg.pipeline.datamanager.dataparser.ground_truth = ground_truth
-    forced = config.parent / f"config_{ground_truth}.yml"
-    forced.write_text(yaml.dump(cfg), "utf8")
-    assert eval_protocol(["--load-config", str(forced), "--output-path", str(out), "--no-lpips"]) == 0
-    return json.loads(out.read_text())["results"]
+WAYS: tuple[tuple[str, str, str], ...] = (
+    ("exact GT + exact poses", "exact_poses", "exact"),
+    ("exact GT + estimated poses", "estimated_poses", "exact"),
+    ("pseudo-GT + estimated poses", "estimated_poses", "pseudo"),
+)
+"""(column, pose source = dataset the row is trained on, ground truth it is scored against)."""
+
+METRICS: tuple[tuple[str, str, bool], ...] = (
+    ("psnr", "PSNR in mask (dB)", True),
+    ("ssim", "SSIM in mask", True),
+    ("depth_mse", "depth MSE", False),
+    ("normals_mean", "mean normal error (deg)", False),
+    ("coverage", "coverage", True),
+)
+"""(result key, label, higher is better) of the three-way table's blocks."""
+
+
+NO_TRAIN_EVAL = ["--steps-per-eval-batch", "100000", "--steps-per-eval-image", "100000"]
+NO_TRAIN_EVAL += ["--steps-per-eval-all-images", "100000"]
+"""Trainer switches that keep ns-train from evaluating during the short runs."""
+
+
+def _sh(cmd: list[str]) -> None:
+    print("+ " + shlex.join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def _trained(run: Path) -> bool:
+    return bool(list((run / "nerfstudio_models").glob("step-*.ckpt")))
+
+
+def _train(run: Path, cmd: list[str], seconds: dict[str, float], key: str) -> None:
+    """``ns-train`` ``cmd`` unless ``run`` holds a checkpoint already; its wall time goes to ``seconds[key]``."""
+    if _trained(run):
+        return
+    start = time.perf_counter()
+    _sh(cmd)
+    seconds[key] = time.perf_counter() - start
+
+
+def _nerfacto_cmd(args: Args, method: str, runs: Path, experiment: str, timestamp: str, steps: int) -> list[str]:
+    return (
+        ["ns-train", method, "--output-dir", str(runs), "--experiment-name", experiment, "--timestamp", timestamp]
+        + ["--max-num-iterations", str(steps), *TOY_NERFACTO]
+        + ["--pipeline.datamanager.train-num-rays-per-batch", str(args.rays)]
+    )
+
+
+def _evaluate(args: Args, config: Path, ground_truth: str, metrics: Path) -> None:
+    """``prob3d-eval-protocol`` of one run against ``ground_truth`` (skipped when ``metrics`` exists)."""
+    if metrics.exists():
+        return
+    _sh(
+        ["prob3d-eval-protocol", "--load-config", str(config), "--output-path", str(metrics), "--no-lpips"]
+        + ["--downscale-factor", str(args.downscale_factor), "--ground-truth", ground_truth]
+    )
+
+
+def train_rows(args: Args, dataset: Path, runs: Path, label: str, seconds: dict[str, float]) -> dict[str, Path]:
+    """Every row of ``args.rows`` trained on ``dataset``'s training video; returns {row: config.yml}."""
+    configs: dict[str, Path] = {}
+    base = runs / label / "nerfacto" / "baseline"
+    parser = ["nerfbusters-data", "--data", str(dataset)]
+    if any(row in VARIANTS for row in args.rows):
+        cmd = _nerfacto_cmd(args, "nerfacto", runs, label, "baseline", args.baseline_steps) + parser
+        _train(base, cmd, seconds, f"train_{label}_nerfacto_baseline")
+    for row in args.rows:
+        if row in VARIANTS:
+            run = runs / label / "nerfbusters-small" / _stamp(row)
+            cmd = _nerfacto_cmd(args, "nerfbusters-small", runs, label, _stamp(row), args.finetune_steps)
+            cmd += ["--pipeline.init-checkpoint", str(base), "--pipeline.model.num-cubes", str(args.num_cubes)]
+            _train(run, cmd + [*VARIANTS[row], *parser], seconds, f"train_{label}_{row}")
+        else:
+            run = runs / label / row / "run"
+            cmd = ["ns-train", row, "--output-dir", str(runs), "--experiment-name", label, "--timestamp", "run"]
+            cmd += ["--max-num-iterations", str(args.steps), "--vis", "tensorboard", *NO_TRAIN_EVAL, *parser]
+            _train(run, cmd, seconds, f"train_{label}_{row}")
+        configs[row] = run / "config.yml"
+    return configs
 
 
 def protocol_report(args: Args, scene: Path, data: Path, work: Path) -> dict:
-    """Pseudo-GT error and the three-way table for one scene."""
-    from prob3d_plugins.scripts.pseudo_gt import main as pseudo_gt
-
+    """Pseudo-GT error and the three-way Table 5.3 (``args.rows`` x :data:`WAYS`) for one scene; the metric JSONs
+    are ``work/<pose source>/<row>.<gt>.json``, kept so that a second call only runs what is missing."""
     seconds: dict[str, float] = {}
-    common = ["--vis", "tensorboard", "--steps-per-eval-batch", "100000", "--steps-per-eval-image", "100000"]
-    common += ["--steps-per-eval-all-images", "100000"]
     runs = work / "runs"
-    start = time.perf_counter()
-    _ns_train(
-        [args.method, "--output-dir", str(runs), "--experiment-name", "pgt", "--timestamp", "run"]
-        + ["--max-num-iterations", str(args.pgt_steps), *common, "nerfbusters-data", "--data", str(data)]
-        + ["--train-videos", "0", "1"]
-    )
-    seconds["train_pseudo_gt_model"] = time.perf_counter() - start
-    start = time.perf_counter()
-    assert (
-        pseudo_gt(["--data", str(data), "--load-config", str(runs / "pgt" / args.method / "run" / "config.yml")]) == 0
-    )
-    seconds["render_pseudo_gt"] = time.perf_counter() - start
+    pgt_run = runs / "pseudo_gt" / "nerfacto" / "run"
+    cmd = _nerfacto_cmd(args, "nerfacto", runs, "pseudo_gt", "run", args.pgt_steps)
+    cmd += ["nerfbusters-data", "--data", str(data), "--train-videos", "0", "1"]
+    _train(pgt_run, cmd, seconds, "train_pseudo_gt_model")
+    if not (data / "pseudo_gt" / "pseudo_gt.json").exists():
+        start = time.perf_counter()
+        _sh(["prob3d-pseudo-gt", "--data", str(data), "--load-config", str(pgt_run / "config.yml")]
+            + ["--ground-truth", "pseudo", "--no-progress"])  # fmt: skip
+        seconds["render_pseudo_gt"] = time.perf_counter() - start
     report: dict = {"pseudo_gt_error": pseudo_gt_error(scene, data), "seconds": seconds}
     add_exact_gt(scene, data)
     exact_data = work / "exact_poses"
-    exact_pose_dataset(scene, data, exact_data)
-    table = {}
-    for label, dataset in (("exact_poses", exact_data), ("estimated_poses", data)):
-        start = time.perf_counter()
-        _ns_train(
-            [args.method, "--output-dir", str(runs), "--experiment-name", label, "--timestamp", "run"]
-            + ["--max-num-iterations", str(args.steps), *common, "nerfbusters-data", "--data", str(dataset)]
-        )
-        seconds[f"train_{label}"] = time.perf_counter() - start
-        config = runs / label / args.method / "run" / "config.yml"
-        start = time.perf_counter()
-        table[f"exact GT + {label.replace('_', ' ')}"] = _eval(config, "exact", work / f"{label}_exact.json")
-        if label == "estimated_poses":
-            table["pseudo-GT + estimated poses"] = _eval(config, "pseudo", work / f"{label}_pseudo.json")
-        seconds[f"eval_{label}"] = time.perf_counter() - start
-    report["table"] = table
+    if not (exact_data / "transforms.json").exists():
+        exact_pose_dataset(scene, data, exact_data)
+    datasets = {"exact_poses": exact_data, "estimated_poses": data}
+    configs = {label: train_rows(args, dataset, runs, label, seconds) for label, dataset in datasets.items()}
+    # the pseudo-GT model itself against the exact GT (how far the protocol's reference is from the truth)
+    _evaluate(args, pgt_run / "config.yml", "exact", work / "pseudo_gt_model.exact.json")
+    report["pseudo_gt_model_vs_exact"] = str(work / "pseudo_gt_model.exact.json")
+    report["metrics"] = {}
+    for way, label, gt in WAYS:
+        report["metrics"][way] = {}
+        for row in args.rows:
+            metrics = work / label / f"{_stamp(row)}.{gt}.json"
+            metrics.parent.mkdir(parents=True, exist_ok=True)
+            start = time.perf_counter()
+            _evaluate(args, configs[label][row], gt, metrics)
+            seconds[f"eval_{label}_{gt}_{row}"] = time.perf_counter() - start
+            report["metrics"][way][row] = str(metrics)
     return report
+
+
+def _rank_agreement(a: list[Optional[float]], b: list[Optional[float]]) -> Optional[float]:
+    """Spearman's rho between two columns of one metric (None when fewer than 3 rows have both)."""
+    from scipy.stats import spearmanr
+
+    pairs = [(x, y) for x, y in zip(a, b, strict=True) if x is not None and y is not None]
+    if len(pairs) < 3:
+        return None
+    return float(spearmanr([p[0] for p in pairs], [p[1] for p in pairs]).statistic)
+
+
+def three_way_table(protocols: dict[str, dict], rows: Sequence[str]) -> tuple[str, dict]:
+    """The three-way table over scenes (each scene's value is its per-frame mean, as ``prob3d-eval-table``), its
+    per-metric ranking agreement and the mean change of each step; returns (Markdown, values)."""
+    from prob3d_plugins.scripts.eval_table import load_rows
+
+    values: dict = {"mean": {}, "spread": {}, "per_scene": {}, "spearman": {}, "same_order": {}}
+    for way, _, _ in WAYS:
+        specs = [f"{row}={p['metrics'][way][row]}" for p in protocols.values() for row in rows]
+        loaded = dict(load_rows(specs))
+        values["mean"][way] = {r: {k: loaded[r]["results"].get(k) for k, _, _ in METRICS} for r in rows}
+        values["spread"][way] = {r: {k: loaded[r]["results"].get(f"{k}_std") for k, _, _ in METRICS} for r in rows}
+        for scene, p in protocols.items():
+            per = values["per_scene"].setdefault(scene, {}).setdefault(way, {})
+            for row in rows:
+                res = json.loads(Path(p["metrics"][way][row]).read_text())["results"]
+                per[row] = {k: res.get(k) for k, _, _ in METRICS}
+    lines = ["## Pseudo-GT against the exact truth (evaluation frames, inside its visibility mask)", ""]
+    lines += ["| scene | visible | depth abs. rel. mean / median | normal deg mean / median | protocol PSNR / depth MSE "
+              "/ normals deg |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+    for scene, p in protocols.items():
+        e = p["pseudo_gt_error"]
+        own = json.loads(Path(p["pseudo_gt_model_vs_exact"]).read_text())["results"]
+        cells = [
+            f"{own.get(k):.4g}" if own.get(k) is not None else "n/a" for k in ("psnr", "depth_mse", "normals_mean")
+        ]
+        lines.append(
+            f"| {scene} | {e['visible_fraction']:.3f} | {e['depth_abs_rel_mean']:.3f} / {e['depth_abs_rel_median']:.3f} "
+            f"| {e['normal_deg_mean']:.1f} / {e['normal_deg_median']:.1f} | {' / '.join(cells)} |"
+        )
+    lines += ["", "## Table 5.3 three ways", ""]
+    spread = "spread over scenes" if len(protocols) > 1 else "spread over frames"
+    lines += [f"Mean over {len(protocols)} scene(s) ({', '.join(protocols)}); ± = {spread}.", ""]
+    for key, label, higher in METRICS:
+        ref = WAYS[0][0]
+        lines += [f"### {label} ({'higher' if higher else 'lower'} is better)", ""]
+        head = ["row", *(w for w, _, _ in WAYS), "Δ estimated poses", "Δ pseudo-GT"]
+        lines += ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+        for row in rows:
+            cells, vals = [row], []
+            for way, _, _ in WAYS:
+                v, s = values["mean"][way][row][key], values["spread"][way][row][key]
+                vals.append(v)
+                cells.append("n/a" if v is None else f"{v:.4g}" + ("" if s is None else f" ± {s:.2g}"))
+            for a, b in ((vals[0], vals[1]), (vals[1], vals[2])):
+                cells.append("n/a" if a is None or b is None else f"{b - a:+.3g}")
+            lines.append("| " + " | ".join(cells) + " |")
+        column = {way: [values["mean"][way][r][key] for r in rows] for way, _, _ in WAYS}
+        for way, _, _ in WAYS[1:]:
+            rho = _rank_agreement(column[ref], column[way])
+            sign = 1 if higher else -1
+            order = [sorted(rows, key=lambda r, w=w: -sign * (values["mean"][w][r][key] or 0.0)) for w in (ref, way)]
+            values["spearman"].setdefault(key, {})[way] = rho
+            values["same_order"].setdefault(key, {})[way] = order[0] == order[1]
+            if rho is None or not np.isfinite(rho):
+                verdict = "n/a (fewer than 3 defined, or tied, values)"
+            elif order[0] == order[1]:
+                verdict = f"{rho:.2f}; order kept ({' > '.join(order[0])})"
+            else:
+                verdict = f"{rho:.2f}; order changed ({' > '.join(order[0])} -> {' > '.join(order[1])})"
+            lines += ["", f"- {way}: Spearman ρ against {ref} = {verdict}"]
+        lines.append("")
+    return "\n".join(lines), values
 
 
 def main(args: Args) -> None:
@@ -279,6 +435,9 @@ def main(args: Args) -> None:
         entry: dict = {"render_s": time.perf_counter() - start, "matching": {}}
         for mode in args.matching:
             data = args.out / f"data_{mesh}_{seed}_{mode}"
+            if args.reuse and (data / "transforms.json").exists():
+                entry["matching"][mode] = pose_report(scene, data)
+                continue
             shutil.rmtree(data, ignore_errors=True)
             start = time.perf_counter()
             code = process(
@@ -298,6 +457,13 @@ def main(args: Args) -> None:
             print(json.dumps({spec: entry["protocol"]}, indent=1), flush=True)
         results["scenes"][spec] = entry
         (args.out / f"{args.result_name}.json").write_text(json.dumps(results, indent=2))
+    protocols = {spec: e["protocol"] for spec, e in results["scenes"].items() if "protocol" in e}
+    if protocols:
+        text, values = three_way_table(protocols, args.rows)
+        results["three_way"] = values
+        (args.out / f"{args.result_name}.json").write_text(json.dumps(results, indent=2))
+        (args.out / f"{args.result_name}_table53.md").write_text(text)
+        print(text)
     print(f"wrote {args.out / (args.result_name + '.json')}")
 
 

@@ -11,7 +11,12 @@ import pytest
 import torch
 from PIL import Image
 
-from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig, TwoVideoDataError, video_index
+from prob3d_plugins.dataparsers.nerfbusters_data import (
+    PSEUDO_GT_FRAME,
+    NerfbustersDataParserConfig,
+    TwoVideoDataError,
+    video_index,
+)
 
 DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
 
@@ -127,8 +132,15 @@ def test_pseudo_gt_is_found_and_size_checked(tmp_path):
         np.save(pgt / "normals" / f"frame_1_{i:05d}.npy", np.ones((6, 8, 3), np.float32))
         np.save(pgt / "visibility" / f"frame_1_{i:05d}.npy", np.ones((6, 8), np.uint16))
     (pgt / "pseudo_gt.json").write_text(json.dumps({"model": "nerfacto"}))
-    proto = _outputs(root, "test").metadata["two_video_protocol"]
+    test = _outputs(root, "test")
+    proto = test.metadata["two_video_protocol"]
     assert proto["source"] == "pseudo (nerfacto)" and len(proto["visibility_filenames"]) == 3
+    # a manifest without "frame" predates the dataset frame: its normals are read in dataparser_transform's frame
+    assert torch.equal(proto["gt_rotation"], test.dataparser_transform[:3, :3].float())
+    (pgt / "pseudo_gt.json").write_text(json.dumps({"model": "nerfacto", "frame": PSEUDO_GT_FRAME}))
+    proto = _outputs(root, "test").metadata["two_video_protocol"]
+    assert torch.equal(proto["gt_rotation"], proto["dataset_rotation"])
+    assert not torch.allclose(proto["gt_rotation"], test.dataparser_transform[:3, :3].float())
     np.save(pgt / "normals" / "frame_1_00002.npy", np.ones((3, 4, 3), np.float32))
     with pytest.raises(TwoVideoDataError, match=r"frame_1_00002.npy: map is 4x3 but its image is 8x6"):
         _outputs(root, "test")
@@ -142,3 +154,35 @@ def test_toy_scene_uses_exact_ground_truth():
     assert proto["training_cameras"].shape == (32,)
     occl = _outputs(DEMO, "test", occlusion_aware_visibility=True).metadata["two_video_protocol"]
     assert len(occl["training_depth_filenames"]) == 32
+
+
+def _gt_normal_agreement(root: Path) -> float:
+    """Median cosine between the protocol's GT normals and the normals of its GT depth, both in the parser's frame."""
+    from nerfstudio.data.datasets.base_dataset import InputDataset
+
+    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator, depth_normals
+
+    evaluator = ProtocolEvaluator(InputDataset(_outputs(root, "test")), "cpu", use_lpips=False)
+    cosines = []
+    for index in (0, 3):
+        gt = evaluator.ground_truth(index)
+        surface = gt["depth"][..., 0] > 0
+        from_depth = depth_normals(gt["depth"], gt["origins"], gt["directions"])
+        cosines.append((from_depth * gt["normals"]).sum(-1)[surface])
+    return float(torch.cat(cosines).median())
+
+
+def test_exact_normals_stay_right_through_an_applied_transform(tmp_path):
+    """colmap_to_json records ``applied_transform`` (COLMAP world -> file world) and nerfstudio folds it into
+    ``dataparser_transform``; GT stored in the file's world must be rotated without it. The demo's poses are kept as
+    the file's world and the scene is read as a real capture (orientation ``up``, centring ``poses``)."""
+    root = tmp_path / "capture"
+    shutil.copytree(DEMO, root)
+    (root / "prob3d_scene.json").unlink()
+    assert _gt_normal_agreement(root) > 0.99  # no applied_transform: the reference
+    meta = json.loads((root / "transforms.json").read_text())
+    meta["applied_transform"] = [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0]]  # nerfstudio's colmap_to_json
+    (root / "transforms.json").write_text(json.dumps(meta))
+    proto = _outputs(root, "test").metadata["two_video_protocol"]
+    assert not torch.allclose(proto["gt_rotation"], _outputs(root, "test").dataparser_transform[:3, :3].float())
+    assert _gt_normal_agreement(root) > 0.99

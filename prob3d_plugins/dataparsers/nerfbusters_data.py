@@ -45,6 +45,10 @@ PSEUDO_GT_DIR = "pseudo_gt"
 """Folder (inside the dataset) that ``prob3d-pseudo-gt`` writes."""
 PSEUDO_GT_MANIFEST = "pseudo_gt.json"
 """Manifest of that folder."""
+PSEUDO_GT_FRAME = "transforms.json world, applied_transform removed"
+"""``frame`` of a pseudo-GT manifest whose normals are in the dataset's frame (older manifests have no ``frame``: their
+normals are in the frame of nerfstudio's ``dataparser_transform``, which includes ``applied_transform``; both are
+read correctly)."""
 
 _PUBLIC = re.compile(r"^frame_(?:(\d+)_)?(\d+)$")
 _OURS = re.compile(r"^frame_(train|eval)_(\d+)$")
@@ -176,6 +180,8 @@ class NerfbustersData(Prob3dScene):
         threshold = self.config.depth_threshold if self.config.depth_threshold is not None else 2.0 * spread
         gt = self._ground_truth(test)
         train_depths = self._ground_truth(training, required=False) if self.config.occlusion_aware_visibility else None
+        dataset_scale, dataset_rotation = self._dataset_to_parser(test)
+        legacy = gt is not None and gt.pop("legacy_frame", False)
         if self.config.occlusion_aware_visibility and train_depths is None:
             raise TwoVideoDataError(
                 f"{self._meta_path()}: occlusion-aware visibility needs depth for the training-video frames "
@@ -188,8 +194,30 @@ class NerfbustersData(Prob3dScene):
             "depth_threshold": float(threshold),
             "camera_spread": spread,
             "min_views": self.config.min_views,
+            "dataset_scale": dataset_scale,
+            "dataset_rotation": dataset_rotation,
+            "gt_scale": float(test.dataparser_scale) if legacy else dataset_scale,
+            "gt_rotation": test.dataparser_transform[:3, :3].float() if legacy else dataset_rotation,
             **(gt or {"source": None}),
         }
+
+    def _dataset_to_parser(self, outputs: DataparserOutputs) -> tuple[float, torch.Tensor]:
+        """Scale and rotation taking lengths and directions of the dataset's frame (the world of ``transforms.json``, in
+        its units: where GT depth and normals are stored) to the parser's frame.
+
+        nerfstudio folds the file's ``applied_transform`` (the COLMAP-world-to-file rotation that ``colmap_to_json``
+        records; assumed for a folder with ``colmap/sparse/0``) into ``dataparser_transform`` and its
+        ``applied_scale`` into ``dataparser_scale``, so that they map the *COLMAP* world; both are taken back out here.
+        """
+        meta = json.loads(self._meta_path().read_text())
+        rotation = outputs.dataparser_transform[:3, :3].double()
+        applied = meta.get("applied_transform")
+        if applied is None and (self._meta_path().parent / "colmap" / "sparse" / "0").exists():
+            applied = [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0]]  # nerfstudio's fallback for COLMAP folders
+        if applied is not None:
+            rotation = rotation @ torch.linalg.inv(torch.tensor(applied, dtype=torch.float64)[:3, :3])
+        scale = float(outputs.dataparser_scale) / float(meta.get("applied_scale", 1.0))
+        return scale, rotation.float()
 
     def _all_frame_names(self) -> list[str]:
         meta = json.loads(self._meta_path().read_text())
@@ -223,6 +251,8 @@ class NerfbustersData(Prob3dScene):
             manifest = json.loads((pseudo_root / PSEUDO_GT_MANIFEST).read_text())
             vis = [pseudo_root / "visibility" / f"{s}.npy" for s in stems]
             gt = {
+                # written before the dataset frame dropped applied_transform: its normals are in the COLMAP world
+                "legacy_frame": manifest.get("frame") != PSEUDO_GT_FRAME,
                 "source": f"pseudo ({manifest.get('model', 'unknown model')})",
                 "depth_filenames": [pseudo_root / "depths" / f"{s}.npy" for s in stems],
                 "normal_filenames": [pseudo_root / "normals" / f"{s}.npy" for s in stems],

@@ -8,8 +8,11 @@ brings it into the parser's frame, computes (or loads) the visibility counts, an
 
 Conventions:
 - GT depth is z-depth in the dataset's units; it becomes a ray distance in normalised units as
-  ``z * dataparser_scale * |d_cam|`` (``d_cam`` the camera-space ray with z = -1, nerfstudio's ``directions_norm``).
-  GT normals are rotated by ``dataparser_transform[:3, :3]``.
+  ``z * s * |d_cam|`` (``d_cam`` the camera-space ray with z = -1, nerfstudio's ``directions_norm``). GT normals, in
+  the world of ``transforms.json``, are rotated by ``R``. ``s`` and ``R`` are the parser's ``gt_scale`` and
+  ``gt_rotation``: ``dataparser_scale`` and ``dataparser_transform[:3, :3]`` with the file's ``applied_transform``
+  / ``applied_scale`` taken out (nerfstudio folds these COLMAP-to-file maps in; they are the identity for toy
+  scenes, not for ``colmap_to_json`` output).
 - Model depth: the ``depth`` output, a distance along the (unit) ray for nerfstudio's ray-marched models (nerfacto
   renders the median depth, our K-Planes the expected depth); Gaussian splatting renders camera z-depth, which is
   converted (see :data:`Z_DEPTH_MODELS`). One coverage rule for every model: where the model's ``accumulation`` is
@@ -167,8 +170,9 @@ class ProtocolEvaluator:
         self.dataset = eval_dataset
         self.device = torch.device(device)
         outputs = eval_dataset._dataparser_outputs
-        self.scale = float(outputs.dataparser_scale)
-        self.rotation = outputs.dataparser_transform[:3, :3].float()
+        # GT depth/normals live in the dataset's frame (``transforms.json``'s world): the parser gives its map to ours
+        self.scale = float(self.meta.get("gt_scale", outputs.dataparser_scale))
+        self.rotation = torch.as_tensor(self.meta.get("gt_rotation", outputs.dataparser_transform[:3, :3])).float()
         self.threshold = float(self.meta["depth_threshold"])
         self.min_views = int(self.meta["min_views"])
         self.lpips = spatial_lpips(self.device) if use_lpips else None

@@ -34,7 +34,7 @@ import torch
 import tyro
 
 from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_MANIFEST
+from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_FRAME, PSEUDO_GT_MANIFEST
 from prob3d_plugins.errors import TwoVideoDataError
 from prob3d_plugins.progress import progress_bar
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
@@ -152,8 +152,9 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
     if set(train_meta.get("video_indices", [])) == {0}:
         print("prob3d-pseudo-gt: warning: this model was trained on the training video only; the protocol's pseudo-GT")
         print("  is trained on both videos (nerfbusters-data --train-videos 0 1)")
-    outputs_scale = float(dm.eval_dataset._dataparser_outputs.dataparser_scale)
-    rotation = dm.eval_dataset._dataparser_outputs.dataparser_transform[:3, :3].float()
+    # written in the dataset's frame (transforms.json's world and units), which the parser maps to its own
+    outputs_scale = float(eval_meta["two_video_protocol"]["dataset_scale"])
+    rotation = eval_meta["two_video_protocol"]["dataset_rotation"].float()
     training_cameras = FrustumCameras.from_cameras(eval_meta["two_video_protocol"]["training_cameras"])
     z_depth = is_z_depth_model(pipeline.model)
     for sub in ("depths", "normals", "visibility"):
@@ -192,6 +193,7 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
         "downscale_factor": getattr(getattr(dm, "dataparser", None), "downscale_factor", None),
         "depth_convention": "z, dataset units",
         "normals": "world frame of transforms.json",
+        "frame": PSEUDO_GT_FRAME,
         "frames": frames,
     }
     (out / PSEUDO_GT_MANIFEST).write_text(json.dumps(manifest, indent=2), "utf8")
