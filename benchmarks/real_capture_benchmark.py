@@ -64,6 +64,8 @@ class Args:
     """Matching modes to measure."""
     cross_video_stride: int = 5
     """Sequential matching's cross-video stride."""
+    camera_model: str = "OPENCV"
+    """COLMAP camera model (``prob3d-process-two-videos --camera-model``)."""
     protocol: bool = False
     """Also score the pseudo-GT and a three-way Table 5.3 (first matching mode)."""
     rows: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
@@ -444,6 +446,7 @@ def main(args: Args) -> None:
                 [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--output-dir", str(data), "--matching", mode]
                 + ["--num-frames-target", str(args.num_train), "--eval-num-frames-target", str(args.num_eval)]
                 + ["--cross-video-stride", str(args.cross_video_stride), "--num-threads", str(args.threads)]
+                + ["--camera-model", args.camera_model]
                 + ["--min-registered-fraction", "0"]
             )
             wall = time.perf_counter() - start

@@ -36,6 +36,13 @@ with ``prob3d-eval-protocol`` (``--downscale-factor`` as the reproduce table), a
 ``ns-train``): ``<out>/cleanup.md``, ``<out>/cleanup.json``.
 
 ``python benchmarks/uncertainty_benchmark.py --cleanup-runs runs/nb --meshes bunny cow airplane --out DIR``
+
+With ``--validation-runs VAL`` (the same benchmark's runs on other meshes, ``--validation-meshes``), every
+``--thresholds`` value is run on the validation scenes only, the one with the best mean masked PSNR there is chosen,
+and only it is scored on the test scenes (``<out>/cleanup_validated.md``)::
+
+    python benchmarks/uncertainty_benchmark.py --validation-runs runs/nbval --validation-meshes bone cube \
+        --cleanup-runs runs/nb --meshes bunny cow airplane --thresholds 0.5 0.6 0.7 0.8 0.9 0.95 --out DIR
 """
 
 from __future__ import annotations
@@ -394,6 +401,53 @@ def cleanup_vs_dsds(
     return text
 
 
+def validated_cleanup(
+    val_nb: Path,
+    val_meshes: list[str],
+    nb: Path,
+    meshes: list[str],
+    out: Path,
+    thresholds: list[float],
+    num_batches: int,
+    downscale: int,
+) -> str:
+    """The clean-up threshold chosen on validation scenes, then scored on the test scenes.
+
+    ``cleanup_vs_dsds`` runs every ``thresholds`` value on ``val_meshes`` (``out/validation``); the threshold with the
+    highest masked PSNR, averaged over the validation scenes, is then the only one run on ``meshes``
+    (``out/test``), beside the untouched checkpoint and the DSDS fine-tune. Returns the Markdown of both."""
+    val_text = cleanup_vs_dsds(val_nb, val_meshes, out / "validation", thresholds, num_batches, downscale)
+    mean_psnr: dict[float, float] = {}
+    for thr in thresholds:
+        values = [
+            json.loads((out / "validation" / m / f"cleaned_t{thr:g}.json").read_text())["results"]["psnr"]
+            for m in val_meshes
+        ]
+        mean_psnr[thr] = float(np.mean([v for v in values if v is not None]))
+    chosen = max(thresholds, key=lambda t: (mean_psnr[t], t))  # ties: the larger threshold (removes less)
+    test_text = cleanup_vs_dsds(nb, meshes, out / "test", [chosen], num_batches, downscale)
+    lines = [
+        f"## Validation ({', '.join(val_meshes)}): masked PSNR per threshold, mean over scenes",
+        "",
+        "| threshold | " + " | ".join(f"{t:g}" for t in thresholds) + " |",
+        "| --- | " + " | ".join("---" for _ in thresholds) + " |",
+        "| PSNR | " + " | ".join(f"{mean_psnr[t]:.3f}" for t in thresholds) + " |",
+        "",
+        f"Chosen: **{chosen:g}**.",
+        "",
+        val_text,
+        f"## Test ({', '.join(meshes)}), threshold {chosen:g}",
+        "",
+        test_text,
+    ]
+    text = "\n".join(lines)
+    (out / "cleanup_validated.md").write_text(text)
+    (out / "cleanup_validated.json").write_text(
+        json.dumps({"validation_psnr": {f"{t:g}": v for t, v in mean_psnr.items()}, "chosen": chosen}, indent=2)
+    )
+    return text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=Path)
@@ -409,7 +463,17 @@ def main() -> None:
     parser.add_argument("--meshes", nargs="+", default=["bunny", "cow", "airplane"])
     parser.add_argument("--thresholds", nargs="+", type=float, default=[0.9, 0.7])
     parser.add_argument("--downscale-factor", type=int, default=2)
+    parser.add_argument(
+        "--validation-runs",
+        type=Path,
+        help="runs of nerfbusters_benchmark.py reproduce on other meshes: choose the threshold there, report on --meshes",
+    )
+    parser.add_argument("--validation-meshes", nargs="+", default=["bone", "cube"])
     args = parser.parse_args()
+    if args.cleanup_runs is not None and args.validation_runs is not None:
+        print(validated_cleanup(args.validation_runs, args.validation_meshes, args.cleanup_runs, args.meshes, args.out,
+                                args.thresholds, args.num_batches, args.downscale_factor))  # fmt: skip
+        return
     if args.cleanup_runs is not None:
         print(cleanup_vs_dsds(args.cleanup_runs, args.meshes, args.out, args.thresholds, args.num_batches,
                               args.downscale_factor))  # fmt: skip

@@ -15,7 +15,7 @@ import pytest
 from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError, video_index
 from prob3d_plugins.evaluation.pose_error import pose_errors
 from prob3d_plugins.scenes.two_videos import encode_video
-from prob3d_plugins.scripts.process_two_videos import choose_model, sequential_pairs
+from prob3d_plugins.scripts.process_two_videos import check_intrinsics, choose_model, sequential_pairs
 from prob3d_plugins.scripts.process_two_videos import main as process
 
 
@@ -132,6 +132,24 @@ def test_choose_model_says_what_went_wrong():
         choose_model({0: _fake_model(train + evals[:2])}, [10, 5], 0.5)
     with pytest.raises(TwoVideoDataError, match="reconstructed nothing"):
         choose_model({}, [10, 5], 0.5)
+
+
+def test_unequal_focal_lengths_are_a_degenerate_model():
+    import pycolmap
+
+    def model(name: str, params: list[float]):
+        camera = pycolmap.Camera(model=name, width=128, height=128, params=params)
+        camera.camera_id = 1
+        reconstruction = pycolmap.Reconstruction()
+        reconstruction.add_camera(camera)
+        return reconstruction
+
+    check_intrinsics(model("SIMPLE_RADIAL", [134.3, 64, 64, 0.01]), 1.1)
+    check_intrinsics(model("OPENCV", [136.3, 132.6, 64, 64, 0, 0, 0, 0]), 1.1)  # 1.03: fine
+    # the OPENCV model of a 128 px two-video scene whose poses were 25 degrees off
+    with pytest.raises(TwoVideoDataError, match=r"fx = 112.6 and fy = 74.4 px \(ratio 1.51 > --max-focal-ratio 1.1\)"):
+        check_intrinsics(model("OPENCV", [112.6, 74.4, 64, 64, 0, 0, 0, 0]), 1.1)
+    check_intrinsics(model("OPENCV", [112.6, 74.4, 64, 64, 0, 0, 0, 0]), float("inf"))
 
 
 # --- pycolmap on the rendered videos ---------------------------------------------------------------------------------

@@ -27,7 +27,9 @@ Example: ``prob3d-process-two-videos garden.mp4 garden-eval.mp4 --output-dir dat
 
 The command prints how many frames of each video registered. It fails with one line (and writes nothing) when a
 video does not decode, when too few frames of a video register (``--min-registered-fraction``), when the two
-videos end up in separate reconstructions, or when no frame of the evaluation video registers. Output is written
+videos end up in separate reconstructions, when no frame of the evaluation video registers, or when a camera's
+focal lengths come out unequal (``--max-focal-ratio``: a degenerate model; pycolmap maps again with the next seed
+first). Output is written
 to a temporary folder and moved into place only when complete; an existing dataset is not touched without
 ``--overwrite``.
 """
@@ -93,6 +95,10 @@ class ProcessTwoVideosArgs:
     """SIFT features per frame."""
     min_registered_fraction: float = 0.5
     """Fail when fewer than this fraction of either video's frames register."""
+    max_focal_ratio: float = 1.1
+    """Fail when a camera's two focal lengths (``fx / fy``, or its inverse) differ by more than this ratio: the
+    pixels of video cameras are square, so such a model is degenerate (seen with OPENCV on a 128 px scene: fx/fy =
+    1.51 and 25 degree pose errors, with every frame registered). ``inf`` turns the check off."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (pycolmap); with ``--num-threads 1`` the poses repeat exactly."""
     mapping_attempts: int = 3
@@ -340,6 +346,20 @@ def choose_model(models: dict, totals: Sequence[int], min_fraction: float) -> tu
     return best, got
 
 
+def check_intrinsics(reconstruction, max_focal_ratio: float) -> None:
+    """A one-line :class:`TwoVideoDataError` when a camera of ``reconstruction`` has focal lengths ``fx``, ``fy``
+    further apart than ``max_focal_ratio`` (square pixels have ``fx == fy``: the model is degenerate)."""
+    for camera_id, camera in sorted(reconstruction.cameras.items()):
+        fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
+        ratio = max(fx, fy) / max(min(fx, fy), 1e-9)
+        if ratio > max_focal_ratio:
+            raise TwoVideoDataError(
+                f"camera {camera_id} came out with fx = {fx:.1f} and fy = {fy:.1f} px (ratio {ratio:.2f} > "
+                f"--max-focal-ratio {max_focal_ratio:g}): a degenerate model (try --camera-model SIMPLE_RADIAL, one "
+                "focal length, or --matching exhaustive)"
+            )
+
+
 def write_transforms(reconstruction, root: Path, work: Path) -> int:
     """nerfstudio's ``colmap_to_json`` on the chosen model (as ``ns-process-data``); returns the frames written."""
     from nerfstudio.process_data.colmap_utils import colmap_to_json
@@ -404,6 +424,7 @@ def run(args: ProcessTwoVideosArgs) -> dict:
                         models = _map_pycolmap(args, tmp, database, work, seed)
                         try:
                             best, counts = choose_model(models, totals, args.min_registered_fraction)
+                            check_intrinsics(models[best], args.max_focal_ratio)
                             break
                         except TwoVideoDataError as err:
                             if attempt + 1 == args.mapping_attempts:
@@ -414,6 +435,7 @@ def run(args: ProcessTwoVideosArgs) -> dict:
                 else:
                     models = _estimate_colmap_binary(args, tmp, work)
                     best, counts = choose_model(models, totals, args.min_registered_fraction)
+                    check_intrinsics(models[best], args.max_focal_ratio)
                 seconds["poses"] = time.perf_counter() - start
                 written = write_transforms(models[best], tmp, work)
             manifest["poses"] = {
