@@ -126,11 +126,13 @@ def pose_report(scene: Path, data: Path) -> dict:
     for v in (0, 1):
         sel = videos == v
         rot, pos = errors["rotation_deg"][sel], 100 * errors["position"][sel] / size
+        rel = errors["relative_rotation_deg"][sel]
         report["videos"][v] = {
             "registered": int(sel.sum()),
             "frames": manifest["poses"]["frames"][v],
             "rotation_deg_mean": float(rot.mean()),
             "rotation_deg_median": float(np.median(rot)),
+            "relative_rotation_deg_median": float(np.median(rel)),
             "position_pct_mean": float(pos.mean()),
             "position_pct_median": float(np.median(pos)),
         }

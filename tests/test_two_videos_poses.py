@@ -111,6 +111,9 @@ def test_pose_errors_are_zero_up_to_a_similarity_and_see_a_known_rotation():
     estimated[3, :3, :3] = estimated[3, :3, :3] @ tilt  # one camera turned by 0.1 rad about its own x axis
     errors = pose_errors(estimated, exact)
     assert errors["rotation_deg"][3] == pytest.approx(np.degrees(0.1), abs=1e-4)
+    # alignment-free: camera 3 is 0.1 rad off against every other camera, each other one only against camera 3
+    assert errors["relative_rotation_deg"][3] == pytest.approx(np.degrees(0.1), abs=1e-4)
+    assert np.allclose(np.delete(errors["relative_rotation_deg"], 3), 0.0, atol=1e-4)
 
 
 def _fake_model(names: list[str]) -> SimpleNamespace:

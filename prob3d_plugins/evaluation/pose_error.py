@@ -5,6 +5,10 @@ Structure from motion recovers cameras only up to a similarity (rotation, transl
 pycolmap's ``estimate_sim3d``), applies it to the estimated cameras and reports per camera the rotation error
 (degrees, the angle of ``R_exact^T R_aligned``) and the position error (in the units of the exact cameras).
 Both inputs are camera-to-world matrices with the same camera axes (e.g. nerfstudio's OpenGL convention).
+
+The fit uses the centres only, so a reconstruction whose centres are distorted (drift) shows a rotation error even
+where its camera orientations are right; ``relative_rotation_deg`` needs no fit: per camera, the median over all
+other cameras of the angle between the estimated and the exact relative rotation ``R_i^T R_j``.
 """
 
 from __future__ import annotations
@@ -36,8 +40,14 @@ def pose_errors(estimated_c2w: np.ndarray, exact_c2w: np.ndarray) -> dict[str, n
     aligned = rotation[None] @ est[:, :, :3]
     relative = np.einsum("nji,njk->nik", gt[:, :, :3], aligned)
     cos = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    rel_est = np.einsum("nji,mjk->nmik", est[:, :, :3], est[:, :, :3])  # R_i^T R_j
+    rel_gt = np.einsum("nji,mjk->nmik", gt[:, :, :3], gt[:, :, :3])
+    pair_cos = np.clip((np.einsum("nmij,nmij->nm", rel_est, rel_gt) - 1.0) / 2.0, -1.0, 1.0)
+    pair_deg = np.degrees(np.arccos(pair_cos))
+    np.fill_diagonal(pair_deg, np.nan)
     return {
         "rotation_deg": np.degrees(np.arccos(cos)),
+        "relative_rotation_deg": np.nanmedian(pair_deg, axis=1),
         "position": np.linalg.norm(centres - gt[:, :, 3], axis=1),
         "scale": scale,
     }
