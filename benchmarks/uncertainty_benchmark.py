@@ -38,7 +38,7 @@ with ``prob3d-eval-protocol`` (``--downscale-factor`` as the reproduce table), a
 ``python benchmarks/uncertainty_benchmark.py --cleanup-runs runs/nb --meshes bunny cow airplane --out DIR``
 
 With ``--validation-runs VAL`` (the same benchmark's runs on other meshes, ``--validation-meshes``), every
-``--thresholds`` value is run on the validation scenes only, the one with the best mean masked PSNR there is chosen,
+``--thresholds`` value is run on the validation scenes only, the one with the best mean unmasked PSNR there is chosen,
 and only it is scored on the test scenes (``<out>/cleanup_validated.md``)::
 
     python benchmarks/uncertainty_benchmark.py --validation-runs runs/nbval --validation-meshes bone cube \
@@ -414,20 +414,24 @@ def validated_cleanup(
     """The clean-up threshold chosen on validation scenes, then scored on the test scenes.
 
     ``cleanup_vs_dsds`` runs every ``thresholds`` value on ``val_meshes`` (``out/validation``); the threshold with the
-    highest masked PSNR, averaged over the validation scenes, is then the only one run on ``meshes``
-    (``out/test``), beside the untouched checkpoint and the DSDS fine-tune. Returns the Markdown of both."""
+    highest *unmasked* PSNR, averaged over the validation scenes, is then the only one run on ``meshes``
+    (``out/test``), beside the untouched checkpoint and the DSDS fine-tune. Returns the Markdown of both.
+
+    Unmasked, because the protocol's masked PSNR is taken over the pixels the model covers: removing true surface
+    shrinks that mask and can raise it, while over the whole image a removed surface costs what a removed floater
+    gains."""
     val_text = cleanup_vs_dsds(val_nb, val_meshes, out / "validation", thresholds, num_batches, downscale)
     mean_psnr: dict[float, float] = {}
     for thr in thresholds:
         values = [
-            json.loads((out / "validation" / m / f"cleaned_t{thr:g}.json").read_text())["results"]["psnr"]
+            json.loads((out / "validation" / m / f"cleaned_t{thr:g}.json").read_text())["results"]["psnr_unmasked"]
             for m in val_meshes
         ]
         mean_psnr[thr] = float(np.mean([v for v in values if v is not None]))
     chosen = max(thresholds, key=lambda t: (mean_psnr[t], t))  # ties: the larger threshold (removes less)
     test_text = cleanup_vs_dsds(nb, meshes, out / "test", [chosen], num_batches, downscale)
     lines = [
-        f"## Validation ({', '.join(val_meshes)}): masked PSNR per threshold, mean over scenes",
+        f"## Validation ({', '.join(val_meshes)}): unmasked PSNR per threshold, mean over scenes",
         "",
         "| threshold | " + " | ".join(f"{t:g}" for t in thresholds) + " |",
         "| --- | " + " | ".join("---" for _ in thresholds) + " |",

@@ -1,6 +1,6 @@
 """``prob3d-uncertainty-clean``: remove what the training rays did not constrain (Bayes' Rays' floater filter).
 
-``prob3d-uncertainty-clean --load-config RUN/config.yml --laplace laplace.pt --output-dir outputs --threshold 0.9``
+``prob3d-uncertainty-clean --load-config RUN/config.yml --laplace laplace.pt --output-dir outputs --threshold 0.1``
 writes ``outputs/<experiment>/<method>/cleaned/{config.yml,nerfstudio_models/}``: the run's model, unchanged, with
 every density zeroed where the relative spatial std (posterior over prior, in [0, 1]) is at or above the threshold.
 Evaluate it with ``ns-eval --load-config .../cleaned/config.yml``. See :mod:`prob3d_plugins.uncertainty.cleanup`.
@@ -30,8 +30,10 @@ class CleanArgs:
     """Root of the cleaned run (nerfstudio's layout below it)."""
     name: str = "cleaned"
     """The cleaned run's timestamp folder."""
-    threshold: float = 0.9
-    """Relative spatial std at or above which densities are removed (in (0, 1])."""
+    threshold: float = 0.1
+    """Relative spatial std at or above which densities are removed (in (0, 1]). 0.1 was chosen on validation scenes
+    (``benchmarks/results/uncertainty_cleanup_validated_cpu_2026-12-16.md``: the best unmasked PSNR over 0.1-0.95, the
+    grid's lowest value) and then raised masked and unmasked PSNR on every test scene; it was 0.9 before."""
     overwrite: bool = False
     """Replace an existing cleaned run."""
 
