@@ -29,9 +29,7 @@ Example::
 from __future__ import annotations
 
 import json
-import shlex
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,9 +39,13 @@ import numpy as np
 import tyro
 
 # this script's folder is on sys.path when it runs: the Table 5.3 rows are the Nerfbusters benchmark's
-from nerfbusters_benchmark import TOY_NERFACTO, VARIANTS, _stamp
+from nerfbusters_benchmark import TOY_NERFACTO, VARIANTS, _sh, _stamp
 
 from prob3d_plugins.evaluation.pose_error import pose_errors
+
+ROWS: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
+"""Table 5.3 rows of the three-way table: the first three are ``nerfbusters_benchmark.py``'s fine-tunes of one nerfacto
+baseline (:data:`nerfbusters_benchmark.VARIANTS`), ``kplanes-small`` is trained from scratch for ``--steps``."""
 
 
 @dataclass
@@ -68,7 +70,7 @@ class Args:
     """COLMAP camera model (``prob3d-process-two-videos --camera-model``)."""
     protocol: bool = False
     """Also score the pseudo-GT and a three-way Table 5.3 (first matching mode)."""
-    rows: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
+    rows: tuple[str, ...] = ROWS
     """Table 5.3 rows: keys of ``nerfbusters_benchmark.VARIANTS`` (fine-tunes of one nerfacto baseline) or a method
     name trained from scratch for ``--steps``."""
     pgt_steps: int = 600
@@ -215,10 +217,6 @@ def pseudo_gt_error(scene: Path, data: Path) -> dict:
     }
 
 
-ROWS: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
-"""Table 5.3 rows of the three-way table: the first three are ``nerfbusters_benchmark.py``'s fine-tunes of one nerfacto
-baseline (:data:`nerfbusters_benchmark.VARIANTS`), ``kplanes-small`` is trained from scratch for ``--steps``."""
-
 WAYS: tuple[tuple[str, str, str], ...] = (
     ("exact GT + exact poses", "exact_poses", "exact"),
     ("exact GT + estimated poses", "estimated_poses", "exact"),
@@ -239,11 +237,6 @@ METRICS: tuple[tuple[str, str, bool], ...] = (
 NO_TRAIN_EVAL = ["--steps-per-eval-batch", "100000", "--steps-per-eval-image", "100000"]
 NO_TRAIN_EVAL += ["--steps-per-eval-all-images", "100000"]
 """Trainer switches that keep ns-train from evaluating during the short runs."""
-
-
-def _sh(cmd: list[str]) -> None:
-    print("+ " + shlex.join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
 
 
 def _trained(run: Path) -> bool:

@@ -42,7 +42,8 @@ With ``--validation-runs VAL`` (the same benchmark's runs on other meshes, ``--v
 and only it is scored on the test scenes (``<out>/cleanup_validated.md``)::
 
     python benchmarks/uncertainty_benchmark.py --validation-runs runs/nbval --validation-meshes bone cube \
-        --cleanup-runs runs/nb --meshes bunny cow airplane --thresholds 0.5 0.6 0.7 0.8 0.9 0.95 --out DIR
+        --cleanup-runs runs/nb --meshes bunny cow airplane \
+        --thresholds 0.05 0.1 0.2 0.3 0.4 0.5 0.6 0.7 0.8 0.9 0.95 --out DIR
 """
 
 from __future__ import annotations
@@ -421,21 +422,21 @@ def validated_cleanup(
     shrinks that mask and can raise it, while over the whole image a removed surface costs what a removed floater
     gains."""
     val_text = cleanup_vs_dsds(val_nb, val_meshes, out / "validation", thresholds, num_batches, downscale)
-    mean_psnr: dict[float, float] = {}
+    mean_unmasked: dict[float, float] = {}
     for thr in thresholds:
         values = [
             json.loads((out / "validation" / m / f"cleaned_t{thr:g}.json").read_text())["results"]["psnr_unmasked"]
             for m in val_meshes
         ]
-        mean_psnr[thr] = float(np.mean([v for v in values if v is not None]))
-    chosen = max(thresholds, key=lambda t: (mean_psnr[t], t))  # ties: the larger threshold (removes less)
+        mean_unmasked[thr] = float(np.mean([v for v in values if v is not None]))
+    chosen = max(thresholds, key=lambda t: (mean_unmasked[t], t))  # ties: the larger threshold (removes less)
     test_text = cleanup_vs_dsds(nb, meshes, out / "test", [chosen], num_batches, downscale)
     lines = [
         f"## Validation ({', '.join(val_meshes)}): unmasked PSNR per threshold, mean over scenes",
         "",
         "| threshold | " + " | ".join(f"{t:g}" for t in thresholds) + " |",
         "| --- | " + " | ".join("---" for _ in thresholds) + " |",
-        "| PSNR | " + " | ".join(f"{mean_psnr[t]:.3f}" for t in thresholds) + " |",
+        "| PSNR | " + " | ".join(f"{mean_unmasked[t]:.3f}" for t in thresholds) + " |",
         "",
         f"Chosen: **{chosen:g}**.",
         "",
@@ -447,7 +448,9 @@ def validated_cleanup(
     text = "\n".join(lines)
     (out / "cleanup_validated.md").write_text(text)
     (out / "cleanup_validated.json").write_text(
-        json.dumps({"validation_psnr": {f"{t:g}": v for t, v in mean_psnr.items()}, "chosen": chosen}, indent=2)
+        json.dumps(
+            {"validation_psnr_unmasked": {f"{t:g}": v for t, v in mean_unmasked.items()}, "chosen": chosen}, indent=2
+        )
     )
     return text
 

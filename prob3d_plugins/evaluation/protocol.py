@@ -169,10 +169,9 @@ class ProtocolEvaluator:
             )
         self.dataset = eval_dataset
         self.device = torch.device(device)
-        outputs = eval_dataset._dataparser_outputs
         # GT depth/normals live in the dataset's frame (``transforms.json``'s world): the parser gives its map to ours
-        self.scale = float(self.meta.get("gt_scale", outputs.dataparser_scale))
-        self.rotation = torch.as_tensor(self.meta.get("gt_rotation", outputs.dataparser_transform[:3, :3])).float()
+        self.scale = float(self.meta["gt_scale"])
+        self.rotation = self.meta["gt_rotation"].float()
         self.threshold = float(self.meta["depth_threshold"])
         self.min_views = int(self.meta["min_views"])
         self.lpips = spatial_lpips(self.device) if use_lpips else None
