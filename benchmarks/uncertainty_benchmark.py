@@ -80,11 +80,18 @@ def _train_step_seconds(pipeline, repeat: int = 3) -> float:
     return seconds
 
 
-def _score(err, mean_pred, truth, stds: dict, others: dict) -> dict:
+def _score(err, mean_pred, truth, stds: dict, others: dict, intervals: dict | None = None) -> dict:
+    """Per uncertainty: AUSE, Ilg's normalised AUSE, Spearman; for std-valued ones the fraction of ``truth`` inside
+    the Gaussian 50% / 90% intervals around ``mean_pred``, or, for a name in ``intervals`` (``{name: {level:
+    (lo, hi)}}``), inside those intervals."""
+    intervals = intervals or {}
     out = {}
     for name, s in {**stds, **others}.items():
-        row = {"ause": U.ause(err, s), "spearman": U.spearman(s, err)}
-        if name in stds and truth is not None:
+        row = {"ause": U.ause(err, s), "ause_norm": U.ause_normalised(err, s), "spearman": U.spearman(s, err)}
+        if name in intervals and truth is not None:
+            for level, (lo, hi) in intervals[name].items():
+                row[f"cover{round(100 * level)}"] = float(np.mean((truth >= lo) & (truth <= hi)))
+        elif name in stds and truth is not None:
             row["cover50"] = U.interval_coverage(truth, mean_pred, s, 0.5)
             row["cover90"] = U.interval_coverage(truth, mean_pred, s, 0.9)
         out[name] = row
@@ -146,6 +153,11 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
             "ours_lin",
             "rgb_std",
             "ours_pred",
+            "ours_mix",
+            "lo50",
+            "hi50",
+            "lo90",
+            "hi90",
             "wstd",
             "acc",
             "ens",
@@ -165,6 +177,11 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         cols["ours_lin"].append(r["depth_std_linearised"][..., 0][surface])
         cols["rgb_std"].append(r["rgb_std"].mean(-1)[surface])
         cols["ours_pred"].append(r["depth_std_predictive"][..., 0][surface])
+        for level in (50, 90):
+            cols[f"lo{level}"].append(r[f"depth_interval_{level}"][..., 0][surface])
+            cols[f"hi{level}"].append(r[f"depth_interval_{level}"][..., 1][surface])
+        # std-equivalent width of the mixture's 90% interval (a Gaussian's is 2 * 1.645 std)
+        cols["ours_mix"].append(((r["depth_interval_90"][..., 1] - r["depth_interval_90"][..., 0]) / 3.29)[surface])
         cols["wstd"].append(r["weight_std"][..., 0][surface])
         cols["acc"].append(1.0 - r["accumulation"][..., 0][surface])
         cols["vis"].append(gt["visibility"][surface])
@@ -178,12 +195,14 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         "ours": a["ours"],
         "ours_linearised": a["ours_lin"],
         "ours_predictive": a["ours_pred"],
+        "ours_mixture": a["ours_mix"],
         "weight_std": a["wstd"],
     }
+    mixture_intervals = {"ours_mixture": {0.5: (a["lo50"], a["hi50"]), 0.9: (a["lo90"], a["hi90"])}}
     ens_name = f"ensemble{len(ensemble) + 1}"
     if "ens" in a:
         depth_stds[ens_name] = a["ens"]
-    depth_scores = _score(a["derr"], a["depth"], a["gt"], depth_stds, {"one_minus_acc": a["acc"]})
+    depth_scores = _score(a["derr"], a["depth"], a["gt"], depth_stds, {"one_minus_acc": a["acc"]}, mixture_intervals)
     rgb_u = {"ours": a["rgb_std"], "weight_std": a["wstd"], "one_minus_acc": a["acc"]}
     if "ens_rgb" in a:
         rgb_u[ens_name] = a["ens_rgb"]
@@ -322,6 +341,77 @@ def table(results: dict) -> str:
             f"({c['hessian_per_batch_s']:.2f}) | {c['train_step_s']:.2f} | {c['render_s']:.2f} | "
             f"{c['uncertainty_render_s']:.2f} | {r['depth_rmse']:.3f} | "
             f"{'-' if ratio is None else f'{ratio:.2f}'} |"
+        )
+    return "\n".join(lines)
+
+
+OURS = ("ours", "ours_linearised", "ours_predictive", "ours_mixture")
+"""Our depth uncertainties: the candidates for the default (:func:`choose_depth_uncertainty`)."""
+COVERAGE_TOLERANCE = 0.15
+"""How far from nominal (50% / 90%) an interval's coverage may be (the issue's target)."""
+
+
+def choose_depth_uncertainty(results: dict, validation_scenes: list[str]) -> dict:
+    """Choose the default depth uncertainty among :data:`OURS` on the validation scenes only.
+
+    Rule: of the candidates whose 50% and 90% coverage is within :data:`COVERAGE_TOLERANCE` of nominal on every
+    validation scene/method, the one with the lowest mean normalised AUSE (Ilg et al.; comparable across scenes); if
+    none qualifies, the one with the smallest worst coverage error. Returns ``{"chosen", "validation": {name:
+    {"max_coverage_error", "mean_ause_norm"}}, "validation_keys"}``."""
+    val = {k: r for k, r in results.items() if k.split(" / ")[0] in validation_scenes}
+    if not val:
+        raise SystemExit(f"no results on the validation scenes {validation_scenes}")
+    summary = {}
+    for name in OURS:
+        rows = [r["depth"][name] for r in val.values() if name in r["depth"]]
+        if len(rows) != len(val):
+            continue
+        summary[name] = {
+            "max_coverage_error": max(max(abs(w["cover50"] - 0.5), abs(w["cover90"] - 0.9)) for w in rows),
+            "mean_ause_norm": float(np.mean([w["ause_norm"] for w in rows])),
+        }
+    ok = [n for n, v in summary.items() if v["max_coverage_error"] <= COVERAGE_TOLERANCE]
+    if ok:
+        chosen = min(ok, key=lambda n: summary[n]["mean_ause_norm"])
+    else:
+        chosen = min(summary, key=lambda n: summary[n]["max_coverage_error"])
+    return {"chosen": chosen, "validation": summary, "validation_keys": list(val)}
+
+
+def selection_report(results: dict, validation_scenes: list[str]) -> str:
+    """Markdown: the validation choice (:func:`choose_depth_uncertainty`) and, on the other (test) scenes, the chosen
+    uncertainty against the targets (depth AUSE below the weight std and ``1 - accumulation``; coverage within
+    :data:`COVERAGE_TOLERANCE` of nominal)."""
+    choice = choose_depth_uncertainty(results, validation_scenes)
+    chosen = choice["chosen"]
+    lines = [
+        f"## Default depth uncertainty, chosen on the validation scenes ({', '.join(validation_scenes)})",
+        "",
+        "| candidate | worst coverage error | mean normalised depth AUSE |",
+        "| --- | --- | --- |",
+    ]
+    for name, v in choice["validation"].items():
+        lines.append(f"| {name} | {v['max_coverage_error']:.2f} | {v['mean_ause_norm']:.4f} |")
+    lines += [
+        "",
+        f"Chosen: **{chosen}**.",
+        "",
+        f"## Test scenes: {chosen} against the targets",
+        "",
+        "| scene / method | depth AUSE | weight std | 1 - acc | in 50% | in 90% | AUSE target | coverage target |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for key, r in results.items():
+        if key in choice["validation_keys"]:
+            continue
+        d = r["depth"]
+        ours = d[chosen]
+        beats = ours["ause"] < d["weight_std"]["ause"] and ours["ause"] < d["one_minus_acc"]["ause"]
+        covered = abs(ours["cover50"] - 0.5) <= COVERAGE_TOLERANCE and abs(ours["cover90"] - 0.9) <= COVERAGE_TOLERANCE
+        lines.append(
+            f"| {key} | {ours['ause']:.4f} | {d['weight_std']['ause']:.4f} | {d['one_minus_acc']['ause']:.4f} | "
+            f"{ours['cover50']:.2f} | {ours['cover90']:.2f} | {'met' if beats else 'missed'} | "
+            f"{'met' if covered else 'missed'} |"
         )
     return "\n".join(lines)
 
@@ -476,6 +566,12 @@ def main() -> None:
         help="runs of nerfbusters_benchmark.py reproduce on other meshes: choose the threshold there, report on --meshes",
     )
     parser.add_argument("--validation-meshes", nargs="+", default=["bone", "cube"])
+    parser.add_argument(
+        "--validation-scenes",
+        nargs="+",
+        default=[],
+        help="scenes (of --scenes) on which the default depth uncertainty is chosen; the others are test scenes",
+    )
     args = parser.parse_args()
     if args.cleanup_runs is not None and args.validation_runs is not None:
         print(validated_cleanup(args.validation_runs, args.validation_meshes, args.cleanup_runs, args.meshes, args.out,
@@ -509,6 +605,12 @@ def main() -> None:
             (args.out / "uncertainty.md").write_text(table(results) + "\n")
             summary_figure(results, args.out / "uncertainty_summary.png")
             print(table({key: r}), flush=True)
+    if args.validation_scenes:
+        report = selection_report(results, args.validation_scenes)
+        (args.out / "uncertainty.md").write_text(table(results) + "\n\n" + report + "\n")
+        choice = choose_depth_uncertainty(results, args.validation_scenes)
+        (args.out / "selection.json").write_text(json.dumps(choice, indent=1))
+        print(report)
 
 
 if __name__ == "__main__":

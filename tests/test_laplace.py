@@ -63,6 +63,44 @@ def test_one_parameter_laplace_variance_and_heldout_choice():
     )
 
 
+def test_predictive_intervals_are_the_quantiles_of_the_weighted_gaussian_mixture():
+    """Against scipy: each end of an interval solves ``sum_i w_i Phi((t - c_i) / s_i) = p`` (brentq on scipy's normal
+    CDF), the std is the mixture's; a surface with a small floater in front gets a tight 50% interval on the surface
+    and a 90% interval that reaches the floater, which no Gaussian of the same std gives."""
+    from scipy.optimize import brentq
+    from scipy.stats import norm
+
+    from prob3d_plugins.uncertainty.render import predictive_intervals
+
+    rng = np.random.default_rng(0)
+    c = rng.uniform(0, 5, size=(6, 9))
+    v = rng.uniform(0.001, 0.3, size=(6, 9))
+    w = rng.dirichlet(np.ones(9), size=6) * 0.7  # unnormalised (accumulation < 1)
+    w[5] = [0.0, 0.1, 0.0, 0.0, 0.85, 0.0, 0.0, 0.0, 0.0]  # a floater at c[5, 1] and the surface at c[5, 4]
+    v[5] = 0.0004
+    c[5, 1], c[5, 4] = 1.0, 3.0
+    intervals, std = predictive_intervals(*(torch.from_numpy(a) for a in (c, v, w)))
+    assert intervals.shape == (6, 2, 2) and std.shape == (6,)
+    for r in range(6):
+        wn = w[r] / w[r].sum()
+
+        def cdf(t: float, r: int = r, wn: np.ndarray = wn) -> float:
+            return float((wn * norm.cdf((t - c[r]) / np.sqrt(v[r]))).sum())
+
+        for k, level in enumerate((0.5, 0.9)):
+            for j, prob in enumerate(((1 - level) / 2, (1 + level) / 2)):
+                exact = brentq(lambda t, prob=prob: cdf(t) - prob, -10, 15, xtol=1e-12)
+                assert float(intervals[r, k, j]) == pytest.approx(exact, abs=1e-6)
+        mean = (wn * c[r]).sum()
+        assert float(std[r]) == pytest.approx(np.sqrt((wn * (v[r] + (c[r] - mean) ** 2)).sum()), rel=1e-9)
+    surface, floater = c[5, 4], c[5, 1]
+    lo50, hi50 = intervals[5, 0].tolist()
+    lo90, hi90 = intervals[5, 1].tolist()
+    assert lo50 <= surface <= hi50 and hi50 - lo50 < 0.05
+    assert abs(lo90 - floater) < 0.05 and abs(hi90 - surface) < 0.1
+    assert hi50 - lo50 < 0.5 * 2 * 0.674 * float(std[5])  # far tighter than the Gaussian 50% interval
+
+
 def test_grid_corners_are_trilinear_weights():
     geo = GridGeometry(resolution=4, aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
     pts = torch.rand(50, 3) * 2.4 - 1.2  # some outside: clamped onto the border

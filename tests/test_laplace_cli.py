@@ -77,6 +77,10 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     arrays = np.load(out / "test_0001.npz")
     assert arrays["depth_std"].shape == (16, 16, 1) and arrays["rgb_std"].shape == (16, 16, 3)
     assert np.isfinite(arrays["depth_std"]).all() and (arrays["depth_std"] > 0).any()
+    i50, i90 = arrays["depth_interval_50"], arrays["depth_interval_90"]
+    assert i50.shape == i90.shape == (16, 16, 2) and np.isfinite(i90).all()
+    assert (i90[..., 0] <= i50[..., 0] + 1e-6).all() and (i50[..., 0] <= i50[..., 1]).all()
+    assert (i50[..., 1] <= i90[..., 1] + 1e-6).all()  # the 50% interval lies inside the 90% one
     assert (out / "test_0001_depth_std.png").is_file()
     from PIL import Image
 
@@ -97,3 +101,18 @@ def test_unsupported_method_gives_one_line_error_naming_the_supported_ones(tmp_p
     path.write_text("just: text\n")
     assert main(["--load-config", str(path), "--output-path", str(tmp_path / "l.pt")]) == 2
     assert "not a nerfstudio run config" in capsys.readouterr().err
+
+
+def test_clean_without_a_laplace_file_fits_it_and_keeps_it_beside_the_cleaned_run(runs, tmp_path):
+    from prob3d_plugins.scripts.uncertainty_cleanup import main as clean_main
+    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
+
+    argv = ["--load-config", str(runs["kplanes-small"]), "--output-dir", str(tmp_path / "out"), "--threshold", "0.5"]
+    assert clean_main(argv) == 0
+    config = next((tmp_path / "out").rglob("config.yml"))
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, cleaned, _, _ = eval_setup(config, test_mode="test")
+    posterior = LaplacePosterior.load(config.parent / "laplace.pt", cleaned.model.base)
+    assert posterior.num_rays == 50 * 128 and posterior.info["heldout_indices"] == [0]
+    torch.testing.assert_close(cleaned.model.relative_std.float(), posterior.relative_std().float())

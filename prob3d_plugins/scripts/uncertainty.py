@@ -63,25 +63,41 @@ class RenderArgs:
     """Show a progress bar of the rendered cameras (``--no-progress`` for logs)."""
 
 
+def fit_posterior(
+    pipeline,
+    resolution: int = 32,
+    num_batches: int = 50,
+    prior_precision: Optional[float] = None,
+    heldout_images: Optional[Sequence[int]] = None,
+):
+    """:func:`~prob3d_plugins.uncertainty.posterior.fit_laplace` of a loaded pipeline with ``prob3d-uncertainty``'s
+    checks and defaults (the prior precision chosen on the even-indexed eval images unless given)."""
+    from prob3d_plugins.uncertainty.posterior import fit_laplace
+
+    if resolution < 1 or num_batches < 1:
+        raise UnsupportedRunError("--resolution and --num-batches must be positive")
+    heldout: Sequence[int] = ()
+    if prior_precision is None:
+        n = len(pipeline.datamanager.eval_dataset)
+        heldout = heldout_images if heldout_images is not None else tuple(range(0, n, 2))
+        if not heldout or max(heldout) >= n or min(heldout) < 0:
+            raise UnsupportedRunError(f"--heldout-images must index the {n} eval images")
+    start = time.perf_counter()
+    posterior = fit_laplace(pipeline, resolution, num_batches, prior_precision, heldout)
+    posterior.info["total_seconds"] = time.perf_counter() - start
+    return posterior
+
+
 def fit(args: FitArgs) -> dict:
     """Fit and save the posterior; return a summary."""
     from prob3d_plugins.uncertainty.methods import load_pipeline
-    from prob3d_plugins.uncertainty.posterior import fit_laplace
 
     if args.output_path.exists() and not args.overwrite:
         raise UnsupportedRunError(f"{args.output_path} exists (pass --overwrite to replace it)")
     if args.resolution < 1 or args.num_batches < 1:
         raise UnsupportedRunError("--resolution and --num-batches must be positive")
     _, pipeline, _ = load_pipeline(args.load_config)
-    heldout: Sequence[int] = ()
-    if args.prior_precision is None:
-        n = len(pipeline.datamanager.eval_dataset)
-        heldout = args.heldout_images if args.heldout_images is not None else tuple(range(0, n, 2))
-        if not heldout or max(heldout) >= n or min(heldout) < 0:
-            raise UnsupportedRunError(f"--heldout-images must index the {n} eval images")
-    start = time.perf_counter()
-    posterior = fit_laplace(pipeline, args.resolution, args.num_batches, args.prior_precision, heldout)
-    posterior.info["total_seconds"] = time.perf_counter() - start
+    posterior = fit_posterior(pipeline, args.resolution, args.num_batches, args.prior_precision, args.heldout_images)
     posterior.info["config"] = str(args.load_config)
     posterior.save(args.output_path, overwrite=args.overwrite)
     return {

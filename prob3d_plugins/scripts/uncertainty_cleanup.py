@@ -3,7 +3,9 @@
 ``prob3d-uncertainty-clean --load-config RUN/config.yml --laplace laplace.pt --output-dir outputs --threshold 0.1``
 writes ``outputs/<experiment>/<method>/cleaned/{config.yml,nerfstudio_models/}``: the run's model, unchanged, with
 every density zeroed where the relative spatial std (posterior over prior, in [0, 1]) is at or above the threshold.
-Evaluate it with ``ns-eval --load-config .../cleaned/config.yml``. See :mod:`prob3d_plugins.uncertainty.cleanup`.
+Evaluate it with ``ns-eval --load-config .../cleaned/config.yml``. Without ``--laplace`` the posterior is fitted first,
+in the same process, with ``prob3d-uncertainty``'s defaults, and saved as ``laplace.pt`` beside the cleaned config.
+See :mod:`prob3d_plugins.uncertainty.cleanup`.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ class CleanArgs:
 
     load_config: Path
     """The ``config.yml`` of the run the posterior was fitted for."""
-    laplace: Path
-    """The file written by ``prob3d-uncertainty``."""
+    laplace: Optional[Path] = None
+    """The file written by ``prob3d-uncertainty``; None: fit it here (``prob3d-uncertainty``'s defaults: a 32^3 grid,
+    50 training batches, the prior precision chosen on the even-indexed eval images), saved beside the cleaned run."""
     output_dir: Path = Path("outputs")
     """Root of the cleaned run (nerfstudio's layout below it)."""
     name: str = "cleaned"
@@ -47,12 +50,20 @@ def clean(args: CleanArgs) -> Path:
     if not 0.0 < args.threshold <= 1.0:
         raise UnsupportedRunError(f"--threshold must be in (0, 1], got {args.threshold}")
     config, pipeline, checkpoint = load_pipeline(args.load_config)
-    try:
-        posterior = LaplacePosterior.load(args.laplace, pipeline.model)
-    except (FileNotFoundError, ValueError) as err:
-        raise UnsupportedRunError(str(err)) from err
+    if args.laplace is None:
+        from prob3d_plugins.scripts.uncertainty import fit_posterior
+
+        posterior = fit_posterior(pipeline)
+        posterior.info["config"] = str(args.load_config)
+    else:
+        try:
+            posterior = LaplacePosterior.load(args.laplace, pipeline.model)
+        except (FileNotFoundError, ValueError) as err:
+            raise UnsupportedRunError(str(err)) from err
     removed = float((posterior.relative_std() >= args.threshold).float().mean())
     path = write_cleaned_run(config, checkpoint, posterior, args.threshold, args.output_dir, args.name, args.overwrite)
+    if args.laplace is None:
+        posterior.save(path.parent / "laplace.pt", overwrite=True)
     print(f"removed {100 * removed:.1f}% of the grid vertices; wrote {path}")
     return path
 

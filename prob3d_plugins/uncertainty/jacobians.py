@@ -116,7 +116,7 @@ class RayJacobians:
     param_index: Tensor
     """[M] flat parameter (``vertex * 3 + axis``) of each entry."""
     values: Tensor
-    """[M, 4] derivative of r, g, b and expected depth."""
+    """[M, Q] derivative of r, g, b and (unless ``with_depth=False``) the expected depth."""
     rgb: Tensor
     """[R, 3] rendered colour (the model's ``rgb`` output)."""
     depth: Tensor
@@ -131,12 +131,21 @@ class RayJacobians:
     """[R, S, 3] the field's sample positions."""
     sample_weights: Tensor
     """[R, S] their rendering weights."""
+    sample_distances: Tensor
+    """[R, S] distance along the ray of each sample's midpoint (``t_i``)."""
+    sample_widths: Tensor
+    """[R, S] length of each sample's interval (``delta_i``)."""
     directions: Tensor
     """[R, 3] unit ray directions."""
 
 
-def ray_jacobians(model: nn.Module, ray_bundle: RayBundle, geometry: GridGeometry) -> RayJacobians:
-    """Render ``ray_bundle`` with zero perturbation leaves and return each ray's sparse Jacobian (module docstring)."""
+def ray_jacobians(
+    model: nn.Module, ray_bundle: RayBundle, geometry: GridGeometry, with_depth: bool = True
+) -> RayJacobians:
+    """Render ``ray_bundle`` with zero perturbation leaves and return each ray's sparse Jacobian (module docstring).
+
+    ``with_depth=False`` skips the expected depth's backward pass (3 instead of 4; the curvature and the prior
+    precision need the colour only)."""
     with torch.enable_grad(), SamplePerturbation(model) as pert:
         outputs = model(ray_bundle)
     calls = pert.calls[0]
@@ -144,9 +153,10 @@ def ray_jacobians(model: nn.Module, ray_bundle: RayBundle, geometry: GridGeometr
         raise RuntimeError(f"expected one call of the model's field per render, got {len(calls)}")
     depth, wvar, acc = expected_depth(calls[0])
     weights = calls[0].ray_samples.get_weights(calls[0].outputs[FieldHeadNames.DENSITY])[..., 0]
+    frustums = calls[0].ray_samples.frustums
     rgb = outputs["rgb"][..., :3]
     num_rays = rgb.shape[0]
-    targets = [rgb[:, 0], rgb[:, 1], rgb[:, 2], depth]
+    targets = [rgb[:, 0], rgb[:, 1], rgb[:, 2]] + ([depth] if with_depth else [])
     all_calls = [c for calls_k in pert.calls for c in calls_k]
     leaves = [c.offsets for c in all_calls]
     per_output = [
@@ -183,5 +193,7 @@ def ray_jacobians(model: nn.Module, ray_bundle: RayBundle, geometry: GridGeometr
         accumulation=acc.detach(),
         sample_positions=calls[0].positions,
         sample_weights=weights.detach(),
+        sample_distances=((frustums.starts + frustums.ends) / 2)[..., 0].detach(),
+        sample_widths=(frustums.ends - frustums.starts)[..., 0].detach(),
         directions=ray_bundle.directions.detach(),
     )

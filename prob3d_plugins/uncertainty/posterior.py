@@ -131,7 +131,7 @@ def heldout_jacobians(pipeline, indices: Sequence[int], geometry: GridGeometry, 
         image = dataset.get_image_float32(i)
         image = image.reshape(-1, image.shape[-1])[..., :3]
         for s, sub in _chunks(bundle, chunk):
-            jac = ray_jacobians(model, sub, geometry)
+            jac = ray_jacobians(model, sub, geometry, with_depth=False)
             rays_all.append(jac.ray_index + offset + s)
             params_all.append(jac.param_index)
             vals_all.append(jac.values[:, :3])
@@ -162,7 +162,7 @@ def fit_laplace(
     start = time.perf_counter()
     for step in range(num_batches):
         ray_bundle, batch = pipeline.datamanager.next_train(step)
-        jac = ray_jacobians(model, ray_bundle, geometry)
+        jac = ray_jacobians(model, ray_bundle, geometry, with_depth=False)
         h_raw.index_add_(0, jac.param_index, (jac.values[:, :3] ** 2).sum(dim=-1))
         image = batch["image"].to(jac.rgb)[..., :3]
         sse += float(((jac.rgb - image) ** 2).sum())

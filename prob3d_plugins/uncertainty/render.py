@@ -16,6 +16,14 @@ ray-termination variance at the trained parameters (the ``weight_std`` baseline 
 rendering weights put the surface), the second the posterior's ``depth_std`` squared. ``depth_std`` alone is the
 spread of the surface over parameters only, so its intervals miss the surface's own extent along the ray.
 
+``depth_interval_50`` / ``depth_interval_90`` (``[..., 2]``, lower and upper end): the central intervals of the same
+predictive distribution taken as a mixture rather than summarised by its variance (:func:`predictive_intervals`):
+``p(t) = sum_i w_i N(t; t_i, delta_i^2 / 12 + d^T Sigma(x_i) d) / sum_i w_i`` over the ray's samples, each sample's
+termination spread uniformly over its interval (the variance of a uniform, ``delta_i^2 / 12``) and moved along the
+ray by the posterior offset. A ray whose weights put most mass on the surface and a little on a floater gets a tight
+50% interval at the surface and a 90% interval that reaches the floater; a Gaussian of the same variance cannot do
+both. ``depth_std_mixture`` is that mixture's std.
+
 ``rgb_std``: linearised, ``sqrt(sum_j (d c_r / d theta_j)^2 / (h_j + lambda))`` per channel (the model part; the
 likelihood noise ``sigma_n`` is ``LaplacePosterior.noise_var``). Cost per image: one forward and four backward passes
 of the model per ray chunk (r, g, b, expected depth), a sparse scatter and one grid look-up per sample; no sampling.
@@ -39,11 +47,45 @@ RGB_STD_LABEL = "colour std (RGB mean, 0-1 scale)"
 """Colour-bar label of an ``rgb_std`` map (the per-channel std averaged over r, g, b; colours are in [0, 1])."""
 
 
+INTERVAL_LEVELS = (0.5, 0.9)
+"""Levels of the central intervals :func:`render_uncertainty` returns (``depth_interval_50``, ``depth_interval_90``)."""
+
+
+def predictive_intervals(
+    centres: Tensor, variances: Tensor, weights: Tensor, levels: tuple = INTERVAL_LEVELS, iterations: int = 40
+) -> tuple[Tensor, Tensor]:
+    """Central intervals of the Gaussian mixtures ``p_r(t) = sum_i w_ri N(t; c_ri, v_ri) / sum_i w_ri``.
+
+    ``centres``, ``variances``, ``weights``: ``[R, S]``. Returns ``(intervals [R, L, 2], std [R])``: the
+    ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles of each ray's mixture for each level (bisection on the
+    mixture CDF ``sum_i w_i Phi((t - c_i) / sqrt(v_i))``, ``iterations`` halvings of a bracket 8 std wide around the
+    components), and the mixture's std ``sqrt(sum_i w_i (v_i + (c_i - mean)^2))``. A ray with no weight gets equal
+    weights."""
+    w = weights.clamp_min(0).double() + 1e-12
+    w = w / w.sum(dim=-1, keepdim=True)
+    c = centres.double()
+    sd = variances.double().clamp_min(1e-16).sqrt()
+    mean = (w * c).sum(dim=-1, keepdim=True)
+    std = (w * (sd**2 + (c - mean) ** 2)).sum(dim=-1).sqrt()
+    probs = torch.tensor([q for lv in levels for q in ((1 - lv) / 2, (1 + lv) / 2)], dtype=c.dtype, device=c.device)
+    lo = (c - 8 * sd).min(dim=-1).values[:, None].expand(-1, len(probs)).clone()
+    hi = (c + 8 * sd).max(dim=-1).values[:, None].expand(-1, len(probs)).clone()
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        cdf = (w[:, None, :] * torch.special.ndtr((mid[..., None] - c[:, None, :]) / sd[:, None, :])).sum(dim=-1)
+        below = cdf < probs
+        lo = torch.where(below, mid, lo)
+        hi = torch.where(below, hi, mid)
+    q = ((lo + hi) / 2).reshape(-1, len(levels), 2)
+    return q.to(centres.dtype), std.to(centres.dtype)
+
+
 def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 1024) -> Dict[str, Tensor]:
     """Render one camera (a ``Cameras`` of one camera, on the model's device) with its uncertainty.
 
     Returns ``[H, W, C]`` CPU tensors: ``rgb``, ``depth`` (the model's), ``expected_depth``, ``depth_std``,
-    ``depth_std_linearised`` (of the expected ray distance), ``depth_std_predictive``, ``rgb_std`` (per channel),
+    ``depth_std_linearised`` (of the expected ray distance), ``depth_std_predictive``, ``depth_std_mixture``,
+    ``depth_interval_50`` and ``depth_interval_90`` (lower, upper), ``rgb_std`` (per channel),
     ``weight_std`` (root of the rays' weight variance),
     ``accumulation``; and ``seconds`` (a 0-d tensor)."""
     model.eval()
@@ -51,7 +93,7 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
     height, width = bundle.shape[:2]
     flat = bundle.flatten()
     variance = posterior.variance.to(model.device)
-    names = ("rgb", "depth", "expected_depth", "depth_var", "depth_var_lin", "rgb_var", "wvar", "acc")
+    names = ("rgb", "depth", "expected_depth", "depth_var", "depth_var_lin", "rgb_var", "wvar", "acc", "iv", "mstd")
     parts: Dict[str, list] = {k: [] for k in names}
     axis_var = variance.reshape(-1, 3).float()
     start = time.perf_counter()
@@ -68,6 +110,9 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
         along = (sample_var.clamp_min(0) * d2[:, None, :]).sum(-1)
         w = jac.sample_weights
         parts["depth_var"].append(((w * along).sum(-1) / (w.sum(-1) + 1e-10)).cpu())
+        intervals, mixture_std = predictive_intervals(jac.sample_distances, jac.sample_widths**2 / 12 + along, w)
+        parts["iv"].append(intervals.reshape(len(sub), -1).cpu())
+        parts["mstd"].append(mixture_std.cpu())
         parts["rgb_var"].append(var[:, :3])
         parts["wvar"].append(jac.weight_variance.cpu())
         parts["acc"].append(jac.accumulation.cpu())
@@ -80,6 +125,11 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
         "depth_std": cat["depth_var"].clamp_min(0).sqrt(),
         "depth_std_linearised": cat["depth_var_lin"].clamp_min(0).sqrt(),
         "depth_std_predictive": (cat["depth_var"].clamp_min(0) + cat["wvar"].clamp_min(0)).sqrt(),
+        "depth_std_mixture": cat["mstd"],
+        **{
+            f"depth_interval_{round(100 * lv)}": cat["iv"][..., 2 * k : 2 * k + 2]
+            for k, lv in enumerate(INTERVAL_LEVELS)
+        },
         "rgb_std": cat["rgb_var"].clamp_min(0).sqrt(),
         "weight_std": cat["wvar"].clamp_min(0).sqrt(),
         "accumulation": cat["acc"],
