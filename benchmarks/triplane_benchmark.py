@@ -78,9 +78,13 @@ COLUMNS = (
     ("fg_spearman", "object Spearman"),
     ("fg_coverage50", "object cov. 50%"),
     ("fg_coverage90", "object cov. 90%"),
+    ("fg_pred_coverage50", "object pred. cov. 50%"),
+    ("fg_pred_coverage90", "object pred. cov. 90%"),
     ("depth_mean_std", "depth std"),
     ("depth_coverage50", "depth cov. 50%"),
     ("depth_coverage90", "depth cov. 90%"),
+    ("depth_pred_coverage50", "depth pred. cov. 50%"),
+    ("depth_pred_coverage90", "depth pred. cov. 90%"),
     ("seconds_per_sample", "s/sample"),
 )
 
@@ -218,7 +222,8 @@ def run_level(ad, prior, scenes: List[str], level: str, settings, started: float
             f"max-lik {row.get('max-likelihood', float('nan')):.2f} nerf {row.get('nerf', float('nan')):.2f} "
             f"prior {row.get('prior', float('nan')):.2f} std {row.get('mean_std', float('nan')):.4f} "
             f"object cov50/90 {row.get('fg_coverage50', float('nan')):.2f}/"
-            f"{row.get('fg_coverage90', float('nan')):.2f}",
+            f"{row.get('fg_coverage90', float('nan')):.2f} predictive "
+            f"{row.get('fg_pred_coverage50', float('nan')):.2f}/{row.get('fg_pred_coverage90', float('nan')):.2f}",
             flush=True,
         )
     return rows
@@ -437,12 +442,13 @@ def parse_candidate(text: str) -> Tuple[str, float]:
     return name, temperature
 
 
-def coverage_error(metrics: dict) -> float:
+def coverage_error(metrics: dict, prefix: str = "fg_") -> float:
     """The object pixels' interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` (0: calibrated; NaN
-    when the query views show no object pixel)."""
-    if "fg_coverage50" not in metrics or "fg_coverage90" not in metrics:
+    when the query views show no object pixel). ``prefix``: ``fg_`` scores the samples' own intervals,
+    ``fg_pred_`` those of the predictive distribution (the samples convolved with the likelihood noise)."""
+    if f"{prefix}coverage50" not in metrics or f"{prefix}coverage90" not in metrics:
         return float("nan")
-    return abs(metrics["fg_coverage50"] - 0.5) + abs(metrics["fg_coverage90"] - 0.9)
+    return abs(metrics[f"{prefix}coverage50"] - 0.5) + abs(metrics[f"{prefix}coverage90"] - 0.9)
 
 
 @dataclass
@@ -459,6 +465,10 @@ class ChooseDefault(Benchmark):
     """Baselines (none by default: the choice uses only the samples' own scores)."""
     out: Path = Path("benchmarks/results/triplane_choose_default.json")
     """All results (per candidate, level and scene) and the choice."""
+    score: Literal["samples", "predictive"] = "predictive"
+    """Which intervals the coverage error scores: ``predictive`` (the samples convolved with the likelihood noise,
+    ``fg_pred_coverage*``: the distribution of a pixel) or ``samples`` (the samples' own, ``fg_coverage*``: the
+    distribution of ``render(z)``; the criterion before 2026-12-16)."""
 
 
 def choose_default(args: ChooseDefault) -> dict:
@@ -480,12 +490,14 @@ def choose_default(args: ChooseDefault) -> dict:
         "levels": list(args.levels),
         "num_samples": args.num_samples,
         "steps": args.steps,
-        "score": "mean over levels and instances of |fg_coverage50 - 0.5| + |fg_coverage90 - 0.9|",
+        "score": "mean over levels and instances of |{0}coverage50 - 0.5| + |{0}coverage90 - 0.9|".format(
+            "fg_pred_" if args.score == "predictive" else "fg_"
+        ),
         "candidates": {},
     }
     if args.keep_existing and args.out.is_file():  # candidates already scored with the same instances and sizes
         previous = json.loads(args.out.read_text())
-        same = ("split", "scenes", "levels", "num_samples", "steps")
+        same = ("split", "scenes", "levels", "num_samples", "steps", "score")
         if any(previous.get(k) != doc[k] for k in same):
             raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)}")
         doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
@@ -498,7 +510,7 @@ def choose_default(args: ChooseDefault) -> dict:
         for level in args.levels:
             rows = run_level(ad, prior, scenes, level, settings, started)
             for row in rows:
-                row["coverage_error"] = coverage_error(row)
+                row["coverage_error"] = coverage_error(row, "fg_pred_" if args.score == "predictive" else "fg_")
             per_level[level] = {"per_scene": rows, **summarise(rows)}
         errors = [r["coverage_error"] for v in per_level.values() for r in v["per_scene"]]
         errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
@@ -532,12 +544,13 @@ def choose_default(args: ChooseDefault) -> dict:
 def choice_markdown(doc: dict) -> str:
     """The ranking table of :func:`choose_default`."""
     levels = doc["levels"]
+    prefix = "fg_pred_" if "fg_pred_" in doc["score"] else "fg_"
     head = "| candidate | coverage error (mean ± sd) | " + " | ".join(f"`{lv}` cov50 / cov90" for lv in levels)
     lines = [head + " | post. mean PSNR | s/sample |", "|" + "---|" * (len(levels) + 4)]
     for name in doc["ranking"]:
         c = doc["candidates"][name]
         cells = [
-            f"{c['levels'][lv]['mean']['fg_coverage50']:.2f} / {c['levels'][lv]['mean']['fg_coverage90']:.2f}"
+            f"{c['levels'][lv]['mean'][prefix + 'coverage50']:.2f} / {c['levels'][lv]['mean'][prefix + 'coverage90']:.2f}"
             for lv in levels
         ]
         lines.append(

@@ -492,6 +492,69 @@ def cleanup_vs_dsds(
     return text
 
 
+def side_by_side(nb: Path, meshes: list[str], out: Path, threshold: float, finetune_steps: int, downscale: int) -> str:
+    """Clean-up and DSDS fine-tune timed back to back on the same machine and load, from the same nerfacto checkpoint.
+
+    Per mesh of ``nb`` (``nerfbusters_benchmark.py reproduce``'s runs): the ``+vis+DSDS`` fine-tune exactly as that
+    benchmark runs it (``finetune_steps`` iterations, its ``nerfbusters-small`` switches), then one
+    ``prob3d-uncertainty-clean`` process without ``--laplace`` (it fits the posterior itself: what a user runs), each
+    timed as a whole command; both scored with ``prob3d-eval-protocol``. Writes ``<out>/side_by_side.{md,json}``."""
+    from nerfbusters_benchmark import TOY_NERFACTO, VARIANTS, Reproduce, _rays, _stamp
+
+    out, nb = out.resolve(), nb.resolve()
+    record_path = out / "side_by_side.json"
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    rows: dict[str, list[str]] = {}
+    cfg = Reproduce(finetune_steps=finetune_steps)
+    name = f"cleaned_t{threshold:g}"
+    for mesh in meshes:
+        scene, base = nb / mesh / "scene", nb / mesh / "runs" / "toy" / "nerfacto" / "baseline"
+        mine = out / mesh
+        mine.mkdir(parents=True, exist_ok=True)
+        dsds_run = mine / "runs" / "toy" / "nerfbusters-small" / _stamp("+vis+DSDS")
+        if not (dsds_run / "nerfstudio_models").is_dir():
+            record[f"{mesh}/dsds_s"] = _sh(
+                ["ns-train", "nerfbusters-small", "--output-dir", str(mine / "runs"), "--experiment-name", "toy"]
+                + ["--timestamp", _stamp("+vis+DSDS"), "--max-num-iterations", str(cfg.finetune_steps)]
+                + ["--pipeline.init-checkpoint", str(base), "--pipeline.model.num-cubes", str(cfg.num_cubes)]
+                + [*TOY_NERFACTO, *_rays(cfg), *VARIANTS["+vis+DSDS"], "nerfbusters-data", "--data", str(scene)]
+            )
+        configs = list((mine / "cleaned").rglob(f"{name}/config.yml"))
+        if not configs:
+            record[f"{mesh}/clean_s"] = _sh(
+                ["prob3d-uncertainty-clean", "--load-config", str(base), "--output-dir", str(mine / "cleaned")]
+                + ["--name", name, "--threshold", f"{threshold:g}"]
+            )
+            configs = list((mine / "cleaned").rglob(f"{name}/config.yml"))
+        record_path.write_text(json.dumps(record, indent=2))
+        for row, config, stem in (
+            ("nerfacto (untouched)", base / "config.yml", "untouched"),
+            (f"Laplace clean-up (threshold {threshold:g})", configs[0], name),
+            ("+vis+DSDS fine-tune", dsds_run / "config.yml", "dsds"),
+        ):
+            metrics = mine / f"{stem}.json"
+            if not metrics.is_file():
+                _sh(["prob3d-eval-protocol", "--load-config", str(config), "--output-path", str(metrics)]
+                    + ["--downscale-factor", str(downscale)])  # fmt: skip
+            rows.setdefault(row, []).append(str(metrics))
+    specs = [f"{row}={path}" for row, paths in rows.items() for path in paths]
+    _sh(["prob3d-eval-table", *specs, "--output-path", str(out / "side_by_side.md")])
+    lines = [
+        "",
+        "| command | wall time per scene, s (" + ", ".join(meshes) + ") |",
+        "| --- | --- |",
+        f"| prob3d-uncertainty-clean --threshold {threshold:g} (fit included) | "
+        + " / ".join(f"{record.get(f'{m}/clean_s', float('nan')):.0f}" for m in meshes)
+        + " |",
+        f"| ns-train nerfbusters-small (+vis+DSDS, {cfg.finetune_steps} steps) | "
+        + " / ".join(f"{record.get(f'{m}/dsds_s', float('nan')):.0f}" for m in meshes)
+        + " |",
+    ]
+    text = (out / "side_by_side.md").read_text() + "\n".join(lines) + "\n"
+    (out / "side_by_side.md").write_text(text)
+    return text
+
+
 def validated_cleanup(
     val_nb: Path,
     val_meshes: list[str],
@@ -554,7 +617,9 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=32)
     parser.add_argument("--num-batches", type=int, default=20)
     parser.add_argument(
-        "--figure-only", action="store_true", help="redraw the summary figure from <out>/uncertainty.json"
+        "--figure-only",
+        action="store_true",
+        help="redraw the summary figure (and, with --validation-scenes, the table and choice) from <out>/uncertainty.json",
     )
     parser.add_argument("--cleanup-runs", type=Path, help="runs of nerfbusters_benchmark.py reproduce (--out)")
     parser.add_argument("--meshes", nargs="+", default=["bunny", "cow", "airplane"])
@@ -572,7 +637,18 @@ def main() -> None:
         default=[],
         help="scenes (of --scenes) on which the default depth uncertainty is chosen; the others are test scenes",
     )
+    parser.add_argument(
+        "--side-by-side",
+        type=float,
+        metavar="THRESHOLD",
+        help="with --cleanup-runs: time the one-process clean-up at THRESHOLD and the DSDS fine-tune back to back",
+    )
+    parser.add_argument("--finetune-steps", type=int, default=30, help="DSDS fine-tune iterations (--side-by-side)")
     args = parser.parse_args()
+    if args.cleanup_runs is not None and args.side_by_side is not None:
+        print(side_by_side(args.cleanup_runs, args.meshes, args.out, args.side_by_side, args.finetune_steps,
+                           args.downscale_factor))  # fmt: skip
+        return
     if args.cleanup_runs is not None and args.validation_runs is not None:
         print(validated_cleanup(args.validation_runs, args.validation_meshes, args.cleanup_runs, args.meshes, args.out,
                                 args.thresholds, args.num_batches, args.downscale_factor))  # fmt: skip
@@ -584,6 +660,12 @@ def main() -> None:
     if args.figure_only:
         results = json.loads((args.out / "uncertainty.json").read_text())
         print(f"wrote {summary_figure(results, args.out / 'uncertainty_summary.png')}")
+        if args.validation_scenes:
+            report = selection_report(results, args.validation_scenes)
+            (args.out / "uncertainty.md").write_text(table(results) + "\n\n" + report + "\n")
+            choice = choose_depth_uncertainty(results, args.validation_scenes)
+            (args.out / "selection.json").write_text(json.dumps(choice, indent=1))
+            print(report)
         return
     if args.runs is None or not args.scenes:
         parser.error("--runs and --scenes are required (unless --figure-only)")

@@ -70,7 +70,7 @@ def test_predictive_intervals_are_the_quantiles_of_the_weighted_gaussian_mixture
     from scipy.optimize import brentq
     from scipy.stats import norm
 
-    from prob3d_plugins.uncertainty.render import predictive_intervals
+    from prob3d_plugins.evaluation.uncertainty import gaussian_mixture_intervals as predictive_intervals
 
     rng = np.random.default_rng(0)
     c = rng.uniform(0, 5, size=(6, 9))

@@ -174,6 +174,26 @@ def test_oracle_gaussian_samples_cover_their_nominal_intervals():
         U.sample_interval_coverage(samples, truth, 1.0)
 
 
+def test_predictive_mixture_coverage_of_an_oracle_is_nominal():
+    """Samples that all sit at the mean, convolved with the true noise, are the exact predictive N(mu, s^2): its
+    intervals cover draws of the truth at the nominal rate; the samples alone (zero width) cover nothing, and a
+    noise 3x too small covers far less."""
+    rng = np.random.default_rng(1)
+    pixels, n, noise = 20000, 4, 0.05
+    mu = rng.random((pixels, 3))
+    truth = mu + noise * rng.standard_normal((pixels, 3))
+    samples = np.broadcast_to(mu, (n, pixels, 3))
+    for level in (0.5, 0.9):
+        assert U.mixture_interval_coverage(samples, truth, noise, level) == pytest.approx(level, abs=0.01)
+        assert U.sample_interval_coverage(samples, truth, level) == 0.0
+    assert U.mixture_interval_coverage(samples, truth, noise / 3, 0.5) < 0.25
+    mask = np.zeros((pixels, 1), dtype=bool)
+    mask[:100] = True
+    assert U.mixture_interval_coverage(samples, truth, noise, 0.9, mask) == pytest.approx(0.9, abs=0.06)
+    with pytest.raises(ValueError, match="noise_std"):
+        U.mixture_interval_coverage(samples, truth, 0.0, 0.5)
+
+
 def test_nll_has_no_floor_that_decides_it():
     truth = np.zeros(100)
     # certain and wrong: a huge NLL (a variance floor of 1e-3 would have given ~ 4.7)

@@ -12,6 +12,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from prob3d_plugins.evaluation.image_metrics import psnr as image_psnr
 from prob3d_plugins.evaluation.image_metrics import ssim
@@ -20,7 +21,9 @@ __all__ = [
     "ause",
     "ause_normalised",
     "best_of_n",
+    "gaussian_mixture_intervals",
     "gaussian_nll",
+    "mixture_interval_coverage",
     "interval_coverage",
     "psnr",
     "sample_interval_coverage",
@@ -84,6 +87,61 @@ def gaussian_nll(truth, mean, std, eps: float = 1e-12) -> float:
     t, m, s = _np(truth).astype(np.float64), _np(mean).astype(np.float64), _np(std).astype(np.float64)
     var = s**2 + eps
     return float(np.mean(0.5 * np.log(2 * np.pi * var) + (t - m) ** 2 / (2 * var)))
+
+
+def gaussian_mixture_intervals(
+    centres: Tensor, variances: Tensor, weights: Tensor, levels: Sequence[float] = (0.5, 0.9), iterations: int = 40
+) -> tuple[Tensor, Tensor]:
+    """Central intervals of the Gaussian mixtures ``p_r(t) = sum_i w_ri N(t; c_ri, v_ri) / sum_i w_ri``.
+
+    ``centres``, ``variances``, ``weights``: ``[R, S]``. Returns ``(intervals [R, L, 2], std [R])``: the
+    ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles of each ray's mixture for each level (bisection on the
+    mixture CDF ``sum_i w_i Phi((t - c_i) / sqrt(v_i))``, ``iterations`` halvings of a bracket 8 std wide around the
+    components), and the mixture's std ``sqrt(sum_i w_i (v_i + (c_i - mean)^2))``. A ray with no weight gets equal
+    weights."""
+    w = weights.clamp_min(0).double() + 1e-12
+    w = w / w.sum(dim=-1, keepdim=True)
+    c = centres.double()
+    sd = variances.double().clamp_min(1e-16).sqrt()
+    mean = (w * c).sum(dim=-1, keepdim=True)
+    std = (w * (sd**2 + (c - mean) ** 2)).sum(dim=-1).sqrt()
+    probs = torch.tensor([q for lv in levels for q in ((1 - lv) / 2, (1 + lv) / 2)], dtype=c.dtype, device=c.device)
+    lo = (c - 8 * sd).min(dim=-1).values[:, None].expand(-1, len(probs)).clone()
+    hi = (c + 8 * sd).max(dim=-1).values[:, None].expand(-1, len(probs)).clone()
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        cdf = (w[:, None, :] * torch.special.ndtr((mid[..., None] - c[:, None, :]) / sd[:, None, :])).sum(dim=-1)
+        below = cdf < probs
+        lo = torch.where(below, mid, lo)
+        hi = torch.where(below, hi, mid)
+    q = ((lo + hi) / 2).reshape(-1, len(levels), 2)
+    return q.to(centres.dtype), std.to(centres.dtype)
+
+
+def mixture_interval_coverage(samples, truth, noise_std: float, level: float, mask=None) -> float:
+    """Fraction of ``truth`` inside the central ``level`` interval of the predictive mixture of the samples
+    ``[N, ...]`` convolved with the likelihood noise, ``p(y) = (1 / N) sum_k N(y; sample_k, noise_std^2)``, element by
+    element (:func:`gaussian_mixture_intervals`; ``mask`` as :func:`sample_interval_coverage`). With ``noise_std =
+    0`` it tends to the samples' own interval; a calibrated predictive gives about ``level``."""
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    if noise_std <= 0:
+        raise ValueError(f"noise_std must be positive, got {noise_std}")
+    s = torch.as_tensor(_np(samples), dtype=torch.float64)
+    t = torch.as_tensor(_np(truth), dtype=torch.float64)
+    flat = s.reshape(s.shape[0], -1).T  # [elements, N]
+    keep = None
+    if mask is not None:
+        keep = torch.as_tensor(np.broadcast_to(_np(mask).astype(bool), t.shape).reshape(-1))
+        if not bool(keep.any()):
+            return float("nan")
+        flat = flat[keep]
+    intervals, _ = gaussian_mixture_intervals(
+        flat, torch.full_like(flat, noise_std**2), torch.ones_like(flat), (level,), iterations=30
+    )
+    truth_flat = t.reshape(-1) if keep is None else t.reshape(-1)[keep]
+    inside = (truth_flat >= intervals[:, 0, 0]) & (truth_flat <= intervals[:, 0, 1])
+    return float(inside.double().mean())
 
 
 def spearman(uncertainty, error) -> float:

@@ -126,6 +126,13 @@ class PosteriorSettings:
     """Seed of the observation's random choices, the noise and the baselines."""
     progress: bool = True
     """Show a progress bar over the DDIM steps, the fine-tunes and the baselines."""
+    predictive_noise: Optional[float] = None
+    """Std of the RGB likelihood noise of the predictive distribution ``p(y | obs) = int N(y; render(z), s^2)
+    p(z | obs) dz`` whose intervals the ``pred_*`` scores use (the samples convolved with this noise); None: the
+    RGB observations' own ``sigma`` (the likelihood the posterior was conditioned with; 0.05, the specs' default,
+    when only depth is observed)."""
+    depth_predictive_noise: Optional[float] = None
+    """The same for z-depth (``depth_pred_*``); None: the depth observations' ``sigma`` (0.02 when none)."""
     std_vmax: float = 0.25
     """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different
     observation levels compare by eye."""
@@ -153,8 +160,21 @@ class PosteriorResult:
     """Wall time of guided sampling (and fine-tune) per sample."""
 
 
+def predictive_noises(observations: List[Observation], settings: PosteriorSettings) -> tuple[float, float]:
+    """(RGB, depth) noise std of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`)."""
+    rgb = [o.sigma for o in observations if o.channel == "rgb"]
+    depth = [o.sigma for o in observations if o.channel == "z_depth"]
+    rgb_noise = settings.predictive_noise if settings.predictive_noise is not None else float(np.mean(rgb or [0.05]))
+    depth_noise = settings.depth_predictive_noise
+    return rgb_noise, depth_noise if depth_noise is not None else float(np.mean(depth or [0.02]))
+
+
 def score_samples(
-    rgb: Tensor, truth: Tensor, depth: Optional[Tensor] = None, truth_depth: Optional[Tensor] = None
+    rgb: Tensor,
+    truth: Tensor,
+    depth: Optional[Tensor] = None,
+    truth_depth: Optional[Tensor] = None,
+    noise: Optional[tuple[float, float]] = None,
 ) -> Dict[str, float]:
     """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``.
 
@@ -168,7 +188,12 @@ def score_samples(
     - ``fg_*``: the same on the object's pixels alone (true depth > 0), where the background (white and certain in
       every sample) cannot dominate;
     - ``depth_*``: the z-depth of the samples on the object's pixels (RMSE of the mean, std, AUSE, NLL, Spearman,
-      50% / 90% coverage).
+      50% / 90% coverage);
+    - with ``noise = (rgb_std, depth_std)``, ``pred_coverage50/90``, ``fg_pred_coverage50/90``,
+      ``depth_pred_coverage50/90`` and ``fg_pred_nll``: the same calibration for the predictive distribution of a
+      pixel, the samples convolved with the likelihood noise (``(1 / N) sum_k N(y; sample_k, s^2)``,
+      :func:`~prob3d_plugins.evaluation.uncertainty.mixture_interval_coverage`): the samples alone describe
+      ``render(z)``, not the pixel, and miss what the decoder cannot represent.
     """
     mean = rgb.mean(0)
     out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
@@ -203,6 +228,18 @@ def score_samples(
                 fg_coverage50=U.sample_interval_coverage(rgb, truth, 0.5, fg[..., None]),
                 fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
             )
+    if noise is not None:
+        out.update(
+            pred_coverage50=U.mixture_interval_coverage(rgb, truth, noise[0], 0.5),
+            pred_coverage90=U.mixture_interval_coverage(rgb, truth, noise[0], 0.9),
+        )
+        if has_fg:
+            var = rgb.var(0, unbiased=False) + noise[0] ** 2
+            out.update(
+                fg_pred_coverage50=U.mixture_interval_coverage(rgb, truth, noise[0], 0.5, fg[..., None]),
+                fg_pred_coverage90=U.mixture_interval_coverage(rgb, truth, noise[0], 0.9, fg[..., None]),
+                fg_pred_nll=U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt()),
+            )
     if depth is not None and has_fg:
         dmean = depth.mean(0)
         derr = (dmean - truth_depth).abs()
@@ -217,6 +254,11 @@ def score_samples(
                 depth_spearman=U.spearman(dstd[fg], derr[fg]),
                 depth_coverage50=U.sample_interval_coverage(depth, truth_depth, 0.5, fg),
                 depth_coverage90=U.sample_interval_coverage(depth, truth_depth, 0.9, fg),
+            )
+        if noise is not None:
+            out.update(
+                depth_pred_coverage50=U.mixture_interval_coverage(depth, truth_depth, noise[1], 0.5, fg),
+                depth_pred_coverage90=U.mixture_interval_coverage(depth, truth_depth, noise[1], 0.9, fg),
             )
     return out
 
@@ -368,7 +410,8 @@ def run_posterior(
         seconds = (time.perf_counter() - started) / settings.num_samples
     per = [render_cpu(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
-    metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths)
+    noise = predictive_noises(observations, settings)
+    metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths, noise)
     with torch.no_grad():
         metrics["observation_nll"] = float(
             np.mean([float(observation_loss(renderer, z, observations)) for z in latents])
@@ -439,7 +482,8 @@ def _run_baseline(
         z = prior.sample(settings.num_samples, steps=settings.steps, noise=noise)  # the posterior's own noise
         per = [render_cpu(renderer, zi, query.cameras) for zi in z]
         rgb = torch.stack([p["rgb"] for p in per])
-        scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths)
+        noise = predictive_noises(observations, settings)
+        scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths, noise)
     scores["seconds"] = time.perf_counter() - tick
     return {"metrics": scores, "rgb": rgb}
 

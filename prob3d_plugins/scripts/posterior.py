@@ -205,7 +205,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         doc = run(args)
         post = doc["posterior"]
         keys = ("psnr_mean", "psnr_best_of_n", "mean_std", "ause_rmse", "nll", "spearman", "fg_coverage50")
-        keys += ("fg_coverage90", "seconds_per_sample")
+        keys += ("fg_coverage90", "fg_pred_coverage50", "fg_pred_coverage90", "seconds_per_sample")
         summary = {k: round(post[k], 4) for k in keys if k in post}
         summary.update({f"{b}_psnr": round(m["psnr_mean"], 3) for b, m in doc["baselines"].items()})
         print(json.dumps(summary))

@@ -17,7 +17,7 @@ rendering weights put the surface), the second the posterior's ``depth_std`` squ
 spread of the surface over parameters only, so its intervals miss the surface's own extent along the ray.
 
 ``depth_interval_50`` / ``depth_interval_90`` (``[..., 2]``, lower and upper end): the central intervals of the same
-predictive distribution taken as a mixture rather than summarised by its variance (:func:`predictive_intervals`):
+predictive distribution taken as a mixture rather than summarised by its variance (:func:`~prob3d_plugins.evaluation.uncertainty.gaussian_mixture_intervals`):
 ``p(t) = sum_i w_i N(t; t_i, delta_i^2 / 12 + d^T Sigma(x_i) d) / sum_i w_i`` over the ray's samples, each sample's
 termination spread uniformly over its interval (the variance of a uniform, ``delta_i^2 / 12``) and moved along the
 ray by the posterior offset. A ray whose weights put most mass on the surface and a little on a floater gets a tight
@@ -37,6 +37,7 @@ from typing import Dict
 import torch
 from torch import Tensor
 
+from prob3d_plugins.evaluation.uncertainty import gaussian_mixture_intervals
 from prob3d_plugins.uncertainty.jacobians import ray_jacobians
 from prob3d_plugins.uncertainty.laplace import linearised_variance
 from prob3d_plugins.uncertainty.posterior import LaplacePosterior
@@ -49,35 +50,6 @@ RGB_STD_LABEL = "colour std (RGB mean, 0-1 scale)"
 
 INTERVAL_LEVELS = (0.5, 0.9)
 """Levels of the central intervals :func:`render_uncertainty` returns (``depth_interval_50``, ``depth_interval_90``)."""
-
-
-def predictive_intervals(
-    centres: Tensor, variances: Tensor, weights: Tensor, levels: tuple = INTERVAL_LEVELS, iterations: int = 40
-) -> tuple[Tensor, Tensor]:
-    """Central intervals of the Gaussian mixtures ``p_r(t) = sum_i w_ri N(t; c_ri, v_ri) / sum_i w_ri``.
-
-    ``centres``, ``variances``, ``weights``: ``[R, S]``. Returns ``(intervals [R, L, 2], std [R])``: the
-    ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles of each ray's mixture for each level (bisection on the
-    mixture CDF ``sum_i w_i Phi((t - c_i) / sqrt(v_i))``, ``iterations`` halvings of a bracket 8 std wide around the
-    components), and the mixture's std ``sqrt(sum_i w_i (v_i + (c_i - mean)^2))``. A ray with no weight gets equal
-    weights."""
-    w = weights.clamp_min(0).double() + 1e-12
-    w = w / w.sum(dim=-1, keepdim=True)
-    c = centres.double()
-    sd = variances.double().clamp_min(1e-16).sqrt()
-    mean = (w * c).sum(dim=-1, keepdim=True)
-    std = (w * (sd**2 + (c - mean) ** 2)).sum(dim=-1).sqrt()
-    probs = torch.tensor([q for lv in levels for q in ((1 - lv) / 2, (1 + lv) / 2)], dtype=c.dtype, device=c.device)
-    lo = (c - 8 * sd).min(dim=-1).values[:, None].expand(-1, len(probs)).clone()
-    hi = (c + 8 * sd).max(dim=-1).values[:, None].expand(-1, len(probs)).clone()
-    for _ in range(iterations):
-        mid = (lo + hi) / 2
-        cdf = (w[:, None, :] * torch.special.ndtr((mid[..., None] - c[:, None, :]) / sd[:, None, :])).sum(dim=-1)
-        below = cdf < probs
-        lo = torch.where(below, mid, lo)
-        hi = torch.where(below, hi, mid)
-    q = ((lo + hi) / 2).reshape(-1, len(levels), 2)
-    return q.to(centres.dtype), std.to(centres.dtype)
 
 
 def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 1024) -> Dict[str, Tensor]:
@@ -110,7 +82,9 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
         along = (sample_var.clamp_min(0) * d2[:, None, :]).sum(-1)
         w = jac.sample_weights
         parts["depth_var"].append(((w * along).sum(-1) / (w.sum(-1) + 1e-10)).cpu())
-        intervals, mixture_std = predictive_intervals(jac.sample_distances, jac.sample_widths**2 / 12 + along, w)
+        intervals, mixture_std = gaussian_mixture_intervals(
+            jac.sample_distances, jac.sample_widths**2 / 12 + along, w, INTERVAL_LEVELS
+        )
         parts["iv"].append(intervals.reshape(len(sub), -1).cpu())
         parts["mstd"].append(mixture_std.cpu())
         parts["rgb_var"].append(var[:, :3])
