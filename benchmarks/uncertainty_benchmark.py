@@ -519,10 +519,17 @@ def side_by_side(nb: Path, meshes: list[str], out: Path, threshold: float, finet
                 + ["--pipeline.init-checkpoint", str(base), "--pipeline.model.num-cubes", str(cfg.num_cubes)]
                 + [*TOY_NERFACTO, *_rays(cfg), *VARIANTS["+vis+DSDS"], "nerfbusters-data", "--data", str(scene)]
             )
+            record_path.write_text(json.dumps(record, indent=2))
         configs = list((mine / "cleaned").rglob(f"{name}/config.yml"))
         if not configs:
             record[f"{mesh}/clean_s"] = _sh(
-                ["prob3d-uncertainty-clean", "--load-config", str(base), "--output-dir", str(mine / "cleaned")]
+                [
+                    "prob3d-uncertainty-clean",
+                    "--load-config",
+                    str(base / "config.yml"),
+                    "--output-dir",
+                    str(mine / "cleaned"),
+                ]
                 + ["--name", name, "--threshold", f"{threshold:g}"]
             )
             configs = list((mine / "cleaned").rglob(f"{name}/config.yml"))

@@ -81,7 +81,7 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     assert i50.shape == i90.shape == (16, 16, 2) and np.isfinite(i90).all()
     assert (i90[..., 0] <= i50[..., 0] + 1e-6).all() and (i50[..., 0] <= i50[..., 1]).all()
     assert (i50[..., 1] <= i90[..., 1] + 1e-6).all()  # the 50% interval lies inside the 90% one
-    assert (out / "test_0001_depth_std.png").is_file()
+    assert (out / "test_0001_depth_std.png").is_file() and (out / "test_0001_depth_interval90.png").is_file()
     from PIL import Image
 
     width, height = Image.open(out / "test_0001_depth_std.png").size

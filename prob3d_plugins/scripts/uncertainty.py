@@ -52,7 +52,9 @@ class RenderArgs:
     laplace: Path
     """The file written by ``prob3d-uncertainty``."""
     output_dir: Path = Path("uncertainty_renders")
-    """Where to write ``<split>_<index>.npz`` (rgb, depth, depth_std, depth_std_linearised, rgb_std, ...) and PNGs."""
+    """Where to write ``<split>_<index>.npz`` (rgb, depth, depth_std, depth_std_linearised, depth_interval_50/90,
+    rgb_std, ...) and PNGs (depth std, colour std, and the width of the 90% predictive depth interval: the default
+    depth uncertainty, chosen on validation scenes)."""
     split: Literal["test", "train"] = "test"
     """Which cameras to render."""
     indices: Optional[Tuple[int, ...]] = None
@@ -113,7 +115,12 @@ def render(args: RenderArgs) -> list[Path]:
     from prob3d_plugins.figures import save_map
     from prob3d_plugins.uncertainty.methods import load_pipeline
     from prob3d_plugins.uncertainty.posterior import LaplacePosterior
-    from prob3d_plugins.uncertainty.render import DEPTH_STD_LABEL, RGB_STD_LABEL, render_uncertainty
+    from prob3d_plugins.uncertainty.render import (
+        DEPTH_INTERVAL_LABEL,
+        DEPTH_STD_LABEL,
+        RGB_STD_LABEL,
+        render_uncertainty,
+    )
 
     _, pipeline, _ = load_pipeline(args.load_config)
     model = pipeline.model
@@ -135,6 +142,8 @@ def render(args: RenderArgs) -> list[Path]:
         np.savez_compressed(path, **arrays)
         save_map(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0], DEPTH_STD_LABEL)
         save_map(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1), RGB_STD_LABEL)
+        width = arrays["depth_interval_90"][..., 1] - arrays["depth_interval_90"][..., 0]
+        save_map(args.output_dir / f"{args.split}_{i:04d}_depth_interval90.png", width, DEPTH_INTERVAL_LABEL)
         written.append(path)
         seconds += float(out["seconds"])
     print(f"wrote {len(written)} cameras to {args.output_dir} ({seconds / max(len(written), 1):.1f} s per camera)")

@@ -44,6 +44,8 @@ from prob3d_plugins.uncertainty.posterior import LaplacePosterior
 
 DEPTH_STD_LABEL = "depth std (scene units, along the ray)"
 """Colour-bar label of a ``depth_std`` map: nerfstudio's normalised scene units."""
+DEPTH_INTERVAL_LABEL = "90% depth interval width (scene units)"
+"""Colour-bar label of the width of ``depth_interval_90``."""
 RGB_STD_LABEL = "colour std (RGB mean, 0-1 scale)"
 """Colour-bar label of an ``rgb_std`` map (the per-channel std averaged over r, g, b; colours are in [0, 1])."""
 
