@@ -7,12 +7,21 @@ Runs: ``<runs>/<scene>/<method>/seed<k>/config.yml`` (``ns-train <method> --data
    the even-indexed evaluation images (held out: the run never saw the evaluation capture).
 2. Scored on the odd-indexed evaluation images (never used for the choice), on pixels with a GT surface: depth
    error ``|depth - gt|`` (ray distance, the model's own depth output) and RGB error (RMSE over channels), against
-   - ours: ``depth_std`` (spatial std along the ray) and ``depth_std_linearised``; for RGB the linearised ``rgb_std``;
+   - ours: ``depth_std`` (spatial std along the ray), ``depth_std_linearised``, ``depth_std_predictive`` and
+     ``ours_mixture`` (the predictive mixture's ``depth_interval_50/90``; ordered by the 90% width); for RGB the
+     linearised ``rgb_std``;
    - baselines: the std of the sample distances under the rendering weights, ``1 - accumulation``, and the std over
      an ensemble of the seeds' renders (seed 0 and whichever of seeds 1, 2 have a checkpoint; ``ensembleN`` in the
      table) - the error is always that of seed 0.
-   AUSE (RMSE, :func:`prob3d_plugins.evaluation.uncertainty.ause`), Spearman, and the fraction of GT depths inside
-   the predicted 50% / 90% Gaussian intervals (std-valued uncertainties only).
+   AUSE (RMSE, :func:`prob3d_plugins.evaluation.uncertainty.ause`; also Ilg's normalised AUSE), Spearman, and the
+   fraction of GT depths inside the predicted 50% / 90% intervals (Gaussian ones for std-valued uncertainties, the
+   mixture's own for ``ours_mixture``).
+   With ``--validation-scenes``, :func:`choose_depth_uncertainty` picks the default among ours on those scenes
+   only and :func:`selection_report` checks it against the targets on the others (``selection.json``, appended to
+   ``uncertainty.md``)::
+
+       python benchmarks/uncertainty_benchmark.py --runs RUNS --scenes bone cube demo cow airplane \
+           --methods kplanes-small nerfacto --validation-scenes bone cube --out benchmarks/results/uncertainty
 3. Costs: the Hessian pass per training batch and in all, one training step (loss forward + backward on one batch,
    no optimiser step), one ordinary render (``get_outputs_for_camera``) and one uncertainty render of an image.
 
@@ -36,6 +45,9 @@ with ``prob3d-eval-protocol`` (``--downscale-factor`` as the reproduce table), a
 ``ns-train``): ``<out>/cleanup.md``, ``<out>/cleanup.json``.
 
 ``python benchmarks/uncertainty_benchmark.py --cleanup-runs runs/nb --meshes bunny cow airplane --out DIR``
+
+``--side-by-side THRESHOLD`` (with ``--cleanup-runs``) times, back to back per scene, the ``+vis+DSDS`` fine-tune and
+one ``prob3d-uncertainty-clean`` process that fits the posterior itself (:func:`side_by_side`).
 
 With ``--validation-runs VAL`` (the same benchmark's runs on other meshes, ``--validation-meshes``), every
 ``--thresholds`` value is run on the validation scenes only, the one with the best mean unmasked PSNR there is chosen,

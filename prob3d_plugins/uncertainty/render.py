@@ -22,7 +22,8 @@ predictive distribution taken as a mixture rather than summarised by its varianc
 termination spread uniformly over its interval (the variance of a uniform, ``delta_i^2 / 12``) and moved along the
 ray by the posterior offset. A ray whose weights put most mass on the surface and a little on a floater gets a tight
 50% interval at the surface and a 90% interval that reaches the floater; a Gaussian of the same variance cannot do
-both. ``depth_std_mixture`` is that mixture's std.
+both. These intervals are the default depth uncertainty (chosen on validation scenes:
+``benchmarks/results/uncertainty/selection.json``). ``depth_std_mixture`` is that mixture's std.
 
 ``rgb_std``: linearised, ``sqrt(sum_j (d c_r / d theta_j)^2 / (h_j + lambda))`` per channel (the model part; the
 likelihood noise ``sigma_n`` is ``LaplacePosterior.noise_var``). Cost per image: one forward and four backward passes
