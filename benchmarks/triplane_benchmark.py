@@ -21,7 +21,12 @@ Levels (``--levels``) are observation specs; a level may combine specs with ``+`
 ...`` scores samplers on the **validation** instances only (it refuses the test split) by the object pixels'
 interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` averaged over levels and instances, and names
 the best; that result sets the ``--sampler`` / ``--temperature`` defaults of ``prob3d-posterior`` and this
-benchmark.
+benchmark. ``--score predictive`` (the default since 2026-12-16) scores the predictive distribution's intervals (the
+samples convolved with the likelihood noise, ``fg_pred_coverage*``), ``--score samples`` the samples' own.
+
+``python benchmarks/triplane_benchmark.py instances-curve 25:AD25.json:TEST25.json 50:... 100:... --out MD``: the
+auto-decoder's ``ns-eval`` PSNR and the posterior's lead over maximum likelihood and the single-scene NeRF against the
+number of training instances (``benchmarks/triplane_instances_run.sh`` makes the inputs).
 """
 
 from __future__ import annotations
@@ -285,6 +290,8 @@ CURVE_LABELS = {
     "max-likelihood": "max. likelihood (no prior)",
     "fg_coverage50": "50% interval (nominal 0.5)",
     "fg_coverage90": "90% interval (nominal 0.9)",
+    "fg_pred_coverage50": "50%, predictive (samples + noise)",
+    "fg_pred_coverage90": "90%, predictive (samples + noise)",
     "nerf": "single-scene NeRF",
 }
 
@@ -318,7 +325,10 @@ def figure(levels: dict, path: Path) -> Path:
                 (("fg_mean_std", "prior_fg_mean_std"), "object std"),
                 (("depth_mean_std",), "depth std"),
                 (("psnr_mean", "max-likelihood", "nerf"), "PSNR (dB)"),
-                (("fg_coverage50", "fg_coverage90"), "object interval coverage"),
+                (
+                    ("fg_coverage50", "fg_coverage90", "fg_pred_coverage50", "fg_pred_coverage90"),
+                    "object interval coverage",
+                ),
             ],
             strict=True,
         ):
@@ -357,6 +367,74 @@ class Figure:
     """Result JSON files of this benchmark (their levels are merged in order)."""
     out: Path = Path("benchmarks/results/triplane.png")
     """PNG to write."""
+
+
+@dataclass
+class InstancesCurve:
+    """How the auto-decoder's reconstruction and the posterior's lead change with the number of training instances."""
+
+    runs: tyro.conf.Positional[Tuple[str, ...]]
+    """One per collection size: ``N:AD_EVAL.json:TEST.json`` (N training instances; ``ns-eval``'s JSON of that
+    auto-decoder; this benchmark's test-split result with that auto-decoder and its prior)."""
+    out: Path = Path("benchmarks/results/triplane_instances.md")
+    """Markdown table (the PNG beside it, same stem)."""
+
+
+def instances_curve(args: InstancesCurve) -> str:
+    """Table and figure of :class:`InstancesCurve`: per size, the auto-decoder's ``ns-eval`` PSNR and, per level,
+    the posterior mean's PSNR, its lead over maximum likelihood and over the single-scene NeRF, and the object's
+    predictive 50% / 90% coverage (means over the test instances)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for spec in args.runs:
+        n, ad_eval, test = spec.split(":")
+        ad = json.loads(Path(ad_eval).read_text())["results"]
+        res = json.loads(Path(test).read_text())
+        rows.append((int(n), float(ad["psnr"]), res))
+    rows.sort(key=lambda r: r[0])
+    levels = list(rows[0][2]["levels"])
+    head = "| training instances | auto-decoder PSNR (ns-eval) | " + " | ".join(
+        f"`{lv}` post. mean / lead over max-lik. / over NeRF / object pred. cov. 50, 90" for lv in levels
+    )
+    lines = [head + " |", "|" + "---|" * (len(levels) + 2)]
+    for n, ad_psnr, res in rows:
+        cells = []
+        for lv in levels:
+            m = res["levels"][lv]["mean"]
+            cells.append(
+                f"{m['psnr_mean']:.2f} / {m['psnr_mean'] - m['max-likelihood']:+.2f} / "
+                f"{m['psnr_mean'] - m['nerf']:+.2f} / {m.get('fg_pred_coverage50', float('nan')):.2f}, "
+                f"{m.get('fg_pred_coverage90', float('nan')):.2f}"
+            )
+        lines.append(f"| {n} | {ad_psnr:.2f} | " + " | ".join(cells) + " |")
+    scenes = rows[0][2]["scenes"]
+    lines += ["", f"- Test instances {', '.join(scenes)} (reported only); mean over them."]
+    text = "\n".join(lines) + "\n"
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    ns = [r[0] for r in rows]
+    axes[0].plot(ns, [r[1] for r in rows], "ko-", label="auto-decoder (ns-eval)")
+    for lv in levels:
+        axes[0].plot(ns, [r[2]["levels"][lv]["mean"]["psnr_mean"] for r in rows], "o-", label=f"posterior, {lv}")
+        lead = [r[2]["levels"][lv]["mean"] for r in rows]
+        axes[1].plot(ns, [m["psnr_mean"] - m["max-likelihood"] for m in lead], "o-", label=f"over max-lik., {lv}")
+        axes[1].plot(ns, [m["psnr_mean"] - m["nerf"] for m in lead], "s--", label=f"over NeRF, {lv}")
+    axes[0].set_title("PSNR (dB)")
+    axes[1].set_title("posterior mean's lead (dB)")
+    axes[1].axhline(0, color="k", lw=0.5)
+    for ax in axes:
+        ax.set_xlabel("training instances")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out.with_suffix(".png"), dpi=110)
+    plt.close(fig)
+    return text
 
 
 SPLIT_NOTES = {
@@ -572,6 +650,8 @@ if __name__ == "__main__":
 
     if sys.argv[1:2] == ["choose-default"]:
         choose_default(tyro.cli(ChooseDefault, args=sys.argv[2:]))
+    elif sys.argv[1:2] == ["instances-curve"]:
+        print(instances_curve(tyro.cli(InstancesCurve, args=sys.argv[2:])))
     elif sys.argv[1:2] == ["figure"]:
         fig_args = tyro.cli(Figure, args=sys.argv[2:])
         merged: dict = {}
