@@ -22,9 +22,9 @@ specs=()
 for n in $SIZES; do
     cfg="$work/runs/col112/triplane-latent-small/ad_n$n/config.yml"
     if [ ! -f "$work/ad_n${n}_done" ]; then
-        ns-train triplane-latent-small --data "$col" --output-dir "$work/runs" --experiment-name col112 \
+        ns-train triplane-latent-small --output-dir "$work/runs" --experiment-name col112 \
             --timestamp "ad_n$n" --max-num-iterations "$AD_STEPS" --steps-per-save 500 --vis tensorboard \
-            --logging.steps-per-log 50 --pipeline.datamanager.dataparser.max-scenes "$n"
+            --logging.steps-per-log 50 prob3d-collection --data "$col" --max-scenes "$n"
         touch "$work/ad_n${n}_done"
     fi
     if [ ! -d "$work/prior_n$n/final" ]; then
