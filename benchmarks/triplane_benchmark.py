@@ -175,6 +175,10 @@ class Benchmark:
     """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
     progress: bool = True
     """Progress bars over the DDIM steps, fine-tunes and baselines (``--no-progress`` for logs)."""
+    predictive_noise: Optional[float] = None
+    """RGB noise std of the predictive intervals (``fg_pred_*``; None: the observations' likelihood ``sigma``)."""
+    predictive_noise_grid: Tuple[float, ...] = ()
+    """More noise levels scored per row (``fg_pred_coverage50_s<level>``; ``choose-default`` calibrates on them)."""
 
 
 def _finite(rows: List[dict], key: str) -> List[float]:
@@ -571,14 +575,15 @@ def choose_default(args: ChooseDefault) -> dict:
         "score": "mean over levels and instances of |{0}coverage50 - 0.5| + |{0}coverage90 - 0.9|".format(
             "fg_pred_" if args.score == "predictive" else "fg_"
         ),
+        "noise_grid": list(args.predictive_noise_grid),
         "candidates": {},
     }
     if args.keep_existing and args.out.is_file():  # candidates already scored with the same instances and sizes
         previous = json.loads(args.out.read_text())
-        same = ("split", "scenes", "levels", "num_samples", "steps", "score")
+        same = ("split", "scenes", "levels", "num_samples", "steps", "score", "noise_grid")
         if any(previous.get(k) != doc[k] for k in same):
             raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)}")
-        doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
+        doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k.split("@")[0] in args.candidates}
     started = time.perf_counter()
     for text, (sampler, temperature) in zip(args.candidates, candidates, strict=True):
         if text in doc["candidates"]:
@@ -593,9 +598,40 @@ def choose_default(args: ChooseDefault) -> dict:
         errors = [r["coverage_error"] for v in per_level.values() for r in v["per_scene"]]
         errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
         psnrs = [r["psnr_mean"] for v in per_level.values() for r in v["per_scene"]]
+        for level in args.predictive_noise_grid:  # the same samples, predictive at each noise level
+            key = f"{text}@noise={level:g}"
+            errs, per_level_err = [], []
+            for v in per_level.values():
+                e = [
+                    abs(r[f"fg_pred_coverage50_s{level:g}"] - 0.5) + abs(r[f"fg_pred_coverage90_s{level:g}"] - 0.9)
+                    for r in v["per_scene"]
+                    if f"fg_pred_coverage50_s{level:g}" in r
+                ]
+                errs += e
+                per_level_err.append(float(np.mean(e)) if e else float("inf"))
+            doc["candidates"][key] = {
+                "sampler": sampler,
+                "temperature": temperature,
+                "predictive_noise": level,
+                "coverage_error": float(np.mean(errs)) if errs else float("inf"),
+                "coverage_error_std": float(np.std(errs, ddof=1)) if len(errs) > 1 else 0.0,
+                "worst_level_coverage_error": max(per_level_err),
+                "psnr_mean": float(np.mean([r["psnr_mean"] for v in per_level.values() for r in v["per_scene"]])),
+                "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
+                "levels": {
+                    lv: {
+                        "mean": {
+                            "fg_pred_coverage50": v["mean"].get(f"fg_pred_coverage50_s{level:g}", float("nan")),
+                            "fg_pred_coverage90": v["mean"].get(f"fg_pred_coverage90_s{level:g}", float("nan")),
+                        }
+                    }
+                    for lv, v in per_level.items()
+                },
+            }
         doc["candidates"][text] = {
             "sampler": sampler,
             "temperature": temperature,
+            "predictive_noise": None,
             "coverage_error": float(np.mean(errors)),
             "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
             "worst_level_coverage_error": max(v["mean"]["coverage_error"] for v in per_level.values()),
@@ -605,12 +641,15 @@ def choose_default(args: ChooseDefault) -> dict:
         }
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2))
-    doc["candidates"] = {c: doc["candidates"][c] for c in args.candidates}
+    names = [c for c in args.candidates] + [
+        f"{c}@noise={level:g}" for c in args.candidates for level in args.predictive_noise_grid
+    ]
+    doc["candidates"] = {c: doc["candidates"][c] for c in names if c in doc["candidates"]}
     ranking = sorted(
         doc["candidates"], key=lambda c: (doc["candidates"][c]["coverage_error"], -doc["candidates"][c]["psnr_mean"])
     )
     doc["ranking"] = ranking
-    doc["chosen"] = {k: doc["candidates"][ranking[0]][k] for k in ("sampler", "temperature")}
+    doc["chosen"] = {k: doc["candidates"][ranking[0]].get(k) for k in ("sampler", "temperature", "predictive_noise")}
     doc["total_seconds"] = time.perf_counter() - started
     args.out.write_text(json.dumps(doc, indent=2))
     if args.markdown:

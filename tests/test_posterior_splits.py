@@ -141,9 +141,18 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         rays_per_step=64,
         out=tmp_path / "choice.json",
         markdown=tmp_path / "choice.md",
+        predictive_noise_grid=(0.05, 0.3),
     )
     doc = bench.choose_default(args)
-    assert set(doc["ranking"]) == {"guided", "tweedie:T=4"} and doc["split"] == "heldout"
+    names = {"guided", "tweedie:T=4"}
+    assert set(doc["ranking"]) == names | {f"{c}@noise={s}" for c in names for s in ("0.05", "0.3")}
+    assert doc["split"] == "heldout"
+    # the predictive at the likelihood's own sigma (0.05, views' default) is the plain candidate's score
+    for c in names:
+        assert doc["candidates"][f"{c}@noise=0.05"]["coverage_error"] == pytest.approx(
+            doc["candidates"][c]["coverage_error"]
+        )
+        assert doc["candidates"][f"{c}@noise=0.3"]["predictive_noise"] == 0.3
     errors = [doc["candidates"][c]["coverage_error"] for c in doc["ranking"]]
     assert errors == sorted(errors) and all(0.0 <= e <= 1.4 for e in errors)
     assert doc["chosen"]["sampler"] == doc["candidates"][doc["ranking"][0]]["sampler"]

@@ -18,7 +18,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -133,6 +133,9 @@ class PosteriorSettings:
     when only depth is observed)."""
     depth_predictive_noise: Optional[float] = None
     """The same for z-depth (``depth_pred_*``); None: the depth observations' ``sigma`` (0.02 when none)."""
+    predictive_noise_grid: tuple[float, ...] = ()
+    """More RGB noise levels to score the object's predictive intervals at (``fg_pred_coverage50_s<level>``,
+    ``fg_pred_coverage90_s<level>``): the grid ``choose-default`` calibrates the noise on."""
     std_vmax: float = 0.25
     """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different
     observation levels compare by eye."""
@@ -175,6 +178,7 @@ def score_samples(
     depth: Optional[Tensor] = None,
     truth_depth: Optional[Tensor] = None,
     noise: Optional[tuple[float, float]] = None,
+    noise_grid: Sequence[float] = (),
 ) -> Dict[str, float]:
     """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``.
 
@@ -193,7 +197,8 @@ def score_samples(
       ``depth_pred_coverage50/90`` and ``fg_pred_nll``: the same calibration for the predictive distribution of a
       pixel, the samples convolved with the likelihood noise (``(1 / N) sum_k N(y; sample_k, s^2)``,
       :func:`~prob3d_plugins.evaluation.uncertainty.mixture_interval_coverage`): the samples alone describe
-      ``render(z)``, not the pixel, and miss what the decoder cannot represent.
+      ``render(z)``, not the pixel, and miss what the decoder cannot represent; ``fg_pred_coverage50_s<level>``
+      (and ``90``) for each RGB noise level of ``noise_grid``.
     """
     mean = rgb.mean(0)
     out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
@@ -240,6 +245,12 @@ def score_samples(
                 fg_pred_coverage90=U.mixture_interval_coverage(rgb, truth, noise[0], 0.9, fg[..., None]),
                 fg_pred_nll=U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt()),
             )
+    if has_fg:
+        for level in noise_grid:
+            for nominal in (50, 90):
+                out[f"fg_pred_coverage{nominal}_s{level:g}"] = U.mixture_interval_coverage(
+                    rgb, truth, level, nominal / 100, fg[..., None]
+                )
     if depth is not None and has_fg:
         dmean = depth.mean(0)
         derr = (dmean - truth_depth).abs()
@@ -411,7 +422,9 @@ def run_posterior(
     per = [render_cpu(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
     noise = predictive_noises(observations, settings)
-    metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths, noise)
+    metrics = score_samples(
+        renders["rgb"], query.images, renders["z_depth"], query.depths, noise, settings.predictive_noise_grid
+    )
     with torch.no_grad():
         metrics["observation_nll"] = float(
             np.mean([float(observation_loss(renderer, z, observations)) for z in latents])

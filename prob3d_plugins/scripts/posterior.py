@@ -127,6 +127,8 @@ class Posterior:
     """Show a progress bar (``--no-progress`` for logs)."""
     std_vmax: float = 0.25
     """Top of the colour scale of the std maps (one scale for every run, so maps compare by eye)."""
+    predictive_noise: Optional[float] = None
+    """RGB noise std of the predictive intervals (``pred_*`` scores; None: the RGB observations' ``sigma``)."""
 
 
 def posterior_settings(args: Any) -> PosteriorSettings:
@@ -162,6 +164,8 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         seed=args.seed,
         progress=getattr(args, "progress", True),
         std_vmax=getattr(args, "std_vmax", 0.25),
+        predictive_noise=getattr(args, "predictive_noise", None),
+        predictive_noise_grid=tuple(getattr(args, "predictive_noise_grid", ())),
     )
 
 
