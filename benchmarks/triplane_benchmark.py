@@ -47,7 +47,13 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import run_posterior
-from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE, SAMPLERS, SamplerName
+from prob3d_plugins.posterior.samplers import (
+    DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_SAMPLER,
+    DEFAULT_TEMPERATURE,
+    SAMPLERS,
+    SamplerName,
+)
 from prob3d_plugins.posterior.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
 from prob3d_plugins.scripts.posterior import posterior_settings
 
@@ -175,8 +181,9 @@ class Benchmark:
     """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
     progress: bool = True
     """Progress bars over the DDIM steps, fine-tunes and baselines (``--no-progress`` for logs)."""
-    predictive_noise: Optional[float] = None
-    """RGB noise std of the predictive intervals (``fg_pred_*``; None: the observations' likelihood ``sigma``)."""
+    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
+    """RGB noise std of the predictive intervals (``fg_pred_*``; default: calibrated on validation instances; None:
+    the observations' likelihood ``sigma``)."""
     predictive_noise_grid: Tuple[float, ...] = ()
     """More noise levels scored per row (``fg_pred_coverage50_s<level>``; ``choose-default`` calibrates on them)."""
 
@@ -547,6 +554,9 @@ class ChooseDefault(Benchmark):
     """Baselines (none by default: the choice uses only the samples' own scores)."""
     out: Path = Path("benchmarks/results/triplane_choose_default.json")
     """All results (per candidate, level and scene) and the choice."""
+    predictive_noise: Optional[float] = None
+    """Noise of the plain candidates' predictive score: None, the observations' likelihood ``sigma`` (the calibrated
+    levels are the ``--predictive-noise-grid`` entries)."""
     score: Literal["samples", "predictive"] = "predictive"
     """Which intervals the coverage error scores: ``predictive`` (the samples convolved with the likelihood noise,
     ``fg_pred_coverage*``: the distribution of a pixel) or ``samples`` (the samples' own, ``fg_coverage*``: the

@@ -356,7 +356,10 @@ def test_query_views_are_disjoint_from_the_observed_views(trained):
     for pose in result.query.cameras.camera_to_worlds:
         assert (observed_poses - pose).abs().flatten(1).max(1).values.min() > 1e-3  # no query camera was observed
     assert set(result.baselines) == {"max-likelihood"}  # "map" is the alias
-    for key in ("coverage50", "fg_coverage90", "depth_coverage50", "fg_nll", "ause_rmse_norm", "fg_spearman"):
+    for key in ("coverage50", "fg_coverage90", "depth_coverage50", "fg_nll", "ause_rmse_norm", "fg_spearman") + (
+        "pred_coverage50",
+        "depth_pred_coverage90",
+    ):
         assert key in result.metrics, key
     assert result.metrics["device"] == "cpu" and result.metrics["sampler"] == DEFAULT_SAMPLER
     assert result.metrics["temperature"] == DEFAULT_TEMPERATURE

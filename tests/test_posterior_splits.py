@@ -165,16 +165,19 @@ def test_the_defaults_are_the_validation_choice():
     """prob3d-posterior, the library settings and the benchmark share one default, the one the committed
     choose-default run on the validation instances picked."""
     from prob3d_plugins.posterior.run import PosteriorSettings
-    from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
+    from prob3d_plugins.posterior.samplers import DEFAULT_PREDICTIVE_NOISE, DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
     from prob3d_plugins.scripts.posterior import Posterior
 
     bench = _benchmark()
-    choice = json.loads((REPO / "benchmarks/results/triplane_col112_choose_default_2026-12-16.json").read_text())
-    assert choice["split"] == "validation" and choice["num_samples"] >= 16
-    assert (choice["chosen"]["sampler"], choice["chosen"]["temperature"]) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    path = REPO / "benchmarks/results/triplane_col112_choose_default_predictive_2026-12-16.json"
+    choice = json.loads(path.read_text())
+    assert choice["split"] == "validation" and choice["num_samples"] >= 16 and "fg_pred_" in choice["score"]
+    chosen = (choice["chosen"]["sampler"], choice["chosen"]["temperature"], choice["chosen"]["predictive_noise"])
+    defaults = (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE, DEFAULT_PREDICTIVE_NOISE)
+    assert chosen == defaults
     settings = PosteriorSettings()
-    assert (settings.sampler, settings.guidance.temperature) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    assert (settings.sampler, settings.guidance.temperature, settings.predictive_noise) == defaults
     cli = Posterior(Path("c"), Path("p"), "1")
-    assert (cli.sampler, cli.temperature) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    assert (cli.sampler, cli.temperature, cli.predictive_noise) == defaults
     b = bench.Benchmark(Path("c"), Path("p"))
-    assert (b.sampler, b.temperature) == (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE)
+    assert (b.sampler, b.temperature, b.predictive_noise) == defaults

@@ -42,6 +42,7 @@ from prob3d_plugins.posterior.guidance import (
 )
 from prob3d_plugins.posterior.observations import Observation, ObservationSpec, build_observation, observed_fraction
 from prob3d_plugins.posterior.samplers import (
+    DEFAULT_PREDICTIVE_NOISE,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
@@ -97,9 +98,9 @@ class PosteriorSettings:
     guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(temperature=DEFAULT_TEMPERATURE))
     """Guidance step (temperature: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_TEMPERATURE`)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``tweedie`` (the default, chosen on validation instances:
-    :data:`~prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided-finetune`` (ours), ``guided``,
-    ``tweedie-langevin``, ``tweedie-ula``."""
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``guided-finetune`` (ours; the default, chosen on
+    validation instances with the predictive noise: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`),
+    ``guided``, ``tweedie``, ``tweedie-langevin``, ``tweedie-ula``."""
     finetune_steps: int = 40
     """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample;
     ``tweedie-ula``: Langevin steps; 0: none)."""
@@ -126,11 +127,12 @@ class PosteriorSettings:
     """Seed of the observation's random choices, the noise and the baselines."""
     progress: bool = True
     """Show a progress bar over the DDIM steps, the fine-tunes and the baselines."""
-    predictive_noise: Optional[float] = None
-    """Std of the RGB likelihood noise of the predictive distribution ``p(y | obs) = int N(y; render(z), s^2)
-    p(z | obs) dz`` whose intervals the ``pred_*`` scores use (the samples convolved with this noise); None: the
-    RGB observations' own ``sigma`` (the likelihood the posterior was conditioned with; 0.05, the specs' default,
-    when only depth is observed)."""
+    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
+    """Std of the RGB noise of the predictive distribution ``p(y | obs) = int N(y; render(z), s^2) p(z | obs) dz``
+    whose intervals the ``pred_*`` scores use (the samples convolved with this noise). Default: the level calibrated
+    on validation instances (:data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_NOISE`); None: the RGB
+    observations' own ``sigma`` (the likelihood the posterior was conditioned with; 0.05, the specs' default, when
+    only depth is observed)."""
     depth_predictive_noise: Optional[float] = None
     """The same for z-depth (``depth_pred_*``); None: the depth observations' ``sigma`` (0.02 when none)."""
     predictive_noise_grid: tuple[float, ...] = ()

@@ -52,15 +52,20 @@ SAMPLERS = ("guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie
 """Names of the samplers (module docstring)."""
 SamplerName = Literal["guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie-ula"]
 """Type of a sampler name."""
-DEFAULT_SAMPLER: SamplerName = "tweedie"
-DEFAULT_TEMPERATURE = 1.0e4
-"""The default sampler and temperature of ``prob3d-posterior`` and the benchmark: the best of 7 candidates on 3
-validation instances of the 112-instance collection by object-pixel interval coverage error
-(``benchmarks/triplane_benchmark.py choose-default``, 2026-12-16:
-``benchmarks/results/triplane_col112_choose_default_2026-12-16.md``): 0.93 +- 0.20 against 0.99 +- 0.16 for
-``guided`` and 1.08 +- 0.15 for ``guided-finetune`` (0 is calibrated), i.e. within the spread over instances, and
-no candidate is calibrated (object coverage 0.10-0.17 / 0.25-0.41 for the nominal 0.5 / 0.9). The library's own
-:class:`~.guidance.GuidanceConfig` keeps ``temperature = 1`` (the posterior under DPS's approximation)."""
+DEFAULT_SAMPLER: SamplerName = "guided-finetune"
+DEFAULT_TEMPERATURE = 1.0
+DEFAULT_PREDICTIVE_NOISE = 0.25
+"""The default sampler, temperature and predictive RGB noise of ``prob3d-posterior`` and the benchmark: the best of
+5 samplers x 7 noise levels (0.05-0.25) on 3 validation instances of the 112-instance collection by the object
+pixels' coverage error of the predictive intervals (the samples convolved with ``N(0, noise^2)``;
+``benchmarks/triplane_benchmark.py choose-default --predictive-noise-grid ...``, 2026-12-16:
+``benchmarks/results/triplane_col112_choose_default_predictive_2026-12-16.md``): 0.18 +- 0.10 (0 is calibrated),
+against 0.19 +- 0.12 for ``guided`` at the same noise and 0.86 +- 0.11 for the same samples without the noise.
+0.25 is the top of that grid. The noise is a calibrated, homoscedastic stand-in for what the auto-decoder cannot
+render (its error on its own training instances); it sets the intervals' width, not which pixels are uncertain.
+Before 2026-12-16 the default was ``tweedie`` at T = 1e4, chosen by the samples' own intervals
+(``triplane_col112_choose_default_2026-12-16.md``), none of which came near nominal. The library's own
+:class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:

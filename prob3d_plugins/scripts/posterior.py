@@ -37,7 +37,12 @@ from prob3d_plugins.posterior.run import (
     run_posterior,
     write_outputs,
 )
-from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE, SamplerName
+from prob3d_plugins.posterior.samplers import (
+    DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_SAMPLER,
+    DEFAULT_TEMPERATURE,
+    SamplerName,
+)
 from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 TOOL = "prob3d-posterior"
@@ -78,13 +83,14 @@ class Posterior:
     before 2026-12-16) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
     samplers always use the Tweedie-consistent step (``GuidanceConfig.step_rule``)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """``tweedie`` (the default, chosen on validation instances by object-pixel interval coverage, 2026-12-16: see
-    :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`; no sampler is calibrated yet), ``guided-finetune``
-    (ours, the default before: guidance then an Adam fine-tune), ``guided``, ``tweedie-langevin`` (plus SSDNeRF's
-    Langevin corrector), ``tweedie-ula`` (plus a Langevin fine-tune); see :mod:`prob3d_plugins.posterior.samplers`."""
+    """``guided-finetune`` (ours, guidance then an Adam fine-tune; the default, chosen on validation instances with
+    ``--predictive-noise`` by the object pixels' predictive interval coverage, 2026-12-16: see
+    :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided``, ``tweedie`` (the default before, at
+    T = 1e4), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin fine-tune);
+    see :mod:`prob3d_plugins.posterior.samplers`."""
     temperature: float = DEFAULT_TEMPERATURE
-    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior; the default
-    1e4 was chosen with the sampler)."""
+    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior, the
+    default)."""
     corrector_steps: int = 2
     """``tweedie-langevin``: Langevin corrector steps after each DDIM step."""
     corrector_delta: float = 0.1
@@ -127,8 +133,9 @@ class Posterior:
     """Show a progress bar (``--no-progress`` for logs)."""
     std_vmax: float = 0.25
     """Top of the colour scale of the std maps (one scale for every run, so maps compare by eye)."""
-    predictive_noise: Optional[float] = None
-    """RGB noise std of the predictive intervals (``pred_*`` scores; None: the RGB observations' ``sigma``)."""
+    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
+    """RGB noise std of the predictive intervals (``pred_*`` scores; default: calibrated on validation instances;
+    None: the RGB observations' ``sigma``)."""
 
 
 def posterior_settings(args: Any) -> PosteriorSettings:
@@ -164,7 +171,7 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         seed=args.seed,
         progress=getattr(args, "progress", True),
         std_vmax=getattr(args, "std_vmax", 0.25),
-        predictive_noise=getattr(args, "predictive_noise", None),
+        predictive_noise=getattr(args, "predictive_noise", DEFAULT_PREDICTIVE_NOISE),
         predictive_noise_grid=tuple(getattr(args, "predictive_noise_grid", ())),
     )
 
