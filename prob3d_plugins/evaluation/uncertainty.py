@@ -132,7 +132,7 @@ def mixture_interval_coverage(samples, truth, noise_std: float, level: float, ma
     flat = s.reshape(s.shape[0], -1).T  # [elements, N]
     keep = None
     if mask is not None:
-        keep = torch.as_tensor(np.broadcast_to(_np(mask).astype(bool), t.shape).reshape(-1))
+        keep = torch.as_tensor(np.broadcast_to(_np(mask).astype(bool), t.shape).reshape(-1).copy())
         if not bool(keep.any()):
             return float("nan")
         flat = flat[keep]
