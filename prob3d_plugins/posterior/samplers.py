@@ -4,13 +4,13 @@ corrector after each DDIM step or a Langevin fine-tune after the last one.
 ====================  =========================================================================================
 sampler               what it does
 ====================  =========================================================================================
-``guided-finetune``   (ours; the default until 2026-12-16) DDIM with the ``step_rule`` given (``nll`` by default: a tempered
+``guided-finetune``   (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`) DDIM with the ``step_rule`` given (``nll`` by default: a tempered
                       step whose size ``scale`` sets), then ``finetune_steps`` Adam steps per sample on the exact
                       likelihood plus the diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The
                       fine-tune is an optimiser: with dense observations it is a per-sample maximum-likelihood
                       fit, so the spread of its samples is not a posterior spread.
 ``guided``            the same guidance without the fine-tune.
-``tweedie``           (the default, at ``T = 1e4``: :data:`DEFAULT_SAMPLER`) DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
+``tweedie``           (the default at ``T = 1e4`` earlier on 2026-12-16) DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
                       ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the posterior score at temperature ``T``
                       (``GuidanceConfig.temperature``, 1: the exact posterior under that approximation).
 ``tweedie-langevin``  ``tweedie`` plus ``corrector_steps`` Langevin corrector steps after each DDIM step, in
