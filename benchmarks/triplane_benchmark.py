@@ -531,13 +531,40 @@ def parse_candidate(text: str) -> Tuple[str, float]:
     return name, temperature
 
 
-def coverage_error(metrics: dict, prefix: str = "fg_") -> float:
+def coverage_error(metrics: dict, prefix: str = "fg_", suffix: str = "") -> float:
     """The object pixels' interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` (0: calibrated; NaN
     when the query views show no object pixel). ``prefix``: ``fg_`` scores the samples' own intervals,
-    ``fg_pred_`` those of the predictive distribution (the samples convolved with the likelihood noise)."""
-    if f"{prefix}coverage50" not in metrics or f"{prefix}coverage90" not in metrics:
+    ``fg_pred_`` those of the predictive distribution (the samples convolved with the likelihood noise); ``suffix``
+    ``_s<level>`` the predictive at one level of the noise grid."""
+    keys = (f"{prefix}coverage50{suffix}", f"{prefix}coverage90{suffix}")
+    if any(k not in metrics for k in keys):
         return float("nan")
-    return abs(metrics[f"{prefix}coverage50"] - 0.5) + abs(metrics[f"{prefix}coverage90"] - 0.9)
+    return abs(metrics[keys[0]] - 0.5) + abs(metrics[keys[1]] - 0.9)
+
+
+def _candidate(sampler: str, temperature: float, noise: Optional[float], per_level: dict, suffix: str = "") -> dict:
+    """A ranked entry of :func:`choose_default`: the rows' ``coverage_error<suffix>`` summarised over levels and
+    instances (``suffix`` ``_s<level>``: the same samples' predictive at that noise level)."""
+    rows = [r for v in per_level.values() for r in v["per_scene"]]
+    errors = [r[f"coverage_error{suffix}"] for r in rows]
+    errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
+    levels = per_level
+    if suffix:  # only the coverage columns differ from the plain candidate's levels
+        levels = {
+            lv: {"mean": {f"fg_pred_coverage{n}": v["mean"].get(f"fg_pred_coverage{n}{suffix}") for n in (50, 90)}}
+            for lv, v in per_level.items()
+        }
+    return {
+        "sampler": sampler,
+        "temperature": temperature,
+        "predictive_noise": noise,
+        "coverage_error": float(np.mean(errors)),
+        "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
+        "worst_level_coverage_error": max(v["mean"][f"coverage_error{suffix}"] for v in per_level.values()),
+        "psnr_mean": float(np.mean([r["psnr_mean"] for r in rows])),
+        "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
+        "levels": levels,
+    }
 
 
 @dataclass
@@ -600,60 +627,21 @@ def choose_default(args: ChooseDefault) -> dict:
             continue
         settings = posterior_settings(dataclasses.replace(args, sampler=sampler, temperature=temperature))
         per_level = {}
-        for level in args.levels:
-            rows = run_level(ad, prior, scenes, level, settings, started)
+        for level_name in args.levels:
+            rows = run_level(ad, prior, scenes, level_name, settings, started)
             for row in rows:
                 row["coverage_error"] = coverage_error(row, "fg_pred_" if args.score == "predictive" else "fg_")
-            per_level[level] = {"per_scene": rows, **summarise(rows)}
-        errors = [r["coverage_error"] for v in per_level.values() for r in v["per_scene"]]
-        errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
-        psnrs = [r["psnr_mean"] for v in per_level.values() for r in v["per_scene"]]
-        for level in args.predictive_noise_grid:  # the same samples, predictive at each noise level
-            key = f"{text}@noise={level:g}"
-            errs, per_level_err = [], []
-            for v in per_level.values():
-                e = [
-                    abs(r[f"fg_pred_coverage50_s{level:g}"] - 0.5) + abs(r[f"fg_pred_coverage90_s{level:g}"] - 0.9)
-                    for r in v["per_scene"]
-                    if f"fg_pred_coverage50_s{level:g}" in r
-                ]
-                errs += e
-                per_level_err.append(float(np.mean(e)) if e else float("inf"))
-            doc["candidates"][key] = {
-                "sampler": sampler,
-                "temperature": temperature,
-                "predictive_noise": level,
-                "coverage_error": float(np.mean(errs)) if errs else float("inf"),
-                "coverage_error_std": float(np.std(errs, ddof=1)) if len(errs) > 1 else 0.0,
-                "worst_level_coverage_error": max(per_level_err),
-                "psnr_mean": float(np.mean([r["psnr_mean"] for v in per_level.values() for r in v["per_scene"]])),
-                "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
-                "levels": {
-                    lv: {
-                        "mean": {
-                            "fg_pred_coverage50": v["mean"].get(f"fg_pred_coverage50_s{level:g}", float("nan")),
-                            "fg_pred_coverage90": v["mean"].get(f"fg_pred_coverage90_s{level:g}", float("nan")),
-                        }
-                    }
-                    for lv, v in per_level.items()
-                },
-            }
-        doc["candidates"][text] = {
-            "sampler": sampler,
-            "temperature": temperature,
-            "predictive_noise": None,
-            "coverage_error": float(np.mean(errors)),
-            "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
-            "worst_level_coverage_error": max(v["mean"]["coverage_error"] for v in per_level.values()),
-            "psnr_mean": float(np.mean(psnrs)),
-            "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
-            "levels": per_level,
-        }
+                for noise in args.predictive_noise_grid:
+                    row[f"coverage_error_s{noise:g}"] = coverage_error(row, "fg_pred_", f"_s{noise:g}")
+            per_level[level_name] = {"per_scene": rows, **summarise(rows)}
+        doc["candidates"][text] = _candidate(sampler, temperature, None, per_level)
+        for noise in args.predictive_noise_grid:  # the same samples, predictive at each noise level
+            doc["candidates"][f"{text}@noise={noise:g}"] = _candidate(
+                sampler, temperature, noise, per_level, f"_s{noise:g}"
+            )
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2))
-    names = [c for c in args.candidates] + [
-        f"{c}@noise={level:g}" for c in args.candidates for level in args.predictive_noise_grid
-    ]
+    names = [*args.candidates] + [f"{c}@noise={n:g}" for c in args.candidates for n in args.predictive_noise_grid]
     doc["candidates"] = {c: doc["candidates"][c] for c in names if c in doc["candidates"]}
     ranking = sorted(
         doc["candidates"], key=lambda c: (doc["candidates"][c]["coverage_error"], -doc["candidates"][c]["psnr_mean"])

@@ -390,11 +390,10 @@ def choose_depth_uncertainty(results: dict, validation_scenes: list[str]) -> dic
     return {"chosen": chosen, "validation": summary, "validation_keys": list(val)}
 
 
-def selection_report(results: dict, validation_scenes: list[str]) -> str:
-    """Markdown: the validation choice (:func:`choose_depth_uncertainty`) and, on the other (test) scenes, the chosen
-    uncertainty against the targets (depth AUSE below the weight std and ``1 - accumulation``; coverage within
+def selection_report(results: dict, validation_scenes: list[str], choice: dict) -> str:
+    """Markdown: the validation ``choice`` (of :func:`choose_depth_uncertainty`) and, on the other (test) scenes, the
+    chosen uncertainty against the targets (depth AUSE below the weight std and ``1 - accumulation``; coverage within
     :data:`COVERAGE_TOLERANCE` of nominal)."""
-    choice = choose_depth_uncertainty(results, validation_scenes)
     chosen = choice["chosen"]
     lines = [
         f"## Default depth uncertainty, chosen on the validation scenes ({', '.join(validation_scenes)})",
@@ -426,6 +425,16 @@ def selection_report(results: dict, validation_scenes: list[str]) -> str:
             f"{'met' if covered else 'missed'} |"
         )
     return "\n".join(lines)
+
+
+def write_selection(results: dict, validation_scenes: list[str], out: Path) -> str:
+    """Choose on ``validation_scenes``, write ``out/selection.json`` and the table with the report
+    (``out/uncertainty.md``); returns the report."""
+    choice = choose_depth_uncertainty(results, validation_scenes)
+    report = selection_report(results, validation_scenes, choice)
+    (out / "uncertainty.md").write_text(table(results) + "\n\n" + report + "\n")
+    (out / "selection.json").write_text(json.dumps(choice, indent=1))
+    return report
 
 
 def _sh(cmd: list[str]) -> float:
@@ -680,11 +689,7 @@ def main() -> None:
         results = json.loads((args.out / "uncertainty.json").read_text())
         print(f"wrote {summary_figure(results, args.out / 'uncertainty_summary.png')}")
         if args.validation_scenes:
-            report = selection_report(results, args.validation_scenes)
-            (args.out / "uncertainty.md").write_text(table(results) + "\n\n" + report + "\n")
-            choice = choose_depth_uncertainty(results, args.validation_scenes)
-            (args.out / "selection.json").write_text(json.dumps(choice, indent=1))
-            print(report)
+            print(write_selection(results, args.validation_scenes, args.out))
         return
     if args.runs is None or not args.scenes:
         parser.error("--runs and --scenes are required (unless --figure-only)")
@@ -707,11 +712,7 @@ def main() -> None:
             summary_figure(results, args.out / "uncertainty_summary.png")
             print(table({key: r}), flush=True)
     if args.validation_scenes:
-        report = selection_report(results, args.validation_scenes)
-        (args.out / "uncertainty.md").write_text(table(results) + "\n\n" + report + "\n")
-        choice = choose_depth_uncertainty(results, args.validation_scenes)
-        (args.out / "selection.json").write_text(json.dumps(choice, indent=1))
-        print(report)
+        print(write_selection(results, args.validation_scenes, args.out))
 
 
 if __name__ == "__main__":

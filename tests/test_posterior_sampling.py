@@ -184,14 +184,19 @@ def test_predictive_mixture_coverage_of_an_oracle_is_nominal():
     truth = mu + noise * rng.standard_normal((pixels, 3))
     samples = np.broadcast_to(mu, (n, pixels, 3))
     for level in (0.5, 0.9):
-        assert U.mixture_interval_coverage(samples, truth, noise, level) == pytest.approx(level, abs=0.01)
+        (covered,) = U.mixture_interval_coverage(samples, truth, noise, (level,))
+        assert covered == pytest.approx(level, abs=0.01)
         assert U.sample_interval_coverage(samples, truth, level) == 0.0
-    assert U.mixture_interval_coverage(samples, truth, noise / 3, 0.5) < 0.25
+    both = U.mixture_interval_coverage(samples, truth, noise)  # (0.5, 0.9) in one bisection
+    assert both == pytest.approx((0.5, 0.9), abs=0.01)
+    assert U.mixture_interval_coverage(samples, truth, noise / 3, (0.5,))[0] < 0.25
     mask = np.zeros((pixels, 1), dtype=bool)
     mask[:100] = True
-    assert U.mixture_interval_coverage(samples, truth, noise, 0.9, mask) == pytest.approx(0.9, abs=0.06)
+    assert U.mixture_interval_coverage(samples, truth, noise, (0.9,), mask)[0] == pytest.approx(0.9, abs=0.06)
     with pytest.raises(ValueError, match="noise_std"):
-        U.mixture_interval_coverage(samples, truth, 0.0, 0.5)
+        U.mixture_interval_coverage(samples, truth, 0.0)
+    with pytest.raises(ValueError, match="levels"):
+        U.mixture_interval_coverage(samples, truth, noise, (1.0,))
 
 
 def test_nll_has_no_floor_that_decides_it():

@@ -118,30 +118,32 @@ def gaussian_mixture_intervals(
     return q.to(centres.dtype), std.to(centres.dtype)
 
 
-def mixture_interval_coverage(samples, truth, noise_std: float, level: float, mask=None) -> float:
-    """Fraction of ``truth`` inside the central ``level`` interval of the predictive mixture of the samples
-    ``[N, ...]`` convolved with the likelihood noise, ``p(y) = (1 / N) sum_k N(y; sample_k, noise_std^2)``, element by
-    element (:func:`gaussian_mixture_intervals`; ``mask`` as :func:`sample_interval_coverage`). With ``noise_std =
-    0`` it tends to the samples' own interval; a calibrated predictive gives about ``level``."""
-    if not 0 < level < 1:
-        raise ValueError(f"level must lie in (0, 1), got {level}")
+def mixture_interval_coverage(
+    samples, truth, noise_std: float, levels: Sequence[float] = (0.5, 0.9), mask=None
+) -> tuple[float, ...]:
+    """Fraction of ``truth`` inside the central interval of each of ``levels`` of the predictive mixture of the
+    samples ``[N, ...]`` convolved with the likelihood noise, ``p(y) = (1 / N) sum_k N(y; sample_k, noise_std^2)``,
+    element by element (:func:`gaussian_mixture_intervals`, every level in one bisection; ``mask`` as
+    :func:`sample_interval_coverage`). As ``noise_std`` falls to 0 it tends to the samples' own interval; a
+    calibrated predictive gives about ``level``."""
+    if not all(0 < lv < 1 for lv in levels):
+        raise ValueError(f"levels must lie in (0, 1), got {tuple(levels)}")
     if noise_std <= 0:
         raise ValueError(f"noise_std must be positive, got {noise_std}")
     s = torch.as_tensor(_np(samples), dtype=torch.float64)
     t = torch.as_tensor(_np(truth), dtype=torch.float64)
+    shape, t = tuple(t.shape), t.reshape(-1)
     flat = s.reshape(s.shape[0], -1).T  # [elements, N]
-    keep = None
     if mask is not None:
-        keep = torch.as_tensor(np.broadcast_to(_np(mask).astype(bool), t.shape).reshape(-1).copy())
+        keep = torch.as_tensor(np.broadcast_to(_np(mask).astype(bool), shape).reshape(-1).copy())
         if not bool(keep.any()):
-            return float("nan")
-        flat = flat[keep]
+            return tuple(float("nan") for _ in levels)
+        flat, t = flat[keep], t[keep]
     intervals, _ = gaussian_mixture_intervals(
-        flat, torch.full_like(flat, noise_std**2), torch.ones_like(flat), (level,), iterations=30
+        flat, torch.full_like(flat, noise_std**2), torch.ones_like(flat), tuple(levels), iterations=30
     )
-    truth_flat = t.reshape(-1) if keep is None else t.reshape(-1)[keep]
-    inside = (truth_flat >= intervals[:, 0, 0]) & (truth_flat <= intervals[:, 0, 1])
-    return float(inside.double().mean())
+    inside = (t[:, None] >= intervals[..., 0]) & (t[:, None] <= intervals[..., 1])
+    return tuple(float(x) for x in inside.double().mean(dim=0))
 
 
 def spearman(uncertainty, error) -> float:

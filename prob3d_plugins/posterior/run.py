@@ -236,23 +236,16 @@ def score_samples(
                 fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
             )
     if noise is not None:
-        out.update(
-            pred_coverage50=U.mixture_interval_coverage(rgb, truth, noise[0], 0.5),
-            pred_coverage90=U.mixture_interval_coverage(rgb, truth, noise[0], 0.9),
-        )
+        out["pred_coverage50"], out["pred_coverage90"] = U.mixture_interval_coverage(rgb, truth, noise[0])
         if has_fg:
             var = rgb.var(0, unbiased=False) + noise[0] ** 2
-            out.update(
-                fg_pred_coverage50=U.mixture_interval_coverage(rgb, truth, noise[0], 0.5, fg[..., None]),
-                fg_pred_coverage90=U.mixture_interval_coverage(rgb, truth, noise[0], 0.9, fg[..., None]),
-                fg_pred_nll=U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt()),
-            )
+            c50, c90 = U.mixture_interval_coverage(rgb, truth, noise[0], mask=fg[..., None])
+            out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
+            out["fg_pred_nll"] = U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt())
     if has_fg:
         for level in noise_grid:
-            for nominal in (50, 90):
-                out[f"fg_pred_coverage{nominal}_s{level:g}"] = U.mixture_interval_coverage(
-                    rgb, truth, level, nominal / 100, fg[..., None]
-                )
+            c50, c90 = U.mixture_interval_coverage(rgb, truth, level, mask=fg[..., None])
+            out[f"fg_pred_coverage50_s{level:g}"], out[f"fg_pred_coverage90_s{level:g}"] = c50, c90
     if depth is not None and has_fg:
         dmean = depth.mean(0)
         derr = (dmean - truth_depth).abs()
@@ -269,10 +262,8 @@ def score_samples(
                 depth_coverage90=U.sample_interval_coverage(depth, truth_depth, 0.9, fg),
             )
         if noise is not None:
-            out.update(
-                depth_pred_coverage50=U.mixture_interval_coverage(depth, truth_depth, noise[1], 0.5, fg),
-                depth_pred_coverage90=U.mixture_interval_coverage(depth, truth_depth, noise[1], 0.9, fg),
-            )
+            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, noise[1], mask=fg)
+            out.update(depth_pred_coverage50=c50, depth_pred_coverage90=c90)
     return out
 
 
