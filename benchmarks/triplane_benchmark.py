@@ -46,8 +46,11 @@ from prob3d_plugins import compat
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
-from prob3d_plugins.posterior.run import run_posterior
+from prob3d_plugins.posterior.run import grid_suffix, predictive_noises, run_posterior, score_samples
 from prob3d_plugins.posterior.samplers import (
+    DEFAULT_DEPTH_PREDICTIVE_DOF,
+    DEFAULT_DEPTH_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
@@ -181,11 +184,32 @@ class Benchmark:
     """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
     progress: bool = True
     """Progress bars over the DDIM steps, fine-tunes and baselines (``--no-progress`` for logs)."""
+    save_samples: Optional[Path] = None
+    """Keep every row's sample renders and ground truth under this folder (``<level>/<scene>.pt``), so that
+    ``rescore`` can score them again under other predictive noise models without sampling again."""
     predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
     """RGB noise std of the predictive intervals (``fg_pred_*``; default: calibrated on validation instances; None:
     the observations' likelihood ``sigma``)."""
+    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
+    """Degrees of freedom of the predictive RGB noise (None: Gaussian; a number: Student's t of scale
+    ``--predictive-noise``; default: chosen with it on validation instances)."""
+    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
+    """Z-depth noise scale of the predictive depth intervals (``depth_pred_*``; default: chosen on validation
+    instances; None: the depth observations' ``sigma``, 0.02 without any)."""
+    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
+    """Degrees of freedom of the depth noise (None: Gaussian)."""
     predictive_noise_grid: Tuple[float, ...] = ()
     """More noise levels scored per row (``fg_pred_coverage50_s<level>``; ``choose-default`` calibrates on them)."""
+    predictive_dof_grid: Tuple[float, ...] = ()
+    """Student-t degrees of freedom scored at every level of both noise grids besides the Gaussian
+    (``..._s<level>_t<dof>``)."""
+    depth_noise_grid: Tuple[float, ...] = ()
+    """Depth noise levels scored per row (``depth_pred_coverage50_s<level>``; ``choose-default`` calibrates the
+    depth noise on them)."""
+
+
+RECORDED_SETTINGS = ("steps", "guidance_scale", "rays_per_step", "finetune_steps", "map_steps", "nerf_steps")
+"""Sizes a result file records (``settings``), so that ``rescore`` can write the same table notes."""
 
 
 def _finite(rows: List[dict], key: str) -> List[float]:
@@ -217,12 +241,39 @@ def resolve_scenes(ad, split: HeldoutSplit, scenes: Optional[Tuple[str, ...]]) -
     return heldout_instances(ad.collection, split)
 
 
-def run_level(ad, prior, scenes: List[str], level: str, settings, started: float) -> List[dict]:
-    """One level on every scene: a row of scores per scene (baselines' PSNR/SSIM and the prior's scores merged)."""
+def sample_file(folder: Path, level: str, scene: str) -> Path:
+    """Where ``--save-samples`` keeps one row's renders: ``folder/<level>/<scene>.pt`` (the level spec with its
+    ``:``, ``=`` and ``,`` kept; ``+`` and ``/`` replaced by ``_``)."""
+    return folder / level.replace("/", "_").replace("+", "_") / f"{scene}.pt"
+
+
+def save_row_samples(path: Path, res) -> None:
+    """One row's sample renders (``rgb [N, V, H, W, 3]``, ``z_depth [N, V, H, W]``) and the query views' truth
+    (``truth_rgb``, ``truth_depth``), for :func:`rescore` (float32; a few MB per row)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {
+            "rgb": res.renders["rgb"].float(),
+            "z_depth": res.renders["z_depth"].float(),
+            "truth_rgb": res.query.images.float(),
+            "truth_depth": res.query.depths.float(),
+            "scene": res.scene,
+        },
+        path,
+    )
+
+
+def run_level(
+    ad, prior, scenes: List[str], level: str, settings, started: float, save_dir: Optional[Path] = None
+) -> List[dict]:
+    """One level on every scene: a row of scores per scene (baselines' PSNR/SSIM and the prior's scores merged).
+    ``save_dir``: also keep each row's sample renders and truth (:func:`save_row_samples`)."""
     specs = [parse_observation(s) for s in level.split("+")]
     rows = []
     for scene in scenes:
         res = run_posterior(ad, prior, scene, specs, settings)
+        if save_dir is not None:
+            save_row_samples(sample_file(save_dir, level, scene), res)
         row = {k: v for k, v in res.metrics.items() if isinstance(v, (int, float))}
         for base, data in res.baselines.items():
             row[base] = data["metrics"]["psnr_mean"]
@@ -261,6 +312,7 @@ def main(args: Benchmark) -> dict:
         "num_samples": args.num_samples,
         "sampler": args.sampler,
         "temperature": args.temperature,
+        "settings": {k: getattr(args, k) for k in RECORDED_SETTINGS},
         "levels": {},
     }
     if args.keep_existing and args.out.is_file():
@@ -273,7 +325,7 @@ def main(args: Benchmark) -> dict:
     for level in args.levels:
         if level in results["levels"]:
             continue
-        rows = run_level(ad, prior, scenes, level, settings, started)
+        rows = run_level(ad, prior, scenes, level, settings, started, args.save_samples)
         results["levels"][level] = {"per_scene": rows, **summarise(rows)}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))
@@ -542,29 +594,104 @@ def coverage_error(metrics: dict, prefix: str = "fg_", suffix: str = "") -> floa
     return abs(metrics[keys[0]] - 0.5) + abs(metrics[keys[1]] - 0.9)
 
 
-def _candidate(sampler: str, temperature: float, noise: Optional[float], per_level: dict, suffix: str = "") -> dict:
-    """A ranked entry of :func:`choose_default`: the rows' ``coverage_error<suffix>`` summarised over levels and
-    instances (``suffix`` ``_s<level>``: the same samples' predictive at that noise level)."""
+def candidate_name(text: str, noise: float, dof: Optional[float] = None) -> str:
+    """Name of a noise-grid candidate: ``sampler@noise=<s>`` (Gaussian) or ``sampler@noise=<s>,dof=<nu>``."""
+    return f"{text}@noise={noise:g}" + (f",dof={dof:g}" if dof is not None else "")
+
+
+def _candidate(
+    sampler: str,
+    temperature: float,
+    noise: Optional[float],
+    per_level: dict,
+    suffix: str = "",
+    dof: Optional[float] = None,
+    prefix: str = "fg_pred_",
+    error_key: str = "coverage_error",
+) -> dict:
+    """A ranked entry of :func:`choose_default`: the rows' ``<error_key><suffix>`` summarised over levels and
+    instances (``suffix`` ``_s<level>[_t<dof>]``: the same samples' predictive with that noise, :func:`grid_suffix`;
+    ``prefix`` ``depth_pred_`` with ``error_key`` ``depth_coverage_error`` for the depth noise)."""
     rows = [r for v in per_level.values() for r in v["per_scene"]]
-    errors = [r[f"coverage_error{suffix}"] for r in rows]
+    errors = [r.get(f"{error_key}{suffix}", float("nan")) for r in rows]
     errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
     levels = per_level
-    if suffix:  # only the coverage columns differ from the plain candidate's levels
+    if suffix or error_key != "coverage_error":  # only the coverage columns differ from the plain candidate's levels
         levels = {
-            lv: {"mean": {f"fg_pred_coverage{n}": v["mean"].get(f"fg_pred_coverage{n}{suffix}") for n in (50, 90)}}
+            lv: {"mean": {f"{prefix}coverage{n}": v["mean"].get(f"{prefix}coverage{n}{suffix}") for n in (50, 90)}}
             for lv, v in per_level.items()
         }
+    worst = [v["mean"].get(f"{error_key}{suffix}", float("nan")) for v in per_level.values()]
     return {
         "sampler": sampler,
         "temperature": temperature,
         "predictive_noise": noise,
+        "predictive_dof": dof,
         "coverage_error": float(np.mean(errors)),
         "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
-        "worst_level_coverage_error": max(v["mean"][f"coverage_error{suffix}"] for v in per_level.values()),
+        "worst_level_coverage_error": float(np.nanmax(worst)) if np.isfinite(worst).any() else float("inf"),
         "psnr_mean": float(np.mean([r["psnr_mean"] for r in rows])),
         "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
         "levels": levels,
     }
+
+
+def add_coverage_errors(row: dict, score: str, grids: dict) -> None:
+    """Put the coverage errors :func:`choose_default` ranks by into a row: ``coverage_error`` (of the samples'
+    intervals or the plain predictive, by ``score``), ``coverage_error<suffix>`` for each RGB grid noise,
+    ``depth_coverage_error`` and ``depth_coverage_error<suffix>`` for each depth grid noise."""
+    row["coverage_error"] = coverage_error(row, "fg_pred_" if score == "predictive" else "fg_")
+    for noise, dof in _noise_grid(grids["noise_grid"], grids["dof_grid"]):
+        row[f"coverage_error{grid_suffix(noise, dof)}"] = coverage_error(row, "fg_pred_", grid_suffix(noise, dof))
+    row["depth_coverage_error"] = coverage_error(row, "depth_pred_")
+    for noise, dof in _noise_grid(grids["depth_noise_grid"], grids["dof_grid"]):
+        sfx = grid_suffix(noise, dof)
+        row[f"depth_coverage_error{sfx}"] = coverage_error(row, "depth_pred_", sfx)
+
+
+def _noise_grid(noises, dofs) -> List[Tuple[float, Optional[float]]]:
+    return [(n, d) for n in noises for d in (None, *dofs)]
+
+
+def rank_candidates(doc: dict) -> None:
+    """From the plain candidates' rows in ``doc["candidates"]``: add the noise-grid candidates (the same samples'
+    predictive at each RGB noise and dof of ``doc``'s grids), rank all by coverage error (ties: posterior-mean
+    PSNR), choose; then rank the depth grid on the chosen sampler's rows (``depth_ranking``) and choose the depth
+    noise the same way. Fills ``ranking``, ``chosen``, ``depth_candidates``, ``depth_ranking``."""
+    plain = {k: v for k, v in doc["candidates"].items() if "@" not in k}
+    grid = _noise_grid(doc["noise_grid"], doc.get("dof_grid", []))
+    candidates = {}
+    for text, c in plain.items():
+        candidates[text] = c
+        for noise, dof in grid:
+            candidates[candidate_name(text, noise, dof)] = _candidate(
+                c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof), dof
+            )
+    doc["candidates"] = candidates
+    ranking = sorted(candidates, key=lambda c: (candidates[c]["coverage_error"], -candidates[c]["psnr_mean"]))
+    doc["ranking"] = ranking
+    doc["chosen"] = {
+        k: candidates[ranking[0]].get(k) for k in ("sampler", "temperature", "predictive_noise", "predictive_dof")
+    }
+    best_plain = plain[ranking[0].split("@")[0]]
+    depth = {}
+    for noise, dof in _noise_grid(doc.get("depth_noise_grid", []), doc.get("dof_grid", [])):
+        entry = _candidate(
+            best_plain["sampler"],
+            best_plain["temperature"],
+            noise,
+            best_plain["levels"],
+            grid_suffix(noise, dof),
+            dof,
+            prefix="depth_pred_",
+            error_key="depth_coverage_error",
+        )
+        depth[f"depth@noise={noise:g}" + (f",dof={dof:g}" if dof is not None else "")] = entry
+    doc["depth_candidates"] = depth
+    doc["depth_ranking"] = sorted(depth, key=lambda c: depth[c]["coverage_error"])
+    top = depth[doc["depth_ranking"][0]] if depth else {}
+    doc["chosen"]["depth_predictive_noise"] = top.get("predictive_noise")
+    doc["chosen"]["depth_predictive_dof"] = top.get("predictive_dof")
 
 
 @dataclass
@@ -613,14 +740,18 @@ def choose_default(args: ChooseDefault) -> dict:
             "fg_pred_" if args.score == "predictive" else "fg_"
         ),
         "noise_grid": list(args.predictive_noise_grid),
+        "dof_grid": list(args.predictive_dof_grid),
+        "depth_noise_grid": list(args.depth_noise_grid),
         "candidates": {},
     }
     if args.keep_existing and args.out.is_file():  # candidates already scored with the same instances and sizes
         previous = json.loads(args.out.read_text())
         same = ("split", "scenes", "levels", "num_samples", "steps", "score", "noise_grid")
-        if any(previous.get(k) != doc[k] for k in same):
-            raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)}")
-        doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k.split("@")[0] in args.candidates}
+        if any(previous.get(k) != doc[k] for k in same) or any(
+            previous.get(k, []) != doc[k] for k in ("dof_grid", "depth_noise_grid")
+        ):
+            raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)} or grids")
+        doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
     started = time.perf_counter()
     for text, (sampler, temperature) in zip(args.candidates, candidates, strict=True):
         if text in doc["candidates"]:
@@ -628,58 +759,212 @@ def choose_default(args: ChooseDefault) -> dict:
         settings = posterior_settings(dataclasses.replace(args, sampler=sampler, temperature=temperature))
         per_level = {}
         for level_name in args.levels:
-            rows = run_level(ad, prior, scenes, level_name, settings, started)
+            save = args.save_samples / text if args.save_samples is not None else None
+            rows = run_level(ad, prior, scenes, level_name, settings, started, save)
             for row in rows:
-                row["coverage_error"] = coverage_error(row, "fg_pred_" if args.score == "predictive" else "fg_")
-                for noise in args.predictive_noise_grid:
-                    row[f"coverage_error_s{noise:g}"] = coverage_error(row, "fg_pred_", f"_s{noise:g}")
+                add_coverage_errors(row, args.score, doc)
             per_level[level_name] = {"per_scene": rows, **summarise(rows)}
         doc["candidates"][text] = _candidate(sampler, temperature, None, per_level)
-        for noise in args.predictive_noise_grid:  # the same samples, predictive at each noise level
-            doc["candidates"][f"{text}@noise={noise:g}"] = _candidate(
-                sampler, temperature, noise, per_level, f"_s{noise:g}"
-            )
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2))
-    names = [*args.candidates] + [f"{c}@noise={n:g}" for c in args.candidates for n in args.predictive_noise_grid]
-    doc["candidates"] = {c: doc["candidates"][c] for c in names if c in doc["candidates"]}
-    ranking = sorted(
-        doc["candidates"], key=lambda c: (doc["candidates"][c]["coverage_error"], -doc["candidates"][c]["psnr_mean"])
-    )
-    doc["ranking"] = ranking
-    doc["chosen"] = {k: doc["candidates"][ranking[0]].get(k) for k in ("sampler", "temperature", "predictive_noise")}
+    doc["candidates"] = {c: doc["candidates"][c] for c in args.candidates if c in doc["candidates"]}
+    rank_candidates(doc)
     doc["total_seconds"] = time.perf_counter() - started
     args.out.write_text(json.dumps(doc, indent=2))
     if args.markdown:
         args.markdown.write_text(choice_markdown(doc))
-    print(f"chosen on {args.split} instances {', '.join(scenes)}: {ranking[0]}", flush=True)
+    print(f"chosen on {args.split} instances {', '.join(scenes)}: {doc['ranking'][0]}", flush=True)
     return doc
 
 
-def choice_markdown(doc: dict) -> str:
-    """The ranking table of :func:`choose_default`."""
+def choice_markdown(doc: dict, top: Optional[int] = None) -> str:
+    """The ranking table of :func:`choose_default` (the first ``top`` candidates; default all), and the depth
+    noise's ranking when a depth grid was scored."""
     levels = doc["levels"]
     prefix = "fg_pred_" if "fg_pred_" in doc["score"] else "fg_"
-    head = "| candidate | coverage error (mean ± sd) | " + " | ".join(f"`{lv}` cov50 / cov90" for lv in levels)
-    lines = [head + " | post. mean PSNR | s/sample |", "|" + "---|" * (len(levels) + 4)]
-    for name in doc["ranking"]:
-        c = doc["candidates"][name]
-        cells = [
-            f"{c['levels'][lv]['mean'][prefix + 'coverage50']:.2f} / {c['levels'][lv]['mean'][prefix + 'coverage90']:.2f}"
+    head = "| candidate | coverage error (mean ± sd) | worst level | " + " | ".join(
+        f"`{lv}` cov50 / cov90" for lv in levels
+    )
+    lines = [head + " | post. mean PSNR | s/sample |", "|" + "---|" * (len(levels) + 5)]
+
+    def cells(c: dict, pre: str) -> list:
+        return [
+            f"{c['levels'][lv]['mean'][pre + 'coverage50']:.2f} / {c['levels'][lv]['mean'][pre + 'coverage90']:.2f}"
             for lv in levels
         ]
+
+    for name in doc["ranking"][:top]:
+        c = doc["candidates"][name]
+        pre = prefix if "@" not in name else "fg_pred_"
         lines.append(
             f"| `{name}` | {c['coverage_error']:.3f} ± {c['coverage_error_std']:.3f} | "
-            + " | ".join(cells)
+            f"{c.get('worst_level_coverage_error', float('nan')):.3f} | "
+            + " | ".join(cells(c, pre))
             + f" | {c['psnr_mean']:.2f} | {c['seconds_per_sample']:.1f} |"
         )
+    shown = f" (the best {top} of {len(doc['ranking'])})" if top is not None and top < len(doc["ranking"]) else ""
     notes = [
         f"Instances: {SPLIT_NOTES[doc['split']]}: {', '.join(doc['scenes'])}.",
         f"Score: {doc['score']} (object pixels: true z-depth > 0); N = {doc['num_samples']} samples, "
-        f"{doc['steps']} DDIM steps; total {doc['total_seconds']:.0f} s.",
+        f"{doc['steps']} DDIM steps; total {doc.get('total_seconds', float('nan')):.0f} s{shown}.",
         f"Chosen: `{doc['ranking'][0]}`.",
     ]
-    return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+    text = "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+    if doc.get("depth_ranking"):
+        best = doc["ranking"][0].split("@")[0]
+        lines = [
+            f"\nDepth noise, scored on `{best}`'s samples (object pixels' z-depth):\n",
+            "| depth noise | coverage error (mean ± sd) | worst level | "
+            + " | ".join(f"`{lv}` cov50 / cov90" for lv in levels)
+            + " |",
+            "|" + "---|" * (len(levels) + 3),
+        ]
+        for name in doc["depth_ranking"][:top]:
+            c = doc["depth_candidates"][name]
+            lines.append(
+                f"| `{name}` | {c['coverage_error']:.3f} ± {c['coverage_error_std']:.3f} | "
+                f"{c['worst_level_coverage_error']:.3f} | " + " | ".join(cells(c, "depth_pred_")) + " |"
+            )
+        text += "\n".join(lines) + f"\n\n- Chosen depth noise: `{doc['depth_ranking'][0]}`.\n"
+    return text
+
+
+@dataclass
+class Rescore:
+    """Score saved sample renders again (``--save-samples``) under other predictive noise models, without sampling
+    again: rewrites a benchmark or ``choose-default`` result file's rows (their predictive scores; everything else,
+    baselines and timings included, is kept) and re-ranks a ``choose-default`` file."""
+
+    results: tyro.conf.Positional[Path]
+    """Result JSON of the benchmark or of ``choose-default``."""
+    samples: tyro.conf.Positional[Path]
+    """Its ``--save-samples`` folder (for ``choose-default``: the folder holding one sub-folder per candidate)."""
+    out: Path = Path("benchmarks/results/triplane_rescored.json")
+    """Result JSON to write (may be ``results`` itself)."""
+    markdown: Optional[Path] = None
+    """Also write the table (benchmark) or the ranking (``choose-default``) as markdown."""
+    top: Optional[int] = None
+    """``choose-default``: rows of the ranking's markdown (default all)."""
+    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
+    """RGB noise scale of the rows' ``pred_*`` scores (None: each level's likelihood ``sigma``)."""
+    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
+    """Its degrees of freedom (None: Gaussian)."""
+    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
+    """Depth noise scale of the rows' ``depth_pred_*`` scores (None: the depth likelihood's ``sigma``, 0.02)."""
+    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
+    """Its degrees of freedom (None: Gaussian)."""
+    predictive_noise_grid: Tuple[float, ...] = ()
+    """RGB noise levels scored per row (``choose-default`` ranks them)."""
+    predictive_dof_grid: Tuple[float, ...] = ()
+    """Student-t degrees of freedom scored at every level of both grids besides the Gaussian."""
+    depth_noise_grid: Tuple[float, ...] = ()
+    """Depth noise levels scored per row (``choose-default`` ranks them on the chosen sampler)."""
+
+
+def _level_observations(level: str) -> list:
+    """Stand-ins for a level's observations with the channel and likelihood ``sigma`` :func:`predictive_noises`
+    reads."""
+    from types import SimpleNamespace
+
+    out = []
+    for spec in (parse_observation(s) for s in level.split("+")):
+        out.append(SimpleNamespace(channel="z_depth" if spec.kind == "depth" else "rgb", sigma=spec.sigma))
+    return out
+
+
+def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore) -> List[dict]:
+    """Each row with its predictive scores recomputed from the saved renders (:func:`score_samples`); the prior
+    baseline's predictive scores are dropped (its samples are not saved)."""
+    settings = dataclasses.replace(
+        posterior_settings(Benchmark(Path("c"), Path("p"))),
+        predictive_noise=args.predictive_noise,
+        predictive_noise_dof=args.predictive_dof,
+        depth_predictive_noise=args.depth_predictive_noise,
+        depth_predictive_dof=args.depth_predictive_dof,
+    )
+    out = []
+    for row in rows:
+        path = sample_file(folder, level, row["scene"])
+        if not path.is_file():
+            raise SystemExit(f"rescore: no saved samples {path} (run the benchmark with --save-samples)")
+        saved = torch.load(path, weights_only=True)
+        scores = score_samples(
+            saved["rgb"],
+            saved["truth_rgb"],
+            saved["z_depth"],
+            saved["truth_depth"],
+            noise=predictive_noises(_level_observations(level), settings),
+            noise_grid=args.predictive_noise_grid,
+            dof=(args.predictive_dof, args.depth_predictive_dof),
+            dof_grid=args.predictive_dof_grid,
+            depth_noise_grid=args.depth_noise_grid,
+        )
+        kept = {k: v for k, v in row.items() if "pred_" not in k and not k.startswith(("coverage_error", "depth_cov"))}
+        out.append({**kept, **scores})
+    return out
+
+
+def rescore(args: Rescore) -> dict:
+    """Rescore a result file (:class:`Rescore`); returns and writes the new document."""
+    doc = json.loads(args.results.read_text())
+    noise = {
+        "predictive_noise": args.predictive_noise,
+        "predictive_dof": args.predictive_dof,
+        "depth_predictive_noise": args.depth_predictive_noise,
+        "depth_predictive_dof": args.depth_predictive_dof,
+    }
+    if "candidates" in doc:  # choose-default
+        doc.update(
+            noise_grid=list(args.predictive_noise_grid),
+            dof_grid=list(args.predictive_dof_grid),
+            depth_noise_grid=list(args.depth_noise_grid),
+        )
+        score = "predictive" if "fg_pred_" in doc["score"] else "samples"
+        plain = {k: v for k, v in doc["candidates"].items() if "@" not in k}
+        for text, c in plain.items():
+            for level, data in c["levels"].items():
+                rows = rescore_rows(data["per_scene"], args.samples / text, level, args)
+                for row in rows:
+                    add_coverage_errors(row, score, doc)
+                c["levels"][level] = {"per_scene": rows, **summarise(rows)}
+            plain[text] = _candidate(c["sampler"], c["temperature"], None, c["levels"])
+        doc["candidates"] = plain
+        doc["rescored"] = {"samples": str(args.samples), **noise}
+        rank_candidates(doc)
+        text = choice_markdown(doc, args.top)
+    else:  # benchmark
+        for level, data in doc["levels"].items():
+            rows = rescore_rows(data["per_scene"], args.samples, level, args)
+            doc["levels"][level] = {"per_scene": rows, **summarise(rows)}
+        doc["rescored"] = {"samples": str(args.samples), **noise}
+        settings = doc.get("settings", {})
+        bench = Benchmark(
+            Path(doc["config"]),
+            Path(doc["prior"]),
+            sampler=doc["sampler"],
+            temperature=doc["temperature"],
+            num_samples=doc["num_samples"],
+            **settings,
+            extra=[
+                f"Predictive scores recomputed from the saved samples ({args.samples}) with RGB noise "
+                f"{_kernel_text(args.predictive_noise, args.predictive_dof)} and depth noise "
+                f"{_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof)}; the prior row's "
+                "predictive scores are not (its samples are not saved)."
+            ],
+        )
+        text = markdown(doc, bench)
+        figure(doc["levels"], args.out.with_suffix(".png"))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2))
+    if args.markdown:
+        args.markdown.write_text(text)
+    return doc
+
+
+def _kernel_text(scale: Optional[float], dof: Optional[float]) -> str:
+    if scale is None:
+        return "at the likelihood's sigma" + ("" if dof is None else f" (Student t, {dof:g} dof)")
+    return f"N(0, {scale:g}^2)" if dof is None else f"Student t ({dof:g} dof, scale {scale:g})"
 
 
 if __name__ == "__main__":
@@ -687,6 +972,8 @@ if __name__ == "__main__":
 
     if sys.argv[1:2] == ["choose-default"]:
         choose_default(tyro.cli(ChooseDefault, args=sys.argv[2:]))
+    elif sys.argv[1:2] == ["rescore"]:
+        rescore(tyro.cli(Rescore, args=sys.argv[2:]))
     elif sys.argv[1:2] == ["instances-curve"]:
         print(instances_curve(tyro.cli(InstancesCurve, args=sys.argv[2:])))
     elif sys.argv[1:2] == ["figure"]:

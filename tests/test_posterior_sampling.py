@@ -199,6 +199,47 @@ def test_predictive_mixture_coverage_of_an_oracle_is_nominal():
         U.mixture_interval_coverage(samples, truth, noise, (1.0,))
 
 
+def test_student_t_predictive_against_scipy():
+    """The Student-t kernel, against scipy: an oracle (truth drawn from the t predictive itself) covers at the
+    nominal rate and its mixture NLL is scipy's t log density; on a random mixture the coverage is the fraction of
+    truths inside intervals found by brentq on scipy's t CDF; a Gaussian of the same 90% width over-covers at 50%
+    on t-distributed errors, which is what the heavier kernel is for."""
+    from scipy.optimize import brentq
+    from scipy.stats import norm
+    from scipy.stats import t as student_t
+
+    rng = np.random.default_rng(2)
+    pixels, n, scale, dof = 20000, 3, 0.05, 3.0
+    mu = rng.random(pixels)
+    truth = mu + scale * student_t.rvs(dof, size=pixels, random_state=rng)
+    samples = np.broadcast_to(mu, (n, pixels))
+    assert U.mixture_interval_coverage(samples, truth, scale, dof=dof) == pytest.approx((0.5, 0.9), abs=0.01)
+    assert U.mixture_nll(samples, truth, scale, dof) == pytest.approx(
+        -np.mean(student_t.logpdf((truth - mu) / scale, dof) - np.log(scale)), rel=1e-9
+    )
+    same90 = scale * student_t.ppf(0.95, dof) / norm.ppf(0.95)  # the Gaussian with the t's 90% interval
+    c50, c90 = U.mixture_interval_coverage(samples, truth, same90)
+    assert c90 == pytest.approx(0.9, abs=0.01) and c50 > 0.55
+    # a mixture of 4 t components per element: brentq on the CDF for each interval end
+    mix = rng.normal(0, 0.1, size=(4, 40))
+    y = rng.normal(0, 0.15, size=40)
+    pit = U.mixture_pit(mix, y, 0.07, dof=2.0)
+    inside = {0.5: [], 0.9: []}
+    for j in range(40):
+
+        def cdf(v: float, j: int = j) -> float:
+            return float(np.mean(student_t.cdf((v - mix[:, j]) / 0.07, 2.0)))
+
+        assert pit[j] == pytest.approx(cdf(y[j]), abs=1e-12)
+        for level in inside:
+            lo = brentq(lambda v, q=(1 - level) / 2: cdf(v) - q, -50, 50, xtol=1e-12)
+            hi = brentq(lambda v, q=(1 + level) / 2: cdf(v) - q, -50, 50, xtol=1e-12)
+            inside[level].append(lo <= y[j] <= hi)
+    assert U.mixture_interval_coverage(mix, y, 0.07, dof=2.0) == tuple(float(np.mean(inside[lv])) for lv in (0.5, 0.9))
+    with pytest.raises(ValueError, match="dof"):
+        U.mixture_interval_coverage(mix, y, 0.07, dof=0.0)
+
+
 def test_nll_has_no_floor_that_decides_it():
     truth = np.zeros(100)
     # certain and wrong: a huge NLL (a variance floor of 1e-3 would have given ~ 4.7)

@@ -142,10 +142,40 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         out=tmp_path / "choice.json",
         markdown=tmp_path / "choice.md",
         predictive_noise_grid=(0.05, 0.3),
+        predictive_dof_grid=(3.0,),
+        depth_noise_grid=(0.02, 0.2),
+        save_samples=tmp_path / "samples",
     )
     doc = bench.choose_default(args)
     names = {"guided", "tweedie:T=4"}
-    assert set(doc["ranking"]) == names | {f"{c}@noise={s}" for c in names for s in ("0.05", "0.3")}
+    grid = {f"@noise={s}{d}" for s in ("0.05", "0.3") for d in ("", ",dof=3")}
+    assert set(doc["ranking"]) == names | {c + g for c in names for g in grid}
+    assert doc["candidates"]["guided@noise=0.3,dof=3"]["predictive_dof"] == 3.0
+    # the depth noise is ranked on the chosen sampler's samples, one entry per depth noise and kernel
+    assert len(doc["depth_ranking"]) == 4 and doc["chosen"]["depth_predictive_noise"] in (0.02, 0.2)
+    assert doc["depth_candidates"][doc["depth_ranking"][0]]["sampler"] == doc["chosen"]["sampler"]
+    # rescoring the saved samples with the same grids gives back the same ranking and errors; another grid differs
+    same = bench.rescore(
+        bench.Rescore(
+            args.out,
+            tmp_path / "samples",
+            out=tmp_path / "again.json",
+            markdown=tmp_path / "again.md",
+            predictive_noise=None,
+            predictive_noise_grid=(0.05, 0.3),
+            predictive_dof_grid=(3.0,),
+            depth_noise_grid=(0.02, 0.2),
+        )
+    )
+    assert same["ranking"] == doc["ranking"] and same["chosen"] == doc["chosen"]
+    for name in doc["ranking"]:
+        assert same["candidates"][name]["coverage_error"] == pytest.approx(doc["candidates"][name]["coverage_error"])
+    other = bench.rescore(
+        bench.Rescore(args.out, tmp_path / "samples", out=tmp_path / "other.json", predictive_noise_grid=(0.01,))
+    )
+    assert set(other["ranking"]) == names | {f"{c}@noise=0.01" for c in names} and not other["depth_ranking"]
+    with pytest.raises(SystemExit, match="no saved samples"):
+        bench.rescore(bench.Rescore(args.out, tmp_path / "nothing", out=tmp_path / "x.json"))
     assert doc["split"] == "heldout"
     # the predictive at the likelihood's own sigma (0.05, views' default) is the plain candidate's score
     for c in names:
@@ -159,6 +189,32 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert "not a test result" in (tmp_path / "choice.md").read_text()
     with pytest.raises(SplitError, match="no validation/test roles"):
         bench.main(bench.Benchmark(run["config"], prior_path, num_samples=2, steps=2, out=tmp_path / "t.json"))
+    # a benchmark file rescored at its own noise keeps every score; at another noise only the predictive ones move
+    table = bench.main(
+        bench.Benchmark(
+            run["config"],
+            prior_path,
+            split="heldout",
+            levels=("views:k=1",),
+            num_samples=2,
+            steps=2,
+            rays_per_step=64,
+            baselines=(),
+            out=tmp_path / "h.json",
+            save_samples=tmp_path / "hs",
+        )
+    )
+    row = table["levels"]["views:k=1"]["per_scene"][0]
+    again = bench.rescore(bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "h2.json"))
+    row2 = again["levels"]["views:k=1"]["per_scene"][0]
+    moved = [k for k, v in row.items() if k != "scene" and row2.get(k) != pytest.approx(v, nan_ok=True)]
+    assert not moved
+    wider = bench.rescore(
+        bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "h3.json", predictive_noise=2.0)
+    )
+    row3 = wider["levels"]["views:k=1"]["per_scene"][0]
+    assert row3["psnr_mean"] == row["psnr_mean"] and row3["fg_pred_coverage50"] > row["fg_pred_coverage50"]
+    assert (tmp_path / "h3.png").is_file()
 
 
 def test_the_defaults_are_the_validation_choice():

@@ -24,6 +24,8 @@ __all__ = [
     "gaussian_mixture_intervals",
     "gaussian_nll",
     "mixture_interval_coverage",
+    "mixture_nll",
+    "mixture_pit",
     "interval_coverage",
     "psnr",
     "sample_interval_coverage",
@@ -118,32 +120,80 @@ def gaussian_mixture_intervals(
     return q.to(centres.dtype), std.to(centres.dtype)
 
 
+def _kernel_cdf(x: np.ndarray, dof: Optional[float]) -> np.ndarray:
+    """CDF of the standard noise kernel: the normal (``dof`` None) or Student's t with ``dof`` degrees of freedom."""
+    if dof is None:
+        from scipy.special import ndtr
+
+        return ndtr(x)
+    from scipy.special import stdtr
+
+    return stdtr(dof, x)
+
+
+def _check_kernel(noise_std: float, dof: Optional[float]) -> None:
+    if not noise_std > 0:
+        raise ValueError(f"noise_std must be positive, got {noise_std}")
+    if dof is not None and not dof > 0:
+        raise ValueError(f"dof must be positive (or None for a Gaussian), got {dof}")
+
+
+def _flat_masked(samples, truth, mask) -> tuple[np.ndarray, np.ndarray]:
+    """``samples [N, ...]`` as ``[elements, N]`` and ``truth`` as ``[elements]``, both restricted to ``mask``."""
+    s = _np(samples).astype(np.float64)
+    t = _np(truth).astype(np.float64)
+    flat, t = s.reshape(s.shape[0], -1).T, t.reshape(-1)
+    if mask is not None:
+        keep = np.broadcast_to(_np(mask).astype(bool), _np(truth).shape).reshape(-1)
+        flat, t = flat[keep], t[keep]
+    return flat, t
+
+
+def mixture_pit(samples, truth, noise_std: float, dof: Optional[float] = None, mask=None) -> np.ndarray:
+    """Probability integral transform of ``truth`` under the predictive mixture of the samples ``[N, ...]``
+    convolved with the noise kernel, ``F(y) = (1 / N) sum_k K((y - sample_k) / noise_std)``, element by element
+    (``K``: the normal CDF, or Student's t with ``dof`` degrees of freedom, the Gaussian noise whose variance is
+    itself uncertain, inverse-gamma distributed). Calibrated predictives give uniform values; ``mask`` as
+    :func:`sample_interval_coverage`. Returns the flat array of the kept elements."""
+    _check_kernel(noise_std, dof)
+    flat, t = _flat_masked(samples, truth, mask)
+    return _kernel_cdf((t[:, None] - flat) / noise_std, dof).mean(axis=1)
+
+
 def mixture_interval_coverage(
-    samples, truth, noise_std: float, levels: Sequence[float] = (0.5, 0.9), mask=None
+    samples, truth, noise_std: float, levels: Sequence[float] = (0.5, 0.9), mask=None, dof: Optional[float] = None
 ) -> tuple[float, ...]:
     """Fraction of ``truth`` inside the central interval of each of ``levels`` of the predictive mixture of the
-    samples ``[N, ...]`` convolved with the likelihood noise, ``p(y) = (1 / N) sum_k N(y; sample_k, noise_std^2)``,
-    element by element (:func:`gaussian_mixture_intervals`, every level in one bisection; ``mask`` as
-    :func:`sample_interval_coverage`). As ``noise_std`` falls to 0 it tends to the samples' own interval; a
-    calibrated predictive gives about ``level``."""
+    samples ``[N, ...]`` convolved with the noise, ``p(y) = (1 / N) sum_k N(y; sample_k, noise_std^2)`` (or with a
+    Student-t kernel of ``dof`` degrees of freedom and scale ``noise_std``), element by element. The truth lies in
+    the central ``level`` interval exactly when its CDF value lies in ``[(1 - level) / 2, (1 + level) / 2]``, so this
+    is read off :func:`mixture_pit` (no quantile search; :func:`gaussian_mixture_intervals` finds the intervals
+    themselves). ``mask`` as :func:`sample_interval_coverage`. As ``noise_std`` falls to 0 it tends to the samples'
+    own interval; a calibrated predictive gives about ``level``."""
     if not all(0 < lv < 1 for lv in levels):
         raise ValueError(f"levels must lie in (0, 1), got {tuple(levels)}")
-    if noise_std <= 0:
-        raise ValueError(f"noise_std must be positive, got {noise_std}")
-    s = torch.as_tensor(_np(samples), dtype=torch.float64)
-    t = torch.as_tensor(_np(truth), dtype=torch.float64)
-    shape, t = tuple(t.shape), t.reshape(-1)
-    flat = s.reshape(s.shape[0], -1).T  # [elements, N]
-    if mask is not None:
-        keep = torch.as_tensor(np.broadcast_to(_np(mask).astype(bool), shape).reshape(-1).copy())
-        if not bool(keep.any()):
-            return tuple(float("nan") for _ in levels)
-        flat, t = flat[keep], t[keep]
-    intervals, _ = gaussian_mixture_intervals(
-        flat, torch.full_like(flat, noise_std**2), torch.ones_like(flat), tuple(levels), iterations=30
-    )
-    inside = (t[:, None] >= intervals[..., 0]) & (t[:, None] <= intervals[..., 1])
-    return tuple(float(x) for x in inside.double().mean(dim=0))
+    u = mixture_pit(samples, truth, noise_std, dof, mask)
+    if u.size == 0:
+        return tuple(float("nan") for _ in levels)
+    return tuple(float(np.mean(np.abs(u - 0.5) <= lv / 2)) for lv in levels)
+
+
+def mixture_nll(samples, truth, noise_std: float, dof: Optional[float] = None, mask=None) -> float:
+    """Mean negative log density of ``truth`` under the predictive mixture of :func:`mixture_pit`,
+    ``-log((1 / N) sum_k k((y - sample_k) / s) / s)`` with ``k`` the normal or Student-t density (a proper score:
+    it rewards sharp and calibrated predictives together; NaN for an empty ``mask``)."""
+    from scipy.special import logsumexp
+    from scipy.stats import norm
+    from scipy.stats import t as student_t
+
+    _check_kernel(noise_std, dof)
+    flat, t = _flat_masked(samples, truth, mask)
+    if t.size == 0:
+        return float("nan")
+    x = (t[:, None] - flat) / noise_std
+    logk = norm.logpdf(x) if dof is None else student_t.logpdf(x, dof)
+    logp = logsumexp(logk, axis=1) - np.log(flat.shape[1]) - np.log(noise_std)
+    return float(-np.mean(logp))
 
 
 def spearman(uncertainty, error) -> float:

@@ -42,6 +42,9 @@ from prob3d_plugins.posterior.guidance import (
 )
 from prob3d_plugins.posterior.observations import Observation, ObservationSpec, build_observation, observed_fraction
 from prob3d_plugins.posterior.samplers import (
+    DEFAULT_DEPTH_PREDICTIVE_DOF,
+    DEFAULT_DEPTH_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
@@ -133,11 +136,25 @@ class PosteriorSettings:
     on validation instances (:data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_NOISE`); None: the RGB
     observations' own ``sigma`` (the likelihood the posterior was conditioned with; 0.05, the specs' default, when
     only depth is observed)."""
-    depth_predictive_noise: Optional[float] = None
-    """The same for z-depth (``depth_pred_*``); None: the depth observations' ``sigma`` (0.02 when none)."""
+    predictive_noise_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
+    """Degrees of freedom of the predictive RGB noise: None for a Gaussian, a number for Student's t of scale
+    ``predictive_noise`` (a Gaussian whose variance is itself uncertain per pixel: heavier tails, a sharper centre).
+    Default: chosen with the noise on validation instances
+    (:data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_DOF`)."""
+    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
+    """The same for z-depth (``depth_pred_*``). Default: chosen on validation instances
+    (:data:`~prob3d_plugins.posterior.samplers.DEFAULT_DEPTH_PREDICTIVE_NOISE`); None: the depth observations'
+    ``sigma`` (0.02 when none)."""
+    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
+    """Degrees of freedom of the predictive depth noise (None: Gaussian)."""
     predictive_noise_grid: tuple[float, ...] = ()
     """More RGB noise levels to score the object's predictive intervals at (``fg_pred_coverage50_s<level>``,
     ``fg_pred_coverage90_s<level>``): the grid ``choose-default`` calibrates the noise on."""
+    predictive_dof_grid: tuple[float, ...] = ()
+    """Student-t degrees of freedom scored at every level of both noise grids besides the Gaussian
+    (``..._s<level>_t<dof>``, :func:`grid_suffix`)."""
+    depth_noise_grid: tuple[float, ...] = ()
+    """Depth noise levels to score the object's predictive depth intervals at (``depth_pred_coverage50_s<level>``)."""
     std_vmax: float = 0.25
     """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different
     observation levels compare by eye."""
@@ -166,12 +183,33 @@ class PosteriorResult:
 
 
 def predictive_noises(observations: List[Observation], settings: PosteriorSettings) -> tuple[float, float]:
-    """(RGB, depth) noise std of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`)."""
+    """(RGB, depth) noise scale of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`)."""
     rgb = [o.sigma for o in observations if o.channel == "rgb"]
     depth = [o.sigma for o in observations if o.channel == "z_depth"]
     rgb_noise = settings.predictive_noise if settings.predictive_noise is not None else float(np.mean(rgb or [0.05]))
     depth_noise = settings.depth_predictive_noise
     return rgb_noise, depth_noise if depth_noise is not None else float(np.mean(depth or [0.02]))
+
+
+def predictive_arguments(observations: List[Observation], settings: PosteriorSettings) -> dict:
+    """The predictive-noise keyword arguments of :func:`score_samples` that ``settings`` asks for."""
+    return {
+        "noise": predictive_noises(observations, settings),
+        "noise_grid": settings.predictive_noise_grid,
+        "dof": (settings.predictive_noise_dof, settings.depth_predictive_dof),
+        "dof_grid": settings.predictive_dof_grid,
+        "depth_noise_grid": settings.depth_noise_grid,
+    }
+
+
+def grid_suffix(noise: float, dof: Optional[float] = None) -> str:
+    """Key suffix of one predictive noise of a grid: ``_s<noise>`` for a Gaussian, ``_s<noise>_t<dof>`` for
+    Student's t."""
+    return f"_s{noise:g}" + (f"_t{dof:g}" if dof is not None else "")
+
+
+def _grid(noises: Sequence[float], dofs: Sequence[float]) -> List[tuple[float, Optional[float]]]:
+    return [(s, d) for s in noises for d in (None, *dofs)]
 
 
 def score_samples(
@@ -181,6 +219,9 @@ def score_samples(
     truth_depth: Optional[Tensor] = None,
     noise: Optional[tuple[float, float]] = None,
     noise_grid: Sequence[float] = (),
+    dof: tuple[Optional[float], Optional[float]] = (None, None),
+    dof_grid: Sequence[float] = (),
+    depth_noise_grid: Sequence[float] = (),
 ) -> Dict[str, float]:
     """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``.
 
@@ -199,8 +240,13 @@ def score_samples(
       ``depth_pred_coverage50/90`` and ``fg_pred_nll``: the same calibration for the predictive distribution of a
       pixel, the samples convolved with the likelihood noise (``(1 / N) sum_k N(y; sample_k, s^2)``,
       :func:`~prob3d_plugins.evaluation.uncertainty.mixture_interval_coverage`): the samples alone describe
-      ``render(z)``, not the pixel, and miss what the decoder cannot represent; ``fg_pred_coverage50_s<level>``
-      (and ``90``) for each RGB noise level of ``noise_grid``.
+      ``render(z)``, not the pixel, and miss what the decoder cannot represent. ``dof = (rgb_dof, depth_dof)``: a
+      Student-t kernel of that many degrees of freedom instead of the Gaussian (None). ``fg_pred_mixture_nll`` and
+      ``depth_pred_mixture_nll``: the predictive mixture's own NLL
+      (:func:`~prob3d_plugins.evaluation.uncertainty.mixture_nll`);
+    - ``fg_pred_coverage50<suffix>`` (and ``90``) for each RGB noise level of ``noise_grid`` and
+      ``depth_pred_coverage50<suffix>`` for each of ``depth_noise_grid``, each as a Gaussian and as Student's t at
+      every ``dof_grid`` value (:func:`grid_suffix`): the grids ``choose-default`` calibrates on.
     """
     mean = rgb.mean(0)
     out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
@@ -236,16 +282,20 @@ def score_samples(
                 fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
             )
     if noise is not None:
-        out["pred_coverage50"], out["pred_coverage90"] = U.mixture_interval_coverage(rgb, truth, noise[0])
+        out["pred_coverage50"], out["pred_coverage90"] = U.mixture_interval_coverage(rgb, truth, noise[0], dof=dof[0])
         if has_fg:
             var = rgb.var(0, unbiased=False) + noise[0] ** 2
-            c50, c90 = U.mixture_interval_coverage(rgb, truth, noise[0], mask=fg[..., None])
+            c50, c90 = U.mixture_interval_coverage(rgb, truth, noise[0], mask=fg[..., None], dof=dof[0])
             out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
             out["fg_pred_nll"] = U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt())
+            out["fg_pred_mixture_nll"] = U.mixture_nll(rgb, truth, noise[0], dof[0], mask=fg[..., None])
     if has_fg:
-        for level in noise_grid:
-            c50, c90 = U.mixture_interval_coverage(rgb, truth, level, mask=fg[..., None])
-            out[f"fg_pred_coverage50_s{level:g}"], out[f"fg_pred_coverage90_s{level:g}"] = c50, c90
+        for level, k in _grid(noise_grid, dof_grid):
+            c50, c90 = U.mixture_interval_coverage(rgb, truth, level, mask=fg[..., None], dof=k)
+            out[f"fg_pred_coverage50{grid_suffix(level, k)}"], out[f"fg_pred_coverage90{grid_suffix(level, k)}"] = (
+                c50,
+                c90,
+            )
     if depth is not None and has_fg:
         dmean = depth.mean(0)
         derr = (dmean - truth_depth).abs()
@@ -262,8 +312,13 @@ def score_samples(
                 depth_coverage90=U.sample_interval_coverage(depth, truth_depth, 0.9, fg),
             )
         if noise is not None:
-            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, noise[1], mask=fg)
+            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, noise[1], mask=fg, dof=dof[1])
             out.update(depth_pred_coverage50=c50, depth_pred_coverage90=c90)
+            out["depth_pred_mixture_nll"] = U.mixture_nll(depth, truth_depth, noise[1], dof[1], mask=fg)
+        for level, k in _grid(depth_noise_grid, dof_grid):
+            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, level, mask=fg, dof=k)
+            out[f"depth_pred_coverage50{grid_suffix(level, k)}"] = c50
+            out[f"depth_pred_coverage90{grid_suffix(level, k)}"] = c90
     return out
 
 
@@ -414,9 +469,8 @@ def run_posterior(
         seconds = (time.perf_counter() - started) / settings.num_samples
     per = [render_cpu(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
-    noise = predictive_noises(observations, settings)
     metrics = score_samples(
-        renders["rgb"], query.images, renders["z_depth"], query.depths, noise, settings.predictive_noise_grid
+        renders["rgb"], query.images, renders["z_depth"], query.depths, **predictive_arguments(observations, settings)
     )
     with torch.no_grad():
         metrics["observation_nll"] = float(
@@ -484,12 +538,12 @@ def _run_baseline(
         rgb = rend["rgb"][None]
         scores = score_samples(rgb, query.images, rend["z_depth"][None], query.depths)
     else:  # prior
-        _, noise = initial_noise(prior, settings.num_samples, torch.Generator().manual_seed(settings.seed + 1))
-        z = prior.sample(settings.num_samples, steps=settings.steps, noise=noise)  # the posterior's own noise
+        _, start = initial_noise(prior, settings.num_samples, torch.Generator().manual_seed(settings.seed + 1))
+        z = prior.sample(settings.num_samples, steps=settings.steps, noise=start)  # the posterior's own noise
         per = [render_cpu(renderer, zi, query.cameras) for zi in z]
         rgb = torch.stack([p["rgb"] for p in per])
-        noise = predictive_noises(observations, settings)
-        scores = score_samples(rgb, query.images, torch.stack([p["z_depth"] for p in per]), query.depths, noise)
+        depth = torch.stack([p["z_depth"] for p in per])
+        scores = score_samples(rgb, query.images, depth, query.depths, **predictive_arguments(observations, settings))
     scores["seconds"] = time.perf_counter() - tick
     return {"metrics": scores, "rgb": rgb}
 

@@ -68,6 +68,14 @@ Before 2026-12-16 the default was ``tweedie`` at T = 1e4, chosen by the samples'
 :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
 
 
+DEFAULT_PREDICTIVE_DOF: Optional[float] = None
+"""Degrees of freedom of the default predictive RGB noise (None: Gaussian)."""
+DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = None
+"""Scale of the default predictive z-depth noise (None: the depth observations' ``sigma``, 0.02 without any)."""
+DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
+"""Degrees of freedom of the default predictive depth noise (None: Gaussian)."""
+
+
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:
     """The guidance settings ``sampler`` runs with: ``tweedie*`` use the ``tweedie`` step rule, only
     ``tweedie-langevin`` keeps ``corrector_steps``; the other settings are ``guidance``'s."""

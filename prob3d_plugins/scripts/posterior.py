@@ -38,6 +38,9 @@ from prob3d_plugins.posterior.run import (
     write_outputs,
 )
 from prob3d_plugins.posterior.samplers import (
+    DEFAULT_DEPTH_PREDICTIVE_DOF,
+    DEFAULT_DEPTH_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
@@ -136,6 +139,14 @@ class Posterior:
     predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
     """RGB noise std of the predictive intervals (``pred_*`` scores; default: calibrated on validation instances;
     None: the RGB observations' ``sigma``)."""
+    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
+    """Degrees of freedom of that noise: None for a Gaussian, a number for Student's t of scale
+    ``--predictive-noise`` (default: chosen with it on validation instances)."""
+    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
+    """Z-depth noise scale of the predictive depth intervals (``depth_pred_*``; default: chosen on validation
+    instances; None: the depth observations' ``sigma``, 0.02 without any)."""
+    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
+    """Degrees of freedom of the depth noise (None: Gaussian)."""
 
 
 def posterior_settings(args: Any) -> PosteriorSettings:
@@ -173,6 +184,11 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         std_vmax=getattr(args, "std_vmax", 0.25),
         predictive_noise=getattr(args, "predictive_noise", DEFAULT_PREDICTIVE_NOISE),
         predictive_noise_grid=tuple(getattr(args, "predictive_noise_grid", ())),
+        predictive_noise_dof=getattr(args, "predictive_dof", DEFAULT_PREDICTIVE_DOF),
+        depth_predictive_noise=getattr(args, "depth_predictive_noise", DEFAULT_DEPTH_PREDICTIVE_NOISE),
+        depth_predictive_dof=getattr(args, "depth_predictive_dof", DEFAULT_DEPTH_PREDICTIVE_DOF),
+        predictive_dof_grid=tuple(getattr(args, "predictive_dof_grid", ())),
+        depth_noise_grid=tuple(getattr(args, "depth_noise_grid", ())),
     )
 
 
