@@ -217,23 +217,42 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert (tmp_path / "h3.png").is_file()
 
 
+CHOICE_FILE = REPO / "benchmarks/results/triplane_col112_choose_default_all_levels_2026-12-17.json"
+"""The committed validation choice the defaults come from."""
+
+
 def test_the_defaults_are_the_validation_choice():
     """prob3d-posterior, the library settings and the benchmark share one default, the one the committed
-    choose-default run on the validation instances picked."""
+    choose-default run on the validation instances picked: sampler, temperature, and the predictive noise of RGB
+    and of depth (scale and kernel)."""
+    from prob3d_plugins.posterior import samplers as S
     from prob3d_plugins.posterior.run import PosteriorSettings
-    from prob3d_plugins.posterior.samplers import DEFAULT_PREDICTIVE_NOISE, DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
     from prob3d_plugins.scripts.posterior import Posterior
 
     bench = _benchmark()
-    path = REPO / "benchmarks/results/triplane_col112_choose_default_predictive_2026-12-16.json"
-    choice = json.loads(path.read_text())
+    choice = json.loads(CHOICE_FILE.read_text())
     assert choice["split"] == "validation" and choice["num_samples"] >= 16 and "fg_pred_" in choice["score"]
-    chosen = (choice["chosen"]["sampler"], choice["chosen"]["temperature"], choice["chosen"]["predictive_noise"])
-    defaults = (DEFAULT_SAMPLER, DEFAULT_TEMPERATURE, DEFAULT_PREDICTIVE_NOISE)
+    assert len(choice["levels"]) == len(bench.DEFAULT_LEVELS)  # chosen at every level the test table reports
+    keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "depth_predictive_noise")
+    chosen = tuple(choice["chosen"][k] for k in (*keys, "depth_predictive_dof"))
+    defaults = (
+        S.DEFAULT_SAMPLER,
+        S.DEFAULT_TEMPERATURE,
+        S.DEFAULT_PREDICTIVE_NOISE,
+        S.DEFAULT_PREDICTIVE_DOF,
+        S.DEFAULT_DEPTH_PREDICTIVE_NOISE,
+        S.DEFAULT_DEPTH_PREDICTIVE_DOF,
+    )
     assert chosen == defaults
-    settings = PosteriorSettings()
-    assert (settings.sampler, settings.guidance.temperature, settings.predictive_noise) == defaults
-    cli = Posterior(Path("c"), Path("p"), "1")
-    assert (cli.sampler, cli.temperature, cli.predictive_noise) == defaults
-    b = bench.Benchmark(Path("c"), Path("p"))
-    assert (b.sampler, b.temperature, b.predictive_noise) == defaults
+    st = PosteriorSettings()
+    assert (
+        st.sampler,
+        st.guidance.temperature,
+        st.predictive_noise,
+        st.predictive_noise_dof,
+        st.depth_predictive_noise,
+        st.depth_predictive_dof,
+    ) == defaults
+    for args in (Posterior(Path("c"), Path("p"), "1"), bench.Benchmark(Path("c"), Path("p"))):
+        got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof)
+        assert got + (args.depth_predictive_noise, args.depth_predictive_dof) == defaults
