@@ -256,3 +256,11 @@ def test_the_defaults_are_the_validation_choice():
     for args in (Posterior(Path("c"), Path("p"), "1"), bench.Benchmark(Path("c"), Path("p"))):
         got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof)
         assert got + (args.depth_predictive_noise, args.depth_predictive_dof) == defaults
+    # the options reach the settings the sampling and scoring run with
+    import dataclasses
+
+    from prob3d_plugins.scripts.posterior import posterior_settings
+
+    cli = dataclasses.replace(Posterior(Path("c"), Path("p"), "1"), predictive_dof=3.0, depth_predictive_noise=0.05)
+    st = posterior_settings(cli)
+    assert (st.predictive_noise_dof, st.depth_predictive_noise) == (3.0, 0.05)
