@@ -46,12 +46,20 @@ from prob3d_plugins import compat
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
-from prob3d_plugins.posterior.run import grid_suffix, predictive_noises, run_posterior, score_samples
+from prob3d_plugins.posterior.run import (
+    grid_suffix,
+    noise_grid,
+    predictive_arguments,
+    run_posterior,
+    score_samples,
+)
 from prob3d_plugins.posterior.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_DOF,
     DEFAULT_DEPTH_PREDICTIVE_NOISE,
+    DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
@@ -206,6 +214,13 @@ class Benchmark:
     depth_noise_grid: Tuple[float, ...] = ()
     """Depth noise levels scored per row (``depth_pred_coverage50_s<level>``; ``choose-default`` calibrates the
     depth noise on them)."""
+    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
+    """Growth of the predictive RGB noise with the samples' spread: per element ``sqrt(noise^2 + gain^2 Var_k)``
+    (default: chosen with the noise on validation instances)."""
+    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
+    """The same for the depth noise."""
+    predictive_gain_grid: Tuple[float, ...] = ()
+    """Spread gains scored at every level and kernel of both noise grids besides 0 (``..._g<gain>``)."""
 
 
 RECORDED_SETTINGS = ("steps", "guidance_scale", "rays_per_step", "finetune_steps", "map_steps", "nerf_steps")
@@ -594,9 +609,12 @@ def coverage_error(metrics: dict, prefix: str = "fg_", suffix: str = "") -> floa
     return abs(metrics[keys[0]] - 0.5) + abs(metrics[keys[1]] - 0.9)
 
 
-def candidate_name(text: str, noise: float, dof: Optional[float] = None) -> str:
-    """Name of a noise-grid candidate: ``sampler@noise=<s>`` (Gaussian) or ``sampler@noise=<s>,dof=<nu>``."""
-    return f"{text}@noise={noise:g}" + (f",dof={dof:g}" if dof is not None else "")
+def candidate_name(text: str, noise: float, dof: Optional[float] = None, gain: float = 0.0) -> str:
+    """Name of a noise-grid candidate: ``sampler@noise=<s>`` (Gaussian of one scale), with ``,dof=<nu>`` for
+    Student's t and ``,gain=<g>`` for a scale that grows with the samples' spread."""
+    return (
+        f"{text}@noise={noise:g}" + (f",dof={dof:g}" if dof is not None else "") + (f",gain={gain:g}" if gain else "")
+    )
 
 
 def _candidate(
@@ -608,6 +626,7 @@ def _candidate(
     dof: Optional[float] = None,
     prefix: str = "fg_pred_",
     error_key: str = "coverage_error",
+    gain: float = 0.0,
 ) -> dict:
     """A ranked entry of :func:`choose_default`: the rows' ``<error_key><suffix>`` summarised over levels and
     instances (``suffix`` ``_s<level>[_t<dof>]``: the same samples' predictive with that noise, :func:`grid_suffix`;
@@ -627,6 +646,7 @@ def _candidate(
         "temperature": temperature,
         "predictive_noise": noise,
         "predictive_dof": dof,
+        "predictive_std_gain": gain,
         "coverage_error": float(np.mean(errors)),
         "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
         "worst_level_coverage_error": float(np.nanmax(worst)) if np.isfinite(worst).any() else float("inf"),
@@ -641,57 +661,56 @@ def add_coverage_errors(row: dict, score: str, grids: dict) -> None:
     intervals or the plain predictive, by ``score``), ``coverage_error<suffix>`` for each RGB grid noise,
     ``depth_coverage_error`` and ``depth_coverage_error<suffix>`` for each depth grid noise."""
     row["coverage_error"] = coverage_error(row, "fg_pred_" if score == "predictive" else "fg_")
-    for noise, dof in _noise_grid(grids["noise_grid"], grids["dof_grid"]):
-        row[f"coverage_error{grid_suffix(noise, dof)}"] = coverage_error(row, "fg_pred_", grid_suffix(noise, dof))
+    dofs, gains = grids.get("dof_grid", []), grids.get("gain_grid", [])
+    for noise, dof, gain in noise_grid(grids["noise_grid"], dofs, gains):
+        sfx = grid_suffix(noise, dof, gain)
+        row[f"coverage_error{sfx}"] = coverage_error(row, "fg_pred_", sfx)
     row["depth_coverage_error"] = coverage_error(row, "depth_pred_")
-    for noise, dof in _noise_grid(grids["depth_noise_grid"], grids["dof_grid"]):
-        sfx = grid_suffix(noise, dof)
+    for noise, dof, gain in noise_grid(grids.get("depth_noise_grid", []), dofs, gains):
+        sfx = grid_suffix(noise, dof, gain)
         row[f"depth_coverage_error{sfx}"] = coverage_error(row, "depth_pred_", sfx)
-
-
-def _noise_grid(noises, dofs) -> List[Tuple[float, Optional[float]]]:
-    return [(n, d) for n in noises for d in (None, *dofs)]
 
 
 def rank_candidates(doc: dict) -> None:
     """From the plain candidates' rows in ``doc["candidates"]``: add the noise-grid candidates (the same samples'
-    predictive at each RGB noise and dof of ``doc``'s grids), rank all by coverage error (ties: posterior-mean
+    predictive at each RGB noise, dof and gain of ``doc``'s grids), rank all by coverage error (ties: posterior-mean
     PSNR), choose; then rank the depth grid on the chosen sampler's rows (``depth_ranking``) and choose the depth
     noise the same way. Fills ``ranking``, ``chosen``, ``depth_candidates``, ``depth_ranking``."""
     plain = {k: v for k, v in doc["candidates"].items() if "@" not in k}
-    grid = _noise_grid(doc["noise_grid"], doc.get("dof_grid", []))
+    dofs, gains = doc.get("dof_grid", []), doc.get("gain_grid", [])
     candidates = {}
     for text, c in plain.items():
         candidates[text] = c
-        for noise, dof in grid:
-            candidates[candidate_name(text, noise, dof)] = _candidate(
-                c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof), dof
+        for noise, dof, gain in noise_grid(doc["noise_grid"], dofs, gains):
+            candidates[candidate_name(text, noise, dof, gain)] = _candidate(
+                c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof, gain), dof, gain=gain
             )
     doc["candidates"] = candidates
     ranking = sorted(candidates, key=lambda c: (candidates[c]["coverage_error"], -candidates[c]["psnr_mean"]))
     doc["ranking"] = ranking
-    doc["chosen"] = {
-        k: candidates[ranking[0]].get(k) for k in ("sampler", "temperature", "predictive_noise", "predictive_dof")
-    }
+    keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "predictive_std_gain")
+    doc["chosen"] = {k: candidates[ranking[0]].get(k) for k in keys}
     best_plain = plain[ranking[0].split("@")[0]]
     depth = {}
-    for noise, dof in _noise_grid(doc.get("depth_noise_grid", []), doc.get("dof_grid", [])):
+    for noise, dof, gain in noise_grid(doc.get("depth_noise_grid", []), dofs, gains):
         entry = _candidate(
             best_plain["sampler"],
             best_plain["temperature"],
             noise,
             best_plain["levels"],
-            grid_suffix(noise, dof),
+            grid_suffix(noise, dof, gain),
             dof,
             prefix="depth_pred_",
             error_key="depth_coverage_error",
+            gain=gain,
         )
-        depth[f"depth@noise={noise:g}" + (f",dof={dof:g}" if dof is not None else "")] = entry
+        depth[candidate_name("depth", noise, dof, gain)] = entry
     doc["depth_candidates"] = depth
     doc["depth_ranking"] = sorted(depth, key=lambda c: depth[c]["coverage_error"])
     top = depth[doc["depth_ranking"][0]] if depth else {}
     doc["chosen"]["depth_predictive_noise"] = top.get("predictive_noise")
     doc["chosen"]["depth_predictive_dof"] = top.get("predictive_dof")
+    doc["chosen"]["depth_predictive_std_gain"] = top.get("predictive_std_gain", 0.0)
 
 
 @dataclass
@@ -741,6 +760,7 @@ def choose_default(args: ChooseDefault) -> dict:
         ),
         "noise_grid": list(args.predictive_noise_grid),
         "dof_grid": list(args.predictive_dof_grid),
+        "gain_grid": list(args.predictive_gain_grid),
         "depth_noise_grid": list(args.depth_noise_grid),
         "candidates": {},
     }
@@ -748,7 +768,7 @@ def choose_default(args: ChooseDefault) -> dict:
         previous = json.loads(args.out.read_text())
         same = ("split", "scenes", "levels", "num_samples", "steps", "score", "noise_grid")
         if any(previous.get(k) != doc[k] for k in same) or any(
-            previous.get(k, []) != doc[k] for k in ("dof_grid", "depth_noise_grid")
+            previous.get(k, []) != doc[k] for k in ("dof_grid", "gain_grid", "depth_noise_grid")
         ):
             raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)} or grids")
         doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
@@ -859,6 +879,12 @@ class Rescore:
     """Student-t degrees of freedom scored at every level of both grids besides the Gaussian."""
     depth_noise_grid: Tuple[float, ...] = ()
     """Depth noise levels scored per row (``choose-default`` ranks them on the chosen sampler)."""
+    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
+    """Growth of the rows' RGB noise scale with the samples' spread."""
+    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
+    """The same for depth."""
+    predictive_gain_grid: Tuple[float, ...] = ()
+    """Spread gains scored at every level and kernel of both grids besides 0."""
 
 
 def _level_observations(level: str) -> list:
@@ -881,6 +907,12 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore) -> L
         predictive_noise_dof=args.predictive_dof,
         depth_predictive_noise=args.depth_predictive_noise,
         depth_predictive_dof=args.depth_predictive_dof,
+        predictive_std_gain=args.predictive_std_gain,
+        depth_predictive_std_gain=args.depth_predictive_std_gain,
+        predictive_noise_grid=args.predictive_noise_grid,
+        predictive_dof_grid=args.predictive_dof_grid,
+        predictive_gain_grid=args.predictive_gain_grid,
+        depth_noise_grid=args.depth_noise_grid,
     )
     out = []
     for row in rows:
@@ -893,11 +925,7 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore) -> L
             saved["truth_rgb"],
             saved["z_depth"],
             saved["truth_depth"],
-            noise=predictive_noises(_level_observations(level), settings),
-            noise_grid=args.predictive_noise_grid,
-            dof=(args.predictive_dof, args.depth_predictive_dof),
-            dof_grid=args.predictive_dof_grid,
-            depth_noise_grid=args.depth_noise_grid,
+            **predictive_arguments(_level_observations(level), settings),
         )
         kept = {k: v for k, v in row.items() if "pred_" not in k and not k.startswith(("coverage_error", "depth_cov"))}
         out.append({**kept, **scores})
@@ -910,13 +938,16 @@ def rescore(args: Rescore) -> dict:
     noise = {
         "predictive_noise": args.predictive_noise,
         "predictive_dof": args.predictive_dof,
+        "predictive_std_gain": args.predictive_std_gain,
         "depth_predictive_noise": args.depth_predictive_noise,
         "depth_predictive_dof": args.depth_predictive_dof,
+        "depth_predictive_std_gain": args.depth_predictive_std_gain,
     }
     if "candidates" in doc:  # choose-default
         doc.update(
             noise_grid=list(args.predictive_noise_grid),
             dof_grid=list(args.predictive_dof_grid),
+            gain_grid=list(args.predictive_gain_grid),
             depth_noise_grid=list(args.depth_noise_grid),
         )
         score = "predictive" if "fg_pred_" in doc["score"] else "samples"
@@ -947,8 +978,8 @@ def rescore(args: Rescore) -> dict:
             **settings,
             extra=[
                 f"Predictive scores recomputed from the saved samples ({args.samples}) with RGB noise "
-                f"{_kernel_text(args.predictive_noise, args.predictive_dof)} and depth noise "
-                f"{_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof)}; the prior row's "
+                f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain)} and depth "
+                f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
                 "predictive scores are not (its samples are not saved)."
             ],
         )
@@ -961,10 +992,11 @@ def rescore(args: Rescore) -> dict:
     return doc
 
 
-def _kernel_text(scale: Optional[float], dof: Optional[float]) -> str:
-    if scale is None:
-        return "at the likelihood's sigma" + ("" if dof is None else f" (Student t, {dof:g} dof)")
-    return f"N(0, {scale:g}^2)" if dof is None else f"Student t ({dof:g} dof, scale {scale:g})"
+def _kernel_text(scale: Optional[float], dof: Optional[float], gain: float = 0.0) -> str:
+    kind = "Gaussian" if dof is None else f"Student t ({dof:g} dof)"
+    size = "at the likelihood's sigma" if scale is None else f"scale {scale:g}"
+    grows = f", growing with the samples' spread (gain {gain:g})" if gain else ""
+    return f"{kind}, {size}{grows}"
 
 
 if __name__ == "__main__":

@@ -238,6 +238,13 @@ def test_student_t_predictive_against_scipy():
     assert U.mixture_interval_coverage(mix, y, 0.07, dof=2.0) == tuple(float(np.mean(inside[lv])) for lv in (0.5, 0.9))
     with pytest.raises(ValueError, match="dof"):
         U.mixture_interval_coverage(mix, y, 0.07, dof=0.0)
+    # a scale that grows with the samples' spread: per element sqrt(s^2 + g^2 Var_k), the same as a scale array
+    scale = np.sqrt(0.07**2 + 4.0 * mix.var(axis=0))
+    assert U.mixture_pit(mix, y, 0.07, dof=2.0, std_gain=2.0) == pytest.approx(
+        np.mean(student_t.cdf((y - mix) / scale, 2.0), axis=0), abs=1e-12
+    )
+    with pytest.raises(ValueError, match="std_gain"):
+        U.mixture_pit(mix, y, 0.07, std_gain=-1.0)
 
 
 def test_nll_has_no_floor_that_decides_it():

@@ -143,16 +143,18 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         markdown=tmp_path / "choice.md",
         predictive_noise_grid=(0.05, 0.3),
         predictive_dof_grid=(3.0,),
+        predictive_gain_grid=(2.0,),
         depth_noise_grid=(0.02, 0.2),
         save_samples=tmp_path / "samples",
     )
     doc = bench.choose_default(args)
     names = {"guided", "tweedie:T=4"}
-    grid = {f"@noise={s}{d}" for s in ("0.05", "0.3") for d in ("", ",dof=3")}
+    grid = {f"@noise={s}{d}{g}" for s in ("0.05", "0.3") for d in ("", ",dof=3") for g in ("", ",gain=2")}
     assert set(doc["ranking"]) == names | {c + g for c in names for g in grid}
     assert doc["candidates"]["guided@noise=0.3,dof=3"]["predictive_dof"] == 3.0
     # the depth noise is ranked on the chosen sampler's samples, one entry per depth noise and kernel
-    assert len(doc["depth_ranking"]) == 4 and doc["chosen"]["depth_predictive_noise"] in (0.02, 0.2)
+    assert doc["candidates"]["guided@noise=0.05,gain=2"]["predictive_std_gain"] == 2.0
+    assert len(doc["depth_ranking"]) == 8 and doc["chosen"]["depth_predictive_noise"] in (0.02, 0.2)
     assert doc["depth_candidates"][doc["depth_ranking"][0]]["sampler"] == doc["chosen"]["sampler"]
     # rescoring the saved samples with the same grids gives back the same ranking and errors; another grid differs
     same = bench.rescore(
@@ -164,6 +166,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
             predictive_noise=None,
             predictive_noise_grid=(0.05, 0.3),
             predictive_dof_grid=(3.0,),
+            predictive_gain_grid=(2.0,),
             depth_noise_grid=(0.02, 0.2),
         )
     )
@@ -233,15 +236,18 @@ def test_the_defaults_are_the_validation_choice():
     choice = json.loads(CHOICE_FILE.read_text())
     assert choice["split"] == "validation" and choice["num_samples"] >= 16 and "fg_pred_" in choice["score"]
     assert len(choice["levels"]) == len(bench.DEFAULT_LEVELS)  # chosen at every level the test table reports
-    keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "depth_predictive_noise")
-    chosen = tuple(choice["chosen"][k] for k in (*keys, "depth_predictive_dof"))
+    keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "predictive_std_gain")
+    keys += ("depth_predictive_noise", "depth_predictive_dof", "depth_predictive_std_gain")
+    chosen = tuple(choice["chosen"][k] for k in keys)
     defaults = (
         S.DEFAULT_SAMPLER,
         S.DEFAULT_TEMPERATURE,
         S.DEFAULT_PREDICTIVE_NOISE,
         S.DEFAULT_PREDICTIVE_DOF,
+        S.DEFAULT_PREDICTIVE_STD_GAIN,
         S.DEFAULT_DEPTH_PREDICTIVE_NOISE,
         S.DEFAULT_DEPTH_PREDICTIVE_DOF,
+        S.DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     )
     assert chosen == defaults
     st = PosteriorSettings()
@@ -250,12 +256,16 @@ def test_the_defaults_are_the_validation_choice():
         st.guidance.temperature,
         st.predictive_noise,
         st.predictive_noise_dof,
+        st.predictive_std_gain,
         st.depth_predictive_noise,
         st.depth_predictive_dof,
+        st.depth_predictive_std_gain,
     ) == defaults
     for args in (Posterior(Path("c"), Path("p"), "1"), bench.Benchmark(Path("c"), Path("p"))):
-        got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof)
-        assert got + (args.depth_predictive_noise, args.depth_predictive_dof) == defaults
+        got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof, args.predictive_std_gain)
+        assert (
+            got + (args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain) == defaults
+        )
     # the options reach the settings the sampling and scoring run with
     import dataclasses
 

@@ -131,11 +131,13 @@ def _kernel_cdf(x: np.ndarray, dof: Optional[float]) -> np.ndarray:
     return stdtr(dof, x)
 
 
-def _check_kernel(noise_std: float, dof: Optional[float]) -> None:
+def _check_kernel(noise_std: float, dof: Optional[float], std_gain: float = 0.0) -> None:
     if not noise_std > 0:
         raise ValueError(f"noise_std must be positive, got {noise_std}")
     if dof is not None and not dof > 0:
         raise ValueError(f"dof must be positive (or None for a Gaussian), got {dof}")
+    if not std_gain >= 0:
+        raise ValueError(f"std_gain must be >= 0, got {std_gain}")
 
 
 def _flat_masked(samples, truth, mask) -> tuple[np.ndarray, np.ndarray]:
@@ -149,36 +151,56 @@ def _flat_masked(samples, truth, mask) -> tuple[np.ndarray, np.ndarray]:
     return flat, t
 
 
-def mixture_pit(samples, truth, noise_std: float, dof: Optional[float] = None, mask=None) -> np.ndarray:
+def _scales(flat: np.ndarray, noise_std: float, std_gain: float) -> np.ndarray:
+    """Each element's kernel scale ``sqrt(noise_std^2 + std_gain^2 Var_k(sample_k))`` as ``[elements, 1]``."""
+    if std_gain == 0:
+        return np.full((flat.shape[0], 1), noise_std)
+    return np.sqrt(noise_std**2 + std_gain**2 * flat.var(axis=1, keepdims=True))
+
+
+def mixture_pit(
+    samples, truth, noise_std: float, dof: Optional[float] = None, mask=None, std_gain: float = 0.0
+) -> np.ndarray:
     """Probability integral transform of ``truth`` under the predictive mixture of the samples ``[N, ...]``
-    convolved with the noise kernel, ``F(y) = (1 / N) sum_k K((y - sample_k) / noise_std)``, element by element
-    (``K``: the normal CDF, or Student's t with ``dof`` degrees of freedom, the Gaussian noise whose variance is
-    itself uncertain, inverse-gamma distributed). Calibrated predictives give uniform values; ``mask`` as
-    :func:`sample_interval_coverage`. Returns the flat array of the kept elements."""
-    _check_kernel(noise_std, dof)
+    convolved with the noise kernel, ``F(y) = (1 / N) sum_k K((y - sample_k) / s)``, element by element (``K``: the
+    normal CDF, or Student's t with ``dof`` degrees of freedom, the Gaussian noise whose variance is itself
+    uncertain, inverse-gamma distributed). The scale is ``s = noise_std``, or with ``std_gain`` g > 0 each element's
+    ``s = sqrt(noise_std^2 + g^2 Var_k(sample_k))``: the noise grows where the samples disagree. Calibrated
+    predictives give uniform values; ``mask`` as :func:`sample_interval_coverage`. Returns the flat array of the kept
+    elements."""
+    _check_kernel(noise_std, dof, std_gain)
     flat, t = _flat_masked(samples, truth, mask)
-    return _kernel_cdf((t[:, None] - flat) / noise_std, dof).mean(axis=1)
+    return _kernel_cdf((t[:, None] - flat) / _scales(flat, noise_std, std_gain), dof).mean(axis=1)
 
 
 def mixture_interval_coverage(
-    samples, truth, noise_std: float, levels: Sequence[float] = (0.5, 0.9), mask=None, dof: Optional[float] = None
+    samples,
+    truth,
+    noise_std: float,
+    levels: Sequence[float] = (0.5, 0.9),
+    mask=None,
+    dof: Optional[float] = None,
+    std_gain: float = 0.0,
 ) -> tuple[float, ...]:
     """Fraction of ``truth`` inside the central interval of each of ``levels`` of the predictive mixture of the
     samples ``[N, ...]`` convolved with the noise, ``p(y) = (1 / N) sum_k N(y; sample_k, noise_std^2)`` (or with a
-    Student-t kernel of ``dof`` degrees of freedom and scale ``noise_std``), element by element. The truth lies in
-    the central ``level`` interval exactly when its CDF value lies in ``[(1 - level) / 2, (1 + level) / 2]``, so this
-    is read off :func:`mixture_pit` (no quantile search; :func:`gaussian_mixture_intervals` finds the intervals
-    themselves). ``mask`` as :func:`sample_interval_coverage`. As ``noise_std`` falls to 0 it tends to the samples'
-    own interval; a calibrated predictive gives about ``level``."""
+    Student-t kernel of ``dof`` degrees of freedom, and a scale that grows with the samples' spread by ``std_gain``:
+    :func:`mixture_pit`), element by element. The truth lies in the central ``level`` interval exactly when its CDF
+    value lies in ``[(1 - level) / 2, (1 + level) / 2]``, so this is read off :func:`mixture_pit` (no quantile
+    search; :func:`gaussian_mixture_intervals` finds the intervals themselves). ``mask`` as
+    :func:`sample_interval_coverage`. As ``noise_std`` falls to 0 it tends to the samples' own interval; a
+    calibrated predictive gives about ``level``."""
     if not all(0 < lv < 1 for lv in levels):
         raise ValueError(f"levels must lie in (0, 1), got {tuple(levels)}")
-    u = mixture_pit(samples, truth, noise_std, dof, mask)
+    u = mixture_pit(samples, truth, noise_std, dof, mask, std_gain)
     if u.size == 0:
         return tuple(float("nan") for _ in levels)
     return tuple(float(np.mean(np.abs(u - 0.5) <= lv / 2)) for lv in levels)
 
 
-def mixture_nll(samples, truth, noise_std: float, dof: Optional[float] = None, mask=None) -> float:
+def mixture_nll(
+    samples, truth, noise_std: float, dof: Optional[float] = None, mask=None, std_gain: float = 0.0
+) -> float:
     """Mean negative log density of ``truth`` under the predictive mixture of :func:`mixture_pit`,
     ``-log((1 / N) sum_k k((y - sample_k) / s) / s)`` with ``k`` the normal or Student-t density (a proper score:
     it rewards sharp and calibrated predictives together; NaN for an empty ``mask``)."""
@@ -186,13 +208,14 @@ def mixture_nll(samples, truth, noise_std: float, dof: Optional[float] = None, m
     from scipy.stats import norm
     from scipy.stats import t as student_t
 
-    _check_kernel(noise_std, dof)
+    _check_kernel(noise_std, dof, std_gain)
     flat, t = _flat_masked(samples, truth, mask)
     if t.size == 0:
         return float("nan")
-    x = (t[:, None] - flat) / noise_std
+    scale = _scales(flat, noise_std, std_gain)
+    x = (t[:, None] - flat) / scale
     logk = norm.logpdf(x) if dof is None else student_t.logpdf(x, dof)
-    logp = logsumexp(logk, axis=1) - np.log(flat.shape[1]) - np.log(noise_std)
+    logp = logsumexp(logk, axis=1) - np.log(flat.shape[1]) - np.log(scale[:, 0])
     return float(-np.mean(logp))
 
 

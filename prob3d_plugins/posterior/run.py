@@ -44,8 +44,10 @@ from prob3d_plugins.posterior.observations import Observation, ObservationSpec, 
 from prob3d_plugins.posterior.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_DOF,
     DEFAULT_DEPTH_PREDICTIVE_NOISE,
+    DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
@@ -147,12 +149,20 @@ class PosteriorSettings:
     ``sigma`` (0.02 when none)."""
     depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
     """Degrees of freedom of the predictive depth noise (None: Gaussian)."""
+    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
+    """Growth of the predictive RGB noise with the samples' spread: each pixel and channel's scale is
+    ``sqrt(predictive_noise^2 + gain^2 Var_k(sample_k))`` (0: one scale everywhere). Default: chosen with the noise
+    on validation instances (:data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_STD_GAIN`)."""
+    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
+    """The same for the depth noise."""
     predictive_noise_grid: tuple[float, ...] = ()
     """More RGB noise levels to score the object's predictive intervals at (``fg_pred_coverage50_s<level>``,
     ``fg_pred_coverage90_s<level>``): the grid ``choose-default`` calibrates the noise on."""
     predictive_dof_grid: tuple[float, ...] = ()
     """Student-t degrees of freedom scored at every level of both noise grids besides the Gaussian
     (``..._s<level>_t<dof>``, :func:`grid_suffix`)."""
+    predictive_gain_grid: tuple[float, ...] = ()
+    """Spread gains scored at every level and kernel of both noise grids besides 0 (``..._g<gain>``)."""
     depth_noise_grid: tuple[float, ...] = ()
     """Depth noise levels to score the object's predictive depth intervals at (``depth_pred_coverage50_s<level>``)."""
     std_vmax: float = 0.25
@@ -195,21 +205,27 @@ def predictive_arguments(observations: List[Observation], settings: PosteriorSet
     """The predictive-noise keyword arguments of :func:`score_samples` that ``settings`` asks for."""
     return {
         "noise": predictive_noises(observations, settings),
-        "noise_grid": settings.predictive_noise_grid,
+        "rgb_grid": settings.predictive_noise_grid,
         "dof": (settings.predictive_noise_dof, settings.depth_predictive_dof),
+        "gain": (settings.predictive_std_gain, settings.depth_predictive_std_gain),
         "dof_grid": settings.predictive_dof_grid,
+        "gain_grid": settings.predictive_gain_grid,
         "depth_noise_grid": settings.depth_noise_grid,
     }
 
 
-def grid_suffix(noise: float, dof: Optional[float] = None) -> str:
-    """Key suffix of one predictive noise of a grid: ``_s<noise>`` for a Gaussian, ``_s<noise>_t<dof>`` for
-    Student's t."""
-    return f"_s{noise:g}" + (f"_t{dof:g}" if dof is not None else "")
+def grid_suffix(noise: float, dof: Optional[float] = None, gain: float = 0.0) -> str:
+    """Key suffix of one predictive noise of a grid: ``_s<noise>`` for a Gaussian of one scale, ``_t<dof>`` added
+    for Student's t, ``_g<gain>`` for a scale that grows with the samples' spread."""
+    return f"_s{noise:g}" + (f"_t{dof:g}" if dof is not None else "") + (f"_g{gain:g}" if gain else "")
 
 
-def _grid(noises: Sequence[float], dofs: Sequence[float]) -> List[tuple[float, Optional[float]]]:
-    return [(s, d) for s in noises for d in (None, *dofs)]
+def noise_grid(
+    noises: Sequence[float], dofs: Sequence[float] = (), gains: Sequence[float] = ()
+) -> List[tuple[float, Optional[float], float]]:
+    """Every (scale, dof, gain) of a grid: each scale as a Gaussian and with each dof, each with gain 0 and each
+    gain."""
+    return [(s, d, g) for s in noises for d in (None, *dofs) for g in (0.0, *[g for g in gains if g])]
 
 
 def score_samples(
@@ -218,10 +234,12 @@ def score_samples(
     depth: Optional[Tensor] = None,
     truth_depth: Optional[Tensor] = None,
     noise: Optional[tuple[float, float]] = None,
-    noise_grid: Sequence[float] = (),
+    rgb_grid: Sequence[float] = (),
     dof: tuple[Optional[float], Optional[float]] = (None, None),
     dof_grid: Sequence[float] = (),
     depth_noise_grid: Sequence[float] = (),
+    gain: tuple[float, float] = (0.0, 0.0),
+    gain_grid: Sequence[float] = (),
 ) -> Dict[str, float]:
     """Scores of samples ``rgb [N, V, H, W, 3]`` against ``truth [V, H, W, 3]``.
 
@@ -241,12 +259,14 @@ def score_samples(
       pixel, the samples convolved with the likelihood noise (``(1 / N) sum_k N(y; sample_k, s^2)``,
       :func:`~prob3d_plugins.evaluation.uncertainty.mixture_interval_coverage`): the samples alone describe
       ``render(z)``, not the pixel, and miss what the decoder cannot represent. ``dof = (rgb_dof, depth_dof)``: a
-      Student-t kernel of that many degrees of freedom instead of the Gaussian (None). ``fg_pred_mixture_nll`` and
+      Student-t kernel of that many degrees of freedom instead of the Gaussian (None); ``gain = (rgb, depth)``: the
+      kernel's scale grows with the samples' spread, ``sqrt(s^2 + gain^2 Var_k)`` per element. ``fg_pred_mixture_nll`` and
       ``depth_pred_mixture_nll``: the predictive mixture's own NLL
       (:func:`~prob3d_plugins.evaluation.uncertainty.mixture_nll`);
-    - ``fg_pred_coverage50<suffix>`` (and ``90``) for each RGB noise level of ``noise_grid`` and
+    - ``fg_pred_coverage50<suffix>`` (and ``90``) for each RGB noise level of ``rgb_grid`` and
       ``depth_pred_coverage50<suffix>`` for each of ``depth_noise_grid``, each as a Gaussian and as Student's t at
-      every ``dof_grid`` value (:func:`grid_suffix`): the grids ``choose-default`` calibrates on.
+      every ``dof_grid`` value, each with a gain of 0 and of every ``gain_grid`` value (:func:`noise_grid`,
+      :func:`grid_suffix`): the grids ``choose-default`` calibrates on.
     """
     mean = rgb.mean(0)
     out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
@@ -282,20 +302,19 @@ def score_samples(
                 fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
             )
     if noise is not None:
-        out["pred_coverage50"], out["pred_coverage90"] = U.mixture_interval_coverage(rgb, truth, noise[0], dof=dof[0])
+        kernel = {"dof": dof[0], "std_gain": gain[0]}
+        out["pred_coverage50"], out["pred_coverage90"] = U.mixture_interval_coverage(rgb, truth, noise[0], **kernel)
         if has_fg:
             var = rgb.var(0, unbiased=False) + noise[0] ** 2
-            c50, c90 = U.mixture_interval_coverage(rgb, truth, noise[0], mask=fg[..., None], dof=dof[0])
+            c50, c90 = U.mixture_interval_coverage(rgb, truth, noise[0], mask=fg[..., None], **kernel)
             out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
             out["fg_pred_nll"] = U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt())
-            out["fg_pred_mixture_nll"] = U.mixture_nll(rgb, truth, noise[0], dof[0], mask=fg[..., None])
+            out["fg_pred_mixture_nll"] = U.mixture_nll(rgb, truth, noise[0], mask=fg[..., None], **kernel)
     if has_fg:
-        for level, k in _grid(noise_grid, dof_grid):
-            c50, c90 = U.mixture_interval_coverage(rgb, truth, level, mask=fg[..., None], dof=k)
-            out[f"fg_pred_coverage50{grid_suffix(level, k)}"], out[f"fg_pred_coverage90{grid_suffix(level, k)}"] = (
-                c50,
-                c90,
-            )
+        for level, k, g in noise_grid(rgb_grid, dof_grid, gain_grid):
+            sfx = grid_suffix(level, k, g)
+            c50, c90 = U.mixture_interval_coverage(rgb, truth, level, mask=fg[..., None], dof=k, std_gain=g)
+            out[f"fg_pred_coverage50{sfx}"], out[f"fg_pred_coverage90{sfx}"] = c50, c90
     if depth is not None and has_fg:
         dmean = depth.mean(0)
         derr = (dmean - truth_depth).abs()
@@ -312,13 +331,14 @@ def score_samples(
                 depth_coverage90=U.sample_interval_coverage(depth, truth_depth, 0.9, fg),
             )
         if noise is not None:
-            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, noise[1], mask=fg, dof=dof[1])
+            kernel = {"dof": dof[1], "std_gain": gain[1]}
+            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, noise[1], mask=fg, **kernel)
             out.update(depth_pred_coverage50=c50, depth_pred_coverage90=c90)
-            out["depth_pred_mixture_nll"] = U.mixture_nll(depth, truth_depth, noise[1], dof[1], mask=fg)
-        for level, k in _grid(depth_noise_grid, dof_grid):
-            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, level, mask=fg, dof=k)
-            out[f"depth_pred_coverage50{grid_suffix(level, k)}"] = c50
-            out[f"depth_pred_coverage90{grid_suffix(level, k)}"] = c90
+            out["depth_pred_mixture_nll"] = U.mixture_nll(depth, truth_depth, noise[1], mask=fg, **kernel)
+        for level, k, g in noise_grid(depth_noise_grid, dof_grid, gain_grid):
+            sfx = grid_suffix(level, k, g)
+            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, level, mask=fg, dof=k, std_gain=g)
+            out[f"depth_pred_coverage50{sfx}"], out[f"depth_pred_coverage90{sfx}"] = c50, c90
     return out
 
 

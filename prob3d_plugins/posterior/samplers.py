@@ -74,6 +74,10 @@ DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = None
 """Scale of the default predictive z-depth noise (None: the depth observations' ``sigma``, 0.02 without any)."""
 DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
 """Degrees of freedom of the default predictive depth noise (None: Gaussian)."""
+DEFAULT_PREDICTIVE_STD_GAIN = 0.0
+"""Growth of the default predictive RGB noise with the samples' spread (0: one scale everywhere)."""
+DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 0.0
+"""The same for depth."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:

@@ -40,8 +40,10 @@ from prob3d_plugins.posterior.run import (
 from prob3d_plugins.posterior.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_DOF,
     DEFAULT_DEPTH_PREDICTIVE_NOISE,
+    DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SamplerName,
@@ -147,6 +149,11 @@ class Posterior:
     instances; None: the depth observations' ``sigma``, 0.02 without any)."""
     depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
     """Degrees of freedom of the depth noise (None: Gaussian)."""
+    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
+    """Growth of the RGB noise with the samples' spread: per pixel and channel ``sqrt(noise^2 + gain^2 Var_k)``
+    (0: one scale everywhere; default: chosen with the noise on validation instances)."""
+    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
+    """The same for the depth noise."""
 
 
 def posterior_settings(args: Any) -> PosteriorSettings:
@@ -187,6 +194,9 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         predictive_noise_dof=getattr(args, "predictive_dof", DEFAULT_PREDICTIVE_DOF),
         depth_predictive_noise=getattr(args, "depth_predictive_noise", DEFAULT_DEPTH_PREDICTIVE_NOISE),
         depth_predictive_dof=getattr(args, "depth_predictive_dof", DEFAULT_DEPTH_PREDICTIVE_DOF),
+        predictive_std_gain=getattr(args, "predictive_std_gain", DEFAULT_PREDICTIVE_STD_GAIN),
+        depth_predictive_std_gain=getattr(args, "depth_predictive_std_gain", DEFAULT_DEPTH_PREDICTIVE_STD_GAIN),
+        predictive_gain_grid=tuple(getattr(args, "predictive_gain_grid", ())),
         predictive_dof_grid=tuple(getattr(args, "predictive_dof_grid", ())),
         depth_noise_grid=tuple(getattr(args, "depth_noise_grid", ())),
     )
