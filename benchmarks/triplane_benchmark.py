@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,6 +103,7 @@ COLUMNS = (
     ("fg_coverage90", "object cov. 90%"),
     ("fg_pred_coverage50", "object pred. cov. 50%"),
     ("fg_pred_coverage90", "object pred. cov. 90%"),
+    ("fg_pred_mixture_nll", "object pred. NLL"),
     ("depth_mean_std", "depth std"),
     ("depth_coverage50", "depth cov. 50%"),
     ("depth_coverage90", "depth cov. 90%"),
@@ -559,7 +561,7 @@ def markdown(results: dict, args: Benchmark) -> str:
         f"N = {args.num_samples} samples, {args.steps} DDIM steps, "
         f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, fine-tune "
         f"{args.finetune_steps} steps; max-likelihood {args.map_steps} "
-        f"steps; single-scene NeRF {args.nerf_steps} steps; total {results['total_seconds']:.0f} s.",
+        f"steps; single-scene NeRF {args.nerf_steps} steps; total {results.get('total_seconds', float('nan')):.0f} s.",
         *args.extra,
     ]
     return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
@@ -865,6 +867,9 @@ class Rescore:
     """Also write the table (benchmark) or the ranking (``choose-default``) as markdown."""
     top: Optional[int] = None
     """``choose-default``: rows of the ranking's markdown (default all)."""
+    compact: bool = False
+    """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
+    ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
     predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
     """RGB noise scale of the rows' ``pred_*`` scores (None: each level's likelihood ``sigma``)."""
     predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
@@ -963,6 +968,15 @@ def rescore(args: Rescore) -> dict:
         doc["rescored"] = {"samples": str(args.samples), **noise}
         rank_candidates(doc)
         text = choice_markdown(doc, args.top)
+        if args.compact:
+            grid_key = re.compile(r"_s[0-9.]+(_t[0-9.]+)?(_g[0-9.]+)?$")
+            for c in plain.values():
+                for data in c["levels"].values():
+                    data["per_scene"] = [
+                        {k: v for k, v in r.items() if not grid_key.search(k)} for r in data["per_scene"]
+                    ]
+                    for stat in ("mean", "std", "min", "max"):
+                        data[stat] = {k: v for k, v in data[stat].items() if not grid_key.search(k)}
     else:  # benchmark
         for level, data in doc["levels"].items():
             rows = rescore_rows(data["per_scene"], args.samples, level, args)

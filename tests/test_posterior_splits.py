@@ -174,8 +174,12 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     for name in doc["ranking"]:
         assert same["candidates"][name]["coverage_error"] == pytest.approx(doc["candidates"][name]["coverage_error"])
     other = bench.rescore(
-        bench.Rescore(args.out, tmp_path / "samples", out=tmp_path / "other.json", predictive_noise_grid=(0.01,))
+        bench.Rescore(
+            args.out, tmp_path / "samples", out=tmp_path / "other.json", predictive_noise_grid=(0.01,), compact=True
+        )
     )
+    kept = json.loads((tmp_path / "other.json").read_text())["candidates"]["guided"]["levels"]["views:k=1"]
+    assert "fg_pred_coverage50" in kept["mean"] and not any("_s0.01" in k for k in kept["per_scene"][0])
     assert set(other["ranking"]) == names | {f"{c}@noise=0.01" for c in names} and not other["depth_ranking"]
     with pytest.raises(SystemExit, match="no saved samples"):
         bench.rescore(bench.Rescore(args.out, tmp_path / "nothing", out=tmp_path / "x.json"))

@@ -54,30 +54,28 @@ SamplerName = Literal["guided-finetune", "guided", "tweedie", "tweedie-langevin"
 """Type of a sampler name."""
 DEFAULT_SAMPLER: SamplerName = "guided-finetune"
 DEFAULT_TEMPERATURE = 1.0
-DEFAULT_PREDICTIVE_NOISE = 0.25
-"""The default sampler, temperature and predictive RGB noise of ``prob3d-posterior`` and the benchmark: the best of
-5 samplers x 7 noise levels (0.05-0.25) on 3 validation instances of the 112-instance collection by the object
-pixels' coverage error of the predictive intervals (the samples convolved with ``N(0, noise^2)``;
-``benchmarks/triplane_benchmark.py choose-default --predictive-noise-grid ...``, 2026-12-16:
-``benchmarks/results/triplane_col112_choose_default_predictive_2026-12-16.md``): 0.18 +- 0.10 (0 is calibrated),
-against 0.19 +- 0.12 for ``guided`` at the same noise and 0.86 +- 0.11 for the same samples without the noise.
-0.25 is the top of that grid. The noise is a calibrated, homoscedastic stand-in for what the auto-decoder cannot
-render (its error on its own training instances); it sets the intervals' width, not which pixels are uncertain.
-Before 2026-12-16 the default was ``tweedie`` at T = 1e4, chosen by the samples' own intervals
-(``triplane_col112_choose_default_2026-12-16.md``), none of which came near nominal. The library's own
-:class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
-
-
+DEFAULT_PREDICTIVE_NOISE = 0.225
 DEFAULT_PREDICTIVE_DOF: Optional[float] = None
-"""Degrees of freedom of the default predictive RGB noise (None: Gaussian)."""
-DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = None
-"""Scale of the default predictive z-depth noise (None: the depth observations' ``sigma``, 0.02 without any)."""
+DEFAULT_PREDICTIVE_STD_GAIN = 2.0
+"""The default sampler and temperature of ``prob3d-posterior`` and the benchmark, and the predictive RGB noise the
+samples are convolved with: a Gaussian of scale ``sqrt(0.225^2 + 2^2 Var_k)`` per pixel and channel (``Var_k``: the
+samples' variance there). Chosen together on the 3 validation instances 100-102 of the 112-instance collection at
+all ten benchmark levels (N = 16), among 3 samplers x 13 scales (0.05-0.5) x 5 kernels (Gaussian, Student t with 2,
+3, 5, 10 dof) x 4 spread gains (0-3), by the object pixels' coverage error of the predictive 50% / 90% intervals
+(``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``, 2026-12-17:
+``benchmarks/results/triplane_col112_choose_default_all_levels_2026-12-17.md``): 0.133 +- 0.083 (0 is
+calibrated), against 0.160 at one scale (0.25) and 0.84 for the samples without noise; ``guided`` 0.137,
+``tweedie-langevin`` at T = 1000 0.172. The noise is a calibrated stand-in for what the auto-decoder cannot render;
+the gain widens it where the samples disagree. Before 2026-12-17 the default was the same sampler at one scale 0.25,
+chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before that ``tweedie`` at T = 1e4,
+chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``), none of which came near
+nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
+DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.075
 DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
-"""Degrees of freedom of the default predictive depth noise (None: Gaussian)."""
-DEFAULT_PREDICTIVE_STD_GAIN = 0.0
-"""Growth of the default predictive RGB noise with the samples' spread (0: one scale everywhere)."""
 DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 0.0
-"""The same for depth."""
+"""The default predictive z-depth noise: a Gaussian of scale 0.075 (scene units; the box is 2 wide), chosen the same
+way on the chosen sampler's samples among 9 scales (0.005-0.2) x the same kernels and gains (coverage error 0.122 +-
+0.093). Before 2026-12-17 it was the depth likelihood's sigma (0.02), never calibrated."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:
