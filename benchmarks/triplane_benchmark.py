@@ -867,6 +867,8 @@ class Rescore:
     """Also write the table (benchmark) or the ranking (``choose-default``) as markdown."""
     top: Optional[int] = None
     """``choose-default``: rows of the ranking's markdown (default all)."""
+    extra: List[str] = field(default_factory=list)
+    """Notes appended to the markdown (benchmark files)."""
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
@@ -994,7 +996,8 @@ def rescore(args: Rescore) -> dict:
                 f"Predictive scores recomputed from the saved samples ({args.samples}) with RGB noise "
                 f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain)} and depth "
                 f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
-                "predictive scores are not (its samples are not saved)."
+                "predictive scores are not (its samples are not saved).",
+                *args.extra,
             ],
         )
         text = markdown(doc, bench)
