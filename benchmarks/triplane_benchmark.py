@@ -580,7 +580,16 @@ DEFAULT_CANDIDATES = (
 (``--max-noise-change 0.5``) the ``tweedie`` step at T = 1 to 16 is clipped at every step on the 64^2 collection
 (clipped fraction 1.0 with one view: T = 1 and T = 4 gave identical samples, 2026-12-16), so only T of order 1e2 and
 more lets the temperature matter; ``guided``'s tempered step is about that of T ~ 400 at mid-schedule."""
-SELECTION_LEVELS = ("views:k=1", "views:k=3", "pixels:frac=0.01,views=3")
+SELECTION_LEVELS = DEFAULT_LEVELS
+"""Levels ``choose-default`` averages over: every level the test table reports (before 2026-12-17: views:k=1,
+views:k=3 and 1% of the pixels)."""
+SELECTION_CANDIDATES = ("guided-finetune", "guided", "tweedie-langevin:T=1000")
+"""The samplers the 2026-12-17 choice compared (the fine-tuned, guidance-only and corrected ones)."""
+NOISE_GRID = (0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2, 0.225, 0.25, 0.3, 0.35, 0.4, 0.5)
+DOF_GRID = (2.0, 3.0, 5.0, 10.0)
+GAIN_GRID = (1.0, 2.0, 3.0)
+DEPTH_NOISE_GRID = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2)
+"""The predictive-noise grids of the 2026-12-17 choice (RGB scales, Student-t dof, spread gains, depth scales)."""
 
 
 def parse_candidate(text: str) -> Tuple[str, float]:
@@ -721,8 +730,8 @@ class ChooseDefault(Benchmark):
 
     split: HeldoutSplit = "validation"
     """Must be ``validation`` (or ``heldout`` for a collection without roles, saying so); never ``test``."""
-    candidates: Tuple[str, ...] = DEFAULT_CANDIDATES
-    """Samplers to compare, ``name`` or ``name:T=temperature``."""
+    candidates: Tuple[str, ...] = SELECTION_CANDIDATES
+    """Samplers to compare, ``name`` or ``name:T=temperature`` (:data:`DEFAULT_CANDIDATES` has more)."""
     levels: Tuple[str, ...] = SELECTION_LEVELS
     """Observation levels the score is averaged over."""
     baselines: Tuple[str, ...] = ()
@@ -736,6 +745,16 @@ class ChooseDefault(Benchmark):
     """Which intervals the coverage error scores: ``predictive`` (the samples convolved with the likelihood noise,
     ``fg_pred_coverage*``: the distribution of a pixel) or ``samples`` (the samples' own, ``fg_coverage*``: the
     distribution of ``render(z)``; the criterion before 2026-12-16)."""
+    predictive_noise_grid: Tuple[float, ...] = NOISE_GRID
+    """RGB noise scales ranked with each sampler (``sampler@noise=s``)."""
+    predictive_dof_grid: Tuple[float, ...] = DOF_GRID
+    """Student-t degrees of freedom ranked at every scale (``,dof=nu``)."""
+    predictive_gain_grid: Tuple[float, ...] = GAIN_GRID
+    """Spread gains ranked at every scale and kernel (``,gain=g``)."""
+    depth_noise_grid: Tuple[float, ...] = DEPTH_NOISE_GRID
+    """Depth noise scales ranked on the chosen sampler's samples."""
+    top: Optional[int] = 25
+    """Rows of the ranking's markdown (None: all; the JSON has every candidate)."""
 
 
 def choose_default(args: ChooseDefault) -> dict:
@@ -794,7 +813,7 @@ def choose_default(args: ChooseDefault) -> dict:
     doc["total_seconds"] = time.perf_counter() - started
     args.out.write_text(json.dumps(doc, indent=2))
     if args.markdown:
-        args.markdown.write_text(choice_markdown(doc))
+        args.markdown.write_text(choice_markdown(doc, args.top))
     print(f"chosen on {args.split} instances {', '.join(scenes)}: {doc['ranking'][0]}", flush=True)
     return doc
 

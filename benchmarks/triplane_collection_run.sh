@@ -8,8 +8,7 @@
 #   5. the figure (std, calibration, PSNR against information).
 # Usage: bash benchmarks/triplane_collection_run.sh [WORK_DIR]   (default runs/triplane_collection)
 # Sizes by environment: AD_STEPS (2000), PRIOR_STEPS (2000), N (16 samples), DDIM (25 steps), LEVELS (the
-# benchmark's defaults), RGB_GRID / DOF_GRID / DEPTH_GRID (the predictive noise grids of choose-default),
-# CHOOSE_ARGS (extra options of choose-default), DEVICE (cpu|cuda, default cuda when there).
+# benchmark's defaults), CHOOSE_ARGS (extra options of choose-default), DEVICE (cpu|cuda, default cuda when there).
 # One CPU thread on a 2-core machine shared with other jobs: ~1.2-2.5 s per auto-decoder step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,9 +18,6 @@ AD_STEPS="${AD_STEPS:-2000}"
 PRIOR_STEPS="${PRIOR_STEPS:-2000}"
 N="${N:-16}"
 DDIM="${DDIM:-25}"
-RGB_GRID="${RGB_GRID:-0.05 0.1 0.15 0.2 0.25 0.3 0.4}"
-DOF_GRID="${DOF_GRID:-1 2 3 5 10}"
-DEPTH_GRID="${DEPTH_GRID:-0.01 0.02 0.05 0.1 0.2}"
 device=()
 if [ -n "${DEVICE:-}" ]; then device=(--device "$DEVICE"); fi
 col="$work/col112"
@@ -36,20 +32,20 @@ fi
 prob3d-train-latent-prior --load-config "$cfg" --output-dir "$work/prior" --steps "$PRIOR_STEPS" --batch-size 16 \
     --no-progress
 common=(--num-samples "$N" --steps "$DDIM" --rays-per-step 512 "${device[@]}")
-# every level the test table reports, the three samplers, RGB noise scales with Gaussian and Student-t kernels,
-# depth noise scales; the sample renders are kept so that the noise grids can be rescored without sampling again
+# choose-default's defaults: every level the test table reports, the three samplers, and the RGB (scale x kernel x
+# spread gain) and depth noise grids; the sample renders are kept so that other grids can be rescored
+# (triplane_benchmark.py rescore) without sampling again
 # shellcheck disable=SC2086
 python benchmarks/triplane_benchmark.py choose-default "$cfg" "$work/prior/final" "${common[@]}" \
-    --levels views:k=1 views:k=3 views:k=12 pixels:frac=0.01,views=3 pixels:frac=0.1,views=3 depth:n=50,views=3 \
-    depth:n=300,views=3 noisy:sigma=0.3,k=3 noisy:sigma=0.1,k=3 noisy:sigma=0.03,k=3 \
-    --candidates guided-finetune guided tweedie-langevin:T=1000 --predictive-noise-grid $RGB_GRID \
-    --predictive-dof-grid $DOF_GRID --depth-noise-grid $DEPTH_GRID --save-samples "$work/samples_validation" \
-    --out "$work/choose_default.json" --markdown "$work/choose_default.md" ${CHOOSE_ARGS:-}
-read -r sampler temperature noise dof dnoise ddof < <(python -c "import json,sys; c=json.load(open(sys.argv[1]))['chosen']; \
-print(*(c[k] for k in ('sampler', 'temperature', 'predictive_noise', 'predictive_dof', 'depth_predictive_noise', \
-'depth_predictive_dof')))" "$work/choose_default.json")
+    --save-samples "$work/samples_validation" --out "$work/choose_default.json" --markdown "$work/choose_default.md" \
+    --top 25 ${CHOOSE_ARGS:-}
+read -r sampler temperature noise dof gain dnoise ddof dgain < <(python -c "import json,sys; \
+c=json.load(open(sys.argv[1]))['chosen']; print(*(c[k] for k in ('sampler', 'temperature', 'predictive_noise', \
+'predictive_dof', 'predictive_std_gain', 'depth_predictive_noise', 'depth_predictive_dof', \
+'depth_predictive_std_gain')))" "$work/choose_default.json")
 # the chosen predictive noise (None: a Gaussian kernel, or the likelihood's sigma for a scale)
-chosen=(--predictive-noise "$noise" --predictive-dof "$dof" --depth-predictive-noise "$dnoise" --depth-predictive-dof "$ddof")
+chosen=(--predictive-noise "$noise" --predictive-dof "$dof" --predictive-std-gain "$gain"
+    --depth-predictive-noise "$dnoise" --depth-predictive-dof "$ddof" --depth-predictive-std-gain "$dgain")
 for run in "$sampler:$temperature" "guided-finetune:1" "guided:1" "tweedie-langevin:1000"; do
     s="${run%%:*}"; t="${run##*:}"
     # shellcheck disable=SC2086
