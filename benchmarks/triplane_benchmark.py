@@ -888,6 +888,10 @@ class Rescore:
     """``choose-default``: rows of the ranking's markdown (default all)."""
     extra: List[str] = field(default_factory=list)
     """Notes appended to the markdown (benchmark files)."""
+    merge: Tuple[Path, ...] = ()
+    """``choose-default``: more result files of the same candidates and levels on other instances (their samples in
+    the same ``samples`` folder); their rows join the first file's before rescoring, so the ranking is over all the
+    instances."""
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
@@ -961,6 +965,21 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore) -> L
 def rescore(args: Rescore) -> dict:
     """Rescore a result file (:class:`Rescore`); returns and writes the new document."""
     doc = json.loads(args.results.read_text())
+    for path in args.merge:
+        other = json.loads(path.read_text())
+        if "candidates" not in doc or "candidates" not in other or other["levels"] != doc["levels"]:
+            raise SystemExit(f"rescore --merge: {path} is not a choose-default file with the levels of {args.results}")
+        if set(other["scenes"]) & set(doc["scenes"]):
+            raise SystemExit(f"rescore --merge: {path} repeats instances of {args.results}")
+        doc["scenes"] = [*doc["scenes"], *other["scenes"]]
+        doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
+        for text, c in doc["candidates"].items():
+            if "@" in text:
+                continue
+            if text not in other["candidates"]:
+                raise SystemExit(f"rescore --merge: {path} has no candidate {text}")
+            for level, data in c["levels"].items():
+                data["per_scene"] = [*data["per_scene"], *other["candidates"][text]["levels"][level]["per_scene"]]
     noise = {
         "predictive_noise": args.predictive_noise,
         "predictive_dof": args.predictive_dof,

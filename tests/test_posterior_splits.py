@@ -181,6 +181,35 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     kept = json.loads((tmp_path / "other.json").read_text())["candidates"]["guided"]["levels"]["views:k=1"]
     assert "fg_pred_coverage50" in kept["mean"] and not any("_s0.01" in k for k in kept["per_scene"][0])
     assert set(other["ranking"]) == names | {f"{c}@noise=0.01" for c in names} and not other["depth_ranking"]
+    # merging the same rows filed under another instance name doubles the rows and leaves every mean as it was
+    import shutil
+
+    twin = json.loads(args.out.read_text())
+    (scene,) = twin["scenes"]
+    twin["scenes"] = ["twin"]
+    for text, c in twin["candidates"].items():
+        for level, data in c["levels"].items():
+            for row in data.get("per_scene", []):
+                row["scene"] = "twin"
+                saved = bench.sample_file(tmp_path / "samples" / text, level, scene)
+                shutil.copy(saved, saved.with_name("twin.pt"))
+    (tmp_path / "twin.json").write_text(json.dumps(twin))
+    merged = bench.rescore(
+        bench.Rescore(
+            args.out,
+            tmp_path / "samples",
+            out=tmp_path / "merged.json",
+            predictive_noise=None,
+            predictive_noise_grid=(0.05, 0.3),
+            merge=(tmp_path / "twin.json",),
+        )
+    )
+    assert merged["scenes"] == [scene, "twin"]
+    assert len(merged["candidates"]["guided"]["levels"]["views:k=1"]["per_scene"]) == 2
+    for name in merged["ranking"]:
+        assert merged["candidates"][name]["coverage_error"] == pytest.approx(doc["candidates"][name]["coverage_error"])
+    with pytest.raises(SystemExit, match="repeats instances"):
+        bench.rescore(bench.Rescore(args.out, tmp_path / "samples", out=tmp_path / "m.json", merge=(args.out,)))
     with pytest.raises(SystemExit, match="no saved samples"):
         bench.rescore(bench.Rescore(args.out, tmp_path / "nothing", out=tmp_path / "x.json"))
     assert doc["split"] == "heldout"
