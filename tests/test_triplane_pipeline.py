@@ -58,7 +58,12 @@ def run(tmp_path_factory):
     config.vis = "tensorboard"
     config.output_dir = root / "outputs"
     config.set_timestamp()
-    torch.manual_seed(0)  # the decoders' and latents' initialisation too: the loss check must not depend on the draw
+    # as ns-train does before it builds the trainer (python, numpy and torch): the loss check must not depend on the
+    # draw, nor on what earlier tests in the same process drew
+    from nerfstudio.scripts.train import _set_random_seed
+
+    _set_random_seed(config.machine.seed)
+    torch.manual_seed(0)  # the decoders' and latents' initialisation too
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     model = trainer.pipeline.model
