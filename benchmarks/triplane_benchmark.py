@@ -48,6 +48,7 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import parse_observation
 from prob3d_plugins.posterior.run import (
+    PosteriorSettings,
     grid_suffix,
     noise_grid,
     predictive_arguments,
@@ -896,7 +897,9 @@ class Rescore:
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
     predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
-    """RGB noise scale of the rows' ``pred_*`` scores (None: each level's likelihood ``sigma``)."""
+    """RGB noise scale of a benchmark file's ``pred_*`` scores (None: each level's likelihood ``sigma``). This and
+    the five options below do not apply to a ``choose-default`` file, whose plain candidates score the likelihood's
+    own Gaussian noise; its noises are the grids."""
     predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
     """Its degrees of freedom (None: Gaussian)."""
     depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
@@ -928,17 +931,23 @@ def _level_observations(level: str) -> list:
     return out
 
 
-def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore) -> List[dict]:
-    """Each row with its predictive scores recomputed from the saved renders (:func:`score_samples`); the prior
-    baseline's predictive scores are dropped (its samples are not saved)."""
-    settings = dataclasses.replace(
-        posterior_settings(Benchmark(Path("c"), Path("p"))),
-        predictive_noise=args.predictive_noise,
-        predictive_noise_dof=args.predictive_dof,
-        depth_predictive_noise=args.depth_predictive_noise,
-        depth_predictive_dof=args.depth_predictive_dof,
-        predictive_std_gain=args.predictive_std_gain,
-        depth_predictive_std_gain=args.depth_predictive_std_gain,
+def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plain: bool = False) -> List[dict]:
+    """Each row with its predictive scores recomputed from the saved renders (:func:`score_samples`) at the noise
+    and grids of ``args``; ``plain``: the main predictive at the likelihood's own sigma, Gaussian, no gain (what a
+    ``choose-default`` file's plain candidates score). The prior baseline's predictive scores are dropped (its
+    samples are not saved)."""
+    main = {
+        "predictive_noise": args.predictive_noise,
+        "predictive_noise_dof": args.predictive_dof,
+        "predictive_std_gain": args.predictive_std_gain,
+        "depth_predictive_noise": args.depth_predictive_noise,
+        "depth_predictive_dof": args.depth_predictive_dof,
+        "depth_predictive_std_gain": args.depth_predictive_std_gain,
+    }
+    if plain:
+        main = {k: 0.0 if k.endswith("gain") else None for k in main}
+    settings = PosteriorSettings(
+        **main,
         predictive_noise_grid=args.predictive_noise_grid,
         predictive_dof_grid=args.predictive_dof_grid,
         predictive_gain_grid=args.predictive_gain_grid,
@@ -999,7 +1008,7 @@ def rescore(args: Rescore) -> dict:
         plain = {k: v for k, v in doc["candidates"].items() if "@" not in k}
         for text, c in plain.items():
             for level, data in c["levels"].items():
-                rows = rescore_rows(data["per_scene"], args.samples / text, level, args)
+                rows = rescore_rows(data["per_scene"], args.samples / text, level, args, plain=True)
                 for row in rows:
                     add_coverage_errors(row, score, doc)
                 c["levels"][level] = {"per_scene": rows, **summarise(rows)}

@@ -304,16 +304,17 @@ def score_samples(
     if noise is not None:
         kernel = {"dof": dof[0], "std_gain": gain[0]}
         out["pred_coverage50"], out["pred_coverage90"] = U.mixture_interval_coverage(rgb, truth, noise[0], **kernel)
-        if has_fg:
-            var = rgb.var(0, unbiased=False) + noise[0] ** 2
-            c50, c90 = U.mixture_interval_coverage(rgb, truth, noise[0], mask=fg[..., None], **kernel)
-            out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
-            out["fg_pred_nll"] = U.gaussian_nll(truth[fg], mean[fg], var[fg].sqrt())
-            out["fg_pred_mixture_nll"] = U.mixture_nll(rgb, truth, noise[0], mask=fg[..., None], **kernel)
     if has_fg:
+        fg_rgb, fg_truth = rgb[:, fg], truth[fg]  # [N, P, 3], [P, 3]: the object's pixels, selected once
+        if noise is not None:
+            var = rgb.var(0, unbiased=False) + noise[0] ** 2
+            c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, noise[0], **kernel)
+            out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
+            out["fg_pred_nll"] = U.gaussian_nll(fg_truth, mean[fg], var[fg].sqrt())
+            out["fg_pred_mixture_nll"] = U.mixture_nll(fg_rgb, fg_truth, noise[0], **kernel)
         for level, k, g in noise_grid(rgb_grid, dof_grid, gain_grid):
             sfx = grid_suffix(level, k, g)
-            c50, c90 = U.mixture_interval_coverage(rgb, truth, level, mask=fg[..., None], dof=k, std_gain=g)
+            c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, level, dof=k, std_gain=g)
             out[f"fg_pred_coverage50{sfx}"], out[f"fg_pred_coverage90{sfx}"] = c50, c90
     if depth is not None and has_fg:
         dmean = depth.mean(0)
@@ -330,14 +331,15 @@ def score_samples(
                 depth_coverage50=U.sample_interval_coverage(depth, truth_depth, 0.5, fg),
                 depth_coverage90=U.sample_interval_coverage(depth, truth_depth, 0.9, fg),
             )
+        fg_depth, fg_truth_depth = depth[:, fg], truth_depth[fg]
         if noise is not None:
             kernel = {"dof": dof[1], "std_gain": gain[1]}
-            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, noise[1], mask=fg, **kernel)
+            c50, c90 = U.mixture_interval_coverage(fg_depth, fg_truth_depth, noise[1], **kernel)
             out.update(depth_pred_coverage50=c50, depth_pred_coverage90=c90)
-            out["depth_pred_mixture_nll"] = U.mixture_nll(depth, truth_depth, noise[1], mask=fg, **kernel)
+            out["depth_pred_mixture_nll"] = U.mixture_nll(fg_depth, fg_truth_depth, noise[1], **kernel)
         for level, k, g in noise_grid(depth_noise_grid, dof_grid, gain_grid):
             sfx = grid_suffix(level, k, g)
-            c50, c90 = U.mixture_interval_coverage(depth, truth_depth, level, mask=fg, dof=k, std_gain=g)
+            c50, c90 = U.mixture_interval_coverage(fg_depth, fg_truth_depth, level, dof=k, std_gain=g)
             out[f"depth_pred_coverage50{sfx}"], out[f"depth_pred_coverage90{sfx}"] = c50, c90
     return out
 
