@@ -266,8 +266,9 @@ def sample_file(folder: Path, level: str, scene: str) -> Path:
 
 
 def save_row_samples(path: Path, res) -> None:
-    """One row's sample renders (``rgb [N, V, H, W, 3]``, ``z_depth [N, V, H, W]``) and the query views' truth
-    (``truth_rgb``, ``truth_depth``), for :func:`rescore` (float32; a few MB per row)."""
+    """One row's sample renders (``rgb [N, V, H, W, 3]``, ``z_depth [N, V, H, W]``), the query views' truth
+    (``truth_rgb``, ``truth_depth``) and the samples themselves (``latents [N, C, r, r]``, to render other views
+    later), for :func:`rescore` (float32; a few MB per row)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(
         {
@@ -275,6 +276,7 @@ def save_row_samples(path: Path, res) -> None:
             "z_depth": res.renders["z_depth"].float(),
             "truth_rgb": res.query.images.float(),
             "truth_depth": res.query.depths.float(),
+            "latents": res.latents.float(),
             "scene": res.scene,
         },
         path,
@@ -890,9 +892,10 @@ class Rescore:
     extra: List[str] = field(default_factory=list)
     """Notes appended to the markdown (benchmark files)."""
     merge: Tuple[Path, ...] = ()
-    """``choose-default``: more result files of the same candidates and levels on other instances (their samples in
-    the same ``samples`` folder); their rows join the first file's before rescoring, so the ranking is over all the
-    instances."""
+    """More result files of the same kind on other instances, their samples in the same ``samples`` folder: for
+    ``choose-default``, of the same candidates and levels (the ranking is then over all the instances); for a
+    benchmark, of the same sampler, levels and sizes (the table is then over all the instances). Their rows join the
+    first file's before rescoring."""
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
@@ -971,24 +974,45 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
     return out
 
 
-def rescore(args: Rescore) -> dict:
-    """Rescore a result file (:class:`Rescore`); returns and writes the new document."""
-    doc = json.loads(args.results.read_text())
-    for path in args.merge:
-        other = json.loads(path.read_text())
-        if "candidates" not in doc or "candidates" not in other or other["levels"] != doc["levels"]:
-            raise SystemExit(f"rescore --merge: {path} is not a choose-default file with the levels of {args.results}")
-        if set(other["scenes"]) & set(doc["scenes"]):
-            raise SystemExit(f"rescore --merge: {path} repeats instances of {args.results}")
-        doc["scenes"] = [*doc["scenes"], *other["scenes"]]
-        doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
+MERGE_SAME = ("split", "sampler", "temperature", "num_samples", "settings")
+"""What a benchmark file merged into another must share besides its levels."""
+
+
+def merge_into(doc: dict, other: dict, name: str, into: str) -> None:
+    """Append the rows of result file ``other`` (instances that ``doc`` lacks) to ``doc``'s, in place: both
+    ``choose-default`` files with the same levels and candidates, or both benchmark files with the same levels,
+    split, sampler and sizes (:data:`MERGE_SAME`). ``name``/``into`` name them in the one-line error."""
+    if ("candidates" in doc) != ("candidates" in other):
+        raise SystemExit(
+            f"{name} is a {'choose-default' if 'candidates' in other else 'benchmark'} file; {into} is not"
+        )
+    if set(other["scenes"]) & set(doc["scenes"]):
+        raise SystemExit(f"{name} repeats instances of {into}")
+    if "candidates" in doc:
+        if other["levels"] != doc["levels"]:
+            raise SystemExit(f"{name} is not a choose-default file with the levels of {into}")
         for text, c in doc["candidates"].items():
             if "@" in text:
                 continue
             if text not in other["candidates"]:
-                raise SystemExit(f"rescore --merge: {path} has no candidate {text}")
+                raise SystemExit(f"{name} has no candidate {text}")
             for level, data in c["levels"].items():
                 data["per_scene"] = [*data["per_scene"], *other["candidates"][text]["levels"][level]["per_scene"]]
+    else:
+        differ = [k for k in MERGE_SAME if other.get(k) != doc.get(k)]
+        if list(other["levels"]) != list(doc["levels"]) or differ:
+            raise SystemExit(f"{name} differs from {into} in its {', '.join(differ) or 'levels'}")
+        for level, data in doc["levels"].items():
+            data["per_scene"] = [*data["per_scene"], *other["levels"][level]["per_scene"]]
+    doc["scenes"] = [*doc["scenes"], *other["scenes"]]
+    doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
+
+
+def rescore(args: Rescore) -> dict:
+    """Rescore a result file (:class:`Rescore`); returns and writes the new document."""
+    doc = json.loads(args.results.read_text())
+    for path in args.merge:
+        merge_into(doc, json.loads(path.read_text()), f"rescore --merge: {path}", str(args.results))
     noise = {
         "predictive_noise": args.predictive_noise,
         "predictive_dof": args.predictive_dof,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
 
 from prob3d_plugins.posterior.splits import SplitError, check_scenes_in_split, heldout_instances
@@ -251,6 +252,33 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     row3 = wider["levels"]["views:k=1"]["per_scene"][0]
     assert row3["psnr_mean"] == row["psnr_mean"] and row3["fg_pred_coverage50"] > row["fg_pred_coverage50"]
     assert (tmp_path / "h3.png").is_file()
+    saved = torch.load(bench.sample_file(tmp_path / "hs", "views:k=1", row["scene"]), weights_only=True)
+    assert saved["latents"].shape[0] == 2 and saved["rgb"].shape[0] == 2
+    # a benchmark file on other instances merges into the table; a choose-default file or other sizes do not
+    twin = json.loads((tmp_path / "h.json").read_text())
+    twin["scenes"] = ["twin"]
+    twin["levels"]["views:k=1"]["per_scene"][0]["scene"] = "twin"
+    saved_path = bench.sample_file(tmp_path / "hs", "views:k=1", row["scene"])
+    shutil.copy(saved_path, saved_path.with_name("twin.pt"))
+    (tmp_path / "h_twin.json").write_text(json.dumps(twin))
+    both = bench.rescore(
+        bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "h4.json", merge=(tmp_path / "h_twin.json",))
+    )
+    assert both["scenes"] == [row["scene"], "twin"]
+    level = both["levels"]["views:k=1"]
+    assert [r["scene"] for r in level["per_scene"]] == [row["scene"], "twin"]
+    assert level["mean"]["fg_pred_coverage50"] == pytest.approx(row2["fg_pred_coverage50"])
+    assert level["std"]["fg_pred_coverage50"] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(SystemExit, match="is a choose-default file"):
+        bench.rescore(bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(args.out,)))
+    twin["num_samples"] = 3
+    (tmp_path / "h_twin.json").write_text(json.dumps(twin))
+    with pytest.raises(SystemExit, match="differs from .* in its num_samples"):
+        bench.rescore(
+            bench.Rescore(
+                tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(tmp_path / "h_twin.json",)
+            )
+        )
 
 
 CHOICE_FILE = REPO / "benchmarks/results/triplane_col112_choose_default_all_levels_2026-12-17.json"
