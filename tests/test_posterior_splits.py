@@ -269,6 +269,21 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert [r["scene"] for r in level["per_scene"]] == [row["scene"], "twin"]
     assert level["mean"]["fg_pred_coverage50"] == pytest.approx(row2["fg_pred_coverage50"])
     assert level["std"]["fg_pred_coverage50"] == pytest.approx(0.0, abs=1e-12)
+    # the same instance at another level joins the table as a level
+    other_level = json.loads((tmp_path / "h.json").read_text())
+    other_level["levels"] = {"views:k=2": other_level["levels"].pop("views:k=1")}
+    (tmp_path / "h_level.json").write_text(json.dumps(other_level))
+    shutil.copytree(tmp_path / "hs" / "views:k=1", tmp_path / "hs" / "views:k=2")
+    levels = bench.rescore(
+        bench.Rescore(
+            tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "h5.json", merge=(tmp_path / "h_level.json",)
+        )
+    )
+    assert list(levels["levels"]) == ["views:k=1", "views:k=2"] and levels["scenes"] == [row["scene"]]
+    with pytest.raises(SystemExit, match="repeats levels"):
+        bench.rescore(
+            bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(tmp_path / "h.json",))
+        )
     with pytest.raises(SystemExit, match="is a choose-default file"):
         bench.rescore(bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(args.out,)))
     twin["num_samples"] = 3
