@@ -893,7 +893,8 @@ class Rescore:
     """Notes appended to the markdown (benchmark files)."""
     merge: Tuple[Path, ...] = ()
     """More result files of the same kind on other instances, their samples in the same ``samples`` folder: for
-    ``choose-default``, of the same candidates and levels (the ranking is then over all the instances); for a
+    ``choose-default``, of the same candidates and levels (the ranking is then over all the instances), or of the
+    same instances and levels with other candidates (added to the ranking); for a
     benchmark, of the same sampler, levels and sizes (the table is then over all the instances), or of the same
     instances at other levels (added to the table). Their rows join the first file's before rescoring, in order."""
     compact: bool = False
@@ -981,8 +982,9 @@ MERGE_SAME = ("split", "sampler", "temperature", "num_samples", "settings")
 def merge_into(doc: dict, other: dict, name: str, into: str) -> None:
     """Append the rows of result file ``other`` (instances that ``doc`` lacks) to ``doc``'s, in place: both
     ``choose-default`` files with the same levels and candidates, or both benchmark files with the same levels,
-    split, sampler and sizes (:data:`MERGE_SAME`); or add ``other``'s levels, a benchmark file of the same instances
-    and sizes at other levels. ``name``/``into`` name them in the one-line error."""
+    split, sampler and sizes (:data:`MERGE_SAME`); or add ``other``'s levels (a benchmark file of the same instances
+    and sizes) or candidates (a ``choose-default`` file of the same instances and levels). ``name``/``into`` name
+    them in the one-line error."""
     if ("candidates" in doc) != ("candidates" in other):
         raise SystemExit(
             f"{name} is a {'choose-default' if 'candidates' in other else 'benchmark'} file; {into} is not"
@@ -992,6 +994,13 @@ def merge_into(doc: dict, other: dict, name: str, into: str) -> None:
         if set(other["levels"]) & set(doc["levels"]) or differ:
             raise SystemExit(f"{name} repeats levels of {into} or differs in its {', '.join(differ) or 'levels'}")
         doc["levels"].update(other["levels"])
+        doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
+        return
+    if "candidates" in doc and other["scenes"] == doc["scenes"]:  # the same instances, other candidates
+        same = [k for k in ("levels", "num_samples", "steps", "score") if other.get(k) != doc.get(k)]
+        if same or set(other["candidates"]) & set(doc["candidates"]):
+            raise SystemExit(f"{name} repeats candidates of {into} or differs in its {', '.join(same) or 'levels'}")
+        doc["candidates"].update(other["candidates"])
         doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
         return
     if set(other["scenes"]) & set(doc["scenes"]):

@@ -209,8 +209,38 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert len(merged["candidates"]["guided"]["levels"]["views:k=1"]["per_scene"]) == 2
     for name in merged["ranking"]:
         assert merged["candidates"][name]["coverage_error"] == pytest.approx(doc["candidates"][name]["coverage_error"])
+    # one file per candidate on the same instances joins into the same ranking
+    for keep in names:
+        part = json.loads(args.out.read_text())
+        part["candidates"] = {k: v for k, v in part["candidates"].items() if k.split("@")[0] == keep}
+        (tmp_path / f"part_{keep}.json").write_text(json.dumps(part))
+    joined = bench.rescore(
+        bench.Rescore(
+            tmp_path / "part_guided.json",
+            tmp_path / "samples",
+            out=tmp_path / "joined.json",
+            predictive_noise=None,
+            predictive_noise_grid=(0.05, 0.3),
+            merge=(tmp_path / "part_tweedie:T=4.json",),
+        )
+    )
+    assert set(joined["ranking"]) == set(merged["ranking"]) and joined["scenes"] == [scene]
+    for name in joined["ranking"]:
+        assert joined["candidates"][name]["coverage_error"] == pytest.approx(
+            merged["candidates"][name]["coverage_error"]
+        )
+    with pytest.raises(SystemExit, match="repeats candidates"):
+        bench.rescore(
+            bench.Rescore(
+                tmp_path / "part_guided.json", tmp_path / "samples", out=tmp_path / "m.json", merge=(args.out,)
+            )
+        )
     with pytest.raises(SystemExit, match="repeats instances"):
-        bench.rescore(bench.Rescore(args.out, tmp_path / "samples", out=tmp_path / "m.json", merge=(args.out,)))
+        bench.rescore(
+            bench.Rescore(
+                tmp_path / "twin.json", tmp_path / "samples", out=tmp_path / "m.json", merge=(tmp_path / "merged.json",)
+            )
+        )
     with pytest.raises(SystemExit, match="no saved samples"):
         bench.rescore(bench.Rescore(args.out, tmp_path / "nothing", out=tmp_path / "x.json"))
     assert doc["split"] == "heldout"
