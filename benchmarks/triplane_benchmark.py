@@ -897,6 +897,11 @@ class Rescore:
     same instances and levels with other candidates (added to the ranking); for a
     benchmark, of the same sampler, levels and sizes (the table is then over all the instances), or of the same
     instances at other levels (added to the table). Their rows join the first file's before rescoring, in order."""
+    baselines_from: Tuple[Path, ...] = ()
+    """Benchmark files (merged as ``--merge`` merges) whose baseline columns (max-likelihood, NeRF, prior: PSNR,
+    SSIM and the prior's sample scores) replace a benchmark file's, row by row (same level and instance; every row
+    must have one). The baselines depend on the observations and the seed, not on the samples, so a run without
+    ``--baselines`` can show those of another sampler's run on the same instances; the table says so."""
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
@@ -1025,6 +1030,40 @@ def merge_into(doc: dict, other: dict, name: str, into: str) -> None:
     doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
 
 
+BASELINE_COLUMNS = ("max-likelihood", "nerf", "prior")
+"""The baselines whose columns ``rescore --baselines-from`` copies (PSNR, ``_ssim`` and the prior's ``prior_*``)."""
+
+
+def copy_baselines(doc: dict, sources: Tuple[Path, ...]) -> None:
+    """Replace the baseline columns of benchmark document ``doc``'s rows by those of the same (level, instance) rows
+    of ``sources`` (benchmark files, joined as :func:`merge_into` joins them), in place; the prior's predictive
+    scores are left out (:func:`rescore_rows` drops them)."""
+    other = json.loads(sources[0].read_text())
+    for path in sources[1:]:
+        merge_into(other, json.loads(path.read_text()), f"rescore --baselines-from: {path}", str(sources[0]))
+    if "candidates" in other:
+        raise SystemExit(f"rescore --baselines-from: {sources[0]} is a choose-default file, not a benchmark file")
+    found = {(lv, r["scene"]): r for lv, data in other["levels"].items() for r in data["per_scene"]}
+
+    def is_baseline(key: str) -> bool:
+        return (
+            key in BASELINE_COLUMNS
+            or key.endswith("_ssim")
+            and key[:-5] in BASELINE_COLUMNS
+            or (key.startswith("prior_") and "pred_" not in key)
+        )
+
+    for level, data in doc["levels"].items():
+        for row in data["per_scene"]:
+            source = found.get((level, row["scene"]))
+            if source is None:
+                raise SystemExit(f"rescore --baselines-from: no row for {level} {row['scene']}")
+            for key in [k for k in row if is_baseline(k)]:
+                del row[key]
+            row.update({k: v for k, v in source.items() if is_baseline(k)})
+    doc["baselines_from"] = [str(p) for p in sources]
+
+
 def rescore(args: Rescore) -> dict:
     """Rescore a result file (:class:`Rescore`); returns and writes the new document."""
     doc = json.loads(args.results.read_text())
@@ -1068,6 +1107,8 @@ def rescore(args: Rescore) -> dict:
                     for stat in ("mean", "std", "min", "max"):
                         data[stat] = {k: v for k, v in data[stat].items() if not grid_key.search(k)}
     else:  # benchmark
+        if args.baselines_from:
+            copy_baselines(doc, args.baselines_from)
         for level, data in doc["levels"].items():
             rows = rescore_rows(data["per_scene"], args.samples, level, args)
             doc["levels"][level] = {"per_scene": rows, **summarise(rows)}
@@ -1085,6 +1126,15 @@ def rescore(args: Rescore) -> dict:
                 f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain)} and depth "
                 f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
                 "predictive scores are not (its samples are not saved).",
+                *(
+                    [
+                        "Baseline columns (max-likelihood, NeRF, prior) from "
+                        f"{', '.join(str(p) for p in args.baselines_from)}: the same observations and seed, another "
+                        "sampler's run."
+                    ]
+                    if args.baselines_from
+                    else []
+                ),
                 *args.extra,
             ],
         )

@@ -299,6 +299,36 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert [r["scene"] for r in level["per_scene"]] == [row["scene"], "twin"]
     assert level["mean"]["fg_pred_coverage50"] == pytest.approx(row2["fg_pred_coverage50"])
     assert level["std"]["fg_pred_coverage50"] == pytest.approx(0.0, abs=1e-12)
+    # another run's baseline columns (same level and instance) replace the row's; the prior's predictive scores do not
+    source = json.loads((tmp_path / "h.json").read_text())
+    source["levels"]["views:k=1"]["per_scene"][0].update(
+        {"max-likelihood": 12.5, "nerf_ssim": 0.25, "prior_fg_coverage50": 0.4, "prior_fg_pred_coverage50": 0.3}
+    )
+    (tmp_path / "h_base.json").write_text(json.dumps(source))
+    based = bench.rescore(
+        bench.Rescore(
+            tmp_path / "h.json",
+            tmp_path / "hs",
+            out=tmp_path / "h6.json",
+            markdown=tmp_path / "h6.md",
+            baselines_from=(tmp_path / "h_base.json",),
+        )
+    )
+    row6 = based["levels"]["views:k=1"]["per_scene"][0]
+    assert (row6["max-likelihood"], row6["nerf_ssim"], row6["prior_fg_coverage50"]) == (12.5, 0.25, 0.4)
+    assert "prior_fg_pred_coverage50" not in row6 and row6["psnr_mean"] == row["psnr_mean"]
+    assert "Baseline columns" in (tmp_path / "h6.md").read_text()
+    source["levels"]["views:k=1"]["per_scene"][0]["scene"] = "elsewhere"
+    (tmp_path / "h_base.json").write_text(json.dumps(source))
+    with pytest.raises(SystemExit, match="no row for views:k=1"):
+        bench.rescore(
+            bench.Rescore(
+                tmp_path / "h.json",
+                tmp_path / "hs",
+                out=tmp_path / "x.json",
+                baselines_from=(tmp_path / "h_base.json",),
+            )
+        )
     # the same instance at another level joins the table as a level
     other_level = json.loads((tmp_path / "h.json").read_text())
     other_level["levels"] = {"views:k=2": other_level["levels"].pop("views:k=1")}
@@ -326,7 +356,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         )
 
 
-CHOICE_FILE = REPO / "benchmarks/results/triplane_col112_choose_default_all_levels_2026-12-17.json"
+CHOICE_FILE = REPO / "benchmarks/results/triplane_col112_choose_default_6val_2026-12-17.json"
 """The committed validation choice the defaults come from."""
 
 
@@ -341,6 +371,7 @@ def test_the_defaults_are_the_validation_choice():
     bench = _benchmark()
     choice = json.loads(CHOICE_FILE.read_text())
     assert choice["split"] == "validation" and choice["num_samples"] >= 16 and "fg_pred_" in choice["score"]
+    assert len(choice["scenes"]) == 6  # every validation instance of the collection
     assert len(choice["levels"]) == len(bench.DEFAULT_LEVELS)  # chosen at every level the test table reports
     keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "predictive_std_gain")
     keys += ("depth_predictive_noise", "depth_predictive_dof", "depth_predictive_std_gain")

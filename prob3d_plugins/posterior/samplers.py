@@ -4,12 +4,14 @@ corrector after each DDIM step or a Langevin fine-tune after the last one.
 ====================  =========================================================================================
 sampler               what it does
 ====================  =========================================================================================
-``guided-finetune``   (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`) DDIM with the ``step_rule`` given (``nll`` by default: a tempered
-                      step whose size ``scale`` sets), then ``finetune_steps`` Adam steps per sample on the exact
-                      likelihood plus the diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The
-                      fine-tune is an optimiser: with dense observations it is a per-sample maximum-likelihood
-                      fit, so the spread of its samples is not a posterior spread.
-``guided``            the same guidance without the fine-tune.
+``guided-finetune``   (ours; the default from 2026-12-16 to the 2026-12-17 choice on 3 validation instances) DDIM
+                      with the ``step_rule`` given (``nll`` by default: a tempered step whose size ``scale``
+                      sets), then ``finetune_steps`` Adam steps per sample on the exact likelihood plus the
+                      diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The fine-tune is an optimiser:
+                      with dense observations it is a per-sample maximum-likelihood fit, so the spread of its
+                      samples is not a posterior spread.
+``guided``            (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`) the same guidance
+                      without the fine-tune.
 ``tweedie``           (the default at ``T = 1e4`` earlier on 2026-12-16) DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
                       ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the posterior score at temperature ``T``
                       (``GuidanceConfig.temperature``, 1: the exact posterior under that approximation).
@@ -52,30 +54,34 @@ SAMPLERS = ("guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie
 """Names of the samplers (module docstring)."""
 SamplerName = Literal["guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie-ula"]
 """Type of a sampler name."""
-DEFAULT_SAMPLER: SamplerName = "guided-finetune"
+DEFAULT_SAMPLER: SamplerName = "guided"
 DEFAULT_TEMPERATURE = 1.0
-DEFAULT_PREDICTIVE_NOISE = 0.225
+DEFAULT_PREDICTIVE_NOISE = 0.175
 DEFAULT_PREDICTIVE_DOF: Optional[float] = None
 DEFAULT_PREDICTIVE_STD_GAIN = 2.0
 """The default sampler and temperature of ``prob3d-posterior`` and the benchmark, and the predictive RGB noise the
-samples are convolved with: a Gaussian of scale ``sqrt(0.225^2 + 2^2 Var_k)`` per pixel and channel (``Var_k``: the
-samples' variance there). Chosen together on the 3 validation instances 100-102 of the 112-instance collection at
+samples are convolved with: a Gaussian of scale ``sqrt(0.175^2 + 2^2 Var_k)`` per pixel and channel (``Var_k``: the
+samples' variance there). Chosen together on all 6 validation instances (100-105) of the 112-instance collection at
 all ten benchmark levels (N = 16), among 3 samplers x 13 scales (0.05-0.5) x 5 kernels (Gaussian, Student t with 2,
 3, 5, 10 dof) x 4 spread gains (0-3), by the object pixels' coverage error of the predictive 50% / 90% intervals
 (``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``, 2026-12-17:
-``benchmarks/results/triplane_col112_choose_default_all_levels_2026-12-17.md``): 0.133 +- 0.083 (0 is
-calibrated), against 0.160 at one scale (0.25) and 0.84 for the samples without noise; ``guided`` 0.137,
-``tweedie-langevin`` at T = 1000 0.172. The noise is a calibrated stand-in for what the auto-decoder cannot render;
-the gain widens it where the samples disagree. Before 2026-12-17 the default was the same sampler at one scale 0.25,
-chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before that ``tweedie`` at T = 1e4,
-chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``), none of which came near
-nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
-DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.075
-DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
+``benchmarks/results/triplane_col112_choose_default_6val_2026-12-17.md``): 0.120 +- 0.067 (0 is calibrated);
+``guided-finetune`` at its best 0.138 (and 0.143 at the previous default noise), ``tweedie-langevin`` at T = 1000
+0.163; the samples without noise 0.77-0.83. ``guided-finetune``'s posterior mean is 0.7 dB better on the same
+instances (19.45 against 18.72 dB): pass ``--sampler guided-finetune`` for the sharper mean. The noise is a
+calibrated stand-in for what the auto-decoder cannot render; the gain widens it where the samples disagree.
+History: on 2026-12-17, chosen on 3 of the validation instances (100-102), ``guided-finetune`` with
+``sqrt(0.225^2 + 2^2 Var_k)`` (``triplane_col112_choose_default_all_levels_2026-12-17.md``); on 2026-12-16 the same
+sampler at one scale 0.25, chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before
+that ``tweedie`` at T = 1e4, chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``),
+none of which came near nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
+DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.05
+DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = 2.0
 DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 0.0
-"""The default predictive z-depth noise: a Gaussian of scale 0.075 (scene units; the box is 2 wide), chosen the same
-way on the chosen sampler's samples among 9 scales (0.005-0.2) x the same kernels and gains (coverage error 0.122 +-
-0.093). Before 2026-12-17 it was the depth likelihood's sigma (0.02), never calibrated."""
+"""The default predictive z-depth noise: a Student t of 2 dof and scale 0.05 (scene units; the box is 2 wide),
+chosen the same way on the chosen sampler's samples among 9 scales (0.005-0.2) x the same kernels and gains
+(coverage error 0.182 +- 0.102; the Gaussian of 0.075 chosen on 3 instances: 0.187; the depth likelihood's sigma
+0.02: 0.549). Before 2026-12-17 it was the depth likelihood's sigma, never calibrated."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:

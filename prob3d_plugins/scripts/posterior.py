@@ -88,9 +88,10 @@ class Posterior:
     before 2026-12-16) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
     samplers always use the Tweedie-consistent step (``GuidanceConfig.step_rule``)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """``guided-finetune`` (ours, guidance then an Adam fine-tune; the default, chosen on validation instances with
-    ``--predictive-noise`` by the object pixels' predictive interval coverage, 2026-12-16: see
-    :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided``, ``tweedie`` (the default before, at
+    """``guided`` (ours, the guidance step alone; the default, chosen on the validation instances with
+    ``--predictive-noise`` by the object pixels' predictive interval coverage, 2026-12-17: see
+    :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided-finetune`` (guidance then an Adam
+    fine-tune: a sharper mean, less calibrated; the default before), ``tweedie`` (the default before that, at
     T = 1e4), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin fine-tune);
     see :mod:`prob3d_plugins.posterior.samplers`."""
     temperature: float = DEFAULT_TEMPERATURE
