@@ -66,6 +66,7 @@ from prob3d_plugins.posterior.samplers import (
     DEFAULT_TEMPERATURE,
     SAMPLERS,
     SamplerName,
+    finetune_kind,
 )
 from prob3d_plugins.posterior.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
 from prob3d_plugins.scripts.posterior import posterior_settings
@@ -562,8 +563,9 @@ def markdown(results: dict, args: Benchmark) -> str:
         f"standard deviation.",
         f"Sampler {args.sampler} (temperature {args.temperature}); "
         f"N = {args.num_samples} samples, {args.steps} DDIM steps, "
-        f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, fine-tune "
-        f"{args.finetune_steps} steps; max-likelihood {args.map_steps} "
+        f"guidance scale {args.guidance_scale}, {args.rays_per_step} rays per guidance step, "
+        + (f"fine-tune {args.finetune_steps} steps" if finetune_kind(args.sampler) else "no fine-tune")
+        + f"; max-likelihood {args.map_steps} "
         f"steps; single-scene NeRF {args.nerf_steps} steps; total {results.get('total_seconds', float('nan')):.0f} s.",
         *args.extra,
     ]
