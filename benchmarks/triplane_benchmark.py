@@ -982,53 +982,45 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
     return out
 
 
-MERGE_SAME = ("split", "sampler", "temperature", "num_samples", "settings")
+MERGE_SAME = ("config", "prior", "split", "sampler", "temperature", "num_samples", "settings")
 """What a benchmark file merged into another must share besides its levels."""
+CHOICE_MERGE_SAME = ("config", "prior", "split", "levels", "num_samples", "steps", "score")
+"""What a ``choose-default`` file merged into another must share."""
 
 
 def merge_into(doc: dict, other: dict, name: str, into: str) -> None:
-    """Append the rows of result file ``other`` (instances that ``doc`` lacks) to ``doc``'s, in place: both
-    ``choose-default`` files with the same levels and candidates, or both benchmark files with the same levels,
-    split, sampler and sizes (:data:`MERGE_SAME`); or add ``other``'s levels (a benchmark file of the same instances
-    and sizes) or candidates (a ``choose-default`` file of the same instances and levels). ``name``/``into`` name
-    them in the one-line error."""
-    if ("candidates" in doc) != ("candidates" in other):
-        raise SystemExit(
-            f"{name} is a {'choose-default' if 'candidates' in other else 'benchmark'} file; {into} is not"
-        )
-    if "candidates" not in doc and other["scenes"] == doc["scenes"]:  # the same instances at other levels
-        differ = [k for k in MERGE_SAME if other.get(k) != doc.get(k)]
-        if set(other["levels"]) & set(doc["levels"]) or differ:
-            raise SystemExit(f"{name} repeats levels of {into} or differs in its {', '.join(differ) or 'levels'}")
-        doc["levels"].update(other["levels"])
-        doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
-        return
-    if "candidates" in doc and other["scenes"] == doc["scenes"]:  # the same instances, other candidates
-        same = [k for k in ("levels", "num_samples", "steps", "score") if other.get(k) != doc.get(k)]
-        if same or set(other["candidates"]) & set(doc["candidates"]):
-            raise SystemExit(f"{name} repeats candidates of {into} or differs in its {', '.join(same) or 'levels'}")
-        doc["candidates"].update(other["candidates"])
-        doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
-        return
-    if set(other["scenes"]) & set(doc["scenes"]):
-        raise SystemExit(f"{name} repeats instances of {into}")
-    if "candidates" in doc:
-        if other["levels"] != doc["levels"]:
-            raise SystemExit(f"{name} is not a choose-default file with the levels of {into}")
-        for text, c in doc["candidates"].items():
-            if "@" in text:
-                continue
-            if text not in other["candidates"]:
-                raise SystemExit(f"{name} has no candidate {text}")
-            for level, data in c["levels"].items():
-                data["per_scene"] = [*data["per_scene"], *other["candidates"][text]["levels"][level]["per_scene"]]
+    """Join result file ``other`` into ``doc``, in place. Both are ``choose-default`` files (sharing
+    :data:`CHOICE_MERGE_SAME`) or both benchmark files (sharing :data:`MERGE_SAME`). Of the same instances, ``other``
+    adds its candidates (``choose-default``) or levels (benchmark), which ``doc`` must lack; of other instances, its
+    rows are appended to ``doc``'s at every level of every candidate, which ``other`` must have. ``name``/``into``
+    name the files in the one-line error."""
+    choice = "candidates" in doc
+    if choice != ("candidates" in other):
+        raise SystemExit(f"{name} is a {'choose-default' if not choice else 'benchmark'} file; {into} is not")
+    differ = [k for k in (CHOICE_MERGE_SAME if choice else MERGE_SAME) if other.get(k) != doc.get(k)]
+    part = "candidates" if choice else "levels"
+    if other["scenes"] == doc["scenes"]:  # the same instances: other candidates or levels
+        if differ or set(other[part]) & set(doc[part]):
+            raise SystemExit(f"{name} repeats {part} of {into} or differs in its {', '.join(differ) or part}")
+        doc[part].update(other[part])
     else:
-        differ = [k for k in MERGE_SAME if other.get(k) != doc.get(k)]
-        if list(other["levels"]) != list(doc["levels"]) or differ:
-            raise SystemExit(f"{name} differs from {into} in its {', '.join(differ) or 'levels'}")
-        for level, data in doc["levels"].items():
-            data["per_scene"] = [*data["per_scene"], *other["levels"][level]["per_scene"]]
-    doc["scenes"] = [*doc["scenes"], *other["scenes"]]
+        if set(other["scenes"]) & set(doc["scenes"]):
+            raise SystemExit(f"{name} repeats instances of {into}")
+        if not choice and list(other["levels"]) != list(doc["levels"]):
+            differ.append("levels")
+        if differ:
+            raise SystemExit(f"{name} differs from {into} in its {', '.join(differ)}")
+        pairs = (
+            [(t, c["levels"], other["candidates"].get(t)) for t, c in doc["candidates"].items() if "@" not in t]
+            if choice
+            else [("", doc["levels"], other)]
+        )
+        for text, levels, theirs in pairs:
+            if theirs is None:
+                raise SystemExit(f"{name} has no candidate {text}")
+            for level, data in levels.items():
+                data["per_scene"] = [*data["per_scene"], *theirs["levels"][level]["per_scene"]]
+        doc["scenes"] = [*doc["scenes"], *other["scenes"]]
     doc["total_seconds"] = doc.get("total_seconds", 0.0) + other.get("total_seconds", 0.0)
 
 
