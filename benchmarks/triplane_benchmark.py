@@ -37,20 +37,25 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 import torch
 import tyro
+from torch import Tensor
 
 from prob3d_plugins import compat
+from prob3d_plugins.dataparsers.collection import load_instance_views, resolve_scene
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
-from prob3d_plugins.posterior.observations import parse_observation
+from prob3d_plugins.posterior.observations import build_observation, parse_observation
 from prob3d_plugins.posterior.run import (
+    RESIDUAL_KEY,
+    RESIDUAL_NAMES,
     PosteriorSettings,
     grid_suffix,
     noise_grid,
+    observed_residuals,
     predictive_arguments,
     run_posterior,
     score_samples,
@@ -61,6 +66,7 @@ from prob3d_plugins.posterior.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
     DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
@@ -225,6 +231,11 @@ class Benchmark:
     """The same for the depth noise."""
     predictive_gain_grid: Tuple[float, ...] = ()
     """Spread gains scored at every level and kernel of both noise grids besides 0 (``..._g<gain>``)."""
+    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
+    """Instance-adaptive RGB noise: with RGB observed, the scale is this times the samples' RMS residual on the
+    observed object rays instead of ``--predictive-noise`` (None: one scale)."""
+    predictive_residual_grid: Tuple[float, ...] = ()
+    """Residual factors scored like the noise grid (``fg_pred_coverage50_r<a>...``)."""
 
 
 RECORDED_SETTINGS = ("steps", "guidance_scale", "rays_per_step", "finetune_steps", "map_steps", "nerf_steps")
@@ -594,6 +605,8 @@ NOISE_GRID = (0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2, 0.225, 0.25, 0.3, 0.35,
 DOF_GRID = (2.0, 3.0, 5.0, 10.0)
 GAIN_GRID = (1.0, 2.0, 3.0)
 DEPTH_NOISE_GRID = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2)
+RESIDUAL_GRID = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2)
+"""Factors ``a`` of the instance-adaptive RGB noise ``a`` x the observed residual that ``choose-default`` ranks."""
 """The predictive-noise grids of the 2026-12-17 choice (RGB scales, Student-t dof, spread gains, depth scales)."""
 
 
@@ -625,11 +638,16 @@ def coverage_error(metrics: dict, prefix: str = "fg_", suffix: str = "") -> floa
     return abs(metrics[keys[0]] - 0.5) + abs(metrics[keys[1]] - 0.9)
 
 
-def candidate_name(text: str, noise: float, dof: Optional[float] = None, gain: float = 0.0) -> str:
-    """Name of a noise-grid candidate: ``sampler@noise=<s>`` (Gaussian of one scale), with ``,dof=<nu>`` for
-    Student's t and ``,gain=<g>`` for a scale that grows with the samples' spread."""
+def candidate_name(
+    text: str, noise: float, dof: Optional[float] = None, gain: float = 0.0, residual: bool = False
+) -> str:
+    """Name of a noise-grid candidate: ``sampler@noise=<s>`` (Gaussian of one scale; ``sampler@residual=<a>``: the
+    scale is ``a`` times the observed residual), with ``,dof=<nu>`` for Student's t and ``,gain=<g>`` for a scale
+    that grows with the samples' spread."""
     return (
-        f"{text}@noise={noise:g}" + (f",dof={dof:g}" if dof is not None else "") + (f",gain={gain:g}" if gain else "")
+        f"{text}@{'residual' if residual else 'noise'}={noise:g}"
+        + (f",dof={dof:g}" if dof is not None else "")
+        + (f",gain={gain:g}" if gain else "")
     )
 
 
@@ -643,6 +661,7 @@ def _candidate(
     prefix: str = "fg_pred_",
     error_key: str = "coverage_error",
     gain: float = 0.0,
+    residual: Optional[float] = None,
 ) -> dict:
     """A ranked entry of :func:`choose_default`: the rows' ``<error_key><suffix>`` summarised over levels and
     instances (``suffix`` ``_s<level>[_t<dof>]``: the same samples' predictive with that noise, :func:`grid_suffix`;
@@ -663,6 +682,7 @@ def _candidate(
         "predictive_noise": noise,
         "predictive_dof": dof,
         "predictive_std_gain": gain,
+        "predictive_residual_scale": residual,
         "coverage_error": float(np.mean(errors)),
         "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
         "worst_level_coverage_error": float(np.nanmax(worst)) if np.isfinite(worst).any() else float("inf"),
@@ -680,6 +700,9 @@ def add_coverage_errors(row: dict, score: str, grids: dict) -> None:
     dofs, gains = grids.get("dof_grid", []), grids.get("gain_grid", [])
     for noise, dof, gain in noise_grid(grids["noise_grid"], dofs, gains):
         sfx = grid_suffix(noise, dof, gain)
+        row[f"coverage_error{sfx}"] = coverage_error(row, "fg_pred_", sfx)
+    for scale, dof, gain in noise_grid(grids.get("residual_grid", []), dofs, gains):
+        sfx = grid_suffix(scale, dof, gain, residual=True)
         row[f"coverage_error{sfx}"] = coverage_error(row, "fg_pred_", sfx)
     row["depth_coverage_error"] = coverage_error(row, "depth_pred_")
     for noise, dof, gain in noise_grid(grids.get("depth_noise_grid", []), dofs, gains):
@@ -701,10 +724,30 @@ def rank_candidates(doc: dict) -> None:
             candidates[candidate_name(text, noise, dof, gain)] = _candidate(
                 c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof, gain), dof, gain=gain
             )
+        for scale, dof, gain in noise_grid(doc.get("residual_grid", []), dofs, gains):
+            entry = _candidate(
+                c["sampler"],
+                c["temperature"],
+                DEFAULT_PREDICTIVE_NOISE,
+                c["levels"],
+                grid_suffix(scale, dof, gain, residual=True),
+                dof,
+                gain=gain,
+                residual=scale,
+            )
+            if np.isfinite(entry["coverage_error"]):  # not when the candidate's samples had no latents
+                candidates[candidate_name(text, scale, dof, gain, residual=True)] = entry
     doc["candidates"] = candidates
     ranking = sorted(candidates, key=lambda c: (candidates[c]["coverage_error"], -candidates[c]["psnr_mean"]))
     doc["ranking"] = ranking
-    keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "predictive_std_gain")
+    keys = (
+        "sampler",
+        "temperature",
+        "predictive_noise",
+        "predictive_dof",
+        "predictive_std_gain",
+        "predictive_residual_scale",
+    )
     doc["chosen"] = {k: candidates[ranking[0]].get(k) for k in keys}
     best_plain = plain[ranking[0].split("@")[0]]
     depth = {}
@@ -758,6 +801,10 @@ class ChooseDefault(Benchmark):
     """Spread gains ranked at every scale and kernel (``,gain=g``)."""
     depth_noise_grid: Tuple[float, ...] = DEPTH_NOISE_GRID
     """Depth noise scales ranked on the chosen sampler's samples."""
+    predictive_residual_grid: Tuple[float, ...] = RESIDUAL_GRID
+    """Factors of the instance-adaptive RGB noise ranked with each sampler (``sampler@residual=a``: the scale is
+    ``a`` times the samples' RMS residual on the observed object rays; the rows without RGB observations score
+    :data:`DEFAULT_PREDICTIVE_NOISE`)."""
     top: Optional[int] = 25
     """Rows of the ranking's markdown (None: all; the JSON has every candidate)."""
 
@@ -788,13 +835,14 @@ def choose_default(args: ChooseDefault) -> dict:
         "dof_grid": list(args.predictive_dof_grid),
         "gain_grid": list(args.predictive_gain_grid),
         "depth_noise_grid": list(args.depth_noise_grid),
+        "residual_grid": list(args.predictive_residual_grid),
         "candidates": {},
     }
     if args.keep_existing and args.out.is_file():  # candidates already scored with the same instances and sizes
         previous = json.loads(args.out.read_text())
         same = ("split", "scenes", "levels", "num_samples", "steps", "score", "noise_grid")
         if any(previous.get(k) != doc[k] for k in same) or any(
-            previous.get(k, []) != doc[k] for k in ("dof_grid", "gain_grid", "depth_noise_grid")
+            previous.get(k, []) != doc[k] for k in ("dof_grid", "gain_grid", "depth_noise_grid", "residual_grid")
         ):
             raise SystemExit(f"--keep-existing: {args.out} was run with other {', '.join(same)} or grids")
         doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
@@ -929,6 +977,13 @@ class Rescore:
     """The same for depth."""
     predictive_gain_grid: Tuple[float, ...] = ()
     """Spread gains scored at every level and kernel of both grids besides 0."""
+    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
+    """Instance-adaptive RGB noise of a benchmark file's rows: with RGB observed, this times the samples' observed
+    residual instead of ``--predictive-noise`` (None: one scale)."""
+    predictive_residual_grid: Tuple[float, ...] = ()
+    """Residual factors scored at every kernel and gain of the grids (``choose-default`` ranks them). A row without
+    its ``observed_*`` residuals gets them from its saved latents, rendered with the file's auto-decoder at the
+    level's observations (rebuilt from the seed); samples saved without latents cannot."""
 
 
 def _level_observations(level: str) -> list:
@@ -942,11 +997,22 @@ def _level_observations(level: str) -> list:
     return out
 
 
-def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plain: bool = False) -> List[dict]:
+def row_residuals(ad, level: str, scene: str, latents: Tensor, seed: int = 0) -> Dict[str, float]:
+    """:func:`observed_residuals` of one saved row: its level's observations rebuilt from ``seed`` (as the
+    benchmark built them) on the instance's training capture, rendered from ``latents`` with ``ad``'s decoder."""
+    captured = load_instance_views(ad.collection, resolve_scene(ad.collection, scene, "heldout"), "train")
+    gen = torch.Generator().manual_seed(seed)
+    observations = [build_observation(parse_observation(s), captured, gen) for s in level.split("+")]
+    return observed_residuals(ad.model.field, latents, observations)
+
+
+def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plain: bool = False, ad=None) -> List[dict]:
     """Each row with its predictive scores recomputed from the saved renders (:func:`score_samples`) at the noise
     and grids of ``args``; ``plain``: the main predictive at the likelihood's own sigma, Gaussian, no gain (what a
     ``choose-default`` file's plain candidates score). The prior baseline's predictive scores are dropped (its
-    samples are not saved)."""
+    samples are not saved). ``ad``: a callable returning the file's auto-decoder, for rows whose observed
+    residuals (:func:`row_residuals`) are needed and not yet in the row; a ``plain`` row saved without latents
+    scores no residual grid (its candidate gets no ``@residual`` entries), any other is an error."""
     main = {
         "predictive_noise": args.predictive_noise,
         "predictive_noise_dof": args.predictive_dof,
@@ -954,6 +1020,7 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
         "depth_predictive_noise": args.depth_predictive_noise,
         "depth_predictive_dof": args.depth_predictive_dof,
         "depth_predictive_std_gain": args.depth_predictive_std_gain,
+        "predictive_residual_scale": args.predictive_residual_scale,
     }
     if plain:
         main = {k: 0.0 if k.endswith("gain") else None for k in main}
@@ -963,22 +1030,36 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
         predictive_dof_grid=args.predictive_dof_grid,
         predictive_gain_grid=args.predictive_gain_grid,
         depth_noise_grid=args.depth_noise_grid,
+        predictive_residual_grid=args.predictive_residual_grid,
     )
+    needs_residuals = settings.predictive_residual_scale is not None or bool(settings.predictive_residual_grid)
     out = []
     for row in rows:
         path = sample_file(folder, level, row["scene"])
         if not path.is_file():
             raise SystemExit(f"rescore: no saved samples {path} (run the benchmark with --save-samples)")
         saved = torch.load(path, weights_only=True)
+        residuals = {k: v for k, v in row.items() if k in RESIDUAL_NAMES}
+        row_settings = settings
+        if needs_residuals and RESIDUAL_KEY not in residuals:  # (again for depth-only rows: cheap, a few rays)
+            if "latents" in saved and ad is not None:
+                residuals = row_residuals(ad(), level, row["scene"], saved["latents"])
+            elif plain and settings.predictive_residual_scale is None:
+                row_settings = dataclasses.replace(settings, predictive_residual_grid=())  # this candidate: no grid
+            else:
+                raise SystemExit(
+                    f"rescore: {path} has no latents for the observed residuals (saved before 2026-12-17; "
+                    "sample again with --save-samples)"
+                )
         scores = score_samples(
             saved["rgb"],
             saved["truth_rgb"],
             saved["z_depth"],
             saved["truth_depth"],
-            **predictive_arguments(_level_observations(level), settings),
+            **predictive_arguments(_level_observations(level), row_settings, residuals),
         )
         kept = {k: v for k, v in row.items() if "pred_" not in k and not k.startswith(("coverage_error", "depth_cov"))}
-        out.append({**kept, **scores})
+        out.append({**kept, **residuals, **scores})
     return out
 
 
@@ -1070,9 +1151,19 @@ def rescore(args: Rescore) -> dict:
         "depth_predictive_noise": args.depth_predictive_noise,
         "depth_predictive_dof": args.depth_predictive_dof,
         "depth_predictive_std_gain": args.depth_predictive_std_gain,
+        "predictive_residual_scale": args.predictive_residual_scale,
     }
+    loaded: list = []
+
+    def ad():
+        if not loaded:
+            compat.apply()
+            loaded.append(load_autodecoder(Path(doc["config"])))
+        return loaded[0]
+
     if "candidates" in doc:  # choose-default
         doc.update(
+            residual_grid=list(args.predictive_residual_grid),
             noise_grid=list(args.predictive_noise_grid),
             dof_grid=list(args.predictive_dof_grid),
             gain_grid=list(args.predictive_gain_grid),
@@ -1082,7 +1173,7 @@ def rescore(args: Rescore) -> dict:
         plain = {k: v for k, v in doc["candidates"].items() if "@" not in k}
         for text, c in plain.items():
             for level, data in c["levels"].items():
-                rows = rescore_rows(data["per_scene"], args.samples / text, level, args, plain=True)
+                rows = rescore_rows(data["per_scene"], args.samples / text, level, args, plain=True, ad=ad)
                 for row in rows:
                     add_coverage_errors(row, score, doc)
                 c["levels"][level] = {"per_scene": rows, **summarise(rows)}
@@ -1092,7 +1183,7 @@ def rescore(args: Rescore) -> dict:
         rank_candidates(doc)
         text = choice_markdown(doc, args.top)
         if args.compact:
-            grid_key = re.compile(r"_s[0-9.]+(_t[0-9.]+)?(_g[0-9.]+)?$")
+            grid_key = re.compile(r"_[sr][0-9.]+(_t[0-9.]+)?(_g[0-9.]+)?$")
             for c in plain.values():
                 for data in c["levels"].values():
                     data["per_scene"] = [
@@ -1104,7 +1195,7 @@ def rescore(args: Rescore) -> dict:
         if args.baselines_from:
             copy_baselines(doc, args.baselines_from)
         for level, data in doc["levels"].items():
-            rows = rescore_rows(data["per_scene"], args.samples, level, args)
+            rows = rescore_rows(data["per_scene"], args.samples, level, args, ad=ad)
             doc["levels"][level] = {"per_scene": rows, **summarise(rows)}
         doc["rescored"] = {"samples": str(args.samples), **noise}
         settings = doc.get("settings", {})
@@ -1117,7 +1208,7 @@ def rescore(args: Rescore) -> dict:
             **settings,
             extra=[
                 f"Predictive scores recomputed from the saved samples ({args.samples}) with RGB noise "
-                f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain)} and depth "
+                f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain, args.predictive_residual_scale)} and depth "
                 f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
                 "predictive scores are not (its samples are not saved).",
                 *(
@@ -1141,9 +1232,13 @@ def rescore(args: Rescore) -> dict:
     return doc
 
 
-def _kernel_text(scale: Optional[float], dof: Optional[float], gain: float = 0.0) -> str:
+def _kernel_text(
+    scale: Optional[float], dof: Optional[float], gain: float = 0.0, residual: Optional[float] = None
+) -> str:
     kind = "Gaussian" if dof is None else f"Student t ({dof:g} dof)"
     size = "at the likelihood's sigma" if scale is None else f"scale {scale:g}"
+    if residual is not None:
+        size = f"scale {residual:g} x the samples' RMS residual on the observed object rays ({size} without RGB)"
     grows = f", growing with the samples' spread (gain {gain:g})" if gain else ""
     return f"{kind}, {size}{grows}"
 

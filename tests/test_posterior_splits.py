@@ -146,6 +146,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         predictive_dof_grid=(3.0,),
         predictive_gain_grid=(2.0,),
         depth_noise_grid=(0.02, 0.2),
+        predictive_residual_grid=(),
         save_samples=tmp_path / "samples",
     )
     doc = bench.choose_default(args)

@@ -47,6 +47,7 @@ from prob3d_plugins.posterior.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
     DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
@@ -155,6 +156,20 @@ class PosteriorSettings:
     on validation instances (:data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_STD_GAIN`)."""
     depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
     """The same for the depth noise."""
+    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
+    """Instance-adaptive RGB noise: when RGB is observed, the scale is this times the samples' RMS residual on the
+    observed object rays beyond the observations' noise (``observed_rgb_object_excess``, :func:`observed_residuals`)
+    instead of ``predictive_noise``
+    (which stays the scale when only depth is observed). It reads how well the decoder renders *this* instance where
+    it was seen, so an instance it renders well gets narrower intervals and a hard one wider (None: one scale for
+    all). Default: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_RESIDUAL_SCALE`."""
+    residual_rays: int = 4096
+    """Observed rays per observation (a seeded random subset) that :func:`observed_residuals` renders for every
+    sample."""
+    predictive_residual_grid: tuple[float, ...] = ()
+    """Residual factors ``a`` scored like the noise grid (``fg_pred_coverage50_r<a>...``, the RGB scale ``a`` times
+    the observed residual; rows without RGB observations score ``predictive_noise``, or
+    :data:`~prob3d_plugins.posterior.samplers.DEFAULT_PREDICTIVE_NOISE` when that is None)."""
     predictive_noise_grid: tuple[float, ...] = ()
     """More RGB noise levels to score the object's predictive intervals at (``fg_pred_coverage50_s<level>``,
     ``fg_pred_coverage90_s<level>``): the grid ``choose-default`` calibrates the noise on."""
@@ -192,20 +207,50 @@ class PosteriorResult:
     """Wall time of guided sampling (and fine-tune) per sample."""
 
 
-def predictive_noises(observations: List[Observation], settings: PosteriorSettings) -> tuple[float, float]:
-    """(RGB, depth) noise scale of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`)."""
+def predictive_noises(
+    observations: List[Observation], settings: PosteriorSettings, residuals: Optional[Dict[str, float]] = None
+) -> tuple[float, float]:
+    """(RGB, depth) noise scale of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`; with
+    :attr:`PosteriorSettings.predictive_residual_scale` and an RGB residual in ``residuals``
+    (:func:`observed_residuals`), that factor times the residual)."""
     rgb = [o.sigma for o in observations if o.channel == "rgb"]
     depth = [o.sigma for o in observations if o.channel == "z_depth"]
     rgb_noise = settings.predictive_noise if settings.predictive_noise is not None else float(np.mean(rgb or [0.05]))
+    scale, residual = settings.predictive_residual_scale, (residuals or {}).get(RESIDUAL_KEY)
+    if scale is not None and residual is not None:
+        rgb_noise = scale * residual
     depth_noise = settings.depth_predictive_noise
     return rgb_noise, depth_noise if depth_noise is not None else float(np.mean(depth or [0.02]))
 
 
-def predictive_arguments(observations: List[Observation], settings: PosteriorSettings) -> dict:
-    """The predictive-noise keyword arguments of :func:`score_samples` that ``settings`` asks for."""
+RESIDUAL_KEY = "observed_rgb_object_excess"
+"""The residual an instance-adaptive RGB noise scales with (:func:`observed_residuals`): on the observed object rays,
+beyond the observations' own noise (so that a noisy view does not widen the intervals twice: the samples' spread
+already grows with it)."""
+RESIDUAL_NAMES = (
+    "observed_rgb_rmse",
+    "observed_rgb_object_rmse",
+    "observed_rgb_object_excess",
+    "observed_rgb_sigma",
+    "observed_depth_rmse",
+    "observed_depth_sigma",
+)
+"""Every score :func:`observed_residuals` may return."""
+
+
+def predictive_arguments(
+    observations: List[Observation], settings: PosteriorSettings, residuals: Optional[Dict[str, float]] = None
+) -> dict:
+    """The predictive-noise keyword arguments of :func:`score_samples` that ``settings`` asks for (``residuals``:
+    :func:`observed_residuals` of the samples, for the instance-adaptive noise and its grid)."""
+    residual = (residuals or {}).get(RESIDUAL_KEY)
+    fallback = settings.predictive_noise if settings.predictive_noise is not None else DEFAULT_PREDICTIVE_NOISE
     return {
-        "noise": predictive_noises(observations, settings),
+        "noise": predictive_noises(observations, settings, residuals),
         "rgb_grid": settings.predictive_noise_grid,
+        "residual_grid": {
+            a: (a * residual if residual is not None else fallback) for a in settings.predictive_residual_grid
+        },
         "dof": (settings.predictive_noise_dof, settings.depth_predictive_dof),
         "gain": (settings.predictive_std_gain, settings.depth_predictive_std_gain),
         "dof_grid": settings.predictive_dof_grid,
@@ -214,10 +259,16 @@ def predictive_arguments(observations: List[Observation], settings: PosteriorSet
     }
 
 
-def grid_suffix(noise: float, dof: Optional[float] = None, gain: float = 0.0) -> str:
-    """Key suffix of one predictive noise of a grid: ``_s<noise>`` for a Gaussian of one scale, ``_t<dof>`` added
-    for Student's t, ``_g<gain>`` for a scale that grows with the samples' spread."""
-    return f"_s{noise:g}" + (f"_t{dof:g}" if dof is not None else "") + (f"_g{gain:g}" if gain else "")
+def grid_suffix(noise: float, dof: Optional[float] = None, gain: float = 0.0, residual: bool = False) -> str:
+    """Key suffix of one predictive noise of a grid: ``_s<noise>`` for a Gaussian of one scale (``_r<noise>`` with
+    ``residual``: the scale is ``noise`` times the observed residual), ``_t<dof>`` added for Student's t, ``_g<gain>``
+    for a scale that grows with the samples' spread."""
+    return (
+        ("_r" if residual else "_s")
+        + f"{noise:g}"
+        + (f"_t{dof:g}" if dof is not None else "")
+        + (f"_g{gain:g}" if gain else "")
+    )
 
 
 def noise_grid(
@@ -235,6 +286,7 @@ def score_samples(
     truth_depth: Optional[Tensor] = None,
     noise: Optional[tuple[float, float]] = None,
     rgb_grid: Sequence[float] = (),
+    residual_grid: Optional[Dict[float, float]] = None,
     dof: tuple[Optional[float], Optional[float]] = (None, None),
     dof_grid: Sequence[float] = (),
     depth_noise_grid: Sequence[float] = (),
@@ -266,7 +318,9 @@ def score_samples(
     - ``fg_pred_coverage50<suffix>`` (and ``90``) for each RGB noise level of ``rgb_grid`` and
       ``depth_pred_coverage50<suffix>`` for each of ``depth_noise_grid``, each as a Gaussian and as Student's t at
       every ``dof_grid`` value, each with a gain of 0 and of every ``gain_grid`` value (:func:`noise_grid`,
-      :func:`grid_suffix`): the grids ``choose-default`` calibrates on.
+      :func:`grid_suffix`): the grids ``choose-default`` calibrates on; ``residual_grid`` maps residual factors
+      ``a`` to this row's RGB scale (``a`` times its observed residual, :func:`predictive_arguments`), scored the same
+      way under ``_r<a>`` suffixes.
     """
     mean = rgb.mean(0)
     out: Dict[str, float] = {"psnr_mean": U.psnr(mean, truth), "ssim_mean": U.ssim(mean, truth)}
@@ -316,6 +370,11 @@ def score_samples(
             sfx = grid_suffix(level, k, g)
             c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, level, dof=k, std_gain=g)
             out[f"fg_pred_coverage50{sfx}"], out[f"fg_pred_coverage90{sfx}"] = c50, c90
+        scales = residual_grid or {}
+        for a, k, g in noise_grid(list(scales), dof_grid, gain_grid):
+            sfx = grid_suffix(a, k, g, residual=True)
+            c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, scales[a], dof=k, std_gain=g)
+            out[f"fg_pred_coverage50{sfx}"], out[f"fg_pred_coverage90{sfx}"] = c50, c90
     if depth is not None and has_fg:
         dmean = depth.mean(0)
         derr = (dmean - truth_depth).abs()
@@ -341,6 +400,60 @@ def score_samples(
             sfx = grid_suffix(level, k, g)
             c50, c90 = U.mixture_interval_coverage(fg_depth, fg_truth_depth, level, dof=k, std_gain=g)
             out[f"depth_pred_coverage50{sfx}"], out[f"depth_pred_coverage90{sfx}"] = c50, c90
+    return out
+
+
+def observed_residuals(
+    renderer: LatentRenderer, latents: Tensor, observations: List[Observation], max_rays: Optional[int] = 4096
+) -> Dict[str, float]:
+    """How far the samples ``latents [N, C, r, r]`` are from what was observed, per channel, on at most
+    ``max_rays`` rays of each observation (a random subset, the same for every sample and every call; None: all):
+    ``observed_rgb_rmse``
+    (RMS over samples, observed RGB rays and channels of ``render - observed``), ``observed_rgb_object_rmse`` (the
+    same on the rays the samples' mean accumulation calls object, > 0.5), ``observed_rgb_sigma`` (the RGB
+    observations' likelihood ``sigma``, their noise), ``observed_rgb_object_excess`` (the object rays' residual
+    beyond that noise, ``sqrt(max(rmse^2 - sigma^2, 0))``: what the samples miss that the likelihood does not call
+    noise) and ``observed_depth_rmse`` (z-depth, ``observed_depth_sigma``). A channel with no observation, or no
+    object ray, is left out. These need no ground truth: they are what an instance-adaptive
+    predictive noise (:func:`adaptive_noise`) reads."""
+    sums: Dict[str, list] = {"rgb": [0.0, 0], "rgb_object": [0.0, 0], "z_depth": [0.0, 0]}
+    object_noise = 0.0  # sum over the object rays' elements of the likelihood's sigma^2
+    sigmas: Dict[str, list] = {"rgb": [], "z_depth": []}
+    device = _device_of(renderer)
+    with torch.no_grad():
+        for obs in observations:
+            if obs.num_rays == 0:
+                continue
+            sigmas[obs.channel].append(obs.sigma)
+            keep = torch.arange(obs.num_rays)
+            if max_rays is not None and obs.num_rays > max_rays:
+                keep = torch.randperm(obs.num_rays, generator=torch.Generator().manual_seed(0))[:max_rays]
+            rays, target = obs.rays[keep].to(device), obs.target[keep].to(device)
+            values, accs = [], []
+            for z in latents.to(device):
+                planes = renderer.planes(z[None])
+                parts = [renderer.render_planes(planes, rays[j : j + 4096]) for j in range(0, len(keep), 4096)]
+                values.append(torch.cat([p[obs.channel] for p in parts]))
+                accs.append(torch.cat([p["accumulation"] for p in parts]))
+            sq = (torch.stack(values) - target[None]).double().square()  # [N, M, C]
+            sums[obs.channel][0] += float(sq.sum())
+            sums[obs.channel][1] += sq.numel()
+            if obs.channel == "rgb":
+                obj = torch.stack(accs).mean(0)[:, 0] > 0.5  # [M]
+                sums["rgb_object"][0] += float(sq[:, obj].sum())
+                sums["rgb_object"][1] += int(obj.sum()) * sq.shape[0] * sq.shape[2]
+                object_noise += obs.sigma**2 * int(obj.sum()) * sq.shape[0] * sq.shape[2]
+    out: Dict[str, float] = {}
+    names = {"rgb": "observed_rgb", "rgb_object": "observed_rgb_object", "z_depth": "observed_depth"}
+    for key, (total, count) in sums.items():
+        if count:
+            out[f"{names[key]}_rmse"] = float(np.sqrt(total / count))
+    for key, values in sigmas.items():
+        if values:
+            out[f"{names[key]}_sigma"] = float(np.mean(values))
+    total, count = sums["rgb_object"]
+    if count:
+        out["observed_rgb_object_excess"] = float(np.sqrt(max(total - object_noise, 0.0) / count))
     return out
 
 
@@ -491,9 +604,15 @@ def run_posterior(
         seconds = (time.perf_counter() - started) / settings.num_samples
     per = [render_cpu(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
+    residuals = observed_residuals(renderer, latents, observations, settings.residual_rays)
     metrics = score_samples(
-        renders["rgb"], query.images, renders["z_depth"], query.depths, **predictive_arguments(observations, settings)
+        renders["rgb"],
+        query.images,
+        renders["z_depth"],
+        query.depths,
+        **predictive_arguments(observations, settings, residuals),
     )
+    metrics.update(residuals)
     with torch.no_grad():
         metrics["observation_nll"] = float(
             np.mean([float(observation_loss(renderer, z, observations)) for z in latents])

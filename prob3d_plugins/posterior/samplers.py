@@ -75,6 +75,10 @@ History: on 2026-12-17, chosen on 3 of the validation instances (100-102), ``gui
 sampler at one scale 0.25, chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before
 that ``tweedie`` at T = 1e4, chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``),
 none of which came near nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
+DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = None
+"""The default instance-adaptive RGB noise: None, the one scale :data:`DEFAULT_PREDICTIVE_NOISE` (a number ``a``:
+the scale is ``a`` times the samples' RMS residual on the observed object rays when RGB is observed,
+:func:`~prob3d_plugins.posterior.run.observed_residuals`)."""
 DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.05
 DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = 2.0
 DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 0.0

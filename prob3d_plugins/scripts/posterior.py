@@ -43,6 +43,7 @@ from prob3d_plugins.posterior.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
     DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
@@ -155,6 +156,9 @@ class Posterior:
     (0: one scale everywhere; default: chosen with the noise on validation instances)."""
     depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
     """The same for the depth noise."""
+    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
+    """Instance-adaptive RGB noise: when RGB is observed, the scale is this times the samples' RMS residual on the
+    observed object rays, instead of ``--predictive-noise`` (None: one scale)."""
 
 
 def posterior_settings(args: Any) -> PosteriorSettings:
@@ -200,6 +204,8 @@ def posterior_settings(args: Any) -> PosteriorSettings:
         predictive_gain_grid=tuple(getattr(args, "predictive_gain_grid", ())),
         predictive_dof_grid=tuple(getattr(args, "predictive_dof_grid", ())),
         depth_noise_grid=tuple(getattr(args, "depth_noise_grid", ())),
+        predictive_residual_scale=getattr(args, "predictive_residual_scale", DEFAULT_PREDICTIVE_RESIDUAL_SCALE),
+        predictive_residual_grid=tuple(getattr(args, "predictive_residual_grid", ())),
     )
 
 
