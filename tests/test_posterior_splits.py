@@ -357,7 +357,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         )
 
 
-CHOICE_FILE = REPO / "benchmarks/results/triplane_col112_choose_default_6val_2026-12-17.json"
+CHOICE_FILE = REPO / "benchmarks/results/triplane_col112_choose_default_residual_6val_2026-12-17.json"
 """The committed validation choice the defaults come from."""
 
 
@@ -375,6 +375,7 @@ def test_the_defaults_are_the_validation_choice():
     assert len(choice["scenes"]) == 6  # every validation instance of the collection
     assert len(choice["levels"]) == len(bench.DEFAULT_LEVELS)  # chosen at every level the test table reports
     keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "predictive_std_gain")
+    keys += ("predictive_residual_scale",)
     keys += ("depth_predictive_noise", "depth_predictive_dof", "depth_predictive_std_gain")
     chosen = tuple(choice["chosen"][k] for k in keys)
     defaults = (
@@ -383,6 +384,7 @@ def test_the_defaults_are_the_validation_choice():
         S.DEFAULT_PREDICTIVE_NOISE,
         S.DEFAULT_PREDICTIVE_DOF,
         S.DEFAULT_PREDICTIVE_STD_GAIN,
+        S.DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
         S.DEFAULT_DEPTH_PREDICTIVE_NOISE,
         S.DEFAULT_DEPTH_PREDICTIVE_DOF,
         S.DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
@@ -395,12 +397,14 @@ def test_the_defaults_are_the_validation_choice():
         st.predictive_noise,
         st.predictive_noise_dof,
         st.predictive_std_gain,
+        st.predictive_residual_scale,
         st.depth_predictive_noise,
         st.depth_predictive_dof,
         st.depth_predictive_std_gain,
     ) == defaults
     for args in (Posterior(Path("c"), Path("p"), "1"), bench.Benchmark(Path("c"), Path("p"))):
         got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof, args.predictive_std_gain)
+        got += (args.predictive_residual_scale,)
         assert (
             got + (args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain) == defaults
         )
@@ -409,6 +413,11 @@ def test_the_defaults_are_the_validation_choice():
 
     from prob3d_plugins.scripts.posterior import posterior_settings
 
-    cli = dataclasses.replace(Posterior(Path("c"), Path("p"), "1"), predictive_dof=3.0, depth_predictive_noise=0.05)
+    cli = dataclasses.replace(
+        Posterior(Path("c"), Path("p"), "1"),
+        predictive_dof=3.0,
+        depth_predictive_noise=0.05,
+        predictive_residual_scale=None,
+    )
     st = posterior_settings(cli)
-    assert (st.predictive_noise_dof, st.depth_predictive_noise) == (3.0, 0.05)
+    assert (st.predictive_noise_dof, st.depth_predictive_noise, st.predictive_residual_scale) == (3.0, 0.05, None)

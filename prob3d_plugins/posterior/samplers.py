@@ -75,10 +75,18 @@ History: on 2026-12-17, chosen on 3 of the validation instances (100-102), ``gui
 sampler at one scale 0.25, chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before
 that ``tweedie`` at T = 1e4, chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``),
 none of which came near nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
-DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = None
-"""The default instance-adaptive RGB noise: None, the one scale :data:`DEFAULT_PREDICTIVE_NOISE` (a number ``a``:
-the scale is ``a`` times the samples' RMS residual on the observed object rays when RGB is observed,
-:func:`~prob3d_plugins.posterior.run.observed_residuals`)."""
+DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.8
+"""The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.175`` above becomes ``0.8 r``, with
+``r`` the samples' RMS residual on the observed object rays beyond the observations' own noise
+(``observed_rgb_object_excess``, :func:`~prob3d_plugins.posterior.run.observed_residuals`); with depth alone it
+stays 0.175. The gain and kernel are unchanged: ``sqrt((0.8 r)^2 + 2^2 Var_k)``. Chosen on the same 6 validation
+instances (``triplane_col112_choose_default_residual_6val_2026-12-17.md``) among 7 factors (0.5-1.2) x the same
+kernels and gains, beside every one-scale candidate: coverage error 0.116 +- 0.072 against 0.120 +- 0.067 for the
+one scale 0.175 (nearly a tie on validation, whose instances vary less than the test ones; on the test instances
+the coverage error falls from 0.218 to 0.182 and the levels with views become calibrated, see the README).
+``guided-finetune`` and
+``tweedie-langevin`` have no residual candidates: their validation samples were saved without latents. None: one
+scale for every instance."""
 DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.05
 DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = 2.0
 DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 0.0
