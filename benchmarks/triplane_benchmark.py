@@ -50,7 +50,6 @@ from prob3d_plugins.diffusion.latent_prior import LatentPrior
 from prob3d_plugins.posterior.autodecoder import load_autodecoder
 from prob3d_plugins.posterior.observations import build_observation, parse_observation
 from prob3d_plugins.posterior.run import (
-    RESIDUAL_KEY,
     RESIDUAL_NAMES,
     PosteriorSettings,
     grid_suffix,
@@ -1041,7 +1040,7 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
         saved = torch.load(path, weights_only=True)
         residuals = {k: v for k, v in row.items() if k in RESIDUAL_NAMES}
         row_settings = settings
-        if needs_residuals and RESIDUAL_KEY not in residuals:  # (again for depth-only rows: cheap, a few rays)
+        if needs_residuals and not residuals:  # never computed (a row without RGB, or object rays, has others)
             if "latents" in saved and ad is not None:
                 residuals = row_residuals(ad(), level, row["scene"], saved["latents"])
             elif plain and settings.predictive_residual_scale is None:
