@@ -17,6 +17,7 @@ from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trai
 from prob3d_plugins.dataparsers.collection import instance_names, load_instance_views
 from prob3d_plugins.posterior.observations import build_observation, parse_observation
 from prob3d_plugins.posterior.run import (
+    MIN_RESIDUAL_NOISE,
     RESIDUAL_KEY,
     RESIDUAL_NAMES,
     PosteriorSettings,
@@ -114,6 +115,20 @@ def test_residual_scale_and_its_fallback():
     assert predictive_arguments(rgb, settings, residuals)["residual_grid"] == {0.5: pytest.approx(0.125)}
     fallback = predictive_arguments(depth, replace(settings, predictive_noise=None), {})["residual_grid"]
     assert fallback == {0.5: DEFAULT_PREDICTIVE_NOISE}
+    # the noise explains the whole residual: the scale is the smallest positive one, and the scores still come out
+    explained = {RESIDUAL_KEY: 0.0}
+    assert predictive_noises(rgb, settings, explained)[0] == MIN_RESIDUAL_NOISE > 0
+    from prob3d_plugins.posterior.run import score_samples
+
+    samples, truth = torch.rand(4, 1, 12, 12, 3), torch.rand(1, 12, 12, 3)
+    scores = score_samples(
+        samples,
+        truth,
+        torch.rand(4, 1, 12, 12),
+        torch.ones(1, 12, 12),
+        **predictive_arguments(rgb, settings, explained),
+    )
+    assert 0.0 <= scores["fg_pred_coverage50"] <= 1.0 and 0.0 <= scores["fg_pred_coverage50_r0.5"] <= 1.0
 
 
 def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, tmp_path, monkeypatch):  # noqa: F811

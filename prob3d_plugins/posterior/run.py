@@ -218,9 +218,19 @@ def predictive_noises(
     rgb_noise = settings.predictive_noise if settings.predictive_noise is not None else float(np.mean(rgb or [0.05]))
     scale, residual = settings.predictive_residual_scale, (residuals or {}).get(RESIDUAL_KEY)
     if scale is not None and residual is not None:
-        rgb_noise = scale * residual
+        rgb_noise = residual_noise(scale, residual)
     depth_noise = settings.depth_predictive_noise
     return rgb_noise, depth_noise if depth_noise is not None else float(np.mean(depth or [0.02]))
+
+
+MIN_RESIDUAL_NOISE = 1e-3
+"""The smallest residual-scaled RGB noise: a kernel needs a positive scale, and the excess residual is 0 when the
+observations' noise explains all of it."""
+
+
+def residual_noise(scale: float, residual: float) -> float:
+    """The instance-adaptive RGB noise scale ``scale x residual``, at least :data:`MIN_RESIDUAL_NOISE`."""
+    return max(scale * residual, MIN_RESIDUAL_NOISE)
 
 
 RESIDUAL_KEY = "observed_rgb_object_excess"
@@ -249,7 +259,8 @@ def predictive_arguments(
         "noise": predictive_noises(observations, settings, residuals),
         "rgb_grid": settings.predictive_noise_grid,
         "residual_grid": {
-            a: (a * residual if residual is not None else fallback) for a in settings.predictive_residual_grid
+            a: (residual_noise(a, residual) if residual is not None else fallback)
+            for a in settings.predictive_residual_grid
         },
         "dof": (settings.predictive_noise_dof, settings.depth_predictive_dof),
         "gain": (settings.predictive_std_gain, settings.depth_predictive_std_gain),
