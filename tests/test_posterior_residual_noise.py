@@ -139,18 +139,22 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
 
     bench = _benchmark()
     common = dict(split="heldout", num_samples=2, steps=2, rays_per_step=64, baselines=())
-    table = bench.main(
-        bench.Benchmark(
-            run["config"],
-            prior_path,
-            levels=("views:k=1",),
-            out=tmp_path / "h.json",
-            save_samples=tmp_path / "hs",
-            predictive_residual_scale=0.8,
-            predictive_residual_grid=(0.5,),
-            **common,
+
+    def sample() -> dict:
+        return bench.main(
+            bench.Benchmark(
+                run["config"],
+                prior_path,
+                levels=("views:k=1",),
+                out=tmp_path / "h.json",
+                save_samples=tmp_path / "hs",
+                predictive_residual_scale=0.8,
+                predictive_residual_grid=(0.5,),
+                **common,
+            )
         )
-    )
+
+    table = sample()
     row = table["levels"]["views:k=1"]["per_scene"][0]
     assert RESIDUAL_KEY not in row  # no object rays: the scale is the one-scale predictive's
     fixed = bench.rescore(
@@ -158,18 +162,7 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
     )["levels"]["views:k=1"]["per_scene"][0]
     assert fixed["fg_pred_coverage50"] == pytest.approx(row["fg_pred_coverage50"], nan_ok=True)
     monkeypatch.setattr(R, "RESIDUAL_KEY", "observed_rgb_rmse")
-    table = bench.main(
-        bench.Benchmark(
-            run["config"],
-            prior_path,
-            levels=("views:k=1",),
-            out=tmp_path / "h.json",
-            save_samples=tmp_path / "hs",
-            predictive_residual_scale=0.8,
-            predictive_residual_grid=(0.5,),
-            **common,
-        )
-    )
+    table = sample()
     row = table["levels"]["views:k=1"]["per_scene"][0]
     residual = row["observed_rgb_rmse"]
     assert residual > 0 and row["observed_rgb_sigma"] == 0.05 and "observed_depth_rmse" not in row

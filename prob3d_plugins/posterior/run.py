@@ -432,6 +432,7 @@ def observed_residuals(
     sigmas: Dict[str, list] = {"rgb": [], "z_depth": []}
     device = _device_of(renderer)
     with torch.no_grad():
+        planes = [renderer.planes(z[None]) for z in latents.to(device)]  # D1 once per sample, not per observation
         for obs in observations:
             if obs.num_rays == 0:
                 continue
@@ -441,9 +442,8 @@ def observed_residuals(
                 keep = torch.randperm(obs.num_rays, generator=torch.Generator().manual_seed(0))[:max_rays]
             rays, target = obs.rays[keep].to(device), obs.target[keep].to(device)
             values, accs = [], []
-            for z in latents.to(device):
-                planes = renderer.planes(z[None])
-                parts = [renderer.render_planes(planes, rays[j : j + 4096]) for j in range(0, len(keep), 4096)]
+            for plane in planes:
+                parts = [renderer.render_planes(plane, rays[j : j + 4096]) for j in range(0, len(keep), 4096)]
                 values.append(torch.cat([p[obs.channel] for p in parts]))
                 accs.append(torch.cat([p["accumulation"] for p in parts]))
             sq = (torch.stack(values) - target[None]).double().square()  # [N, M, C]
