@@ -37,13 +37,14 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 import tyro
 from torch import Tensor
 
+import prob3d_plugins.posterior.run as posterior_run
 from prob3d_plugins import compat
 from prob3d_plugins.dataparsers.collection import load_instance_views, resolve_scene
 from prob3d_plugins.diffusion.latent_prior import LatentPrior
@@ -638,13 +639,20 @@ def coverage_error(metrics: dict, prefix: str = "fg_", suffix: str = "") -> floa
 
 
 def candidate_name(
-    text: str, noise: float, dof: Optional[float] = None, gain: float = 0.0, residual: bool = False
+    text: str,
+    noise: float,
+    dof: Optional[float] = None,
+    gain: float = 0.0,
+    residual: bool = False,
+    fallback: Optional[float] = None,
 ) -> str:
     """Name of a noise-grid candidate: ``sampler@noise=<s>`` (Gaussian of one scale; ``sampler@residual=<a>``: the
-    scale is ``a`` times the observed residual), with ``,dof=<nu>`` for Student's t and ``,gain=<g>`` for a scale
-    that grows with the samples' spread."""
+    scale is ``a`` times the observed residual, with ``,noise=<s>`` the ``fallback`` scale where no RGB is
+    observed), with ``,dof=<nu>`` for Student's t and ``,gain=<g>`` for a scale that grows with the samples'
+    spread."""
     return (
         f"{text}@{'residual' if residual else 'noise'}={noise:g}"
+        + (f",noise={fallback:g}" if fallback is not None else "")
         + (f",dof={dof:g}" if dof is not None else "")
         + (f",gain={gain:g}" if gain else "")
     )
@@ -655,7 +663,7 @@ def _candidate(
     temperature: float,
     noise: Optional[float],
     per_level: dict,
-    suffix: str = "",
+    suffix: Union[str, Dict[str, str]] = "",
     dof: Optional[float] = None,
     prefix: str = "fg_pred_",
     error_key: str = "coverage_error",
@@ -664,17 +672,19 @@ def _candidate(
 ) -> dict:
     """A ranked entry of :func:`choose_default`: the rows' ``<error_key><suffix>`` summarised over levels and
     instances (``suffix`` ``_s<level>[_t<dof>]``: the same samples' predictive with that noise, :func:`grid_suffix`;
-    ``prefix`` ``depth_pred_`` with ``error_key`` ``depth_coverage_error`` for the depth noise)."""
-    rows = [r for v in per_level.values() for r in v["per_scene"]]
-    errors = [r.get(f"{error_key}{suffix}", float("nan")) for r in rows]
+    ``prefix`` ``depth_pred_`` with ``error_key`` ``depth_coverage_error`` for the depth noise; a dict: each level's
+    own suffix)."""
+    sfx = suffix if isinstance(suffix, dict) else dict.fromkeys(per_level, suffix)
+    rows = [(lv, r) for lv, v in per_level.items() for r in v["per_scene"]]
+    errors = [r.get(f"{error_key}{sfx[lv]}", float("nan")) for lv, r in rows]
     errors = [e for e in errors if np.isfinite(e)] or [float("inf")]
     levels = per_level
-    if suffix or error_key != "coverage_error":  # only the coverage columns differ from the plain candidate's levels
+    if any(sfx.values()) or error_key != "coverage_error":  # only the coverage columns differ from the plain levels
         levels = {
-            lv: {"mean": {f"{prefix}coverage{n}": v["mean"].get(f"{prefix}coverage{n}{suffix}") for n in (50, 90)}}
+            lv: {"mean": {f"{prefix}coverage{n}": v["mean"].get(f"{prefix}coverage{n}{sfx[lv]}") for n in (50, 90)}}
             for lv, v in per_level.items()
         }
-    worst = [v["mean"].get(f"{error_key}{suffix}", float("nan")) for v in per_level.values()]
+    worst = [v["mean"].get(f"{error_key}{sfx[lv]}", float("nan")) for lv, v in per_level.items()]
     return {
         "sampler": sampler,
         "temperature": temperature,
@@ -685,7 +695,7 @@ def _candidate(
         "coverage_error": float(np.mean(errors)),
         "coverage_error_std": float(np.std(errors, ddof=1)) if len(errors) > 1 else 0.0,
         "worst_level_coverage_error": float(np.nanmax(worst)) if np.isfinite(worst).any() else float("inf"),
-        "psnr_mean": float(np.mean([r["psnr_mean"] for r in rows])),
+        "psnr_mean": float(np.mean([r["psnr_mean"] for _, r in rows])),
         "seconds_per_sample": float(np.mean([v["mean"]["seconds_per_sample"] for v in per_level.values()])),
         "levels": levels,
     }
@@ -709,6 +719,28 @@ def add_coverage_errors(row: dict, score: str, grids: dict) -> None:
         row[f"depth_coverage_error{sfx}"] = coverage_error(row, "depth_pred_", sfx)
 
 
+def rgb_observed_levels(per_level: dict) -> set:
+    """The levels whose rows have an observed RGB residual (``run.RESIDUAL_KEY``, read when called): where an
+    instance-adaptive noise applies. The others (depth alone) score the fallback scale ``predictive_noise``."""
+    key = posterior_run.RESIDUAL_KEY
+    return {lv for lv, v in per_level.items() if any(np.isfinite(r.get(key, float("nan"))) for r in v["per_scene"])}
+
+
+def fallback_noise(per_level: dict, noises: Sequence[float], dof: Optional[float], gain: float) -> Optional[float]:
+    """The residual candidates' RGB scale for the levels without RGB observations (:func:`rgb_observed_levels`):
+    the ``noises`` entry of the lowest coverage error on those levels' rows at the same kernel and gain (the two
+    parts of a residual candidate's score share no rows, so choosing them apart is choosing them together); None
+    when every level observes RGB or no grid scale was scored."""
+    rows = [r for lv, v in per_level.items() if lv not in rgb_observed_levels(per_level) for r in v["per_scene"]]
+    best, best_error = None, float("inf")
+    for noise in noises:
+        errors = [r.get(f"coverage_error{grid_suffix(noise, dof, gain)}", float("nan")) for r in rows]
+        errors = [e for e in errors if np.isfinite(e)]
+        if errors and float(np.mean(errors)) < best_error:
+            best, best_error = noise, float(np.mean(errors))
+    return best
+
+
 def rank_candidates(doc: dict) -> None:
     """From the plain candidates' rows in ``doc["candidates"]``: add the noise-grid candidates (the same samples'
     predictive at each RGB noise, dof and gain of ``doc``'s grids), rank all by coverage error (ties: posterior-mean
@@ -724,18 +756,17 @@ def rank_candidates(doc: dict) -> None:
                 c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof, gain), dof, gain=gain
             )
         for scale, dof, gain in noise_grid(doc.get("residual_grid", []), dofs, gains):
+            fallback = fallback_noise(c["levels"], doc["noise_grid"], dof, gain)
+            observed = rgb_observed_levels(c["levels"])
+            suffix = {lv: grid_suffix(scale, dof, gain, residual=True) for lv in c["levels"]}
+            if fallback is not None:  # depth alone: the fallback scale's predictive
+                suffix.update({lv: grid_suffix(fallback, dof, gain) for lv in c["levels"] if lv not in observed})
+            noise = fallback if fallback is not None else DEFAULT_PREDICTIVE_NOISE
             entry = _candidate(
-                c["sampler"],
-                c["temperature"],
-                DEFAULT_PREDICTIVE_NOISE,
-                c["levels"],
-                grid_suffix(scale, dof, gain, residual=True),
-                dof,
-                gain=gain,
-                residual=scale,
+                c["sampler"], c["temperature"], noise, c["levels"], suffix, dof, gain=gain, residual=scale
             )
             if np.isfinite(entry["coverage_error"]):  # not when the candidate's samples had no latents
-                candidates[candidate_name(text, scale, dof, gain, residual=True)] = entry
+                candidates[candidate_name(text, scale, dof, gain, residual=True, fallback=fallback)] = entry
     doc["candidates"] = candidates
     ranking = sorted(candidates, key=lambda c: (candidates[c]["coverage_error"], -candidates[c]["psnr_mean"]))
     doc["ranking"] = ranking

@@ -223,8 +223,33 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
         )
     )
     names = {"guided", "guided@noise=0.1", "guided@noise=0.1,gain=2"}
-    names |= {f"guided@residual={a}{g}" for a in ("0.5", "1") for g in ("", ",gain=2")}
+    names |= {f"guided@residual={a},noise=0.1{g}" for a in ("0.5", "1") for g in ("", ",gain=2")}
     assert set(doc["ranking"]) == names
-    entry = doc["candidates"]["guided@residual=1,gain=2"]
+    entry = doc["candidates"]["guided@residual=1,noise=0.1,gain=2"]
     assert entry["predictive_residual_scale"] == 1.0 and entry["predictive_std_gain"] == 2.0
+    assert entry["predictive_noise"] == 0.1  # the scale where no RGB is observed (depth alone)
+    depth, scale = doc["candidates"]["guided@noise=0.1,gain=2"]["levels"], entry["levels"]
+    assert scale["depth:n=3,views=1"] == depth["depth:n=3,views=1"]
+    assert scale["views:k=1"] != depth["views:k=1"]
     assert "predictive_residual_scale" in doc["chosen"]
+
+
+def test_the_residual_candidates_fallback_is_the_best_scale_where_no_rgb_is_observed():
+    """Rows without an RGB residual (depth alone) score the grid scale of the lowest coverage error on those rows,
+    at the candidate's own kernel and gain; the RGB rows do not take part in that choice."""
+    bench = _benchmark()
+    rgb = {"observed_rgb_object_excess": 0.2, "coverage_error_s0.1": 0.0, "coverage_error_s0.2": 0.9}
+    per_level = {
+        "views:k=1": {"per_scene": [rgb, dict(rgb)]},
+        "depth:n=50,views=3": {
+            "per_scene": [
+                {"coverage_error_s0.1": 0.4, "coverage_error_s0.2": 0.1, "coverage_error_s0.1_g2": 0.05},
+                {"coverage_error_s0.1": 0.2, "coverage_error_s0.2": 0.3, "coverage_error_s0.1_g2": 0.5},
+            ]
+        },
+    }
+    assert bench.rgb_observed_levels(per_level) == {"views:k=1"}
+    assert bench.fallback_noise(per_level, (0.1, 0.2), None, 0.0) == 0.2  # mean 0.2 against 0.3
+    assert bench.fallback_noise(per_level, (0.1, 0.2), None, 2.0) == 0.1  # the only scale scored at gain 2
+    assert bench.fallback_noise(per_level, (0.1, 0.2), 3.0, 0.0) is None  # no row scored with 3 dof
+    assert bench.fallback_noise({"views:k=1": per_level["views:k=1"]}, (0.1, 0.2), None, 0.0) is None

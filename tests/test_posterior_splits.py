@@ -57,6 +57,27 @@ def test_validation_and_test_roles_and_the_shape_families(families):
         check_scenes_in_split(families, ["instance_00000"], "test")  # a training instance
 
 
+def test_a_family_stratified_split_balances_validation_and_test_and_keeps_the_training_instances(tmp_path):
+    """--stratify-heldout: validation and test each hold every family once (6 held out, 3 validation, 3 families);
+    the training instances' files are byte-identical to those of the same collection drawn without it."""
+    args = ["collection", "--num-instances", "10", "--num-heldout", "6", "--num-validation", "3", *TINY]
+    args += ["--families", "mesh", "primitive", "composed", "--meshes", "bunny"]
+    assert make_scene([*args, "--output-dir", str(tmp_path / "drawn")]) == 0
+    assert make_scene([*args, "--output-dir", str(tmp_path / "strat"), "--stratify-heldout"]) == 0
+    entries = json.loads((tmp_path / "strat" / "collection.json").read_text())["instances"]
+    roles = [(e.get("role"), e["family"]) for e in entries[4:]]
+    families = ["mesh", "primitive", "composed"]
+    assert roles == [("validation", f) for f in families] + [("test", f) for f in families]
+    drawn = json.loads((tmp_path / "drawn" / "collection.json").read_text())["instances"]
+    assert entries[:4] == drawn[:4]
+    for k in range(4):
+        for name in ("transforms_train.json", "train/frame_train_00000.png"):
+            a = (tmp_path / "drawn" / f"instance_{k:05d}" / name).read_bytes()
+            assert a == (tmp_path / "strat" / f"instance_{k:05d}" / name).read_bytes()
+    with pytest.raises(SceneError, match="--stratify-heldout needs --families and --num-validation"):
+        CollectionOptions(num_instances=10, num_heldout=4, stratify_heldout=True).validate()
+
+
 def test_every_shape_fits_the_collection_box_and_is_seen(families):
     """Objects of every family stand inside SCENE_BOUND (the auto-decoder's box) and cover part of every image."""
     import imageio.v3 as iio

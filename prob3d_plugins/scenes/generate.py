@@ -208,6 +208,12 @@ class CollectionOptions(SceneOptions):
     """Of the --num-heldout held-out instances, the first this many are validation instances (``"role":
     "validation"`` in collection.json: for choosing settings), the others test instances (``"role": "test"``:
     reported only). 0 (default): no roles are written."""
+    stratify_heldout: bool = False
+    """Give the held-out instances their shape families in turn (the --families order, cycled over the validation
+    instances, then again over the test ones) instead of drawing them: validation and test then hold each family as
+    equally as their sizes allow, so that a setting chosen on validation meets the same mix of shapes on test. The
+    training instances are drawn exactly as without it (the same shapes, colours and views); only the held-out ones
+    differ. Needs --families and --num-validation."""
 
     kind = "collection"
 
@@ -219,6 +225,8 @@ class CollectionOptions(SceneOptions):
             doc["params"].pop("families")
         if doc["params"]["num_validation"] == 0:
             doc["params"].pop("num_validation")
+        if not doc["params"]["stratify_heldout"]:
+            doc["params"].pop("stratify_heldout")
         return doc
 
     def validate(self) -> None:
@@ -238,6 +246,8 @@ class CollectionOptions(SceneOptions):
                 raise SceneError(
                     f"unknown --families entry {family!r}; choose from {', '.join(kinds.COLLECTION_FAMILIES)}"
                 )
+        if self.stratify_heldout and not (self.families and self.num_validation):
+            raise SceneError("--stratify-heldout needs --families and --num-validation")
 
     def specs(self) -> list[kinds.DatasetSpec]:
         return kinds.collection_scene(
@@ -251,6 +261,7 @@ class CollectionOptions(SceneOptions):
             self.num_heldout,
             tuple(self.families),
             self.num_validation,
+            self.stratify_heldout,
         )
 
 

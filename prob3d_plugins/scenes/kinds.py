@@ -349,6 +349,7 @@ def collection_scene(
     num_heldout: int,
     families: tuple[str, ...] = (),
     num_validation: int = 0,
+    stratify_heldout: bool = False,
 ) -> list[DatasetSpec]:
     """SRN style: ``num_instances`` objects (mesh, scale, yaw, colour and pattern variations), each in its own Blender
     folder with ``num_train`` + ``num_eval`` views on a sphere of radius 2.6 around it. The last ``num_heldout``
@@ -359,7 +360,12 @@ def collection_scene(
     ``families`` (empty: every instance is a mesh of ``meshes``, drawn exactly as before the option existed) draws
     each instance's shape family uniformly from :data:`COLLECTION_FAMILIES`: ``mesh`` (one of ``meshes``),
     ``primitive`` (a trimesh box, sphere, cylinder, cone or torus of random proportions) or ``composed`` (two or
-    three primitives stacked or side by side), each with a random solid, checker or procedural material."""
+    three primitives stacked or side by side), each with a random solid, checker or procedural material.
+
+    ``stratify_heldout`` gives the held-out instances their family by :func:`stratified_family` instead of the draw
+    (the draw is still made, so the random stream, and every training instance, is the same as without it)."""
+    if stratify_heldout and not (families and num_validation):
+        raise SceneError("stratify_heldout needs families and num_validation > 0")
     for family in families:
         if family not in COLLECTION_FAMILIES:
             raise SceneError(f"unknown shape family {family!r}; choose from {', '.join(COLLECTION_FAMILIES)}")
@@ -370,6 +376,8 @@ def collection_scene(
     specs = []
     for k in range(num_instances):
         family = families[int(rng.integers(len(families)))] if families else "mesh"
+        if stratify_heldout and k >= num_instances - num_heldout:
+            family = stratified_family(k, num_instances, num_heldout, num_validation, families)
         if family != "mesh":
             height = float(rng.uniform(*COLLECTION_HEIGHT_RANGE))
             objects, name = family_objects(family, rng, height, yaw=float(rng.uniform(0, 2 * np.pi)))
@@ -431,6 +439,17 @@ PRIMITIVE_KINDS = ("box", "sphere", "cylinder", "cone", "torus")
 def heldout_role(k: int, num_instances: int, num_heldout: int, num_validation: int) -> str:
     """``validation`` for the first ``num_validation`` held-out instances, ``test`` for the others."""
     return "validation" if k < num_instances - num_heldout + num_validation else "test"
+
+
+def stratified_family(
+    k: int, num_instances: int, num_heldout: int, num_validation: int, families: tuple[str, ...]
+) -> str:
+    """The family of held-out instance ``k`` in a family-stratified split: ``families`` in turn over the validation
+    instances, then again from the first over the test instances."""
+    j = k - (num_instances - num_heldout)
+    if not 0 <= j < num_heldout:
+        raise SceneError(f"instance {k} is not held out (the last {num_heldout} of {num_instances} are)")
+    return families[(j if j < num_validation else j - num_validation) % len(families)]
 
 
 def random_material(rng: np.random.Generator) -> Material:
