@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # The triplane-latent study on the bigger collection (issue 16), every step regenerated (nothing large is committed):
 #   1. a collection of 100 training instances of three shape families (the shipped meshes, trimesh primitives,
-#      composed primitives; random colours and patterns) plus 6 validation and 6 test instances;
+#      composed primitives; random colours and patterns) plus 6 validation and 6 test instances, two of each family
+#      in each (--stratify-heldout; without it the held-out families are drawn, as before 2026-12-17);
 #   2. the auto-decoder (ns-train triplane-latent-small) and the latent prior on the 100 training instances;
 #   3. the sampler default chosen on the VALIDATION instances (object-pixel interval coverage);
 #   4. the benchmark on the TEST instances with the chosen sampler and with the fine-tuned and guidance-only ones;
 #   5. the figure (std, calibration, PSNR against information).
 # Usage: bash benchmarks/triplane_collection_run.sh [WORK_DIR]   (default runs/triplane_collection)
 # Sizes by environment: AD_STEPS (2000), PRIOR_STEPS (2000), N (16 samples), DDIM (25 steps), LEVELS (the
-# benchmark's defaults), CHOOSE_ARGS (extra options of choose-default), DEVICE (cpu|cuda, default cuda when there).
+# benchmark's defaults), CHOOSE_ARGS (extra options of choose-default), DEVICE (cpu|cuda, default cuda when there),
+# STRATIFY (default --stratify-heldout; STRATIFY= draws the held-out families, the collection before 2026-12-17).
 # One CPU thread on a 2-core machine shared with other jobs: ~1.2-2.5 s per auto-decoder step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,7 +25,8 @@ if [ -n "${DEVICE:-}" ]; then device=(--device "$DEVICE"); fi
 col="$work/col112"
 cfg="$work/runs/col112/triplane-latent-small/ad/config.yml"
 prob3d-make-scene collection --output-dir "$col" --num-instances 112 --num-heldout 12 --num-validation 6 \
-    --families mesh primitive composed --num-train 12 --num-eval 3 --resolution 64 --seed 0 --no-progress
+    --families mesh primitive composed --num-train 12 --num-eval 3 --resolution 64 --seed 0 --no-progress \
+    ${STRATIFY---stratify-heldout}
 if [ ! -f "$work/ad_done_$AD_STEPS" ]; then  # the auto-decoder once per size
     ns-train triplane-latent-small --data "$col" --output-dir "$work/runs" --experiment-name col112 --timestamp ad \
         --max-num-iterations "$AD_STEPS" --steps-per-save 500 --vis tensorboard --logging.steps-per-log 50

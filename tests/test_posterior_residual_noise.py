@@ -230,7 +230,8 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
     assert entry["predictive_noise"] == 0.1  # the scale where no RGB is observed (depth alone)
     depth, scale = doc["candidates"]["guided@noise=0.1,gain=2"]["levels"], entry["levels"]
     assert scale["depth:n=3,views=1"] == depth["depth:n=3,views=1"]
-    assert scale["views:k=1"] != depth["views:k=1"]
+    views = doc["candidates"]["guided"]["levels"]["views:k=1"]["mean"]  # the RGB level: the residual scale's
+    assert scale["views:k=1"]["mean"]["fg_pred_coverage50"] == views["fg_pred_coverage50_r1_g2"]
     assert "predictive_residual_scale" in doc["chosen"]
 
 
