@@ -834,7 +834,7 @@ class ChooseDefault(Benchmark):
     predictive_residual_grid: Tuple[float, ...] = RESIDUAL_GRID
     """Factors of the instance-adaptive RGB noise ranked with each sampler (``sampler@residual=a``: the scale is
     ``a`` times the samples' RMS residual on the observed object rays; the rows without RGB observations score
-    :data:`DEFAULT_PREDICTIVE_NOISE`)."""
+    the ``--predictive-noise-grid`` scale that is best on them, :func:`fallback_noise`, named ``,noise=s``)."""
     top: Optional[int] = 25
     """Rows of the ranking's markdown (None: all; the JSON has every candidate)."""
 

@@ -41,10 +41,17 @@ def _observation(renderer: LatentRenderer, z_true: torch.Tensor) -> Observation:
 
 
 def _guidance_problem(seed: int) -> tuple[LatentPrior, LatentRenderer, Observation]:
-    """A frozen tiny prior and renderer, and one view of a random latent."""
+    """A frozen tiny prior and renderer, and one view of a random latent. The renderer's weights are tripled: at
+    their initial scale every latent renders nearly the same grey (image std 0.025, fit 1e-6), so a guidance step
+    changed the fit by float noise and these tests passed or failed with the CPU; tripled, the view's std is 0.15
+    and a prior sample's fit about 9."""
     torch.manual_seed(seed)
     prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
-    renderer = _renderer().requires_grad_(False)
+    renderer = _renderer()
+    with torch.no_grad():
+        for p in renderer.parameters():
+            p.mul_(3.0)
+    renderer.requires_grad_(False)
     return prior, renderer, _observation(renderer, 0.8 * torch.tanh(torch.randn(SHAPE)))
 
 
@@ -108,25 +115,35 @@ def test_one_guidance_step_lowers_the_observation_error(through_unet):
         return float(observation_loss(renderer, z[0], [obs]))
 
     base = error_of(prior(x_t, t))
-    probe = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e4, grad_through_unet=through_unet))(
-        prior, x_t, t, 0
-    )
+    probe = PosteriorGuidance(
+        renderer, [obs], GuidanceConfig(scale=1e4, grad_through_unet=through_unet, max_noise_change=0.0)
+    )(prior, x_t, t, 0)
     delta = (prior.predict_x0(x_t, t, probe) - prior.predict_x0(x_t, t, prior(x_t, t))).abs().max()
     assert float(delta) > 0
     scale = 1e4 * 0.02 / float(delta)  # a step of at most 0.02 in x0
-    guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=scale, grad_through_unet=through_unet))(
-        prior, x_t, t, 0
-    )
+    guided = PosteriorGuidance(
+        renderer, [obs], GuidanceConfig(scale=scale, grad_through_unet=through_unet, max_noise_change=0.0)
+    )(prior, x_t, t, 0)
     assert error_of(guided) < base
 
 
 def test_residual_norm_step_rule_lowers_the_observation_error():
+    """A small ``residual-norm`` step (at most 0.02 in x0, sized by a probe as above: a fixed ``scale`` gave a
+    change of 1e-12 on this tiny problem, whose sign was float noise) lowers the fit."""
     prior, renderer, obs = _guidance_problem(1)
     x_t, t = torch.randn(1, *SHAPE), 500
-    base = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, prior(x_t, t)))[0], [obs]))
-    guided = PosteriorGuidance(renderer, [obs], GuidanceConfig(scale=1e-3, step_rule="residual-norm"))(prior, x_t, t, 0)
-    after = float(observation_loss(renderer, prior.denormalise(prior.predict_x0(x_t, t, guided))[0], [obs]))
-    assert after < base
+    plain = prior.predict_x0(x_t, t, prior(x_t, t))
+
+    def error_of(x0: torch.Tensor) -> float:
+        return float(observation_loss(renderer, prior.denormalise(x0)[0], [obs]))
+
+    def step(scale: float) -> torch.Tensor:
+        config = GuidanceConfig(scale=scale, step_rule="residual-norm", max_noise_change=0.0)
+        return prior.predict_x0(x_t, t, PosteriorGuidance(renderer, [obs], config)(prior, x_t, t, 0))
+
+    delta = float((step(1.0) - plain).abs().max())
+    assert delta > 0
+    assert error_of(step(0.02 / delta)) < error_of(plain)
 
 
 def test_trust_region_bounds_the_implied_noise_change():

@@ -56,44 +56,45 @@ SamplerName = Literal["guided-finetune", "guided", "tweedie", "tweedie-langevin"
 """Type of a sampler name."""
 DEFAULT_SAMPLER: SamplerName = "guided"
 DEFAULT_TEMPERATURE = 1.0
-DEFAULT_PREDICTIVE_NOISE = 0.175
-DEFAULT_PREDICTIVE_DOF: Optional[float] = None
-DEFAULT_PREDICTIVE_STD_GAIN = 2.0
+DEFAULT_PREDICTIVE_NOISE = 0.2
+DEFAULT_PREDICTIVE_DOF: Optional[float] = 3.0
+DEFAULT_PREDICTIVE_STD_GAIN = 1.0
 """The default sampler and temperature of ``prob3d-posterior`` and the benchmark, and the predictive RGB noise the
-samples are convolved with: a Gaussian of scale ``sqrt(0.175^2 + 2^2 Var_k)`` per pixel and channel (``Var_k``: the
-samples' variance there). Chosen together on all 6 validation instances (100-105) of the 112-instance collection at
-all ten benchmark levels (N = 16), among 3 samplers x 13 scales (0.05-0.5) x 5 kernels (Gaussian, Student t with 2,
-3, 5, 10 dof) x 4 spread gains (0-3), by the object pixels' coverage error of the predictive 50% / 90% intervals
-(``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``, 2026-12-17:
-``benchmarks/results/triplane_col112_choose_default_6val_2026-12-17.md``): 0.120 +- 0.067 (0 is calibrated);
-``guided-finetune`` at its best 0.138 (and 0.143 at the previous default noise), ``tweedie-langevin`` at T = 1000
-0.163; the samples without noise 0.77-0.83. ``guided-finetune``'s posterior mean is 0.7 dB better on the same
-instances (19.45 against 18.72 dB): pass ``--sampler guided-finetune`` for the sharper mean. The noise is a
-calibrated stand-in for what the auto-decoder cannot render; the gain widens it where the samples disagree.
-History: on 2026-12-17, chosen on 3 of the validation instances (100-102), ``guided-finetune`` with
-``sqrt(0.225^2 + 2^2 Var_k)`` (``triplane_col112_choose_default_all_levels_2026-12-17.md``); on 2026-12-16 the same
-sampler at one scale 0.25, chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before
-that ``tweedie`` at T = 1e4, chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``),
-none of which came near nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
-DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.8
-"""The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.175`` above becomes ``0.8 r``, with
+samples are convolved with: per pixel and channel a Student t of 3 dof whose scale is ``sqrt(s^2 + 1^2 Var_k)``
+(``Var_k``: the samples' variance there; ``s``: :data:`DEFAULT_PREDICTIVE_RESIDUAL_SCALE` times the observed
+residual when RGB is observed, else this 0.2). Chosen on the 6 validation instances (100-105) of the
+family-stratified 112-instance collection (``prob3d-make-scene collection --stratify-heldout``: two meshes, two
+primitives and two composed shapes, the test instances the same mix) at all ten benchmark levels (N = 16), among 13
+scales (0.05-0.5) x 5 kernels (Gaussian, Student t with 2, 3, 5, 10 dof) x 4 spread gains (0-3), with and without
+the residual scale (7 factors 0.5-1.2), by the object pixels' coverage error of the predictive 50% / 90% intervals
+(``benchmarks/triplane_benchmark.py choose-default --candidates guided`` then ``rescore``, 2026-12-17:
+``benchmarks/results/triplane_col112s_choose_default_2026-12-17.md``): 0.165 +- 0.095 (0 is calibrated); the
+previous default ``sqrt((0.8 r)^2 + 2^2 Var_k)`` 0.196 at its best fallback; the best one-scale noise 0.200; the
+samples without noise 0.659. The sampler was not re-chosen there: ``guided`` is the choice among
+``guided-finetune``, ``guided`` and ``tweedie-langevin`` (T = 1000) on the earlier, drawn split's 6 validation
+instances (``triplane_col112_choose_default_6val_2026-12-17.md``: 0.120, 0.138, 0.163), where
+``guided-finetune``'s posterior mean was 0.7 dB better (pass ``--sampler guided-finetune`` for the sharper mean).
+The noise is a calibrated stand-in for what the auto-decoder cannot render; the gain widens it where the samples
+disagree. History: on the drawn split the Gaussian ``sqrt(0.175^2 + 2^2 Var_k)`` (then with the residual scale
+``0.8 r``); on 3 of its validation instances ``guided-finetune`` with ``sqrt(0.225^2 + 2^2 Var_k)``
+(``triplane_col112_choose_default_all_levels_2026-12-17.md``); on 2026-12-16 that sampler at one scale 0.25, chosen
+at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before that ``tweedie`` at T = 1e4,
+chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``), none of which came near
+nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
+DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.6
+"""The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.2`` above becomes ``0.6 r``, with
 ``r`` the samples' RMS residual on the observed object rays beyond the observations' own noise
 (``observed_rgb_object_excess``, :func:`~prob3d_plugins.posterior.run.observed_residuals`); with depth alone it
-stays 0.175. The gain and kernel are unchanged: ``sqrt((0.8 r)^2 + 2^2 Var_k)``. Chosen on the same 6 validation
-instances (``triplane_col112_choose_default_residual_6val_2026-12-17.md``) among 7 factors (0.5-1.2) x the same
-kernels and gains, beside every one-scale candidate: coverage error 0.116 +- 0.072 against 0.120 +- 0.067 for the
-one scale 0.175 (nearly a tie on validation, whose instances vary less than the test ones; on the test instances
-the coverage error falls from 0.218 to 0.182 and the levels with views become calibrated, see the README).
-``guided-finetune`` and
-``tweedie-langevin`` have no residual candidates: their validation samples were saved without latents. None: one
-scale for every instance."""
-DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.05
-DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = 2.0
-DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 0.0
-"""The default predictive z-depth noise: a Student t of 2 dof and scale 0.05 (scene units; the box is 2 wide),
-chosen the same way on the chosen sampler's samples among 9 scales (0.005-0.2) x the same kernels and gains
-(coverage error 0.182 +- 0.102; the Gaussian of 0.075 chosen on 3 instances: 0.187; the depth likelihood's sigma
-0.02: 0.549). Before 2026-12-17 it was the depth likelihood's sigma, never calibrated."""
+stays 0.2 (the fallback, chosen with it on the levels without RGB). The gain and kernel are unchanged: a t of 3 dof
+and scale ``sqrt((0.6 r)^2 + Var_k)``. Chosen with the kernel above (same instances, same ranking; the first 25
+candidates, all residual ones, lie within 0.165-0.177). None: one scale for every instance."""
+DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.075
+DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
+DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 1.0
+"""The default predictive z-depth noise: a Gaussian of scale ``sqrt(0.075^2 + Var_k)`` (scene units; the box is 2
+wide), chosen the same way on the chosen sampler's validation samples among 9 scales (0.005-0.2) x the same kernels
+and gains (coverage error 0.179 +- 0.136; the previous default, a t of 2 dof and scale 0.05: 0.232; the depth
+likelihood's sigma 0.02: 0.691). Before 2026-12-17 it was the depth likelihood's sigma, never calibrated."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:
