@@ -303,13 +303,19 @@ def test_save_load_round_trip_in_diffusers_format_without_pickle(tmp_path, monke
     loaded = CubePrior.load(folder)
     assert CubePrior.from_pretrained(folder)[1] == {"step": 7}
     x_t = torch.randn(1, 1, 32, 32, 32)
+    # the weights round-trip bit for bit; the outputs to float rounding (the CPU's kernels may take another path
+    # for the loaded tensors' memory: 8e-8 apart on one AMD EPYC)
+    saved, back = prior.state_dict(), loaded.state_dict()
+    assert saved.keys() == back.keys() and all(torch.equal(saved[k], back[k]) for k in saved)
     a, b = prior.single_step_denoise(x_t, 20), loaded.single_step_denoise(x_t, 20)
-    assert torch.equal(a, b) and a.abs().sum() > 0
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert a.abs().sum() > 0
     assert loaded.config == prior.config
     assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())  # frozen for DSDS
     # the parts are what a diffusers user expects
     unet = UNet3D.from_pretrained(folder, subfolder="unet")
-    assert torch.equal(unet(x_t, 20), prior(x_t, 20))
+    assert all(torch.equal(v, prior.unet.state_dict()[k]) for k, v in unet.state_dict().items())
+    torch.testing.assert_close(unet(x_t, 20), prior(x_t, 20), rtol=1e-5, atol=1e-6)
     scheduler = DDPMScheduler.from_pretrained(folder, subfolder="scheduler")
     assert scheduler.config.beta_end == 0.05 and scheduler.config.prediction_type == "epsilon"
     # saving again replaces the folder; a folder that is not a prior is refused
