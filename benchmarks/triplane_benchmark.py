@@ -731,7 +731,8 @@ def fallback_noise(per_level: dict, noises: Sequence[float], dof: Optional[float
     the ``noises`` entry of the lowest coverage error on those levels' rows at the same kernel and gain (the two
     parts of a residual candidate's score share no rows, so choosing them apart is choosing them together); None
     when every level observes RGB or no grid scale was scored."""
-    rows = [r for lv, v in per_level.items() if lv not in rgb_observed_levels(per_level) for r in v["per_scene"]]
+    observed = rgb_observed_levels(per_level)
+    rows = [r for lv, v in per_level.items() if lv not in observed for r in v["per_scene"]]
     best, best_error = None, float("inf")
     for noise in noises:
         errors = [r.get(f"coverage_error{grid_suffix(noise, dof, gain)}", float("nan")) for r in rows]
@@ -755,9 +756,13 @@ def rank_candidates(doc: dict) -> None:
             candidates[candidate_name(text, noise, dof, gain)] = _candidate(
                 c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof, gain), dof, gain=gain
             )
+        observed = rgb_observed_levels(c["levels"])
+        fallbacks = {  # one per kernel and gain, whatever the residual factor
+            (dof, gain): fallback_noise(c["levels"], doc["noise_grid"], dof, gain)
+            for _, dof, gain in noise_grid([0.0], dofs, gains)
+        }
         for scale, dof, gain in noise_grid(doc.get("residual_grid", []), dofs, gains):
-            fallback = fallback_noise(c["levels"], doc["noise_grid"], dof, gain)
-            observed = rgb_observed_levels(c["levels"])
+            fallback = fallbacks[dof, gain]
             suffix = {lv: grid_suffix(scale, dof, gain, residual=True) for lv in c["levels"]}
             if fallback is not None:  # depth alone: the fallback scale's predictive
                 suffix.update({lv: grid_suffix(fallback, dof, gain) for lv in c["levels"] if lv not in observed})

@@ -24,6 +24,7 @@ from prob3d_plugins.posterior.run import (
     observed_residuals,
     predictive_arguments,
     predictive_noises,
+    score_samples,
 )
 from prob3d_plugins.posterior.samplers import DEFAULT_PREDICTIVE_NOISE
 
@@ -118,8 +119,6 @@ def test_residual_scale_and_its_fallback():
     # the noise explains the whole residual: the scale is the smallest positive one, and the scores still come out
     explained = {RESIDUAL_KEY: 0.0}
     assert predictive_noises(rgb, settings, explained)[0] == MIN_RESIDUAL_NOISE > 0
-    from prob3d_plugins.posterior.run import score_samples
-
     samples, truth = torch.rand(4, 1, 12, 12, 3), torch.rand(1, 12, 12, 3)
     scores = score_samples(
         samples,

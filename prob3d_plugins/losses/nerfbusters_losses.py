@@ -145,15 +145,15 @@ def density_tv_3d(density_cubes: Tensor, eps: float = 1e-8) -> Tensor:
 
     ``mean_v sqrt(dx(v)^2 + dy(v)^2 + dz(v)^2)`` with forward differences along the three grid axes, over the
     voxels of each cube that have all three forward neighbours (``(R-1)^3`` per cube). We compute
-    ``sqrt(s + eps) - sqrt(eps)``: exactly 0 on constant cubes, with a finite gradient there (``sqrt(eps)`` by the
-    same float op on the same dtype and shape: the double ``math.sqrt(eps)`` is one float32 ulp off on some CPUs).
+    ``sqrt(s + eps) - sqrt(eps)``: exactly 0 on constant cubes, with a finite gradient there (``sqrt(eps)`` in the
+    cubes' own dtype: the double ``math.sqrt(eps)`` is one float32 ulp off).
     """
     d = density_cubes.reshape(-1, *density_cubes.shape[-3:])
     dx = d[:, 1:, :-1, :-1] - d[:, :-1, :-1, :-1]
     dy = d[:, :-1, 1:, :-1] - d[:, :-1, :-1, :-1]
     dz = d[:, :-1, :-1, 1:] - d[:, :-1, :-1, :-1]
     s = dx.square() + dy.square() + dz.square()
-    return (torch.sqrt(s + eps) - torch.sqrt(torch.zeros_like(s) + eps)).mean()
+    return (torch.sqrt(s + eps) - s.new_tensor(eps).sqrt()).mean()
 
 
 def density_sparsity(
