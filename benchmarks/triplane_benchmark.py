@@ -987,6 +987,10 @@ class Rescore:
     SSIM and the prior's sample scores) replace a benchmark file's, row by row (same level and instance; every row
     must have one). The baselines depend on the observations and the seed, not on the samples, so a run without
     ``--baselines`` can show those of another sampler's run on the same instances; the table says so."""
+    keep_scores: bool = False
+    """Benchmark files: keep every row's scores as written (no samples are read, ``samples`` is not used): only
+    ``--merge`` and ``--baselines-from`` apply. For joining levels of which some have no saved samples (e.g. an
+    interrupted run continued with ``--keep-existing``); the rows must already be scored with the same noise."""
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
@@ -1197,6 +1201,10 @@ def rescore(args: Rescore) -> dict:
         return loaded[0]
 
     if "candidates" in doc:  # choose-default
+        if args.keep_scores:
+            raise SystemExit(
+                f"rescore --keep-scores: {args.results} is a choose-default file; it keeps benchmark files' scores"
+            )
         doc.update(
             residual_grid=list(args.predictive_residual_grid),
             noise_grid=list(args.predictive_noise_grid),
@@ -1230,9 +1238,14 @@ def rescore(args: Rescore) -> dict:
         if args.baselines_from:
             copy_baselines(doc, args.baselines_from)
         for level, data in doc["levels"].items():
-            rows = rescore_rows(data["per_scene"], args.samples, level, args, ad=ad)
+            rows = (
+                data["per_scene"]
+                if args.keep_scores
+                else rescore_rows(data["per_scene"], args.samples, level, args, ad=ad)
+            )
             doc["levels"][level] = {"per_scene": rows, **summarise(rows)}
-        doc["rescored"] = {"samples": str(args.samples), **noise}
+        if not args.keep_scores:
+            doc["rescored"] = {"samples": str(args.samples), **noise}
         settings = doc.get("settings", {})
         bench = Benchmark(
             Path(doc["config"]),
@@ -1242,10 +1255,16 @@ def rescore(args: Rescore) -> dict:
             num_samples=doc["num_samples"],
             **settings,
             extra=[
-                f"Predictive scores recomputed from the saved samples ({args.samples}) with RGB noise "
-                f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain, args.predictive_residual_scale)} and depth "
-                f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
-                "predictive scores are not (its samples are not saved).",
+                *(
+                    []
+                    if args.keep_scores
+                    else [
+                        f"Predictive scores recomputed from the saved samples ({args.samples}) with RGB noise "
+                        f"{_kernel_text(args.predictive_noise, args.predictive_dof, args.predictive_std_gain, args.predictive_residual_scale)} and depth "
+                        f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
+                        "predictive scores are not (its samples are not saved)."
+                    ]
+                ),
                 *(
                     [
                         "Baseline columns (max-likelihood, NeRF, prior) from "

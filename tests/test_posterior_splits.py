@@ -362,6 +362,28 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         )
     )
     assert list(levels["levels"]) == ["views:k=1", "views:k=2"] and levels["scenes"] == [row["scene"]]
+    # --keep-scores joins levels without reading samples: the rows keep their scores, the table says nothing of noise
+    source["levels"]["views:k=1"]["per_scene"][0]["scene"] = row["scene"]
+    (tmp_path / "h_base.json").write_text(json.dumps(source))
+    other_level["levels"]["views:k=2"]["per_scene"][0]["fg_pred_coverage50"] = 0.125
+    (tmp_path / "h_level.json").write_text(json.dumps(other_level))
+    kept = bench.rescore(
+        bench.Rescore(
+            tmp_path / "h.json",
+            tmp_path / "no_samples",
+            out=tmp_path / "h7.json",
+            markdown=tmp_path / "h7.md",
+            merge=(tmp_path / "h_level.json",),
+            baselines_from=(tmp_path / "h_base.json", tmp_path / "h_level.json"),
+            keep_scores=True,
+        )
+    )
+    assert kept["levels"]["views:k=2"]["per_scene"][0]["fg_pred_coverage50"] == 0.125
+    assert kept["levels"]["views:k=2"]["mean"]["fg_pred_coverage50"] == 0.125
+    assert kept["levels"]["views:k=1"]["per_scene"][0]["max-likelihood"] == 12.5 and "rescored" not in kept
+    assert "recomputed" not in (tmp_path / "h7.md").read_text()
+    with pytest.raises(SystemExit, match="--keep-scores: .* is a choose-default file"):
+        bench.rescore(bench.Rescore(args.out, tmp_path / "hs", out=tmp_path / "x.json", keep_scores=True))
     with pytest.raises(SystemExit, match="repeats levels"):
         bench.rescore(
             bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(tmp_path / "h.json",))
