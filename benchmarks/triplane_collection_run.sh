@@ -42,12 +42,14 @@ common=(--num-samples "$N" --steps "$DDIM" --rays-per-step 512 "${device[@]}")
 python benchmarks/triplane_benchmark.py choose-default "$cfg" "$work/prior/final" "${common[@]}" \
     --save-samples "$work/samples_validation" --out "$work/choose_default.json" --markdown "$work/choose_default.md" \
     --top 25 ${CHOOSE_ARGS:-}
-read -r sampler temperature noise dof gain dnoise ddof dgain < <(python -c "import json,sys; \
-c=json.load(open(sys.argv[1]))['chosen']; print(*(c[k] for k in ('sampler', 'temperature', 'predictive_noise', \
-'predictive_dof', 'predictive_std_gain', 'depth_predictive_noise', 'depth_predictive_dof', \
+read -r sampler temperature noise dof gain resid dnoise ddof dgain < <(python -c "import json,sys; \
+c=json.load(open(sys.argv[1]))['chosen']; print(*(c.get(k) for k in ('sampler', 'temperature', 'predictive_noise', \
+'predictive_dof', 'predictive_std_gain', 'predictive_residual_scale', 'depth_predictive_noise', 'depth_predictive_dof', \
 'depth_predictive_std_gain')))" "$work/choose_default.json")
-# the chosen predictive noise (None: a Gaussian kernel, or the likelihood's sigma for a scale)
+# the chosen predictive noise (None: a Gaussian kernel, or the likelihood's sigma for a scale; residual None: one
+# RGB scale for every instance)
 chosen=(--predictive-noise "$noise" --predictive-dof "$dof" --predictive-std-gain "$gain"
+    --predictive-residual-scale "$resid"
     --depth-predictive-noise "$dnoise" --depth-predictive-dof "$ddof" --depth-predictive-std-gain "$dgain")
 for run in "$sampler:$temperature" "guided-finetune:1" "guided:1" "tweedie-langevin:1000"; do
     s="${run%%:*}"; t="${run##*:}"

@@ -400,7 +400,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         )
 
 
-CHOICE_FILE = REPO / "benchmarks/results/triplane_col112s_choose_default_2026-12-17.json"
+CHOICE_FILE = REPO / "benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.json"
 """The committed validation choice the defaults come from."""
 
 

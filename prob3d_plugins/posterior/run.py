@@ -104,9 +104,9 @@ class PosteriorSettings:
     guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(temperature=DEFAULT_TEMPERATURE))
     """Guidance step (temperature: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_TEMPERATURE`)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``guided`` (ours; the default, chosen on validation
-    instances with the predictive noise: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`),
-    ``guided-finetune``, ``tweedie``, ``tweedie-langevin``, ``tweedie-ula``."""
+    """Sampler (:mod:`prob3d_plugins.posterior.samplers`): ``guided-finetune`` (ours; the default, chosen on
+    validation instances with the predictive noise: :data:`~prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`),
+    ``guided``, ``tweedie``, ``tweedie-langevin``, ``tweedie-ula``."""
     finetune_steps: int = 40
     """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample;
     ``tweedie-ula``: Langevin steps; 0: none)."""

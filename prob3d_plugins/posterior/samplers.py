@@ -4,14 +4,16 @@ corrector after each DDIM step or a Langevin fine-tune after the last one.
 ====================  =========================================================================================
 sampler               what it does
 ====================  =========================================================================================
-``guided-finetune``   (ours; the default from 2026-12-16 to the 2026-12-17 choice on 3 validation instances) DDIM
+``guided-finetune``   (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`; chosen among the three
+                      samplers on the family-stratified collection's 6 validation instances, 2026-12-17) DDIM
                       with the ``step_rule`` given (``nll`` by default: a tempered step whose size ``scale``
                       sets), then ``finetune_steps`` Adam steps per sample on the exact likelihood plus the
                       diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The fine-tune is an optimiser:
                       with dense observations it is a per-sample maximum-likelihood fit, so the spread of its
-                      samples is not a posterior spread.
-``guided``            (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`) the same guidance
-                      without the fine-tune.
+                      samples is not a posterior spread (the predictive noise is what is calibrated).
+``guided``            (ours; the default from the 2026-12-17 choice among ``guided``'s noise models to the
+                      three-sampler choice the same day; 0.7 against 6.3 s per sample there) the guidance without the
+                      fine-tune.
 ``tweedie``           (the default at ``T = 1e4`` earlier on 2026-12-16) DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
                       ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the posterior score at temperature ``T``
                       (``GuidanceConfig.temperature``, 1: the exact posterior under that approximation).
@@ -54,7 +56,7 @@ SAMPLERS = ("guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie
 """Names of the samplers (module docstring)."""
 SamplerName = Literal["guided-finetune", "guided", "tweedie", "tweedie-langevin", "tweedie-ula"]
 """Type of a sampler name."""
-DEFAULT_SAMPLER: SamplerName = "guided"
+DEFAULT_SAMPLER: SamplerName = "guided-finetune"
 DEFAULT_TEMPERATURE = 1.0
 DEFAULT_PREDICTIVE_NOISE = 0.2
 DEFAULT_PREDICTIVE_DOF: Optional[float] = 3.0
@@ -64,37 +66,39 @@ samples are convolved with: per pixel and channel a Student t of 3 dof whose sca
 (``Var_k``: the samples' variance there; ``s``: :data:`DEFAULT_PREDICTIVE_RESIDUAL_SCALE` times the observed
 residual when RGB is observed, else this 0.2). Chosen on the 6 validation instances (100-105) of the
 family-stratified 112-instance collection (``prob3d-make-scene collection --stratify-heldout``: two meshes, two
-primitives and two composed shapes, the test instances the same mix) at all ten benchmark levels (N = 16), among 13
-scales (0.05-0.5) x 5 kernels (Gaussian, Student t with 2, 3, 5, 10 dof) x 4 spread gains (0-3), with and without
-the residual scale (7 factors 0.5-1.2), by the object pixels' coverage error of the predictive 50% / 90% intervals
-(``benchmarks/triplane_benchmark.py choose-default --candidates guided`` then ``rescore``, 2026-12-17:
-``benchmarks/results/triplane_col112s_choose_default_2026-12-17.md``): 0.165 +- 0.095 (0 is calibrated); the
-previous default ``sqrt((0.8 r)^2 + 2^2 Var_k)`` 0.196 at its best fallback; the best one-scale noise 0.200; the
-samples without noise 0.659. The sampler was not re-chosen there: ``guided`` is the choice among
-``guided-finetune``, ``guided`` and ``tweedie-langevin`` (T = 1000) on the earlier, drawn split's 6 validation
-instances (``triplane_col112_choose_default_6val_2026-12-17.md``: 0.120, 0.138, 0.163), where
-``guided-finetune``'s posterior mean was 0.7 dB better (pass ``--sampler guided-finetune`` for the sharper mean).
-The noise is a calibrated stand-in for what the auto-decoder cannot render; the gain widens it where the samples
-disagree. History: on the drawn split the Gaussian ``sqrt(0.175^2 + 2^2 Var_k)`` (then with the residual scale
-``0.8 r``); on 3 of its validation instances ``guided-finetune`` with ``sqrt(0.225^2 + 2^2 Var_k)``
-(``triplane_col112_choose_default_all_levels_2026-12-17.md``); on 2026-12-16 that sampler at one scale 0.25, chosen
-at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before that ``tweedie`` at T = 1e4,
-chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``), none of which came near
-nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
-DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.6
-"""The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.2`` above becomes ``0.6 r``, with
+primitives and two composed shapes, the test instances the same mix) at all ten benchmark levels (N = 16, 25 DDIM
+steps), among the three samplers ``guided-finetune``, ``guided`` and ``tweedie-langevin`` (T = 1000) x 13 scales
+(0.05-0.5) x 5 kernels (Gaussian, Student t with 2, 3, 5, 10 dof) x 4 spread gains (0-3), with and without the
+residual scale (7 factors 0.5-1.2), 1203 candidates, by the object pixels' coverage error of the predictive 50% /
+90% intervals (``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``, 2026-12-17:
+``benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.md``): 0.150 +- 0.097 (0 is
+calibrated; posterior-mean PSNR 19.29 dB, 6.3 s per sample on one CPU thread); ``guided``'s best 0.163 +- 0.091
+(18.80 dB, 0.7 s: pass ``--sampler guided`` for the fast sampler), ``tweedie-langevin``'s best 0.182 +- 0.088
+(18.85 dB, 2.0 s). ``guided-finetune`` also ranks first on each half of the validation instances (0.136 on
+100-102, 0.142 on 103-105). The noise is a calibrated stand-in for what the auto-decoder cannot render; the
+gain widens it where the samples disagree. History: ``guided`` with ``sqrt((0.6 r)^2 + Var_k)``, chosen among
+``guided``'s noise models only on the same instances (``triplane_col112s_choose_default_2026-12-17.md``: 0.165);
+on the earlier, drawn split ``guided`` with the Gaussian ``sqrt((0.8 r)^2 + 2^2 Var_k)``, and before that on 3 of
+its validation instances ``guided-finetune`` with ``sqrt(0.225^2 + 2^2 Var_k)``
+(``triplane_col112_choose_default_all_levels_2026-12-17.md``); on 2026-12-16 that sampler at one scale 0.25,
+chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before that ``tweedie`` at T =
+1e4, chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``), none of which came
+near nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
+DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.7
+"""The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.2`` above becomes ``0.7 r``, with
 ``r`` the samples' RMS residual on the observed object rays beyond the observations' own noise
 (``observed_rgb_object_excess``, :func:`~prob3d_plugins.posterior.run.observed_residuals`); with depth alone it
-stays 0.2 (the fallback, chosen with it on the levels without RGB). The gain and kernel are unchanged: a t of 3 dof
-and scale ``sqrt((0.6 r)^2 + Var_k)``. Chosen with the kernel above (same instances, same ranking; the first 25
-candidates, all residual ones, lie within 0.165-0.177). None: one scale for every instance."""
+stays 0.2 (the fallback, chosen with it on the levels without RGB). The gain and kernel are as above: a t of 3
+dof and scale ``sqrt((0.7 r)^2 + Var_k)``. Chosen with the sampler and kernel above (same instances, same
+ranking; ``guided``'s own choice was ``0.6 r``). None: one scale for every instance."""
 DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.075
 DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
 DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 1.0
 """The default predictive z-depth noise: a Gaussian of scale ``sqrt(0.075^2 + Var_k)`` (scene units; the box is 2
 wide), chosen the same way on the chosen sampler's validation samples among 9 scales (0.005-0.2) x the same kernels
-and gains (coverage error 0.179 +- 0.136; the previous default, a t of 2 dof and scale 0.05: 0.232; the depth
-likelihood's sigma 0.02: 0.691). Before 2026-12-17 it was the depth likelihood's sigma, never calibrated."""
+and gains (``guided-finetune``'s samples: coverage error 0.182 +- 0.193; on ``guided``'s the same choice, 0.179 +-
+0.136; the previous default, a t of 2 dof and scale 0.05: 0.232 on ``guided``'s; the depth likelihood's sigma 0.02:
+0.691). Before 2026-12-17 it was the depth likelihood's sigma, never calibrated."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:

@@ -89,12 +89,12 @@ class Posterior:
     before 2026-12-16) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
     samplers always use the Tweedie-consistent step (``GuidanceConfig.step_rule``)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """``guided`` (ours, the guidance step alone; the default, chosen on the validation instances with
-    ``--predictive-noise`` by the object pixels' predictive interval coverage, 2026-12-17: see
-    :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided-finetune`` (guidance then an Adam
-    fine-tune: a sharper mean, less calibrated; the default before), ``tweedie`` (the default before that, at
-    T = 1e4), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin fine-tune);
-    see :mod:`prob3d_plugins.posterior.samplers`."""
+    """``guided-finetune`` (ours: guidance then an Adam fine-tune of each sample; the default, chosen among the
+    samplers on the validation instances with ``--predictive-noise`` by the object pixels' predictive interval
+    coverage, 2026-12-17: see :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance
+    step alone: faster, second on validation; the default before), ``tweedie`` (the default before
+    that, at T = 1e4), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin
+    fine-tune); see :mod:`prob3d_plugins.posterior.samplers`."""
     temperature: float = DEFAULT_TEMPERATURE
     """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior, the
     default)."""
