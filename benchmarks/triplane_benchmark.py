@@ -1178,11 +1178,27 @@ def copy_baselines(doc: dict, sources: Tuple[Path, ...]) -> None:
     doc["baselines_from"] = [str(p) for p in sources]
 
 
+def earlier_rescoring(doc: dict) -> List[dict]:
+    """A benchmark file's records of earlier ``rescore`` runs, each with the levels it covers: its
+    ``rescored_levels`` as they are, and its ``rescored`` entry with the file's levels (none for a choose-default
+    file). ``--keep-scores`` keeps these records per level instead of one record for the joined file, whose other
+    levels were scored by the runs themselves."""
+    if "candidates" in doc:
+        return []
+    records = [dict(r) for r in doc.get("rescored_levels", [])]
+    if "rescored" in doc:
+        records.append({**doc["rescored"], "levels": list(doc["rescored"].get("levels", doc["levels"]))})
+    return records
+
+
 def rescore(args: Rescore) -> dict:
     """Rescore a result file (:class:`Rescore`); returns and writes the new document."""
     doc = json.loads(args.results.read_text())
+    earlier_records = earlier_rescoring(doc)  # benchmark files' own rescoring records, with the levels each covers
     for path in args.merge:
-        merge_into(doc, json.loads(path.read_text()), f"rescore --merge: {path}", str(args.results))
+        other = json.loads(path.read_text())
+        earlier_records += earlier_rescoring(other)
+        merge_into(doc, other, f"rescore --merge: {path}", str(args.results))
     noise = {
         "predictive_noise": args.predictive_noise,
         "predictive_dof": args.predictive_dof,
@@ -1244,8 +1260,13 @@ def rescore(args: Rescore) -> dict:
                 else rescore_rows(data["per_scene"], args.samples, level, args, ad=ad)
             )
             doc["levels"][level] = {"per_scene": rows, **summarise(rows)}
-        if not args.keep_scores:
+        if args.keep_scores:  # the inputs' records move to one list that says which levels each covers
+            doc.pop("rescored", None)
+            if earlier_records:
+                doc["rescored_levels"] = earlier_records
+        else:
             doc["rescored"] = {"samples": str(args.samples), **noise}
+            doc.pop("rescored_levels", None)
         settings = doc.get("settings", {})
         bench = Benchmark(
             Path(doc["config"]),
@@ -1264,6 +1285,17 @@ def rescore(args: Rescore) -> dict:
                         f"noise {_kernel_text(args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)}; the prior row's "
                         "predictive scores are not (its samples are not saved)."
                     ]
+                ),
+                *(
+                    [
+                        f"Levels {', '.join(r['levels'])}: predictive scores recomputed from the saved samples "
+                        f"({r['samples']}) by an earlier rescore, with RGB noise "
+                        f"{_kernel_text(r.get('predictive_noise'), r.get('predictive_dof'), r.get('predictive_std_gain', 0.0), r.get('predictive_residual_scale'))}"
+                        " (the other levels' scores are as the runs wrote them)."
+                        for r in doc.get("rescored_levels", [])
+                    ]
+                    if args.keep_scores
+                    else []
                 ),
                 *(
                     [

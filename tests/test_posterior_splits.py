@@ -382,6 +382,28 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert kept["levels"]["views:k=2"]["mean"]["fg_pred_coverage50"] == 0.125
     assert kept["levels"]["views:k=1"]["per_scene"][0]["max-likelihood"] == 12.5 and "rescored" not in kept
     assert "recomputed" not in (tmp_path / "h7.md").read_text()
+    # an input's earlier rescoring record is kept for the levels it covers, not for the joined file
+    rescored = json.loads((tmp_path / "h.json").read_text())
+    rescored["rescored"] = {"samples": "hs", "predictive_noise": 0.3, "predictive_dof": 3.0}
+    (tmp_path / "h_rescored.json").write_text(json.dumps(rescored))
+    joined = bench.rescore(
+        bench.Rescore(
+            tmp_path / "h_rescored.json",
+            tmp_path / "no_samples",
+            out=tmp_path / "h8.json",
+            markdown=tmp_path / "h8.md",
+            merge=(tmp_path / "h_level.json",),
+            keep_scores=True,
+        )
+    )
+    assert "rescored" not in joined and joined["rescored_levels"] == [
+        {"samples": "hs", "predictive_noise": 0.3, "predictive_dof": 3.0, "levels": ["views:k=1"]}
+    ]
+    assert "Levels views:k=1: predictive scores recomputed" in (tmp_path / "h8.md").read_text()
+    again = bench.rescore(
+        bench.Rescore(tmp_path / "h8.json", tmp_path / "no_samples", out=tmp_path / "h9.json", keep_scores=True)
+    )
+    assert again["rescored_levels"] == joined["rescored_levels"]  # a joined file's records carry over as they are
     with pytest.raises(SystemExit, match="--keep-scores: .* is a choose-default file"):
         bench.rescore(bench.Rescore(args.out, tmp_path / "hs", out=tmp_path / "x.json", keep_scores=True))
     with pytest.raises(SystemExit, match="repeats levels"):
