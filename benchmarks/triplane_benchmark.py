@@ -345,6 +345,7 @@ def main(args: Benchmark) -> dict:
         "sampler": args.sampler,
         "temperature": args.temperature,
         "settings": {k: getattr(args, k) for k in RECORDED_SETTINGS},
+        "predictive": noise_settings(args),
         "levels": {},
     }
     if args.keep_existing and args.out.is_file():
@@ -352,6 +353,18 @@ def main(args: Benchmark) -> dict:
         if previous.get("split", "heldout") != args.split or previous.get("scenes") != scenes:
             raise SystemExit(f"--keep-existing: {args.out} holds other instances ({previous.get('split')})")
         results["levels"] = {k: v for k, v in previous["levels"].items() if k in args.levels}
+        earlier = [  # the kept levels' earlier rescoring, restricted to them
+            {**r, "levels": [lv for lv in r["levels"] if lv in results["levels"]]} for r in earlier_rescoring(previous)
+        ]
+        kept_noise = [{k: r.get(k) for k in results["predictive"]} for r in earlier if r["levels"]]
+        kept_noise += [previous["predictive"]] if "predictive" in previous and "rescored" not in previous else []
+        if any(n != results["predictive"] for n in kept_noise):
+            raise SystemExit(
+                f"--keep-existing: {args.out}'s levels were scored with other predictive noise ({kept_noise[0]}); "
+                "pass the same noise options, or rescore them first"
+            )
+        if any(r["levels"] for r in earlier):
+            results["rescored_levels"] = [r for r in earlier if r["levels"]]
         results["previous_seconds"] = previous.get("total_seconds", previous.get("previous_seconds", 0.0))
     started = time.perf_counter()
     for level in args.levels:
@@ -548,6 +561,14 @@ def _cell(data: dict, key: str, digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {spread:.{digits}f}"
 
 
+def noise_settings(args: Union[Benchmark, Rescore]) -> Dict[str, Optional[float]]:
+    """The predictive noise options a result file's ``pred_*`` scores follow (``predictive`` of a run,
+    ``rescored`` of a rescore)."""
+    keys = ("predictive_noise", "predictive_dof", "predictive_std_gain", "depth_predictive_noise")
+    keys += ("depth_predictive_dof", "depth_predictive_std_gain", "predictive_residual_scale")
+    return {k: getattr(args, k) for k in keys}
+
+
 def markdown(results: dict, args: Benchmark) -> str:
     """The table: mean over instances +- their standard deviation."""
     head = "| observation | observed rays | " + " | ".join(c[1] for c in COLUMNS) + " |"
@@ -578,6 +599,19 @@ def markdown(results: dict, args: Benchmark) -> str:
         + (f"fine-tune {args.finetune_steps} steps" if finetune_kind(args.sampler) else "no fine-tune")
         + f"; max-likelihood {args.map_steps} "
         f"steps; single-scene NeRF {args.nerf_steps} steps; total {results.get('total_seconds', float('nan')):.0f} s.",
+        *(
+            [
+                ("The other levels' predictive" if results.get("rescored_levels") else "Predictive")
+                + f" scores as the run wrote them, with {_noise_text(results['predictive'])}."
+            ]
+            if "predictive" in results and "rescored" not in results
+            else []
+        ),
+        *(
+            f"Levels {', '.join(r['levels'])}: predictive scores recomputed from the saved samples ({r['samples']}) "
+            f"by an earlier rescore, with {_noise_text(r)}."
+            for r in results.get("rescored_levels", [])
+        ),
         *args.extra,
     ]
     return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
@@ -1199,15 +1233,7 @@ def rescore(args: Rescore) -> dict:
         other = json.loads(path.read_text())
         earlier_records += earlier_rescoring(other)
         merge_into(doc, other, f"rescore --merge: {path}", str(args.results))
-    noise = {
-        "predictive_noise": args.predictive_noise,
-        "predictive_dof": args.predictive_dof,
-        "predictive_std_gain": args.predictive_std_gain,
-        "depth_predictive_noise": args.depth_predictive_noise,
-        "depth_predictive_dof": args.depth_predictive_dof,
-        "depth_predictive_std_gain": args.depth_predictive_std_gain,
-        "predictive_residual_scale": args.predictive_residual_scale,
-    }
+    noise = noise_settings(args)
     loaded: list = []
 
     def ad():
@@ -1288,17 +1314,6 @@ def rescore(args: Rescore) -> dict:
                 ),
                 *(
                     [
-                        f"Levels {', '.join(r['levels'])}: predictive scores recomputed from the saved samples "
-                        f"({r['samples']}) by an earlier rescore, with RGB noise "
-                        f"{_kernel_text(r.get('predictive_noise'), r.get('predictive_dof'), r.get('predictive_std_gain', 0.0), r.get('predictive_residual_scale'))}"
-                        " (the other levels' scores are as the runs wrote them)."
-                        for r in doc.get("rescored_levels", [])
-                    ]
-                    if args.keep_scores
-                    else []
-                ),
-                *(
-                    [
                         "Baseline columns (max-likelihood, NeRF, prior) from "
                         f"{', '.join(str(p) for p in args.baselines_from)}: the same observations and seed, another "
                         "sampler's run."
@@ -1316,6 +1331,22 @@ def rescore(args: Rescore) -> dict:
     if args.markdown:
         args.markdown.write_text(text)
     return doc
+
+
+def _noise_text(noise: dict) -> str:
+    """The RGB and depth noise of a ``predictive`` or ``rescored`` record, in words."""
+    rgb = _kernel_text(
+        noise.get("predictive_noise"),
+        noise.get("predictive_dof"),
+        noise.get("predictive_std_gain", 0.0),
+        noise.get("predictive_residual_scale"),
+    )
+    depth = _kernel_text(
+        noise.get("depth_predictive_noise"),
+        noise.get("depth_predictive_dof"),
+        noise.get("depth_predictive_std_gain", 0.0),
+    )
+    return f"RGB noise {rgb} and depth noise {depth}"
 
 
 def _kernel_text(

@@ -304,6 +304,19 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     row3 = wider["levels"]["views:k=1"]["per_scene"][0]
     assert row3["psnr_mean"] == row["psnr_mean"] and row3["fg_pred_coverage50"] > row["fg_pred_coverage50"]
     assert (tmp_path / "h3.png").is_file()
+    # --keep-existing keeps a rescored file's levels only under the same noise, and says which levels were rescored
+    assert table["predictive"]["predictive_noise"] == bench.Benchmark(Path("c"), Path("p")).predictive_noise
+    shutil.copy(tmp_path / "h3.json", tmp_path / "k.json")
+    kept_args = dict(split="heldout", levels=("views:k=1",), num_samples=2, steps=2, rays_per_step=64, baselines=())
+    kept_args.update(out=tmp_path / "k.json", markdown=tmp_path / "k.md", keep_existing=True)
+    with pytest.raises(SystemExit, match="scored with other predictive noise"):
+        bench.main(bench.Benchmark(run["config"], prior_path, **kept_args))
+    continued = bench.main(bench.Benchmark(run["config"], prior_path, predictive_noise=2.0, **kept_args))
+    assert json.dumps(continued["levels"]["views:k=1"]["per_scene"][0]) == json.dumps(row3)  # kept as it was
+    assert "rescored" not in continued
+    assert continued["rescored_levels"][0]["levels"] == ["views:k=1"]
+    assert continued["rescored_levels"][0]["predictive_noise"] == 2.0
+    assert "Levels views:k=1: predictive scores recomputed" in (tmp_path / "k.md").read_text()
     saved = torch.load(bench.sample_file(tmp_path / "hs", "views:k=1", row["scene"]), weights_only=True)
     assert saved["latents"].shape[0] == 2 and saved["rgb"].shape[0] == 2
     # a benchmark file on other instances merges into the table; a choose-default file or other sizes do not
