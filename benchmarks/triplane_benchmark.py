@@ -358,9 +358,10 @@ def main(args: Benchmark) -> dict:
         ]
         kept_noise = [{k: r.get(k) for k in results["predictive"]} for r in earlier if r["levels"]]
         kept_noise += [previous["predictive"]] if "predictive" in previous and "rescored" not in previous else []
-        if any(n != results["predictive"] for n in kept_noise):
+        other = next((n for n in kept_noise if n != results["predictive"]), None)
+        if other is not None:
             raise SystemExit(
-                f"--keep-existing: {args.out}'s levels were scored with other predictive noise ({kept_noise[0]}); "
+                f"--keep-existing: {args.out}'s levels were scored with other predictive noise ({other}); "
                 "pass the same noise options, or rescore them first"
             )
         if any(r["levels"] for r in earlier):
@@ -590,6 +591,7 @@ def markdown(results: dict, args: Benchmark) -> str:
         rays = data["mean"].get("observed_rays", float("nan"))
         lines.append(f"| `{level}` | {rays:.0f} | " + " | ".join(cells) + " |")
     split = results.get("split", "heldout")
+    rescored_levels = {lv for r in results.get("rescored_levels", []) for lv in r["levels"]}
     notes = [
         f"Instances: {SPLIT_NOTES[split]}: {', '.join(results['scenes'])}. Cells: mean over the instances ± their "
         f"standard deviation.",
@@ -601,10 +603,10 @@ def markdown(results: dict, args: Benchmark) -> str:
         f"steps; single-scene NeRF {args.nerf_steps} steps; total {results.get('total_seconds', float('nan')):.0f} s.",
         *(
             [
-                ("The other levels' predictive" if results.get("rescored_levels") else "Predictive")
+                ("The other levels' predictive" if rescored_levels else "Predictive")
                 + f" scores as the run wrote them, with {_noise_text(results['predictive'])}."
             ]
-            if "predictive" in results and "rescored" not in results
+            if "predictive" in results and "rescored" not in results and set(results["levels"]) - rescored_levels
             else []
         ),
         *(

@@ -317,6 +317,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert continued["rescored_levels"][0]["levels"] == ["views:k=1"]
     assert continued["rescored_levels"][0]["predictive_noise"] == 2.0
     assert "Levels views:k=1: predictive scores recomputed" in (tmp_path / "k.md").read_text()
+    assert "as the run wrote them" not in (tmp_path / "k.md").read_text()  # no level was scored by the run
     saved = torch.load(bench.sample_file(tmp_path / "hs", "views:k=1", row["scene"]), weights_only=True)
     assert saved["latents"].shape[0] == 2 and saved["rgb"].shape[0] == 2
     # a benchmark file on other instances merges into the table; a choose-default file or other sizes do not
@@ -413,6 +414,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         {"samples": "hs", "predictive_noise": 0.3, "predictive_dof": 3.0, "levels": ["views:k=1"]}
     ]
     assert "Levels views:k=1: predictive scores recomputed" in (tmp_path / "h8.md").read_text()
+    assert "The other levels' predictive scores as the run wrote them" in (tmp_path / "h8.md").read_text()
     again = bench.rescore(
         bench.Rescore(tmp_path / "h8.json", tmp_path / "no_samples", out=tmp_path / "h9.json", keep_scores=True)
     )
