@@ -43,8 +43,8 @@ from typing import Annotated, Optional, Union
 import numpy as np
 import tyro
 
-from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
-from prob3d_plugins.files import save_png
+from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.image_metrics import psnr_from_mse
 
 
 @dataclass
@@ -169,7 +169,7 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def _read_mask(path: Path) -> np.ndarray:
-    from prob3d_plugins.dataparsers.masked_scene import read_mask
+    from prob3d_plugins.disentangle.dataparser import read_mask
 
     return read_mask(path)
 
@@ -182,7 +182,7 @@ def _frames(scene: Path) -> dict:
 def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     """A copy of ``scene`` whose *training* images are inpainted in 2D (evaluation images untouched)."""
 
-    from prob3d_plugins.evaluation.removal import inpaint_frames
+    from prob3d_plugins.disentangle.removal_metrics import inpaint_frames
 
     if (out / "transforms.json").exists():
         return out
@@ -202,10 +202,10 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
 
 def noisy_id_mask(ids: np.ndarray, kind: str, pixels: int, rng: np.random.Generator) -> np.ndarray:
     """An id mask (``[H, W]`` ints, k = object k, 0 = background) with each object's mask corrupted by
-    :func:`~prob3d_plugins.evaluation.removal.noisy_mask` on its own (a jitter shifts each object its own way). A
+    :func:`~prob3d_plugins.disentangle.removal_metrics.noisy_mask` on its own (a jitter shifts each object its own way). A
     pixel keeps its object when that object's noisy mask still holds it; pixels that two dilated objects claim go
     to the lower id. An object eroded away keeps its central pixel (the parser refuses an object with no pixel)."""
-    from prob3d_plugins.evaluation.removal import noisy_mask
+    from prob3d_plugins.disentangle.removal_metrics import noisy_mask
 
     out = np.zeros_like(ids)
     noisy = {int(k): noisy_mask(ids == k, kind, pixels, rng) for k in np.unique(ids) if k > 0}  # type: ignore[arg-type]
@@ -228,7 +228,7 @@ def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: 
 
     from PIL import Image
 
-    from prob3d_plugins.evaluation.removal import noisy_mask
+    from prob3d_plugins.disentangle.removal_metrics import noisy_mask
 
     if (out / "transforms.json").exists():
         return out
@@ -260,8 +260,8 @@ def _render_split(config: Path, what: str) -> dict:
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins import compat
-    from prob3d_plugins.manipulation.tasks import removal_renderer, render_image
+    from prob3d_plugins.common import compat
+    from prob3d_plugins.disentangle.tasks import removal_renderer, render_image
 
     compat.apply()
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
@@ -296,7 +296,7 @@ def _train(data: Path, runs: Path, name: str, cfg: Evaluate, extra: list[str]) -
 
 def run_evaluate(cfg: Evaluate) -> str:
     """Run every step (skipping finished ones) and return the Markdown table."""
-    from prob3d_plugins.evaluation.removal import region_metrics, sequence_reprojection_error
+    from prob3d_plugins.disentangle.removal_metrics import region_metrics, sequence_reprojection_error
 
     out = cfg.out.resolve()
     scene = cfg.scene.resolve() if cfg.scene is not None else out / "scene"
@@ -345,7 +345,7 @@ def run_evaluate(cfg: Evaluate) -> str:
     results["ground truth"] = {
         split: {n: gt(n)[0] for n, f in frames.items() if f.get("split") == split} for split in ("train", "eval")
     }
-    from prob3d_plugins.evaluation.protocol import spatial_lpips
+    from prob3d_plugins.protocol.evaluate import spatial_lpips
 
     lp = spatial_lpips("cpu")  # None (with one warning) when the AlexNet backbone is not on disk
 
@@ -472,7 +472,7 @@ def run_render_time(cfg: RenderTime) -> dict:
 def _legacy_camouflage_colours(colours, sv):
     """The camouflage composite before issue 15 (for comparison only): new colours times the *signed* foreground
     weights, so the hidden background is removed with the new colours instead of its own."""
-    from prob3d_plugins.geometry.volume_mixing import recombine
+    from prob3d_plugins.disentangle.volume_mixing import recombine
 
     fg_w = sv.foreground.weights.detach()
     light = fg_w * colours(sv.ray_samples.frustums.get_positions())
@@ -499,7 +499,7 @@ def _legacy_camouflage(model, train_cams, steps: int):
     """Camouflage fitted and rendered with :func:`_legacy_camouflage_colours`: (renderer, losses)."""
     import torch
 
-    from prob3d_plugins.manipulation import tasks as T
+    from prob3d_plugins.disentangle import tasks as T
 
     colours = T.ColourField(model.scene_box.aabb).to(model.device)
     gen = torch.Generator().manual_seed(0)
@@ -526,9 +526,9 @@ def _legacy_max_density_renderer(model, transform, composite: str, bounds):
     with the per-ray sample count unchanged (samples are moved, not added)."""
     import torch
 
-    from prob3d_plugins.geometry.volume_mixing import foreground_volume, recombine, recombine_weights
-    from prob3d_plugins.geometry.volume_mixing import transform_ray_samples as moved_samples
-    from prob3d_plugins.manipulation import tasks as T
+    from prob3d_plugins.disentangle import tasks as T
+    from prob3d_plugins.disentangle.volume_mixing import foreground_volume, recombine, recombine_weights
+    from prob3d_plugins.disentangle.volume_mixing import transform_ray_samples as moved_samples
 
     pad = 0.05 * (bounds[1] - bounds[0]).clamp_min(1e-3)
     lo, hi = bounds[0] - pad, bounds[1] + pad
@@ -558,16 +558,16 @@ def run_edits(cfg: Edits) -> str:
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins import compat
-    from prob3d_plugins.evaluation.removal import (
+    from prob3d_plugins.common import compat
+    from prob3d_plugins.disentangle import tasks as T
+    from prob3d_plugins.disentangle.bounds import mask_hull_bounds, training_masks
+    from prob3d_plugins.disentangle.removal_metrics import (
         EditTruth,
         _load_mask,
         _load_rgb,
         region_metrics,
         scene_edit_in_model_frame,
     )
-    from prob3d_plugins.manipulation import tasks as T
-    from prob3d_plugins.manipulation.bounds import mask_hull_bounds, training_masks
 
     compat.apply()
     if not cfg.runs:

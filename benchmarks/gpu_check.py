@@ -96,7 +96,7 @@ def _scene(work: Path, resolution: int) -> Path:
 
 
 def _trainer(config: Any, data: Path, work: Path, device: torch.device, max_steps: int) -> Any:
-    from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+    from prob3d_plugins.scenes.dataparser import Prob3dSceneDataParserConfig
 
     config.pipeline.datamanager.data = data
     config.pipeline.datamanager.dataparser = Prob3dSceneDataParserConfig(data=data)
@@ -114,8 +114,8 @@ def _trainer(config: Any, data: Path, work: Path, device: torch.device, max_step
 
 def check_parity(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     """Same values on ``device`` as on the CPU for three components, and a backward pass on ``device``."""
-    from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
-    from prob3d_plugins.fields.kplanes_field import KPlanesField
+    from prob3d_plugins.kplanes.field import KPlanesField
+    from prob3d_plugins.triplane.latent_prior import LatentPrior, prior_preset
 
     out: dict = {}
     gen = torch.Generator().manual_seed(0)
@@ -141,8 +141,8 @@ def check_parity(opts: GpuCheck, device: torch.device, work: Path) -> dict:
         dev_v = copy.deepcopy(prior).to(device)(x.to(device), t.to(device))
     out["latent_unet_max_abs_diff"] = float((dev_v.cpu() - cpu_v).abs().max())
     # the shipped cube prior's one-step denoising (what DSDS uses)
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
-    from prob3d_plugins.models.nerfbusters import DEFAULT_PRIOR
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.model import DEFAULT_PRIOR
 
     cube_prior = CubePrior.load(DEFAULT_PRIOR)
     cube = (torch.rand(2, 1, 32, 32, 32, generator=gen) > 0.7).float() * 2 - 1
@@ -223,11 +223,11 @@ def check_dsds(opts: GpuCheck, device: torch.device, work: Path) -> dict:
 
 def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     """Seconds per posterior sample with ``--posterior-steps`` DDIM steps on a tiny trained collection."""
-    from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
-    from prob3d_plugins.posterior.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
     from prob3d_plugins.scripts.make_scene import main as make_scene
     from prob3d_plugins.scripts.posterior import main as posterior
     from prob3d_plugins.scripts.train_latent_prior import main as train_prior
+    from prob3d_plugins.triplane.dataparser import CollectionDataParserConfig
+    from prob3d_plugins.triplane.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
 
     data = work / "collection"
     args = ["collection", "--output-dir", str(data), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4"]
@@ -304,7 +304,7 @@ CHECKS: dict[str, Callable[[GpuCheck, torch.device, Path], dict]] = {
 
 def run(opts: GpuCheck) -> dict:
     """Run every check (each on its own: a failure is recorded, the rest still run) and write the JSON."""
-    from prob3d_plugins import compat
+    from prob3d_plugins.common import compat
 
     compat.apply()
     if opts.quick:

@@ -155,7 +155,7 @@ def build_config(run: str, data: Path, rays: int, device: str, out: Path, layout
     from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRFDataParserConfig
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
-    from prob3d_plugins.dataparsers.kplanes_data import KPlanesBlenderDataParserConfig
+    from prob3d_plugins.kplanes.dataparsers import KPlanesBlenderDataParserConfig
 
     if layout not in ("blender", "nerfstudio"):
         raise ValueError(f"layout must be blender or nerfstudio, got {layout!r}")
@@ -168,7 +168,7 @@ def build_config(run: str, data: Path, rays: int, device: str, out: Path, layout
 
     run = ALIASES.get(run, run)
     if run.startswith("kplanes-dynamic"):
-        from prob3d_plugins.dataparsers.kplanes_data import KPlanesDNeRFDataParserConfig
+        from prob3d_plugins.kplanes.dataparsers import KPlanesDNeRFDataParserConfig
 
         config = copy.deepcopy(all_methods["kplanes-dynamic-small"])
         config.pipeline.datamanager.dataparser = KPlanesDNeRFDataParserConfig(scene_bound=1.5)  # dnerf's box
@@ -323,7 +323,7 @@ def dynamic_decomposition(pipeline: Any, data: Path) -> dict[str, float]:
     import torch
     from PIL import Image
 
-    from prob3d_plugins.evaluation.image_metrics import psnr_from_mse
+    from prob3d_plugins.common.image_metrics import psnr_from_mse
 
     frames = json.loads((data / "transforms_test.json").read_text())["frames"]
     model = pipeline.model
@@ -362,11 +362,10 @@ def dynamic_decomposition(pipeline: Any, data: Path) -> dict[str, float]:
 
 def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Train one run for ``budget_s`` seconds, evaluate the test split and write the result JSON."""
+    import prob3d_plugins.method_configs.kplanes  # noqa: F401  (applies prob3d_plugins.common.compat: offline LPIPS, CPU defaults)
     import psutil
     import torch
     from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
-
-    import prob3d_plugins.method_configs.kplanes  # noqa: F401  (applies prob3d_plugins.compat: offline LPIPS, CPU defaults)
 
     torch.manual_seed(args.seed)
     data = Path(args.scene)
@@ -608,15 +607,15 @@ def _time_fwd_bwd(
 
 def cmd_throughput(args: argparse.Namespace, cache: Optional[dict[str, dict]] = None) -> dict[str, Any]:
     """Points/s of forward+backward: our encoding, nerfstudio's encoding (per scale and multiscale), our field."""
+    import prob3d_plugins.method_configs.kplanes  # noqa: F401
     import torch
     from nerfstudio.cameras.rays import Frustums, RaySamples
     from nerfstudio.field_components.encodings import KPlanesEncoding as NSKPlanesEncoding
     from nerfstudio.field_components.field_heads import FieldHeadNames
     from torch import nn
 
-    import prob3d_plugins.method_configs.kplanes  # noqa: F401
-    from prob3d_plugins.fields.kplanes_encoding import KPlanesEncoding
-    from prob3d_plugins.fields.kplanes_field import KPlanesField
+    from prob3d_plugins.kplanes.encoding import KPlanesEncoding
+    from prob3d_plugins.kplanes.field import KPlanesField
 
     torch.manual_seed(args.seed)
     dev = torch.device(args.device)
@@ -865,7 +864,7 @@ def training_figure(sections: dict[str, Sequence[dict[str, Any]]], path: Path, t
     """Equal wall-clock time, per benchmark section (a column): test PSNR per method (top, annotated with SSIM) and
     the training iterations it reached in the budget (bottom). ``sections`` is ``{name: [result, ...]}`` with the
     ``run``, ``psnr``, ``ssim``, ``iterations`` and ``train_s`` of :func:`run_one`'s results."""
-    from prob3d_plugins.figures import new_figure, save_figure
+    from prob3d_plugins.common.figures import new_figure, save_figure
 
     sections = {k: list(v) for k, v in sections.items() if v}
     if not sections:
@@ -907,7 +906,7 @@ def training_figure(sections: dict[str, Sequence[dict[str, Any]]], path: Path, t
 def sections_from_markdown(text: str) -> dict[str, list[dict[str, Any]]]:
     """The per-method training tables of a results Markdown file written by :func:`emit` (``## peers (...)`` etc.;
     the first table under each such heading), as :func:`training_figure`'s ``sections``."""
-    from prob3d_plugins.figures import cell_number, markdown_tables
+    from prob3d_plugins.common.figures import cell_number, markdown_tables
 
     columns = {"method": "run", "PSNR": "psnr", "SSIM": "ssim", "iters": "iterations", "train s": "train_s"}
     sections: dict[str, list[dict[str, Any]]] = {}

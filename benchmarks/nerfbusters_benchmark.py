@@ -78,7 +78,7 @@ VARIANTS = {
     "+vis+DSDS (thesis w 0.01)": _reg("dsds", "--pipeline.model.dsds-form", "thesis"),
 }
 """Table 5.3's rows as switches of ``nerfbusters-small`` (``nerfacto`` = the same fine-tune with both losses off). Every
-regulariser runs at its default weight (:data:`prob3d_plugins.models.nerfbusters.RELEASED_WEIGHTS`: the released
+regulariser runs at its default weight (:data:`prob3d_plugins.nerfbusters.model.RELEASED_WEIGHTS`: the released
 pipeline's for DSDS 0.1, sparsity 1e-2, TV 1e-7, RegNeRF 1e-7) times the CPU preset's ``regulariser_weight_scale``
 10; the visibility loss at the released 1e-6."""
 DEFAULT_ROWS = tuple(k for k in VARIANTS if not k.startswith("+vis+DSDS (thesis"))
@@ -331,9 +331,9 @@ def run_overhead(cfg: Overhead) -> dict:
     import torch
     from nerfstudio.configs.method_configs import all_methods
 
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-    from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
-    from prob3d_plugins.models.nerfbusters import DEFAULT_PRIOR
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.nerfbusters.model import DEFAULT_PRIOR
+    from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
     tmp = Path(tempfile.mkdtemp(prefix="nb_overhead_"))
@@ -379,11 +379,11 @@ def run_prior_activity(cfg: PriorActivity) -> dict:
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins import compat
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
-    from prob3d_plugins.geometry.cube_sampling import cube_points, cube_sizes, uniform_points
-    from prob3d_plugins.losses.nerfbusters_losses import DSDS_FORMS, density_to_cube, dsds_loss, dsds_targets
-    from prob3d_plugins.models.nerfbusters import DEFAULT_PRIOR
+    from prob3d_plugins.common import compat
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.cube_sampling import cube_points, cube_sizes, uniform_points
+    from prob3d_plugins.nerfbusters.losses import DSDS_FORMS, density_to_cube, dsds_loss, dsds_targets
+    from prob3d_plugins.nerfbusters.model import DEFAULT_PRIOR
 
     compat.apply()
     torch.manual_seed(cfg.seed)
@@ -414,7 +414,7 @@ def run_prior_activity(cfg: PriorActivity) -> dict:
             "mean_density_of_occupied": float(density[x > 0].mean()) if bool((x > 0).any()) else 0.0,
         }
     # held-out prior cubes (never trained on) with 1% of their empty voxels turned into isolated floaters
-    from prob3d_plugins.diffusion.cube_data import evaluation_cubes
+    from prob3d_plugins.nerfbusters.cube_data import evaluation_cubes
 
     cubes, cube_scales = evaluation_cubes(cfg.held_out_cubes, seed=1234)
     clean, floaters, held = _with_floaters(cubes, cfg.seed, 0.01)
@@ -453,9 +453,9 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
     surface voxels kept, voxels flipped."""
     import torch
 
-    from prob3d_plugins.diffusion.cube_data import evaluation_cubes
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
-    from prob3d_plugins.losses.nerfbusters_losses import RELEASED_DSDS, dsds_targets
+    from prob3d_plugins.nerfbusters.cube_data import evaluation_cubes
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.losses import RELEASED_DSDS, dsds_targets
     from prob3d_plugins.scripts.train_cube_prior import validate
 
     cubes, scales = evaluation_cubes(cfg.cubes, seed=cfg.seed)
@@ -489,7 +489,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
 def table53_figure(rows: dict[str, dict[str, Optional[float]]], path: Path, title: str = "") -> Path:
     """Table 5.3 as bars: one panel per headline metric (:data:`TABLE53_PANELS`), one bar per row, the rows in the
     table's order; ``rows`` is ``{row name: results}`` (``ns-eval``'s result keys; None or missing: no bar)."""
-    from prob3d_plugins.figures import new_figure, save_figure
+    from prob3d_plugins.common.figures import new_figure, save_figure
 
     if not rows:
         raise SystemExit("no rows to draw")
@@ -518,7 +518,7 @@ def table_rows(path: Path, index: int = 0) -> tuple[dict[str, dict[str, Optional
     ``index``-th table with a ``Method`` column of a Markdown file (headers mapped back to the result keys)."""
     import csv
 
-    from prob3d_plugins.figures import cell_number, markdown_tables
+    from prob3d_plugins.common.figures import cell_number, markdown_tables
     from prob3d_plugins.scripts.eval_table import COLUMNS
 
     if not path.is_file():

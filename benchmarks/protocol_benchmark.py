@@ -26,7 +26,7 @@ from typing import Annotated, Optional, Union
 import torch
 import tyro
 
-from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
+from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
 
 def _peak_rss_gb() -> float:
@@ -120,8 +120,8 @@ def run_occlusion(cfg: Occlusion) -> dict:
     """Visible fraction and mean count per evaluation pixel, both tests, and the share of pixels that change."""
     from nerfstudio.data.datasets.base_dataset import InputDataset
 
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator
+    from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
+    from prob3d_plugins.protocol.evaluate import ProtocolEvaluator
 
     rows = {}
     for occlusion in (False, True):
@@ -145,7 +145,7 @@ def run_eval_time(cfg: EvalTime) -> dict:
     from nerfstudio.pipelines.base_pipeline import VanillaPipeline
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.evaluation.protocol import evaluate_pipeline
+    from prob3d_plugins.protocol.evaluate import evaluate_pipeline
 
     _, pipeline, _, _ = eval_setup(cfg.load_config, test_mode="test")
     count = len(pipeline.datamanager.eval_dataset)

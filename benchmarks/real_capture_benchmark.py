@@ -41,7 +41,7 @@ import tyro
 # this script's folder is on sys.path when it runs: the Table 5.3 rows are the Nerfbusters benchmark's
 from nerfbusters_benchmark import TOY_NERFACTO, VARIANTS, _sh, _stamp
 
-from prob3d_plugins.evaluation.pose_error import pose_errors
+from prob3d_plugins.protocol.pose_error import pose_errors
 
 ROWS: tuple[str, ...] = ("nerfacto", "+vis", "+vis+DSDS", "kplanes-small")
 """Table 5.3 rows of the three-way table: the first three are ``nerfbusters_benchmark.py``'s fine-tunes of one nerfacto
@@ -112,7 +112,7 @@ def _picked(data: Path) -> dict[str, str]:
 
 def pose_report(scene: Path, data: Path) -> dict:
     """Registered fractions and pose errors per video of a processed dataset."""
-    from prob3d_plugins.dataparsers.nerfbusters_data import video_index
+    from prob3d_plugins.protocol.dataparser import video_index
 
     manifest = json.loads((data / "prob3d_two_videos.json").read_text())
     frames = json.loads((data / "transforms.json").read_text())["frames"]
@@ -143,7 +143,7 @@ def pose_report(scene: Path, data: Path) -> dict:
 
 def _similarity(scene: Path, data: Path) -> tuple[float, np.ndarray, np.ndarray]:
     """Scale, rotation, translation taking the estimated world (transforms.json) to the truth world."""
-    from prob3d_plugins.evaluation.pose_error import align_similarity
+    from prob3d_plugins.protocol.pose_error import align_similarity
 
     frames = json.loads((data / "transforms.json").read_text())["frames"]
     truth, picked = _truth(scene), _picked(data)

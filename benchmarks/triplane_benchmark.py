@@ -44,13 +44,14 @@ import torch
 import tyro
 from torch import Tensor
 
-import prob3d_plugins.posterior.run as posterior_run
-from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.collection import load_instance_views, resolve_scene
-from prob3d_plugins.diffusion.latent_prior import LatentPrior
-from prob3d_plugins.posterior.autodecoder import load_autodecoder
-from prob3d_plugins.posterior.observations import build_observation, parse_observation
-from prob3d_plugins.posterior.run import (
+import prob3d_plugins.triplane.posterior_run as posterior_run
+from prob3d_plugins.common import compat
+from prob3d_plugins.scripts.posterior import posterior_settings
+from prob3d_plugins.triplane.autodecoder import load_autodecoder
+from prob3d_plugins.triplane.dataparser import load_instance_views, resolve_scene
+from prob3d_plugins.triplane.latent_prior import LatentPrior
+from prob3d_plugins.triplane.observations import build_observation, parse_observation
+from prob3d_plugins.triplane.posterior_run import (
     RESIDUAL_NAMES,
     PosteriorSettings,
     grid_suffix,
@@ -60,7 +61,7 @@ from prob3d_plugins.posterior.run import (
     run_posterior,
     score_samples,
 )
-from prob3d_plugins.posterior.samplers import (
+from prob3d_plugins.triplane.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_DOF,
     DEFAULT_DEPTH_PREDICTIVE_NOISE,
     DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
@@ -74,8 +75,7 @@ from prob3d_plugins.posterior.samplers import (
     SamplerName,
     finetune_kind,
 )
-from prob3d_plugins.posterior.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
-from prob3d_plugins.scripts.posterior import posterior_settings
+from prob3d_plugins.triplane.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
 
 DEFAULT_LEVELS = (
     "views:k=1",
@@ -165,7 +165,7 @@ class Benchmark:
     step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
     """Guidance step rule of the ``guided*`` samplers (see ``GuidanceConfig.step_rule``)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """Sampler (:mod:`prob3d_plugins.posterior.samplers`; the default was chosen by ``choose-default``)."""
+    """Sampler (:mod:`prob3d_plugins.triplane.samplers`; the default was chosen by ``choose-default``)."""
     temperature: float = DEFAULT_TEMPERATURE
     """Likelihood temperature of the ``tweedie*`` samplers."""
     corrector_steps: int = 2

@@ -13,7 +13,7 @@ Runs: ``<runs>/<scene>/<method>/seed<k>/config.yml`` (``ns-train <method> --data
    - baselines: the std of the sample distances under the rendering weights, ``1 - accumulation``, and the std over
      an ensemble of the seeds' renders (seed 0 and whichever of seeds 1, 2 have a checkpoint; ``ensembleN`` in the
      table) - the error is always that of seed 0.
-   AUSE (RMSE, :func:`prob3d_plugins.evaluation.uncertainty.ause`; also Ilg's normalised AUSE), Spearman, and the
+   AUSE (RMSE, :func:`prob3d_plugins.common.uncertainty_metrics.ause`; also Ilg's normalised AUSE), Spearman, and the
    fraction of GT depths inside the predicted 50% / 90% intervals (Gaussian ones for std-valued uncertainties, the
    mixture's own for ``ours_mixture``).
    With ``--validation-scenes``, :func:`choose_depth_uncertainty` picks the default among ours on those scenes
@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from prob3d_plugins.evaluation import uncertainty as U
+from prob3d_plugins.common import uncertainty_metrics as U
 
 
 def _time(fn, repeat: int = 1) -> float:
@@ -111,10 +111,10 @@ def _score(err, mean_pred, truth, stds: dict, others: dict, intervals: dict | No
 
 
 def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
-    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator
-    from prob3d_plugins.uncertainty.methods import load_pipeline
-    from prob3d_plugins.uncertainty.posterior import fit_laplace
-    from prob3d_plugins.uncertainty.render import render_uncertainty
+    from prob3d_plugins.laplace.methods import load_pipeline
+    from prob3d_plugins.laplace.posterior import fit_laplace
+    from prob3d_plugins.laplace.render import render_uncertainty
+    from prob3d_plugins.protocol.evaluate import ProtocolEvaluator
 
     _, pipeline, _ = load_pipeline(run_dir / "seed0" / "config.yml")
     model = pipeline.model
@@ -292,7 +292,7 @@ SUMMARY_PANELS = (
 def summary_figure(results: dict, path: Path) -> Path:
     """The headline of ``uncertainty.json`` as grouped bars: per panel (:data:`SUMMARY_PANELS`), one group per
     scene/method and one bar per depth uncertainty (ours first, then the baselines; ``ensembleN`` as ``ensemble``)."""
-    from prob3d_plugins.figures import new_figure, save_figure
+    from prob3d_plugins.common.figures import new_figure, save_figure
 
     if not results:
         raise SystemExit("no results to draw")

@@ -14,8 +14,8 @@ def demo_evaluator(**parser_options):
     """(ProtocolEvaluator over data/demo's evaluation video, its eval InputDataset)."""
     from nerfstudio.data.datasets.base_dataset import InputDataset
 
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator
+    from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
+    from prob3d_plugins.protocol.evaluate import ProtocolEvaluator
 
     parser = NerfbustersDataParserConfig(data=DEMO, **parser_options).setup()
     dataset = InputDataset(parser.get_dataparser_outputs("test"))

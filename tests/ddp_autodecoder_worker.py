@@ -16,10 +16,10 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 from nerfstudio.pipelines import base_pipeline
+from prob3d_plugins.method_configs import triplane_latent as tl
 from torch.nn.parallel import DistributedDataParallel
 
-from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig
-from prob3d_plugins.method_configs import triplane_latent as tl
+from prob3d_plugins.triplane.dataparser import CollectionDataParserConfig
 
 
 def main(data: Path, out: Path) -> None:

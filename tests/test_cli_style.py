@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.common.errors import Prob3dError
 from prob3d_plugins.scripts.cli import BAD_INPUT_STATUS, CLIError, check_load_config, run_tool
 
 REPO = Path(__file__).resolve().parents[1]
@@ -203,7 +203,7 @@ def test_no_script_keeps_its_own_copy_of_the_error_handling():
 
 
 def test_progress_bar_without_a_terminal(capsys):
-    from prob3d_plugins.progress import progress_bar, track
+    from prob3d_plugins.common.progress import progress_bar, track
 
     assert not sys.stdout.isatty()
     assert list(track(range(5), "frames")) == [0, 1, 2, 3, 4]

@@ -1,4 +1,4 @@
-"""Tests of :mod:`prob3d_plugins.compat` (CPU only, no network)."""
+"""Tests of :mod:`prob3d_plugins.common.compat` (CPU only, no network)."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.models.nerfacto import NerfactoModelConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 
-from prob3d_plugins import compat
+from prob3d_plugins.common import compat
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
@@ -474,7 +474,7 @@ def test_env_var_skips_each_fix(monkeypatch: pytest.MonkeyPatch, name: str) -> N
 
 _PROBE = r"""
 import json, pickle, sys, torch
-from prob3d_plugins import compat
+from prob3d_plugins.common import compat
 compat.apply()  # before nerfstudio is imported: the pipeline patch must be deferred
 from nerfstudio.configs.base_config import MachineConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline

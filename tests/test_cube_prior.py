@@ -16,7 +16,7 @@ import torch
 import trimesh
 from scipy import ndimage
 
-from prob3d_plugins.diffusion.cube_data import (
+from prob3d_plugins.nerfbusters.cube_data import (
     CubeDataConfig,
     CubeSource,
     CubeStream,
@@ -26,8 +26,8 @@ from prob3d_plugins.diffusion.cube_data import (
     random_rotation,
     voxelize_triangles,
 )
-from prob3d_plugins.diffusion.cube_prior import CubePrior, CubePriorConfig, config_to_dict, prior_preset, read_weights
-from prob3d_plugins.diffusion.unet3d import count_parameters, unet_preset
+from prob3d_plugins.nerfbusters.cube_prior import CubePrior, CubePriorConfig, config_to_dict, prior_preset, read_weights
+from prob3d_plugins.nerfbusters.unet3d import count_parameters, unet_preset
 from prob3d_plugins.scripts import train_cube_prior as cli
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -282,8 +282,8 @@ def test_training_loss_decreases():
 def test_save_load_round_trip_in_diffusers_format_without_pickle(tmp_path, monkeypatch):
     from diffusers import DDPMScheduler
 
-    from prob3d_plugins.diffusion.unet3d import UNet3D
-    from prob3d_plugins.files import CheckpointError
+    from prob3d_plugins.common.files import CheckpointError
+    from prob3d_plugins.nerfbusters.unet3d import UNet3D
 
     prior = _randomised(CubePrior(prior_preset("tiny")), seed=4).eval()
     folder = prior.save_pretrained(tmp_path / "prior", meta={"step": 7})
@@ -333,7 +333,7 @@ def test_save_load_round_trip_in_diffusers_format_without_pickle(tmp_path, monke
 
 def _old_format_file(path: Path) -> tuple[CubePrior, Path]:
     """A random-init tiny prior written as the single-file ``torch.save`` dict of earlier versions."""
-    from prob3d_plugins.files import atomic_save
+    from prob3d_plugins.common.files import atomic_save
 
     prior = _randomised(CubePrior(prior_preset("tiny")), seed=5).eval()
     state = {k: v.detach().cpu() for k, v in prior.state_dict().items()}
@@ -520,7 +520,7 @@ def test_shipped_prior_is_the_continued_run_and_denoises_better_than_its_input()
     """The shipped prior is the 1265-step continuation (``--init-weights``) of the 419-step prior converted from
     ``cube_prior.pt`` (its exact weights), and its one-step x0 from t = 200 recovers held-out cubes far better than
     thresholding the noisy input (the criterion it was shipped on, ``compare-priors``)."""
-    from prob3d_plugins.diffusion.cube_data import evaluation_cubes
+    from prob3d_plugins.nerfbusters.cube_data import evaluation_cubes
 
     prior, meta = CubePrior.from_pretrained(SHIPPED)
     assert cli.state_hash(prior) == SHIPPED_STATE_HASH
@@ -531,7 +531,7 @@ def test_shipped_prior_is_the_continued_run_and_denoises_better_than_its_input()
 
 
 def test_shipped_prior_deletes_floaters_and_keeps_a_surface():
-    from prob3d_plugins.losses.nerfbusters_losses import NOISED_DSDS, RELEASED_DSDS, THESIS_DSDS, dsds_targets
+    from prob3d_plugins.nerfbusters.losses import NOISED_DSDS, RELEASED_DSDS, THESIS_DSDS, dsds_targets
 
     prior = CubePrior.load(SHIPPED)
     assert CubePrior.from_pretrained(SHIPPED)[1]["model"] == "small"

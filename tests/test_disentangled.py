@@ -12,8 +12,9 @@ import torch
 from nerfstudio.cameras.rays import Frustums, RaySamples
 from PIL import Image
 
-from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig, MaskError
-from prob3d_plugins.geometry.volume_mixing import (
+from prob3d_plugins.disentangle.dataparser import MaskedSceneDataParserConfig, MaskError
+from prob3d_plugins.disentangle.losses import masked_rgb_loss, semantic_loss
+from prob3d_plugins.disentangle.volume_mixing import (
     Similarity,
     Volume,
     foreground_volume,
@@ -21,7 +22,6 @@ from prob3d_plugins.geometry.volume_mixing import (
     render_foreground,
     transform_ray_samples,
 )
-from prob3d_plugins.losses.disentangle_losses import masked_rgb_loss, semantic_loss
 
 
 def _scene(root: Path, resolution: int = 24, num_train: int = 6, num_eval: int = 2) -> Path:
@@ -67,7 +67,7 @@ def trained(tmp_path_factory, one_torch_thread, tiny_config):
 
 
 def _rays(model, cams, n: int = 256, seed: int = 0):
-    from prob3d_plugins.manipulation.tasks import random_rays
+    from prob3d_plugins.disentangle.tasks import random_rays
 
     return model.collider(random_rays(cams, n, torch.Generator().manual_seed(seed), model.device))
 
@@ -86,7 +86,7 @@ def _parse(scene: Path, **opts):
 
 
 def test_masks_parse_and_scale_with_the_images(tmp_path):
-    from prob3d_plugins.datamanagers.foreground_masks import ForegroundMaskDataset
+    from prob3d_plugins.disentangle.foreground_masks import ForegroundMaskDataset
 
     scene = _scene(tmp_path)
     outputs = _parse(scene)
@@ -231,7 +231,7 @@ def test_identity_transform_is_a_no_op_and_translation_moves_the_depth():
 
 
 def test_transform_outside_the_scene_box_warns(trained):
-    from prob3d_plugins.manipulation.tasks import warn_if_outside
+    from prob3d_plugins.disentangle.tasks import warn_if_outside
 
     model = trained["model"]
     bounds = torch.tensor([[-0.2, -0.2, -0.2], [0.2, 0.2, 0.2]])
@@ -258,7 +258,7 @@ def test_training_lowers_both_losses_and_names_outputs(trained):
 
 
 def test_model_recombination_and_identity_transform_reproduce_the_full_render(trained):
-    from prob3d_plugins.manipulation.tasks import recombination_renderer, transform_renderer
+    from prob3d_plugins.disentangle.tasks import recombination_renderer, transform_renderer
 
     model, cams = trained["model"], trained["cams"]
     rays = _rays(model, cams)
@@ -273,7 +273,7 @@ def test_model_recombination_and_identity_transform_reproduce_the_full_render(tr
 
 
 def test_camouflage_lowers_its_loss_and_keeps_foreground_depth(trained):
-    from prob3d_plugins.manipulation.tasks import camouflage, transform_renderer
+    from prob3d_plugins.disentangle.tasks import camouflage, transform_renderer
 
     model, cams = trained["model"], trained["cams"]
     params = [p.detach().clone() for p in model.parameters()]
@@ -296,8 +296,8 @@ def test_camouflage_lowers_its_loss_and_keeps_foreground_depth(trained):
 
 
 def test_non_negative_residual_only_adds_light(trained):
-    from prob3d_plugins.fields.edit_fields import ResidualField
-    from prob3d_plugins.manipulation.tasks import non_negative
+    from prob3d_plugins.disentangle.edit_fields import ResidualField
+    from prob3d_plugins.disentangle.tasks import non_negative
 
     model, cams = trained["model"], trained["cams"]
     result = non_negative(model, cams, steps=20, num_rays=256, progress=False)
@@ -311,8 +311,8 @@ def test_non_negative_residual_only_adds_light(trained):
 
 
 def test_semantic_editing_runs_a_step_with_the_tiny_encoder(trained):
-    from prob3d_plugins.manipulation.clip_model import tiny_clip
-    from prob3d_plugins.manipulation.tasks import semantic
+    from prob3d_plugins.disentangle.clip_model import tiny_clip
+    from prob3d_plugins.disentangle.tasks import semantic
 
     encoder = tiny_clip()
     result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16, progress=False)
@@ -323,7 +323,7 @@ def test_semantic_editing_runs_a_step_with_the_tiny_encoder(trained):
 
 
 def test_clip_weights_missing_says_how_to_provide_them(monkeypatch, tmp_path):
-    from prob3d_plugins.manipulation.clip_model import ClipWeightsMissing, load_clip
+    from prob3d_plugins.disentangle.clip_model import ClipWeightsMissing, load_clip
 
     monkeypatch.delenv("PROB3D_CLIP_WEIGHTS", raising=False)
     with pytest.raises(ClipWeightsMissing, match="PROB3D_CLIP_WEIGHTS"):
@@ -409,7 +409,7 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
 
 
 def test_inpainting_and_reprojection_consistency(tmp_path):
-    from prob3d_plugins.evaluation.removal import inpaint_frames, region_metrics, sequence_reprojection_error
+    from prob3d_plugins.disentangle.removal_metrics import inpaint_frames, region_metrics, sequence_reprojection_error
 
     scene = _scene(tmp_path, resolution=32, num_train=5, num_eval=1)
     meta = json.loads((scene / "transforms.json").read_text())
@@ -503,7 +503,7 @@ def test_object_removal_scene_renders_the_edit_and_shadows(tmp_path):
 def test_scene_edit_maps_into_the_model_frame():
     from types import SimpleNamespace
 
-    from prob3d_plugins.evaluation.removal import scene_edit_in_model_frame
+    from prob3d_plugins.disentangle.removal_metrics import scene_edit_in_model_frame
     from prob3d_plugins.scenes.kinds import edit_matrix
 
     world = edit_matrix((0.4, -0.2, 0.1), 30.0, 1.3, (0.1, 0.2, 0.0))
@@ -522,7 +522,7 @@ def test_scene_edit_maps_into_the_model_frame():
 
 @pytest.mark.parametrize("kind", ["dilate", "erode", "jitter"])
 def test_noisy_masks(kind):
-    from prob3d_plugins.evaluation.removal import noisy_mask
+    from prob3d_plugins.disentangle.removal_metrics import noisy_mask
 
     mask = np.zeros((32, 32), bool)
     mask[10:20, 12:22] = True

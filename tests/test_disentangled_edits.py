@@ -12,9 +12,8 @@ import torch
 from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.model_components.ray_samplers import ProposalNetworkSampler, UniformSampler
 
-from prob3d_plugins.fields.edit_fields import ColourField
-from prob3d_plugins.geometry.volume_mixing import Similarity, Volume, default_composite, recoloured_light
-from prob3d_plugins.manipulation.tasks import (
+from prob3d_plugins.disentangle.edit_fields import ColourField
+from prob3d_plugins.disentangle.tasks import (
     camouflage_objective,
     optimise,
     recoloured_outputs,
@@ -22,6 +21,7 @@ from prob3d_plugins.manipulation.tasks import (
     semantic_objective,
     transform_composite,
 )
+from prob3d_plugins.disentangle.volume_mixing import Similarity, Volume, default_composite, recoloured_light
 
 RED = torch.tensor([1.0, 0.1, 0.1])
 SPHERE_RADIUS = 0.2

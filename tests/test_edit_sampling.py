@@ -21,15 +21,15 @@ import torch
 from nerfstudio.model_components.renderers import DepthRenderer
 from test_disentangled_edits import RED, SPHERE_RADIUS, AnalyticScene, _grid, _inside, _sphere_box
 
-from prob3d_plugins.geometry.volume_mixing import Similarity
-from prob3d_plugins.manipulation.tasks import (
+from prob3d_plugins.disentangle.model import DisentangledModel
+from prob3d_plugins.disentangle.tasks import (
     box_intervals,
     crosses_box,
     edited_ray_samples,
     sample_volumes,
     transform_renderer,
 )
-from prob3d_plugins.models.disentangled import DisentangledModel
+from prob3d_plugins.disentangle.volume_mixing import Similarity
 
 
 def _as_model(scene: AnalyticScene) -> DisentangledModel:

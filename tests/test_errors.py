@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from prob3d_plugins import errors
-from prob3d_plugins.dataparsers.masked_scene import MaskError
-from prob3d_plugins.diffusion.cube_prior import CheckpointError
-from prob3d_plugins.errors import TwoVideoDataError
+from prob3d_plugins.common import errors
+from prob3d_plugins.common.errors import TwoVideoDataError
+from prob3d_plugins.disentangle.dataparser import MaskError
+from prob3d_plugins.nerfbusters.cube_prior import CheckpointError
 
 DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
 
@@ -70,7 +70,7 @@ def test_our_error_inside_real_ns_train_is_one_line(tmp_path: Path) -> None:
 
 
 def test_missing_clip_extra_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
-    from prob3d_plugins.manipulation import clip_model
+    from prob3d_plugins.disentangle import clip_model
 
     monkeypatch.setitem(sys.modules, "open_clip", None)  # as if open_clip were not installed
     with pytest.raises(clip_model.ClipUnavailableError, match=r"pip install 'prob3d\[clip\]'") as err:

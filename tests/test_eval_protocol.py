@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-from prob3d_plugins.evaluation.protocol_metrics import PROTOCOL_KEYS
+from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
+from prob3d_plugins.protocol.metrics import PROTOCOL_KEYS
 
 KEYS = [k for k in PROTOCOL_KEYS if not k.startswith("lpips")]  # no LPIPS backbone offline
 
@@ -182,7 +182,7 @@ def test_eval_table_averages_per_frame_then_over_scenes(tmp_path):
 
 
 def test_result_file_writes_null_and_says_why_when_nothing_is_covered(tmp_path):
-    from prob3d_plugins.evaluation.protocol import write_eval_json
+    from prob3d_plugins.protocol.evaluate import write_eval_json
 
     path = tmp_path / "r.json"
     results = {"psnr": float("nan"), "psnr_std": float("nan"), "coverage": 0.0, "coverage_std": 0.0}
@@ -206,8 +206,8 @@ def test_a_model_scored_against_its_own_pseudo_gt_is_perfect(runs, tmp_path, mon
     from nerfstudio.models.nerfacto import NerfactoModel
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator
-    from prob3d_plugins.geometry.visibility import frustum_visibility_counts
+    from prob3d_plugins.protocol.evaluate import ProtocolEvaluator
+    from prob3d_plugins.protocol.visibility import frustum_visibility_counts
     from prob3d_plugins.scripts.pseudo_gt import main as pseudo_gt
 
     original = NerfactoModel.get_outputs_for_camera

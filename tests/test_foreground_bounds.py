@@ -12,8 +12,8 @@ import pytest
 import torch
 from nerfstudio.data.scene_box import SceneBox
 
-from prob3d_plugins.manipulation.tasks import ManipulationError, foreground_bounds
-from prob3d_plugins.models.disentangled import DisentangledModel
+from prob3d_plugins.disentangle.model import DisentangledModel
+from prob3d_plugins.disentangle.tasks import ManipulationError, foreground_bounds
 
 BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 OBJECT = torch.tensor([[-0.2, 0.1, -0.7], [0.4, 0.5, -0.1]])  # an off-centre box standing on the floor

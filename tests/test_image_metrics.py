@@ -1,4 +1,4 @@
-"""The one PSNR (prob3d_plugins.evaluation.image_metrics) against hand computations, and the shared constants."""
+"""The one PSNR (prob3d_plugins.common.image_metrics) against hand computations, and the shared constants."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 import torch
+from prob3d_plugins.evaluation import protocol_metrics, uncertainty
 from torchmetrics.functional.image import peak_signal_noise_ratio
 
-from prob3d_plugins.evaluation import protocol_metrics, uncertainty
-from prob3d_plugins.evaluation.image_metrics import psnr, psnr_from_mse
+from prob3d_plugins.common.image_metrics import psnr, psnr_from_mse
 
 
 def test_psnr_matches_hand_computations():
@@ -49,16 +49,16 @@ def test_psnr_agrees_with_torchmetrics_and_its_callers():
 
 
 def test_collection_objects_fit_the_scene_bound():
-    from prob3d_plugins import constants
-    from prob3d_plugins.dataparsers import collection
-    from prob3d_plugins.models import triplane_latent
+    from prob3d_plugins.common import constants
+    from prob3d_plugins.triplane import dataparser as collection
+    from prob3d_plugins.triplane import model as triplane_latent
 
     assert collection.SCENE_BOUND == triplane_latent.SCENE_BOUND == constants.SCENE_BOUND  # one value, re-exported
     assert constants.COLLECTION_HEIGHT_RANGE[1] / 2 * math.sqrt(2) <= constants.SCENE_BOUND
 
 
 def test_two_video_error_has_one_home():
-    from prob3d_plugins.dataparsers import nerfbusters_data
-    from prob3d_plugins.errors import Prob3dError, TwoVideoDataError
+    from prob3d_plugins.common.errors import Prob3dError, TwoVideoDataError
+    from prob3d_plugins.protocol import dataparser as nerfbusters_data
 
     assert nerfbusters_data.TwoVideoDataError is TwoVideoDataError and issubclass(TwoVideoDataError, Prob3dError)

@@ -9,9 +9,9 @@ import torch
 from nerfstudio.cameras.rays import Frustums, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 
-from prob3d_plugins.fields.kplanes_encoding import KPlanesEncoding
-from prob3d_plugins.fields.kplanes_field import KPlanesDensityField, KPlanesField
-from prob3d_plugins.losses.kplanes_losses import plane_tv, sparse_transients, time_smoothness
+from prob3d_plugins.kplanes.encoding import KPlanesEncoding
+from prob3d_plugins.kplanes.field import KPlanesDensityField, KPlanesField
+from prob3d_plugins.kplanes.losses import plane_tv, sparse_transients, time_smoothness
 
 
 @pytest.mark.parametrize("resolution", [(8, 8, 8), (8, 8, 8, 5)])

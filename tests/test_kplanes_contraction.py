@@ -82,7 +82,7 @@ def test_both_settings_lower_the_loss_and_contracted_samples_stay_in_the_box(
 ):
     from nerfstudio.field_components.spatial_distortions import SceneContraction
 
-    from prob3d_plugins.fields.kplanes_field import kplanes_inputs
+    from prob3d_plugins.kplanes.field import kplanes_inputs
 
     torch.manual_seed(0)
     trainer = contraction_config(orbit, tmp_path, 40, contracted).setup(local_rank=0, world_size=1)

@@ -142,7 +142,7 @@ def _samples(n: int) -> RaySamples:
 
 
 def test_explicit_decoder_matches_the_original_formula():
-    from prob3d_plugins.fields.kplanes_field import KPlanesField
+    from prob3d_plugins.kplanes.field import KPlanesField
 
     torch.manual_seed(0)
     aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
@@ -181,7 +181,7 @@ def FieldHeadNamesRGB():
 def test_proposal_networks_as_the_original(decoder):
     """density_fields.py: planes U(0.1, 0.15), 64-wide MLP with one hidden layer, activation None when the model is
     explicit (linear_decoder) and ReLU otherwise, density trunc_exp(x - 1)."""
-    from prob3d_plugins.fields.kplanes_field import KPlanesDensityField
+    from prob3d_plugins.kplanes.field import KPlanesDensityField
 
     torch.manual_seed(0)
     net = KPlanesDensityField(torch.tensor([[-1.0] * 3, [1.0] * 3]), [8, 8, 8], 8, linear=decoder == "explicit")

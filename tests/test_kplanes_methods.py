@@ -10,10 +10,10 @@ import torch
 from nerfstudio.configs.method_configs import all_methods
 from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRFDataParserConfig
 from nerfstudio.engine.trainer import TrainerConfig
-
-from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
 from prob3d_plugins.method_configs import kplanes as kp
-from prob3d_plugins.models.kplanes import KPlanesModelConfig, time_plane_images
+
+from prob3d_plugins.kplanes.model import KPlanesModelConfig, time_plane_images
+from prob3d_plugins.scenes.dataparser import Prob3dSceneDataParserConfig
 from prob3d_plugins.scripts.make_scene import main as make_scene
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 from nerfstudio.engine.schedulers import CosineDecaySchedulerConfig
 
-from prob3d_plugins.engine.schedule_trainer import follow_max_iterations
+from prob3d_plugins.common.schedule_trainer import follow_max_iterations
 
 
 def _parsed(args: list[str]):

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from prob3d_plugins.uncertainty.laplace import (
+from prob3d_plugins.laplace.laplace import (
     diagonal_ggn,
     heldout_log_likelihood,
     linearised_variance,
     posterior_variance,
     select_prior_precision,
 )
-from prob3d_plugins.uncertainty.perturbation_grid import GridGeometry
+from prob3d_plugins.laplace.perturbation_grid import GridGeometry
 
 DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
 
@@ -70,7 +70,7 @@ def test_predictive_intervals_are_the_quantiles_of_the_weighted_gaussian_mixture
     from scipy.optimize import brentq
     from scipy.stats import norm
 
-    from prob3d_plugins.evaluation.uncertainty import gaussian_mixture_intervals as predictive_intervals
+    from prob3d_plugins.common.uncertainty_metrics import gaussian_mixture_intervals as predictive_intervals
 
     rng = np.random.default_rng(0)
     c = rng.uniform(0, 5, size=(6, 9))
@@ -132,7 +132,7 @@ def trained(tmp_path_factory, one_torch_thread, tiny_config):
     from nerfstudio.utils.eval_utils import eval_setup
 
     root = tmp_path_factory.mktemp("laplace_run")
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+    from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
 
     options = dict(eval_chunk=None, torch_implementation=False, mixed_precision=None, experiment_name="demo")
     parser = NerfbustersDataParserConfig()
@@ -144,7 +144,7 @@ def trained(tmp_path_factory, one_torch_thread, tiny_config):
 def test_per_ray_jacobian_equals_brute_force_jacobian_wrt_the_grid(trained):
     """Bayes' Rays' trick (zero leaves per sample, one backward per output, scatter within rays) must give the
     same Jacobian as autograd wrt real grid parameters theta (offsets = trilinear(theta) at every sample)."""
-    from prob3d_plugins.uncertainty.jacobians import SamplePerturbation, ray_jacobians
+    from prob3d_plugins.laplace.jacobians import SamplePerturbation, ray_jacobians
 
     _, pipeline = trained
     model = pipeline.model
@@ -158,7 +158,7 @@ def test_per_ray_jacobian_equals_brute_force_jacobian_wrt_the_grid(trained):
     theta = torch.zeros(geo.num_vertices, 3, requires_grad=True)
     with SamplePerturbation(model, offsets_fn=lambda p: geo.interpolate(theta, p)) as pert:
         out = model(rays)
-    from prob3d_plugins.uncertainty.jacobians import expected_depth
+    from prob3d_plugins.laplace.jacobians import expected_depth
 
     depth = expected_depth(pert.calls[0][0])[0]
     targets = [out["rgb"][:, 0], out["rgb"][:, 1], out["rgb"][:, 2], depth]
@@ -173,8 +173,8 @@ def test_unseen_regions_get_higher_std_than_regions_every_camera_saw(trained, de
     """On the demo scene's evaluation views (the far side of the object, partly unseen by the training arc), surface
     points no training camera saw get a higher spatial std than points that every training camera saw; the rendered
     depth std of a view is finite, positive and at most the prior's."""
-    from prob3d_plugins.uncertainty.posterior import fit_laplace
-    from prob3d_plugins.uncertainty.render import render_uncertainty
+    from prob3d_plugins.laplace.posterior import fit_laplace
+    from prob3d_plugins.laplace.render import render_uncertainty
 
     _, pipeline = trained
     evaluator, _ = demo_protocol
@@ -212,8 +212,8 @@ def test_cleaned_run_loads_in_ns_eval_and_removes_only_uncertain_density(trained
     from nerfstudio.scripts.eval import ComputePSNR
     from nerfstudio.utils.eval_utils import eval_setup
 
+    from prob3d_plugins.laplace.posterior import fit_laplace
     from prob3d_plugins.scripts.uncertainty_cleanup import main as clean_main
-    from prob3d_plugins.uncertainty.posterior import fit_laplace
 
     config_path, pipeline = trained
     evaluator, _ = demo_protocol

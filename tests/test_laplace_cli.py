@@ -11,8 +11,8 @@ import torch
 import yaml
 from nerfstudio.configs.method_configs import all_methods
 
+from prob3d_plugins.laplace.methods import SUPPORTED_METHODS
 from prob3d_plugins.scripts.uncertainty import main, main_render
-from prob3d_plugins.uncertainty.methods import SUPPORTED_METHODS
 
 
 def _train(config) -> Path:
@@ -25,8 +25,8 @@ def _train(config) -> Path:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, one_torch_thread, tiny_config) -> dict[str, Path]:
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-    from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
     root = tmp_path_factory.mktemp("laplace_cli")
@@ -61,7 +61,7 @@ def _off():
 def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
+    from prob3d_plugins.laplace.posterior import LaplacePosterior
 
     laplace = tmp_path / "laplace.pt"
     argv = ["--load-config", str(runs[method]), "--output-path", str(laplace), "--resolution", "4"]
@@ -104,8 +104,8 @@ def test_unsupported_method_gives_one_line_error_naming_the_supported_ones(tmp_p
 
 
 def test_clean_without_a_laplace_file_fits_it_and_keeps_it_beside_the_cleaned_run(runs, tmp_path):
+    from prob3d_plugins.laplace.posterior import LaplacePosterior
     from prob3d_plugins.scripts.uncertainty_cleanup import main as clean_main
-    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
 
     argv = ["--load-config", str(runs["kplanes-small"]), "--output-dir", str(tmp_path / "out"), "--threshold", "0.5"]
     assert clean_main(argv) == 0

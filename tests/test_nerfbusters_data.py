@@ -11,7 +11,7 @@ import pytest
 import torch
 from PIL import Image
 
-from prob3d_plugins.dataparsers.nerfbusters_data import (
+from prob3d_plugins.protocol.dataparser import (
     PSEUDO_GT_FRAME,
     NerfbustersDataParserConfig,
     TwoVideoDataError,
@@ -160,7 +160,7 @@ def _gt_normal_agreement(root: Path) -> float:
     """Median cosine between the protocol's GT normals and the normals of its GT depth, both in the parser's frame."""
     from nerfstudio.data.datasets.base_dataset import InputDataset
 
-    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator, depth_normals
+    from prob3d_plugins.protocol.evaluate import ProtocolEvaluator, depth_normals
 
     evaluator = ProtocolEvaluator(InputDataset(_outputs(root, "test")), "cpu", use_lpips=False)
     cosines = []

@@ -10,7 +10,7 @@ import pytest
 import torch
 from diffusers import DDPMScheduler
 
-from prob3d_plugins.losses.nerfbusters_losses import (
+from prob3d_plugins.nerfbusters.losses import (
     NOISED_DSDS,
     RELEASED_DSDS,
     THESIS_DSDS,
@@ -56,7 +56,7 @@ def _floater_cubes(n: int = 2, seed: int = 0) -> torch.Tensor:
 
 
 def test_released_dsds_matches_the_released_formula_with_the_shipped_prior():
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
 
     prior = CubePrior.load(SHIPPED)
     density = _floater_cubes().requires_grad_(True)
@@ -77,7 +77,7 @@ def test_released_dsds_matches_the_released_formula_with_the_shipped_prior():
 
 
 def test_default_dsds_adds_no_noise_and_uses_a_fixed_t():
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
 
     prior = CubePrior.load(SHIPPED)
     density = _floater_cubes(seed=1)
@@ -99,7 +99,7 @@ def _targets(form: dict) -> dict:
 
 
 def test_model_defaults_are_the_released_dsds():
-    from prob3d_plugins.models.nerfbusters import RELEASED_WEIGHTS, NerfbustersModelConfig
+    from prob3d_plugins.nerfbusters.model import RELEASED_WEIGHTS, NerfbustersModelConfig
 
     config = NerfbustersModelConfig()
     assert config.dsds_form == "released" and config.dsds_t == 10
@@ -145,9 +145,9 @@ def test_regnerf_depth_smoothness_hand_value():
 def model():
     from nerfstudio.data.scene_box import SceneBox
 
-    from prob3d_plugins import compat
-    from prob3d_plugins.geometry.visibility import FrustumCameras
-    from prob3d_plugins.models.nerfbusters import NerfbustersModelConfig
+    from prob3d_plugins.common import compat
+    from prob3d_plugins.nerfbusters.model import NerfbustersModelConfig
+    from prob3d_plugins.protocol.visibility import FrustumCameras
 
     compat.apply()
     torch.manual_seed(0)

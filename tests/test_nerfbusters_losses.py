@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from prob3d_plugins.losses.nerfbusters_losses import (
+from prob3d_plugins.nerfbusters.losses import (
     NOISED_DSDS,
     RELEASED_DSDS,
     THESIS_DSDS,
@@ -61,7 +61,7 @@ def test_dsds_loss_does_not_differentiate_the_prior_output():
 
 
 def _tiny_prior():
-    from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior, prior_preset
 
     torch.manual_seed(0)
     return CubePrior(prior_preset("tiny")).eval()

@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
-from prob3d_plugins.geometry.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
-from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
-from prob3d_plugins.losses.nerfbusters_losses import visibility_loss
-from prob3d_plugins.pipelines.nerfbusters_pipeline import InitCheckpointError
+from prob3d_plugins.nerfbusters.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
+from prob3d_plugins.nerfbusters.losses import visibility_loss
+from prob3d_plugins.nerfbusters.pipeline import InitCheckpointError
+from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
+from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
 BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -74,7 +74,7 @@ NB = dict(dataparser=NerfbustersDataParserConfig(), rays=128, camera_optimizer_m
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory, tiny_config):
-    from prob3d_plugins.diffusion.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior, prior_preset
     from prob3d_plugins.scripts.make_scene import main as make_scene
 
     root = tmp_path_factory.mktemp("nb")
@@ -147,7 +147,7 @@ def test_ablation_switches(toy, tmp_path, tiny_config, regulariser):
 
 
 def test_bad_checkpoints_and_missing_prior(toy, tmp_path, tiny_config):
-    from prob3d_plugins.models.nerfbusters import PriorMissingError
+    from prob3d_plugins.nerfbusters.model import PriorMissingError
 
     config = tiny_config("nerfbusters-small", toy["scene"], tmp_path, 1, **NB)
     config.pipeline.init_checkpoint = tmp_path / "nowhere.ckpt"
@@ -183,7 +183,7 @@ def _sphere_shell(radius: float = 11.0) -> torch.Tensor:
 def test_shipped_prior_denoises_a_noised_curved_cube():
     """One-step x0 of a noised one-voxel spherical shell at t = 100: IoU >= 0.85 (we measure 0.91-0.93 for shells of
     radius 6-20 voxels; validation IoU of the fixed evaluation cubes is 0.999 at t = 50 and 0.917 at t = 200)."""
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
 
     prior = CubePrior.load(SHIPPED)
     clean = _sphere_shell()[None]  # (1, 1, 32, 32, 32)
@@ -201,8 +201,8 @@ def test_shipped_prior_denoises_a_noised_curved_cube():
 
 
 def test_dsds_gradient_pushes_floaters_down_and_leaves_the_surface():
-    from prob3d_plugins.diffusion.cube_prior import CubePrior
-    from prob3d_plugins.losses.nerfbusters_losses import dsds_loss, dsds_targets
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.losses import dsds_loss, dsds_targets
 
     prior = CubePrior.load(SHIPPED)
     surface = _sphere_shell()[0] > 0

@@ -1,4 +1,4 @@
-"""The object's box from its training masks (``manipulation/bounds.py``): the visual hull of analytic spheres seen by
+"""The object's box from its training masks (``disentangle/bounds.py``): the visual hull of analytic spheres seen by
 pinhole cameras around them, with masks made by exact ray-sphere tests (no training, no renderer)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
 
-from prob3d_plugins.manipulation.bounds import mask_hull_bounds, other_masks, project_points, training_masks
+from prob3d_plugins.disentangle.bounds import mask_hull_bounds, other_masks, project_points, training_masks
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 SPHERES = {1: (torch.tensor([0.3, -0.2, 0.1]), 0.25), 2: (torch.tensor([-0.4, 0.35, -0.2]), 0.15)}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from prob3d_plugins import assets
+from prob3d_plugins.common import assets
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,7 +41,7 @@ def test_wheel_holds_the_assets_and_the_installed_package_finds_them(tmp_path: P
         "prob3d_plugins/data/cube_prior/scheduler/scheduler_config.json",
         "prob3d_plugins/data/demo/transforms.json",
         "prob3d_plugins/data/README.md",
-        "prob3d_plugins/assets.py",
+        "prob3d_plugins/common/assets.py",
     ):
         assert needed in names, needed
     assert not any(n.startswith(("tests/", "benchmarks/")) for n in names)
@@ -69,7 +69,6 @@ def test_wheel_holds_the_assets_and_the_installed_package_finds_them(tmp_path: P
 
 def test_saved_nerfbusters_config_records_no_install_path() -> None:
     import yaml
-
     from prob3d_plugins.method_configs.nerfbusters import nerfbusters_small_method
 
     text = yaml.dump(nerfbusters_small_method.config)

@@ -13,7 +13,7 @@ import pytest
 import torch
 from PIL import Image
 
-from prob3d_plugins.video import VideoError, write_h264
+from prob3d_plugins.common.video import VideoError, write_h264
 
 
 def _video_info(path: Path) -> dict:
@@ -124,7 +124,7 @@ def _colorbar_labels(fig) -> list[str]:
 
 
 def test_map_figure_has_a_labelled_colour_bar_and_extra_width(tmp_path):
-    from prob3d_plugins.figures import map_figure, save_map
+    from prob3d_plugins.common.figures import map_figure, save_map
 
     image = np.linspace(0.0, 2.0, 16 * 16).reshape(16, 16)
     fig = map_figure(image, "depth std (scene units)")
@@ -158,7 +158,7 @@ def test_eval_table_panel_has_two_labelled_colour_bars():
 
 
 def test_protocol_images_are_nerfstudio_style_pictures():
-    from prob3d_plugins.evaluation.protocol import protocol_images
+    from prob3d_plugins.protocol.evaluate import protocol_images
 
     h, w = 6, 8
     gt_depth = np.full((h, w), 2.0, np.float32)
@@ -189,7 +189,7 @@ def test_protocol_images_are_nerfstudio_style_pictures():
 def _train_tiny(data: Path, out: Path) -> Path:
     from nerfstudio.configs.method_configs import all_methods
 
-    from prob3d_plugins.dataparsers.nerfbusters_data import NerfbustersDataParserConfig
+    from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
 
     config = copy.deepcopy(all_methods["kplanes-small"])
     dm = config.pipeline.datamanager
@@ -266,7 +266,9 @@ def _bar_heights(ax) -> list[float]:
 def test_table53_figure_from_a_fake_table(tmp_path, monkeypatch):
     bench = _benchmark("nerfbusters_benchmark")
     drawn = {}
-    monkeypatch.setattr("prob3d_plugins.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path)
+    monkeypatch.setattr(
+        "prob3d_plugins.common.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path
+    )
     rows = {
         "nerfacto": {"psnr": 13.0, "ssim": 0.4, "depth_mse": 0.3, "normals_mean": 80.0, "coverage": 0.7},
         "+vis+DSDS": {"psnr": 16.5, "ssim": 0.55, "depth_mse": 0.01, "normals_mean": 50.0, "coverage": None},
@@ -320,7 +322,9 @@ def test_kplanes_training_figure_from_fake_results_and_markdown(tmp_path):
 def test_uncertainty_summary_figure_from_a_fake_results_dict(tmp_path, monkeypatch):
     bench = _benchmark("uncertainty_benchmark")
     drawn = {}
-    monkeypatch.setattr("prob3d_plugins.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path)
+    monkeypatch.setattr(
+        "prob3d_plugins.common.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path
+    )
     results = {
         "a / m": {"depth": {"ours": {"ause": 0.05, "spearman": 0.4}, "ensemble2": {"ause": 0.09, "spearman": 0.1}}},
         "b / m": {"depth": {"ours": {"ause": 0.1, "spearman": 0.2}, "ensemble3": {"ause": 0.11, "spearman": -0.1}}},

@@ -6,7 +6,7 @@ from importlib.metadata import EntryPoint, EntryPoints
 
 import pytest
 
-from prob3d_plugins import plugin_conflicts
+from prob3d_plugins.common import plugin_conflicts
 
 
 class _Dist:

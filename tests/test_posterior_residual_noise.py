@@ -14,9 +14,9 @@ import torch
 from test_posterior_splits import _benchmark
 from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
 
-from prob3d_plugins.dataparsers.collection import instance_names, load_instance_views
-from prob3d_plugins.posterior.observations import build_observation, parse_observation
-from prob3d_plugins.posterior.run import (
+from prob3d_plugins.triplane.dataparser import instance_names, load_instance_views
+from prob3d_plugins.triplane.observations import build_observation, parse_observation
+from prob3d_plugins.triplane.posterior_run import (
     MIN_RESIDUAL_NOISE,
     RESIDUAL_KEY,
     RESIDUAL_NAMES,
@@ -26,14 +26,14 @@ from prob3d_plugins.posterior.run import (
     predictive_noises,
     score_samples,
 )
-from prob3d_plugins.posterior.samplers import DEFAULT_PREDICTIVE_NOISE
+from prob3d_plugins.triplane.samplers import DEFAULT_PREDICTIVE_NOISE
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def trained(run):  # noqa: F811
-    from prob3d_plugins.posterior.autodecoder import load_autodecoder
+    from prob3d_plugins.triplane.autodecoder import load_autodecoder
 
     ad = load_autodecoder(run["config"])
     heldout = instance_names(run["data"], "heldout")[0]
@@ -86,7 +86,7 @@ class _HalfObjectRenderer(torch.nn.Module):
 def test_observed_residual_on_the_object_rays_beyond_the_noise():
     """Two samples 0.1 below and above the observed colour on every ray: RMS 0.1 everywhere; on the object half the
     excess over the likelihood's noise 0.05 is sqrt(0.1^2 - 0.05^2); the background half does not count there."""
-    from prob3d_plugins.posterior.observations import Observation, ObservationSpec
+    from prob3d_plugins.triplane.observations import Observation, ObservationSpec
 
     rays = torch.linspace(0, 1, 40)[:, None].repeat(1, 3)  # the first 20 rays are object
     target = torch.full((40, 3), 0.5)
@@ -134,7 +134,7 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
     """End to end on the tiny collection. Its undertrained decoder renders no object (accumulation 0), so rows have
     no object residual and the scale falls back to the one scale; the adaptive path is then checked on the all-ray
     residual (the residual key patched)."""
-    import prob3d_plugins.posterior.run as R
+    import prob3d_plugins.triplane.posterior_run as R
 
     bench = _benchmark()
     common = dict(split="heldout", num_samples=2, steps=2, rays_per_step=64, baselines=())

@@ -13,12 +13,12 @@ from diffusers import DDPMScheduler
 from test_triplane_components import SHAPE, _guidance_problem  # the tiny prior, renderer and one observed view
 from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
 
-from prob3d_plugins.dataparsers.collection import instance_names, load_instance_views
-from prob3d_plugins.evaluation import uncertainty as U
-from prob3d_plugins.evaluation.image_metrics import ssim
-from prob3d_plugins.posterior.guidance import GuidanceConfig, PosteriorGuidance, initial_noise
-from prob3d_plugins.posterior.run import DeviceError, canonical_baseline, resolve_device
-from prob3d_plugins.posterior.samplers import (
+from prob3d_plugins.common import uncertainty_metrics as U
+from prob3d_plugins.common.image_metrics import ssim
+from prob3d_plugins.triplane.dataparser import instance_names, load_instance_views
+from prob3d_plugins.triplane.guidance import GuidanceConfig, PosteriorGuidance, initial_noise
+from prob3d_plugins.triplane.posterior_run import DeviceError, canonical_baseline, resolve_device
+from prob3d_plugins.triplane.samplers import (
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
@@ -355,8 +355,8 @@ def test_posterior_std_is_below_the_prior_std_on_the_observed_view(sampler):
     the latent (std ~0.05 between prior samples)."""
     from test_triplane_components import _camera, _observation, _renderer
 
-    from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
-    from prob3d_plugins.posterior.guidance import finetune_latent, render_views
+    from prob3d_plugins.triplane.guidance import finetune_latent, render_views
+    from prob3d_plugins.triplane.latent_prior import LatentPrior, prior_preset
 
     torch.manual_seed(8)
     prior = LatentPrior(prior_preset("tiny", SHAPE)).eval().requires_grad_(False)
@@ -387,8 +387,8 @@ def test_posterior_std_is_below_the_prior_std_on_the_observed_view(sampler):
 
 @pytest.fixture(scope="module")
 def trained(run, prior_path):  # noqa: F811
-    from prob3d_plugins.diffusion.latent_prior import LatentPrior
-    from prob3d_plugins.posterior.autodecoder import load_autodecoder
+    from prob3d_plugins.triplane.autodecoder import load_autodecoder
+    from prob3d_plugins.triplane.latent_prior import LatentPrior
 
     ad = load_autodecoder(run["config"])
     prior = LatentPrior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
@@ -396,8 +396,8 @@ def trained(run, prior_path):  # noqa: F811
 
 
 def test_query_views_are_disjoint_from_the_observed_views(trained):
-    from prob3d_plugins.posterior.observations import parse_observation
-    from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+    from prob3d_plugins.triplane.observations import parse_observation
+    from prob3d_plugins.triplane.posterior_run import PosteriorSettings, run_posterior
 
     ad, prior, heldout = trained
     settings = PosteriorSettings(num_samples=2, steps=2, finetune_steps=0, baselines=("map",), progress=False)
@@ -420,8 +420,8 @@ def test_query_views_are_disjoint_from_the_observed_views(trained):
 
 @pytest.mark.parametrize("sampler", ["tweedie-langevin", "tweedie-ula"])
 def test_run_posterior_with_each_langevin_sampler(trained, sampler):
-    from prob3d_plugins.posterior.observations import parse_observation
-    from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+    from prob3d_plugins.triplane.observations import parse_observation
+    from prob3d_plugins.triplane.posterior_run import PosteriorSettings, run_posterior
 
     ad, prior, heldout = trained
     settings = PosteriorSettings(

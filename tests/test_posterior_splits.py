@@ -14,10 +14,10 @@ import pytest
 import torch
 from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
 
-from prob3d_plugins.posterior.splits import SplitError, check_scenes_in_split, heldout_instances
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.generate import CollectionOptions
 from prob3d_plugins.scripts.make_scene import main as make_scene
+from prob3d_plugins.triplane.splits import SplitError, check_scenes_in_split, heldout_instances
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--num-train", "1", "--num-eval", "1", "--resolution", "16", "--no-progress"]
@@ -82,7 +82,7 @@ def test_every_shape_fits_the_collection_box_and_is_seen(families):
     """Objects of every family stand inside SCENE_BOUND (the auto-decoder's box) and cover part of every image."""
     import imageio.v3 as iio
 
-    from prob3d_plugins.constants import COLLECTION_HEIGHT_RANGE, SCENE_BOUND
+    from prob3d_plugins.common.constants import COLLECTION_HEIGHT_RANGE, SCENE_BOUND
     from prob3d_plugins.scenes import kinds
 
     rng = np.random.default_rng(5)
@@ -445,9 +445,9 @@ def test_the_defaults_are_the_validation_choice():
     """prob3d-posterior, the library settings and the benchmark share one default, the one the committed
     choose-default run on the validation instances picked: sampler, temperature, and the predictive noise of RGB
     and of depth (scale and kernel)."""
-    from prob3d_plugins.posterior import samplers as S
-    from prob3d_plugins.posterior.run import PosteriorSettings
     from prob3d_plugins.scripts.posterior import Posterior
+    from prob3d_plugins.triplane import samplers as S
+    from prob3d_plugins.triplane.posterior_run import PosteriorSettings
 
     bench = _benchmark()
     choice = json.loads(CHOICE_FILE.read_text())

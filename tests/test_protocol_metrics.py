@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from prob3d_plugins.evaluation import protocol_metrics as pm
+from prob3d_plugins.protocol import metrics as pm
 
 
 def test_masked_psnr_is_per_channel_then_averaged_and_ignores_unmasked_pixels():
@@ -221,7 +221,7 @@ def test_coverage_rule_is_the_same_for_every_model_an_empty_model_covers_nothing
 
 
 def test_downscale_factor_evaluates_at_half_resolution(demo_protocol):
-    from prob3d_plugins.evaluation.protocol import ProtocolEvaluator, block_mean, camera_rays
+    from prob3d_plugins.protocol.evaluate import ProtocolEvaluator, block_mean, camera_rays
 
     _, dataset = demo_protocol
     half = ProtocolEvaluator(dataset, "cpu", use_lpips=False, downscale_factor=2)
@@ -253,7 +253,7 @@ def test_ns_eval_gets_null_for_undefined_metrics_and_the_trainer_keeps_floats(mo
     import json
     import math
 
-    from prob3d_plugins.pipelines import protocol_pipeline
+    from prob3d_plugins.protocol import pipeline as protocol_pipeline
 
     undefined = {"psnr": float("nan"), "psnr_std": float("nan"), "coverage": 0.0}
     monkeypatch.setattr(protocol_pipeline, "uses_two_video_protocol", lambda pipeline: True)

@@ -14,7 +14,7 @@ DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
 def test_nerfstudio_discovers_the_dataparser():
     from nerfstudio.plugins.registry_dataparser import discover_dataparsers
 
-    from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+    from prob3d_plugins.scenes.dataparser import Prob3dSceneDataParserConfig
 
     found, descriptions = discover_dataparsers()
     assert isinstance(found["prob3d-scene"], Prob3dSceneDataParserConfig)
@@ -35,7 +35,7 @@ def test_ns_cli_lists_the_dataparser_in_a_fresh_process():
 
 
 def test_prob3d_scene_parser_reads_the_demo_with_ground_truth():
-    from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+    from prob3d_plugins.scenes.dataparser import Prob3dSceneDataParserConfig
 
     parser = Prob3dSceneDataParserConfig(data=DEMO).setup()
     train = parser.get_dataparser_outputs("train")

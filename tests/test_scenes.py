@@ -194,7 +194,7 @@ def test_object_removal_background(tmp_path):
         # Without the object, each masked pixel sees something farther away (or nothing).
         assert np.all((d_bg[mask] > d_full[mask]) | (d_bg[mask] == 0))
     # nerfstudio-data (through our prob3d-scene subclass) reads it, with the background renders in the metadata
-    from prob3d_plugins.dataparsers.prob3d_scene import Prob3dSceneDataParserConfig
+    from prob3d_plugins.scenes.dataparser import Prob3dSceneDataParserConfig
 
     outputs = Prob3dSceneDataParserConfig(data=out).setup().get_dataparser_outputs("train")
     assert len(outputs.image_filenames) == 3

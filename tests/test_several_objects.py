@@ -11,7 +11,7 @@ import pytest
 import torch
 from PIL import Image
 
-from prob3d_plugins.dataparsers.masked_scene import MaskedSceneDataParserConfig, MaskError
+from prob3d_plugins.disentangle.dataparser import MaskedSceneDataParserConfig, MaskError
 
 
 def _make(out: Path, *extra: str, resolution: int = 32, num_train: int = 4, num_eval: int = 1) -> Path:
@@ -41,7 +41,7 @@ def _parse(scene: Path, split: str = "train", **opts):
 
 
 def _dataset(outputs):
-    from prob3d_plugins.datamanagers.foreground_masks import ForegroundMaskDataset
+    from prob3d_plugins.disentangle.foreground_masks import ForegroundMaskDataset
 
     return ForegroundMaskDataset(outputs)
 
@@ -222,7 +222,6 @@ def test_noisy_training_masks_of_a_two_object_scene(scene2, tmp_path, kind):
 
 def _model(num_objects: int):
     from nerfstudio.data.scene_box import SceneBox
-
     from prob3d_plugins.method_configs.disentangled import disentangled_model
 
     torch.manual_seed(0)
@@ -306,7 +305,7 @@ def trained2(scene2, tmp_path_factory, one_torch_thread, tiny_config):
 def test_removing_object_k_changes_its_own_pixels(trained2):
     """Removing object 1 and removing object 2 change different pixels: each removal changes the pixels inside its
     own object's mask more than those inside the other object's."""
-    from prob3d_plugins.manipulation.tasks import recombination_renderer, removal_renderer, render_image
+    from prob3d_plugins.disentangle.tasks import recombination_renderer, removal_renderer, render_image
 
     model = trained2["model"]
     assert model.num_objects == 2
@@ -372,9 +371,9 @@ def test_transform_scene_edit_of_object_2_is_scored_inside_object_2s_masks(train
 def test_a_moved_object_changes_only_the_pixels_through_its_boxes(trained2):
     """Confined to the object's box (its masks' visual hull), a move leaves every pixel whose ray crosses neither
     the box nor the moved box as the full render; moving all of eq 6.2's foreground (before) changed them too."""
-    from prob3d_plugins.geometry.volume_mixing import Similarity
-    from prob3d_plugins.manipulation.bounds import object_bounds
-    from prob3d_plugins.manipulation.tasks import crosses_box, recombination_renderer, render_image, transform_renderer
+    from prob3d_plugins.disentangle.bounds import object_bounds
+    from prob3d_plugins.disentangle.tasks import crosses_box, recombination_renderer, render_image, transform_renderer
+    from prob3d_plugins.disentangle.volume_mixing import Similarity
 
     model = trained2["model"]
     ds = trained2["trainer"].pipeline.datamanager.train_dataset
@@ -411,13 +410,13 @@ def test_a_moved_object_changes_only_the_pixels_through_its_boxes(trained2):
 def test_moving_one_object_leaves_the_other_in_place(trained2):
     """Fig. 6.8: objects are edited separately. Moving object k (its foreground lifted by the occlusion composite)
     changes the pixels of its old place more than those of the other object."""
-    from prob3d_plugins.geometry.volume_mixing import Similarity
-    from prob3d_plugins.manipulation.tasks import (
+    from prob3d_plugins.disentangle.tasks import (
         foreground_bounds,
         recombination_renderer,
         render_image,
         transform_renderer,
     )
+    from prob3d_plugins.disentangle.volume_mixing import Similarity
 
     model = trained2["model"]
     ds = trained2["trainer"].pipeline.datamanager.train_dataset
@@ -440,9 +439,9 @@ def test_moving_one_object_leaves_the_other_in_place(trained2):
 
 
 def test_the_perturbation_reaches_every_background(one_torch_thread):
-    """Bayes' Rays' perturbation (``uncertainty/jacobians.py``) moves the samples of every volume the model
+    """Bayes' Rays' perturbation (``laplace/jacobians.py``) moves the samples of every volume the model
     evaluates, so with two objects object 2's background too."""
-    from prob3d_plugins.uncertainty.jacobians import SamplePerturbation, perturbed_fields
+    from prob3d_plugins.laplace.jacobians import SamplePerturbation, perturbed_fields
 
     model = _model(2)
     model.eval()

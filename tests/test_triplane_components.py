@@ -7,14 +7,14 @@ import pytest
 import torch
 from nerfstudio.cameras.cameras import Cameras
 
-from prob3d_plugins.diffusion.cube_prior import CheckpointError
-from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
-from prob3d_plugins.evaluation.uncertainty import ause, gaussian_nll, sparsification_curve, spearman
-from prob3d_plugins.fields.triplane_field import LatentDecoderConfig, TriplaneDecoderConfig
-from prob3d_plugins.losses.triplane_losses import latent_l2, latent_tv
-from prob3d_plugins.models.triplane_latent import LatentRenderer, LatentRendererConfig, LatentTable, render_latent
-from prob3d_plugins.posterior.guidance import GuidanceConfig, PosteriorGuidance, observation_loss
-from prob3d_plugins.posterior.observations import Observation, ObservationError, ObservationSpec, parse_observation
+from prob3d_plugins.common.uncertainty_metrics import ause, gaussian_nll, sparsification_curve, spearman
+from prob3d_plugins.nerfbusters.cube_prior import CheckpointError
+from prob3d_plugins.triplane.field import LatentDecoderConfig, TriplaneDecoderConfig
+from prob3d_plugins.triplane.guidance import GuidanceConfig, PosteriorGuidance, observation_loss
+from prob3d_plugins.triplane.latent_prior import LatentPrior, prior_preset
+from prob3d_plugins.triplane.losses import latent_l2, latent_tv
+from prob3d_plugins.triplane.model import LatentRenderer, LatentRendererConfig, LatentTable, render_latent
+from prob3d_plugins.triplane.observations import Observation, ObservationError, ObservationSpec, parse_observation
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 SHAPE = (4, 4, 4)

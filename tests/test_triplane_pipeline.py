@@ -14,14 +14,14 @@ import imageio.v2 as imageio
 import pytest
 import torch
 from nerfstudio.configs.method_configs import all_methods
-
-from prob3d_plugins.dataparsers.collection import CollectionDataParserConfig, instance_names
-from prob3d_plugins.diffusion.latent_prior import LatentPrior, prior_preset
 from prob3d_plugins.method_configs import triplane_latent as tl
-from prob3d_plugins.models.triplane_latent import TriplaneLatentModelConfig
+
 from prob3d_plugins.scripts.make_scene import main as make_scene
 from prob3d_plugins.scripts.posterior import main as posterior
 from prob3d_plugins.scripts.train_latent_prior import main as train_prior
+from prob3d_plugins.triplane.dataparser import CollectionDataParserConfig, instance_names
+from prob3d_plugins.triplane.latent_prior import LatentPrior, prior_preset
+from prob3d_plugins.triplane.model import TriplaneLatentModelConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 PRIOR_FAST = ["--model", "tiny", "--batch-size", "4", "--num-views", "1", "--sample-steps", "3", "--no-progress"]
@@ -212,11 +212,11 @@ def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe
 
 
 def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeypatch):
-    from prob3d_plugins.diffusion.latent_prior import LatentPrior as Prior
-    from prob3d_plugins.posterior import samplers
-    from prob3d_plugins.posterior.autodecoder import load_autodecoder
-    from prob3d_plugins.posterior.observations import parse_observation
-    from prob3d_plugins.posterior.run import PosteriorSettings, run_posterior
+    from prob3d_plugins.triplane import samplers
+    from prob3d_plugins.triplane.autodecoder import load_autodecoder
+    from prob3d_plugins.triplane.latent_prior import LatentPrior as Prior
+    from prob3d_plugins.triplane.observations import parse_observation
+    from prob3d_plugins.triplane.posterior_run import PosteriorSettings, run_posterior
 
     ad = load_autodecoder(run["config"])
     prior = Prior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
@@ -316,7 +316,7 @@ def test_auto_decoder_trains_with_two_gloo_processes(run, tmp_path):
     """nerfstudio's multi-device path (``--machine.num-devices 2``) with its own Trainer: each rank holds half of the
     latent table and trains only its scenes, the decoders stay identical (DDP all-reduce), and the posterior side
     merges the two latent shards."""
-    from prob3d_plugins.posterior.autodecoder import load_autodecoder
+    from prob3d_plugins.triplane.autodecoder import load_autodecoder
 
     out = tmp_path / "ddp"
     out.mkdir()

@@ -79,7 +79,7 @@ def test_readme_recipe_from_two_mp4_files_to_a_table(tmp_path, monkeypatch):
     names = [Path(f["file_path"]).name for f in frames]
     assert any(re.fullmatch(r"frame_\d{5}\.png", n) for n in names)
     assert any(re.fullmatch(r"frame_1_\d{5}\.png", n) for n in names)
-    from prob3d_plugins.evaluation.pose_error import pose_errors
+    from prob3d_plugins.protocol.pose_error import pose_errors
 
     truth = {
         Path(f["file_path"]).stem: np.array(f["transform_matrix"])

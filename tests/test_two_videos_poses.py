@@ -12,8 +12,8 @@ import av
 import numpy as np
 import pytest
 
-from prob3d_plugins.dataparsers.nerfbusters_data import TwoVideoDataError, video_index
-from prob3d_plugins.evaluation.pose_error import pose_errors
+from prob3d_plugins.protocol.dataparser import TwoVideoDataError, video_index
+from prob3d_plugins.protocol.pose_error import pose_errors
 from prob3d_plugins.scenes.two_videos import encode_video
 from prob3d_plugins.scripts.process_two_videos import check_intrinsics, choose_model, sequential_pairs
 from prob3d_plugins.scripts.process_two_videos import main as process

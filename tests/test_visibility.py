@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
+from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
 
 def _two_cameras(depths=None) -> FrustumCameras:

@@ -1,6 +1,6 @@
 """The one error type of the scene generator: its message is printed as a one-line CLI error."""
 
-from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.common.errors import Prob3dError
 
 
 class SceneError(Prob3dError, ValueError):

@@ -11,7 +11,7 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from prob3d_plugins.constants import COLLECTION_HEIGHT_RANGE
+from prob3d_plugins.common.constants import COLLECTION_HEIGHT_RANGE
 from prob3d_plugins.scenes.cameras import Camera, handheld_arc, make_camera, sphere_views
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.meshes import Material, SceneObject, load_mesh_object, primitive, similarity

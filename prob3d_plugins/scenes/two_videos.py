@@ -254,7 +254,7 @@ def render_video_frame(objects: list[SceneObject], frame: VideoFrame) -> np.ndar
 
 def encode_video(path: Path, images: list[np.ndarray], fps: float, crf: int = 18) -> str:
     """Write uint8 RGB frames as a browser-playable H.264 ``.mp4`` (yuv420p) with PyAV; returns the encoder used."""
-    from prob3d_plugins.video import h264_encoder, write_h264
+    from prob3d_plugins.common.video import h264_encoder, write_h264
 
     write_h264(path, images, fps, crf=crf)
     return h264_encoder()

@@ -35,7 +35,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from prob3d_plugins.files import save_png
+from prob3d_plugins.common.files import save_png
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.kinds import DatasetSpec, FrameSpec
 from prob3d_plugins.scenes.render import RenderOutput, render

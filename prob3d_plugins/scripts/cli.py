@@ -4,7 +4,7 @@ The vocabulary is nerfstudio's: a trained run is always ``--load-config RUN/conf
 :func:`check_load_config`), a folder that a command writes is ``--output-dir``, a file it writes ``--output-path``.
 
 A script's ``main(argv)`` parses its options with tyro and hands the work to :func:`run_tool`, which applies
-:func:`prob3d_plugins.compat.apply`, runs it, prints any :class:`~prob3d_plugins.errors.Prob3dError` (or one of
+:func:`prob3d_plugins.common.compat.apply`, runs it, prints any :class:`~prob3d_plugins.common.errors.Prob3dError` (or one of
 the extra ``bad_input`` exception types a script names) as ``<tool>: error: <message>`` on stderr and returns 2 for
 it (the work's own status, 0 by default, otherwise). :func:`entrypoint_for` makes the console-script entry point
 from ``main``.
@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Optional, Tuple, Type
 
-from prob3d_plugins.errors import Prob3dError
+from prob3d_plugins.common.errors import Prob3dError
 
 __all__ = ["BAD_INPUT_STATUS", "CLIError", "check_load_config", "entrypoint_for", "run_tool"]
 
@@ -43,7 +43,7 @@ def check_load_config(path: Optional[Path], flag: str = "--load-config") -> Path
 def run_tool(tool: str, work: Callable[[], Optional[int]], bad_input: Tuple[Type[BaseException], ...] = ()) -> int:
     """Apply the compat fixes, run ``work()`` and return its status (None: 0); a prob3d error (or one of
     ``bad_input``) prints one line and returns :data:`BAD_INPUT_STATUS`."""
-    from prob3d_plugins import compat
+    from prob3d_plugins.common import compat
 
     compat.apply()
     try:

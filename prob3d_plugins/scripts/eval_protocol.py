@@ -20,7 +20,7 @@ from typing import Any, Callable, Literal, Optional, Sequence
 
 import tyro
 
-from prob3d_plugins import compat
+from prob3d_plugins.common import compat
 from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 
@@ -67,7 +67,7 @@ def run(args: EvalProtocolArgs) -> dict:
     compat.apply()
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME, evaluate_pipeline, write_eval_json
+    from prob3d_plugins.protocol.evaluate import RENDERS_DIR_NAME, evaluate_pipeline, write_eval_json
 
     config, pipeline, checkpoint, _ = eval_setup(
         check_load_config(args.load_config),

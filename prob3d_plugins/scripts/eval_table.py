@@ -22,9 +22,9 @@ from typing import Optional, Sequence
 import numpy as np
 import tyro
 
-from prob3d_plugins.errors import Prob3dError
-from prob3d_plugins.evaluation.protocol import RENDERS_DIR_NAME
-from prob3d_plugins.files import save_png
+from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.files import save_png
+from prob3d_plugins.protocol.evaluate import RENDERS_DIR_NAME
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -157,7 +157,7 @@ def panel_figure(arrays: dict[str, np.ndarray]):  # -> matplotlib.figure.Figure 
     error outside the evaluation mask is grey."""
     import matplotlib
 
-    from prob3d_plugins.figures import MAP_HEIGHT_PX, new_figure, show_map
+    from prob3d_plugins.common.figures import MAP_HEIGHT_PX, new_figure, show_map
 
     rgb, gt, vis, mask = arrays["rgb"], arrays["gt_rgb"], arrays["visibility"], arrays["mask"].astype(bool)
     err = np.abs(rgb.astype(np.float32) - gt.astype(np.float32)).mean(axis=-1) / 255.0
@@ -177,7 +177,7 @@ def panel_figure(arrays: dict[str, np.ndarray]):  # -> matplotlib.figure.Figure 
 
 def write_panels(rows: list[tuple[str, dict]], out: Path, renders: dict[str, Path]) -> int:
     """Panels for every row that has per-image arrays; returns how many were written."""
-    from prob3d_plugins.figures import figure_array
+    from prob3d_plugins.common.figures import figure_array
 
     written = 0
     for name, data in rows:

@@ -17,8 +17,8 @@ import torch
 import tyro
 from typing_extensions import Annotated
 
-from prob3d_plugins.files import save_png
-from prob3d_plugins.progress import track
+from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.progress import track
 from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 
@@ -54,7 +54,7 @@ def save_time_planes(args: TimePlanes) -> list[Path]:
     """Write one PNG per scale and space-time plane; returns the written paths."""
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.models.kplanes import time_plane_images
+    from prob3d_plugins.kplanes.model import time_plane_images
 
     _, pipeline, _, _ = eval_setup(check_load_config(args.load_config), test_mode="inference")
     args.output_dir.mkdir(parents=True, exist_ok=True)

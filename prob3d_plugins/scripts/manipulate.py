@@ -37,8 +37,8 @@ import torch
 import tyro
 from typing_extensions import Annotated
 
-from prob3d_plugins.files import save_png
-from prob3d_plugins.progress import progress_bar
+from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
 
 TOOL = "prob3d-manipulate"
@@ -100,7 +100,7 @@ class Transform(Common):
     composite: Optional[Literal["signed", "occlusion"]] = None
     """``occlusion`` (the default for every transform but the identity): the moved object hides what is behind its
     new place; ``signed`` (the default for the identity): eq 6.3 as written, exact for the object in place. See
-    ``prob3d_plugins/geometry/volume_mixing.py``."""
+    ``prob3d_plugins/disentangle/volume_mixing.py``."""
     edit_sampling: bool = True
     """Add samples where rays cross the moved object's box (its training masks' visual hull, moved by T), so a
     moved object is sampled as densely as in place; pixels whose rays miss that box are the same as without it."""
@@ -193,7 +193,7 @@ def output_dir(task: Task) -> Path:
 def _load(config: Path):
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins import compat
+    from prob3d_plugins.common import compat
 
     compat.apply()  # also when run() is called as a library function, not through main()
     _, pipeline, _, _ = eval_setup(check_load_config(config), test_mode="test")
@@ -218,14 +218,14 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
     ``scene_edit``: the scene's recorded edit in model coordinates (a ``Similarity``), for ``transform
     --scene-edit``. ``object_box``: ``(box, source)`` of the edited object (``manipulation.bounds.object_bounds``;
     default: the trained volumes' ``foreground_bounds``)."""
-    from prob3d_plugins.geometry.volume_mixing import Similarity
-    from prob3d_plugins.manipulation import tasks as T
+    from prob3d_plugins.disentangle import tasks as T
+    from prob3d_plugins.disentangle.volume_mixing import Similarity
 
     T.check_model(model)
     if isinstance(task, Remove):
         return T.removal_renderer(model), None, {}
     if isinstance(task, Transform):
-        from prob3d_plugins.geometry.volume_mixing import default_composite
+        from prob3d_plugins.disentangle.volume_mixing import default_composite
 
         bounds, bounds_from = (
             object_box if object_box is not None else (T.foreground_bounds(model), "foreground density")
@@ -267,7 +267,7 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
         res = T.non_negative(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
         return res.renderer, res, {}
     if isinstance(task, Semantic):
-        from prob3d_plugins.manipulation.clip_model import load_clip
+        from prob3d_plugins.disentangle.clip_model import load_clip
 
         encoder = load_clip(task.clip_model, task.clip_weights, device=str(model.device))
         res = T.semantic(
@@ -279,8 +279,8 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
 
 def _ground_truth(task: Task, pipeline):
     """The exact ground truth of the task on the chosen dataset cameras (``--evaluate``)."""
-    from prob3d_plugins.evaluation.removal import EditTruth
-    from prob3d_plugins.manipulation.tasks import ManipulationError
+    from prob3d_plugins.disentangle.removal_metrics import EditTruth
+    from prob3d_plugins.disentangle.tasks import ManipulationError
 
     if task.camera_path is not None:
         raise ManipulationError("--evaluate needs dataset cameras (--cameras eval|train), not --camera-path")
@@ -332,7 +332,7 @@ class ObjectTruth:
     @classmethod
     def edit(cls, metadata: dict, object_id: int) -> ObjectTruth:
         """The renders with the scene's edit, when it moves object ``object_id``; ValueError otherwise."""
-        from prob3d_plugins.manipulation.tasks import ManipulationError
+        from prob3d_plugins.disentangle.tasks import ManipulationError
 
         edit = metadata.get("scene_edit")
         images, new = metadata.get("edited_filenames"), metadata.get("edited_mask_filenames")
@@ -360,9 +360,9 @@ class ObjectTruth:
         import cv2
         from PIL import Image
 
-        from prob3d_plugins.dataparsers.masked_scene import read_mask, read_object_mask
-        from prob3d_plugins.evaluation.image_metrics import psnr
-        from prob3d_plugins.evaluation.removal import region_metrics
+        from prob3d_plugins.common.image_metrics import psnr
+        from prob3d_plugins.disentangle.dataparser import read_mask, read_object_mask
+        from prob3d_plugins.disentangle.removal_metrics import region_metrics
 
         with Image.open(self.images[index]) as im:
             gt = np.asarray(im.convert("RGB")).astype(np.float32) / 255.0
@@ -387,7 +387,7 @@ def run(task: Task) -> dict:
     """Render the task for the chosen cameras; returns the ``manipulation.json`` content."""
     from nerfstudio.utils import colormaps
 
-    from prob3d_plugins.manipulation.tasks import ManipulationError, render_image
+    from prob3d_plugins.disentangle.tasks import ManipulationError, render_image
 
     name = TASK_NAMES[type(task)]
     out = output_dir(task)
@@ -395,7 +395,7 @@ def run(task: Task) -> dict:
     if out.exists() and any(out.iterdir()) and not task.overwrite:
         raise ManipulationError(f"{out} already holds outputs; pass --overwrite to replace them")
     if isinstance(task, Semantic):  # fail before loading the run
-        from prob3d_plugins.manipulation.clip_model import TINY, resolve_weights
+        from prob3d_plugins.disentangle.clip_model import TINY, resolve_weights
 
         if not task.prompt.strip():
             raise ManipulationError("semantic editing needs a non-empty --prompt")
@@ -403,7 +403,7 @@ def run(task: Task) -> dict:
             resolve_weights(task.clip_weights, task.clip_model)
     pipeline = _load(task.load_config)
     model = pipeline.model
-    from prob3d_plugins.manipulation.tasks import check_model
+    from prob3d_plugins.disentangle.tasks import check_model
 
     check_model(model)
     try:
@@ -412,7 +412,7 @@ def run(task: Task) -> dict:
         raise ManipulationError(f"--object {task.object}: {err}") from err
     cams = _render_cameras(task, pipeline).to(model.device)
     train_cams = pipeline.datamanager.train_dataset.cameras.to(model.device)
-    from prob3d_plugins.evaluation.removal import scene_edit_in_model_frame
+    from prob3d_plugins.disentangle.removal_metrics import scene_edit_in_model_frame
 
     dp_outputs = pipeline.datamanager.train_dataparser_outputs
     scene_edit = scene_edit_in_model_frame(dp_outputs)
@@ -421,7 +421,7 @@ def run(task: Task) -> dict:
         truth = _ground_truth(task, pipeline)
     object_box = None
     if isinstance(task, Transform):
-        from prob3d_plugins.manipulation.bounds import object_bounds
+        from prob3d_plugins.disentangle.bounds import object_bounds
 
         object_box = object_bounds(model, pipeline.datamanager.train_dataset, task.object)
     t0 = time.perf_counter()
@@ -462,7 +462,7 @@ def run(task: Task) -> dict:
                     scores.append(truth.score(i, rgb))
                 bar.advance(frames_task)
         if task.video:
-            from prob3d_plugins.video import write_h264
+            from prob3d_plugins.common.video import write_h264
 
             write_h264(tmp / "rgb.mp4", frames, task.fps)
         if edit is not None:
@@ -481,7 +481,7 @@ def run(task: Task) -> dict:
             **info,
         }
         if truth is not None:
-            from prob3d_plugins.evaluation.removal import summarise_scores
+            from prob3d_plugins.disentangle.removal_metrics import summarise_scores
 
             report["evaluation"] = {
                 "against": truth.against,

@@ -3,9 +3,9 @@ sample the posterior p(Z | y) of a held-out collection instance and render the s
 
 ``--load-config`` is the ``config.yml`` of a ``triplane-latent`` run, ``--prior`` a ``prob3d-train-latent-prior`` weights
 folder (``final``), ``--scene`` a held-out instance (``instance_00014`` or ``14``). Observation specs
-(:mod:`prob3d_plugins.posterior.observations`): ``views:k=3``, ``pixels:frac=0.01,views=2``, ``depth:n=200,views=2``,
+(:mod:`prob3d_plugins.triplane.observations`): ``views:k=3``, ``pixels:frac=0.01,views=2``, ``depth:n=200,views=2``,
 ``noisy:sigma=0.1,k=3``; each may set ``sigma=`` (the likelihood std; for ``noisy`` the noise level, with
-``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.posterior.guidance`.
+``sigma_lik=`` for the likelihood). Guidance: :mod:`prob3d_plugins.triplane.guidance`.
 
 Writes to ``--output-dir``: ``sampleII_VIEW.png`` and ``sampleII_VIEW_depth.png`` (every sample), ``mean_VIEW.png``,
 ``std_VIEW.png`` / ``.npy`` (per-pixel std over samples: the uncertainty map), ``truth_VIEW.png``,
@@ -25,11 +25,12 @@ from typing import Annotated, Any, List, Literal, Optional, Sequence, Tuple
 import torch
 import tyro
 
-from prob3d_plugins.diffusion.latent_prior import LatentPrior
-from prob3d_plugins.posterior.autodecoder import load_autodecoder
-from prob3d_plugins.posterior.guidance import GuidanceConfig
-from prob3d_plugins.posterior.observations import parse_observation
-from prob3d_plugins.posterior.run import (
+from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
+from prob3d_plugins.triplane.autodecoder import load_autodecoder
+from prob3d_plugins.triplane.guidance import GuidanceConfig
+from prob3d_plugins.triplane.latent_prior import LatentPrior
+from prob3d_plugins.triplane.observations import parse_observation
+from prob3d_plugins.triplane.posterior_run import (
     BASELINE_ALIASES,
     BASELINES,
     PosteriorSettings,
@@ -37,7 +38,7 @@ from prob3d_plugins.posterior.run import (
     run_posterior,
     write_outputs,
 )
-from prob3d_plugins.posterior.samplers import (
+from prob3d_plugins.triplane.samplers import (
     DEFAULT_DEPTH_PREDICTIVE_DOF,
     DEFAULT_DEPTH_PREDICTIVE_NOISE,
     DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
@@ -49,7 +50,6 @@ from prob3d_plugins.posterior.samplers import (
     DEFAULT_TEMPERATURE,
     SamplerName,
 )
-from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 
 TOOL = "prob3d-posterior"
 
@@ -91,10 +91,10 @@ class Posterior:
     sampler: SamplerName = DEFAULT_SAMPLER
     """``guided-finetune`` (ours: guidance then an Adam fine-tune of each sample; the default, chosen among the
     samplers on the validation instances with ``--predictive-noise`` by the object pixels' predictive interval
-    coverage, 2026-12-17: see :data:`prob3d_plugins.posterior.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance
+    coverage, 2026-12-17: see :data:`prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance
     step alone: faster, second on validation; the default before), ``tweedie`` (the default before
     that, at T = 1e4), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin
-    fine-tune); see :mod:`prob3d_plugins.posterior.samplers`."""
+    fine-tune); see :mod:`prob3d_plugins.triplane.samplers`."""
     temperature: float = DEFAULT_TEMPERATURE
     """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior, the
     default)."""

@@ -48,9 +48,9 @@ import cv2
 import numpy as np
 import tyro
 
-from prob3d_plugins.dataparsers.nerfbusters_data import video_index
-from prob3d_plugins.errors import TwoVideoDataError
-from prob3d_plugins.files import save_png
+from prob3d_plugins.common.errors import TwoVideoDataError
+from prob3d_plugins.common.files import save_png
+from prob3d_plugins.protocol.dataparser import video_index
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 MANIFEST = "prob3d_two_videos.json"

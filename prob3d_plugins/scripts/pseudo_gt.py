@@ -33,10 +33,10 @@ import numpy as np
 import torch
 import tyro
 
-from prob3d_plugins import compat
-from prob3d_plugins.dataparsers.nerfbusters_data import PSEUDO_GT_DIR, PSEUDO_GT_FRAME, PSEUDO_GT_MANIFEST
-from prob3d_plugins.errors import TwoVideoDataError
-from prob3d_plugins.progress import progress_bar
+from prob3d_plugins.common import compat
+from prob3d_plugins.common.errors import TwoVideoDataError
+from prob3d_plugins.common.progress import progress_bar
+from prob3d_plugins.protocol.dataparser import PSEUDO_GT_DIR, PSEUDO_GT_FRAME, PSEUDO_GT_MANIFEST
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
 
 
@@ -138,8 +138,8 @@ def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool
     a progress bar)."""
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from prob3d_plugins.evaluation.protocol import camera_rays, is_z_depth_model, model_geometry
-    from prob3d_plugins.geometry.visibility import FrustumCameras, frustum_visibility_counts
+    from prob3d_plugins.protocol.evaluate import camera_rays, is_z_depth_model, model_geometry
+    from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
     config, pipeline, checkpoint, _ = eval_setup(config_path, test_mode="test")
     for line in settings_warnings(config):

@@ -4,7 +4,7 @@ Training: ``prob3d-train-cube-prior --output-dir runs/prior --steps 20000 --batc
 ``run.json`` (marks the folder as a run of this tool; arguments, step, latest validation metrics),
 ``latest.pt`` (model, optimizer and step; every ``--checkpoint-every`` steps, written atomically), ``final/``
 (the trained prior in diffusers' format, at the end: ``unet/`` + ``scheduler/`` + ``prob3d_cube_prior.json``, see
-:mod:`prob3d_plugins.diffusion.cube_prior`) and TensorBoard logs in ``tb/`` (loss, validation IoU/F1, sample slices).
+:mod:`prob3d_plugins.nerfbusters.cube_prior`) and TensorBoard logs in ``tb/`` (loss, validation IoU/F1, sample slices).
 ``--resume`` continues from ``latest.pt``. Validation noises a fixed set of cubes to each ``--eval-timesteps``
 value, predicts x0 in one step, thresholds at 0 and compares with the clean cubes (voxel IoU and F1; the same
 scores of the thresholded noisy input are logged as ``*_input`` for reference).
@@ -37,9 +37,10 @@ import torch
 import tyro
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from prob3d_plugins.diffusion.cube_data import CubeDataConfig, CubeStream, evaluation_cubes
-from prob3d_plugins.diffusion.cube_data import occupancy_slices as _slices
-from prob3d_plugins.diffusion.cube_prior import (
+from prob3d_plugins.common.files import save_png
+from prob3d_plugins.nerfbusters.cube_data import CubeDataConfig, CubeStream, evaluation_cubes
+from prob3d_plugins.nerfbusters.cube_data import occupancy_slices as _slices
+from prob3d_plugins.nerfbusters.cube_prior import (
     CheckpointError,
     CubePrior,
     atomic_save,
@@ -48,7 +49,6 @@ from prob3d_plugins.diffusion.cube_prior import (
     prior_preset,
     read_weights,
 )
-from prob3d_plugins.files import save_png
 from prob3d_plugins.scripts.cli import CLIError, entrypoint_for, run_tool
 
 TOOL = "prob3d-train-cube-prior"

@@ -27,18 +27,18 @@ import torch
 import tyro
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from prob3d_plugins.dataparsers.collection import load_instance_views
-from prob3d_plugins.diffusion.latent_prior import (
+from prob3d_plugins.common.files import CheckpointError, atomic_save, save_png
+from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
+from prob3d_plugins.triplane.autodecoder import AutoDecoder, load_autodecoder
+from prob3d_plugins.triplane.dataparser import load_instance_views
+from prob3d_plugins.triplane.latent_prior import (
     LatentPrior,
     config_to_dict,
     fit_normalisation,
     prior_preset,
     read_weights,
 )
-from prob3d_plugins.files import CheckpointError, atomic_save, save_png
-from prob3d_plugins.models.triplane_latent import render_latent
-from prob3d_plugins.posterior.autodecoder import AutoDecoder, load_autodecoder
-from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
+from prob3d_plugins.triplane.model import render_latent
 
 TOOL = "prob3d-train-latent-prior"
 LATEST, FINAL, RUN_FILE = "latest.pt", "final", "run.json"

@@ -18,9 +18,9 @@ from typing import Literal, Optional, Sequence, Tuple
 import numpy as np
 import tyro
 
-from prob3d_plugins.progress import track
+from prob3d_plugins.common.progress import track
+from prob3d_plugins.laplace.methods import UnsupportedRunError
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
-from prob3d_plugins.uncertainty.methods import UnsupportedRunError
 
 
 @dataclass
@@ -72,9 +72,9 @@ def fit_posterior(
     prior_precision: Optional[float] = None,
     heldout_images: Optional[Sequence[int]] = None,
 ):
-    """:func:`~prob3d_plugins.uncertainty.posterior.fit_laplace` of a loaded pipeline with ``prob3d-uncertainty``'s
+    """:func:`~prob3d_plugins.laplace.posterior.fit_laplace` of a loaded pipeline with ``prob3d-uncertainty``'s
     checks and defaults (the prior precision chosen on the even-indexed eval images unless given)."""
-    from prob3d_plugins.uncertainty.posterior import fit_laplace
+    from prob3d_plugins.laplace.posterior import fit_laplace
 
     if resolution < 1 or num_batches < 1:
         raise UnsupportedRunError("--resolution and --num-batches must be positive")
@@ -92,7 +92,7 @@ def fit_posterior(
 
 def fit(args: FitArgs) -> dict:
     """Fit and save the posterior; return a summary."""
-    from prob3d_plugins.uncertainty.methods import load_pipeline
+    from prob3d_plugins.laplace.methods import load_pipeline
 
     if args.output_path.exists() and not args.overwrite:
         raise UnsupportedRunError(f"{args.output_path} exists (pass --overwrite to replace it)")
@@ -112,10 +112,10 @@ def fit(args: FitArgs) -> dict:
 
 def render(args: RenderArgs) -> list[Path]:
     """Render the chosen cameras with their uncertainty; return the npz files."""
-    from prob3d_plugins.figures import save_map
-    from prob3d_plugins.uncertainty.methods import load_pipeline
-    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
-    from prob3d_plugins.uncertainty.render import (
+    from prob3d_plugins.common.figures import save_map
+    from prob3d_plugins.laplace.methods import load_pipeline
+    from prob3d_plugins.laplace.posterior import LaplacePosterior
+    from prob3d_plugins.laplace.render import (
         DEPTH_INTERVAL_LABEL,
         DEPTH_STD_LABEL,
         RGB_STD_LABEL,

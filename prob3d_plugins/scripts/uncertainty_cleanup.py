@@ -5,7 +5,7 @@ writes ``outputs/<experiment>/<method>/cleaned/{config.yml,nerfstudio_models/}``
 every density zeroed where the relative spatial std (posterior over prior, in [0, 1]) is at or above the threshold.
 Evaluate it with ``ns-eval --load-config .../cleaned/config.yml``. Without ``--laplace`` the posterior is fitted first,
 in the same process, with ``prob3d-uncertainty``'s defaults, and saved as ``laplace.pt`` beside the cleaned config.
-See :mod:`prob3d_plugins.uncertainty.cleanup`.
+See :mod:`prob3d_plugins.laplace.cleanup`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from typing import Optional, Sequence
 
 import tyro
 
+from prob3d_plugins.laplace.methods import UnsupportedRunError
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
-from prob3d_plugins.uncertainty.methods import UnsupportedRunError
 
 
 @dataclass
@@ -43,9 +43,9 @@ class CleanArgs:
 
 def clean(args: CleanArgs) -> Path:
     """Write the cleaned run; return its config path."""
-    from prob3d_plugins.uncertainty.cleanup import write_cleaned_run
-    from prob3d_plugins.uncertainty.methods import load_pipeline
-    from prob3d_plugins.uncertainty.posterior import LaplacePosterior
+    from prob3d_plugins.laplace.cleanup import write_cleaned_run
+    from prob3d_plugins.laplace.methods import load_pipeline
+    from prob3d_plugins.laplace.posterior import LaplacePosterior
 
     if not 0.0 < args.threshold <= 1.0:
         raise UnsupportedRunError(f"--threshold must be in (0, 1], got {args.threshold}")

@@ -1,0 +1,74 @@
+"""The one exception base class of prob3d, and how its errors read inside nerfstudio's commands.
+
+Every error that prob3d raises for bad input (a missing mask, a corrupt checkpoint, a frame name the two-video
+parser cannot place, ...) derives from :class:`Prob3dError` and carries a message that is one complete line: what
+is wrong, where, and what to try. prob3d's own CLIs print that line. Raised inside nerfstudio's ``ns-train``,
+``ns-eval``, ``ns-render`` or the viewer, the same errors would end in a traceback of hundreds of lines, so
+:func:`install_one_line_errors` (called by :func:`prob3d_plugins.common.compat.apply`, i.e. whenever nerfstudio discovers
+our plugins) installs a ``sys.excepthook`` that prints just ``error: <message>`` for them and exits non-zero.
+Set ``PROB3D_TRACEBACK=1`` to get the full traceback back. Other exceptions are left to the previous hook.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from types import TracebackType
+from typing import Optional
+
+__all__ = ["TRACEBACK_ENV_VAR", "Prob3dError", "TwoVideoDataError", "find_prob3d_error", "install_one_line_errors"]
+
+TRACEBACK_ENV_VAR = "PROB3D_TRACEBACK"
+"""Environment variable that, when set to 1/true, shows the full traceback of prob3d errors."""
+
+_HOOK_MARK = "_prob3d_one_line_errors"
+
+
+class Prob3dError(Exception):
+    """Base class of prob3d's errors about bad input: the message is one line that says what to do."""
+
+
+class TwoVideoDataError(Prob3dError, ValueError):
+    """Bad two-video data (the Nerfbusters protocol's layout): the message names the file and is printed as a one-line
+    error by our CLIs. Raised by the ``nerfbusters-data`` parser, ``prob3d-process-two-videos``,
+    ``prob3d-pseudo-gt`` and the protocol evaluation; also importable from
+    :mod:`prob3d_plugins.protocol.dataparser`."""
+
+
+def find_prob3d_error(error: Optional[BaseException]) -> Optional[Prob3dError]:
+    """Return ``error`` or the first :class:`Prob3dError` in its ``__cause__`` / ``__context__`` chain, or None."""
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, Prob3dError):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
+def _wants_traceback() -> bool:
+    return os.environ.get(TRACEBACK_ENV_VAR, "").strip().lower() in {"1", "true", "yes", "on"}
+
+
+def install_one_line_errors() -> bool:
+    """Make uncaught prob3d errors print as one line (``error: ...``) in this process; idempotent.
+
+    Only the top-level hook changes: prob3d errors caught by the caller behave as before. The interpreter still
+    exits with status 1. Returns whether the hook is installed (it is not when ``PROB3D_TRACEBACK`` is set).
+    """
+    if _wants_traceback():
+        return False
+    previous = sys.excepthook
+    if getattr(previous, _HOOK_MARK, False):
+        return True
+
+    def hook(kind: type[BaseException], value: BaseException, tb: Optional[TracebackType]) -> None:
+        found = find_prob3d_error(value)
+        if found is None or _wants_traceback():
+            previous(kind, value, tb)
+            return
+        print(f"error: {found} (set {TRACEBACK_ENV_VAR}=1 for the traceback)", file=sys.stderr)
+
+    setattr(hook, _HOOK_MARK, True)
+    sys.excepthook = hook
+    return True

@@ -1,0 +1,212 @@
+"""Floater clean-up with the spatial uncertainty (Bayes' Rays' filter): a cleaned run that ``ns-eval`` reads.
+
+The cleaned model (:class:`CleanedModel`) wraps the run's own model, unchanged, and multiplies every density it
+evaluates - the radiance field's and the proposal networks' (every nerfstudio ``Field`` in the model, through its
+``get_density`` and ``density_fn``) - by the keep mask ``1[relative_std(x) < threshold]``, where
+``relative_std(x)`` is the posterior std of the perturbation at ``x`` over the prior's
+(:meth:`~prob3d_plugins.laplace.posterior.LaplacePosterior.relative_std`, trilinear in the variance; 1 where no
+training ray constrained the field). Points the training rays pinned down keep their density exactly; points they
+did not are emptied. The mask is a buffer of the model, so the cleaned checkpoint is self-contained.
+
+:func:`write_cleaned_run` writes ``<output_dir>/config.yml`` (the run's config with ``pipeline.model`` replaced by a
+:class:`CleanedModelConfig` holding the original model config) and ``<output_dir>/nerfstudio_models/step-*.ckpt``
+(the original weights under ``_model.base.`` plus the mask); ``ns-eval --load-config <output_dir>/config.yml``.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple, Type
+
+import torch
+from nerfstudio.fields.base_field import Field
+from nerfstudio.models.base_model import Model, ModelConfig
+from torch import Tensor, nn
+
+from prob3d_plugins.laplace.perturbation_grid import GridGeometry
+
+
+@dataclass
+class CleanedModelConfig(ModelConfig):
+    """A trained model with its densities masked where the Laplace spatial uncertainty is high."""
+
+    _target: Type = field(default_factory=lambda: CleanedModel)
+    """Target class to instantiate."""
+    base: Optional[ModelConfig] = None
+    """The config of the run's own model (instantiated unchanged)."""
+    resolution: int = 32
+    """Cells per axis of the perturbation grid the mask lives on."""
+    grid_aabb: Tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
+    """The grid's box (min xyz, max xyz), in the coordinates of ``GridGeometry.normalise``."""
+    threshold: float = 0.9
+    """Densities are zeroed where the relative spatial std is at or above this value (in (0, 1])."""
+
+
+class DensityMask:
+    """Within this context every ``Field`` of ``model`` returns its density times ``keep(positions)``."""
+
+    def __init__(self, model: nn.Module, keep) -> None:
+        self.fields = [m for m in model.modules() if isinstance(m, Field)]
+        self.keep = keep
+        self._saved: list = []
+
+    def __enter__(self) -> DensityMask:
+        for f in self.fields:
+            saved = {name: f.__dict__.get(name) for name in ("get_density", "density_fn") if name in f.__dict__}
+            self._saved.append((f, saved))
+            get_density, density_fn = f.get_density, f.density_fn
+
+            def masked_get_density(ray_samples, *args, _orig=get_density, **kwargs):
+                density, embedding = _orig(ray_samples, *args, **kwargs)
+                keep = self.keep(ray_samples.frustums.get_positions().detach())
+                return density * keep.to(density), embedding
+
+            def masked_density_fn(positions, *args, _orig=density_fn, **kwargs):
+                density = _orig(positions, *args, **kwargs)
+                return density * self.keep(positions.detach()).to(density)
+
+            f.get_density = masked_get_density
+            f.density_fn = masked_density_fn
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for f, saved in self._saved:
+            for name in ("get_density", "density_fn"):
+                if name in saved:
+                    setattr(f, name, saved[name])
+                else:
+                    f.__dict__.pop(name, None)
+        self._saved.clear()
+
+
+class CleanedModel(Model):
+    """The run's model (``self.base``) rendered through :class:`DensityMask`; everything else is delegated."""
+
+    config: CleanedModelConfig
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.__dict__["_delegate"] = True  # from now on, unknown attributes are the base model's
+
+    def populate_modules(self) -> None:
+        super().populate_modules()
+        if self.config.base is None:
+            raise ValueError("CleanedModelConfig.base is not set")
+        self.base = self.config.base.setup(scene_box=self.scene_box, num_train_data=self.num_train_data, **self.kwargs)
+        r = self.config.resolution
+        self.register_buffer("relative_std", torch.ones((r + 1) ** 3))
+        box = torch.tensor(self.config.grid_aabb, dtype=torch.float32).reshape(2, 3)
+        distortion = getattr(getattr(self.base, "field", None), "spatial_distortion", None)
+        self.geometry = GridGeometry(resolution=r, aabb=box, spatial_distortion=distortion)
+
+    def keep(self, positions: Tensor) -> Tensor:
+        """``[..., 1]`` 1 where the density is kept, 0 where it is removed."""
+        var = self.geometry.interpolate(self.relative_std.to(positions) ** 2, positions)
+        return (var.clamp_min(0).sqrt() < self.config.threshold).to(positions)[..., None]
+
+    def mask(self) -> DensityMask:
+        """The masking context over the base model."""
+        return DensityMask(self.base, self.keep)
+
+    def forward(self, ray_bundle):
+        with self.mask():
+            return self.base.forward(ray_bundle)
+
+    def get_outputs(self, ray_bundle) -> Dict[str, Tensor | List]:
+        with self.mask():
+            return self.base.get_outputs(ray_bundle)
+
+    @torch.no_grad()
+    def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle) -> Dict[str, Tensor]:
+        with self.mask():
+            return self.base.get_outputs_for_camera_ray_bundle(camera_ray_bundle)
+
+    def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
+        return self.base.get_param_groups()
+
+    def get_training_callbacks(self, training_callback_attributes):
+        return self.base.get_training_callbacks(training_callback_attributes)
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        return self.base.get_metrics_dict(outputs, batch)
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        return self.base.get_loss_dict(outputs, batch, metrics_dict)
+
+    def get_image_metrics_and_images(self, outputs, batch):
+        return self.base.get_image_metrics_and_images(outputs, batch)
+
+    def update_to_step(self, step: int) -> None:
+        self.base.update_to_step(step)
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            modules = self.__dict__.get("_modules", {})
+            if self.__dict__.get("_delegate") and "base" in modules:
+                return getattr(modules["base"], name)
+            raise
+
+
+def write_cleaned_run(
+    config,
+    checkpoint_path: Path,
+    posterior,
+    threshold: float,
+    output_root: Path,
+    name: str = "cleaned",
+    overwrite: bool = False,
+) -> Path:
+    """Write the cleaned run (module docstring) in nerfstudio's layout,
+    ``<output_root>/<experiment>/<method>/<name>/``, and return its ``config.yml``."""
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"threshold must be in (0, 1], got {threshold}")
+    new = copy.deepcopy(config)
+    new.output_dir = Path(output_root)
+    new.timestamp = name
+    new.load_dir = None
+    new.load_step = None
+    base_dir = new.get_base_dir()
+    if base_dir.exists() and any(base_dir.iterdir()) and not overwrite:
+        raise FileExistsError(f"{base_dir} is not empty (pass --overwrite to replace the cleaned run)")
+    aabb = posterior.geometry.aabb.reshape(-1).tolist()
+    new.pipeline.model = CleanedModelConfig(
+        base=config.pipeline.model, resolution=posterior.geometry.resolution, grid_aabb=tuple(aabb), threshold=threshold
+    )
+    state = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    pipeline_state = {}
+    for key, value in state["pipeline"].items():
+        k = key[len("module.") :] if key.startswith("module.") else key
+        pipeline_state[k.replace("_model.", "_model.base.", 1) if k.startswith("_model.") else k] = value
+    pipeline_state["_model.relative_std"] = posterior.relative_std().float().cpu()
+    models = new.get_checkpoint_dir()
+    models.mkdir(parents=True, exist_ok=True)
+    _atomic_torch_save({"step": state["step"], "pipeline": pipeline_state}, models / Path(checkpoint_path).name)
+    import yaml
+
+    config_path = base_dir / "config.yml"
+    _atomic_text(config_path, yaml.dump(new))
+    return config_path
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)

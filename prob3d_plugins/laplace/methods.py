@@ -1,0 +1,60 @@
+"""Which nerfstudio methods the deduced uncertainty supports, and loading a run for it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prob3d_plugins.common.errors import Prob3dError
+
+SUPPORTED_METHODS = (
+    "nerfacto",
+    "kplanes",
+    "kplanes-small",
+    "nerfbusters",
+    "nerfbusters-small",
+    "disentangled-nerf",
+    "disentangled-nerf-small",
+)
+"""Method names (``config.method_name``) whose model renders ``rgb``/``depth`` from one radiance field
+``model.field`` (plus ``model.bg_field`` for the disentangled model) on per-ray samples."""
+
+
+class UnsupportedRunError(Prob3dError, ValueError):
+    """A run the uncertainty commands cannot handle; the message is printed as a one-line error."""
+
+
+def read_run_config(config_path: Path) -> Any:
+    """The ``TrainerConfig`` of a run, checked to be of a supported method (before any data is loaded)."""
+    import yaml
+
+    config_path = Path(config_path)
+    if not config_path.is_file():
+        raise UnsupportedRunError(f"{config_path}: no such config file")
+    try:
+        config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    except Exception as err:  # noqa: BLE001 - any parse failure is bad input
+        raise UnsupportedRunError(f"{config_path}: not a nerfstudio run config ({type(err).__name__})") from err
+    method = getattr(config, "method_name", None)
+    if method is None or not hasattr(config, "pipeline"):
+        raise UnsupportedRunError(f"{config_path}: not a nerfstudio run config")
+    base = getattr(getattr(config.pipeline, "model", None), "base", None)  # a cleaned run: its base model's method
+    if method not in SUPPORTED_METHODS:
+        raise UnsupportedRunError(
+            f"{config_path}: method {method!r} is not supported; supported: {', '.join(SUPPORTED_METHODS)}"
+        )
+    if base is not None:
+        raise UnsupportedRunError(f"{config_path}: this run is already cleaned; use its source run")
+    return config
+
+
+def load_pipeline(config_path: Path):
+    """(config, pipeline, checkpoint path) of a supported run, loaded as ``ns-eval`` loads it (test mode)."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.common import compat
+
+    read_run_config(config_path)
+    compat.apply()
+    config, pipeline, checkpoint, _ = eval_setup(Path(config_path), test_mode="test")
+    return config, pipeline, checkpoint

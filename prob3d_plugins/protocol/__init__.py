@@ -1,0 +1,8 @@
+"""The two-video evaluation protocol (thesis sec. 5.7, Nerfbusters): train on one capture, evaluate on another.
+
+- :mod:`.dataparser`: ``nerfbusters-data`` (two videos, poses normalised over both);
+- :mod:`.visibility`: frustum visibility counts (one home for eq 5.11's V and the evaluation masks);
+- :mod:`.metrics`: the protocol metrics as pure functions (masked PSNR/SSIM/LPIPS, depth, disparity, normals,
+  coverage); :mod:`.evaluate`: their evaluation of a trained pipeline; :mod:`.pipeline`: ``ProtocolPipeline``
+  (``ns-eval`` with the protocol metrics); :mod:`.pose_error`: camera pose errors.
+"""

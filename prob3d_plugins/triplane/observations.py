@@ -1,0 +1,200 @@
+"""Observation specs of posterior sampling and the observed rays they select from a held-out instance.
+
+Grammar: ``KIND:key=value,key=value`` (keys in any order), one spec per ``--observe``; several specs combine (their
+likelihoods add). Views are taken from the instance's *training* capture in order (view 0, 1, ...); novel-view
+evaluation uses its *evaluation* capture, which no observation ever touches.
+
+===========  ==========================================  =====================================================
+kind         keys (defaults)                             observed
+===========  ==========================================  =====================================================
+``views``    ``k`` (1), ``sigma`` (0.05)                 every pixel's RGB of the first ``k`` views
+``pixels``   ``frac`` (required), ``views`` (1),         a random fraction ``frac`` of the pixels (RGB) of each
+             ``sigma`` (0.05)                            of the first ``views`` views
+``depth``    ``n`` (required), ``views`` (1),            ``n`` random surface points (z-depth) from the first
+             ``sigma`` (0.02)                            ``views`` views (pixels with depth > 0)
+``noisy``    ``sigma`` (required), ``k`` (1),            the first ``k`` views with i.i.d. N(0, sigma^2) noise
+             ``sigma_lik`` (= ``sigma``)                 added to RGB (not clipped)
+===========  ==========================================  =====================================================
+
+``sigma`` is the standard deviation of that observation's Gaussian likelihood (for ``noisy`` the noise level, which
+is also the likelihood's unless ``sigma_lik`` is given). Every bad value is an :class:`ObservationError` with a
+one-line message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import torch
+from nerfstudio.cameras.rays import RayBundle
+
+from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.triplane.dataparser import InstanceViews
+
+KINDS = ("views", "pixels", "depth", "noisy")
+"""Observation kinds."""
+_KEYS = {
+    "views": {"k": int, "sigma": float},
+    "pixels": {"frac": float, "views": int, "sigma": float},
+    "depth": {"n": int, "views": int, "sigma": float},
+    "noisy": {"sigma": float, "k": int, "sigma_lik": float},
+}
+_REQUIRED = {"views": (), "pixels": ("frac",), "depth": ("n",), "noisy": ("sigma",)}
+
+
+class ObservationError(Prob3dError, ValueError):
+    """A malformed observation spec or one that asks for more than the instance has."""
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """One parsed ``--observe`` spec."""
+
+    kind: Literal["views", "pixels", "depth", "noisy"]
+    """Observation kind."""
+    views: int = 1
+    """Number of views used (``k`` for views/noisy)."""
+    frac: float = 1.0
+    """Fraction of each view's pixels (pixels)."""
+    n: int = 0
+    """Number of depth points (depth)."""
+    noise: float = 0.0
+    """Std of the added image noise (noisy)."""
+    sigma: float = 0.05
+    """Std of the Gaussian likelihood."""
+    text: str = ""
+    """The spec as given."""
+
+    @property
+    def label(self) -> str:
+        """Short name for tables and folders."""
+        return {
+            "views": f"views_k{self.views}",
+            "pixels": f"pixels_{self.frac:g}_v{self.views}",
+            "depth": f"depth_n{self.n}_v{self.views}",
+            "noisy": f"noisy_s{self.noise:g}_k{self.views}",
+        }[self.kind]
+
+
+def parse_observation(text: str) -> ObservationSpec:
+    """Parse ``KIND:key=value,...`` (see the module docstring)."""
+    kind, _, rest = text.strip().partition(":")
+    if kind not in KINDS:
+        raise ObservationError(f"observation {text!r}: unknown kind {kind!r}; choose from {', '.join(KINDS)}")
+    values: dict = {}
+    for item in filter(None, (p.strip() for p in rest.split(","))):
+        key, eq, raw = item.partition("=")
+        if not eq:
+            raise ObservationError(f"observation {text!r}: expected key=value, got {item!r}")
+        if key not in _KEYS[kind]:
+            raise ObservationError(
+                f"observation {text!r}: unknown key {key!r} for {kind} (keys: {', '.join(_KEYS[kind])})"
+            )
+        if key in values:
+            raise ObservationError(f"observation {text!r}: {key} given twice")
+        try:
+            values[key] = _KEYS[kind][key](raw)
+        except ValueError:
+            raise ObservationError(
+                f"observation {text!r}: {key}={raw!r} is not a valid {_KEYS[kind][key].__name__}"
+            ) from None
+    missing = [k for k in _REQUIRED[kind] if k not in values]
+    if missing:
+        raise ObservationError(f"observation {text!r}: {kind} needs {', '.join(missing)}")
+    for key in ("sigma", "sigma_lik"):
+        if key in values and not values[key] > 0:
+            raise ObservationError(f"observation {text!r}: {key} must be > 0, got {values[key]}")
+    for key in ("k", "views", "n"):
+        if key in values and values[key] < 1:
+            raise ObservationError(f"observation {text!r}: {key} must be at least 1, got {values[key]}")
+    if "frac" in values and not 0 < values["frac"] <= 1:
+        raise ObservationError(f"observation {text!r}: frac must lie in (0, 1], got {values['frac']}")
+    if kind == "views":
+        return ObservationSpec(kind, views=values.get("k", 1), sigma=values.get("sigma", 0.05), text=text)
+    if kind == "pixels":
+        return ObservationSpec(
+            kind, views=values.get("views", 1), frac=values["frac"], sigma=values.get("sigma", 0.05), text=text
+        )
+    if kind == "depth":
+        return ObservationSpec(
+            kind, views=values.get("views", 1), n=values["n"], sigma=values.get("sigma", 0.02), text=text
+        )
+    return ObservationSpec(
+        kind, views=values.get("k", 1), noise=values["sigma"], sigma=values.get("sigma_lik", values["sigma"]), text=text
+    )
+
+
+@dataclass
+class Observation:
+    """Observed rays of one spec and what was observed along them."""
+
+    spec: ObservationSpec
+    """The spec."""
+    rays: RayBundle
+    """``[M]`` observed rays."""
+    target: torch.Tensor
+    """``[M, 3]`` RGB or ``[M, 1]`` z-depth."""
+    channel: Literal["rgb", "z_depth"]
+    """Which render output the target is compared with."""
+    sigma: float
+    """Likelihood std."""
+    view_indices: list[int]
+    """Training-capture views used."""
+    pixel_mask: torch.Tensor
+    """``[V, H, W]`` bool: observed pixels of those views (for figures)."""
+    image: Optional[torch.Tensor] = None
+    """``[V, H, W, 3]`` the observed images (noisy for ``noisy``), if RGB."""
+
+    @property
+    def num_rays(self) -> int:
+        """M."""
+        return int(self.target.shape[0])
+
+
+def build_observation(spec: ObservationSpec, views: InstanceViews, generator: torch.Generator) -> Observation:
+    """Select the observed rays of ``spec`` from an instance's training capture (random choices from
+    ``generator``)."""
+    num = len(views.names)
+    if spec.views > num:
+        raise ObservationError(f"observation {spec.text!r} asks for {spec.views} views; the instance has {num}")
+    idx = list(range(spec.views))
+    images = views.images[idx]
+    v, h, w = images.shape[:3]
+    mask = torch.ones(v, h, w, dtype=torch.bool)
+    if spec.kind == "pixels":
+        per_view = max(1, round(spec.frac * h * w))
+        mask = torch.zeros(v, h * w, dtype=torch.bool)
+        for i in range(v):
+            mask[i, torch.randperm(h * w, generator=generator)[:per_view]] = True
+        mask = mask.reshape(v, h, w)
+    elif spec.kind == "depth":
+        valid = views.depths[idx] > 0
+        count = int(valid.sum())
+        if spec.n > count:
+            raise ObservationError(
+                f"observation {spec.text!r} asks for {spec.n} depth points; the first {v} views "
+                f"have {count} surface pixels"
+            )
+        flat = torch.nonzero(valid.reshape(-1)).reshape(-1)
+        chosen = flat[torch.randperm(len(flat), generator=generator)[: spec.n]]
+        mask = torch.zeros(v * h * w, dtype=torch.bool)
+        mask[chosen] = True
+        mask = mask.reshape(v, h, w)
+    if spec.kind == "noisy":
+        images = images + spec.noise * torch.randn(images.shape, generator=generator)
+    coords = torch.nonzero(mask)  # [M, 3] (view, y, x)
+    cams = views.cameras[: spec.views]
+    pixel = coords[:, 1:].float() + 0.5
+    rays = cams.generate_rays(camera_indices=coords[:, :1], coords=pixel)
+    if spec.kind == "depth":
+        target = views.depths[idx][mask][:, None]
+        return Observation(spec, rays, target, "z_depth", spec.sigma, idx, mask)
+    target = images[mask]
+    return Observation(spec, rays, target, "rgb", spec.sigma, idx, mask, image=images)
+
+
+def observed_fraction(observations: list[Observation], views: InstanceViews) -> float:
+    """Observed rays over the pixels of the whole training capture (an "information" measure for tables)."""
+    total = views.images.shape[0] * views.images.shape[1] * views.images.shape[2]
+    return sum(o.num_rays for o in observations) / total

@@ -1,0 +1,115 @@
+"""The method-first layout holds: each package imports only the packages below it, pyproject installs every
+package, and runs trained before the re-layout (old class paths in their ``config.yml``) still load."""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+import tomllib
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+
+ALLOWED: dict[str, set[str]] = {
+    "common": set(),
+    "scenes": {"common"},
+    "kplanes": {"common"},
+    "protocol": {"common", "scenes"},
+    "nerfbusters": {"common", "scenes", "protocol"},
+    "disentangle": {"common", "scenes", "kplanes"},
+    "triplane": {"common", "scenes"},
+    "laplace": {"common"},
+    "method_configs": {"common", "scenes", "kplanes", "protocol", "nerfbusters", "disentangle", "triplane", "laplace"},
+    "scripts": {"common", "scenes", "kplanes", "protocol", "nerfbusters", "disentangle", "triplane", "laplace"},
+}
+"""What each package may import (besides itself). A method imports another method only where it builds on it, and its
+package docstring says so (nerfbusters on the protocol's visibility; disentangle on the K-Planes model)."""
+
+
+def _package_files() -> dict[str, list[Path]]:
+    out: dict[str, list[Path]] = {"method_configs": sorted((REPO / "method_configs").glob("*.py"))}
+    for pkg in ALLOWED:
+        if pkg != "method_configs":
+            out[pkg] = sorted((REPO / "prob3d_plugins" / pkg).glob("*.py"))
+    return out
+
+
+def _imported_packages(path: Path) -> set[str]:
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = []
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        for name in names:
+            parts = name.split(".")
+            if parts[0] == "prob3d_plugins" and len(parts) > 1 and parts[1] in ALLOWED:
+                found.add(parts[1])
+            if parts[0] == "benchmarks":
+                found.add("benchmarks")
+    return found
+
+
+def test_every_package_imports_only_what_it_builds_on() -> None:
+    bad = []
+    for pkg, files in _package_files().items():
+        assert files, f"package {pkg} has no modules"
+        for path in files:
+            for dep in _imported_packages(path) - ALLOWED[pkg] - {pkg}:
+                bad.append(f"{path.relative_to(REPO)} imports {dep}")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("pkg, dep", [("nerfbusters", "protocol"), ("disentangle", "kplanes")])
+def test_a_method_that_builds_on_another_says_so(pkg: str, dep: str) -> None:
+    doc = ast.get_docstring(ast.parse((REPO / "prob3d_plugins" / pkg / "__init__.py").read_text())) or ""
+    assert "Builds on" in doc and f"prob3d_plugins.{dep}" in doc
+
+
+def test_pyproject_installs_every_package() -> None:
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    on_disk = {"prob3d_plugins"} | {
+        f"prob3d_plugins.{p.parent.name}" for p in (REPO / "prob3d_plugins").glob("*/__init__.py")
+    }
+    assert set(config["packages"]) == on_disk | {"prob3d_plugins.method_configs"}
+    assert config["package-dir"] == {"prob3d_plugins.method_configs": "method_configs"}
+    assert not (REPO / "prob3d_plugins" / "method_configs").exists()
+
+
+OLD_CONFIG = """
+!!python/object:nerfstudio.pipelines.base_pipeline.VanillaPipelineConfig
+_target: !!python/name:nerfstudio.pipelines.base_pipeline.VanillaPipeline ''
+model: !!python/object:prob3d_plugins.models.kplanes.KPlanesModelConfig
+  _target: !!python/name:prob3d_plugins.models.kplanes.KPlanesModel ''
+  decoder: explicit
+"""
+
+
+def test_a_config_written_before_the_relayout_still_loads() -> None:
+    import prob3d_plugins  # noqa: F401  (installs the aliases of the old module paths)
+    from prob3d_plugins.kplanes.model import KPlanesModel, KPlanesModelConfig
+
+    config = yaml.load(OLD_CONFIG, Loader=yaml.Loader)
+    assert type(config.model) is KPlanesModelConfig and config.model._target is KPlanesModel
+    assert config.model.decoder == "explicit"
+    from prob3d_plugins.evaluation.protocol_metrics import masked_psnr  # an old path of a moved function
+
+    from prob3d_plugins.common.image_metrics import masked_psnr as new_masked_psnr
+
+    assert masked_psnr is new_masked_psnr
+
+
+def test_old_paths_are_only_aliases() -> None:
+    from prob3d_plugins.common.moved_modules import MOVED
+
+    for old, new in MOVED.items():
+        assert old not in sys.modules or sys.modules[old].__doc__.startswith("Moved to"), old
+        assert (
+            REPO / (new.replace("prob3d_plugins.method_configs", "method_configs").replace(".", "/") + ".py")
+        ).exists() or (REPO / new.replace(".", "/") / "__init__.py").exists(), new
+    with pytest.raises(ModuleNotFoundError):
+        __import__("prob3d_plugins.models.no_such_module")
