@@ -1,9 +1,10 @@
-"""END-TO-END (slow: 4 min on the shared 2-core CPU, up to 12 min when it is busy): the README's real-capture recipe, run as written.
+"""END-TO-END (slow: 4 min on the shared 2-core CPU, up to 12 min when it is busy): the real-capture recipe of
+``docs/methods/protocol.md``, run as written.
 
 Two tiny hand-held .mp4 videos (96 px, 36 + 24 frames) -> poses for both in one pycolmap reconstruction ->
 a pseudo-GT model on both videos -> prob3d-pseudo-gt -> kplanes-small on the training video -> ns-eval and
-prob3d-eval-protocol -> prob3d-eval-table. The commands are read from the README block between
-``<!-- two-video-recipe -->`` markers, so the README and this test cannot drift apart; each runs in-process through the
+prob3d-eval-protocol -> prob3d-eval-table. The commands are read from that page's block between
+``<!-- two-video-recipe -->`` markers, so the docs and this test cannot drift apart; each runs in-process through the
 same entry point as its console script. PATH holds only the virtual environment, so no system COLMAP or ffmpeg can
 be used: decoding is PyAV's bundled ffmpeg and poses are pycolmap's.
 """
@@ -19,16 +20,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+RECIPE_PAGE = Path(__file__).resolve().parents[1] / "docs" / "methods" / "protocol.md"
 
-pytestmark = pytest.mark.slow  # the whole README recipe, minutes
+pytestmark = pytest.mark.slow  # the whole recipe, minutes
 
 
 def recipe() -> list[list[str]]:
-    """The commands of the README's two-video recipe, split like a shell would."""
-    text = README.read_text()
+    """The commands of the two-video recipe in ``docs/methods/protocol.md``, split like a shell would."""
+    text = RECIPE_PAGE.read_text()
     block = re.search(r"<!-- two-video-recipe -->\s*```bash\n(.*?)```\s*<!-- /two-video-recipe -->", text, re.S)
-    assert block is not None, "README lost its two-video recipe block"
+    assert block is not None, "docs/methods/protocol.md lost its two-video recipe block"
     return [shlex.split(line) for line in block.group(1).splitlines() if line.strip()]
 
 

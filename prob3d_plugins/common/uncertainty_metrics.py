@@ -85,7 +85,7 @@ def gaussian_nll(truth, mean, std, eps: float = 1e-12) -> float:
     """Mean negative log-likelihood of ``truth`` under ``N(mean, std^2 + eps)`` per element:
     ``0.5 log(2 pi s^2) + (truth - mean)^2 / (2 s^2)`` (S-NeRF / CF-NeRF's NLL). ``eps`` is a numerical guard only
     (a zero variance would divide by zero); it decides nothing: a pixel whose samples all agree but are wrong scores a
-    huge NLL, as it should. (Before 2026-12-16 the default was 1e-3, a floor of std 0.03 that set the result.)"""
+    huge NLL, as it should."""
     t, m, s = _np(truth).astype(np.float64), _np(mean).astype(np.float64), _np(std).astype(np.float64)
     var = s**2 + eps
     return float(np.mean(0.5 * np.log(2 * np.pi * var) + (t - m) ** 2 / (2 * var)))

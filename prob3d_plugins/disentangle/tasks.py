@@ -204,8 +204,8 @@ def transform_composite(
       is zero at samples whose source ``T^-1(p)`` lies outside the box, and rays that cross neither the box nor the
       moved box render the full volume, unedited. The foreground of eq 6.2 is the difference of two fitted volumes,
       so it is not zero away from the object (floaters, the floor where the two volumes disagree); moving all of it
-      moves that too, and on a trained toy scene that costs more whole-image PSNR than anything else (see the
-      README's disentanglement section).
+      moves that too, and on a trained toy scene that costs more whole-image PSNR than anything else (see
+      ``docs/methods/disentangle.md``).
 
     Returns ``rgb`` (no background colour blended), per-sample ``weights``, ``ray_samples`` and the moved
     ``foreground``."""

@@ -17,7 +17,7 @@ voxels it calls empty. Three settings of :func:`dsds` (keyword dicts; ``w`` goes
   picks a small ``t in [10, 50]``), ``x = 1 if sigma > tau``, and ``w = tau = 0.01``;
 - :data:`NOISED_DSDS` (ours, not the paper's): the binary cube is first noised to a ``t`` drawn per cube from
   ``[10, 50]``. It was kept for the worry that a prior close to the identity at low ``t`` leaves an un-noised binary
-  cube unchanged, making the released form inert. Measured with the 419-step prior shipped until 2026-12-16
+  cube unchanged, making the released form inert. Measured with an earlier 419-step prior
   (``benchmarks/nerfbusters_benchmark.py prior-activity``), that worry does not hold for floaters: on 16 held-out
   prior cubes with 1% of their empty voxels made isolated floaters, the released form deletes 81.0% of the floaters
   (surface kept: 100%) and the noised form 82.4% (99.995%). Where the released form is inert is a field that exceeds

@@ -110,7 +110,8 @@ class Transform(Common):
     """Our variant, not the thesis': move only the foreground inside the object's box, and leave the pixels whose
     rays cross neither the box nor the moved box exactly as the full render. Off by default: the thesis moves all of
     eq 6.2's foreground, floaters and volume disagreements too (on a trained toy scene confining gains 0.5 dB on the
-    whole image and loses 0.36 dB inside the object's region with the occlusion composite; see the README)."""
+    whole image and loses 0.36 dB inside the object's region with the occlusion composite; see
+    ``docs/methods/disentangle.md``)."""
 
 
 @dataclass

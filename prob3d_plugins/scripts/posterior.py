@@ -85,15 +85,14 @@ class Posterior:
     """Guidance: an observation of M rays weighs (M / 4096) ** p (0: every observation alike; 1: exact)."""
     step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
     """Guidance step of the ``guided*`` samplers: ``nll`` (ours: the weighted NLL's gradient, step set by
-    ``--guidance-scale``), ``residual-norm`` (ours: the same step on the whitened residual norm; named ``dps``
-    before 2026-12-16) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
+    ``--guidance-scale``), ``residual-norm`` (ours: the same step on the whitened residual norm) or ``dps`` (DPS's own update on x_{t-1}, zeta = ``--guidance-scale``). The ``tweedie*``
     samplers always use the Tweedie-consistent step (``GuidanceConfig.step_rule``)."""
     sampler: SamplerName = DEFAULT_SAMPLER
     """``guided-finetune`` (ours: guidance then an Adam fine-tune of each sample; the default, chosen among the
     samplers on the validation instances with ``--predictive-noise`` by the object pixels' predictive interval
     coverage, 2026-12-17: see :data:`prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance
-    step alone: faster, second on validation; the default before), ``tweedie`` (the default before
-    that, at T = 1e4), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin
+    step alone: faster, second on validation), ``tweedie`` (the Tweedie-consistent step at ``--temperature``),
+    ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector), ``tweedie-ula`` (plus a Langevin
     fine-tune); see :mod:`prob3d_plugins.triplane.samplers`."""
     temperature: float = DEFAULT_TEMPERATURE
     """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior, the

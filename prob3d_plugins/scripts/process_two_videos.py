@@ -107,7 +107,7 @@ class ProcessTwoVideosArgs:
     mapping_attempts: int = 3
     """pycolmap: when the mapper's model fails the checks below (too few frames of a video registered, the videos in
     separate models), map again from the same matches with the next seed, up to this many times in all. COLMAP's
-    incremental mapping depends on its randomly drawn initial pair; on the README's two-video scene about one seed
+    incremental mapping depends on its randomly drawn initial pair; on the two-video recipe's scene about one seed
     in six leaves the evaluation video out."""
     num_threads: int = 1
     """CPU threads for COLMAP's extraction, matching and mapping. 1 (the default) gives the same poses on every run

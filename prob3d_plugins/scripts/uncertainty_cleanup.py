@@ -36,7 +36,7 @@ class CleanArgs:
     threshold: float = 0.1
     """Relative spatial std at or above which densities are removed (in (0, 1]). 0.1 was chosen on validation scenes
     (``benchmarks/results/uncertainty_cleanup_validated_cpu_2026-12-16.md``: the best unmasked PSNR over 0.05-0.95, an
-    interior maximum) and then raised masked and unmasked PSNR on every test scene; it was 0.9 before."""
+    interior maximum) and then raised masked and unmasked PSNR on every test scene."""
     overwrite: bool = False
     """Replace an existing cleaned run."""
 

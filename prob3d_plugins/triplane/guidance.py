@@ -90,7 +90,7 @@ class GuidanceConfig:
     the schedule). ``tweedie``: the step that DPS's approximation ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the
     posterior score, ``x0' = x0 - (1 - ab) / sqrt(ab) * d(NLL / temperature)/dx_t`` with the exact NLL (the sum over
     every observed ray, estimated from the drawn rays); ``scale`` is unused, ``temperature`` sets it.
-    ``residual-norm`` (ours; called ``dps`` before 2026-12-16): the ``nll`` step on the whitened residual norm
+    ``residual-norm`` (ours): the ``nll`` step on the whitened residual norm
     ``||(y - A(x0)) / sigma||`` over all observed rays, DPS's objective in SSDNeRF's x0 step. ``dps``: DPS's own
     update (Chung et al. 2023, Alg. 1 as released: the non-squared norm), ``x_{t-1} = DDIM(x_t) - scale *
     d||(y - A(x0_hat))/sigma||/dx_t`` applied to ``x_{t-1}`` after the DDIM step (``scale`` is DPS's zeta, 0.3-1

@@ -11,10 +11,9 @@ sampler               what it does
                       diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The fine-tune is an optimiser:
                       with dense observations it is a per-sample maximum-likelihood fit, so the spread of its
                       samples is not a posterior spread (the predictive noise is what is calibrated).
-``guided``            (ours; the default from the 2026-12-17 choice among ``guided``'s noise models to the
-                      three-sampler choice the same day; 0.7 against 6.3 s per sample there) the guidance without the
-                      fine-tune.
-``tweedie``           (the default at ``T = 1e4`` earlier on 2026-12-16) DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
+``guided``            (ours; second on validation and faster: 0.7 against 6.3 s per sample there) the guidance
+                      without the fine-tune.
+``tweedie``           DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
                       ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the posterior score at temperature ``T``
                       (``GuidanceConfig.temperature``, 1: the exact posterior under that approximation).
 ``tweedie-langevin``  ``tweedie`` plus ``corrector_steps`` Langevin corrector steps after each DDIM step, in
@@ -76,14 +75,7 @@ calibrated; posterior-mean PSNR 19.29 dB, 6.3 s per sample on one CPU thread); `
 (18.80 dB, 0.7 s: pass ``--sampler guided`` for the fast sampler), ``tweedie-langevin``'s best 0.182 +- 0.088
 (18.85 dB, 2.0 s). ``guided-finetune`` also ranks first on each half of the validation instances (0.136 on
 100-102, 0.142 on 103-105). The noise is a calibrated stand-in for what the auto-decoder cannot render; the
-gain widens it where the samples disagree. History: ``guided`` with ``sqrt((0.6 r)^2 + Var_k)``, chosen among
-``guided``'s noise models only on the same instances (``triplane_col112s_choose_default_2026-12-17.md``: 0.165);
-on the earlier, drawn split ``guided`` with the Gaussian ``sqrt((0.8 r)^2 + 2^2 Var_k)``, and before that on 3 of
-its validation instances ``guided-finetune`` with ``sqrt(0.225^2 + 2^2 Var_k)``
-(``triplane_col112_choose_default_all_levels_2026-12-17.md``); on 2026-12-16 that sampler at one scale 0.25,
-chosen at 2 levels (``triplane_col112_choose_default_predictive_2026-12-16.md``); before that ``tweedie`` at T =
-1e4, chosen by the samples' own intervals (``triplane_col112_choose_default_2026-12-16.md``), none of which came
-near nominal. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
+gain widens it where the samples disagree. How these defaults changed: ``CHANGELOG.md``. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
 DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.7
 """The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.2`` above becomes ``0.7 r``, with
 ``r`` the samples' RMS residual on the observed object rays beyond the observations' own noise
@@ -97,8 +89,7 @@ DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 1.0
 """The default predictive z-depth noise: a Gaussian of scale ``sqrt(0.075^2 + Var_k)`` (scene units; the box is 2
 wide), chosen the same way on the chosen sampler's validation samples among 9 scales (0.005-0.2) x the same kernels
 and gains (``guided-finetune``'s samples: coverage error 0.182 +- 0.193; on ``guided``'s the same choice, 0.179 +-
-0.136; the previous default, a t of 2 dof and scale 0.05: 0.232 on ``guided``'s; the depth likelihood's sigma 0.02:
-0.691). Before 2026-12-17 it was the depth likelihood's sigma, never calibrated."""
+0.136; a t of 2 dof and scale 0.05: 0.232 on ``guided``'s; the depth likelihood's sigma 0.02: 0.691)."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:
