@@ -16,7 +16,17 @@ import sys
 from types import TracebackType
 from typing import Optional
 
-__all__ = ["TRACEBACK_ENV_VAR", "Prob3dError", "TwoVideoDataError", "find_prob3d_error", "install_one_line_errors"]
+__all__ = [
+    "TRACEBACK_ENV_VAR",
+    "ConfigError",
+    "DataError",
+    "MissingFileError",
+    "OutputExistsError",
+    "Prob3dError",
+    "TwoVideoDataError",
+    "find_prob3d_error",
+    "install_one_line_errors",
+]
 
 TRACEBACK_ENV_VAR = "PROB3D_TRACEBACK"
 """Environment variable that, when set to 1/true, shows the full traceback of prob3d errors."""
@@ -28,7 +38,26 @@ class Prob3dError(Exception):
     """Base class of prob3d's errors about bad input: the message is one line that says what to do."""
 
 
-class TwoVideoDataError(Prob3dError, ValueError):
+class ConfigError(Prob3dError, ValueError):
+    """An option, or a combination of options, that prob3d cannot run: an unknown name, a value out of range, or a
+    method paired with a dataparser it cannot use. Still a ``ValueError``, as these were before."""
+
+
+class DataError(Prob3dError, ValueError):
+    """Data that cannot be read or lacks what the command needs: a file that is not valid JSON (a truncated copy, say),
+    a scene without the masks or exact renders an evaluation needs, images and renders of different sizes. The
+    message names the file. Still a ``ValueError``."""
+
+
+class MissingFileError(Prob3dError, FileNotFoundError):
+    """A file that the command needs and that does not exist (the message names it and says what writes it)."""
+
+
+class OutputExistsError(Prob3dError, FileExistsError):
+    """An output that exists already and that prob3d does not replace without ``--overwrite``."""
+
+
+class TwoVideoDataError(DataError):
     """Bad two-video data (the Nerfbusters protocol's layout): the message names the file and is printed as a one-line
     error by our CLIs. Raised by the ``nerfbusters-data`` parser, ``prob3d-process-two-videos``,
     ``prob3d-pseudo-gt`` and the protocol evaluation; also importable from

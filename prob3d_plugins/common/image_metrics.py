@@ -27,6 +27,8 @@ import torch
 from torch import Tensor
 from torchmetrics.functional.image import structural_similarity_index_measure
 
+from prob3d_plugins.common.errors import DataError
+
 __all__ = [
     "MIN_MSE",
     "NAN",
@@ -90,7 +92,7 @@ def ssim(pred, truth) -> float:
     if p.dim() == 3:
         p, t = p[None], t[None]
     if min(p.shape[1], p.shape[2]) < 11:
-        raise ValueError(f"ssim needs images of at least 11 px a side (the 11-px window), got {tuple(p.shape[1:3])}")
+        raise DataError(f"ssim needs images of at least 11 px a side (the 11-px window), got {tuple(p.shape[1:3])}")
     return float(structural_similarity_index_measure(p.permute(0, 3, 1, 2), t.permute(0, 3, 1, 2), data_range=1.0))
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.common.image_metrics import psnr as image_psnr
 from prob3d_plugins.common.image_metrics import ssim
 
@@ -133,11 +134,11 @@ def _kernel_cdf(x: np.ndarray, dof: Optional[float]) -> np.ndarray:
 
 def _check_kernel(noise_std: float, dof: Optional[float], std_gain: float = 0.0) -> None:
     if not noise_std > 0:
-        raise ValueError(f"noise_std must be positive, got {noise_std}")
+        raise ConfigError(f"noise_std must be positive, got {noise_std}")
     if dof is not None and not dof > 0:
-        raise ValueError(f"dof must be positive (or None for a Gaussian), got {dof}")
+        raise ConfigError(f"dof must be positive (or None for a Gaussian), got {dof}")
     if not std_gain >= 0:
-        raise ValueError(f"std_gain must be >= 0, got {std_gain}")
+        raise ConfigError(f"std_gain must be >= 0, got {std_gain}")
 
 
 def _flat_masked(samples, truth, mask) -> tuple[np.ndarray, np.ndarray]:
@@ -191,7 +192,7 @@ def mixture_interval_coverage(
     :func:`sample_interval_coverage`. As ``noise_std`` falls to 0 it tends to the samples' own interval; a
     calibrated predictive gives about ``level``."""
     if not all(0 < lv < 1 for lv in levels):
-        raise ValueError(f"levels must lie in (0, 1), got {tuple(levels)}")
+        raise ConfigError(f"levels must lie in (0, 1), got {tuple(levels)}")
     u = mixture_pit(samples, truth, noise_std, dof, mask, std_gain)
     if u.size == 0:
         return tuple(float("nan") for _ in levels)
@@ -269,7 +270,7 @@ def sample_interval_coverage(samples, truth, level: float, mask=None) -> float:
     ``level``; too narrow samples less, too wide more. With N samples the interval cannot be wider than their range,
     so the coverage of even perfectly calibrated samples is at most about ``(N - 1) / (N + 1)``."""
     if not 0 < level < 1:
-        raise ValueError(f"level must lie in (0, 1), got {level}")
+        raise ConfigError(f"level must lie in (0, 1), got {level}")
     s = _np(samples).astype(np.float64)
     t = _np(truth).astype(np.float64)
     lo, hi = np.quantile(s, [(1 - level) / 2, (1 + level) / 2], axis=0)

@@ -22,6 +22,8 @@ import torch.nn.functional as F
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from torch import Tensor
 
+from prob3d_plugins.common.errors import ConfigError, DataError
+
 
 def project_points(cameras: Cameras, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Pixel coordinates of ``points`` ``[P, 3]`` in every camera (pinhole, nerfstudio's OpenGL convention: the
@@ -63,7 +65,7 @@ def mask_hull_bounds(
     if len(masks) != len(cameras) or (occluders is not None and len(occluders) != len(cameras)):
         raise ValueError(f"mask hull: {len(masks)} masks for {len(cameras)} cameras")
     if not bool((cameras.camera_type == CameraType.PERSPECTIVE.value).all()):
-        raise ValueError("mask hull: only pinhole (perspective) cameras are supported")
+        raise DataError("mask hull: only pinhole (perspective) cameras are supported")
     device = aabb.device
     axes = [torch.linspace(float(aabb[0, i]), float(aabb[1, i]), resolution, device=device) for i in range(3)]
     cell = float((aabb[1] - aabb[0]).max()) / (resolution - 1)
@@ -110,13 +112,13 @@ def training_masks(dataset, object_id: int = 1) -> List[np.ndarray]:
     sources = metadata.get("object_mask_sources")
     if sources is not None:
         if not 1 <= object_id <= len(sources[0]):
-            raise ValueError(f"object {object_id} does not exist: the data has {len(sources[0])} object(s)")
+            raise ConfigError(f"object {object_id} does not exist: the data has {len(sources[0])} object(s)")
         return [read_object_mask(per[object_id - 1], threshold) for per in sources]
     if object_id != 1:
-        raise ValueError(f"object {object_id} does not exist: the data has one object")
+        raise ConfigError(f"object {object_id} does not exist: the data has one object")
     files = metadata.get("foreground_mask_filenames")
     if files is None:
-        raise ValueError("the dataset has no foreground masks (prob3d-masked data)")
+        raise ConfigError("the dataset has no foreground masks (prob3d-masked data)")
     return [read_mask(path, threshold) for path in files]
 
 

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.errors import ConfigError, Prob3dError
 
 CLIP_WEIGHTS_ENV = "PROB3D_CLIP_WEIGHTS"
 """Environment variable naming a local CLIP checkpoint."""
@@ -115,7 +115,9 @@ def load_clip(model_name: str = "ViT-B-32", weights: Optional[Path] = None, devi
     open_clip = import_open_clip()
 
     if model_name not in open_clip.list_models():
-        raise ValueError(f"unknown CLIP architecture {model_name!r}; open_clip knows e.g. ViT-B-32, ViT-B-16, ViT-L-14")
+        raise ConfigError(
+            f"unknown CLIP architecture {model_name!r}; open_clip knows e.g. ViT-B-32, ViT-B-16, ViT-L-14"
+        )
     path = resolve_weights(weights, model_name)
     model = open_clip.create_model(model_name, pretrained=str(path), device=device)
     size = model.visual.image_size

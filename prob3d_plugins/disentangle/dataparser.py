@@ -27,7 +27,6 @@ and masks of the edited scene) and ``scene_edit`` (the edit's 4x4 world matrix a
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Tuple, Type
@@ -37,6 +36,7 @@ from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from PIL import Image
 
 from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.json_files import read_json
 from prob3d_plugins.scenes.dataparser import Prob3dScene, Prob3dSceneDataParserConfig
 
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy")
@@ -174,7 +174,7 @@ class MaskedScene(Prob3dScene):
     def _meta(self) -> dict:
         cfg = self.config
         meta_path = cfg.data if cfg.data.suffix == ".json" else self._root() / "transforms.json"
-        return json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        return read_json(meta_path) if meta_path.is_file() else {}
 
     def _by_stem(self, folder: Path, image_filenames: List[Path], flag: str) -> List[Path]:
         folder = folder if folder.is_absolute() else self._root() / folder
@@ -336,7 +336,7 @@ class MaskedScene(Prob3dScene):
         meta_path = cfg.data if cfg.data.suffix == ".json" else root / "transforms.json"
         if not meta_path.is_file():
             return {}
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path)
         edit = meta.get("prob3d", {}).get("edit")
         if edit is None:
             return {}

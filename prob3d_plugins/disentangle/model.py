@@ -38,6 +38,7 @@ from nerfstudio.model_components.losses import distortion_loss, interlevel_loss
 from nerfstudio.utils import colormaps
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError, DataError
 from prob3d_plugins.common.image_metrics import masked_psnr, masked_ssim, psnr_from_mse
 from prob3d_plugins.disentangle.losses import masked_rgb_loss
 from prob3d_plugins.disentangle.volume_mixing import Foreground, Volume, foreground_volume, render_foreground
@@ -83,13 +84,13 @@ class DisentangledModel(KPlanesModel):
 
     def populate_modules(self) -> None:
         if self.config.dynamic:
-            raise ValueError("disentangled-nerf is for static scenes (dynamic=False)")
+            raise ConfigError("disentangled-nerf is for static scenes (dynamic=False)")
         super().populate_modules()  # proposal sampler, renderers and the full volume (self.field)
         k = self.config.num_objects
         if k is None:
             k = int((self.kwargs.get("metadata") or {}).get("num_objects", 1))
         if k < 1:
-            raise ValueError(f"num_objects must be >= 1, got {k}")
+            raise ConfigError(f"num_objects must be >= 1, got {k}")
         res = list(self.config.grid_base_resolution)
         self.bg_field: Optional[nn.Module] = self.make_field(res) if self.config.background_volume else None
         self.more_bg_fields = nn.ModuleList(
@@ -118,7 +119,7 @@ class DisentangledModel(KPlanesModel):
                 spatial_distortion=SceneContraction(order=float("inf")) if cfg.is_contracted else None,
                 implementation=cfg.implementation,
             )
-        raise ValueError(f"unknown field_type {cfg.field_type!r}; choose kplanes or nerfacto")
+        raise ConfigError(f"unknown field_type {cfg.field_type!r}; choose kplanes or nerfacto")
 
     # ---- objects ---------------------------------------------------------------------------------------------------
 
@@ -138,7 +139,7 @@ class DisentangledModel(KPlanesModel):
         k = getattr(self, "active_object", 1) if object_id is None else object_id
         fields = self.background_fields()
         if not 1 <= k <= len(fields):
-            raise ValueError(f"object {k} does not exist: this model disentangles {len(fields)} object(s) (ids 1..)")
+            raise ConfigError(f"object {k} does not exist: this model disentangles {len(fields)} object(s) (ids 1..)")
         return fields[k - 1]
 
     def set_active_object(self, object_id: int) -> None:
@@ -252,7 +253,7 @@ class DisentangledModel(KPlanesModel):
         data has fewer objects than the model."""
         masks = batch["fg_mask"]
         if masks.shape[-1] < object_id:
-            raise ValueError(
+            raise DataError(
                 f"the model disentangles {self.num_objects} objects but the batch's fg_mask has {masks.shape[-1]} "
                 "channel(s): train on data with that many object masks (or set --pipeline.model.num-objects)"
             )
@@ -277,7 +278,7 @@ class DisentangledModel(KPlanesModel):
         if "rgb_background" not in outputs:
             return losses
         if "fg_mask" not in batch:
-            raise ValueError(
+            raise ConfigError(
                 "disentangled-nerf needs foreground masks in the batch (fg_mask): train with the prob3d-masked data "
                 "parser and the ForegroundMaskDataManager"
             )

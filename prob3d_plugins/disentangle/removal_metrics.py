@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 
+from prob3d_plugins.common.errors import ConfigError, DataError
 from prob3d_plugins.common.image_metrics import masked_lpips, masked_psnr, masked_ssim, psnr
 
 InpaintMethod = Literal["telea", "ns"]
@@ -186,16 +187,16 @@ class EditTruth:
         """From a ``prob3d-masked`` parser's metadata; raises ValueError naming what the scene lacks."""
         masks = metadata.get("foreground_mask_filenames")
         if masks is None:
-            raise ValueError("--evaluate needs a scene with foreground masks (prob3d-masked data)")
+            raise DataError("--evaluate needs a scene with foreground masks (prob3d-masked data)")
         if kind == "background":
             images = metadata.get("background_filenames")
             if images is None:
-                raise ValueError("--evaluate: this scene has no exact background renders (background_file_path)")
+                raise DataError("--evaluate: this scene has no exact background renders (background_file_path)")
             return cls(list(images), [[m] for m in masks], "background", "object mask")
         images = metadata.get("edited_filenames")
         new = metadata.get("edited_mask_filenames")
         if images is None or new is None:
-            raise ValueError(
+            raise DataError(
                 "--evaluate: this scene has no exact renders of the edited object (make it with prob3d-make-scene "
                 "object-removal, whose --edit is on by default)"
             )
@@ -207,7 +208,7 @@ class EditTruth:
         """PSNR / SSIM of ``pred`` (``[H, W, 3]``) inside the region of camera ``index``, and whole-image PSNR."""
         gt = _load_rgb(self.images[index])
         if gt.shape != pred.shape:
-            raise ValueError(
+            raise DataError(
                 f"{self.images[index].name}: ground truth is {gt.shape[1]}x{gt.shape[0]} but the render is "
                 f"{pred.shape[1]}x{pred.shape[0]} (evaluate at the scene's resolution)"
             )
@@ -277,4 +278,4 @@ def noisy_mask(mask: np.ndarray, kind: MaskNoise, pixels: int, rng: np.random.Ge
         h, w = m.shape
         shift = np.float32([[1, 0, dx], [0, 1, dy]])
         return cv2.warpAffine(m, shift, (w, h), flags=cv2.INTER_NEAREST, borderValue=0) > 0
-    raise ValueError(f"unknown mask noise {kind!r}; choose none, dilate, erode or jitter")
+    raise ConfigError(f"unknown mask noise {kind!r}; choose none, dilate, erode or jitter")

@@ -157,7 +157,7 @@ def edited_ray_samples(
     proposal networks never saw there, as many samples as the box needs. A ray that misses the box gets
     zero-length bins at its far end (zero weight). Rays need nears/fars (pass them through ``model.collider``)."""
     if num_samples < 1:
-        raise ValueError(f"edit sampling needs at least one added sample, got {num_samples}")
+        raise ManipulationError(f"edit sampling needs at least one added sample, got {num_samples}")
     base, _, _ = model.sample(ray_bundle)
     t_in, t_out = box_intervals(ray_bundle, transform, box)
     far = base.frustums.ends[..., -1, :]

@@ -43,6 +43,8 @@ import torch
 from nerfstudio.cameras.rays import Frustums, RaySamples
 from torch import Tensor
 
+from prob3d_plugins.common.errors import ConfigError, DataError
+
 Composite = Literal["signed", "occlusion"]
 
 
@@ -124,7 +126,7 @@ def recombine(
     if composite == "signed":
         return (background.light + fg_light).sum(dim=-2)
     if composite != "occlusion":
-        raise ValueError(f"unknown composite {composite!r}; choose signed or occlusion")
+        raise ConfigError(f"unknown composite {composite!r}; choose signed or occlusion")
     w_fg = fg_weights.clamp_min(0.0)
     light_fg = torch.where(fg_weights >= 0, fg_light, torch.zeros_like(fg_light))
     bg_part = background.light * (1.0 - _accumulated_before(w_fg))
@@ -137,7 +139,7 @@ def recombine_weights(background_weights: Tensor, fg_weights: Tensor, composite:
     if composite == "signed":
         return background_weights + fg_weights
     if composite != "occlusion":
-        raise ValueError(f"unknown composite {composite!r}; choose signed or occlusion")
+        raise ConfigError(f"unknown composite {composite!r}; choose signed or occlusion")
     w_fg = fg_weights.clamp_min(0.0)
     return background_weights * (1.0 - _accumulated_before(w_fg)) + w_fg * (
         1.0 - _accumulated_before(background_weights)
@@ -171,7 +173,7 @@ class Similarity:
         """Build T from a translation, XYZ Euler angles (degrees, applied x then y then z) and a scale about
         ``centre`` (the origin when None): ``T(x) = s R (x - c) + c + t``."""
         if scale <= 0:
-            raise ValueError(f"scale must be > 0, got {scale}")
+            raise ConfigError(f"scale must be > 0, got {scale}")
         ax, ay, az = (torch.deg2rad(torch.tensor(a, dtype=torch.float64)) for a in rotation_deg)
         rx = torch.tensor([[1, 0, 0], [0, torch.cos(ax), -torch.sin(ax)], [0, torch.sin(ax), torch.cos(ax)]])
         ry = torch.tensor([[torch.cos(ay), 0, torch.sin(ay)], [0, 1, 0], [-torch.sin(ay), 0, torch.cos(ay)]])
@@ -188,11 +190,11 @@ class Similarity:
         lin = m[:3, :3]
         det = float(torch.linalg.det(lin))
         if det <= 0:
-            raise ValueError(f"not a similarity transform (det {det:.3g} <= 0)")
+            raise DataError(f"not a similarity transform (det {det:.3g} <= 0)")
         s = det ** (1.0 / 3.0)
         r = lin / s
         if float((r @ r.T - torch.eye(3, dtype=torch.float64)).abs().max()) > 1e-4:
-            raise ValueError("not a similarity transform (the linear part is not a scaled rotation)")
+            raise DataError("not a similarity transform (the linear part is not a scaled rotation)")
         return cls(rotation=r.float(), translation=m[:3, 3].float(), scale=float(s))
 
     def matrix(self) -> Tensor:

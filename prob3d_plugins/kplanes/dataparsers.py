@@ -27,11 +27,14 @@ from nerfstudio.data.dataparsers.blender_dataparser import Blender, BlenderDataP
 from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRF, DNeRFDataParserConfig
 from nerfstudio.data.scene_box import SceneBox
 
+from prob3d_plugins.common.errors import ConfigError
+from prob3d_plugins.common.json_files import read_json
+
 
 def _with_box(outputs: DataparserOutputs, bound: float) -> DataparserOutputs:
     """The outputs with the scene box replaced by the cube ``[-bound, bound]^3``."""
     if not bound > 0:
-        raise ValueError(f"scene_bound must be positive, got {bound}")
+        raise ConfigError(f"scene_bound must be positive, got {bound}")
     aabb = torch.tensor([[-bound] * 3, [bound] * 3], dtype=torch.float32)
     return dataclasses.replace(outputs, scene_box=SceneBox(aabb=aabb))
 
@@ -55,6 +58,7 @@ class KPlanesBlender(Blender):
     config: KPlanesBlenderDataParserConfig
 
     def _generate_dataparser_outputs(self, split: str = "train") -> DataparserOutputs:
+        read_json(self.config.data / f"transforms_{split}.json")  # nerfstudio's reader would end in a traceback
         outputs = super()._generate_dataparser_outputs(split)
         return _with_box(outputs, self.config.scene_bound * self.config.scale_factor)
 
@@ -78,5 +82,6 @@ class KPlanesDNeRF(DNeRF):
     config: KPlanesDNeRFDataParserConfig
 
     def _generate_dataparser_outputs(self, split: str = "train") -> DataparserOutputs:
+        read_json(self.config.data / f"transforms_{split}.json")  # nerfstudio's reader would end in a traceback
         outputs = super()._generate_dataparser_outputs(split)
         return _with_box(outputs, self.config.scene_bound * self.config.scale_factor)

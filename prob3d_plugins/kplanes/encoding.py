@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError
+
 Reduce = Literal["product", "sum"]
 
 
@@ -75,9 +77,9 @@ class KPlanesEncoding(nn.Module):
         super().__init__()
         self.dims = len(resolution)
         if self.dims not in (3, 4):
-            raise ValueError(f"k-planes supports 3 or 4 dimensions, got resolution {tuple(resolution)}")
+            raise ConfigError(f"k-planes supports 3 or 4 dimensions, got resolution {tuple(resolution)}")
         if reduce not in ("product", "sum"):
-            raise ValueError(f"reduce must be 'product' or 'sum', got {reduce!r}")
+            raise ConfigError(f"reduce must be 'product' or 'sum', got {reduce!r}")
         self.num_components = num_components
         self.multiscale = tuple(multiscale)
         self.reduce = reduce
@@ -136,7 +138,7 @@ def _grouped(
     """One group for planes of one shape; the space planes of a scale are square, the time planes T x R."""
     shapes = {(res[b], res[a]) for a, b in pairs}
     if len(shapes) != 1:
-        raise ValueError(
+        raise ConfigError(
             f"planes {pairs} must share a shape for grouping; got {sorted(shapes)} (use equal spatial resolutions)"
         )
     return PlaneGroup(pairs, shapes.pop(), num_components, init, init_range)

@@ -37,6 +37,7 @@ from nerfstudio.utils.external import TCNN_EXISTS
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.kplanes.encoding import KPlanesEncoding, Reduce
 
 Decoder = Literal["explicit", "hybrid"]
@@ -93,7 +94,7 @@ def kplanes_inputs(
     inside = ((x > -1.0) & (x < 1.0)).all(dim=-1, keepdim=True)
     if dims == 4:
         if times is None:
-            raise ValueError("this k-planes field is dynamic (4D) but the samples carry no times")
+            raise ConfigError("this k-planes field is dynamic (4D) but the samples carry no times")
         t = times.expand(*x.shape[:-1], 1) * 2.0 - 1.0
         x = torch.cat([x, t], dim=-1)
     return x, inside
@@ -146,7 +147,7 @@ class KPlanesField(Field):
                 3 + appearance_dim, explicit_layers + 1, explicit_width, 3 * feat, implementation=implementation
             )
         else:
-            raise ValueError(f"decoder must be 'explicit' or 'hybrid', got {decoder!r}")
+            raise ConfigError(f"decoder must be 'explicit' or 'hybrid', got {decoder!r}")
 
     # --- geometry ----------------------------------------------------------------------------------------------
     def features(self, ray_samples: RaySamples, static_only: bool = False) -> tuple[Tensor, Tensor]:

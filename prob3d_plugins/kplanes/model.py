@@ -29,6 +29,7 @@ from torchmetrics.functional import structural_similarity_index_measure
 from torchmetrics.image import PeakSignalNoiseRatio
 
 from prob3d_plugins.common import compat
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.kplanes.encoding import Reduce
 from prob3d_plugins.kplanes.field import Decoder, KPlanesDensityField, KPlanesField
 from prob3d_plugins.kplanes.losses import plane_tv, sparse_transients, time_smoothness
@@ -132,7 +133,7 @@ class KPlanesModel(Model):
         if cfg.dynamic:
             times = metadata.get("train_times")
             if times is None:
-                raise ValueError(
+                raise ConfigError(
                     "kplanes-dynamic needs data with per-frame times (e.g. dnerf-data or prob3d-make-scene dynamic); "
                     "this dataset's cameras have none (use kplanes for static scenes)"
                 )
@@ -140,7 +141,7 @@ class KPlanesModel(Model):
                 resolution.append(max(1, len(times) // 2))
             CONSOLE.print(f"k-planes: time resolution {resolution[3]} ({len(times)} distinct training times)")
         elif len(resolution) != 3:
-            raise ValueError("a static k-planes model takes a 3-entry grid_base_resolution; set dynamic=True for 4D")
+            raise ConfigError("a static k-planes model takes a 3-entry grid_base_resolution; set dynamic=True for 4D")
         self.time_resolution = resolution[3] if cfg.dynamic else None
         self.config = cfg = dataclasses.replace(cfg, is_contracted=self._pick_contraction(metadata))
         spatial = SceneContraction(order=float("inf")) if cfg.is_contracted else None
@@ -270,7 +271,7 @@ class KPlanesModel(Model):
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | List]:
         if self.config.dynamic and ray_bundle.times is None:
-            raise ValueError("kplanes-dynamic: the rays carry no times (is the data dynamic?)")
+            raise ConfigError("kplanes-dynamic: the rays carry no times (is the data dynamic?)")
         ray_samples, weights_list, ray_samples_list = self.proposal_sampler(
             ray_bundle, density_fns=self._density_fns(ray_bundle)
         )
@@ -391,7 +392,7 @@ def time_plane_images(model: KPlanesModel, scale: int = 0) -> Dict[str, np.ndarr
     """
     planes = model.field.encoding.time_planes()
     if not planes:
-        raise ValueError("this k-planes model is static: it has no space-time planes")
+        raise ConfigError("this k-planes model is static: it has no space-time planes")
     dev = (planes[scale].detach() - 1.0).abs().mean(dim=1).cpu().numpy()  # [3, T, W]
     top = max(float(dev.max()), 1e-12)
     return {name: dev[i] / top for i, name in enumerate(("xt", "yt", "zt"))}

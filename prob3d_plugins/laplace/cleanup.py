@@ -27,6 +27,7 @@ from nerfstudio.fields.base_field import Field
 from nerfstudio.models.base_model import Model, ModelConfig
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError, OutputExistsError
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry
 
 
@@ -95,7 +96,7 @@ class CleanedModel(Model):
     def populate_modules(self) -> None:
         super().populate_modules()
         if self.config.base is None:
-            raise ValueError("CleanedModelConfig.base is not set")
+            raise ConfigError("CleanedModelConfig.base is not set")
         self.base = self.config.base.setup(scene_box=self.scene_box, num_train_data=self.num_train_data, **self.kwargs)
         r = self.config.resolution
         self.register_buffer("relative_std", torch.ones((r + 1) ** 3))
@@ -165,7 +166,7 @@ def write_cleaned_run(
     """Write the cleaned run (module docstring) in nerfstudio's layout,
     ``<output_root>/<experiment>/<method>/<name>/``, and return its ``config.yml``."""
     if not 0.0 < threshold <= 1.0:
-        raise ValueError(f"threshold must be in (0, 1], got {threshold}")
+        raise ConfigError(f"threshold must be in (0, 1], got {threshold}")
     new = copy.deepcopy(config)
     new.output_dir = Path(output_root)
     new.timestamp = name
@@ -173,7 +174,7 @@ def write_cleaned_run(
     new.load_step = None
     base_dir = new.get_base_dir()
     if base_dir.exists() and any(base_dir.iterdir()) and not overwrite:
-        raise FileExistsError(f"{base_dir} is not empty (pass --overwrite to replace the cleaned run)")
+        raise OutputExistsError(f"{base_dir} is not empty (pass --overwrite to replace the cleaned run)")
     aabb = posterior.geometry.aabb.reshape(-1).tolist()
     new.pipeline.model = CleanedModelConfig(
         base=config.pipeline.model, resolution=posterior.geometry.resolution, grid_aabb=tuple(aabb), threshold=threshold

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError, DataError, MissingFileError, OutputExistsError
 from prob3d_plugins.laplace.jacobians import ray_jacobians
 from prob3d_plugins.laplace.laplace import posterior_variance, select_prior_precision
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry, grid_geometry_for
@@ -68,7 +69,7 @@ class LaplacePosterior:
         """Atomic write of a torch file (refuses to replace an existing file unless ``overwrite``)."""
         path = Path(path)
         if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists (pass --overwrite to replace it)")
+            raise OutputExistsError(f"{path} exists (pass --overwrite to replace it)")
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "format": "prob3d-laplace-v1",
@@ -95,13 +96,13 @@ class LaplacePosterior:
         """Read a file written by :meth:`save` for ``model`` (its field's contraction is reused)."""
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such Laplace file (write one with prob3d-uncertainty)")
+            raise MissingFileError(f"{path}: no such Laplace file (write one with prob3d-uncertainty)")
         data = torch.load(path, map_location="cpu", weights_only=False)
         if not isinstance(data, dict) or data.get("format") != "prob3d-laplace-v1":
-            raise ValueError(f"{path}: not a prob3d-uncertainty Laplace file")
+            raise DataError(f"{path}: not a prob3d-uncertainty Laplace file")
         geometry = grid_geometry_for(model, int(data["resolution"]))
         if data["contracted"] != (geometry.spatial_distortion is not None):
-            raise ValueError(f"{path}: made for a model {'with' if data['contracted'] else 'without'} contraction")
+            raise DataError(f"{path}: made for a model {'with' if data['contracted'] else 'without'} contraction")
         geometry.aabb = data["aabb"].float()
         return cls(
             geometry,
@@ -152,7 +153,7 @@ def fit_laplace(
     """The Laplace posterior of a loaded pipeline (module docstring). ``prior_precision=None`` chooses it on the
     eval images ``heldout_indices`` (required then)."""
     if prior_precision is None and not heldout_indices:
-        raise ValueError("choose the prior precision: give a value or held-out images")
+        raise ConfigError("choose the prior precision: give a value or held-out images")
     model = pipeline.model
     model.eval()
     geometry = grid_geometry_for(model, resolution)

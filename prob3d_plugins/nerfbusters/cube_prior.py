@@ -35,6 +35,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.common.files import (  # noqa: F401 (atomic_save: re-exported for the trainer)
     CheckpointError,
     atomic_save,
@@ -199,7 +200,7 @@ class CubePrior(nn.Module):
         elif method == "ddpm":
             sched = copy.deepcopy(self.scheduler)
         else:
-            raise ValueError(f"unknown sampler {method!r}; choose 'ddim' or 'ddpm'")
+            raise ConfigError(f"unknown sampler {method!r}; choose 'ddim' or 'ddpm'")
         sched.set_timesteps(steps)
         res = self.resolution
         x = torch.randn((n, self.config.unet.in_channels, res, res, res), generator=generator).to(device)

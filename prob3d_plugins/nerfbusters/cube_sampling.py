@@ -19,6 +19,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError
+
 
 class OccupancyGrid(nn.Module):
     """EMA occupancy grid over ``aabb`` (2, 3): where the scene has density, for importance-sampled cubes."""
@@ -28,7 +30,7 @@ class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 20, decay: float = 0.5) -> None:
         super().__init__()
         if resolution < 1:
-            raise ValueError(f"grid resolution must be >= 1, got {resolution}")
+            raise ConfigError(f"grid resolution must be >= 1, got {resolution}")
         self.resolution = int(resolution)
         self.decay = float(decay)
         self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).reshape(2, 3).clone())
@@ -93,7 +95,7 @@ def cube_sizes(
     """(count,) cube side lengths: U(scale_range) times the box's largest extent (1-10% of the scene)."""
     lo, hi = scale_range
     if not 0 < lo <= hi:
-        raise ValueError(f"cube scale range must satisfy 0 < low <= high, got {scale_range}")
+        raise ConfigError(f"cube scale range must satisfy 0 < low <= high, got {scale_range}")
     extent = float((aabb[1] - aabb[0]).max())
     return (lo + (hi - lo) * torch.rand(count, generator=generator)).to(aabb.device) * extent
 

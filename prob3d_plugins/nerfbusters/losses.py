@@ -48,6 +48,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from prob3d_plugins.common.errors import ConfigError
+
 RELEASED_DSDS = {"tau": 0.01, "w": 0.0, "t_range": (10, 10), "noise": False, "occupied_at_tau": True}
 """DSDS exactly as the released code runs it (un-noised binary cube as x_t at t = 10, w = 0; pipeline weight 0.1)."""
 THESIS_DSDS = {"tau": 0.01, "w": 0.01, "t_range": (10, 10), "noise": False, "occupied_at_tau": False}
@@ -107,7 +109,7 @@ def dsds_targets(
     n = x.shape[0]
     lo, hi = int(t_range[0]), int(t_range[1])
     if not 0 <= lo <= hi < prior.num_timesteps:
-        raise ValueError(f"t_range {t_range} must satisfy 0 <= lo <= hi < {prior.num_timesteps}")
+        raise ConfigError(f"t_range {t_range} must satisfy 0 <= lo <= hi < {prior.num_timesteps}")
     t = torch.randint(lo, hi + 1, (n,), generator=generator).to(x.device)
     with torch.no_grad():
         if noise:
@@ -171,7 +173,7 @@ def density_sparsity(
         return (1 - torch.exp(-lam * density_cubes)).abs().mean()
     if kind == "cauchy":
         return torch.log1p(density_cubes.square() / 0.5).mean()
-    raise ValueError(f"unknown sparsity kind {kind!r}; choose 'plenoctrees' or 'cauchy'")
+    raise ConfigError(f"unknown sparsity kind {kind!r}; choose 'plenoctrees' or 'cauchy'")
 
 
 def released_sparsity(density_cubes: Tensor, tau: float = 0.01) -> Tensor:

@@ -33,6 +33,8 @@ from diffusers.configuration_utils import register_to_config
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError
+
 
 @dataclass
 class UNet3DConfig(InstantiateConfig):
@@ -80,7 +82,7 @@ def unet_preset(name: str) -> UNet3DConfig:
         return UNet3DConfig()
     if name == "paper":
         return UNet3DConfig(base_channels=32, channel_mults=(1, 2, 4), condition_on_scale=True)
-    raise ValueError(f"unknown U-Net preset {name!r}; choose one of {', '.join(PRESETS)}")
+    raise ConfigError(f"unknown U-Net preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
 def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
@@ -202,7 +204,7 @@ class UNet3D(ModelMixin, ConfigMixin):
         channel_mults, attention_resolutions = tuple(channel_mults), tuple(attention_resolutions)
         levels = len(channel_mults)
         if resolution % (2 ** (levels - 1)):
-            raise ValueError(f"resolution {resolution} is not divisible by 2^{levels - 1}")
+            raise ConfigError(f"resolution {resolution} is not divisible by 2^{levels - 1}")
         base, groups, drop = base_channels, norm_groups, dropout
         emb_ch = 4 * base
         self.time_mlp = nn.Sequential(nn.Linear(base, emb_ch), nn.SiLU(), nn.Linear(emb_ch, emb_ch))

@@ -27,7 +27,6 @@ Metadata (``DataparserOutputs.metadata``):
 from __future__ import annotations
 
 import contextlib
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +38,7 @@ from nerfstudio.data.dataparsers import nerfstudio_dataparser
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
 from prob3d_plugins.common.errors import TwoVideoDataError  # defined there; importable from here as before
+from prob3d_plugins.common.json_files import read_json
 from prob3d_plugins.scenes.dataparser import Prob3dScene, Prob3dSceneDataParserConfig
 
 PSEUDO_GT_DIR = "pseudo_gt"
@@ -156,8 +156,7 @@ class NerfbustersData(Prob3dScene):
         return outputs
 
     def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
-        if not self._meta_path().exists():
-            raise TwoVideoDataError(f"{self._meta_path()}: not found")
+        read_json(self._meta_path(), TwoVideoDataError)  # missing or truncated: one line naming the file
         outputs = self._parse(split, self.config.train_videos)
         videos = [video_index(p) for p in outputs.image_filenames]
         extra: dict = {
@@ -209,7 +208,7 @@ class NerfbustersData(Prob3dScene):
         records; assumed for a folder with ``colmap/sparse/0``) into ``dataparser_transform`` and its
         ``applied_scale`` into ``dataparser_scale``, so that they map the *COLMAP* world; both are taken back out here.
         """
-        meta = json.loads(self._meta_path().read_text())
+        meta = read_json(self._meta_path(), TwoVideoDataError)
         rotation = outputs.dataparser_transform[:3, :3].double()
         applied = meta.get("applied_transform")
         if applied is None and (self._meta_path().parent / "colmap" / "sparse" / "0").exists():
@@ -220,13 +219,13 @@ class NerfbustersData(Prob3dScene):
         return scale, rotation.float()
 
     def _all_frame_names(self) -> list[str]:
-        meta = json.loads(self._meta_path().read_text())
+        meta = read_json(self._meta_path(), TwoVideoDataError)
         return [Path(f["file_path"]).name for f in meta["frames"]]
 
     def _ground_truth(self, outputs: DataparserOutputs, required: bool = True) -> Optional[dict]:
         """Per-image GT file lists (depth, normals, optional visibility) of ``outputs``' frames, or None."""
         root = self._meta_path().parent
-        frames = {Path(f["file_path"]).stem: f for f in json.loads(self._meta_path().read_text())["frames"]}
+        frames = {Path(f["file_path"]).stem: f for f in read_json(self._meta_path(), TwoVideoDataError)["frames"]}
         stems = [p.stem for p in outputs.image_filenames]
         exact = all("depth_file_path" in frames[s] and "normal_file_path" in frames[s] for s in stems)
         pseudo_root = root / PSEUDO_GT_DIR
@@ -248,7 +247,7 @@ class NerfbustersData(Prob3dScene):
                 if not required:
                     return None
                 raise TwoVideoDataError(f"{pseudo_root}: no pseudo-ground truth for these frames; run prob3d-pseudo-gt")
-            manifest = json.loads((pseudo_root / PSEUDO_GT_MANIFEST).read_text())
+            manifest = read_json(pseudo_root / PSEUDO_GT_MANIFEST, TwoVideoDataError)
             vis = [pseudo_root / "visibility" / f"{s}.npy" for s in stems]
             gt = {
                 # written before the dataset frame dropped applied_transform: its normals are in the COLMAP world

@@ -15,16 +15,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from prob3d_plugins.common.errors import DataError
+
 
 def align_similarity(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Scale ``s``, rotation ``R`` and translation ``t`` minimising ``sum |s R source_i + t - target_i|^2``."""
     import pycolmap
 
     if len(source) < 3:
-        raise ValueError(f"a similarity needs at least 3 camera centres, got {len(source)}")
+        raise DataError(f"a similarity needs at least 3 camera centres, got {len(source)}")
     sim = pycolmap.estimate_sim3d(np.asarray(source, np.float64), np.asarray(target, np.float64))
     if sim is None:
-        raise ValueError("the camera centres are degenerate (collinear or coincident): no similarity fits them")
+        raise DataError("the camera centres are degenerate (collinear or coincident): no similarity fits them")
     return float(sim.scale), np.asarray(sim.rotation.matrix()), np.asarray(sim.translation)
 
 

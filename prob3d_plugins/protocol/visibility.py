@@ -25,6 +25,8 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
+from prob3d_plugins.common.errors import DataError
+
 
 @dataclass
 class FrustumCameras:
@@ -93,7 +95,7 @@ class FrustumCameras:
             for i, d in enumerate(depths):
                 d = torch.as_tensor(d, dtype=torch.float32).reshape(d.shape[0], d.shape[1])
                 if tuple(d.shape) != (int(h[i]), int(w[i])):
-                    raise ValueError(f"depth map {i} is {tuple(d.shape)}, camera {i} is {(int(h[i]), int(w[i]))}")
+                    raise DataError(f"depth map {i} is {tuple(d.shape)}, camera {i} is {(int(h[i]), int(w[i]))}")
                 stacked[i, : d.shape[0], : d.shape[1]] = d
         return FrustumCameras(w2c, intr, w, h, stacked)
 

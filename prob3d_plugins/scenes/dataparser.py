@@ -15,13 +15,14 @@ truth that nerfstudio-data ignores to the model through ``DataparserOutputs.meta
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Type
 
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, NerfstudioDataParserConfig
+
+from prob3d_plugins.common.json_files import read_json
 
 EXTRA_KEYS = {
     "normal_file_path": "normal_filenames",
@@ -54,10 +55,11 @@ class Prob3dScene(Nerfstudio):
     config: Prob3dSceneDataParserConfig
 
     def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
-        outputs = super()._generate_dataparser_outputs(split, **kwargs)
         root = self.config.data if self.config.data.is_dir() else self.config.data.parent
         meta_path = self.config.data if self.config.data.suffix == ".json" else root / "transforms.json"
-        frames = {Path(f["file_path"]).name: f for f in json.loads(meta_path.read_text())["frames"]}
+        meta = read_json(meta_path)  # before nerfstudio reads it: a truncated file is one line naming it
+        outputs = super()._generate_dataparser_outputs(split, **kwargs)
+        frames = {Path(f["file_path"]).name: f for f in meta["frames"]}
         extra: dict = {"depth_convention": "z", "bounded_scene": True}
         for key, name in EXTRA_KEYS.items():
             entries = [frames.get(p.name, {}).get(key) for p in outputs.image_filenames]

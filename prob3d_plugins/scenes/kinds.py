@@ -263,9 +263,9 @@ def object_removal_scene(
     render without each object, and ``edit`` moves object ``edit_object`` only (1 = the main object; recorded as
     ``object_ids`` in the edit's metadata; its edited masks hold that object only)."""
     if not 1 <= num_objects <= MAX_OBJECTS:
-        raise ValueError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
+        raise SceneError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
     if not 1 <= edit_object <= num_objects:
-        raise ValueError(f"edit_object must be in [1, {num_objects}], got {edit_object}")
+        raise SceneError(f"edit_object must be in [1, {num_objects}], got {edit_object}")
     (spec,) = static_scene(mesh, resolution, num_train, num_eval, fov, seed)
     if num_objects > 1:
         extra = extra_objects(num_objects - 1)

@@ -37,6 +37,7 @@ import torch
 import tyro
 from typing_extensions import Annotated
 
+from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.common.files import save_png
 from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
@@ -322,7 +323,7 @@ class ObjectTruth:
         """The renders without object ``object_id``; ValueError naming what the scene lacks."""
         images = metadata.get("object_background_filenames")
         if images is None:
-            raise ValueError(
+            raise DataError(
                 "--evaluate: this scene has no renders without each object (make it with prob3d-make-scene "
                 "object-removal --num-objects K)"
             )
@@ -338,7 +339,7 @@ class ObjectTruth:
         edit = metadata.get("scene_edit")
         images, new = metadata.get("edited_filenames"), metadata.get("edited_mask_filenames")
         if edit is None or images is None or new is None:
-            raise ValueError(
+            raise DataError(
                 "--evaluate: this scene has no exact renders of the edited object (make it with prob3d-make-scene "
                 "object-removal, whose --edit is on by default)"
             )
@@ -368,7 +369,7 @@ class ObjectTruth:
         with Image.open(self.images[index]) as im:
             gt = np.asarray(im.convert("RGB")).astype(np.float32) / 255.0
         if gt.shape != pred.shape:
-            raise ValueError(
+            raise DataError(
                 f"{Path(self.images[index]).name}: ground truth is {gt.shape[1]}x{gt.shape[0]} but the render is "
                 f"{pred.shape[1]}x{pred.shape[0]} (evaluate at the scene's resolution)"
             )

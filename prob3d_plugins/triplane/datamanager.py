@@ -28,6 +28,7 @@ from typing import Type
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from torch.utils.data.distributed import DistributedSampler
 
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.triplane.dataparser import CollectionDataParserConfig
 
 
@@ -48,7 +49,7 @@ class CollectionDataManager(VanillaDataManager):
         import torch.distributed as dist
 
         if not isinstance(config.dataparser, CollectionDataParserConfig):
-            raise ValueError("the collection datamanager needs the prob3d-collection dataparser")
+            raise ConfigError("the collection datamanager needs the prob3d-collection dataparser")
         rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else local_rank
         config.dataparser.shard_rank = rank if world_size > 1 else 0
         config.dataparser.shard_world_size = max(1, world_size)

@@ -19,7 +19,6 @@ composited on white, depth, cameras) for posterior sampling on held-out instance
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional, Type
@@ -33,6 +32,7 @@ from PIL import Image
 
 from prob3d_plugins.common.constants import SCENE_BOUND
 from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.json_files import read_json
 
 COLLECTION_FILE = "collection.json"
 """Name of the collection's index file."""
@@ -49,11 +49,8 @@ def read_collection(root: Path) -> dict:
         raise CollectionError(
             f"{root} is not a collection folder (no {COLLECTION_FILE}); make one with `prob3d-make-scene collection`"
         )
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise CollectionError(f"cannot parse {path}: {err}") from None
-    if not isinstance(data.get("instances"), list) or not data["instances"]:
+    data = read_json(path, CollectionError)
+    if not isinstance(data, dict) or not isinstance(data.get("instances"), list) or not data["instances"]:
         raise CollectionError(f"{path} lists no instances")
     if data.get("layout", "blender") != "blender":
         raise CollectionError(f"{path}: layout {data.get('layout')!r} is not supported (only 'blender')")
@@ -98,7 +95,7 @@ def _transforms(folder: Path, split: str) -> dict:
     path = folder / f"transforms_{split}.json"
     if not path.is_file():
         raise CollectionError(f"{folder} has no transforms_{split}.json")
-    return json.loads(path.read_text())
+    return read_json(path, CollectionError)
 
 
 def _image_path(folder: Path, file_path: str) -> Path:

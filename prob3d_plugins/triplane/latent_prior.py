@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.common.files import (
     CheckpointError,
     load_pretrained_unet,
@@ -90,7 +91,7 @@ def prior_preset(name: str, latent_shape: Tuple[int, int, int]) -> LatentPriorCo
         "base": dict(block_out_channels=(128, 256, 256), layers_per_block=2, norm_num_groups=32),
     }
     if name not in presets:
-        raise ValueError(f"unknown prior preset {name!r}; choose from {sorted(presets)}")
+        raise ConfigError(f"unknown prior preset {name!r}; choose from {sorted(presets)}")
     return LatentPriorConfig(latent_shape=tuple(latent_shape), **presets[name])
 
 

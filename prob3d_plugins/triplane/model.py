@@ -43,6 +43,8 @@ from torch import Tensor, nn
 from torchmetrics.functional import structural_similarity_index_measure
 
 from prob3d_plugins.common.constants import SCENE_BOUND
+from prob3d_plugins.common.errors import ConfigError
+from prob3d_plugins.common.files import CheckpointError
 from prob3d_plugins.common.image_metrics import psnr
 from prob3d_plugins.triplane.field import (
     LatentDecoder,
@@ -201,10 +203,10 @@ class TriplaneLatentModel(Model):
         super().populate_modules()
         meta = self.kwargs.get("metadata") or {}
         if "num_scenes" not in meta:
-            raise ValueError("triplane-latent needs the prob3d-collection dataparser (scene indices per camera)")
+            raise ConfigError("triplane-latent needs the prob3d-collection dataparser (scene indices per camera)")
         cfg = self.config
         if cfg.triplane_decoder.plane_features != cfg.latent_decoder.plane_features:
-            raise ValueError("latent_decoder.plane_features must equal triplane_decoder.plane_features")
+            raise ConfigError("latent_decoder.plane_features must equal triplane_decoder.plane_features")
         self.scene_names: List[str] = list(meta["scene_names"])
         rank, world = meta.get("scene_shard", (0, 1))
         shape = (cfg.latent_decoder.latent_channels, cfg.latent_resolution, cfg.latent_resolution)
@@ -251,7 +253,7 @@ class TriplaneLatentModel(Model):
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Union[Tensor, List]]:
         meta = ray_bundle.metadata or {}
         if "scene_index" not in meta:
-            raise ValueError("rays carry no scene_index (use the prob3d-collection dataparser)")
+            raise ConfigError("rays carry no scene_index (use the prob3d-collection dataparser)")
         scene = meta["scene_index"].reshape(-1).long()
         unique, inverse = torch.unique(scene, return_inverse=True)
         latents = self.latents(unique.cpu()).to(ray_bundle.origins.device)
@@ -299,5 +301,5 @@ def collect_latents(model: TriplaneLatentModel, checkpoint_dir: Optional[Path] =
         shard = torch.load(path, map_location="cpu", weights_only=True)
         out[shard["scenes"]] = shard["latents"]
     if torch.isnan(out).any():
-        raise ValueError(f"latent shards missing in {checkpoint_dir}")
+        raise CheckpointError(f"latent shards missing in {checkpoint_dir}")
     return out

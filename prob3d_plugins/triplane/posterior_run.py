@@ -26,7 +26,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from prob3d_plugins.common import uncertainty_metrics as U
-from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.errors import ConfigError, Prob3dError
 from prob3d_plugins.common.files import save_png
 from prob3d_plugins.triplane.autodecoder import AutoDecoder
 from prob3d_plugins.triplane.dataparser import InstanceViews, load_instance_views, resolve_scene
@@ -89,7 +89,7 @@ def canonical_baseline(name: str) -> str:
     """The baseline's name in results (``map`` -> ``max-likelihood``); ValueError if unknown."""
     name = BASELINE_ALIASES.get(name, name)
     if name not in BASELINES:
-        raise ValueError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)} (or map)")
+        raise ConfigError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)} (or map)")
     return name
 
 
@@ -544,7 +544,7 @@ def run_posterior(
     baselines on the instance's evaluation views (the first ``query_views`` of them, default all). Sampling and the
     baselines run on ``settings.device``; renders, latents and scores come back on the CPU."""
     if settings.sampler not in SAMPLERS:
-        raise ValueError(f"unknown sampler {settings.sampler!r}; choose from {', '.join(SAMPLERS)}")
+        raise ConfigError(f"unknown sampler {settings.sampler!r}; choose from {', '.join(SAMPLERS)}")
     baselines_run = [canonical_baseline(b) for b in settings.baselines]
     device = resolve_device(settings.device)
     name = resolve_scene(ad.collection, scene, "heldout")

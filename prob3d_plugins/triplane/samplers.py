@@ -40,6 +40,7 @@ from typing import Callable, Dict, List, Literal, Optional
 import torch
 from torch import Tensor
 
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.triplane.guidance import (
     GuidanceConfig,
     PosteriorGuidance,
@@ -96,7 +97,7 @@ def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:
     """The guidance settings ``sampler`` runs with: ``tweedie*`` use the ``tweedie`` step rule, only
     ``tweedie-langevin`` keeps ``corrector_steps``; the other settings are ``guidance``'s."""
     if sampler not in SAMPLERS:
-        raise ValueError(f"unknown sampler {sampler!r}; choose from {', '.join(SAMPLERS)}")
+        raise ConfigError(f"unknown sampler {sampler!r}; choose from {', '.join(SAMPLERS)}")
     if sampler.startswith("tweedie"):
         return dataclasses.replace(
             guidance,
@@ -150,7 +151,7 @@ def ddim_sample(
     each DDIM step (not the last, whose target is the clean latent). Returns the latents (denormalised)."""
     cfg = guidance.config
     if cfg.corrector_steps and cfg.step_rule == "dps":
-        raise ValueError("the Langevin corrector needs a step rule that guides the noise (not dps)")
+        raise ConfigError("the Langevin corrector needs a step rule that guides the noise (not dps)")
     sched = prior.ddim(steps)
     timesteps = [int(t) for t in sched.timesteps]
     x = noise.to(prior.alphas_cumprod.device)
@@ -224,7 +225,7 @@ def langevin_finetune(
     ``e (s - grad NLL / T)`` to an RMS of ``max_drift * sqrt(2 e)`` (the noise's RMS): a stabiliser for stiff
     likelihoods, not part of ULA (0: plain ULA); ``history`` gets the fraction clipped per step."""
     if not 0 <= int(timestep) < len(prior.alphas_cumprod):
-        raise ValueError(f"timestep {timestep} outside the prior's schedule [0, {len(prior.alphas_cumprod)})")
+        raise ConfigError(f"timestep {timestep} outside the prior's schedule [0, {len(prior.alphas_cumprod)})")
     sigma2 = float(1 - prior.alphas_cumprod[int(timestep)])
     step = 0.5 * delta * sigma2
     x = prior.normalise(z.detach())
