@@ -31,7 +31,6 @@ import copy
 import json
 import math
 import shlex
-import shutil
 import statistics
 import subprocess
 import tempfile
@@ -43,8 +42,9 @@ from typing import Annotated, Optional, Union
 import numpy as np
 import tyro
 
-from prob3d_plugins.common.files import save_png
 from prob3d_plugins.common.image_metrics import psnr_from_mse
+from prob3d_plugins.disentangle.dataparser import read_mask
+from prob3d_plugins.disentangle.scene_copies import make_inpainted_scene, make_noisy_mask_scene, read_rgb, scene_frames
 
 
 @dataclass
@@ -161,100 +161,6 @@ def _sh(cmd: list[str], env: Optional[dict] = None) -> None:
     subprocess.run(cmd, check=True, env=None if env is None else {**os.environ, **env})
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    from PIL import Image
-
-    with Image.open(path) as im:
-        return np.asarray(im.convert("RGB")).astype(np.float32) / 255.0
-
-
-def _read_mask(path: Path) -> np.ndarray:
-    from prob3d_plugins.disentangle.dataparser import read_mask
-
-    return read_mask(path)
-
-
-def _frames(scene: Path) -> dict:
-    meta = json.loads((scene / "transforms.json").read_text())
-    return {Path(f["file_path"]).name: {**meta, **f} for f in meta["frames"]}
-
-
-def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
-    """A copy of ``scene`` whose *training* images are inpainted in 2D (evaluation images untouched)."""
-
-    from prob3d_plugins.disentangle.removal_metrics import inpaint_frames
-
-    if (out / "transforms.json").exists():
-        return out
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(scene, tmp)
-    frames = _frames(scene)
-    train = [f for f in frames.values() if f.get("split") == "train"]
-    images = [_read_rgb(scene / f["file_path"]) for f in train]
-    masks = [_read_mask(scene / f["foreground_mask_path"]) for f in train]
-    for f, img in zip(train, inpaint_frames(images, masks, method), strict=True):
-        save_png(tmp / f["file_path"], (img * 255 + 0.5).astype(np.uint8))  # this rounding, as before
-    (tmp / "prob3d_scene.json").unlink(missing_ok=True)
-    tmp.rename(out)
-    return out
-
-
-def noisy_id_mask(ids: np.ndarray, kind: str, pixels: int, rng: np.random.Generator) -> np.ndarray:
-    """An id mask (``[H, W]`` ints, k = object k, 0 = background) with each object's mask corrupted by
-    :func:`~prob3d_plugins.disentangle.removal_metrics.noisy_mask` on its own (a jitter shifts each object its own way). A
-    pixel keeps its object when that object's noisy mask still holds it; pixels that two dilated objects claim go
-    to the lower id. An object eroded away keeps its central pixel (the parser refuses an object with no pixel)."""
-    from prob3d_plugins.disentangle.removal_metrics import noisy_mask
-
-    out = np.zeros_like(ids)
-    noisy = {int(k): noisy_mask(ids == k, kind, pixels, rng) for k in np.unique(ids) if k > 0}  # type: ignore[arg-type]
-    for k, m in noisy.items():
-        out[m & (ids == k)] = k
-    for k, m in noisy.items():
-        out[m & (out == 0)] = k
-    for k in noisy:
-        if not (out == k).any():
-            ys, xs = np.nonzero(ids == k)
-            out[ys[len(ys) // 2], xs[len(xs) // 2]] = k
-    return out
-
-
-def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: int = 0) -> Path:
-    """A copy of ``scene`` whose *training* masks are corrupted by :func:`noisy_mask` (``dilate``, ``erode`` or
-    ``jitter`` by ``pixels``); evaluation masks and all ground truth untouched. Several-object scenes: each object
-    of the id masks (``object_mask_path``) is corrupted on its own (:func:`noisy_id_mask`) and the union masks are
-    rewritten from them."""
-
-    from PIL import Image
-
-    from prob3d_plugins.disentangle.removal_metrics import noisy_mask
-
-    if (out / "transforms.json").exists():
-        return out
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(scene, tmp)
-    rng = np.random.default_rng(seed)
-    for f in _frames(scene).values():
-        if f.get("split") != "train":
-            continue
-        if f.get("object_mask_path"):
-            with Image.open(scene / f["object_mask_path"]) as im:
-                ids = noisy_id_mask(np.asarray(im), kind, pixels, rng)
-            save_png(tmp / f["object_mask_path"], ids.astype(np.uint8))
-            save_png(tmp / f["foreground_mask_path"], (ids > 0).astype(np.uint8) * 255)
-            continue
-        m = noisy_mask(_read_mask(scene / f["foreground_mask_path"]), kind, pixels, rng)  # type: ignore[arg-type]
-        if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
-            ys, xs = np.nonzero(_read_mask(scene / f["foreground_mask_path"]))
-            m[ys[len(ys) // 2], xs[len(xs) // 2]] = True
-        save_png(tmp / f["foreground_mask_path"], m.astype(np.uint8) * 255)
-    (tmp / "prob3d_scene.json").unlink(missing_ok=True)
-    tmp.rename(out)
-    return out
-
-
 def _render_split(config: Path, what: str) -> dict:
     """Render every train and eval camera of a run: ``what`` = ``background`` (our removal) or ``full``."""
     import torch
@@ -320,15 +226,15 @@ def run_evaluate(cfg: Evaluate) -> str:
         )
         timings[f"inpaint_{method}_train_s"] = time.time() - start
 
-    frames = _frames(scene)
+    frames = scene_frames(scene)
 
     def gt(name: str) -> tuple:
         f = frames[name]
         c2w = np.asarray(f["transform_matrix"], dtype=np.float64)
         intr = (f["fl_x"], f["fl_y"], f["cx"], f["cy"])
         return (
-            _read_rgb(scene / f["background_file_path"]),
-            _read_mask(scene / f["foreground_mask_path"]),
+            read_rgb(scene / f["background_file_path"]),
+            read_mask(scene / f["foreground_mask_path"]),
             np.load(scene / f["background_depth_file_path"]),
             c2w,
             intr,
@@ -339,7 +245,9 @@ def run_evaluate(cfg: Evaluate) -> str:
     }
     for method, (data, config) in baselines.items():
         label = {"telea": "Telea", "ns": "Navier-Stokes"}[method]
-        inpainted = {n: _read_rgb(data / f["file_path"]) for n, f in _frames(data).items() if f.get("split") == "train"}
+        inpainted = {
+            n: read_rgb(data / f["file_path"]) for n, f in scene_frames(data).items() if f.get("split") == "train"
+        }
         results[f"cv2.inpaint {label} (2D, per frame)"] = {"train": inpainted, "eval": {}}
         results[f"cv2.inpaint {label} + NeRF"] = _render_split(config, "full")
     results["ground truth"] = {
@@ -582,7 +490,7 @@ def run_edits(cfg: Edits) -> str:
             if cfg.truth_scene is not None:
                 md.update(_other_edit(cfg.truth_scene, ds._dataparser_outputs.image_filenames))
             if cfg.mask_scene is not None:
-                frames = _frames(cfg.mask_scene)
+                frames = scene_frames(cfg.mask_scene)
                 md["foreground_mask_filenames"] = [
                     cfg.mask_scene / frames[Path(p).name]["foreground_mask_path"]
                     for p in ds._dataparser_outputs.image_filenames

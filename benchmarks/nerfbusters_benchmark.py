@@ -44,6 +44,9 @@ from typing import Annotated, Optional, Union
 
 import tyro
 
+from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.protocol.tables import table53_figure, table_rows
+
 # A nerfacto small enough for a 2-core CPU; the fine-tune must use the same field settings.
 TOY_NERFACTO = [
     "--pipeline.model.implementation", "torch",
@@ -190,15 +193,6 @@ Command = Union[
     Annotated[Figure, tyro.conf.subcommand("figure")],
 ]
 
-TABLE53_PANELS: tuple[tuple[str, str, bool], ...] = (
-    ("psnr", "PSNR in mask (dB) ↑", False),
-    ("ssim", "SSIM in mask ↑", False),
-    ("depth_mse", "depth MSE (normalised units²) ↓", True),
-    ("normals_mean", "mean normal error (°) ↓", False),
-    ("coverage", "coverage (fraction of visible pixels) ↑", False),
-)
-"""(result key, axis label, log scale) of the panels of :func:`table53_figure`, Table 5.3's headline columns."""
-
 
 def _sh(cmd: list[str]) -> None:
     print("+ " + shlex.join(cmd), flush=True)
@@ -334,11 +328,11 @@ def run_overhead(cfg: Overhead) -> dict:
     from prob3d_plugins.nerfbusters.cube_prior import CubePrior, prior_preset
     from prob3d_plugins.nerfbusters.model import DEFAULT_PRIOR
     from prob3d_plugins.protocol.dataparser import NerfbustersDataParserConfig
-    from prob3d_plugins.scripts.make_scene import main as make_scene
+    from prob3d_plugins.scenes.generate import StaticOptions, generate
 
     tmp = Path(tempfile.mkdtemp(prefix="nb_overhead_"))
     scene = tmp / "scene"
-    make_scene(["static", "--output-dir", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"])
+    generate(StaticOptions(out=scene, resolution=64, num_train=10, progress=False))
     prior = DEFAULT_PRIOR if DEFAULT_PRIOR.exists() else CubePrior(prior_preset("small")).save(tmp / "prior")
     settings = {"base": dict(use_visibility_loss=False, cube_regulariser="none", num_cubes=0)}
     settings["+vis"] = dict(use_visibility_loss=True, cube_regulariser="none", num_cubes=0)
@@ -486,54 +480,6 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
     return out
 
 
-def table53_figure(rows: dict[str, dict[str, Optional[float]]], path: Path, title: str = "") -> Path:
-    """Table 5.3 as bars: one panel per headline metric (:data:`TABLE53_PANELS`), one bar per row, the rows in the
-    table's order; ``rows`` is ``{row name: results}`` (``ns-eval``'s result keys; None or missing: no bar)."""
-    from prob3d_plugins.common.figures import new_figure, save_figure
-
-    if not rows:
-        raise SystemExit("no rows to draw")
-    names = list(rows)
-    fig = new_figure(3.0 * len(TABLE53_PANELS), 1.6 + 0.22 * max(len(n) for n in names))
-    axes = fig.subplots(1, len(TABLE53_PANELS))
-    colours = [f"C{i % 10}" for i in range(len(names))]
-    for ax, (key, label, log) in zip(axes, TABLE53_PANELS, strict=True):
-        values = [rows[n].get(key) for n in names]
-        shown = [float("nan") if v is None else float(v) for v in values]
-        bars = ax.bar(range(len(names)), shown, color=colours)
-        ax.bar_label(bars, labels=["-" if v is None else f"{v:.3g}" for v in values], fontsize=6)
-        ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
-        ax.set_title(label, fontsize=8)
-        ax.tick_params(axis="y", which="both", labelsize=7)
-        if log:
-            ax.set_yscale("log")
-        ax.grid(axis="y", alpha=0.3)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    return save_figure(fig, path)
-
-
-def table_rows(path: Path, index: int = 0) -> tuple[dict[str, dict[str, Optional[float]]], Optional[str]]:
-    """``({row name: results}, heading)`` of a table that ``prob3d-eval-table`` wrote: its ``.csv``, or the
-    ``index``-th table with a ``Method`` column of a Markdown file (headers mapped back to the result keys)."""
-    import csv
-
-    from prob3d_plugins.common.figures import cell_number, markdown_tables
-    from prob3d_plugins.scripts.eval_table import COLUMNS
-
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such table")
-    if path.suffix == ".csv":
-        with path.open(newline="") as f:
-            return {r["method"]: {k: cell_number(v) for k, v in r.items()} for r in csv.DictReader(f)}, None
-    keys = {header: key for key, header, _ in COLUMNS}
-    tables = [(h, rows) for h, rows in markdown_tables(path.read_text()) if rows and "Method" in rows[0]]
-    if index >= len(tables):
-        raise SystemExit(f"{path}: has {len(tables)} table(s) with a 'Method' column, not {index + 1}")
-    heading, rows = tables[index]
-    return {r["Method"]: {keys[h]: cell_number(c) for h, c in r.items() if h in keys} for r in rows}, heading
-
-
 def run_figure(cfg: Figure) -> Path:
     """Draw :func:`table53_figure` from ``cfg.table``."""
     rows, heading = table_rows(cfg.table, cfg.index)
@@ -561,4 +507,7 @@ def main(command: Optional[Command] = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except Prob3dError as error:
+        raise SystemExit(f"error: {error}") from None

@@ -69,6 +69,8 @@ import numpy as np
 import torch
 
 from prob3d_plugins.common import uncertainty_metrics as U
+from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.laplace.figures import summary_figure
 
 
 def _time(fn, repeat: int = 1) -> float:
@@ -280,49 +282,6 @@ def figure(path: Path, title: str, fig_data: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-SUMMARY_PANELS = (
-    ("ause", "depth AUSE (RMSE, scene units) ↓"),
-    ("spearman", "Spearman(uncertainty, |depth error|) ↑"),
-)
-"""(metric, axis label) of the panels of :func:`summary_figure`."""
-
-
-def summary_figure(results: dict, path: Path) -> Path:
-    """The headline of ``uncertainty.json`` as grouped bars: per panel (:data:`SUMMARY_PANELS`), one group per
-    scene/method and one bar per depth uncertainty (ours first, then the baselines; ``ensembleN`` as ``ensemble``)."""
-    from prob3d_plugins.common.figures import new_figure, save_figure
-
-    if not results:
-        raise SystemExit("no results to draw")
-    groups = list(results)
-
-    def kind(name: str) -> str:
-        return "ensemble" if name.startswith("ensemble") else name
-
-    kinds: list[str] = []
-    for r in results.values():
-        kinds += [kind(n) for n in r["depth"] if kind(n) not in kinds]
-    fig = new_figure(4.5 * len(SUMMARY_PANELS) + 1.5, 3.6)
-    axes = fig.subplots(1, len(SUMMARY_PANELS))
-    width = 0.8 / len(kinds)
-    for ax, (metric, label) in zip(axes, SUMMARY_PANELS, strict=True):
-        for j, k in enumerate(kinds):
-            values = []
-            for g in groups:
-                rows = {kind(n): row for n, row in results[g]["depth"].items()}
-                values.append(float(rows[k][metric]) if k in rows and metric in rows[k] else float("nan"))
-            x = np.arange(len(groups)) + (j - (len(kinds) - 1) / 2) * width
-            ax.bar(x, values, width, label=k, color=f"C{j % 10}")
-        ax.set_xticks(np.arange(len(groups)), groups, fontsize=7, rotation=15)
-        ax.set_title(label, fontsize=9)
-        ax.axhline(0.0, color="k", lw=0.5)
-        ax.grid(axis="y", alpha=0.3)
-        ax.tick_params(axis="y", labelsize=7)
-    axes[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    fig.suptitle("Deduced (Laplace) depth uncertainty against exact GT, scored eval views", fontsize=9)
-    return save_figure(fig, path)
 
 
 def table(results: dict) -> str:
@@ -716,4 +675,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except Prob3dError as error:
+        raise SystemExit(f"error: {error}") from None

@@ -113,3 +113,40 @@ def test_old_paths_are_only_aliases() -> None:
         ).exists() or (REPO / new.replace(".", "/") / "__init__.py").exists(), new
     with pytest.raises(ModuleNotFoundError):
         __import__("prob3d_plugins.models.no_such_module")
+
+
+def _benchmark_loads(source: str) -> list[str]:
+    """The calls in ``source`` that load a ``benchmarks/`` file as a module (``spec_from_file_location``,
+    ``SourceFileLoader``, ``runpy.run_path`` in a function, or at module level, that names ``benchmarks``) and its
+    imports of a ``benchmarks`` package."""
+    tree = ast.parse(source)
+    found: dict[int, str] = {}
+    for scope in [tree, *(n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)))]:
+        names_benchmarks = "benchmarks" in (source if scope is tree else ast.get_source_segment(source, scope) or "")
+        for node in ast.walk(scope):
+            if isinstance(node, ast.Call) and names_benchmarks:
+                name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+                if name in {"spec_from_file_location", "SourceFileLoader", "run_path"}:
+                    found[node.lineno] = (ast.get_source_segment(source, node) or name).splitlines()[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import) and any(a.name.split(".")[0] == "benchmarks" for a in node.names):
+            found[node.lineno] = ast.get_source_segment(source, node) or "import benchmarks"
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").split(".")[0] == "benchmarks":
+            found[node.lineno] = ast.get_source_segment(source, node) or "from benchmarks"
+    return [found[k] for k in sorted(found)]
+
+
+def test_tests_and_library_never_import_a_benchmark_script() -> None:
+    """Tests import the library (a benchmark may be run as a program, never loaded by path), and no library module
+    imports ``benchmarks``."""
+    bad = '_s = importlib.util.spec_from_file_location("b", REPO / "benchmarks" / "x.py")\nfrom benchmarks import x\n'
+    assert len(_benchmark_loads(bad)) == 2  # the check sees both
+    assert not _benchmark_loads('subprocess.run([sys.executable, "benchmarks/x.py", "figure"])\n')
+    found = [
+        f"{p.relative_to(REPO)}: {c}"
+        for p in sorted((REPO / "tests").glob("*.py"))
+        for c in _benchmark_loads(p.read_text())
+    ]
+    library = sorted((REPO / "prob3d_plugins").rglob("*.py")) + sorted((REPO / "method_configs").rglob("*.py"))
+    found += [f"{p.relative_to(REPO)} imports benchmarks" for p in library if "benchmarks" in _imported_packages(p)]
+    assert not found, "\n".join(found)

@@ -249,22 +249,13 @@ def test_ns_eval_render_output_path_writes_pngs_as_nerfstudio_does(tmp_path, one
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _benchmark(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
-    spec.loader.exec_module(module)
-    return module
-
-
 def _bar_heights(ax) -> list[float]:
     return [p.get_height() for p in ax.patches]
 
 
 def test_table53_figure_from_a_fake_table(tmp_path, monkeypatch):
-    bench = _benchmark("nerfbusters_benchmark")
+    from prob3d_plugins.protocol import tables as bench
+
     drawn = {}
     monkeypatch.setattr(
         "prob3d_plugins.common.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path
@@ -281,7 +272,8 @@ def test_table53_figure_from_a_fake_table(tmp_path, monkeypatch):
 
 
 def test_table53_figure_reads_the_tables_eval_table_writes(tmp_path):
-    bench = _benchmark("nerfbusters_benchmark")
+    from prob3d_plugins.protocol import tables as bench
+
     md = tmp_path / "results.md"
     md.write_text(
         "# run\n\n| Method | PSNR ↑ | SSIM ↑ | Depth ↓ | Coverage ↑ |\n| --- | ---: | ---: | ---: | ---: |\n"
@@ -291,14 +283,40 @@ def test_table53_figure_reads_the_tables_eval_table_writes(tmp_path):
     assert heading == "run" and list(rows) == ["nerfacto", "+vis"]
     assert rows["nerfacto"] == {"psnr": 13.05, "ssim": 0.4048, "depth_mse": 0.2843, "coverage": 0.69}
     assert rows["+vis"]["ssim"] is None
-    out = bench.run_figure(bench.Figure(table=md))
-    assert out == md.with_suffix(".png") and Image.open(out).size[0] > Image.open(out).size[1]
-    with pytest.raises(SystemExit, match="1 table"):
+    with pytest.raises(bench.TableError, match="1 table"):
         bench.table_rows(md, index=1)
+    # the benchmark's ``figure`` draws them as a program (run, not imported)
+    done = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "nerfbusters_benchmark.py"), "figure", "--table", str(md)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    out = md.with_suffix(".png")
+    assert done.returncode == 0 and f"wrote {out}" in done.stdout, done.stderr[-2000:]
+    assert Image.open(out).size[0] > Image.open(out).size[1]
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "benchmarks" / "nerfbusters_benchmark.py"),
+            "figure",
+            "--table",
+            str(md),
+            "--index",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert (
+        done.returncode == 1 and done.stderr.strip().splitlines()[-1].startswith("error:") and "1 table" in done.stderr
+    )
 
 
 def test_kplanes_training_figure_from_fake_results_and_markdown(tmp_path):
-    bench = _benchmark("kplanes_benchmark")
+    from prob3d_plugins.kplanes import benchmark_results as bench
+
     text = (
         "## peers (device cpu, budget 100.0 s, rays 1024)\n\n"
         "| method | PSNR | SSIM | iters | it/s | train s |\n|---|---|---|---|---|---|\n"
@@ -320,7 +338,8 @@ def test_kplanes_training_figure_from_fake_results_and_markdown(tmp_path):
 
 
 def test_uncertainty_summary_figure_from_a_fake_results_dict(tmp_path, monkeypatch):
-    bench = _benchmark("uncertainty_benchmark")
+    from prob3d_plugins.laplace import figures as bench
+
     drawn = {}
     monkeypatch.setattr(
         "prob3d_plugins.common.figures.save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path
@@ -336,7 +355,7 @@ def test_uncertainty_summary_figure_from_a_fake_results_dict(tmp_path, monkeypat
 
 
 def test_kplanes_suite_merge_joins_processes_and_budgets(tmp_path):
-    bench = _benchmark("kplanes_benchmark")
+    from prob3d_plugins.kplanes import benchmark_results as bench
 
     def result(psnr: float, train_s: float) -> dict:
         curve = [{"train_s": train_s / 2, "psnr": psnr - 1}, {"train_s": train_s, "psnr": psnr}]
@@ -358,7 +377,7 @@ def test_kplanes_suite_merge_joins_processes_and_budgets(tmp_path):
         files.append(tmp_path / f"in{i}.json")
         files[-1].write_text(json.dumps(payload(budget, scenes)))
     out = tmp_path / "merged" / "suite.md"
-    bench.main(["suite-merge", "--inputs", *map(str, files), "--output-path", str(out)])
+    bench.merge_suites(files, out, "t")
     text = out.read_text()
     budget100, budget450 = text.split("## Budget 450 s")
     assert "| **mean of 2** | 15.00 / 0.500 | 16.00 / 0.500 |" in budget100

@@ -4,9 +4,7 @@ default-choosing score; on the tiny trained collection, ``choose-default`` end t
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,18 +15,12 @@ from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trai
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.generate import CollectionOptions
 from prob3d_plugins.scripts.make_scene import main as make_scene
+from prob3d_plugins.triplane import benchmarking as bench
+from prob3d_plugins.triplane.benchmarking import BenchmarkError
 from prob3d_plugins.triplane.splits import SplitError, check_scenes_in_split, heldout_instances
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--num-train", "1", "--num-eval", "1", "--resolution", "16", "--no-progress"]
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location("bench_triplane", REPO / "benchmarks" / "triplane_benchmark.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +119,6 @@ def test_default_collection_is_unchanged_by_the_new_options(tmp_path):
 
 
 def test_benchmark_spread_candidates_and_score():
-    bench = _benchmark()
     rows = [{"scene": "a", "x": 1.0, "y": float("nan")}, {"scene": "b", "x": 3.0, "y": 2.0}]
     summary = bench.summarise(rows)
     assert summary["mean"]["x"] == 2.0 and summary["std"]["x"] == pytest.approx(np.sqrt(2.0))
@@ -136,7 +127,7 @@ def test_benchmark_spread_candidates_and_score():
     assert bench.parse_candidate("tweedie:T=4") == ("tweedie", 4.0)
     assert bench.parse_candidate("guided") == ("guided", 1.0)
     for bad, message in (("annealed", "unknown sampler"), ("tweedie:T=0", "positive"), ("tweedie:x=1", "T=")):
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(BenchmarkError, match=message):
             bench.parse_candidate(bad)
     assert bench.coverage_error({"fg_coverage50": 0.5, "fg_coverage90": 0.9}) == 0.0
     assert bench.coverage_error({"fg_coverage50": 0.3, "fg_coverage90": 1.0}) == pytest.approx(0.3)
@@ -144,14 +135,13 @@ def test_benchmark_spread_candidates_and_score():
         bench.Benchmark(Path("c"), Path("p")).num_samples >= 16
         and bench.Benchmark(Path("c"), Path("p")).split == "test"
     )
-    with pytest.raises(SystemExit, match="never on --split test"):
+    with pytest.raises(BenchmarkError, match="never on --split test"):
         bench.choose_default(bench.ChooseDefault(Path("c"), Path("p"), split="test"))
 
 
 def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tmp_path):  # noqa: F811
     """The tiny collection has no roles: its held-out instance is usable only as ``heldout``, and the table says that
     it is not a test result; choose-default ranks every candidate by the object coverage error."""
-    bench = _benchmark()
     args = bench.ChooseDefault(
         run["config"],
         prior_path,
@@ -251,19 +241,19 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         assert joined["candidates"][name]["coverage_error"] == pytest.approx(
             merged["candidates"][name]["coverage_error"]
         )
-    with pytest.raises(SystemExit, match="repeats candidates"):
+    with pytest.raises(BenchmarkError, match="repeats candidates"):
         bench.rescore(
             bench.Rescore(
                 tmp_path / "part_guided.json", tmp_path / "samples", out=tmp_path / "m.json", merge=(args.out,)
             )
         )
-    with pytest.raises(SystemExit, match="repeats instances"):
+    with pytest.raises(BenchmarkError, match="repeats instances"):
         bench.rescore(
             bench.Rescore(
                 tmp_path / "twin.json", tmp_path / "samples", out=tmp_path / "m.json", merge=(tmp_path / "merged.json",)
             )
         )
-    with pytest.raises(SystemExit, match="no saved samples"):
+    with pytest.raises(BenchmarkError, match="no saved samples"):
         bench.rescore(bench.Rescore(args.out, tmp_path / "nothing", out=tmp_path / "x.json"))
     assert doc["split"] == "heldout"
     # the predictive at the likelihood's own sigma (0.05, views' default) is the plain candidate's score
@@ -309,7 +299,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     shutil.copy(tmp_path / "h3.json", tmp_path / "k.json")
     kept_args = dict(split="heldout", levels=("views:k=1",), num_samples=2, steps=2, rays_per_step=64, baselines=())
     kept_args.update(out=tmp_path / "k.json", markdown=tmp_path / "k.md", keep_existing=True)
-    with pytest.raises(SystemExit, match="scored with other predictive noise"):
+    with pytest.raises(BenchmarkError, match="scored with other predictive noise"):
         bench.main(bench.Benchmark(run["config"], prior_path, **kept_args))
     continued = bench.main(bench.Benchmark(run["config"], prior_path, predictive_noise=2.0, **kept_args))
     assert json.dumps(continued["levels"]["views:k=1"]["per_scene"][0]) == json.dumps(row3)  # kept as it was
@@ -356,7 +346,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert "Baseline columns" in (tmp_path / "h6.md").read_text()
     source["levels"]["views:k=1"]["per_scene"][0]["scene"] = "elsewhere"
     (tmp_path / "h_base.json").write_text(json.dumps(source))
-    with pytest.raises(SystemExit, match="no row for views:k=1"):
+    with pytest.raises(BenchmarkError, match="no row for views:k=1"):
         bench.rescore(
             bench.Rescore(
                 tmp_path / "h.json",
@@ -419,17 +409,17 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         bench.Rescore(tmp_path / "h8.json", tmp_path / "no_samples", out=tmp_path / "h9.json", keep_scores=True)
     )
     assert again["rescored_levels"] == joined["rescored_levels"]  # a joined file's records carry over as they are
-    with pytest.raises(SystemExit, match="--keep-scores: .* is a choose-default file"):
+    with pytest.raises(BenchmarkError, match="--keep-scores: .* is a choose-default file"):
         bench.rescore(bench.Rescore(args.out, tmp_path / "hs", out=tmp_path / "x.json", keep_scores=True))
-    with pytest.raises(SystemExit, match="repeats levels"):
+    with pytest.raises(BenchmarkError, match="repeats levels"):
         bench.rescore(
             bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(tmp_path / "h.json",))
         )
-    with pytest.raises(SystemExit, match="is a choose-default file"):
+    with pytest.raises(BenchmarkError, match="is a choose-default file"):
         bench.rescore(bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(args.out,)))
     twin["num_samples"] = 3
     (tmp_path / "h_twin.json").write_text(json.dumps(twin))
-    with pytest.raises(SystemExit, match="differs from .* in its num_samples"):
+    with pytest.raises(BenchmarkError, match="differs from .* in its num_samples"):
         bench.rescore(
             bench.Rescore(
                 tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(tmp_path / "h_twin.json",)
@@ -449,7 +439,6 @@ def test_the_defaults_are_the_validation_choice():
     from prob3d_plugins.triplane import samplers as S
     from prob3d_plugins.triplane.posterior_run import PosteriorSettings
 
-    bench = _benchmark()
     choice = json.loads(CHOICE_FILE.read_text())
     assert choice["split"] == "validation" and choice["num_samples"] >= 16 and "fg_pred_" in choice["score"]
     assert len(choice["scenes"]) == 6  # every validation instance of the collection

@@ -178,23 +178,14 @@ def test_inconsistent_object_masks_are_one_line_errors(scene2, tmp_path):
         _parse(scene2, object_mask_dirs=dirs)
 
 
-def _benchmark():
-    import importlib.util
-    import sys
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "disentangle_benchmark.py"
-    spec = importlib.util.spec_from_file_location("bench_disentangle", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize("kind", ["dilate", "erode", "jitter"])
 def test_noisy_training_masks_of_a_two_object_scene(scene2, tmp_path, kind):
-    """``disentangle_benchmark.py noisy-masks`` on a two-object scene corrupts each object's training mask on its
-    own, keeps the union masks in step and leaves the evaluation masks alone; the parser reads the copy."""
-    noisy = _benchmark().make_noisy_mask_scene(scene2, tmp_path / kind, kind, 1)
+    """``make_noisy_mask_scene`` (``disentangle_benchmark.py noisy-masks``) on a two-object scene corrupts each
+    object's training mask on its own, keeps the union masks in step and leaves the evaluation masks alone; the parser
+    reads the copy."""
+    from prob3d_plugins.disentangle.scene_copies import make_noisy_mask_scene
+
+    noisy = make_noisy_mask_scene(scene2, tmp_path / kind, kind, 1)
     clean_frames, noisy_frames = _frames(scene2), _frames(noisy)
     changed = 0
     for a, b in zip(clean_frames, noisy_frames, strict=True):

@@ -5,6 +5,7 @@ and 3D edits (removal, transformation, camouflage, non-negative inpainting, CLIP
 - :mod:`.model`: ``DisentangledModel``; :mod:`.volume_mixing`: mixing the volumes; :mod:`.losses`;
 - :mod:`.edit_fields`, :mod:`.bounds`, :mod:`.tasks`, :mod:`.clip_model`: the manipulations;
 - :mod:`.removal_metrics`: in-mask PSNR/SSIM, reprojection consistency, the 2D inpainting baseline.
+- :mod:`.scene_copies`: a scene with 2D-inpainted images or noisy masks for training (the removal benchmarks).
 
 Builds on K-Planes: the model is a :class:`prob3d_plugins.kplanes.model.KPlanesModel` with a second (background)
 k-planes field, and the masked data parser extends :mod:`prob3d_plugins.scenes.dataparser`.

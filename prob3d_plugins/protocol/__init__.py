@@ -4,5 +4,6 @@
 - :mod:`.visibility`: frustum visibility counts (one home for eq 5.11's V and the evaluation masks);
 - :mod:`.metrics`: the protocol metrics as pure functions (masked PSNR/SSIM/LPIPS, depth, disparity, normals,
   coverage); :mod:`.evaluate`: their evaluation of a trained pipeline; :mod:`.pipeline`: ``ProtocolPipeline``
-  (``ns-eval`` with the protocol metrics); :mod:`.pose_error`: camera pose errors.
+  (``ns-eval`` with the protocol metrics); :mod:`.pose_error`: camera pose errors; :mod:`.tables`: Table 5.3's
+  columns, reading back the tables ``prob3d-eval-table`` writes, and their bars.
 """

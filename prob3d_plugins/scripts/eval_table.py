@@ -22,30 +22,10 @@ from typing import Optional, Sequence
 import numpy as np
 import tyro
 
-from prob3d_plugins.common.errors import Prob3dError
 from prob3d_plugins.common.files import save_png
 from prob3d_plugins.protocol.evaluate import RENDERS_DIR_NAME
+from prob3d_plugins.protocol.tables import COLUMNS, TableError
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
-
-COLUMNS: tuple[tuple[str, str, str], ...] = (
-    ("psnr", "PSNR ↑", "{:.2f}"),
-    ("ssim", "SSIM ↑", "{:.4f}"),
-    ("lpips", "LPIPS ↓", "{:.4f}"),
-    ("depth_mse", "Depth ↓", "{:.4g}"),
-    ("disparity", "Disp. ↓", "{:.4g}"),
-    ("normals_mean", "Mean° ↓", "{:.2f}"),
-    ("normals_median", "Median° ↓", "{:.2f}"),
-    ("normals_11.25", "% 11.25° ↑", "{:.3f}"),
-    ("normals_22.5", "% 22.5° ↑", "{:.3f}"),
-    ("normals_30", "% 30° ↑", "{:.3f}"),
-    ("coverage", "Coverage ↑", "{:.3f}"),
-    ("psnr_unmasked", "PSNR (unmasked) ↑", "{:.2f}"),
-)
-"""(key, header, format) of the table's columns, in Table 5.3's order."""
-
-
-class TableError(Prob3dError, ValueError):
-    """Bad input to the table builder (its message is the CLI's one-line error)."""
 
 
 @dataclass

@@ -20,20 +20,19 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, List, Literal, Optional, Sequence, Tuple
+from typing import Annotated, List, Literal, Optional, Sequence, Tuple
 
 import torch
 import tyro
 
 from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
 from prob3d_plugins.triplane.autodecoder import load_autodecoder
-from prob3d_plugins.triplane.guidance import GuidanceConfig
 from prob3d_plugins.triplane.latent_prior import LatentPrior
 from prob3d_plugins.triplane.observations import parse_observation
 from prob3d_plugins.triplane.posterior_run import (
     BASELINE_ALIASES,
     BASELINES,
-    PosteriorSettings,
+    posterior_settings,
     resolve_device,
     run_posterior,
     write_outputs,
@@ -158,54 +157,6 @@ class Posterior:
     predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
     """Instance-adaptive RGB noise: when RGB is observed, the scale is this times the samples' RMS residual on the
     observed object rays, instead of ``--predictive-noise`` (None: one scale)."""
-
-
-def posterior_settings(args: Any) -> PosteriorSettings:
-    """The :class:`PosteriorSettings` of parsed arguments that carry the sampling options under the names of
-    :class:`Posterior` (this CLI and ``benchmarks/triplane_benchmark.py``)."""
-    guidance = GuidanceConfig(
-        args.guidance_scale,
-        args.rays_per_step,
-        args.grad_through_unet,
-        likelihood_power=args.likelihood_power,
-        step_rule=args.step_rule,
-        backtracks=args.backtracks,
-        max_noise_change=args.max_noise_change,
-        temperature=getattr(args, "temperature", DEFAULT_TEMPERATURE),
-        corrector_steps=getattr(args, "corrector_steps", 2),
-        corrector_delta=getattr(args, "corrector_delta", 0.1),
-    )
-    return PosteriorSettings(
-        num_samples=args.num_samples,
-        steps=args.steps,
-        guidance=guidance,
-        finetune_steps=args.finetune_steps,
-        finetune_lr=args.finetune_lr,
-        finetune_likelihood_power=args.finetune_likelihood_power,
-        sampler=getattr(args, "sampler", DEFAULT_SAMPLER),
-        ula_delta=getattr(args, "ula_delta", 0.1),
-        ula_timestep=getattr(args, "ula_timestep", 20),
-        ula_max_drift=getattr(args, "ula_max_drift", 1.0),
-        device=getattr(args, "device", None),
-        baselines=tuple(args.baselines),
-        map_steps=args.map_steps,
-        nerf_steps=args.nerf_steps,
-        seed=args.seed,
-        progress=getattr(args, "progress", True),
-        std_vmax=getattr(args, "std_vmax", 0.25),
-        predictive_noise=getattr(args, "predictive_noise", DEFAULT_PREDICTIVE_NOISE),
-        predictive_noise_grid=tuple(getattr(args, "predictive_noise_grid", ())),
-        predictive_noise_dof=getattr(args, "predictive_dof", DEFAULT_PREDICTIVE_DOF),
-        depth_predictive_noise=getattr(args, "depth_predictive_noise", DEFAULT_DEPTH_PREDICTIVE_NOISE),
-        depth_predictive_dof=getattr(args, "depth_predictive_dof", DEFAULT_DEPTH_PREDICTIVE_DOF),
-        predictive_std_gain=getattr(args, "predictive_std_gain", DEFAULT_PREDICTIVE_STD_GAIN),
-        depth_predictive_std_gain=getattr(args, "depth_predictive_std_gain", DEFAULT_DEPTH_PREDICTIVE_STD_GAIN),
-        predictive_gain_grid=tuple(getattr(args, "predictive_gain_grid", ())),
-        predictive_dof_grid=tuple(getattr(args, "predictive_dof_grid", ())),
-        depth_noise_grid=tuple(getattr(args, "depth_noise_grid", ())),
-        predictive_residual_scale=getattr(args, "predictive_residual_scale", DEFAULT_PREDICTIVE_RESIDUAL_SCALE),
-        predictive_residual_grid=tuple(getattr(args, "predictive_residual_grid", ())),
-    )
 
 
 def run(args: Posterior) -> dict:
