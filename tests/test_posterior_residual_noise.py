@@ -11,9 +11,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from test_posterior_splits import _benchmark
 from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
 
+from prob3d_plugins.triplane import benchmarking as bench
+from prob3d_plugins.triplane.benchmarking import BenchmarkError
 from prob3d_plugins.triplane.dataparser import instance_names, load_instance_views
 from prob3d_plugins.triplane.observations import build_observation, parse_observation
 from prob3d_plugins.triplane.posterior_run import (
@@ -136,7 +137,6 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
     residual (the residual key patched)."""
     import prob3d_plugins.triplane.posterior_run as R
 
-    bench = _benchmark()
     common = dict(split="heldout", num_samples=2, steps=2, rays_per_step=64, baselines=())
 
     def sample() -> dict:
@@ -201,7 +201,7 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
     data = torch.load(saved, weights_only=True)
     del data["latents"]
     torch.save(data, saved)
-    with pytest.raises(SystemExit, match="has no latents"):
+    with pytest.raises(BenchmarkError, match="has no latents"):
         bench.rescore(
             bench.Rescore(tmp_path / "bare.json", tmp_path / "hs", out=tmp_path / "x.json", predictive_residual_scale=1)
         )
@@ -237,7 +237,6 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
 def test_the_residual_candidates_fallback_is_the_best_scale_where_no_rgb_is_observed():
     """Rows without an RGB residual (depth alone) score the grid scale of the lowest coverage error on those rows,
     at the candidate's own kernel and gain; the RGB rows do not take part in that choice."""
-    bench = _benchmark()
     rgb = {"observed_rgb_object_excess": 0.2, "coverage_error_s0.1": 0.0, "coverage_error_s0.2": 0.9}
     per_level = {
         "views:k=1": {"per_scene": [rgb, dict(rgb)]},
