@@ -305,14 +305,16 @@ CHECKS: dict[str, Callable[[GpuCheck, torch.device, Path], dict]] = {
 def run(opts: GpuCheck) -> dict:
     """Run every check (each on its own: a failure is recorded, the rest still run) and write the JSON."""
     from prob3d_plugins.common import compat
+    from prob3d_plugins.common.device import DeviceError, resolve_device
 
     compat.apply()
     if opts.quick:
         opts.resolution, opts.kplanes_steps = min(opts.resolution, 64), min(opts.kplanes_steps, 3)
         opts.num_cubes, opts.posterior_steps = min(opts.num_cubes, 4), min(opts.posterior_steps, 3)
-    device = torch.device(opts.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("gpu_check: error: --device cuda, but CUDA is not available here; use --device cpu --quick")
+    try:
+        device = resolve_device(opts.device)
+    except DeviceError as err:
+        raise SystemExit(f"gpu_check: error: {err} (--quick for a short CPU run)") from None
     doc: dict = {
         "device": opts.device,
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu",

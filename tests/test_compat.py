@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import ast
 import contextlib
+import dataclasses
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -34,6 +37,8 @@ from nerfstudio.models.nerfacto import NerfactoModelConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 
 from prob3d_plugins.common import compat
+from prob3d_plugins.common.device import resolve_device
+from prob3d_plugins.common.errors import Prob3dError
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
@@ -382,30 +387,63 @@ def test_real_lpips_when_weights_are_cached(offline: Any) -> None:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def test_machine_config_falls_back_to_cpu_only_without_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert MachineConfig().device_type == compat.default_device_type()
+def test_default_device_is_cuda_when_available_else_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    here = resolve_device().type
+    assert here == ("cuda" if torch.cuda.is_available() else "cpu") == compat.default_device_type()
+    assert MachineConfig().device_type == here
+    assert dataclasses.fields(MachineConfig)[-1].name == "device_type"
+    assert {f.name: f.default for f in dataclasses.fields(MachineConfig)}["device_type"] == here  # what tyro shows
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    monkeypatch.setattr(sys, "argv", ["ns-train", "nerfacto"])
-    assert MachineConfig().device_type == "cpu" and compat.default_device_type() == "cpu"
-    assert MachineConfig(device_type="cuda").device_type == "cpu"  # a config's default, not the user's choice
+    assert MachineConfig().device_type == "cpu" and MachineConfig(seed=1).device_type == "cpu"
+    # an explicit device is the user's choice: kept as given (checked where the Trainer uses it), never changed
+    assert MachineConfig(device_type="cuda").device_type == "cuda"
+    assert MachineConfig(42, 1, 1, 0, "auto", "cuda").device_type == "cuda"
     assert MachineConfig(device_type="mps").device_type == "mps"
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert MachineConfig().device_type == "cuda" and compat.default_device_type() == "cuda"
 
 
-@pytest.mark.parametrize("flag", [["--machine.device-type", "cuda"], ["--machine.device-type=cuda"]])
-def test_explicit_cuda_without_cuda_is_a_one_line_error(monkeypatch: pytest.MonkeyPatch, flag: list) -> None:
+def _trainer_config(tmp_path: Path, machine: MachineConfig) -> TrainerConfig:
+    return TrainerConfig(method_name="prob3d-device-test", output_dir=tmp_path / "outputs", machine=machine)
+
+
+@pytest.mark.parametrize("argv", [["ns-train", "nerfacto"], ["ns-train", "nerfacto", "--machine.device-type", "cpu"]])
+def test_explicit_cuda_without_cuda_raises_in_process(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, argv: list
+) -> None:
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    monkeypatch.setattr(sys, "argv", ["ns-train", "nerfacto", *flag])
-    assert compat.cli_device_type() == "cuda"
+    monkeypatch.setattr(sys, "argv", argv)  # the command line is never read: same rule in a notebook and in ns-train
+    config = _trainer_config(tmp_path, MachineConfig(device_type="cuda"))
+    assert config.machine.device_type == "cuda"
     with pytest.raises(compat.DeviceUnavailableError, match="CUDA is not available") as err:
-        MachineConfig(device_type="cuda")
-    assert "\n" not in str(err.value) and "--machine.device-type cpu" in str(err.value)
-    monkeypatch.setattr(sys, "argv", ["ns-train", "nerfacto", "--machine.device-type", "cpu"])
-    assert MachineConfig(device_type="cpu").device_type == "cpu" and compat.cli_device_type() == "cpu"
+        config.setup(local_rank=0, world_size=1)
+    message = str(err.value)
+    assert isinstance(err.value, Prob3dError) and "\n" not in message
+    assert "'cuda'" in message and "--machine.device-type cpu" in message
+    assert config.machine.device_type == "cuda" and not (tmp_path / "outputs").exists()
+    config.machine.device_type = "cuda:0"  # set after construction (or read from a config.yml): checked the same way
+    with pytest.raises(compat.DeviceUnavailableError):
+        config.setup(local_rank=0, world_size=1)
 
 
-def test_explicit_cuda_through_real_ns_train_exits_with_one_line() -> None:
+def test_default_device_reaches_the_trainer(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    trainer = _trainer_config(tmp_path, MachineConfig()).setup(local_rank=0, world_size=1)
+    assert trainer.device == "cpu" and trainer.mixed_precision is False
+    assert _trainer_config(tmp_path, MachineConfig(device_type="cpu")).setup().device == "cpu"
+
+
+def test_compat_and_device_never_read_the_command_line() -> None:
+    from prob3d_plugins.common import device
+
+    for module in (compat, device):
+        tree = ast.parse(inspect.getsource(module))
+        names = {node.attr for node in ast.walk(tree) if isinstance(node, ast.Attribute)}
+        names |= {node.id for node in ast.walk(tree) if isinstance(node, ast.Name)}
+        assert "argv" not in names and "orig_argv" not in names, module.__name__
+
+
+def test_explicit_cuda_through_real_ns_train_exits_with_one_line(tmp_path: Path) -> None:
     if torch.cuda.is_available():
         pytest.skip("checks a machine without CUDA")
     ns_train = Path(sys.executable).with_name("ns-train")
@@ -415,6 +453,7 @@ def test_explicit_cuda_through_real_ns_train_exits_with_one_line() -> None:
         text=True,
         timeout=300,
         env=dict(os.environ, PROB3D_TRACEBACK="0"),
+        cwd=tmp_path,
     )
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
@@ -422,22 +461,81 @@ def test_explicit_cuda_through_real_ns_train_exits_with_one_line() -> None:
     assert "Traceback" not in proc.stderr
 
 
-def test_registered_method_configs_and_cli_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_registered_method_configs_and_cli_defaults() -> None:
     import tyro
     from nerfstudio.configs import method_configs as mc
 
     expected = compat.default_device_type()
     assert {cfg.machine.device_type for cfg in mc.method_configs.values()} == {expected}
     assert mc.all_methods["nerfacto"].machine.device_type == expected
-    cli_config = tyro.cli(mc.AnnotatedBaseConfigUnion, args=["nerfacto"])
-    assert cli_config.machine.device_type == expected
+    assert mc.all_methods["kplanes-small"].machine.device_type == expected
+    assert tyro.cli(mc.AnnotatedBaseConfigUnion, args=["nerfacto"]).machine.device_type == expected
+    for device in ("cpu", "cuda"):  # an explicit flag reaches the config as given
+        args = ["nerfacto", "--machine.device-type", device]
+        assert tyro.cli(mc.AnnotatedBaseConfigUnion, args=args).machine.device_type == device
 
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    stale = TrainerConfig(method_name="stale")
-    stale.machine.device_type = "cuda"  # as if registered before the MachineConfig wrapper existed
-    monkeypatch.setitem(mc.method_configs, "prob3d-test-stale", stale)
-    compat.apply()
-    assert stale.machine.device_type == "cpu"
+
+# ----------------------------------------------------------------------------------------------------------------------
+# one-line errors
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def test_hook_prints_one_line_only_for_the_prob3d_error_itself(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from prob3d_plugins.common import errors
+
+    seen: list = []
+    monkeypatch.delenv(errors.TRACEBACK_ENV_VAR, raising=False)
+    monkeypatch.setattr(sys, "excepthook", lambda *exc: seen.append(exc[1]))
+    assert errors.install_one_line_errors()
+    ours = compat.DeviceUnavailableError("machine.device_type is 'cuda', but CUDA is not available")
+    sys.excepthook(type(ours), ours, None)
+    assert capsys.readouterr().err == f"error: {ours} (set {errors.TRACEBACK_ENV_VAR}=1 for the traceback)\n"
+    try:
+        try:
+            raise ours
+        except Prob3dError:
+            {}["missing"]  # an unrelated bug while the prob3d error is being handled
+    except KeyError as unrelated:
+        assert unrelated.__context__ is ours
+        sys.excepthook(type(unrelated), unrelated, unrelated.__traceback__)
+    try:
+        raise RuntimeError("a caller's wrapper") from ours
+    except RuntimeError as wrapped:
+        sys.excepthook(type(wrapped), wrapped, wrapped.__traceback__)
+    assert capsys.readouterr().err == ""  # both went to the previous hook, which prints their tracebacks
+    assert [type(e) for e in seen] == [KeyError, RuntimeError]
+
+
+def test_hook_is_installed_in_nerfstudio_commands_only() -> None:
+    code = (
+        "import sys; from prob3d_plugins.common import compat; before = compat.in_nerfstudio_command(); "
+        "compat.apply(); plain = getattr(sys.excepthook, '_prob3d_one_line_errors', False); "
+        "import nerfstudio.scripts.eval; compat.apply(); "
+        "print('RESULT', before, plain, compat.in_nerfstudio_command(), "
+        "getattr(sys.excepthook, '_prob3d_one_line_errors', False))"
+    )
+    env = dict(os.environ)
+    env.pop("PROB3D_TRACEBACK", None)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = next(line for line in proc.stdout.splitlines() if line.startswith("RESULT"))
+    assert result.split()[1:] == ["False", "False", "True", "True"]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# docs/compat.md lists every fix
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def test_docs_list_every_fix_and_how_to_turn_it_off() -> None:
+    text = (REPO_ROOT / "docs" / "compat.md").read_text()
+    headings = {line.strip("# `").split("`")[0] for line in text.splitlines() if line.startswith("## ")}
+    for name in compat.FIX_NAMES:
+        assert f"`{name}`" in text and name in headings, name
+        assert f"{compat.DISABLE_ENV_VAR}={name}" in text, name
+    assert "moved_modules" in text and compat.DISABLE_ENV_VAR in text
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -547,6 +645,9 @@ def test_apply_is_idempotent() -> None:
         len(torch.serialization.get_safe_globals()),
     )
     assert before == after
+    from nerfstudio.engine.trainer import Trainer
+
+    assert getattr(Trainer.__init__, compat._MARK) and not getattr(Trainer.__init__.__wrapped__, compat._MARK, False)
     for func in [MachineConfig.__init__, *before[1]]:
         assert getattr(func, compat._MARK) and not getattr(func.__wrapped__, compat._MARK, False)  # wrapped once
     assert torchmetrics.image.LearnedPerceptualImagePatchSimilarity is compat.offline_lpips_class()

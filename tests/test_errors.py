@@ -32,22 +32,25 @@ def test_hook_prints_one_line_for_prob3d_errors_and_defers_the_rest(
     monkeypatch.delenv(errors.TRACEBACK_ENV_VAR, raising=False)
     monkeypatch.setattr(sys, "excepthook", lambda *exc: seen.append(exc[0]))
     assert errors.install_one_line_errors() and errors.install_one_line_errors()  # idempotent
+    ours = TwoVideoDataError("frame IMG_1.png: not a frame of either video")
+    sys.excepthook(type(ours), ours, None)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: frame IMG_1.png: not a frame of either video")
+    assert seen == []
     try:
         try:
-            raise TwoVideoDataError("frame IMG_1.png: not a frame of either video")
+            raise ours
         except TwoVideoDataError as inner:
             raise RuntimeError("wrapped by a caller") from inner
     except RuntimeError as outer:
         sys.excepthook(type(outer), outer, outer.__traceback__)
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: frame IMG_1.png: not a frame of either video")
-    assert seen == []
+    assert seen == [RuntimeError] and capsys.readouterr().err == ""  # not itself ours: its full traceback
     boom = KeyError("other")
     sys.excepthook(KeyError, boom, None)
-    assert seen == [KeyError]  # not ours: the previous hook (full traceback) handles it
+    assert seen == [RuntimeError, KeyError]  # not ours: the previous hook (full traceback) handles it
     monkeypatch.setenv(errors.TRACEBACK_ENV_VAR, "1")
     sys.excepthook(TwoVideoDataError, TwoVideoDataError("x"), None)
-    assert seen == [KeyError, TwoVideoDataError]
+    assert seen == [RuntimeError, KeyError, TwoVideoDataError]
 
 
 def _truncate(path: Path) -> Path:

@@ -59,6 +59,37 @@ def test_normal_metrics_by_hand():
     assert out["normals_30"] == pytest.approx(2 / 3)
 
 
+def _depth_normals_by_hand(depth, origins, directions):
+    """The depth normals as first written (before kornia's spatial_gradient): replicated border, central differences."""
+    pts = origins + directions * depth
+    pad = torch.nn.functional.pad(pts.permute(2, 0, 1)[None], (1, 1, 1, 1), mode="replicate")[0].permute(1, 2, 0)
+    dx = pad[1:-1, 2:] - pad[1:-1, :-2]
+    dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
+    n = torch.nn.functional.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
+    return torch.where((n * directions).sum(dim=-1, keepdim=True) > 0, -n, n)
+
+
+def test_depth_normals_match_the_hand_written_differences_and_face_the_camera():
+    from prob3d_plugins.protocol.evaluate import depth_normals
+
+    gen = torch.Generator().manual_seed(0)
+    h, w = 24, 32
+    v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    cam = torch.stack([(u - w / 2) / 20.0, -(v - h / 2) / 20.0, -torch.ones_like(u)], dim=-1)  # OpenGL: looks along -z
+    directions = torch.nn.functional.normalize(cam, dim=-1)
+    origins = torch.zeros(h, w, 3) + torch.tensor([0.1, -0.2, 0.3])
+    # the tilted plane n . p = -2, n = (0.5, 0, 1), in front of the camera (ray distances t), then a step and noise
+    n = torch.tensor([0.5, 0.0, 1.0])
+    t = (-2.0 - origins @ n)[..., None] / (directions @ n)[..., None]
+    depth = t + (u[..., None] > w * 0.7) * 0.3 + 0.01 * torch.rand(h, w, 1, generator=gen)
+    ours = depth_normals(depth, origins, directions)
+    assert ours.shape == (h, w, 3)
+    assert torch.allclose(ours, _depth_normals_by_hand(depth, origins, directions), atol=1e-6)
+    assert ((ours * directions).sum(-1) <= 0).all()  # facing the camera
+    plane = depth_normals(t, origins, directions)
+    assert torch.allclose(plane, torch.nn.functional.normalize(n, dim=0).expand_as(plane), atol=1e-4)
+
+
 def test_ssim_and_lpips_are_masked_means_of_their_maps():
     gen = torch.Generator().manual_seed(0)
     gt = torch.rand(16, 16, 3, generator=gen)

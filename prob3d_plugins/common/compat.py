@@ -2,16 +2,19 @@
 
 How the fixes are applied
 -------------------------
-Every prob3d entry-point module runs ``from prob3d_plugins import compat; compat.apply()`` when it is imported.
+Every prob3d entry-point module runs ``from prob3d_plugins.common import compat; compat.apply()`` when it is imported.
 nerfstudio imports those modules from ``discover_methods()`` / ``discover_dataparsers()``, i.e. while
 nerfstudio itself is still being imported (dataparser discovery starts inside
 ``nerfstudio.data.datamanagers.base_datamanager``), so the fixes are in place before ``ns-train``, ``ns-eval``,
 ``ns-render`` or the viewer parse their command line. Because of that, ``apply()`` never imports a nerfstudio
 module that may be half-initialised: it patches what is already defined and defers the rest (the
 ``VanillaPipeline`` patch is made when the first LPIPS placeholder is built, which happens inside
-``VanillaPipeline.__init__``; ``MachineConfig`` instances created later go through the wrapped ``__init__``).
-``apply()`` is idempotent: calling it again only re-scans for modules and configs that appeared since the last
-call. Call it yourself when you use nerfstudio as a library without going through the plugin registry.
+``VanillaPipeline.__init__``; the ``Trainer`` check when the first ``MachineConfig`` is built, if
+``nerfstudio.engine.trainer`` was still loading).
+``apply()`` is idempotent: calling it again only re-scans for modules and classes that appeared since the last
+call. Call it yourself when you use nerfstudio as a library without going through the plugin registry. The fixes
+are process-wide once applied, and each one is inert where it is not needed (see ``docs/compat.md``, which lists
+every fix, where it applies and how to turn it off).
 
 The fixes
 ---------
@@ -35,21 +38,23 @@ The fixes
     ``ns-eval``'s json) instead of being reported as NaN. To get LPIPS back, download the file on a networked machine
     and copy it into that folder (set ``TORCH_HOME`` to move the folder); no hash check is made on a cached file.
 ``device``
-    ``MachineConfig.device_type`` defaults to ``"cuda"``, so ``ns-train <method>`` fails on a machine without
-    CUDA. With the fix, only the *default* follows what is available: a ``MachineConfig`` whose device is
-    ``"cuda"`` becomes ``"cpu"`` (with one printed note) when ``torch.cuda.is_available()`` is false (checked at
-    construction), and the configs already registered in ``nerfstudio.configs.method_configs`` are updated too,
-    which is what tyro uses as the CLI defaults (so ``ns-train nerfacto --help`` shows ``cpu``). An *explicit*
-    ``--machine.device-type cuda`` on the command line of such a machine is not overridden: it stops with one line
-    (:class:`DeviceUnavailableError`) saying that CUDA is not available, as nerfstudio itself would stop, only
-    shorter. Configs loaded from a ``config.yml`` (``--load-config``) bypass ``__init__`` and are not changed.
-    With CUDA available nothing changes.
+    nerfstudio's ``MachineConfig.device_type`` defaults to ``"cuda"``, so ``ns-train <method>`` fails on a machine
+    without CUDA. With the fix the *default* is :func:`prob3d_plugins.common.device.resolve_device`'s automatic choice:
+    ``"cuda"`` when CUDA is available, else ``"cpu"`` (the dataclass field's default, which tyro shows, and every
+    ``MachineConfig()`` built without a ``device_type``). An *explicit* device is kept as given, never changed: a
+    ``MachineConfig(device_type="cuda")`` built in Python, ``--machine.device-type cuda`` on the command line (tyro
+    passes it to the constructor) or a ``config.yml`` that says ``cuda`` (``--load-config``) all reach nerfstudio's
+    ``Trainer``, whose ``__init__`` first checks the device and, without CUDA, stops with one line
+    (:class:`~prob3d_plugins.common.device.DeviceUnavailableError`). ``sys.argv`` is never read, so the rule is the
+    same in a notebook and on the command line. With CUDA available nothing changes. ``ns-eval`` and ``ns-render``
+    do not use ``device_type`` (nerfstudio's ``eval_setup`` picks CUDA when available itself).
 
 One-line errors
 ---------------
-``apply()`` also installs :func:`prob3d_plugins.common.errors.install_one_line_errors` in nerfstudio's own commands
-(``ns-*``), so prob3d's errors raised inside them print as their one line (``PROB3D_TRACEBACK=1`` shows the
-traceback). It is not a compatibility fix and has no switch of its own beyond that variable.
+In nerfstudio's own commands (:func:`in_nerfstudio_command`: a ``nerfstudio.scripts.*`` module is loaded),
+``apply()`` also installs :func:`prob3d_plugins.common.errors.install_one_line_errors`, so an uncaught prob3d error
+prints as its one line (``PROB3D_TRACEBACK=1`` shows the traceback), and notes method names that another installed
+plugin registers too. It is not a compatibility fix and has no switch of its own beyond that variable.
 
 Turning fixes off
 -----------------
@@ -60,6 +65,7 @@ running process are not undone.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import sys
@@ -73,17 +79,18 @@ from urllib.parse import urlparse
 import torch
 from torch import Tensor, nn
 
-from prob3d_plugins.common.errors import Prob3dError, install_one_line_errors
+from prob3d_plugins.common.device import DeviceUnavailableError, default_device_type, resolve_device
+from prob3d_plugins.common.errors import install_one_line_errors
 
 __all__ = [
     "DISABLE_ENV_VAR",
     "DeviceUnavailableError",
-    "cli_device_type",
     "FIX_NAMES",
     "LPIPSUnavailableWarning",
     "apply",
     "default_device_type",
     "disabled_fixes",
+    "in_nerfstudio_command",
     "lpips_available",
     "lpips_weights_path",
     "lpips_weights_url",
@@ -145,12 +152,20 @@ def apply() -> dict[str, bool]:
                 continue
             fix()
             result[name] = True
-        if os.path.basename(sys.argv[0] if sys.argv else "").startswith("ns-"):
+        if in_nerfstudio_command():
             install_one_line_errors()
             from prob3d_plugins.common.plugin_conflicts import note_method_conflicts
 
             note_method_conflicts()
     return result
+
+
+def in_nerfstudio_command() -> bool:
+    """Whether this process runs one of nerfstudio's commands (``ns-train``, ``ns-eval``, ``ns-render``, the viewer,
+    ...): one of the ``nerfstudio.scripts.*`` modules, which only the commands import, is loaded (possibly still
+    loading: ``apply()`` runs during its imports). Decides where the one-line error hook goes; ``sys.argv`` is not
+    read."""
+    return any(name.startswith("nerfstudio.scripts.") for name in list(sys.modules))
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -434,56 +449,49 @@ def _fix_lpips() -> None:
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# (c) CPU fallback for MachineConfig.device_type
+# (c) device: MachineConfig.device_type defaults to CUDA when available, else the CPU; an explicit device is checked
 # ----------------------------------------------------------------------------------------------------------------------
 
-_NOTED_CPU = False
-_DEVICE_FLAGS = ("--machine.device-type", "--machine.device_type")
+_DEVICE_OPTION = "--machine.device-type"
 
 
-class DeviceUnavailableError(Prob3dError, RuntimeError):
-    """``--machine.device-type cuda`` was given explicitly on a machine where CUDA is not available."""
+def _device_given(args: tuple, kwargs: dict, position: int) -> bool:
+    return "device_type" in kwargs or len(args) > position
 
 
-def default_device_type() -> str:
-    """Return ``"cuda"`` when CUDA is available and ``"cpu"`` otherwise (for our own method configs)."""
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def cli_device_type(argv: list[str] | None = None) -> str | None:
-    """Return the value of an explicit ``--machine.device-type`` in ``argv`` (default ``sys.argv``), or None."""
-    args = list(sys.argv if argv is None else argv)
-    for i, arg in enumerate(args):
-        for flag in _DEVICE_FLAGS:
-            if arg == flag and i + 1 < len(args):
-                return args[i + 1]
-            if arg.startswith(flag + "="):
-                return arg.split("=", 1)[1]
-    return None
-
-
-def _cpu_fallback(machine: Any) -> None:
-    global _NOTED_CPU
-    if getattr(machine, "device_type", None) != "cuda" or torch.cuda.is_available():
+def _check_machine(machine: Any) -> None:
+    """Stop with one line when ``machine.device_type`` names a device this machine does not have."""
+    device_type = getattr(machine, "device_type", None)
+    if not isinstance(device_type, str):
         return
-    if cli_device_type() == "cuda":
+    try:
+        resolve_device(device_type, option=_DEVICE_OPTION)
+    except DeviceUnavailableError as err:
         raise DeviceUnavailableError(
-            "--machine.device-type cuda was given, but CUDA is not available on this machine "
-            f"(torch {torch.__version__}, torch.cuda.is_available() is False); use --machine.device-type cpu, "
-            "or leave the flag out to use the CPU"
-        )
-    machine.device_type = "cpu"
-    if not _NOTED_CPU:
-        _NOTED_CPU = True
-        note = (
-            "prob3d compat: CUDA is not available, using machine.device_type='cpu' "
-            f"(set {DISABLE_ENV_VAR}=device to keep 'cuda')."
-        )
-        console = _loaded_attr("nerfstudio.utils.rich_utils", "CONSOLE")
-        if console is not None:
-            console.print(f"[yellow]{note}[/yellow]")
-        else:
-            warnings.warn(note, stacklevel=3)
+            f"machine.device_type is {device_type!r} (given as {_DEVICE_OPTION} {device_type}, as "
+            f"MachineConfig(device_type={device_type!r}) or in the run's config.yml), but {err.reason}; use "
+            f"{_DEVICE_OPTION} cpu, or leave it unset to use CUDA when it is available and the CPU otherwise",
+            err.reason,
+        ) from None
+
+
+def _patch_trainer() -> bool:
+    """Make ``Trainer.__init__`` check its machine's device first; returns whether the class was there."""
+    trainer_cls = _loaded_attr("nerfstudio.engine.trainer", "Trainer")
+    if not isinstance(trainer_cls, type):
+        return False
+    init = vars(trainer_cls).get("__init__")
+    if init is None or getattr(init, _MARK, False):
+        return True
+
+    @functools.wraps(init)
+    def __init__(self: Any, config: Any, *args: Any, **kwargs: Any) -> None:
+        _check_machine(getattr(config, "machine", None))
+        init(self, config, *args, **kwargs)
+
+    setattr(__init__, _MARK, True)
+    trainer_cls.__init__ = __init__  # type: ignore[method-assign]
+    return True
 
 
 def _fix_device() -> None:
@@ -495,21 +503,22 @@ def _fix_device() -> None:
 
     init = machine_cls.__init__
     if not getattr(init, _MARK, False):
+        names = [f.name for f in dataclasses.fields(machine_cls) if f.init]
+        if "device_type" not in names:  # pragma: no cover - another nerfstudio: nothing we know how to fix
+            return
+        position = names.index("device_type")
+        default = default_device_type()
+        # What tyro and dataclasses.fields() report as the default (nerfstudio's is "cuda").
+        machine_cls.__dataclass_fields__["device_type"].default = default
+        machine_cls.device_type = default  # type: ignore[attr-defined]
 
         @functools.wraps(init)
         def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+            if not _device_given(args, kwargs, position):
+                kwargs["device_type"] = default_device_type()
             init(self, *args, **kwargs)
-            _cpu_fallback(self)
+            _patch_trainer()  # nerfstudio.engine.trainer may still have been loading when apply() ran
 
         setattr(__init__, _MARK, True)
         machine_cls.__init__ = __init__  # type: ignore[method-assign]
-
-    # Configs created before the wrapper existed (tyro uses them as the CLI defaults). The module may be
-    # half-initialised (or not imported) now; configs it creates later go through the wrapped __init__.
-    for attr in ("method_configs", "all_methods"):
-        registry = _loaded_attr("nerfstudio.configs.method_configs", attr)
-        if isinstance(registry, dict):
-            for config in list(registry.values()):
-                machine = getattr(config, "machine", None)
-                if isinstance(machine, machine_cls):
-                    _cpu_fallback(machine)
+    _patch_trainer()

@@ -5,8 +5,9 @@ parser cannot place, ...) derives from :class:`Prob3dError` and carries a messag
 is wrong, where, and what to try. prob3d's own CLIs print that line. Raised inside nerfstudio's ``ns-train``,
 ``ns-eval``, ``ns-render`` or the viewer, the same errors would end in a traceback of hundreds of lines, so
 :func:`install_one_line_errors` (called by :func:`prob3d_plugins.common.compat.apply`, i.e. whenever nerfstudio discovers
-our plugins) installs a ``sys.excepthook`` that prints just ``error: <message>`` for them and exits non-zero.
-Set ``PROB3D_TRACEBACK=1`` to get the full traceback back. Other exceptions are left to the previous hook.
+our plugins inside one of nerfstudio's commands) installs a ``sys.excepthook`` that prints just ``error: <message>``
+for them and exits non-zero. Set ``PROB3D_TRACEBACK=1`` to get the full traceback back. Other exceptions, including
+one raised while a prob3d error was being handled, are left to the previous hook.
 """
 
 from __future__ import annotations
@@ -82,8 +83,10 @@ def _wants_traceback() -> bool:
 def install_one_line_errors() -> bool:
     """Make uncaught prob3d errors print as one line (``error: ...``) in this process; idempotent.
 
-    Only the top-level hook changes: prob3d errors caught by the caller behave as before. The interpreter still
-    exits with status 1. Returns whether the hook is installed (it is not when ``PROB3D_TRACEBACK`` is set).
+    Only the top-level hook changes: prob3d errors caught by the caller behave as before. Only an uncaught exception
+    that *is* a :class:`Prob3dError` prints as one line; any other, even one raised while a prob3d error was being
+    handled, goes to the previous hook with its traceback. The interpreter still exits with status 1. Returns
+    whether the hook is installed (it is not when ``PROB3D_TRACEBACK`` is set).
     """
     if _wants_traceback():
         return False
@@ -92,11 +95,12 @@ def install_one_line_errors() -> bool:
         return True
 
     def hook(kind: type[BaseException], value: BaseException, tb: Optional[TracebackType]) -> None:
-        found = find_prob3d_error(value)
-        if found is None or _wants_traceback():
+        # Only the exception being reported counts: another one raised while a prob3d error was being handled (its
+        # __context__ or __cause__ a Prob3dError) is a different failure and keeps its full traceback.
+        if not isinstance(value, Prob3dError) or _wants_traceback():
             previous(kind, value, tb)
             return
-        print(f"error: {found} (set {TRACEBACK_ENV_VAR}=1 for the traceback)", file=sys.stderr)
+        print(f"error: {value} (set {TRACEBACK_ENV_VAR}=1 for the traceback)", file=sys.stderr)
 
     setattr(hook, _HOOK_MARK, True)
     sys.excepthook = hook

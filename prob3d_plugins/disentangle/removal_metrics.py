@@ -76,6 +76,7 @@ def _unproject(depth: np.ndarray, c2w: np.ndarray, intr: Sequence[float], ys: np
     return (cam @ c2w.T)[:, :3]
 
 
+# Not kornia's warp_frame_depth: one camera matrix for both views, no projected depth (needed); cv2.remap warps.
 def _project(points: np.ndarray, c2w: np.ndarray, intr: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     fx, fy, cx, cy = intr
     w2c = np.linalg.inv(c2w)

@@ -40,6 +40,7 @@ from pathlib import Path
 from time import time
 from typing import Any, Callable, Optional
 
+import kornia
 import numpy as np
 import torch
 from nerfstudio.utils.rich_utils import CONSOLE
@@ -83,11 +84,14 @@ def _load_npy(path: Path) -> np.ndarray:
 
 
 def depth_normals(depth: Tensor, origins: Tensor, directions: Tensor) -> Tensor:
-    """(H, W, 3) unit normals of a ray-distance depth map, facing the camera (zero where undefined)."""
+    """(H, W, 3) unit normals of a ray-distance depth map, facing the camera (zero where undefined): the cross product
+    of the central differences (kornia's ``spatial_gradient``, mode ``diff``, replicated border) of the back-projected
+    points along the rows and the columns."""
     pts = origins + directions * depth
-    pad = torch.nn.functional.pad(pts.permute(2, 0, 1)[None], (1, 1, 1, 1), mode="replicate")[0].permute(1, 2, 0)
-    dx = pad[1:-1, 2:] - pad[1:-1, :-2]
-    dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
+    # Not kornia.geometry.depth.depth_to_normals: it back-projects through pinhole intrinsics (no distortion, pixel
+    # centres on integers) and differentiates with a Sobel filter; these points come from the camera's own rays.
+    grad = kornia.filters.spatial_gradient(pts.permute(2, 0, 1)[None], mode="diff", normalized=False)[0]
+    dx, dy = grad[:, 0].permute(1, 2, 0), grad[:, 1].permute(1, 2, 0)  # (H, W, 3) each
     n = torch.nn.functional.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
     flip = (n * directions).sum(dim=-1, keepdim=True) > 0
     return torch.where(flip, -n, n)

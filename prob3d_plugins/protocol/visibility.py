@@ -115,6 +115,7 @@ class FrustumCameras:
         )
 
 
+# Not kornia's project_points: it divides by z per point; this frustum test is one division-free, chunked matmul.
 def _pixel_matrix(cams: FrustumCameras, lo: int, hi: int) -> Tensor:
     """(4, 3c) matrix taking homogeneous world points to ``[a | b | z]`` for cameras ``lo:hi``: ``z`` is the depth in
     front of the camera (OpenGL looks along -z) and ``(u, v) = (a / z, b / z)`` the pixel coordinates."""

@@ -26,7 +26,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from prob3d_plugins.common import uncertainty_metrics as U
-from prob3d_plugins.common.errors import ConfigError, Prob3dError
+from prob3d_plugins.common.device import DeviceError, resolve_device  # noqa: F401  (DeviceError: re-exported)
+from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.common.files import save_png
 from prob3d_plugins.triplane.autodecoder import AutoDecoder
 from prob3d_plugins.triplane.dataparser import InstanceViews, load_instance_views, resolve_scene
@@ -63,26 +64,6 @@ BASELINES = ("max-likelihood", "nerf", "prior")
 """Baseline names (module docstring)."""
 BASELINE_ALIASES = {"map": "max-likelihood"}
 """Older names still accepted."""
-
-
-class DeviceError(Prob3dError, ValueError):
-    """A device that this machine does not have."""
-
-
-def resolve_device(name: Optional[str] = None) -> torch.device:
-    """``name`` as a torch device; None: CUDA when available, else the CPU. A CUDA device without CUDA, or an
-    unknown name, is a :class:`DeviceError` with a one-line message."""
-    if name is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise DeviceError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise DeviceError(f"device {name!r} asked for, but CUDA is not available on this machine (use --device cpu)")
-    if device.type not in ("cpu", "cuda"):
-        raise DeviceError(f"unsupported device {name!r}; use cpu, cuda or cuda:N")
-    return device
 
 
 def canonical_baseline(name: str) -> str:
