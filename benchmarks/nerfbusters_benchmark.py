@@ -450,7 +450,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
     from prob3d_plugins.nerfbusters.cube_data import evaluation_cubes
     from prob3d_plugins.nerfbusters.cube_prior import CubePrior
     from prob3d_plugins.nerfbusters.losses import RELEASED_DSDS, dsds_targets
-    from prob3d_plugins.scripts.train_cube_prior import validate
+    from prob3d_plugins.nerfbusters.prior_training import validate
 
     cubes, scales = evaluation_cubes(cfg.cubes, seed=cfg.seed)
     clean, floaters, held = _with_floaters(cubes, cfg.seed, cfg.floater_fraction)

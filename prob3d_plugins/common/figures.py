@@ -7,7 +7,6 @@ left open), and written atomically as PNG.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Optional, Union
 
@@ -93,16 +92,11 @@ def map_figure(
 
 def save_figure(fig: Figure, path: Union[str, Path]) -> Path:
     """Write a figure as PNG (the project's one PNG writer), atomically: a temporary file renamed over ``path``."""
-    from prob3d_plugins.common.files import save_png
+    from prob3d_plugins.common.files import atomic_file, save_png
 
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
-    try:
+    with atomic_file(path, suffix=".png") as tmp:
         save_png(tmp, figure_array(fig))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

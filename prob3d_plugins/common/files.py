@@ -1,39 +1,122 @@
-"""File I/O shared by the library: atomic torch saves, PNG writing and the checkpoint error.
+"""File I/O shared by the library: atomic writes of files and folders, atomic torch saves, PNG writing and the
+checkpoint error.
 
 One home for what several modules write, so the library never imports a CLI script for it and the two diffusion
-priors share it without one borrowing the other's module.
+priors share it without one borrowing the other's module. Every file or folder that prob3d writes in place of an
+older one goes through :func:`atomic_file` or :func:`atomic_folder`: the content is written to a temporary
+sibling and renamed over the target only when it is complete, so a crash, a full disk or an exception in the
+writer never leaves a half-written file (the old one stays, or nothing is there).
 """
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Callable, Iterator, Optional, Union
 
 import numpy as np
 import torch
 
 from prob3d_plugins.common.errors import Prob3dError
 
-__all__ = ["CheckpointError", "atomic_save", "save_png", "to_uint8"]
+__all__ = [
+    "CheckpointError",
+    "atomic_file",
+    "atomic_folder",
+    "atomic_save",
+    "atomic_write_json",
+    "atomic_write_text",
+    "save_png",
+    "to_uint8",
+]
 
 
 class CheckpointError(Prob3dError, ValueError):
     """A weights file that is missing, unreadable, or not what it should be (a cube prior, a latent prior)."""
 
 
-def atomic_save(obj: Any, path: Union[str, Path]) -> Path:
-    """``torch.save`` to a temporary file next to ``path``, then rename it over ``path``."""
+@contextmanager
+def atomic_file(path: Union[str, Path], suffix: Optional[str] = None) -> Iterator[Path]:
+    """A temporary path next to ``path`` to write to; renamed over ``path`` (``os.replace``) when the block ends
+    without an exception, removed when it raises.
+
+    ``suffix`` is the temporary file's ending (default ``path``'s own), for writers that choose the format by it
+    (an encoder, ``savefig``). The parent folder is created.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    ending = path.suffix if suffix is None else suffix
+    tmp = path.with_name(f".{path.stem if ending else path.name}.tmp-{os.getpid()}{ending}")
     try:
-        torch.save(obj, tmp)
+        yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def atomic_write_text(path: Union[str, Path], text: str, encoding: str = "utf8") -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`atomic_file`)."""
+    path = Path(path)
+    with atomic_file(path) as tmp:
+        tmp.write_text(text, encoding)
     return path
+
+
+def atomic_write_json(path: Union[str, Path], data: Any, **dump_kwargs: Any) -> Path:
+    """``json.dumps(data, indent=2, **dump_kwargs)`` written to ``path`` atomically; the text is made before the file
+    is touched, so data that JSON cannot hold leaves ``path`` as it was."""
+    return atomic_write_text(path, json.dumps(data, **{"indent": 2, **dump_kwargs}))
+
+
+def atomic_save(obj: Any, path: Union[str, Path]) -> Path:
+    """``torch.save`` to a temporary file next to ``path``, then rename it over ``path`` (:func:`atomic_file`)."""
+    path = Path(path)
+    with atomic_file(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+@contextmanager
+def atomic_folder(
+    directory: Union[str, Path], may_replace: Optional[Callable[[Path], bool]] = None, refusal: str = ""
+) -> Iterator[Path]:
+    """A new temporary folder next to ``directory`` to fill; when the block ends without an exception it takes
+    ``directory``'s place (an old ``directory``, or a file of that name, is moved aside first and deleted only after
+    the swap), when it raises it is deleted and ``directory`` is left as it was.
+
+    ``may_replace(directory)`` decides whether an existing ``directory`` may be replaced (default: always); when it
+    says no, :class:`CheckpointError` with ``refusal`` (or a default message) is raised before anything is written.
+    """
+    directory = Path(directory)
+    if directory.exists() and may_replace is not None and not may_replace(directory):
+        raise CheckpointError(refusal or f"{directory} exists and is not what this writes; not overwriting it")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.partial-", dir=directory.parent))
+    try:
+        yield tmp
+        old = None
+        if directory.exists():
+            old = directory.parent / f".{directory.name}.old-{os.getpid()}"
+            _remove(old)
+            directory.rename(old)
+        tmp.rename(directory)
+        if old is not None:
+            _remove(old)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -60,57 +143,3 @@ def save_png(path: Union[str, Path], image: np.ndarray, upscale: int = 1) -> Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(data).save(path)
     return path
-
-
-def save_pretrained_folder(directory: Union[str, Path], kind: str, unet: Any, scheduler: Any, doc_file: str, doc: dict):
-    """Write a prior as a diffusers-format folder: ``unet/`` (``save_pretrained``, safetensors), ``scheduler/`` and
-    our JSON ``doc_file``; built in a temporary sibling folder and moved into place when complete. An existing
-    ``directory`` is replaced only when it holds ``doc_file`` (a ``kind`` folder)."""
-    import json
-    import shutil
-    import tempfile
-
-    directory = Path(directory)
-    if directory.exists() and not (directory / doc_file).is_file():
-        raise CheckpointError(f"{directory} exists and is not a {kind} folder; not overwriting it")
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-    try:
-        unet.save_pretrained(tmp / "unet", safe_serialization=True)
-        scheduler.save_pretrained(tmp / "scheduler")
-        (tmp / doc_file).write_text(json.dumps(doc, indent=2) + "\n")
-        if directory.exists():
-            shutil.rmtree(directory)
-        tmp.rename(directory)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return directory
-
-
-def read_pretrained_doc(directory: Union[str, Path], kind: str, doc_file: str, fmt: str, version: int) -> dict:
-    """Our JSON ``doc_file`` of a :func:`save_pretrained_folder` folder, checked for ``fmt`` / ``version``."""
-    import json
-
-    directory = Path(directory)
-    try:
-        doc = json.loads((directory / doc_file).read_text())
-    except (OSError, ValueError) as err:
-        raise CheckpointError(f"cannot read {kind} folder {directory}: {err}") from None
-    if not isinstance(doc, dict) or doc.get("format") != fmt or doc.get("version") != version:
-        raise CheckpointError(f"{directory / doc_file} is not a {fmt} v{version} file")
-    return doc
-
-
-def load_pretrained_unet(directory: Union[str, Path], unet_cls: Any, into: torch.nn.Module) -> None:
-    """Load ``directory/unet`` with diffusers' ``unet_cls.from_pretrained`` (safetensors, nothing unpickled) into the
-    U-Net ``into`` that the folder's config built; one-line :class:`CheckpointError` on failure."""
-    try:
-        unet = unet_cls.from_pretrained(directory, subfolder="unet", low_cpu_mem_usage=False)
-    except (OSError, ValueError, RuntimeError, TypeError) as err:
-        first = (str(err).strip().splitlines() or [""])[0][:200]
-        raise CheckpointError(f"cannot read the U-Net of {directory}: {first}") from None
-    try:
-        into.load_state_dict(unet.state_dict())
-    except RuntimeError as err:
-        raise CheckpointError(f"{directory}: U-Net does not match its config: {str(err).splitlines()[0]}") from None

@@ -6,13 +6,13 @@ Browsers play H.264 only in 4:2:0 chroma, and 4:2:0 needs an even width and heig
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Iterable, Sequence, Union
 
 import numpy as np
 
 from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.files import atomic_file
 
 __all__ = ["H264_ENCODERS", "VideoError", "even_frame", "h264_encoder", "write_h264"]
 
@@ -70,9 +70,8 @@ def write_h264(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     codec = h264_encoder()
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix or '.mp4'}")
     count, size = 0, None
-    try:
+    with atomic_file(path, suffix=path.suffix or ".mp4") as tmp:
         with av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"}) as container:
             stream = None
             for frame in frames:
@@ -97,8 +96,4 @@ def write_h264(
                 raise VideoError(f"{path}: no frames to write")
             for packet in stream.encode():
                 container.mux(packet)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path

@@ -20,10 +20,10 @@ import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.model_components.renderers import RGBRenderer
-from rich.progress import track
 from torch import Tensor
 
 from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.progress import track
 from prob3d_plugins.disentangle.edit_fields import ColourField, ResidualField
 from prob3d_plugins.disentangle.losses import camouflage_loss, non_negative_loss, semantic_loss
 from prob3d_plugins.disentangle.model import DisentangledModel

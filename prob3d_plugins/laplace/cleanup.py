@@ -16,8 +16,6 @@ did not are emptied. The mask is a buffer of the model, so the cleaned checkpoin
 from __future__ import annotations
 
 import copy
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Type
@@ -28,6 +26,7 @@ from nerfstudio.models.base_model import Model, ModelConfig
 from torch import Tensor, nn
 
 from prob3d_plugins.common.errors import ConfigError, OutputExistsError
+from prob3d_plugins.common.files import atomic_save, atomic_write_text
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry
 
 
@@ -187,27 +186,9 @@ def write_cleaned_run(
     pipeline_state["_model.relative_std"] = posterior.relative_std().float().cpu()
     models = new.get_checkpoint_dir()
     models.mkdir(parents=True, exist_ok=True)
-    _atomic_torch_save({"step": state["step"], "pipeline": pipeline_state}, models / Path(checkpoint_path).name)
+    atomic_save({"step": state["step"], "pipeline": pipeline_state}, models / Path(checkpoint_path).name)
     import yaml
 
     config_path = base_dir / "config.yml"
-    _atomic_text(config_path, yaml.dump(new))
+    atomic_write_text(config_path, yaml.dump(new))
     return config_path
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)

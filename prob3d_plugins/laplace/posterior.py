@@ -10,8 +10,6 @@ background colour, no training-only randomness) and its weights are not touched.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from prob3d_plugins.common.errors import ConfigError, DataError, MissingFileError, OutputExistsError
+from prob3d_plugins.common.files import atomic_save
 from prob3d_plugins.laplace.jacobians import ray_jacobians
 from prob3d_plugins.laplace.laplace import posterior_variance, select_prior_precision
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry, grid_geometry_for
@@ -82,14 +81,7 @@ class LaplacePosterior:
             "num_rays": self.num_rays,
             "info": self.info,
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        os.close(fd)
-        try:
-            torch.save(payload, tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        atomic_save(payload, path)
 
     @classmethod
     def load(cls, path: Path, model: nn.Module) -> LaplacePosterior:

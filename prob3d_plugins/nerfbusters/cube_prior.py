@@ -7,27 +7,22 @@ noise target). :meth:`CubePrior.single_step_denoise` is the one reverse step tha
 ``x0 = (x_t - sqrt(1 - alpha_bar_t) eps_theta) / sqrt(alpha_bar_t)``, clipped to [-1, 1] as diffusers'
 ``DDPMScheduler.step(...).pred_original_sample`` does, but with one timestep per cube.
 
-Trained priors are saved in diffusers' own format (:meth:`CubePrior.save_pretrained`, as the latent prior): a folder
-with ``unet/`` (:class:`~prob3d_plugins.nerfbusters.unet3d.UNet3D` is a diffusers ``ModelMixin``/``ConfigMixin``:
-``config.json`` + ``diffusion_pytorch_model.safetensors``), ``scheduler/`` (``DDPMScheduler.save_pretrained``) and
-``prob3d_cube_prior.json`` (the prior's config and the run's meta data: training step, validation metrics, ...), so
-no pickle is loaded and a diffusers user reads the parts with ``UNet3D.from_pretrained(folder, subfolder="unet")``
-and ``DDPMScheduler.from_pretrained(folder, subfolder="scheduler")``. The shipped prior (``data/cube_prior/``) is
-such a folder.
-
-:meth:`CubePrior.load` reads such a folder, and still reads the single-file ``torch.save`` dicts of earlier versions
-(``format``, ``version``, ``config``, ``state_dict``, ``meta``; ``torch.load(weights_only=True)``), which also remain
-the resumable training checkpoints of ``prob3d-train-cube-prior`` (``latest.pt``, with the optimiser state).
-:func:`convert_checkpoint` (``prob3d-train-cube-prior --convert OLD.pt --output-dir NEW``) turns such a file into a folder.
+Trained priors are saved, loaded and converted by the persistence base both priors share,
+:class:`~prob3d_plugins.common.diffusion_prior.DiffusionPrior`: a folder in diffusers' own format with ``unet/``
+(:class:`~prob3d_plugins.nerfbusters.unet3d.UNet3D` is a diffusers ``ModelMixin``/``ConfigMixin``), ``scheduler/``
+and ``prob3d_cube_prior.json`` (the prior's config and the run's meta data: training step, validation metrics, ...).
+The shipped prior (``data/cube_prior/``) is such a folder. :meth:`CubePrior.load` also reads the single-file
+``torch.save`` dicts of earlier versions, which remain the resumable training checkpoints of
+``prob3d-train-cube-prior`` (``latest.pt``); :func:`convert_checkpoint` (``prob3d-train-cube-prior --convert OLD.pt
+--output-dir NEW``) turns such a file into a folder. Training: :mod:`prob3d_plugins.nerfbusters.prior_training`.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional, Type, Union
+from typing import Literal, Optional, Type, Union
 
 import torch
 import torch.nn.functional as F
@@ -35,15 +30,22 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
+from prob3d_plugins.common import diffusion_prior
+from prob3d_plugins.common.diffusion_prior import DiffusionPrior
 from prob3d_plugins.common.errors import ConfigError
-from prob3d_plugins.common.files import (  # noqa: F401 (atomic_save: re-exported for the trainer)
-    CheckpointError,
-    atomic_save,
-    load_pretrained_unet,
-    read_pretrained_doc,
-    save_pretrained_folder,
-)
+from prob3d_plugins.common.files import CheckpointError
 from prob3d_plugins.nerfbusters.unet3d import UNet3DConfig, unet_preset
+
+__all__ = [
+    "CheckpointError",
+    "CubePrior",
+    "CubePriorConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "convert_checkpoint",
+    "prior_preset",
+    "read_weights",
+]
 
 FORMAT = "prob3d-cube-prior"
 """Value of the ``format`` key of every weights file."""
@@ -80,52 +82,31 @@ def prior_preset(name: str) -> CubePriorConfig:
     return CubePriorConfig(unet=unet_preset(name))
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, (tuple, list)):
-        return [_plain(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def config_to_dict(config: CubePriorConfig) -> dict:
     """The config as nested plain dicts/lists (no classes), for weights-only checkpoints."""
-    out = {}
-    for f in dataclasses.fields(config):
-        if f.name == "_target":
-            continue
-        value = getattr(config, f.name)
-        out[f.name] = (
-            {g.name: _plain(getattr(value, g.name)) for g in dataclasses.fields(value) if g.name != "_target"}
-            if dataclasses.is_dataclass(value)
-            else _plain(value)
-        )
-    return out
+    return diffusion_prior.config_to_dict(config)
 
 
 def config_from_dict(data: dict) -> CubePriorConfig:
-    """Inverse of :func:`config_to_dict` (unknown keys are an error)."""
-    data = dict(data)
-    unet_fields = {f.name: f for f in dataclasses.fields(UNet3DConfig) if f.name != "_target"}
-    unet_data = dict(data.pop("unet", {}))
-    unknown = set(unet_data) - set(unet_fields)
-    if unknown:
-        raise CheckpointError(f"unknown U-Net config keys {sorted(unknown)}")
-    unet = UNet3DConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in unet_data.items()})
-    prior_fields = {f.name for f in dataclasses.fields(CubePriorConfig)} - {"_target", "unet"}
-    if set(data) - prior_fields:
-        raise CheckpointError(f"unknown prior config keys {sorted(set(data) - prior_fields)}")
-    return CubePriorConfig(unet=unet, **data)
+    """Inverse of :func:`config_to_dict` (unknown keys are a :class:`CheckpointError`)."""
+    return diffusion_prior.config_from_dict(CubePriorConfig, data, CubePrior.kind)
 
 
-class CubePrior(nn.Module):
+class CubePrior(DiffusionPrior):
     """Epsilon-prediction diffusion model over occupancy cubes (N, 1, R, R, R) in {-1, 1} (+1 = occupied)."""
 
+    format = FORMAT
+    kind = "cube-prior"
+    pretrained_file = PRETRAINED_FILE
+    config_class = CubePriorConfig
+    weights_version = VERSION
+    pretrained_version = PRETRAINED_VERSION
+    config: CubePriorConfig
+
     def __init__(self, config: CubePriorConfig) -> None:
-        super().__init__()
-        self.config = config
+        super().__init__(config)
         self.unet = config.unet.setup()
-        self.scheduler = DDPMScheduler(
+        scheduler = DDPMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_start=config.beta_start,
             beta_end=config.beta_end,
@@ -133,8 +114,7 @@ class CubePrior(nn.Module):
             prediction_type="epsilon",
             clip_sample=config.clip_sample,
         )
-        alphas = torch.as_tensor(self.scheduler.alphas_cumprod, dtype=torch.float32).clone()
-        self.register_buffer("alphas_cumprod", alphas, persistent=False)
+        self.set_scheduler(scheduler)
 
     @property
     def resolution(self) -> int:
@@ -214,122 +194,13 @@ class CubePrior(nn.Module):
                 x = sched.step(eps, t, x, generator=generator).prev_sample
         return x.clamp(-1, 1)
 
-    def weights(self, meta: Optional[dict] = None) -> dict:
-        """The weights-file dict (see the module docstring)."""
-        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        return {
-            "format": FORMAT,
-            "version": VERSION,
-            "config": config_to_dict(self.config),
-            "state_dict": state,
-            "meta": dict(meta or {}),
-        }
-
-    def save(self, path: Union[str, Path], meta: Optional[dict] = None) -> Path:
-        """Write the prior as a diffusers-format folder (:meth:`save_pretrained`)."""
-        return self.save_pretrained(path, meta)
-
-    def save_pretrained(self, directory: Union[str, Path], meta: Optional[dict] = None) -> Path:
-        """Write ``unet/``, ``scheduler/`` and ``prob3d_cube_prior.json`` into ``directory`` (see the module
-        docstring); written to a temporary folder next to it and moved into place when complete. An existing
-        ``directory`` is replaced only when it is a cube-prior folder."""
-        doc = {
-            "format": FORMAT,
-            "version": PRETRAINED_VERSION,
-            "config": config_to_dict(self.config),
-            "meta": dict(meta or {}),
-        }
-        return save_pretrained_folder(directory, "cube-prior", self.unet, self.scheduler, PRETRAINED_FILE, doc)
-
-    @classmethod
-    def from_pretrained(
-        cls, directory: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
-    ) -> tuple[CubePrior, dict]:
-        """A prior and its meta data from a :meth:`save_pretrained` folder (the U-Net through
-        ``UNet3D.from_pretrained``, safetensors; nothing is unpickled)."""
-        from prob3d_plugins.nerfbusters.unet3d import UNet3D
-
-        doc = read_pretrained_doc(directory, "cube-prior", PRETRAINED_FILE, FORMAT, PRETRAINED_VERSION)
-        prior = cls(config_from_dict(doc.get("config", {})))
-        load_pretrained_unet(Path(directory), UNet3D, prior.unet)
-        return prior.to(map_location), dict(doc.get("meta", {}))
-
-    @classmethod
-    def load(cls, path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> CubePrior:
-        """Load for inference (eval mode, parameters frozen) from a :meth:`save_pretrained` folder, or from a
-        single-file weights dict of an earlier version (or a training checkpoint).
-
-        Raises :class:`CheckpointError` if ``path`` is not a cube prior.
-        """
-        prior, _ = cls.load_with_meta(path, map_location)
-        return prior.requires_grad_(False).to(map_location).eval()
-
-    @classmethod
-    def load_with_meta(
-        cls, path: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
-    ) -> tuple[CubePrior, dict]:
-        """A prior (trainable, as saved) and its meta data from a :meth:`save_pretrained` folder or a single-file
-        weights dict (what :meth:`load` reads)."""
-        path = Path(path)
-        if path.is_dir():
-            return cls.from_pretrained(path, map_location)
-        return _from_weights_file(cls, path, map_location)
-
-
-def _from_weights_file(
-    cls: type[CubePrior], path: Path, map_location: Union[str, torch.device] = "cpu"
-) -> tuple[CubePrior, dict]:
-    data = read_weights(path, map_location)
-    prior = cls(config_from_dict(data["config"]))
-    try:
-        prior.load_state_dict(data["state_dict"])
-    except RuntimeError as err:
-        raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
-    return prior, dict(data.get("meta", {}))
-
-
-def _json_safe(value: Any) -> Any:
-    """``value`` with anything JSON cannot hold (tensors, paths, ...) as plain numbers, lists or strings."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if torch.is_tensor(value):
-        return value.tolist()
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    return str(value)
-
 
 def convert_checkpoint(old: Union[str, Path], new: Union[str, Path], overwrite: bool = False) -> Path:
     """Write the single-file cube prior (or training checkpoint) ``old`` as a :meth:`CubePrior.save_pretrained`
-    folder ``new``, with the same weights and meta data (plus ``converted_from``: the old file's name).
-
-    ``new`` must not exist unless ``overwrite`` is set (and it is then replaced only when it is a cube-prior folder).
-    """
-    old, new = Path(old), Path(new)
-    if new.exists() and not overwrite:
-        raise CheckpointError(f"{new} exists; choose another output folder (or pass --overwrite)")
-    prior, meta = _from_weights_file(CubePrior, old)
-    meta = _json_safe(meta)
-    meta["converted_from"] = old.name
-    return prior.save_pretrained(new, meta)
+    folder ``new`` (:meth:`~prob3d_plugins.common.diffusion_prior.DiffusionPrior.convert`)."""
+    return CubePrior.convert(old, new, overwrite)
 
 
 def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> dict:
     """``torch.load(path, weights_only=True)`` of a cube-prior file, checked; :class:`CheckpointError` otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint not found: {path}")
-    try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # pickle/zip errors of many types
-        first = (str(err).strip().splitlines() or [""])[0][:200]
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(err).__name__}: {first}") from None
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a {FORMAT} weights file")
-    if data.get("version") != VERSION:
-        raise CheckpointError(f"{path} has weights-file version {data.get('version')}, expected {VERSION}")
-    if not isinstance(data.get("config"), dict) or not isinstance(data.get("state_dict"), dict):
-        raise CheckpointError(f"{path} lacks its config or state_dict")
-    return data
+    return CubePrior.read_weights(path, map_location)

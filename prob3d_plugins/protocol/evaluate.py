@@ -32,9 +32,7 @@ Conventions:
 from __future__ import annotations
 
 import copy
-import json
 import math
-import os
 import warnings
 from pathlib import Path
 from time import time
@@ -44,12 +42,12 @@ import kornia
 import numpy as np
 import torch
 from nerfstudio.utils.rich_utils import CONSOLE
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
 from prob3d_plugins.common import compat
 from prob3d_plugins.common.errors import TwoVideoDataError
-from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.files import atomic_write_json, save_png
+from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.protocol import metrics as protocol_metrics
 from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
@@ -339,13 +337,7 @@ def evaluate_pipeline(
     per_image: list[dict[str, float]] = []
     loader = datamanager.fixed_indices_eval_dataloader
     with (
-        Progress(
-            TextColumn("[progress.description]{task.description}"),
-            BarColumn(),
-            TimeElapsedColumn(),
-            MofNCompleteColumn(),
-            transient=True,
-        ) as progress,
+        progress_bar(transient=True) as progress,
         warnings.catch_warnings(),
     ):
         warnings.simplefilter("ignore", UserWarning)
@@ -420,6 +412,4 @@ def write_eval_json(
             "protocol": extra,
         }
     )
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2, allow_nan=False), "utf8")
-    os.replace(tmp, path)
+    atomic_write_json(path, payload, allow_nan=False)

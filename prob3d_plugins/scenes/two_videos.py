@@ -298,10 +298,10 @@ def two_videos_scene(
 
 def write_two_videos(tmp: Path, objects, videos, fps: float, progress: bool = True) -> dict:
     """Render and encode both videos into ``tmp``; returns the per-video manifest (also written to ``tmp``)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from prob3d_plugins.common.progress import progress_bar
 
     manifest: dict = {"fps": fps, "videos": {}}
-    with Progress(TextColumn("[bold]videos"), BarColumn(), MofNCompleteColumn(), disable=not progress) as bar:
+    with progress_bar(progress, label="videos") as bar:
         task = bar.add_task("frames", total=sum(len(v) for v in videos))
         for name, split, video in zip(VIDEO_NAMES, ("train", "eval"), videos, strict=True):
             images = []
@@ -335,28 +335,18 @@ def write_scene(
     progress: bool = True,
 ):
     """Write the videos, the truth and the manifest to ``out`` atomically (a temporary sibling moved into place)."""
-    import os
-    import shutil
     import time
 
-    from prob3d_plugins.scenes.writer import MANIFEST, WriteStats, _move_into_place, write_datasets
+    from prob3d_plugins.common.files import atomic_folder
+    from prob3d_plugins.scenes.writer import MANIFEST, WriteStats, write_datasets
 
     objects, videos, spec = two_videos_scene(mesh, resolution, num_train, num_eval, fov, seed, fps, effects)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
     start = time.perf_counter()
-    try:
+    with atomic_folder(out) as tmp:
         truth = write_datasets(tmp / TRUTH_DIR, [spec], {**manifest, "part": TRUTH_DIR}, progress=progress)
         write_two_videos(tmp, objects, videos, fps, progress)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
-        _move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     samples = sum(len(f.shutter) for v in videos for f in v)
     rays = truth.rays + samples * resolution * resolution
     return WriteStats(out, truth.frames, rays, time.perf_counter() - start)

@@ -25,17 +25,15 @@ same options is a no-op and a different dataset is never silently overwritten.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.files import atomic_folder, save_png
+from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.kinds import DatasetSpec, FrameSpec
 from prob3d_plugins.scenes.render import RenderOutput, render
@@ -107,23 +105,12 @@ def write_datasets(
     out = Path(out)
     if check_output(out, manifest, overwrite):
         return WriteStats(out, 0, 0, 0.0, skipped=True)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    recorder = RerunLog(rerun_path) if rerun_path is not None else None
     total = sum(len(s.frames) for s in specs)
     rays = 0
     start = time.perf_counter()
-    try:
-        with Progress(
-            TextColumn("[bold]rendering"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeRemainingColumn(),
-            disable=not progress,
-        ) as bar:
+    with atomic_folder(out) as tmp:
+        recorder = RerunLog(rerun_path) if rerun_path is not None else None
+        with progress_bar(progress, label="rendering") as bar:
             task = bar.add_task("frames", total=total)
             for spec in specs:
                 root = tmp / spec.subdir if spec.subdir else tmp
@@ -149,22 +136,7 @@ def write_datasets(
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
         if recorder is not None:
             recorder.close()
-        _move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return WriteStats(out, total, rays, seconds)
-
-
-def _move_into_place(tmp: Path, out: Path) -> None:
-    """Replace ``out`` by the complete ``tmp`` folder; an old dataset is removed only after the swap."""
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        out.rename(old)
-    tmp.rename(out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def _apply_appearance(rgb: np.ndarray, appearance: Optional[dict]) -> np.ndarray:

@@ -24,8 +24,6 @@ overwritten without ``--overwrite``.
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass
@@ -38,7 +36,7 @@ import tyro
 from typing_extensions import Annotated
 
 from prob3d_plugins.common.errors import DataError
-from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.files import atomic_folder, save_png
 from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
 
@@ -435,11 +433,10 @@ def run(task: Task) -> dict:
     if n == 0:
         raise ManipulationError("no cameras to render")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=out.parent))  # renamed into place when complete
     frame_seconds = []
     frames = []
     scores: list = []
-    try:
+    with atomic_folder(out) as tmp:  # moved into place when complete
         for sub in ("rgb", "depth", "disparity"):
             (tmp / sub).mkdir(parents=True)
         with progress_bar(task.progress) as bar:
@@ -492,12 +489,6 @@ def run(task: Task) -> dict:
                 "per_frame": scores,
             }
         (tmp / "manipulation.json").write_text(json.dumps(report, indent=2, default=str))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return report
 
 

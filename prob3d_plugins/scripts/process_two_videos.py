@@ -49,7 +49,7 @@ import numpy as np
 import tyro
 
 from prob3d_plugins.common.errors import TwoVideoDataError
-from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.files import atomic_folder, save_png
 from prob3d_plugins.protocol.dataparser import video_index
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
@@ -400,9 +400,8 @@ def run(args: ProcessTwoVideosArgs) -> dict:
         next(iter(_frames(video)), None)  # fail early, before any work, on a file that does not open
     eval_target = args.eval_num_frames_target or max(1, args.num_frames_target // 2)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}_", dir=out.parent))
     seconds: dict[str, float] = {}
-    try:
+    with atomic_folder(out) as tmp:
         images = tmp / "images"
         images.mkdir()
         manifest: dict = {"videos": {}, "poses": None, "seconds": seconds}
@@ -454,12 +453,6 @@ def run(args: ProcessTwoVideosArgs) -> dict:
                 "transforms_frames": written,
             }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2), "utf8")
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        tmp.rename(out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return manifest
 
 

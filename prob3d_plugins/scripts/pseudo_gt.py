@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional, Sequence
@@ -35,6 +34,7 @@ import tyro
 
 from prob3d_plugins.common import compat
 from prob3d_plugins.common.errors import TwoVideoDataError
+from prob3d_plugins.common.files import atomic_folder
 from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.protocol.dataparser import PSEUDO_GT_DIR, PSEUDO_GT_FRAME, PSEUDO_GT_MANIFEST
 from prob3d_plugins.scripts.cli import check_load_config, entrypoint_for, run_tool
@@ -217,15 +217,8 @@ def run(args: PseudoGTArgs) -> Optional[Path]:
     if config is None:
         config = train_pseudo_gt_model(args, args.data / "pseudo_gt_model")
     check_load_config(config)
-    tmp = Path(tempfile.mkdtemp(prefix=".pseudo_gt_", dir=args.data))
-    try:
+    with atomic_folder(target) as tmp:
         render_pseudo_gt(config, tmp, args.include_training_frames, args.progress)
-        if target.exists():
-            shutil.rmtree(target)
-        tmp.rename(target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return target
 
 

@@ -11,15 +11,13 @@ Sampling (:meth:`LatentPrior.sample`) is DDIM (eta = 0, diffusers' ``DDIMSchedul
 scheduler's config). A ``guidance`` callable may replace the network output at each step (posterior sampling,
 :mod:`prob3d_plugins.triplane.guidance`); with none the loop is the plain unconditional sampler.
 
-Trained priors are saved in diffusers' own format (:meth:`LatentPrior.save_pretrained`): a folder with
-``unet/`` (``UNet2DModel.save_pretrained``: ``config.json`` + ``diffusion_pytorch_model.safetensors``),
-``scheduler/`` (``DDPMScheduler.save_pretrained``) and ``prob3d_latent_prior.json`` (the latent shape, the
-per-channel normalisation and the run's meta data), so no pickle is loaded and a diffusers user can read the parts
-with ``UNet2DModel.from_pretrained(folder, subfolder="unet")``. :meth:`LatentPrior.load` reads such a folder, and
-still reads the single-file ``torch.save`` dicts of earlier versions (``format``, ``version``, ``config``,
-``state_dict``, ``meta``; ``weights_only=True``), which also remain the resumable training checkpoints
-(``latest.pt``, with the optimiser state). With ``expected_shape`` it refuses a prior trained on latents of another
-shape.
+Trained priors are saved and loaded by the persistence base both priors share,
+:class:`~prob3d_plugins.common.diffusion_prior.DiffusionPrior`: a folder in diffusers' own format with ``unet/``
+(``UNet2DModel``: ``config.json`` + ``diffusion_pytorch_model.safetensors``), ``scheduler/`` and
+``prob3d_latent_prior.json`` (the latent shape, the per-channel normalisation and the run's meta data), so no pickle
+is loaded. :meth:`LatentPrior.load` also reads the single-file ``torch.save`` dicts of earlier versions, which remain
+the resumable training checkpoints (``latest.pt``); with ``expected_shape`` it refuses a prior trained on latents of
+another shape. Training: :mod:`prob3d_plugins.triplane.prior_training`.
 """
 
 from __future__ import annotations
@@ -27,20 +25,17 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Optional, Tuple, Union
+from typing import Callable, Literal, Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
 from torch import Tensor, nn
 
+from prob3d_plugins.common import diffusion_prior
+from prob3d_plugins.common.diffusion_prior import DiffusionPrior
 from prob3d_plugins.common.errors import ConfigError
-from prob3d_plugins.common.files import (
-    CheckpointError,
-    load_pretrained_unet,
-    read_pretrained_doc,
-    save_pretrained_folder,
-)
+from prob3d_plugins.common.files import CheckpointError
 
 FORMAT = "prob3d-latent-prior"
 """Value of the ``format`` key of every weights file."""
@@ -97,25 +92,27 @@ def prior_preset(name: str, latent_shape: Tuple[int, int, int]) -> LatentPriorCo
 
 def config_to_dict(config: LatentPriorConfig) -> dict:
     """The config as a plain dict (lists for tuples)."""
-    return {
-        f.name: list(v) if isinstance(v := getattr(config, f.name), tuple) else v for f in dataclasses.fields(config)
-    }
+    return diffusion_prior.config_to_dict(config)
 
 
 def config_from_dict(data: dict) -> LatentPriorConfig:
     """Inverse of :func:`config_to_dict`; unknown keys are a :class:`CheckpointError`."""
-    names = {f.name for f in dataclasses.fields(LatentPriorConfig)}
-    if set(data) - names:
-        raise CheckpointError(f"unknown latent-prior config keys {sorted(set(data) - names)}")
-    return LatentPriorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    return diffusion_prior.config_from_dict(LatentPriorConfig, data, LatentPrior.kind)
 
 
-class LatentPrior(nn.Module):
+class LatentPrior(DiffusionPrior):
     """DDPM prior over latent grids (see the module docstring)."""
 
+    format = FORMAT
+    kind = "latent-prior"
+    pretrained_file = PRETRAINED_FILE
+    config_class = LatentPriorConfig
+    weights_version = VERSION
+    pretrained_version = PRETRAINED_VERSION
+    config: LatentPriorConfig
+
     def __init__(self, config: LatentPriorConfig) -> None:
-        super().__init__()
-        self.config = config
+        super().__init__(config)
         c, r, _ = config.latent_shape
         levels = len(config.block_out_channels)
         down = ["DownBlock2D"] * levels
@@ -133,7 +130,7 @@ class LatentPrior(nn.Module):
             norm_num_groups=config.norm_num_groups,
             attention_head_dim=min(32, config.block_out_channels[-1]),
         )
-        self.scheduler = DDPMScheduler(
+        scheduler = DDPMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_start=config.beta_start,
             beta_end=config.beta_end,
@@ -141,8 +138,7 @@ class LatentPrior(nn.Module):
             prediction_type=config.prediction_type,
             clip_sample=False,
         )
-        ab = torch.as_tensor(self.scheduler.alphas_cumprod, dtype=torch.float32).clone()
-        self.register_buffer("alphas_cumprod", ab, persistent=False)
+        self.set_scheduler(scheduler)
         mean = torch.tensor(config.latent_mean or [0.0] * c, dtype=torch.float32).reshape(1, c, 1, 1)
         std = torch.tensor(config.latent_std or [1.0] * c, dtype=torch.float32).reshape(1, c, 1, 1)
         self.register_buffer("latent_mean", mean, persistent=False)
@@ -232,43 +228,6 @@ class LatentPrior(nn.Module):
                 callback(i)
         return self.denormalise(x)
 
-    def weights(self, meta: Optional[dict] = None) -> dict:
-        """The weights-file dict."""
-        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        return {
-            "format": FORMAT,
-            "version": VERSION,
-            "config": config_to_dict(self.config),
-            "state_dict": state,
-            "meta": dict(meta or {}),
-        }
-
-    def save(self, path: Union[str, Path], meta: Optional[dict] = None) -> Path:
-        """Write the prior as a diffusers-format folder (:meth:`save_pretrained`)."""
-        return self.save_pretrained(path, meta)
-
-    def save_pretrained(self, directory: Union[str, Path], meta: Optional[dict] = None) -> Path:
-        """Write ``unet/``, ``scheduler/`` and ``prob3d_latent_prior.json`` into ``directory`` (see the module
-        docstring); written to a temporary folder next to it and moved into place when complete."""
-        doc = {
-            "format": FORMAT,
-            "version": PRETRAINED_VERSION,
-            "config": config_to_dict(self.config),
-            "meta": dict(meta or {}),
-        }
-        return save_pretrained_folder(directory, "latent-prior", self.unet, self.scheduler, PRETRAINED_FILE, doc)
-
-    @classmethod
-    def from_pretrained(
-        cls, directory: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
-    ) -> tuple[LatentPrior, dict]:
-        """A prior and its meta data from a :meth:`save_pretrained` folder (the U-Net through
-        ``UNet2DModel.from_pretrained``, safetensors; nothing is unpickled)."""
-        doc = read_pretrained_doc(directory, "latent-prior", PRETRAINED_FILE, FORMAT, PRETRAINED_VERSION)
-        prior = cls(config_from_dict(doc.get("config", {})))
-        load_pretrained_unet(Path(directory), UNet2DModel, prior.unet)
-        return prior.to(map_location), dict(doc.get("meta", {}))
-
     @classmethod
     def load(
         cls,
@@ -279,16 +238,7 @@ class LatentPrior(nn.Module):
         """Load for inference (eval mode, frozen) from a :meth:`save_pretrained` folder or a single-file weights dict
         of an earlier version. :class:`CheckpointError` if ``path`` is not a latent prior or was trained on latents of
         a shape other than ``expected_shape``."""
-        path = Path(path)
-        if path.is_dir():
-            prior, _ = cls.from_pretrained(path, map_location)
-        else:
-            data = read_weights(path, map_location)
-            prior = cls(config_from_dict(data["config"]))
-            try:
-                prior.load_state_dict(data["state_dict"])
-            except RuntimeError as err:
-                raise CheckpointError(f"{path}: weights do not match its config: {str(err).splitlines()[0]}") from None
+        prior = super().load(path, map_location)
         shape = tuple(prior.config.latent_shape)
         if expected_shape is not None and shape != tuple(expected_shape):
             raise CheckpointError(
@@ -305,20 +255,6 @@ def fit_normalisation(config: LatentPriorConfig, latents: Tensor) -> LatentPrior
     return dataclasses.replace(config, latent_mean=tuple(mean.tolist()), latent_std=tuple(std.tolist()))
 
 
-def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> dict[str, Any]:
+def read_weights(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> dict:
     """``torch.load(path, weights_only=True)`` of a latent-prior file, checked."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"prior checkpoint not found: {path}")
-    if not path.is_file():
-        raise CheckpointError(f"{path} is a folder without {PRETRAINED_FILE}: not a latent prior")
-    try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # pickle/zip errors of many types
-        first = (str(err).strip().splitlines() or [""])[0][:200]
-        raise CheckpointError(f"cannot read prior checkpoint {path}: {type(err).__name__}: {first}") from None
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a {FORMAT} weights file")
-    if data.get("version") != VERSION:
-        raise CheckpointError(f"{path} has weights-file version {data.get('version')}, expected {VERSION}")
-    return data
+    return LatentPrior.read_weights(path, map_location)

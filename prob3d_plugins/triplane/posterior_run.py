@@ -22,13 +22,13 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
 from prob3d_plugins.common import uncertainty_metrics as U
 from prob3d_plugins.common.device import DeviceError, resolve_device  # noqa: F401  (DeviceError: re-exported)
 from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.triplane.autodecoder import AutoDecoder
 from prob3d_plugins.triplane.dataparser import InstanceViews, load_instance_views, resolve_scene
 from prob3d_plugins.triplane.field import TriplaneDecoder
@@ -589,7 +589,7 @@ def run_posterior(
     prior = prior.to(device)
     guidance = sampler_guidance(settings.sampler, settings.guidance)
     tune = finetune_kind(settings.sampler) if settings.finetune_steps > 0 else None
-    bar = _progress(settings.progress)
+    bar = progress_bar(settings.progress)
     with bar:
         sampling = bar.add_task(f"{name}: {settings.num_samples} {settings.sampler} samples", total=settings.steps)
         started = time.perf_counter()
@@ -678,7 +678,7 @@ def run_posterior(
         metrics["finetune_clipped_fraction"] = float(np.mean([h["clipped"] for h in finetune_history]))
     metrics["guidance_history"] = history[:: max(1, len(history) // 10)]
     baselines: Dict[str, Dict] = {}
-    bar = _progress(settings.progress)
+    bar = progress_bar(settings.progress)
     with bar:
         baseline_task = bar.add_task(f"{name}: baselines", total=len(baselines_run))
         for base in baselines_run:
@@ -727,13 +727,6 @@ def _run_baseline(
         scores = score_samples(rgb, query.images, depth, query.depths, **predictive_arguments(observations, settings))
     scores["seconds"] = time.perf_counter() - tick
     return {"metrics": scores, "rgb": rgb}
-
-
-def _progress(enabled: bool) -> Progress:
-    """A rich progress bar (disabled: one that draws nothing)."""
-
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    return Progress(*columns, disable=not enabled, transient=False)
 
 
 def save_std_map(path: Path, std: np.ndarray, vmax: float) -> None:
