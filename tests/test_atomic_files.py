@@ -99,3 +99,13 @@ def test_progress_bar_label_comes_first(capsys):
         bar.advance(task, 2)
     out = capsys.readouterr().out
     assert "rendering" in out and out.index("rendering") < out.index("frames") and "2/2" in out
+
+
+def test_atomic_folder_has_the_permissions_of_a_folder_made_in_place(tmp_path):
+    import stat
+
+    with atomic_folder(tmp_path / "atomic") as tmp:
+        (tmp / "x").write_text("1")
+    (tmp_path / "plain").mkdir()
+    mode = [stat.S_IMODE((tmp_path / name).stat().st_mode) for name in ("atomic", "plain")]
+    assert mode[0] == mode[1], [oct(m) for m in mode]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
+import uuid
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Union
@@ -96,7 +96,8 @@ def atomic_folder(
     if directory.exists() and may_replace is not None and not may_replace(directory):
         raise CheckpointError(refusal or f"{directory} exists and is not what this writes; not overwriting it")
     directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.partial-", dir=directory.parent))
+    tmp = directory.parent / f".{directory.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()  # with the umask's permissions, as a folder made in place would have (mkdtemp's are 0700)
     try:
         yield tmp
         old = None

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from prob3d_plugins.common.files import save_png
+from prob3d_plugins.common.files import atomic_folder, save_png
 from prob3d_plugins.disentangle.dataparser import read_mask
 from prob3d_plugins.disentangle.removal_metrics import inpaint_frames, noisy_mask
 
@@ -34,17 +34,15 @@ def make_inpainted_scene(scene: Path, out: Path, method: str) -> Path:
     """A copy of ``scene`` whose *training* images are inpainted in 2D (evaluation images untouched)."""
     if (out / "transforms.json").exists():
         return out
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(scene, tmp)
-    frames = scene_frames(scene)
-    train = [f for f in frames.values() if f.get("split") == "train"]
-    images = [read_rgb(scene / f["file_path"]) for f in train]
-    masks = [read_mask(scene / f["foreground_mask_path"]) for f in train]
-    for f, img in zip(train, inpaint_frames(images, masks, method), strict=True):
-        save_png(tmp / f["file_path"], (img * 255 + 0.5).astype(np.uint8))  # this rounding, as before
-    (tmp / "prob3d_scene.json").unlink(missing_ok=True)
-    tmp.rename(out)
+    with atomic_folder(out) as tmp:
+        shutil.copytree(scene, tmp, dirs_exist_ok=True)
+        frames = scene_frames(scene)
+        train = [f for f in frames.values() if f.get("split") == "train"]
+        images = [read_rgb(scene / f["file_path"]) for f in train]
+        masks = [read_mask(scene / f["foreground_mask_path"]) for f in train]
+        for f, img in zip(train, inpaint_frames(images, masks, method), strict=True):
+            save_png(tmp / f["file_path"], (img * 255 + 0.5).astype(np.uint8))  # this rounding, as before
+        (tmp / "prob3d_scene.json").unlink(missing_ok=True)
     return out
 
 
@@ -73,24 +71,22 @@ def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: 
     rewritten from them."""
     if (out / "transforms.json").exists():
         return out
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(scene, tmp)
-    rng = np.random.default_rng(seed)
-    for f in scene_frames(scene).values():
-        if f.get("split") != "train":
-            continue
-        if f.get("object_mask_path"):
-            with Image.open(scene / f["object_mask_path"]) as im:
-                ids = noisy_id_mask(np.asarray(im), kind, pixels, rng)
-            save_png(tmp / f["object_mask_path"], ids.astype(np.uint8))
-            save_png(tmp / f["foreground_mask_path"], (ids > 0).astype(np.uint8) * 255)
-            continue
-        m = noisy_mask(read_mask(scene / f["foreground_mask_path"]), kind, pixels, rng)  # type: ignore[arg-type]
-        if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
-            ys, xs = np.nonzero(read_mask(scene / f["foreground_mask_path"]))
-            m[ys[len(ys) // 2], xs[len(xs) // 2]] = True
-        save_png(tmp / f["foreground_mask_path"], m.astype(np.uint8) * 255)
-    (tmp / "prob3d_scene.json").unlink(missing_ok=True)
-    tmp.rename(out)
+    with atomic_folder(out) as tmp:
+        shutil.copytree(scene, tmp, dirs_exist_ok=True)
+        rng = np.random.default_rng(seed)
+        for f in scene_frames(scene).values():
+            if f.get("split") != "train":
+                continue
+            if f.get("object_mask_path"):
+                with Image.open(scene / f["object_mask_path"]) as im:
+                    ids = noisy_id_mask(np.asarray(im), kind, pixels, rng)
+                save_png(tmp / f["object_mask_path"], ids.astype(np.uint8))
+                save_png(tmp / f["foreground_mask_path"], (ids > 0).astype(np.uint8) * 255)
+                continue
+            m = noisy_mask(read_mask(scene / f["foreground_mask_path"]), kind, pixels, rng)  # type: ignore[arg-type]
+            if not m.any():  # keep the parser's "no object pixel" check meaningful: an eroded-away mask keeps 1 pixel
+                ys, xs = np.nonzero(read_mask(scene / f["foreground_mask_path"]))
+                m[ys[len(ys) // 2], xs[len(xs) // 2]] = True
+            save_png(tmp / f["foreground_mask_path"], m.astype(np.uint8) * 255)
+        (tmp / "prob3d_scene.json").unlink(missing_ok=True)
     return out

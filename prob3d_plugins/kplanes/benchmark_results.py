@@ -15,6 +15,7 @@ from typing import Any, Sequence, Union
 from prob3d_plugins.common import figures
 from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.common.figures import cell_number, markdown_tables, new_figure
+from prob3d_plugins.common.files import atomic_file
 
 
 class BenchmarkResultsError(DataError):
@@ -89,10 +90,9 @@ def _save_psnr_time_axes(fig: Any, ax: Any, path: Path, ylabel: str, title: str)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_file(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    tmp.replace(path)
 
 
 def plot_suite(results: dict[str, dict[str, dict]], runs: Sequence[str], path: Path, title: str) -> None:
