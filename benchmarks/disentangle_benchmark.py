@@ -300,15 +300,12 @@ def run_cost(cfg: Cost) -> dict:
     import torch
     from nerfstudio.configs.method_configs import all_methods
 
-    from prob3d_plugins.scripts.make_scene import main as make_scene
+    from prob3d_plugins.scenes.generate import ObjectRemovalOptions, generate
 
     tmp = Path(tempfile.mkdtemp(prefix="dn_cost_"))
     scene = tmp / "scene"
     objects = max(1, *cfg.backgrounds)
-    make_scene(
-        ["object-removal", "--output-dir", str(scene), "--resolution", "64", "--num-train", "10", "--no-progress"]
-        + (["--num-objects", str(objects)] if objects > 1 else [])
-    )
+    generate(ObjectRemovalOptions(out=scene, resolution=64, num_train=10, num_objects=objects, progress=False))
     result: dict = {"rays": cfg.rays, "seconds_per_iteration": {}}
 
     def label(k: int) -> str:

@@ -85,13 +85,11 @@ def _method(name: str) -> Any:
 
 
 def _scene(work: Path, resolution: int) -> Path:
-    from prob3d_plugins.scripts.make_scene import main as make_scene
+    from prob3d_plugins.scenes.generate import StaticOptions, generate
 
     out = work / f"static_{resolution}"
     if not out.exists():
-        args = ["static", "--output-dir", str(out), "--resolution", str(resolution), "--no-progress"]
-        if make_scene(args) != 0:
-            raise RuntimeError("prob3d-make-scene static failed")
+        generate(StaticOptions(out=out, resolution=resolution, progress=False))
     return out
 
 
@@ -223,16 +221,17 @@ def check_dsds(opts: GpuCheck, device: torch.device, work: Path) -> dict:
 
 def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     """Seconds per posterior sample with ``--posterior-steps`` DDIM steps on a tiny trained collection."""
-    from prob3d_plugins.scripts.make_scene import main as make_scene
-    from prob3d_plugins.scripts.posterior import main as posterior
-    from prob3d_plugins.scripts.train_latent_prior import main as train_prior
+    from prob3d_plugins.scenes.generate import CollectionOptions, generate
     from prob3d_plugins.triplane.dataparser import CollectionDataParserConfig
+    from prob3d_plugins.triplane.observations import parse_observation
+    from prob3d_plugins.triplane.posterior_run import PosteriorSettings, posterior_to_folder
+    from prob3d_plugins.triplane.prior_training import TrainLatentPrior
+    from prob3d_plugins.triplane.prior_training import train as train_prior
     from prob3d_plugins.triplane.samplers import DEFAULT_SAMPLER, DEFAULT_TEMPERATURE
 
     data = work / "collection"
-    args = ["collection", "--output-dir", str(data), "--num-instances", "3", "--num-heldout", "1", "--num-train", "4"]
-    if make_scene([*args, "--num-eval", "1", "--resolution", "64", "--no-progress"]) != 0:
-        raise RuntimeError("prob3d-make-scene collection failed")
+    scene = dict(num_instances=3, num_heldout=1, num_train=4, num_eval=1, resolution=64, progress=False)
+    generate(CollectionOptions(out=data, **scene))
     config = _method("triplane-latent-small")
     config.pipeline.datamanager.data = data
     config.pipeline.datamanager.dataparser = CollectionDataParserConfig(data=data)
@@ -249,41 +248,13 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     config.save_config()
     cfg = config.get_base_dir() / "config.yml"
     prior_dir = work / "latent_prior"
-    fast = ["--model", "tiny", "--batch-size", "4", "--num-views", "1", "--sample-steps", "3", "--no-progress"]
-    steps = "10" if opts.quick else "200"
-    if (
-        train_prior(
-            ["--load-config", str(cfg), "--output-dir", str(prior_dir), "--steps", steps, "--num-samples", "0", *fast]
-        )
-        != 0
-    ):
-        raise RuntimeError("prob3d-train-latent-prior failed")
+    fast = dict(model="tiny", batch_size=4, num_views=1, sample_steps=3, progress=False)
+    steps = 10 if opts.quick else 200
+    train_prior(TrainLatentPrior(load_config=cfg, output_dir=prior_dir, steps=steps, num_samples=0, **fast), device)
     out = work / "posterior"
-    argv = [
-        "--load-config",
-        str(cfg),
-        "--prior",
-        str(prior_dir / "final"),
-        "--scene",
-        "instance_00002",
-        "--observe",
-        "views:k=1",
-    ]
-    argv += [
-        "--num-samples",
-        "1",
-        "--steps",
-        str(opts.posterior_steps),
-        "--output-dir",
-        str(out),
-        "--baselines",
-        "prior",
-        "--device",
-        device.type,
-    ]
-    if posterior(argv) != 0:
-        raise RuntimeError("prob3d-posterior failed")
-    metrics = json.loads((out / "metrics.json").read_text())
+    settings = PosteriorSettings(num_samples=1, steps=opts.posterior_steps, baselines=("prior",), device=device.type)
+    specs = [parse_observation("views:k=1")]
+    metrics = posterior_to_folder(cfg, prior_dir / "final", "instance_00002", specs, settings, out)
     post = metrics["posterior"]
     return {
         "ddim_steps": opts.posterior_steps,

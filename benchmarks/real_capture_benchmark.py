@@ -343,7 +343,7 @@ def _rank_agreement(a: list[Optional[float]], b: list[Optional[float]]) -> Optio
 def three_way_table(protocols: dict[str, dict], rows: Sequence[str]) -> tuple[str, dict]:
     """The three-way table over scenes (each scene's value is its per-frame mean, as ``prob3d-eval-table``), its
     per-metric ranking agreement and the mean change of each step; returns (Markdown, values)."""
-    from prob3d_plugins.scripts.eval_table import load_rows
+    from prob3d_plugins.protocol.results import load_rows
 
     values: dict = {"mean": {}, "spread": {}, "per_scene": {}, "spearman": {}, "same_order": {}}
     for way, _, _ in WAYS:
@@ -405,8 +405,10 @@ def three_way_table(protocols: dict[str, dict], rows: Sequence[str]) -> tuple[st
 
 
 def main(args: Args) -> None:
-    from prob3d_plugins.scripts.make_scene import main as make_scene
-    from prob3d_plugins.scripts.process_two_videos import main as process
+    from prob3d_plugins.common.errors import Prob3dError
+    from prob3d_plugins.protocol.process_videos import ProcessTwoVideosArgs
+    from prob3d_plugins.protocol.process_videos import run as process
+    from prob3d_plugins.scenes.generate import TwoVideosOptions, generate
 
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict = {"args": {k: str(v) for k, v in vars(args).items()}, "scenes": {}}
@@ -414,21 +416,8 @@ def main(args: Args) -> None:
         mesh, seed = spec.split(":")
         scene = args.out / f"scene_{mesh}_{seed}"
         start = time.perf_counter()
-        argv = [
-            "two-videos",
-            "--output-dir",
-            str(scene),
-            "--mesh",
-            mesh,
-            "--seed",
-            seed,
-            "--resolution",
-            str(args.resolution),
-        ]
-        assert (
-            make_scene([*argv, "--num-train", str(args.num_train), "--num-eval", str(args.num_eval), "--no-progress"])
-            == 0
-        )
+        size = dict(resolution=args.resolution, num_train=args.num_train, num_eval=args.num_eval)
+        generate(TwoVideosOptions(out=scene, mesh=mesh, seed=int(seed), **size, progress=False))
         entry: dict = {"render_s": time.perf_counter() - start, "matching": {}}
         for mode in args.matching:
             data = args.out / f"data_{mesh}_{seed}_{mode}"
@@ -437,15 +426,26 @@ def main(args: Args) -> None:
                 continue
             shutil.rmtree(data, ignore_errors=True)
             start = time.perf_counter()
-            code = process(
-                [str(scene / "train.mp4"), str(scene / "eval.mp4"), "--output-dir", str(data), "--matching", mode]
-                + ["--num-frames-target", str(args.num_train), "--eval-num-frames-target", str(args.num_eval)]
-                + ["--cross-video-stride", str(args.cross_video_stride), "--num-threads", str(args.threads)]
-                + ["--camera-model", args.camera_model]
-                + ["--min-registered-fraction", "0"]
+            processing = ProcessTwoVideosArgs(
+                scene / "train.mp4",
+                scene / "eval.mp4",
+                output_dir=data,
+                matching=mode,
+                num_frames_target=args.num_train,
+                eval_num_frames_target=args.num_eval,
+                cross_video_stride=args.cross_video_stride,
+                num_threads=args.threads,
+                camera_model=args.camera_model,
+                min_registered_fraction=0.0,
             )
+            try:
+                process(processing)
+                failed = False
+            except Prob3dError as err:
+                print(f"prob3d-process-two-videos ({mode}): {err}", flush=True)
+                failed = True
             wall = time.perf_counter() - start
-            entry["matching"][mode] = pose_report(scene, data) if code == 0 else {"failed": True}
+            entry["matching"][mode] = {"failed": True} if failed else pose_report(scene, data)
             entry["matching"][mode]["process_s"] = wall
             print(json.dumps({spec: {mode: entry["matching"][mode]}}, indent=1), flush=True)
         ok = [m for m in args.matching if not entry["matching"][m].get("failed")]

@@ -181,6 +181,30 @@ def test_eval_table_averages_per_frame_then_over_scenes(tmp_path):
     assert rows[0]["scenes"] == "2" and rows[1]["scenes"] == "1" and rows[0]["ssim"] == ""
 
 
+@pytest.mark.parametrize(
+    "content",
+    [
+        {"results": {"fps": 3.0, "num_rays_per_sec": 10.0}},
+        {"results": {}},
+        {"transform": [[1, 0, 0, 0]], "scale": 1},
+        [],
+    ],
+    ids=["no-table-metric", "empty-results", "other-json", "list"],
+)
+def test_eval_table_refuses_a_json_that_is_not_a_protocol_result(tmp_path, capsys, content):
+    """Exit status 2 and one line naming the file, no table written (it used to exit 0 with an empty table)."""
+    from prob3d_plugins.scripts.eval_table import main as eval_table
+
+    good = _json(tmp_path / "good.json", "x", {"psnr": 20.0})
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(content))
+    capsys.readouterr()
+    assert eval_table([str(good), str(bad), "--output-path", str(tmp_path / "table")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prob3d-eval-table: error: ") and str(bad) in err and "\n" not in err, err
+    assert not (tmp_path / "table.md").exists()
+
+
 def test_result_file_writes_null_and_says_why_when_nothing_is_covered(tmp_path):
     from prob3d_plugins.protocol.evaluate import write_eval_json
 

@@ -150,3 +150,25 @@ def test_tests_and_library_never_import_a_benchmark_script() -> None:
     library = sorted((REPO / "prob3d_plugins").rglob("*.py")) + sorted((REPO / "method_configs").rglob("*.py"))
     found += [f"{p.relative_to(REPO)} imports benchmarks" for p in library if "benchmarks" in _imported_packages(p)]
     assert not found, "\n".join(found)
+
+
+def test_benchmarks_import_the_library_never_the_cli_scripts() -> None:
+    """A benchmark calls library functions (``generate``, ``load_rows``, ``posterior_to_folder``, ...), never a
+    console script's ``main`` or anything else in ``prob3d_plugins.scripts``."""
+    assert "scripts" in _imported_packages_of("from prob3d_plugins.scripts.make_scene import main\n")  # it can fail
+    found = [
+        f"{p.relative_to(REPO)} imports prob3d_plugins.scripts"
+        for p in sorted((REPO / "benchmarks").glob("*.py"))
+        if "scripts" in _imported_packages(p)
+    ]
+    assert not found, "\n".join(found)
+
+
+def _imported_packages_of(source: str) -> set[str]:
+    """:func:`_imported_packages` of a source string."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "x.py"
+        path.write_text(source)
+        return _imported_packages(path)

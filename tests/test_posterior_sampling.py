@@ -427,7 +427,7 @@ def test_run_posterior_with_each_langevin_sampler(trained, sampler):
     settings = PosteriorSettings(
         num_samples=2, steps=3, sampler=sampler, finetune_steps=2, baselines=(), progress=False, device="cpu"
     )
-    settings.guidance.corrector_steps = 1
+    settings.corrector_steps = 1
     result = run_posterior(ad, prior, heldout, [parse_observation("views:k=1")], settings, query_views=1)
     assert result.latents.shape == (2, *ad.latents.shape[1:]) and result.renders["rgb"].shape[:2] == (2, 1)
     metrics = result.metrics

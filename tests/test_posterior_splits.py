@@ -464,7 +464,7 @@ def test_the_defaults_are_the_validation_choice():
         st.sampler,
         st.guidance.temperature,
         st.predictive_noise,
-        st.predictive_noise_dof,
+        st.predictive_dof,
         st.predictive_std_gain,
         st.predictive_residual_scale,
         st.depth_predictive_noise,
@@ -480,13 +480,12 @@ def test_the_defaults_are_the_validation_choice():
     # the options reach the settings the sampling and scoring run with
     import dataclasses
 
-    from prob3d_plugins.scripts.posterior import posterior_settings
-
     cli = dataclasses.replace(
         Posterior(Path("c"), Path("p"), "1"),
         predictive_dof=3.0,
         depth_predictive_noise=0.05,
         predictive_residual_scale=None,
     )
-    st = posterior_settings(cli)
-    assert (st.predictive_noise_dof, st.depth_predictive_noise, st.predictive_residual_scale) == (3.0, 0.05, None)
+    st = PosteriorSettings.of(cli)
+    assert type(st) is PosteriorSettings
+    assert (st.predictive_dof, st.depth_predictive_noise, st.predictive_residual_scale) == (3.0, 0.05, None)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from prob3d_plugins.protocol.dataparser import video_index
-from prob3d_plugins.scripts.process_two_videos import count_frames, extract_frames
+from prob3d_plugins.protocol.process_videos import count_frames, extract_frames
 from prob3d_plugins.scripts.process_two_videos import main as process
 
 

@@ -14,8 +14,8 @@ import pytest
 
 from prob3d_plugins.protocol.dataparser import TwoVideoDataError, video_index
 from prob3d_plugins.protocol.pose_error import pose_errors
+from prob3d_plugins.protocol.process_videos import check_intrinsics, choose_model, sequential_pairs
 from prob3d_plugins.scenes.two_videos import encode_video
-from prob3d_plugins.scripts.process_two_videos import check_intrinsics, choose_model, sequential_pairs
 from prob3d_plugins.scripts.process_two_videos import main as process
 
 

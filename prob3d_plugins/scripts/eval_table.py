@@ -13,7 +13,6 @@ frames, and the row is the mean of those over the scenes (its ``_std`` in the CS
 from __future__ import annotations
 
 import csv
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ import tyro
 
 from prob3d_plugins.common.files import save_png
 from prob3d_plugins.protocol.evaluate import RENDERS_DIR_NAME
+from prob3d_plugins.protocol.results import load_rows, parse_run
 from prob3d_plugins.protocol.tables import COLUMNS, TableError
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
@@ -41,58 +41,6 @@ class EvalTableArgs:
     """Write per-image ``render | GT | visibility | error`` panels into this folder (one sub-folder per row)."""
     renders: tuple[str, ...] = field(default_factory=tuple)
     """Per-image arrays for rows whose JSON has no ``renders_dir``: ``NAME=DIR``."""
-
-
-def _parse_run(spec: str) -> tuple[Optional[str], Path]:
-    name, sep, path = spec.partition("=")
-    return (name, Path(path)) if sep else (None, Path(spec))
-
-
-def _scene_mean(datas: list[dict]) -> dict:
-    """Mean over scenes of each metric (each scene's value is its per-frame mean); ``_std`` = spread over scenes."""
-    keys: list[str] = []
-    for data in datas:
-        keys += [k for k in data["results"] if k not in keys and not k.endswith("_std")]
-    results: dict = {}
-    for key in keys:
-        values = [
-            float(v)
-            for v in (d["results"].get(key) for d in datas)
-            if isinstance(v, (int, float)) and not math.isnan(float(v))
-        ]
-        results[key] = sum(values) / len(values) if values else None
-        if len(datas) > 1:
-            mean = results[key]
-            spread = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else None
-            results[f"{key}_std"] = spread
-        else:
-            results[f"{key}_std"] = datas[0]["results"].get(f"{key}_std")
-    return results
-
-
-def load_rows(runs: Sequence[str]) -> list[tuple[str, dict]]:
-    """(row name, JSON) for each row; JSONs sharing a name are averaged over scenes (see the module docstring)."""
-    groups: dict[str, list[dict]] = {}
-    for spec in runs:
-        name, path = _parse_run(spec)
-        if not path.exists():
-            raise TableError(f"{path}: not found")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise TableError(f"{path}: not a JSON file ({err})") from err
-        if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
-            raise TableError(f"{path}: no 'results' (is it an ns-eval or prob3d-eval-protocol output?)")
-        base = name or data.get("method_name") or path.stem
-        groups.setdefault(base, []).append({**data, "_path": str(path)})
-    rows: list[tuple[str, dict]] = []
-    for base, datas in groups.items():
-        if len(datas) == 1:
-            rows.append((base, {**datas[0], "scenes": 1}))
-        else:
-            paths = ";".join(d["_path"] for d in datas)
-            rows.append((base, {"results": _scene_mean(datas), "_path": paths, "scenes": len(datas), "_group": datas}))
-    return rows
 
 
 def _cell(results: dict, key: str, fmt: str) -> str:
@@ -200,7 +148,7 @@ def run(args: EvalTableArgs) -> str:
     markdown.write_text(table, "utf8")
     write_csv(rows, table_csv)
     if args.panels is not None:
-        renders = {n: Path(p) for n, p in (_parse_run(s) for s in args.renders) if n is not None}
+        renders = {n: Path(p) for n, p in (parse_run(s) for s in args.renders) if n is not None}
         write_panels(rows, args.panels, renders)
     return table
 

@@ -16,7 +16,7 @@ import dataclasses
 import json
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Sequence, Tuple, Union
 
@@ -38,7 +38,6 @@ from prob3d_plugins.triplane.posterior_run import (
     grid_suffix,
     noise_grid,
     observed_residuals,
-    posterior_settings,
     predictive_arguments,
     run_posterior,
     score_samples,
@@ -51,10 +50,7 @@ from prob3d_plugins.triplane.samplers import (
     DEFAULT_PREDICTIVE_NOISE,
     DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
     DEFAULT_PREDICTIVE_STD_GAIN,
-    DEFAULT_SAMPLER,
-    DEFAULT_TEMPERATURE,
     SAMPLERS,
-    SamplerName,
     finetune_kind,
 )
 from prob3d_plugins.triplane.splits import HeldoutSplit, check_scenes_in_split, heldout_instances
@@ -118,8 +114,9 @@ information)."""
 
 
 @dataclass
-class Benchmark:
-    """Run the benchmark."""
+class Benchmark(PosteriorSettings):
+    """Run the benchmark: the sampling options of :class:`~prob3d_plugins.triplane.posterior_run.PosteriorSettings`
+    (their benchmark defaults below) on every level and instance."""
 
     config: tyro.conf.Positional[Path]
     """``config.yml`` of the triplane-latent run."""
@@ -132,54 +129,6 @@ class Benchmark:
     (all of them; for collections without validation/test roles)."""
     scenes: Optional[Tuple[str, ...]] = None
     """Instances of ``--split`` (default all of them)."""
-    num_samples: int = 16
-    """Posterior samples per experiment."""
-    steps: int = 50
-    """DDIM steps."""
-    guidance_scale: float = 10.0
-    """Guidance scale."""
-    rays_per_step: int = 1024
-    """Observed rays per guidance step."""
-    grad_through_unet: bool = True
-    """Differentiate the likelihood through the U-Net (SSDNeRF) instead of with respect to x0 only."""
-    finetune_steps: int = 40
-    """Latent fine-tune steps after sampling (0: guidance only)."""
-    finetune_lr: float = 1e-2
-    """Latent fine-tune learning rate."""
-    finetune_likelihood_power: float = 1.0
-    """Exponent of the fine-tune's likelihood weight (1: exact product likelihood)."""
-    likelihood_power: float = 1.0
-    """Exponent of the guidance steps' likelihood weight."""
-    step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
-    """Guidance step rule of the ``guided*`` samplers (see ``GuidanceConfig.step_rule``)."""
-    sampler: SamplerName = DEFAULT_SAMPLER
-    """Sampler (:mod:`prob3d_plugins.triplane.samplers`; the default was chosen by ``choose-default``)."""
-    temperature: float = DEFAULT_TEMPERATURE
-    """Likelihood temperature of the ``tweedie*`` samplers."""
-    corrector_steps: int = 2
-    """``tweedie-langevin``: corrector steps per DDIM step."""
-    corrector_delta: float = 0.1
-    """``tweedie-langevin``: the corrector's delta."""
-    ula_delta: float = 0.1
-    """``tweedie-ula``: delta of the Langevin fine-tune."""
-    ula_timestep: int = 20
-    """``tweedie-ula``: timestep of the prior score."""
-    ula_max_drift: float = 1.0
-    """``tweedie-ula``: drift clip in units of the noise RMS (0: off)."""
-    device: Optional[str] = None
-    """Torch device (default: cuda when available)."""
-    backtracks: int = 0
-    """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
-    max_noise_change: float = 0.5
-    """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
-    map_steps: int = 200
-    """Maximum-likelihood baseline steps."""
-    nerf_steps: int = 200
-    """Single-scene NeRF baseline steps."""
-    baselines: Tuple[str, ...] = ("max-likelihood", "nerf", "prior")
-    """Baselines (``map`` is an alias of ``max-likelihood``)."""
-    seed: int = 0
-    """Seed."""
     out: Path = Path("benchmarks/results/triplane.json")
     """All results (per scene and averaged)."""
     markdown: Optional[Path] = None
@@ -188,42 +137,14 @@ class Benchmark:
     """Notes appended to the markdown."""
     keep_existing: bool = False
     """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
-    progress: bool = True
-    """Progress bars over the DDIM steps, fine-tunes and baselines (``--no-progress`` for logs)."""
     save_samples: Optional[Path] = None
     """Keep every row's sample renders and ground truth under this folder (``<level>/<scene>.pt``), so that
     ``rescore`` can score them again under other predictive noise models without sampling again."""
-    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
-    """RGB noise std of the predictive intervals (``fg_pred_*``; default: calibrated on validation instances; None:
-    the observations' likelihood ``sigma``)."""
-    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
-    """Degrees of freedom of the predictive RGB noise (None: Gaussian; a number: Student's t of scale
-    ``--predictive-noise``; default: chosen with it on validation instances)."""
-    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
-    """Z-depth noise scale of the predictive depth intervals (``depth_pred_*``; default: chosen on validation
-    instances; None: the depth observations' ``sigma``, 0.02 without any)."""
-    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
-    """Degrees of freedom of the depth noise (None: Gaussian)."""
-    predictive_noise_grid: Tuple[float, ...] = ()
-    """More noise levels scored per row (``fg_pred_coverage50_s<level>``; ``choose-default`` calibrates on them)."""
-    predictive_dof_grid: Tuple[float, ...] = ()
-    """Student-t degrees of freedom scored at every level of both noise grids besides the Gaussian
-    (``..._s<level>_t<dof>``)."""
-    depth_noise_grid: Tuple[float, ...] = ()
-    """Depth noise levels scored per row (``depth_pred_coverage50_s<level>``; ``choose-default`` calibrates the
-    depth noise on them)."""
-    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
-    """Growth of the predictive RGB noise with the samples' spread: per element ``sqrt(noise^2 + gain^2 Var_k)``
-    (default: chosen with the noise on validation instances)."""
-    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
-    """The same for the depth noise."""
-    predictive_gain_grid: Tuple[float, ...] = ()
-    """Spread gains scored at every level and kernel of both noise grids besides 0 (``..._g<gain>``)."""
-    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
-    """Instance-adaptive RGB noise: with RGB observed, the scale is this times the samples' RMS residual on the
-    observed object rays instead of ``--predictive-noise`` (None: one scale)."""
-    predictive_residual_grid: Tuple[float, ...] = ()
-    """Residual factors scored like the noise grid (``fg_pred_coverage50_r<a>...``)."""
+    _: KW_ONLY
+    num_samples: int = 16
+    """Posterior samples per experiment."""
+    nerf_steps: int = 200
+    """Adam steps of the single-scene NeRF baseline."""
 
 
 RECORDED_SETTINGS = ("steps", "guidance_scale", "rays_per_step", "finetune_steps", "map_steps", "nerf_steps")
@@ -323,7 +244,7 @@ def main(args: Benchmark) -> dict:
     ad = load_autodecoder(args.config)
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
     scenes = resolve_scenes(ad, args.split, args.scenes)
-    settings = posterior_settings(args)
+    settings = PosteriorSettings.of(args)
     results = {
         "config": str(args.config),
         "prior": str(args.prior),
@@ -841,17 +762,20 @@ class ChooseDefault(Benchmark):
     """Samplers to compare, ``name`` or ``name:T=temperature`` (:data:`DEFAULT_CANDIDATES` has more)."""
     levels: Tuple[str, ...] = SELECTION_LEVELS
     """Observation levels the score is averaged over."""
-    baselines: Tuple[str, ...] = ()
-    """Baselines (none by default: the choice uses only the samples' own scores)."""
     out: Path = Path("benchmarks/results/triplane_choose_default.json")
     """All results (per candidate, level and scene) and the choice."""
-    predictive_noise: Optional[float] = None
-    """Noise of the plain candidates' predictive score: None, the observations' likelihood ``sigma`` (the calibrated
-    levels are the ``--predictive-noise-grid`` entries)."""
     score: Literal["samples", "predictive"] = "predictive"
     """Which intervals the coverage error scores: ``predictive`` (the samples convolved with the likelihood noise,
     ``fg_pred_coverage*``: the distribution of a pixel) or ``samples`` (the samples' own, ``fg_coverage*``: the
     distribution of ``render(z)``; the criterion before 2026-12-16)."""
+    top: Optional[int] = 25
+    """Rows of the ranking's markdown (None: all; the JSON has every candidate)."""
+    _: KW_ONLY
+    baselines: Tuple[str, ...] = ()
+    """Baselines (none by default: the choice uses only the samples' own scores)."""
+    predictive_noise: Optional[float] = None
+    """Noise of the plain candidates' predictive score: None, the observations' likelihood ``sigma`` (the calibrated
+    levels are the ``--predictive-noise-grid`` entries)."""
     predictive_noise_grid: Tuple[float, ...] = NOISE_GRID
     """RGB noise scales ranked with each sampler (``sampler@noise=s``)."""
     predictive_dof_grid: Tuple[float, ...] = DOF_GRID
@@ -864,8 +788,6 @@ class ChooseDefault(Benchmark):
     """Factors of the instance-adaptive RGB noise ranked with each sampler (``sampler@residual=a``: the scale is
     ``a`` times the samples' RMS residual on the observed object rays; the rows without RGB observations score
     the ``--predictive-noise-grid`` scale that is best on them, :func:`fallback_noise`, named ``,noise=s``)."""
-    top: Optional[int] = 25
-    """Rows of the ranking's markdown (None: all; the JSON has every candidate)."""
 
 
 def choose_default(args: ChooseDefault) -> dict:
@@ -909,7 +831,7 @@ def choose_default(args: ChooseDefault) -> dict:
     for text, (sampler, temperature) in zip(args.candidates, candidates, strict=True):
         if text in doc["candidates"]:
             continue
-        settings = posterior_settings(dataclasses.replace(args, sampler=sampler, temperature=temperature))
+        settings = dataclasses.replace(PosteriorSettings.of(args), sampler=sampler, temperature=temperature)
         per_level = {}
         for level_name in args.levels:
             save = args.save_samples / text if args.save_samples is not None else None
@@ -1078,7 +1000,7 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
     scores no residual grid (its candidate gets no ``@residual`` entries), any other is an error."""
     main = {
         "predictive_noise": args.predictive_noise,
-        "predictive_noise_dof": args.predictive_dof,
+        "predictive_dof": args.predictive_dof,
         "predictive_std_gain": args.predictive_std_gain,
         "depth_predictive_noise": args.depth_predictive_noise,
         "depth_predictive_dof": args.depth_predictive_dof,

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from prob3d_plugins.common.device import DeviceError, resolve_device  # noqa: F4
 from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.common.files import save_png
 from prob3d_plugins.common.progress import progress_bar
-from prob3d_plugins.triplane.autodecoder import AutoDecoder
+from prob3d_plugins.triplane.autodecoder import AutoDecoder, load_autodecoder
 from prob3d_plugins.triplane.dataparser import InstanceViews, load_instance_views, resolve_scene
 from prob3d_plugins.triplane.field import TriplaneDecoder
 from prob3d_plugins.triplane.guidance import (
@@ -74,25 +74,53 @@ def canonical_baseline(name: str) -> str:
     return name
 
 
-@dataclass
+@dataclass(kw_only=True)
 class PosteriorSettings:
-    """Settings of one experiment."""
+    """The sampling and scoring options of one experiment, declared once: the options of ``prob3d-posterior``
+    (:class:`prob3d_plugins.scripts.posterior.Posterior`) and of the benchmark
+    (:class:`prob3d_plugins.triplane.benchmarking.Benchmark`) extend it (keyword-only, so that their own required
+    fields stay positional; a subclass changes a default below a ``KW_ONLY`` marker), and :meth:`of` takes these
+    settings back out of them. The guidance options make :attr:`guidance`."""
 
     num_samples: int = 4
     """Posterior samples N."""
     steps: int = 50
     """DDIM steps."""
-    guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(temperature=DEFAULT_TEMPERATURE))
-    """Guidance step (temperature: :data:`~prob3d_plugins.triplane.samplers.DEFAULT_TEMPERATURE`)."""
+    guidance_scale: float = 10.0
+    """Guidance step scale (step size = scale * sqrt(1 - alpha_bar_t)); 0 gives unconditional samples
+    (:attr:`GuidanceConfig.scale`)."""
+    rays_per_step: int = 1024
+    """Observed rays rendered per guidance step."""
+    grad_through_unet: bool = True
+    """Differentiate the likelihood with respect to x_t through the U-Net (SSDNeRF) instead of x0 only."""
+    likelihood_power: float = 1.0
+    """Guidance: an observation of M rays weighs (M / 4096) ** p (0: every observation alike; 1: exact)."""
+    step_rule: Literal["nll", "residual-norm", "dps"] = "nll"
+    """Guidance step of the ``guided*`` samplers: ``nll`` (ours: the weighted NLL's gradient, step set by
+    ``guidance_scale``), ``residual-norm`` (ours: the same step on the whitened residual norm) or ``dps`` (DPS's own
+    update on x_{t-1}, zeta = ``guidance_scale``). The ``tweedie*`` samplers always use the Tweedie-consistent step
+    (:attr:`GuidanceConfig.step_rule`)."""
+    backtracks: int = 0
+    """Backtracking line search: halve each guidance step up to this many times until it lowers the fit (0: off)."""
+    max_noise_change: float = 0.5
+    """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """Sampler (:mod:`prob3d_plugins.triplane.samplers`): ``guided-finetune`` (ours; the default, chosen on
-    validation instances with the predictive noise: :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`),
-    ``guided``, ``tweedie``, ``tweedie-langevin``, ``tweedie-ula``."""
+    """Sampler (:mod:`prob3d_plugins.triplane.samplers`): ``guided-finetune`` (ours: guidance then an Adam fine-tune
+    of each sample; the default, chosen on validation instances with the predictive noise:
+    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance step alone), ``tweedie``
+    (the Tweedie-consistent step at ``temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector),
+    ``tweedie-ula`` (plus a Langevin fine-tune)."""
+    temperature: float = DEFAULT_TEMPERATURE
+    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior)."""
+    corrector_steps: int = 2
+    """``tweedie-langevin``: Langevin corrector steps after each DDIM step."""
+    corrector_delta: float = 0.1
+    """``tweedie-langevin``: the corrector's delta (step delta (1 - alpha_bar) / 2; SSDNeRF's langevin_delta)."""
     finetune_steps: int = 40
-    """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample;
-    ``tweedie-ula``: Langevin steps; 0: none)."""
+    """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample on
+    the exact likelihood plus the diffusion loss; ``tweedie-ula``: Langevin steps; 0: none)."""
     finetune_lr: float = 1e-2
-    """Latent fine-tune learning rate."""
+    """Learning rate of the latent fine-tune (cosine-decayed to 0)."""
     finetune_likelihood_power: float = 1.0
     """Exponent of the fine-tune's likelihood weight ``(M / 4096) ** p``: 1 is the exact product likelihood, so the
     more is observed, the more the samples are pulled to agree with it."""
@@ -102,28 +130,27 @@ class PosteriorSettings:
     """``tweedie-ula``: the diffusion timestep whose network score stands for the prior's."""
     ula_max_drift: float = 1.0
     """``tweedie-ula``: clip each drift to this many times the noise's RMS (0: plain ULA)."""
-    baselines: tuple[str, ...] = ("max-likelihood", "nerf", "prior")
-    """Baselines to run (``map`` is an alias of ``max-likelihood``)."""
-    device: Optional[str] = None
-    """Torch device of the sampling and the baselines (None: CUDA when available, else the CPU)."""
+    baselines: Tuple[str, ...] = ("max-likelihood", "nerf", "prior")
+    """Baselines to run (any of max-likelihood, nerf, prior; ``map`` is an alias of ``max-likelihood``; none:
+    ``--baselines`` alone)."""
     map_steps: int = 200
     """Adam steps of the maximum-likelihood baseline."""
     nerf_steps: int = 300
     """Adam steps of the single-scene NeRF baseline."""
+    device: Optional[str] = None
+    """Torch device of the sampling and the baselines (None: CUDA when available, else the CPU)."""
     seed: int = 0
     """Seed of the observation's random choices, the noise and the baselines."""
     progress: bool = True
-    """Show a progress bar over the DDIM steps, the fine-tunes and the baselines."""
+    """Show progress bars over the DDIM steps, the fine-tunes and the baselines (``--no-progress`` for logs)."""
     predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
     """Std of the RGB noise of the predictive distribution ``p(y | obs) = int N(y; render(z), s^2) p(z | obs) dz``
     whose intervals the ``pred_*`` scores use (the samples convolved with this noise). Default: the level calibrated
     on validation instances (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_NOISE`); None: the RGB
-    observations' own ``sigma`` (the likelihood the posterior was conditioned with; 0.05, the specs' default, when
-    only depth is observed)."""
-    predictive_noise_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
+    observations' own ``sigma`` (0.05, the specs' default, when only depth is observed)."""
+    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
     """Degrees of freedom of the predictive RGB noise: None for a Gaussian, a number for Student's t of scale
-    ``predictive_noise`` (a Gaussian whose variance is itself uncertain per pixel: heavier tails, a sharper centre).
-    Default: chosen with the noise on validation instances
+    ``predictive_noise`` (heavier tails, a sharper centre). Default: chosen with the noise on validation instances
     (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_DOF`)."""
     depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
     """The same for z-depth (``depth_pred_*``). Default: chosen on validation instances
@@ -140,78 +167,67 @@ class PosteriorSettings:
     predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
     """Instance-adaptive RGB noise: when RGB is observed, the scale is this times the samples' RMS residual on the
     observed object rays beyond the observations' noise (``observed_rgb_object_excess``, :func:`observed_residuals`)
-    instead of ``predictive_noise``
-    (which stays the scale when only depth is observed). It reads how well the decoder renders *this* instance where
-    it was seen, so an instance it renders well gets narrower intervals and a hard one wider (None: one scale for
-    all). Default: :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_RESIDUAL_SCALE`."""
+    instead of ``predictive_noise`` (which stays the scale when only depth is observed): an instance the decoder
+    renders well where it was seen gets narrower intervals, a hard one wider (None: one scale for all). Default:
+    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_RESIDUAL_SCALE`."""
     residual_rays: int = 4096
     """Observed rays per observation (a seeded random subset) that :func:`observed_residuals` renders for every
     sample."""
-    predictive_residual_grid: tuple[float, ...] = ()
+    predictive_noise_grid: Tuple[float, ...] = ()
+    """More RGB noise levels to score the object's predictive intervals at (``fg_pred_coverage50_s<level>``,
+    ``fg_pred_coverage90_s<level>``): the grid ``choose-default`` calibrates the noise on."""
+    predictive_dof_grid: Tuple[float, ...] = ()
+    """Student-t degrees of freedom scored at every level of both noise grids besides the Gaussian
+    (``..._s<level>_t<dof>``, :func:`grid_suffix`)."""
+    predictive_gain_grid: Tuple[float, ...] = ()
+    """Spread gains scored at every level and kernel of both noise grids besides 0 (``..._g<gain>``)."""
+    depth_noise_grid: Tuple[float, ...] = ()
+    """Depth noise levels to score the object's predictive depth intervals at (``depth_pred_coverage50_s<level>``)."""
+    predictive_residual_grid: Tuple[float, ...] = ()
     """Residual factors ``a`` scored like the noise grid (``fg_pred_coverage50_r<a>...``, the RGB scale ``a`` times
     the observed residual; rows without RGB observations score ``predictive_noise``, or
     :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_NOISE` when that is None)."""
-    predictive_noise_grid: tuple[float, ...] = ()
-    """More RGB noise levels to score the object's predictive intervals at (``fg_pred_coverage50_s<level>``,
-    ``fg_pred_coverage90_s<level>``): the grid ``choose-default`` calibrates the noise on."""
-    predictive_dof_grid: tuple[float, ...] = ()
-    """Student-t degrees of freedom scored at every level of both noise grids besides the Gaussian
-    (``..._s<level>_t<dof>``, :func:`grid_suffix`)."""
-    predictive_gain_grid: tuple[float, ...] = ()
-    """Spread gains scored at every level and kernel of both noise grids besides 0 (``..._g<gain>``)."""
-    depth_noise_grid: tuple[float, ...] = ()
-    """Depth noise levels to score the object's predictive depth intervals at (``depth_pred_coverage50_s<level>``)."""
     std_vmax: float = 0.25
-    """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different
+    """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different runs and
     observation levels compare by eye."""
 
+    @classmethod
+    def of(cls, options: PosteriorSettings) -> PosteriorSettings:
+        """The settings alone of ``options`` (a :class:`PosteriorSettings` or one that extends it)."""
+        return cls(**{f.name: getattr(options, f.name) for f in dataclasses.fields(cls)})
 
-def posterior_settings(args: Any) -> PosteriorSettings:
-    """The :class:`PosteriorSettings` of parsed arguments that carry the sampling options under the names of
-    :class:`Posterior` (``prob3d-posterior`` and :mod:`prob3d_plugins.triplane.benchmarking`)."""
-    guidance = GuidanceConfig(
-        args.guidance_scale,
-        args.rays_per_step,
-        args.grad_through_unet,
-        likelihood_power=args.likelihood_power,
-        step_rule=args.step_rule,
-        backtracks=args.backtracks,
-        max_noise_change=args.max_noise_change,
-        temperature=getattr(args, "temperature", DEFAULT_TEMPERATURE),
-        corrector_steps=getattr(args, "corrector_steps", 2),
-        corrector_delta=getattr(args, "corrector_delta", 0.1),
-    )
-    return PosteriorSettings(
-        num_samples=args.num_samples,
-        steps=args.steps,
-        guidance=guidance,
-        finetune_steps=args.finetune_steps,
-        finetune_lr=args.finetune_lr,
-        finetune_likelihood_power=args.finetune_likelihood_power,
-        sampler=getattr(args, "sampler", DEFAULT_SAMPLER),
-        ula_delta=getattr(args, "ula_delta", 0.1),
-        ula_timestep=getattr(args, "ula_timestep", 20),
-        ula_max_drift=getattr(args, "ula_max_drift", 1.0),
-        device=getattr(args, "device", None),
-        baselines=tuple(args.baselines),
-        map_steps=args.map_steps,
-        nerf_steps=args.nerf_steps,
-        seed=args.seed,
-        progress=getattr(args, "progress", True),
-        std_vmax=getattr(args, "std_vmax", 0.25),
-        predictive_noise=getattr(args, "predictive_noise", DEFAULT_PREDICTIVE_NOISE),
-        predictive_noise_grid=tuple(getattr(args, "predictive_noise_grid", ())),
-        predictive_noise_dof=getattr(args, "predictive_dof", DEFAULT_PREDICTIVE_DOF),
-        depth_predictive_noise=getattr(args, "depth_predictive_noise", DEFAULT_DEPTH_PREDICTIVE_NOISE),
-        depth_predictive_dof=getattr(args, "depth_predictive_dof", DEFAULT_DEPTH_PREDICTIVE_DOF),
-        predictive_std_gain=getattr(args, "predictive_std_gain", DEFAULT_PREDICTIVE_STD_GAIN),
-        depth_predictive_std_gain=getattr(args, "depth_predictive_std_gain", DEFAULT_DEPTH_PREDICTIVE_STD_GAIN),
-        predictive_gain_grid=tuple(getattr(args, "predictive_gain_grid", ())),
-        predictive_dof_grid=tuple(getattr(args, "predictive_dof_grid", ())),
-        depth_noise_grid=tuple(getattr(args, "depth_noise_grid", ())),
-        predictive_residual_scale=getattr(args, "predictive_residual_scale", DEFAULT_PREDICTIVE_RESIDUAL_SCALE),
-        predictive_residual_grid=tuple(getattr(args, "predictive_residual_grid", ())),
-    )
+    @property
+    def guidance(self) -> GuidanceConfig:
+        """The guidance step these options make (a new :class:`GuidanceConfig`; set the fields here, not on it)."""
+        return GuidanceConfig(
+            self.guidance_scale,
+            self.rays_per_step,
+            self.grad_through_unet,
+            likelihood_power=self.likelihood_power,
+            step_rule=self.step_rule,
+            backtracks=self.backtracks,
+            max_noise_change=self.max_noise_change,
+            temperature=self.temperature,
+            corrector_steps=self.corrector_steps,
+            corrector_delta=self.corrector_delta,
+        )
+
+    def check(self) -> None:
+        """Range checks of the options, each a one-line :class:`ConfigError` naming the flag."""
+        if self.num_samples < 1 or self.steps < 1 or self.rays_per_step < 1:
+            raise ConfigError("--num-samples, --steps and --rays-per-step must be at least 1")
+        if self.guidance_scale < 0:
+            raise ConfigError("--guidance-scale must be >= 0")
+        unknown = set(self.baselines) - set(BASELINES) - set(BASELINE_ALIASES)
+        if unknown:
+            raise ConfigError(f"unknown baselines {sorted(unknown)}; choose from {', '.join(BASELINES)} (alias map)")
+        if self.sampler not in SAMPLERS:
+            raise ConfigError(f"unknown sampler {self.sampler!r}; choose from {', '.join(SAMPLERS)}")
+        if not (self.temperature > 0 and self.corrector_delta > 0 and self.ula_delta > 0):
+            raise ConfigError("--temperature, --corrector-delta and --ula-delta must be > 0")
+        if self.corrector_steps < 0 or self.ula_max_drift < 0 or not 0 <= self.ula_timestep < 1000:
+            raise ConfigError("--corrector-steps and --ula-max-drift must be >= 0 and --ula-timestep in [0, 1000)")
+        resolve_device(self.device)
 
 
 @dataclass
@@ -291,7 +307,7 @@ def predictive_arguments(
             a: (residual_noise(a, residual) if residual is not None else fallback)
             for a in settings.predictive_residual_grid
         },
-        "dof": (settings.predictive_noise_dof, settings.depth_predictive_dof),
+        "dof": (settings.predictive_dof, settings.depth_predictive_dof),
         "gain": (settings.predictive_std_gain, settings.depth_predictive_std_gain),
         "dof_grid": settings.predictive_dof_grid,
         "gain_grid": settings.predictive_gain_grid,
@@ -838,3 +854,35 @@ def record_rerun(result: PosteriorResult, path: Path, stride: int = 1) -> None:
             )
     rec.flush()
     rec.disconnect()
+
+
+def posterior_to_folder(
+    load_config: Path,
+    prior_path: Path,
+    scene: str,
+    specs: Sequence[ObservationSpec],
+    settings: PosteriorSettings,
+    output_dir: Path,
+    *,
+    query_views: Optional[int] = None,
+    collection: Optional[Path] = None,
+    overwrite: bool = False,
+    rerun: bool = False,
+) -> Dict:
+    """``prob3d-posterior`` as a library call: load the triplane-latent run ``load_config`` (a ``config.yml``) and the
+    latent prior ``prior_path``, sample and score held-out instance ``scene`` given ``specs``
+    (:func:`run_posterior`) and write everything to ``output_dir`` (:func:`write_outputs`; ``rerun``: also
+    ``posterior.rrd``). Returns the metrics document. Bad options, no observation, or an earlier run in
+    ``output_dir`` without ``overwrite`` are one-line :class:`ConfigError`\\ s."""
+    settings.check()
+    if not specs:
+        raise ConfigError("give at least one --observe spec")
+    if (output_dir / "metrics.json").exists() and not overwrite:
+        raise ConfigError(
+            f"{output_dir} holds an earlier posterior run; pass --overwrite to replace it or choose another "
+            "--output-dir"
+        )
+    ad = load_autodecoder(load_config, collection)
+    prior = LatentPrior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
+    result = run_posterior(ad, prior, scene, list(specs), settings, query_views)
+    return write_outputs(result, output_dir, output_dir / "posterior.rrd" if rerun else None, settings.std_vmax)
