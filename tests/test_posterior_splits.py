@@ -471,21 +471,19 @@ def test_the_defaults_are_the_validation_choice():
         st.depth_predictive_dof,
         st.depth_predictive_std_gain,
     ) == defaults
-    for args in (Posterior(Path("c"), Path("p"), "1"), bench.Benchmark(Path("c"), Path("p"))):
+    for args in (Posterior(Path("c"), Path("p"), "1").posterior, bench.Benchmark(Path("c"), Path("p"))):
         got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof, args.predictive_std_gain)
         got += (args.predictive_residual_scale,)
         assert (
             got + (args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain) == defaults
         )
-    # the options reach the settings the sampling and scoring run with
-    import dataclasses
+    # the options reach the settings the sampling and scoring run with, under the same flags in both commands
+    import tyro
 
-    cli = dataclasses.replace(
-        Posterior(Path("c"), Path("p"), "1"),
-        predictive_dof=3.0,
-        depth_predictive_noise=0.05,
-        predictive_residual_scale=None,
-    )
-    st = PosteriorSettings.of(cli)
-    assert type(st) is PosteriorSettings
-    assert (st.predictive_dof, st.depth_predictive_noise, st.predictive_residual_scale) == (3.0, 0.05, None)
+    flags = ["--predictive-dof", "3", "--depth-predictive-noise", "0.05", "--predictive-residual-scale", "None"]
+    cli = tyro.cli(Posterior, args=["--load-config", "c", "--prior", "p", "--scene", "1", *flags])
+    benchmark = tyro.cli(bench.Benchmark, args=["c", "p", *flags])
+    for st in (cli.posterior, PosteriorSettings.of(benchmark)):
+        assert type(st) is PosteriorSettings
+        assert (st.predictive_dof, st.depth_predictive_noise, st.predictive_residual_scale) == (3.0, 0.05, None)
+    assert PosteriorSettings.of(benchmark).num_samples == 16  # the benchmark's own default

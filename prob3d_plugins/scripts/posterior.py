@@ -33,9 +33,9 @@ TOOL = "prob3d-posterior"
 
 
 @dataclass
-class Posterior(PosteriorSettings):
+class Posterior:
     """Posterior sampling of a held-out instance: the run, the prior, the instance and its observations, where to
-    write, and the sampling options of :class:`~prob3d_plugins.triplane.posterior_run.PosteriorSettings`."""
+    write, and the sampling options (``posterior``)."""
 
     load_config: Path
     """``config.yml`` of the trained triplane-latent run."""
@@ -45,6 +45,9 @@ class Posterior(PosteriorSettings):
     """Held-out instance (folder name or instance number)."""
     observe: Annotated[List[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """Observation spec (required; repeat the option to combine several: ``--observe views:k=1 --observe depth:n=50``)."""
+    posterior: Annotated[PosteriorSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=PosteriorSettings)
+    """Sampling, baseline and scoring options (:class:`~prob3d_plugins.triplane.posterior_run.PosteriorSettings`;
+    their flags carry no prefix: ``--num-samples``, ``--sampler``, ...)."""
     query_views: Optional[int] = None
     """Render only the first this many evaluation views (default all)."""
     output_dir: Path = Path("posterior")
@@ -61,7 +64,7 @@ class Posterior(PosteriorSettings):
 
 def run(args: Posterior) -> dict:
     """Check the arguments, run and write; returns the metrics document."""
-    args.check()
+    args.posterior.check()
     specs = [parse_observation(s) for s in args.observe]
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -70,7 +73,7 @@ def run(args: Posterior) -> dict:
         args.prior,
         args.scene,
         specs,
-        PosteriorSettings.of(args),
+        args.posterior,
         args.output_dir,
         query_views=args.query_views,
         collection=args.collection,

@@ -76,11 +76,12 @@ def canonical_baseline(name: str) -> str:
 
 @dataclass(kw_only=True)
 class PosteriorSettings:
-    """The sampling and scoring options of one experiment, declared once: the options of ``prob3d-posterior``
-    (:class:`prob3d_plugins.scripts.posterior.Posterior`) and of the benchmark
-    (:class:`prob3d_plugins.triplane.benchmarking.Benchmark`) extend it (keyword-only, so that their own required
-    fields stay positional; a subclass changes a default below a ``KW_ONLY`` marker), and :meth:`of` takes these
-    settings back out of them. The guidance options make :attr:`guidance`."""
+    """The sampling and scoring options of one experiment, declared once. ``prob3d-posterior``
+    (:class:`prob3d_plugins.scripts.posterior.Posterior`) nests them under ``posterior`` with unprefixed flags (its
+    ``--help`` lists them in their own group); the benchmark (:class:`prob3d_plugins.triplane.benchmarking.Benchmark`)
+    extends the class, so that its runs are built with flat keywords (the fields are keyword-only, so that a
+    subclass's own required fields stay positional; it changes a default below a ``KW_ONLY`` marker), and :meth:`of`
+    takes the settings back out of it. The guidance options make :attr:`guidance`."""
 
     num_samples: int = 4
     """Posterior samples N."""
