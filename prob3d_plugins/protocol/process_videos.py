@@ -1,5 +1,5 @@
-"""Two captures of one scene -> a ``nerfbusters-data`` dataset, with nothing but pip (:func:`run`, the library
-behind ``prob3d-process-two-videos``).
+"""Two captures of one scene -> a ``nerfbusters-data`` dataset, with nothing but pip (:func:`run`; its command line is
+``prob3d-process-two-videos``).
 
 Example: ``prob3d-process-two-videos garden.mp4 garden-eval.mp4 --output-dir data/garden``.
 
