@@ -1,8 +1,8 @@
 """K-Planes methods: ``kplanes``, ``kplanes-dynamic``, ``kplanes-appearance`` (paper defaults, for a GPU) and their
 ``-small`` CPU presets (a laptop finishes the demo scene in minutes).
 
-Regulariser weights are the paper's converted exactly to our mean normalisation (``prob3d_plugins/losses/
-kplanes_losses.py``): plane TV x 12 x scales (NeRF-synthetic 1e-4 -> 3.6e-3, D-NeRF and Phototourism x48), time
+Regulariser weights are the paper's converted exactly to our mean normalisation (``prob3d_plugins/kplanes/
+losses.py``): plane TV x 12 x scales (NeRF-synthetic 1e-4 -> 3.6e-3, D-NeRF and Phototourism x48), time
 smoothness and L1-time x 3 x scales (D-NeRF 1e-2 -> 0.12, 1e-4 -> 1.2e-3), proposal TV x 24 and proposal time terms
 x 6 (the original sums over its two proposal networks).
 ``kplanes`` and ``kplanes-dynamic`` read Blender / D-NeRF data with ``kplanes-blender-data`` / ``kplanes-dnerf-data``

@@ -15,10 +15,6 @@ METHODS = ("kplanes", "nerfbusters", "protocol", "disentangle", "triplane", "lap
 """The method pages ``docs/methods/<name>.md``."""
 HISTORY_PHRASES = ("the default before", "previous default", "was the default")
 """Phrases that mark a history of defaults (case-insensitive)."""
-AWAITED = {ROOT / "docs" / "compat.md"}
-"""Pages that another part of issue 29 writes: a link to one passes while it is absent (once it exists its links and
-headings are checked as any page's). Remove an entry when its page has landed."""
-
 _FENCE = re.compile(r"^```.*?^```", re.S | re.M)
 _CODE_SPAN = re.compile(r"`[^`\n]*`")
 _LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
@@ -57,8 +53,7 @@ def broken_links(path: Path) -> list[str]:
         file_part, _, fragment = target.partition("#")
         resolved = (path.parent / file_part).resolve() if file_part else path
         if not resolved.exists():
-            if resolved not in AWAITED:
-                broken.append(target)
+            broken.append(target)
         elif fragment and resolved.suffix == ".md" and fragment not in anchors(resolved.read_text()):
             broken.append(target)
     return broken

@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from prob3d_plugins.evaluation import protocol_metrics, uncertainty
 from torchmetrics.functional.image import peak_signal_noise_ratio
 
+from prob3d_plugins.common import uncertainty_metrics as uncertainty
 from prob3d_plugins.common.image_metrics import psnr, psnr_from_mse
+from prob3d_plugins.protocol import metrics as protocol_metrics
 
 
 def test_psnr_matches_hand_computations():

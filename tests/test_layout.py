@@ -172,3 +172,36 @@ def _imported_packages_of(source: str) -> set[str]:
         path = Path(tmp) / "x.py"
         path.write_text(source)
         return _imported_packages(path)
+
+
+def _old_path_mentions(text: str) -> list[str]:
+    """The old (pre-re-layout) module names in ``text``, dotted (``prob3d_plugins.models.kplanes``) or as paths
+    (``prob3d_plugins/models/kplanes.py``)."""
+    import re
+
+    from prob3d_plugins.common.moved_modules import MOVED, OLD_PACKAGES
+
+    old = sorted(set(MOVED) | set(OLD_PACKAGES), key=len, reverse=True)
+    dotted = re.compile(r"\b(" + "|".join(re.escape(n) for n in old) + r")\b(?![/\w])")
+    slashed = re.compile(r"\b(" + "|".join(re.escape(n.replace(".", "/")) for n in old) + r")(\.py\b|/)")
+    return [m.group(0) for m in dotted.finditer(text)] + [m.group(0) for m in slashed.finditer(text)]
+
+
+def test_nothing_refers_to_an_old_module_path() -> None:
+    """Code, docstrings, docs and benchmarks name the new homes; only the alias table, this file, the changelog and
+    docs/compat.md (which explains the aliases) may name the old paths."""
+    assert _old_path_mentions("see prob3d_plugins.models.kplanes and prob3d_plugins/evaluation/protocol.py") == [
+        "prob3d_plugins.models.kplanes",
+        "prob3d_plugins/evaluation/protocol.py",
+    ]
+    assert not _old_path_mentions("prob3d_plugins.kplanes.model and prob3d_plugins/protocol/metrics.py")
+    allowed = {"prob3d_plugins/common/moved_modules.py", "tests/test_layout.py", "CHANGELOG.md", "docs/compat.md"}
+    files = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md")), *sorted((REPO / "benchmarks").glob("*.*"))]
+    for folder in ("prob3d_plugins", "method_configs", "tests"):
+        files += sorted(p for p in (REPO / folder).rglob("*.py"))
+    found = []
+    for path in files:
+        rel = path.relative_to(REPO).as_posix()
+        if rel not in allowed and path.suffix in {".py", ".md", ".sh"}:
+            found += [f"{rel}: {m}" for m in _old_path_mentions(path.read_text())]
+    assert not found, "\n".join(found)

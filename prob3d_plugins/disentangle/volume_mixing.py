@@ -29,7 +29,7 @@ background whatever ``cbar`` is, so the eq 6.4 loss would be ~0 for any colour f
 **Composites (which to use).** ``signed`` is eq 6.3 as written; it is exact for the foreground *in place* (the
 identity transform and recolouring). ``occlusion`` is the default for every other transform: the negative weights
 belong to the background behind the object's *old* place, so after a move they would darken the new place and
-brighten nothing; instead the moved object occludes what is behind its new place. ``prob3d_plugins/manipulation/
+brighten nothing; instead the moved object occludes what is behind its new place. ``prob3d_plugins/disentangle/
 tasks.py`` can also confine a move to the object's box (``transform_composite(confine=True)``, ``--confine``; our
 variant, off by default).
 """

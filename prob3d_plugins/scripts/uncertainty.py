@@ -5,7 +5,7 @@ the training rays' colour likelihood with respect to the grid offsets, the noise
 (``--prior-precision`` or, by default, chosen on the even-indexed images of the run's eval split).
 ``prob3d-uncertainty-render --load-config RUN/config.yml --laplace laplace.pt --output-dir DIR`` renders per-camera
 ``depth_std`` / ``rgb_std`` (npz, and PNG maps with a labelled colour bar). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
-disentangled-nerf(-small). See :mod:`prob3d_plugins.uncertainty`.
+disentangled-nerf(-small). See :mod:`prob3d_plugins.laplace`.
 """
 
 from __future__ import annotations
