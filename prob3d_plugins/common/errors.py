@@ -19,6 +19,7 @@ from typing import Optional
 
 __all__ = [
     "TRACEBACK_ENV_VAR",
+    "CLIError",
     "ConfigError",
     "DataError",
     "MissingFileError",
@@ -48,6 +49,11 @@ class DataError(Prob3dError, ValueError):
     """Data that cannot be read or lacks what the command needs: a file that is not valid JSON (a truncated copy, say),
     a scene without the masks or exact renders an evaluation needs, images and renders of different sizes. The
     message names the file. Still a ``ValueError``."""
+
+
+class CLIError(Prob3dError, ValueError):
+    """Bad command-line input (a missing or wrong ``--load-config``, an option a command cannot use); printed as a
+    one-line error (exit status 2)."""
 
 
 class MissingFileError(Prob3dError, FileNotFoundError):
