@@ -83,17 +83,18 @@ def test_kplanes_time_planes_takes_a_run_too(monkeypatch, capsys):
 
 
 def test_manipulate_subcommands_parse(tmp_path):
-    from prob3d_plugins.scripts import manipulate as m
+    from prob3d_plugins.disentangle.manipulate import TASKS, output_dir
+    from prob3d_plugins.scripts.manipulate import parse
 
     config = tmp_path / "run" / "config.yml"
-    for name, cls in m.TASKS.items():
-        task = m.parse([name, "--load-config", str(config), "--max-frames", "3"])
+    for name, cls in TASKS.items():
+        task = parse([name, "--load-config", str(config), "--max-frames", "3"])
         assert type(task) is cls and task.load_config == config and task.max_frames == 3
-        assert m.output_dir(task) == tmp_path / "run" / "manipulations" / name
-    task = m.parse(["transform", "--load-config", str(config), "--translation", "0.5", "0", "0", "--scale", "2"])
+        assert output_dir(task) == tmp_path / "run" / "manipulations" / name
+    task = parse(["transform", "--load-config", str(config), "--translation", "0.5", "0", "0", "--scale", "2"])
     assert task.translation == (0.5, 0.0, 0.0) and task.scale == 2.0 and task.composite is None
-    task = m.parse(["semantic", "--load-config", str(config), "--prompt", "a red apple", "--output-dir", "x"])
-    assert task.prompt == "a red apple" and m.output_dir(task) == Path("x")
+    task = parse(["semantic", "--load-config", str(config), "--prompt", "a red apple", "--output-dir", "x"])
+    assert task.prompt == "a red apple" and output_dir(task) == Path("x")
 
 
 @pytest.mark.parametrize(

@@ -151,7 +151,7 @@ def test_dynamic_training_derives_time_resolution_and_renders_static_part(scenes
     images = time_plane_images(model)
     assert set(images) == {"xt", "yt", "zt"} and images["xt"].shape[0] == 3
 
-    from prob3d_plugins.scripts.kplanes_cli import Decompose, TimePlanes, decompose, save_time_planes
+    from prob3d_plugins.kplanes.interpret import Decompose, TimePlanes, decompose, save_time_planes
 
     config.save_config()
     config_path = config.get_base_dir() / "config.yml"

@@ -33,6 +33,5 @@ def load_pipeline(config: Path, test_mode: Literal["test", "val", "inference"] =
     from prob3d_plugins.common import compat
 
     compat.apply()
-    _, pipeline, _, _ = eval_setup(check_load_config(config, flag), test_mode=test_mode)
-    pipeline.eval()
+    _, pipeline, _, _ = eval_setup(check_load_config(config, flag), test_mode=test_mode)  # in eval mode
     return pipeline

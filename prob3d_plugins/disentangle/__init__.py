@@ -3,7 +3,8 @@ and 3D edits (removal, transformation, camouflage, non-negative inpainting, CLIP
 
 - :mod:`.dataparser` and :mod:`.foreground_masks`: ``prob3d-masked`` data and masks in every batch;
 - :mod:`.model`: ``DisentangledModel``; :mod:`.volume_mixing`: mixing the volumes; :mod:`.losses`;
-- :mod:`.edit_fields`, :mod:`.bounds`, :mod:`.tasks`, :mod:`.clip_model`: the manipulations;
+- :mod:`.edit_fields`, :mod:`.bounds`, :mod:`.tasks`, :mod:`.clip_model`: the manipulations; :mod:`.manipulate`: their
+  settings and :func:`~.manipulate.run` (a manipulation rendered to a folder; ``prob3d-manipulate`` calls it);
 - :mod:`.removal_metrics`: in-mask PSNR/SSIM, reprojection consistency, the 2D inpainting baseline.
 - :mod:`.scene_copies`: a scene with 2D-inpainted images or noisy masks for training (the removal benchmarks).
 

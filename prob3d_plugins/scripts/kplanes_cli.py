@@ -9,87 +9,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal, Optional, Sequence, Union
+from typing import Optional, Sequence, Union
 
-import torch
 import tyro
 from typing_extensions import Annotated
 
-from prob3d_plugins.common.files import save_png
-from prob3d_plugins.common.progress import track
-from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
-
-
-@dataclass
-class TimePlanes:
-    """Save the space-time planes as images."""
-
-    load_config: Path
-    """config.yml of a trained kplanes-dynamic run."""
-    output_dir: Path = Path("time_planes")
-    """Output folder."""
-    upscale: int = 4
-    """Nearest-neighbour upscaling of the (small) planes for viewing."""
-
-
-@dataclass
-class Decompose:
-    """Render full / static / dynamic-residual images for the evaluation cameras."""
-
-    load_config: Path
-    """config.yml of a trained kplanes-dynamic run."""
-    output_dir: Path = Path("decomposition")
-    """Output folder."""
-    split: Literal["test", "val"] = "test"
-    """Which split's cameras to render."""
-    max_images: int = 8
-    """Render at most this many cameras."""
-    progress: bool = True
-    """Show a progress bar of the rendered cameras (``--no-progress`` for logs)."""
-
-
-def save_time_planes(args: TimePlanes) -> list[Path]:
-    """Write one PNG per scale and space-time plane; returns the written paths."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    from prob3d_plugins.kplanes.model import time_plane_images
-
-    _, pipeline, _, _ = eval_setup(check_load_config(args.load_config), test_mode="inference")
-    args.output_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for scale in range(len(pipeline.model.field.encoding.time_planes())):
-        for name, image in time_plane_images(pipeline.model, scale).items():
-            path = args.output_dir / f"scale{scale}_{name}.png"
-            save_png(path, image, upscale=args.upscale)
-            written.append(path)
-    return written
-
-
-def decompose(args: Decompose) -> list[Path]:
-    """Write rgb / rgb_static / rgb_dynamic_residual PNGs for the split's cameras; returns the written paths."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(check_load_config(args.load_config), test_mode=args.split)
-    model = pipeline.model
-    if not model.config.dynamic:
-        raise CLIError("decompose needs a dynamic k-planes run (kplanes-dynamic)")
-    model.config.render_static = True
-    dataset = pipeline.datamanager.eval_dataset
-    args.output_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    count = min(args.max_images, len(dataset))
-    for i in track(range(count), f"decompose ({args.split} cameras)", enabled=args.progress):
-        camera = dataset.cameras[i : i + 1].to(model.device)
-        with torch.no_grad():
-            outputs = model.get_outputs_for_camera(camera)
-        for key in ("rgb", "rgb_static", "rgb_dynamic_residual"):
-            path = args.output_dir / f"{i:04d}_{key}.png"
-            save_png(path, outputs[key].cpu().numpy())
-            written.append(path)
-    return written
-
+from prob3d_plugins.kplanes.interpret import Decompose, TimePlanes, decompose, save_time_planes
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 Command = Union[
     Annotated[TimePlanes, tyro.conf.subcommand("time-planes")],
@@ -98,9 +24,14 @@ Command = Union[
 """The subcommands of ``prob3d-kplanes``."""
 
 
+def parse(argv: Optional[Sequence[str]] = None) -> Union[TimePlanes, Decompose]:
+    """``SUBCOMMAND --load-config CONFIG [OPTIONS]`` -> its options (tyro; exits with status 2 on a bad option)."""
+    return tyro.cli(Command, args=argv, prog="prob3d-kplanes", description=__doc__)  # type: ignore[arg-type]
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the chosen subcommand; returns the exit status (2 on bad input)."""
-    command = tyro.cli(Command, args=argv, prog="prob3d-kplanes", description=__doc__)  # type: ignore[arg-type]
+    command = parse(argv)
 
     def work() -> None:
         paths = save_time_planes(command) if isinstance(command, TimePlanes) else decompose(command)
