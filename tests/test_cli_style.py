@@ -216,7 +216,7 @@ def test_progress_bar_without_a_terminal(capsys):
 
 
 def test_eval_table_output_path_names_both_files(tmp_path):
-    from prob3d_plugins.scripts.eval_table import table_paths
+    from prob3d_plugins.protocol.tables import table_paths
 
     for given in ("table", "table.md", "table.csv"):
         assert table_paths(tmp_path / given) == (tmp_path / "table.md", tmp_path / "table.csv")

@@ -264,14 +264,15 @@ def test_a_model_scored_against_its_own_pseudo_gt_is_perfect(runs, tmp_path, mon
 
 
 def test_pseudo_gt_trains_with_the_paper_settings_by_default(tmp_path, monkeypatch):
-    from prob3d_plugins.scripts import pseudo_gt as cli
+    from prob3d_plugins.protocol import pseudo_gt
 
     calls = []
-    monkeypatch.setattr(cli.shutil, "which", lambda name: "/bin/true")
-    monkeypatch.setattr(cli.subprocess, "run", lambda cmd, check: calls.append(cmd))
-    args = cli.PseudoGTArgs(data=tmp_path, train_method="nerfacto")
-    cli.train_pseudo_gt_model(args, tmp_path / "m")
+    monkeypatch.setattr(pseudo_gt.shutil, "which", lambda name: "/bin/true")
+    monkeypatch.setattr(pseudo_gt.subprocess, "run", lambda cmd, check: calls.append(cmd))
+    args = pseudo_gt.PseudoGTArgs(data=tmp_path, train_method="nerfacto")
+    pseudo_gt.train_pseudo_gt_model(args, tmp_path / "m")
     cmd = " ".join(calls[-1])
     assert "--pipeline.model.predict-normals True --pipeline.model.camera-optimizer.mode off" in cmd
-    cli.train_pseudo_gt_model(cli.PseudoGTArgs(data=tmp_path, train_method="nerfacto", paper_settings=False), tmp_path)
+    no_paper = pseudo_gt.PseudoGTArgs(data=tmp_path, train_method="nerfacto", paper_settings=False)
+    pseudo_gt.train_pseudo_gt_model(no_paper, tmp_path)
     assert "camera-optimizer" not in " ".join(calls[-1])

@@ -137,7 +137,7 @@ def test_map_figure_has_a_labelled_colour_bar_and_extra_width(tmp_path):
 
 
 def test_eval_table_panel_has_two_labelled_colour_bars():
-    from prob3d_plugins.scripts.eval_table import ERROR_LABEL, VISIBILITY_LABEL, panel_figure
+    from prob3d_plugins.protocol.tables import ERROR_LABEL, VISIBILITY_LABEL, panel_figure
 
     rng = np.random.default_rng(0)
     arrays = {

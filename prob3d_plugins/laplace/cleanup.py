@@ -11,6 +11,8 @@ did not are emptied. The mask is a buffer of the model, so the cleaned checkpoin
 :func:`write_cleaned_run` writes ``<output_dir>/config.yml`` (the run's config with ``pipeline.model`` replaced by a
 :class:`CleanedModelConfig` holding the original model config) and ``<output_dir>/nerfstudio_models/step-*.ckpt``
 (the original weights under ``_model.base.`` plus the mask); ``ns-eval --load-config <output_dir>/config.yml``.
+:func:`clean_run` is ``prob3d-uncertainty-clean``'s work: load a run, take or fit its posterior, write the cleaned
+run.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ from torch import Tensor, nn
 
 from prob3d_plugins.common.errors import ConfigError, OutputExistsError
 from prob3d_plugins.common.files import atomic_save, atomic_write_text
+from prob3d_plugins.laplace.methods import UnsupportedRunError, load_pipeline
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry
+from prob3d_plugins.laplace.posterior import LaplacePosterior, fit_posterior
 
 
 @dataclass
@@ -192,3 +196,34 @@ def write_cleaned_run(
     config_path = base_dir / "config.yml"
     atomic_write_text(config_path, yaml.dump(new))
     return config_path
+
+
+def clean_run(
+    load_config: Path,
+    laplace: Optional[Path],
+    threshold: float,
+    output_root: Path,
+    name: str = "cleaned",
+    overwrite: bool = False,
+) -> Path:
+    """``prob3d-uncertainty-clean``'s work: the cleaned run (:func:`write_cleaned_run`) of the run ``load_config``,
+    with the posterior saved in ``laplace`` or, when it is None, one fitted here with ``prob3d-uncertainty``'s
+    defaults (:func:`~prob3d_plugins.laplace.posterior.fit_posterior`) and saved as ``laplace.pt`` beside the cleaned
+    config; returns that config's path."""
+    if not 0.0 < threshold <= 1.0:
+        raise UnsupportedRunError(f"--threshold must be in (0, 1], got {threshold}")
+    config, pipeline, checkpoint = load_pipeline(load_config)
+    if laplace is None:
+        posterior = fit_posterior(pipeline)
+        posterior.info["config"] = str(load_config)
+    else:
+        try:
+            posterior = LaplacePosterior.load(laplace, pipeline.model)
+        except (FileNotFoundError, ValueError) as err:
+            raise UnsupportedRunError(str(err)) from err
+    removed = float((posterior.relative_std() >= threshold).float().mean())
+    path = write_cleaned_run(config, checkpoint, posterior, threshold, output_root, name, overwrite)
+    if laplace is None:
+        posterior.save(path.parent / "laplace.pt", overwrite=True)
+    print(f"removed {100 * removed:.1f}% of the grid vertices; wrote {path}")
+    return path

@@ -5,7 +5,9 @@ the rays and batch size it was trained with), takes each ray's colour Jacobian (
 accumulates the diagonal GGN (:func:`~prob3d_plugins.laplace.laplace.diagonal_ggn`); the noise variance is the
 mean squared colour residual of those rays; the prior precision is fixed or chosen on held-out images
 (:func:`~prob3d_plugins.laplace.laplace.select_prior_precision`). The model is in eval mode (its evaluation
-background colour, no training-only randomness) and its weights are not touched.
+background colour, no training-only randomness) and its weights are not touched. :func:`fit_posterior` adds
+``prob3d-uncertainty``'s checks and defaults, and :func:`fit_to_file` (settings :class:`FitArgs`) is that command's
+work: load a run, fit, save.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -23,6 +25,7 @@ from prob3d_plugins.common.errors import ConfigError, DataError, MissingFileErro
 from prob3d_plugins.common.files import atomic_save
 from prob3d_plugins.laplace.jacobians import ray_jacobians
 from prob3d_plugins.laplace.laplace import posterior_variance, select_prior_precision
+from prob3d_plugins.laplace.methods import UnsupportedRunError, load_pipeline
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry, grid_geometry_for
 
 DEFAULT_PRIOR_PRECISIONS = tuple(float(x) for x in np.logspace(-2, 6, 17))
@@ -178,3 +181,65 @@ def fit_laplace(
             selection_seconds=time.perf_counter() - start,
         )
     return LaplacePosterior(geometry, h, noise_var, float(prior_precision), num_rays, info)
+
+
+@dataclass
+class FitArgs:
+    """Arguments of ``prob3d-uncertainty``."""
+
+    load_config: Path
+    """The ``config.yml`` of a trained run."""
+    output_path: Path = Path("laplace.pt")
+    """Where to write the posterior (a torch file)."""
+    resolution: int = 32
+    """Cells per axis of the perturbation grid."""
+    num_batches: int = 50
+    """Batches of the run's training rays (its own batch size) accumulated into the curvature."""
+    prior_precision: Optional[float] = None
+    """Prior precision lambda (1 / scene-unit^2); None: choose it on held-out images (``--heldout-images``)."""
+    heldout_images: Optional[Tuple[int, ...]] = None
+    """Eval-split images used to choose the prior precision (default: the even-indexed ones)."""
+    overwrite: bool = False
+    """Replace an existing output file."""
+
+
+def fit_posterior(
+    pipeline,
+    resolution: int = 32,
+    num_batches: int = 50,
+    prior_precision: Optional[float] = None,
+    heldout_images: Optional[Sequence[int]] = None,
+):
+    """:func:`fit_laplace` of a loaded pipeline with ``prob3d-uncertainty``'s checks and defaults (the prior
+    precision chosen on the even-indexed eval images unless given)."""
+    if resolution < 1 or num_batches < 1:
+        raise UnsupportedRunError("--resolution and --num-batches must be positive")
+    heldout: Sequence[int] = ()
+    if prior_precision is None:
+        n = len(pipeline.datamanager.eval_dataset)
+        heldout = heldout_images if heldout_images is not None else tuple(range(0, n, 2))
+        if not heldout or max(heldout) >= n or min(heldout) < 0:
+            raise UnsupportedRunError(f"--heldout-images must index the {n} eval images")
+    start = time.perf_counter()
+    posterior = fit_laplace(pipeline, resolution, num_batches, prior_precision, heldout)
+    posterior.info["total_seconds"] = time.perf_counter() - start
+    return posterior
+
+
+def fit_to_file(args: FitArgs) -> dict:
+    """``prob3d-uncertainty``'s work: fit the posterior of ``args.load_config`` and save it to ``args.output_path``;
+    return a summary (prior precision, noise variance, rays, seconds)."""
+    if args.output_path.exists() and not args.overwrite:
+        raise UnsupportedRunError(f"{args.output_path} exists (pass --overwrite to replace it)")
+    if args.resolution < 1 or args.num_batches < 1:
+        raise UnsupportedRunError("--resolution and --num-batches must be positive")
+    _, pipeline, _ = load_pipeline(args.load_config)
+    posterior = fit_posterior(pipeline, args.resolution, args.num_batches, args.prior_precision, args.heldout_images)
+    posterior.info["config"] = str(args.load_config)
+    posterior.save(args.output_path, overwrite=args.overwrite)
+    return {
+        "prior_precision": posterior.prior_precision,
+        "noise_var": posterior.noise_var,
+        "num_rays": posterior.num_rays,
+        **{k: posterior.info[k] for k in ("hessian_seconds", "total_seconds")},
+    }

@@ -28,19 +28,27 @@ both. These intervals are the default depth uncertainty (chosen on validation sc
 ``rgb_std``: linearised, ``sqrt(sum_j (d c_r / d theta_j)^2 / (h_j + lambda))`` per channel (the model part; the
 likelihood noise ``sigma_n`` is ``LaplacePosterior.noise_var``). Cost per image: one forward and four backward passes
 of the model per ray chunk (r, g, b, expected depth), a sparse scatter and one grid look-up per sample; no sampling.
+
+:func:`render_uncertainty` renders one camera; :func:`render_to_folder` (settings :class:`RenderArgs`) is
+``prob3d-uncertainty-render``'s work: every chosen camera of a run as npz arrays and PNG maps.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Dict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Literal, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from prob3d_plugins.common.progress import track
 from prob3d_plugins.common.uncertainty_metrics import gaussian_mixture_intervals
 from prob3d_plugins.laplace.jacobians import ray_jacobians
 from prob3d_plugins.laplace.laplace import linearised_variance
+from prob3d_plugins.laplace.methods import UnsupportedRunError, load_pipeline
 from prob3d_plugins.laplace.posterior import LaplacePosterior
 
 DEPTH_STD_LABEL = "depth std (scene units, along the ray)"
@@ -112,3 +120,59 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
         "accumulation": cat["acc"],
         "seconds": torch.tensor(seconds),
     }
+
+
+@dataclass
+class RenderArgs:
+    """Arguments of ``prob3d-uncertainty-render``."""
+
+    load_config: Path
+    """The ``config.yml`` of the run the posterior was fitted for."""
+    laplace: Path
+    """The file written by ``prob3d-uncertainty``."""
+    output_dir: Path = Path("uncertainty_renders")
+    """Where to write ``<split>_<index>.npz`` (rgb, depth, depth_std, depth_std_linearised, depth_interval_50/90,
+    rgb_std, ...) and PNGs (depth std, colour std, and the width of the 90% predictive depth interval: the default
+    depth uncertainty, chosen on validation scenes)."""
+    split: Literal["test", "train"] = "test"
+    """Which cameras to render."""
+    indices: Optional[Tuple[int, ...]] = None
+    """Camera indices (default: all)."""
+    chunk: int = 1024
+    """Rays per forward/backward chunk."""
+    progress: bool = True
+    """Show a progress bar of the rendered cameras (``--no-progress`` for logs)."""
+
+
+def render_to_folder(args: RenderArgs) -> list[Path]:
+    """``prob3d-uncertainty-render``'s work: render the chosen cameras of ``args.load_config`` with their uncertainty
+    under the posterior ``args.laplace`` (:func:`render_uncertainty`) into ``args.output_dir``; return the npz
+    files."""
+    from prob3d_plugins.common.figures import save_map
+
+    _, pipeline, _ = load_pipeline(args.load_config)
+    model = pipeline.model
+    try:
+        posterior = LaplacePosterior.load(args.laplace, model)
+    except (FileNotFoundError, ValueError) as err:
+        raise UnsupportedRunError(str(err)) from err
+    dataset = pipeline.datamanager.eval_dataset if args.split == "test" else pipeline.datamanager.train_dataset
+    indices = args.indices if args.indices is not None else tuple(range(len(dataset)))
+    if indices and (max(indices) >= len(dataset) or min(indices) < 0):
+        raise UnsupportedRunError(f"--indices must index the {len(dataset)} {args.split} cameras")
+    args.output_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    seconds = 0.0
+    for i in track(indices, f"uncertainty ({args.split} cameras)", enabled=args.progress):
+        out = render_uncertainty(model, dataset.cameras[i : i + 1].to(model.device), posterior, chunk=args.chunk)
+        arrays = {k: v.numpy() for k, v in out.items()}
+        path = args.output_dir / f"{args.split}_{i:04d}.npz"
+        np.savez_compressed(path, **arrays)
+        save_map(args.output_dir / f"{args.split}_{i:04d}_depth_std.png", arrays["depth_std"][..., 0], DEPTH_STD_LABEL)
+        save_map(args.output_dir / f"{args.split}_{i:04d}_rgb_std.png", arrays["rgb_std"].mean(-1), RGB_STD_LABEL)
+        width = arrays["depth_interval_90"][..., 1] - arrays["depth_interval_90"][..., 0]
+        save_map(args.output_dir / f"{args.split}_{i:04d}_depth_interval90.png", width, DEPTH_INTERVAL_LABEL)
+        written.append(path)
+        seconds += float(out["seconds"])
+    print(f"wrote {len(written)} cameras to {args.output_dir} ({seconds / max(len(written), 1):.1f} s per camera)")
+    return written

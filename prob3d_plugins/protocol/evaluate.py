@@ -1,5 +1,6 @@
 """The two-video evaluation of a trained nerfstudio pipeline (thesis sec. 5.5), shared by ``ns-eval`` (our
-:class:`~prob3d_plugins.protocol.pipeline.ProtocolPipeline`) and ``prob3d-eval-protocol`` (any method).
+:class:`~prob3d_plugins.protocol.pipeline.ProtocolPipeline`) and ``prob3d-eval-protocol`` (any method:
+:func:`evaluate_run`, its settings :class:`EvalProtocolArgs`).
 
 For every image of the evaluation video it renders the model at the evaluation camera, loads the ground truth the
 ``nerfbusters-data`` parser listed (exact for toy scenes, else the pseudo-ground truth of ``prob3d-pseudo-gt``),
@@ -34,9 +35,10 @@ from __future__ import annotations
 import copy
 import math
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from time import time
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Literal, Optional
 
 import kornia
 import numpy as np
@@ -45,9 +47,10 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
 from prob3d_plugins.common import compat
-from prob3d_plugins.common.errors import TwoVideoDataError
+from prob3d_plugins.common.errors import ConfigError, TwoVideoDataError
 from prob3d_plugins.common.files import atomic_write_json, save_png
 from prob3d_plugins.common.progress import progress_bar
+from prob3d_plugins.common.runs import check_load_config
 from prob3d_plugins.protocol import metrics as protocol_metrics
 from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
@@ -413,3 +416,75 @@ def write_eval_json(
         }
     )
     atomic_write_json(path, payload, allow_nan=False)
+
+
+@dataclass
+class EvalProtocolArgs:
+    """Arguments of ``prob3d-eval-protocol``."""
+
+    load_config: Path
+    """The ``config.yml`` of a run trained with ``nerfbusters-data``."""
+    output_path: Path = Path("protocol.json")
+    """Where to write the metrics JSON."""
+    render_output_path: Optional[Path] = None
+    """Also save per-image arrays (render, GT, visibility, mask, depths) in this folder, for
+    ``prob3d-eval-table --panels`` (``ns-eval``'s option of that name)."""
+    lpips: bool = True
+    """Compute LPIPS (needs the AlexNet weights on disk; skipped with a warning otherwise)."""
+    downscale_factor: int = 1
+    """Evaluate at 1/f resolution (the released renders use ``--downscale-factor 2``)."""
+    ground_truth: Literal["config", "exact", "pseudo"] = "config"
+    """Ground truth to score against: the run's own ``nerfbusters-data --ground-truth`` choice (``config``), the
+    frames' exact depth/normals (``exact``), or the ``prob3d-pseudo-gt`` folder of the dataset (``pseudo``)."""
+
+
+def _ground_truth_callback(choice: str) -> Callable[[Any], Any]:
+    """An ``eval_setup`` callback that sets the run's two-video parser to ``choice`` ground truth."""
+
+    def update(config: Any) -> Any:
+        if choice == "config":
+            return config
+        parser = config.pipeline.datamanager.dataparser
+        if not hasattr(parser, "ground_truth"):
+            raise ConfigError(
+                f"--ground-truth {choice}: the run's dataparser ({type(parser).__name__}) has no ground-truth choice; "
+                "train on nerfbusters-data"
+            )
+        parser.ground_truth = choice
+        return config
+
+    return update
+
+
+def evaluate_run(args: EvalProtocolArgs) -> dict:
+    """``prob3d-eval-protocol``'s work: load the run as ``ns-eval`` does, evaluate it (:func:`evaluate_pipeline`),
+    write the JSON (:func:`write_eval_json`), and return the results."""
+    compat.apply()
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    config, pipeline, checkpoint, _ = eval_setup(
+        check_load_config(args.load_config),
+        test_mode="test",
+        update_config_callback=_ground_truth_callback(args.ground_truth),
+    )
+    results = evaluate_pipeline(
+        pipeline,
+        output_path=args.render_output_path,
+        get_std=True,
+        use_lpips=args.lpips,
+        downscale_factor=args.downscale_factor,
+    )
+    meta = pipeline.datamanager.eval_dataset.metadata["two_video_protocol"]
+    extra = {
+        "ground_truth": meta["source"],
+        "depth_threshold": meta["depth_threshold"],
+        "min_views": meta["min_views"],
+        "occlusion_aware": bool(meta.get("occlusion_aware")),
+        "num_images": len(pipeline.datamanager.eval_dataset),
+        "downscale_factor": args.downscale_factor,
+        "metric_definitions": "ssim/lpips: released (images zeroed outside the mask, maps averaged over the mask); "
+        "*_in_context: maps of the unmasked images averaged over the mask",
+        "renders_dir": None if args.render_output_path is None else str(args.render_output_path / RENDERS_DIR_NAME),
+    }
+    write_eval_json(args.output_path, config.experiment_name, config.method_name, checkpoint, results, extra)
+    return results

@@ -1,5 +1,6 @@
 """The metric JSONs of ``ns-eval`` and ``prob3d-eval-protocol`` as rows of Table 5.3 (:func:`load_rows`), what
-``prob3d-eval-table`` and ``benchmarks/real_capture_benchmark.py`` build their tables from.
+``prob3d-eval-table`` (:func:`write_table`, its settings :class:`EvalTableArgs`) and
+``benchmarks/real_capture_benchmark.py`` build their tables from.
 
 A row is named ``NAME=`` or, without it, by the JSON's ``method_name``. Several JSONs with one name (one per scene)
 make one row, as Table 5.3 does: each JSON already holds the mean over its frames, and the row is the mean of those
@@ -11,12 +12,15 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
 
-from prob3d_plugins.protocol.tables import COLUMNS, TableError
+import tyro
 
-__all__ = ["load_rows", "parse_run", "scene_mean"]
+from prob3d_plugins.protocol.tables import COLUMNS, TableError, markdown_table, table_paths, write_csv, write_panels
+
+__all__ = ["EvalTableArgs", "load_rows", "parse_run", "scene_mean", "write_table"]
 
 
 def parse_run(spec: str) -> tuple[Optional[str], Path]:
@@ -84,3 +88,35 @@ def load_rows(runs: Sequence[str]) -> list[tuple[str, dict]]:
             paths = ";".join(d["_path"] for d in datas)
             rows.append((base, {"results": scene_mean(datas), "_path": paths, "scenes": len(datas), "_group": datas}))
     return rows
+
+
+@dataclass
+class EvalTableArgs:
+    """Arguments of ``prob3d-eval-table``."""
+
+    runs: tyro.conf.Positional[tuple[str, ...]]
+    """Metric JSONs, each ``PATH`` or ``NAME=PATH``."""
+    output_path: Path = Path("protocol_table.md")
+    """The Markdown table (``.md`` is added when the name has another suffix or none); the CSV is written beside it
+    with the suffix ``.csv``."""
+    panels: Optional[Path] = None
+    """Write per-image ``render | GT | visibility | error`` panels into this folder (one sub-folder per row)."""
+    renders: tuple[str, ...] = field(default_factory=tuple)
+    """Per-image arrays for rows whose JSON has no ``renders_dir``: ``NAME=DIR``."""
+
+
+def write_table(args: EvalTableArgs) -> str:
+    """``prob3d-eval-table``'s work: the table of ``args.runs`` as Markdown and CSV (and the panels); returns the
+    Markdown."""
+    if not args.runs:
+        raise TableError("give at least one metrics JSON")
+    rows = load_rows(args.runs)
+    table = markdown_table(rows)
+    markdown, table_csv = table_paths(args.output_path)
+    markdown.parent.mkdir(parents=True, exist_ok=True)
+    markdown.write_text(table, "utf8")
+    write_csv(rows, table_csv)
+    if args.panels is not None:
+        renders = {n: Path(p) for n, p in (parse_run(s) for s in args.renders) if n is not None}
+        write_panels(rows, args.panels, renders)
+    return table

@@ -14,87 +14,12 @@ dataparser chose (``auto``: exact where the frames have it, else pseudo-GT), so 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Callable, Literal, Optional, Sequence
+from typing import Optional, Sequence
 
 import tyro
 
-from prob3d_plugins.common import compat
-from prob3d_plugins.scripts.cli import CLIError, check_load_config, entrypoint_for, run_tool
-
-
-@dataclass
-class EvalProtocolArgs:
-    """Arguments of ``prob3d-eval-protocol``."""
-
-    load_config: Path
-    """The ``config.yml`` of a run trained with ``nerfbusters-data``."""
-    output_path: Path = Path("protocol.json")
-    """Where to write the metrics JSON."""
-    render_output_path: Optional[Path] = None
-    """Also save per-image arrays (render, GT, visibility, mask, depths) in this folder, for
-    ``prob3d-eval-table --panels`` (``ns-eval``'s option of that name)."""
-    lpips: bool = True
-    """Compute LPIPS (needs the AlexNet weights on disk; skipped with a warning otherwise)."""
-    downscale_factor: int = 1
-    """Evaluate at 1/f resolution (the released renders use ``--downscale-factor 2``)."""
-    ground_truth: Literal["config", "exact", "pseudo"] = "config"
-    """Ground truth to score against: the run's own ``nerfbusters-data --ground-truth`` choice (``config``), the
-    frames' exact depth/normals (``exact``), or the ``prob3d-pseudo-gt`` folder of the dataset (``pseudo``)."""
-
-
-def _ground_truth_callback(choice: str) -> Callable[[Any], Any]:
-    """An ``eval_setup`` callback that sets the run's two-video parser to ``choice`` ground truth."""
-
-    def update(config: Any) -> Any:
-        if choice == "config":
-            return config
-        parser = config.pipeline.datamanager.dataparser
-        if not hasattr(parser, "ground_truth"):
-            raise CLIError(
-                f"--ground-truth {choice}: the run's dataparser ({type(parser).__name__}) has no ground-truth choice; "
-                "train on nerfbusters-data"
-            )
-        parser.ground_truth = choice
-        return config
-
-    return update
-
-
-def run(args: EvalProtocolArgs) -> dict:
-    """Load the run, evaluate it, write the JSON, and return the results."""
-    compat.apply()
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    from prob3d_plugins.protocol.evaluate import RENDERS_DIR_NAME, evaluate_pipeline, write_eval_json
-
-    config, pipeline, checkpoint, _ = eval_setup(
-        check_load_config(args.load_config),
-        test_mode="test",
-        update_config_callback=_ground_truth_callback(args.ground_truth),
-    )
-    results = evaluate_pipeline(
-        pipeline,
-        output_path=args.render_output_path,
-        get_std=True,
-        use_lpips=args.lpips,
-        downscale_factor=args.downscale_factor,
-    )
-    meta = pipeline.datamanager.eval_dataset.metadata["two_video_protocol"]
-    extra = {
-        "ground_truth": meta["source"],
-        "depth_threshold": meta["depth_threshold"],
-        "min_views": meta["min_views"],
-        "occlusion_aware": bool(meta.get("occlusion_aware")),
-        "num_images": len(pipeline.datamanager.eval_dataset),
-        "downscale_factor": args.downscale_factor,
-        "metric_definitions": "ssim/lpips: released (images zeroed outside the mask, maps averaged over the mask); "
-        "*_in_context: maps of the unmasked images averaged over the mask",
-        "renders_dir": None if args.render_output_path is None else str(args.render_output_path / RENDERS_DIR_NAME),
-    }
-    write_eval_json(args.output_path, config.experiment_name, config.method_name, checkpoint, results, extra)
-    return results
+from prob3d_plugins.protocol.evaluate import EvalProtocolArgs, evaluate_run
+from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -102,7 +27,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = tyro.cli(EvalProtocolArgs, args=argv, prog="prob3d-eval-protocol", description=__doc__)
 
     def work() -> None:
-        results = run(args)
+        results = evaluate_run(args)
         shown = ", ".join(f"{k} {results[k]:.4g}" for k in ("psnr", "ssim", "coverage", "depth_mse") if k in results)
         print(f"{shown}; wrote {args.output_path}")
 

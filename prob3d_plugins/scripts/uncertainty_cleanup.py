@@ -16,13 +16,12 @@ from typing import Optional, Sequence
 
 import tyro
 
-from prob3d_plugins.laplace.methods import UnsupportedRunError
 from prob3d_plugins.scripts.cli import entrypoint_for, run_tool
 
 
 @dataclass
 class CleanArgs:
-    """Arguments of ``prob3d-uncertainty-clean``."""
+    """Arguments of ``prob3d-uncertainty-clean`` (those of :func:`prob3d_plugins.laplace.cleanup.clean_run`)."""
 
     load_config: Path
     """The ``config.yml`` of the run the posterior was fitted for."""
@@ -41,39 +40,14 @@ class CleanArgs:
     """Replace an existing cleaned run."""
 
 
-def clean(args: CleanArgs) -> Path:
-    """Write the cleaned run; return its config path."""
-    from prob3d_plugins.laplace.cleanup import write_cleaned_run
-    from prob3d_plugins.laplace.methods import load_pipeline
-    from prob3d_plugins.laplace.posterior import LaplacePosterior
-
-    if not 0.0 < args.threshold <= 1.0:
-        raise UnsupportedRunError(f"--threshold must be in (0, 1], got {args.threshold}")
-    config, pipeline, checkpoint = load_pipeline(args.load_config)
-    if args.laplace is None:
-        from prob3d_plugins.scripts.uncertainty import fit_posterior
-
-        posterior = fit_posterior(pipeline)
-        posterior.info["config"] = str(args.load_config)
-    else:
-        try:
-            posterior = LaplacePosterior.load(args.laplace, pipeline.model)
-        except (FileNotFoundError, ValueError) as err:
-            raise UnsupportedRunError(str(err)) from err
-    removed = float((posterior.relative_std() >= args.threshold).float().mean())
-    path = write_cleaned_run(config, checkpoint, posterior, args.threshold, args.output_dir, args.name, args.overwrite)
-    if args.laplace is None:
-        posterior.save(path.parent / "laplace.pt", overwrite=True)
-    print(f"removed {100 * removed:.1f}% of the grid vertices; wrote {path}")
-    return path
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse arguments, clean, and return the exit status (2 on bad input)."""
     args = tyro.cli(CleanArgs, args=argv, prog="prob3d-uncertainty-clean", description=__doc__)
 
     def work() -> None:
-        clean(args)
+        from prob3d_plugins.laplace.cleanup import clean_run  # imports nerfstudio: not needed for --help
+
+        clean_run(args.load_config, args.laplace, args.threshold, args.output_dir, args.name, args.overwrite)
 
     return run_tool("prob3d-uncertainty-clean", work, bad_input=(FileExistsError,))
 
