@@ -205,3 +205,36 @@ def test_nothing_refers_to_an_old_module_path() -> None:
         if rel not in allowed and path.suffix in {".py", ".md", ".sh"}:
             found += [f"{rel}: {m}" for m in _old_path_mentions(path.read_text())]
     assert not found, "\n".join(found)
+
+
+def _not_thin(source: str) -> list[str]:
+    """What makes a CLI module more than tyro parsing plus a call into the library: a top-level function other than
+    ``main``/``main_*``/``parse``/``run``, a class that is not a ``@dataclass`` of options, or more than 120 lines."""
+    tree = ast.parse(source)
+    found = []
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            name = node.name.lstrip("_")
+            if not (name in {"main", "parse", "run"} or name.startswith("main_")):
+                found.append(f"function {node.name}")
+        elif isinstance(node, ast.ClassDef):
+            decorators = {getattr(d, "id", getattr(d, "attr", "")) for d in node.decorator_list}
+            if "dataclass" not in decorators:
+                found.append(f"class {node.name}")
+    if len(source.splitlines()) > 120:
+        found.append(f"{len(source.splitlines())} lines")
+    return found
+
+
+def test_console_scripts_are_thin() -> None:
+    """``prob3d_plugins/scripts/*.py`` parse options with tyro and call the library: the work lives in the method
+    packages, where tests and benchmarks import it."""
+    assert _not_thin("def render_frames(x):\n    pass\n") == ["function render_frames"]  # the check can fail
+    assert not _not_thin("@dataclass\nclass Args:\n    x: int = 0\n\ndef main(argv=None):\n    return 0\n")
+    found = [
+        f"{p.name}: {what}"
+        for p in sorted((REPO / "prob3d_plugins" / "scripts").glob("*.py"))
+        if p.name not in {"__init__.py", "cli.py"}
+        for what in _not_thin(p.read_text())
+    ]
+    assert not found, "\n".join(found)

@@ -4,11 +4,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Any, Callable, Literal, Optional
 
 from prob3d_plugins.common.errors import CLIError
 
-__all__ = ["check_load_config", "load_pipeline"]
+__all__ = ["check_load_config", "load_pipeline", "load_run"]
 
 
 def check_load_config(path: Optional[Path], flag: str = "--load-config") -> Path:
@@ -24,14 +24,27 @@ def check_load_config(path: Optional[Path], flag: str = "--load-config") -> Path
     return path
 
 
-def load_pipeline(config: Path, test_mode: Literal["test", "val", "inference"] = "test", flag: str = "--load-config"):
-    """The pipeline of the run whose ``config.yml`` is ``config`` (checked first; ``flag`` names it in the error),
-    with its newest checkpoint, in eval mode (nerfstudio's ``eval_setup``). The compat fixes are applied first, so a
-    library call behaves as the command line does."""
+def load_run(
+    config: Path,
+    test_mode: Literal["test", "val", "inference"] = "test",
+    flag: str = "--load-config",
+    update_config_callback: Optional[Callable[[Any], Any]] = None,
+) -> tuple[Any, Any, Path]:
+    """(config, pipeline, checkpoint path) of the run whose ``config.yml`` is ``config`` (checked first; ``flag``
+    names it in the error), with its newest checkpoint, in eval mode: nerfstudio's ``eval_setup``, as ``ns-eval``
+    loads a run. The compat fixes are applied first, so a library call behaves as the command line does.
+    ``update_config_callback`` edits the loaded config before the pipeline is built (``eval_setup``'s hook)."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     from prob3d_plugins.common import compat
 
     compat.apply()
-    _, pipeline, _, _ = eval_setup(check_load_config(config, flag), test_mode=test_mode)  # in eval mode
-    return pipeline
+    loaded, pipeline, checkpoint, _ = eval_setup(
+        check_load_config(config, flag), test_mode=test_mode, update_config_callback=update_config_callback
+    )
+    return loaded, pipeline, checkpoint
+
+
+def load_pipeline(config: Path, test_mode: Literal["test", "val", "inference"] = "test", flag: str = "--load-config"):
+    """The pipeline of :func:`load_run`."""
+    return load_run(config, test_mode, flag)[1]

@@ -49,12 +49,9 @@ def read_run_config(config_path: Path) -> Any:
 
 
 def load_pipeline(config_path: Path):
-    """(config, pipeline, checkpoint path) of a supported run, loaded as ``ns-eval`` loads it (test mode)."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    from prob3d_plugins.common import compat
+    """(config, pipeline, checkpoint path) of a supported run (:func:`read_run_config` first), loaded as ``ns-eval``
+    loads it (:func:`prob3d_plugins.common.runs.load_run`, test mode)."""
+    from prob3d_plugins.common.runs import load_run
 
     read_run_config(config_path)
-    compat.apply()
-    config, pipeline, checkpoint, _ = eval_setup(Path(config_path), test_mode="test")
-    return config, pipeline, checkpoint
+    return load_run(Path(config_path), "test")

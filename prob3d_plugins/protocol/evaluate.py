@@ -50,7 +50,7 @@ from prob3d_plugins.common import compat
 from prob3d_plugins.common.errors import ConfigError, TwoVideoDataError
 from prob3d_plugins.common.files import atomic_write_json, save_png
 from prob3d_plugins.common.progress import progress_bar
-from prob3d_plugins.common.runs import check_load_config
+from prob3d_plugins.common.runs import load_run
 from prob3d_plugins.protocol import metrics as protocol_metrics
 from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
@@ -459,13 +459,8 @@ def _ground_truth_callback(choice: str) -> Callable[[Any], Any]:
 def evaluate_run(args: EvalProtocolArgs) -> dict:
     """``prob3d-eval-protocol``'s work: load the run as ``ns-eval`` does, evaluate it (:func:`evaluate_pipeline`),
     write the JSON (:func:`write_eval_json`), and return the results."""
-    compat.apply()
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    config, pipeline, checkpoint, _ = eval_setup(
-        check_load_config(args.load_config),
-        test_mode="test",
-        update_config_callback=_ground_truth_callback(args.ground_truth),
+    config, pipeline, checkpoint = load_run(
+        args.load_config, "test", update_config_callback=_ground_truth_callback(args.ground_truth)
     )
     results = evaluate_pipeline(
         pipeline,

@@ -135,12 +135,11 @@ def train_pseudo_gt_model(args: PseudoGTArgs, output_dir: Path) -> Path:
 def render_pseudo_gt(config_path: Path, out: Path, include_training_frames: bool, progress: bool = True) -> dict:
     """Render depth/normals (+ visibility of evaluation frames) of a both-videos run into ``out`` (``progress``: show
     a progress bar)."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
+    from prob3d_plugins.common.runs import load_run
     from prob3d_plugins.protocol.evaluate import camera_rays, is_z_depth_model, model_geometry
     from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
-    config, pipeline, checkpoint, _ = eval_setup(config_path, test_mode="test")
+    config, pipeline, checkpoint = load_run(config_path, "test")
     for line in settings_warnings(config):
         print(f"prob3d-pseudo-gt: warning: {line}")
     dm = pipeline.datamanager
