@@ -82,10 +82,9 @@ class ProcessTwoVideosArgs:
     matching: Literal["auto", "sequential", "exhaustive"] = "auto"
     """Feature matching (see the module docstring); ``auto`` = exhaustive up to ``exhaustive_max_frames``."""
     exhaustive_max_frames: int = 200
-    """``--matching auto`` matches all pairs up to this many frames in all, sequentially above. On the 128 px
-    two-video scenes of ``benchmarks/real_capture_benchmark.py`` (90 + 60 frames) exhaustive matching gave
-    median errors under 0.8 degrees where sequential matching, with every frame registered, gave 9-27 degrees on
-    4 of 5 models (2026-12-16); exhaustive took 110 s there on one thread."""
+    """``--matching auto`` matches all pairs up to this many frames in all, sequentially above: on the two-video
+    scenes of ``benchmarks/real_capture_benchmark.py`` sequential matching gave distorted models where exhaustive
+    matching did not (numbers in benchmarks/README.md, real captures)."""
     sequential_overlap: int = 10
     """Sequential matching: each frame is matched with this many following frames of its own video."""
     cross_video_stride: int = 5

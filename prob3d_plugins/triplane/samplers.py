@@ -5,7 +5,7 @@ corrector after each DDIM step or a Langevin fine-tune after the last one.
 sampler               what it does
 ====================  =========================================================================================
 ``guided-finetune``   (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`; chosen among the three
-                      samplers on the family-stratified collection's 6 validation instances, 2026-12-17) DDIM
+                      samplers on the family-stratified collection's 6 validation instances) DDIM
                       with the ``step_rule`` given (``nll`` by default: a tempered step whose size ``scale``
                       sets), then ``finetune_steps`` Adam steps per sample on the exact likelihood plus the
                       diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The fine-tune is an optimiser:
@@ -70,7 +70,7 @@ primitives and two composed shapes, the test instances the same mix) at all ten 
 steps), among the three samplers ``guided-finetune``, ``guided`` and ``tweedie-langevin`` (T = 1000) x 13 scales
 (0.05-0.5) x 5 kernels (Gaussian, Student t with 2, 3, 5, 10 dof) x 4 spread gains (0-3), with and without the
 residual scale (7 factors 0.5-1.2), 1203 candidates, by the object pixels' coverage error of the predictive 50% /
-90% intervals (``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``, 2026-12-17:
+90% intervals (``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``:
 ``benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.md``): 0.150 +- 0.097 (0 is
 calibrated; posterior-mean PSNR 19.29 dB, 6.3 s per sample on one CPU thread); ``guided``'s best 0.163 +- 0.091
 (18.80 dB, 0.7 s: pass ``--sampler guided`` for the fast sampler), ``tweedie-langevin``'s best 0.182 +- 0.088
