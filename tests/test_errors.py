@@ -155,7 +155,7 @@ def test_a_truncated_json_file_fails_with_one_line_naming_it(kind: str, tmp_path
 
 
 def test_read_json_names_a_missing_or_binary_file(tmp_path: Path) -> None:
-    from prob3d_plugins.common.json_files import read_json
+    from prob3d_plugins.common.files import read_json
 
     with pytest.raises(errors.DataError, match=r"missing\.json: not found$"):
         read_json(tmp_path / "missing.json")

@@ -6,6 +6,10 @@ priors share it without one borrowing the other's module. Every file or folder t
 older one goes through :func:`atomic_file` or :func:`atomic_folder`: the content is written to a temporary
 sibling and renamed over the target only when it is complete, so a crash, a full disk or an exception in the
 writer never leaves a half-written file (the old one stays, or nothing is there).
+
+:func:`read_json` reads the JSON files that users hand to prob3d (``transforms.json``, ``collection.json``,
+manifests): a truncated or foreign file is one :class:`~prob3d_plugins.common.errors.Prob3dError` line naming it,
+not a ``JSONDecodeError`` traceback through nerfstudio's dataparser machinery.
 """
 
 from __future__ import annotations
@@ -21,13 +25,14 @@ from typing import Any, Callable, Iterator, Optional, Union
 import numpy as np
 import torch
 
-from prob3d_plugins.common.errors import Prob3dError
+from prob3d_plugins.common.errors import DataError, Prob3dError
 
 __all__ = [
     "CheckpointError",
     "atomic_file",
     "atomic_folder",
     "atomic_save",
+    "read_json",
     "atomic_write_json",
     "atomic_write_text",
     "save_png",
@@ -144,3 +149,21 @@ def save_png(path: Union[str, Path], image: np.ndarray, upscale: int = 1) -> Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(data).save(path)
     return path
+
+
+def read_json(path: Union[str, Path], error: type[Prob3dError] = DataError) -> Any:
+    """The JSON document at ``path``. A file that is missing, unreadable or not valid JSON (a truncated copy, say)
+    raises ``error`` (a :class:`DataError` unless the caller names its own class) with one line naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(f"{path}: cannot be read ({getattr(err, 'strerror', None) or err})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise error(
+            f"{path}: not valid JSON ({err.msg} at line {err.lineno}, column {err.colno}); is the file complete?"
+        ) from None

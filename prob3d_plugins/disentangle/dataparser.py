@@ -36,7 +36,7 @@ from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from PIL import Image
 
 from prob3d_plugins.common.errors import Prob3dError
-from prob3d_plugins.common.json_files import read_json
+from prob3d_plugins.common.files import read_json
 from prob3d_plugins.scenes.dataparser import Prob3dScene, Prob3dSceneDataParserConfig
 
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy")

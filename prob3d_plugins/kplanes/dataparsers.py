@@ -28,7 +28,7 @@ from nerfstudio.data.dataparsers.dnerf_dataparser import DNeRF, DNeRFDataParserC
 from nerfstudio.data.scene_box import SceneBox
 
 from prob3d_plugins.common.errors import ConfigError
-from prob3d_plugins.common.json_files import read_json
+from prob3d_plugins.common.files import read_json
 
 
 def _with_box(outputs: DataparserOutputs, bound: float) -> DataparserOutputs:

@@ -38,7 +38,7 @@ from nerfstudio.data.dataparsers import nerfstudio_dataparser
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
 from prob3d_plugins.common.errors import TwoVideoDataError  # defined there; importable from here as before
-from prob3d_plugins.common.json_files import read_json
+from prob3d_plugins.common.files import read_json
 from prob3d_plugins.scenes.dataparser import Prob3dScene, Prob3dSceneDataParserConfig
 
 PSEUDO_GT_DIR = "pseudo_gt"

@@ -22,7 +22,7 @@ from typing import Literal, Type
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, NerfstudioDataParserConfig
 
-from prob3d_plugins.common.json_files import read_json
+from prob3d_plugins.common.files import read_json
 
 EXTRA_KEYS = {
     "normal_file_path": "normal_filenames",

@@ -32,7 +32,7 @@ from PIL import Image
 
 from prob3d_plugins.common.constants import SCENE_BOUND
 from prob3d_plugins.common.errors import Prob3dError
-from prob3d_plugins.common.json_files import read_json
+from prob3d_plugins.common.files import read_json
 
 COLLECTION_FILE = "collection.json"
 """Name of the collection's index file."""
