@@ -31,6 +31,8 @@ DENSITY = 60.0
 
 GREY = 0.2
 """The uniform wall's grey (away from the 0.5 a fresh colour field starts at)."""
+WHITE = torch.ones(3)
+"""The evaluation background colour (the wall is opaque on every ray here, so it is never seen)."""
 
 
 def _wall_colour_uniform(p: torch.Tensor) -> torch.Tensor:
@@ -145,7 +147,7 @@ def test_camouflage_turns_the_sphere_into_the_wall():
     rays, xs, ys = _grid(16, 16)
     sv = sample_volumes(scene, rays)
     colours = ColourField(AABB)
-    losses = optimise(colours, lambda step: camouflage_objective(colours, sv), steps=150, lr=3e-2)
+    losses = optimise(colours, lambda step: camouflage_objective(colours, sv, WHITE), steps=150, lr=3e-2)
     assert losses[-1] < 1e-3 < losses[0]
     with torch.no_grad():
         out = recoloured_outputs(colours, sv)
@@ -180,7 +182,7 @@ def test_semantic_edit_changes_the_object_and_not_the_background():
     text = torch.tensor([[0.0, 1.0, 0.0]])
     optimise(
         colours,
-        lambda step: semantic_objective(colours, sv, (h, w), _greenness_encoder, text)["total"],
+        lambda step: semantic_objective(colours, sv, (h, w), _greenness_encoder, text, WHITE)["total"],
         steps=60,
         lr=3e-2,
     )

@@ -119,6 +119,8 @@ class Camouflage(Common):
     """Training-camera rays per step."""
     lr: float = 1e-2
     """Adam learning rate."""
+    view_dependent: bool = False
+    """The new colours also depend on the view direction (a colour field with a direction input)."""
 
 
 @dataclass
@@ -145,6 +147,8 @@ class Semantic(Common):
     """Longer image side of the views rendered for CLIP."""
     lr: float = 1e-2
     """Adam learning rate."""
+    view_dependent: bool = False
+    """The new colours also depend on the view direction (a colour field with a direction input)."""
     clip_model: str = "ViT-B-32"
     """open_clip architecture, or ``tiny-random`` (a tiny random encoder for smoke tests)."""
     clip_weights: Optional[Path] = None
@@ -233,7 +237,7 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
         )
         return renderer, None, info
     if isinstance(task, Camouflage):
-        res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
+        res = T.camouflage(model, train_cameras, task.steps, task.rays, task.lr, seed, progress, task.view_dependent)
         return res.renderer, res, {}
     if isinstance(task, NonNegative):
         res = T.non_negative(model, train_cameras, task.steps, task.rays, task.lr, seed, progress)
@@ -243,7 +247,16 @@ def build_renderer(task, model, train_cameras, seed: int = 0, progress: bool = T
 
         encoder = load_clip(task.clip_model, task.clip_weights, device=str(model.device))
         res = T.semantic(
-            model, train_cameras, encoder, task.prompt, task.steps, task.resolution, task.lr, seed, progress
+            model,
+            train_cameras,
+            encoder,
+            task.prompt,
+            task.steps,
+            task.resolution,
+            task.lr,
+            seed,
+            progress,
+            task.view_dependent,
         )
         return res.renderer, res, {}
     raise T.ManipulationError(f"unknown task {task!r}")

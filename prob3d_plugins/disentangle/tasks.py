@@ -85,13 +85,26 @@ def sample_volumes(
     return SampledVolumes(ray_samples, full, background, foreground_volume(full, background))
 
 
+def eval_background_colour(model: DisentangledModel) -> Tensor:
+    """The evaluation background colour ``[3]`` (``eval_background_color``) that every renderer here blends behind
+    what is not opaque."""
+    return RGBRenderer.get_background_color(model.config.eval_background_color, (3,), model.device)
+
+
+def blend_background(light: Tensor, weights: Tensor, colour: Tensor) -> Tensor:
+    """What a render shows: its light ``[..., 3]`` (summed over samples) plus the background colour ``[3]`` behind
+    what its per-sample ``weights`` ``[..., S, 1]`` leave transparent, ``light + colour (1 - A)`` with
+    ``A = clamp(sum_i max(w_i, 0), 0, 1)``. Not clamped, so that the edit objectives keep their gradient."""
+    acc = weights.clamp_min(0.0).sum(dim=-2).clamp(0.0, 1.0)
+    return light + colour.to(light) * (1.0 - acc)
+
+
 def _finish(model: DisentangledModel, rgb: Tensor, weights: Tensor, ray_samples: RaySamples) -> Dict[str, Tensor]:
     """Blend the evaluation background behind what is not opaque, and render depth from (clamped) weights."""
     w = weights.clamp_min(0.0)
     acc = w.sum(dim=-2).clamp(0.0, 1.0)
-    background = RGBRenderer.get_background_color(model.config.eval_background_color, rgb.shape, rgb.device)
     return {
-        "rgb": (rgb + background * (1.0 - acc)).clamp(0.0, 1.0),
+        "rgb": blend_background(rgb, weights, eval_background_colour(model)).clamp(0.0, 1.0),
         "accumulation": acc,
         "depth": model.renderer_depth(weights=w, ray_samples=ray_samples),
     }
@@ -402,7 +415,8 @@ def recoloured_foreground(colours: ColourField, sv: SampledVolumes) -> Foregroun
     """The foreground with its weights as trained and the colours of ``colours`` on its object samples; the hidden
     background keeps its own light (:func:`prob3d_plugins.disentangle.volume_mixing.recoloured_light`)."""
     fv = _frozen(sv).foreground
-    return Foreground(fv.weights, recoloured_light(fv, colours(sv.ray_samples.frustums.get_positions())))
+    fr = sv.ray_samples.frustums
+    return Foreground(fv.weights, recoloured_light(fv, colours(fr.get_positions(), fr.directions)))
 
 
 def camouflage_colours(colours: ColourField, sv: SampledVolumes) -> Tensor:
@@ -412,9 +426,28 @@ def camouflage_colours(colours: ColourField, sv: SampledVolumes) -> Tensor:
     return recombine(_frozen(sv).background, fg.weights, fg.light, "signed")
 
 
-def camouflage_objective(colours: ColourField, sv: SampledVolumes) -> Tensor:
-    """Eq 6.4 on a batch of sampled rays: the recoloured composite against the background render."""
-    return camouflage_loss(camouflage_colours(colours, sv), sv.background.light.sum(dim=-2).detach())
+def shown_composite(colours: ColourField, sv: SampledVolumes, background_colour: Tensor) -> Tensor:
+    """The recoloured composite as the renderer shows it: :func:`camouflage_colours` with ``background_colour``
+    ``[3]`` blended behind what the composite's weights (eq 6.3's, ``w_bg + w_fg`` = the full volume's) leave
+    transparent."""
+    fz = _frozen(sv)
+    weights = recombine_weights(fz.background.weights, fz.foreground.weights, "signed")
+    return blend_background(camouflage_colours(colours, sv), weights, background_colour)
+
+
+def shown_background(sv: SampledVolumes, background_colour: Tensor) -> Tensor:
+    """The background volume's render as removal shows it (``c_hat_bg`` of eqs 6.4 and 6.6-6.8): its light with
+    ``background_colour`` blended behind it (detached)."""
+    bg = _frozen(sv).background
+    return blend_background(bg.light.sum(dim=-2), bg.weights, background_colour)
+
+
+def camouflage_objective(colours: ColourField, sv: SampledVolumes, background_colour: Tensor) -> Tensor:
+    """Eq 6.4 on a batch of sampled rays: the recoloured composite against the background render, *both as the
+    renderer shows them*, with ``background_colour`` (the evaluation background, :func:`eval_background_colour`)
+    blended behind what each leaves transparent. Without it an object in front of empty space is fitted to the
+    background volume's light alone (0 there) and comes out black, while removal shows the background colour."""
+    return camouflage_loss(shown_composite(colours, sv, background_colour), shown_background(sv, background_colour))
 
 
 def recoloured_outputs(colours: ColourField, sv: SampledVolumes) -> Dict[str, Tensor]:
@@ -454,18 +487,21 @@ def camouflage(
     lr: float = 1e-2,
     seed: int = 0,
     progress: bool = True,
+    view_dependent: bool = False,
 ) -> EditResult:
     """Object camouflage (eq 6.4): fix the foreground's weights (so its depth) and optimise its colours so that the
-    composite matches the background render, on random rays of ``cameras``."""
+    composite matches the background render (both with the evaluation background colour blended in), on random rays
+    of ``cameras``. ``view_dependent``: the colour field also takes the view direction."""
     check_model(model)
     gen = torch.Generator().manual_seed(seed)
-    colours = ColourField(model.scene_box.aabb).to(model.device)
+    colours = ColourField(model.scene_box.aabb, view_dependent=view_dependent).to(model.device)
+    background_colour = eval_background_colour(model)
 
     def loss_fn(step: int) -> Tensor:
         rays = model.collider(random_rays(cameras, num_rays, gen, model.device))
         with torch.no_grad():
             sv = sample_volumes(model, rays)
-        return camouflage_objective(colours, sv)
+        return camouflage_objective(colours, sv, background_colour)
 
     losses = optimise(colours, loss_fn, steps, lr, "camouflage", progress)
 
@@ -488,17 +524,20 @@ def non_negative(
     progress: bool = True,
 ) -> EditResult:
     """Non-negative 3D inpainting (eq 6.5): a residual volume, which can only add light, optimised so that
-    full + residual matches the background."""
+    full + residual matches the background (the full and the background renders as shown, with the evaluation
+    background colour blended in; the residual adds light on top, as see-through AR does)."""
     check_model(model)
     gen = torch.Generator().manual_seed(seed)
     residual = ResidualField(model.scene_box.aabb).to(model.device)
+    background_colour = eval_background_colour(model)
 
     def loss_fn(step: int) -> Tensor:
         rays = model.collider(random_rays(cameras, num_rays, gen, model.device))
         with torch.no_grad():
             sv = sample_volumes(model, rays)
+            full = blend_background(sv.full.light.sum(dim=-2), sv.full.weights, background_colour)
         return non_negative_loss(
-            sv.full.light.sum(dim=-2), residual_light(residual, sv.ray_samples), sv.background.light.sum(dim=-2)
+            full, residual_light(residual, sv.ray_samples), shown_background(sv, background_colour)
         )
 
     losses = optimise(residual, loss_fn, steps, lr, "non-negative", progress)
@@ -538,18 +577,22 @@ def semantic(
     lr: float = 1e-2,
     seed: int = 0,
     progress: bool = True,
+    view_dependent: bool = False,
 ) -> EditResult:
     """Semantic editing (eqs 6.6-6.8): optimise the foreground colours (weights fixed) so that CLIP finds the
     composite, with the background outside the foreground mask, close to ``prompt`` and to the background context.
 
     Each step renders one random camera at ``resolution`` pixels on its longer side (the thesis renders 252x189 and
     feeds a 128x128 grid to CLIP at 224). The mask m is the foreground's rendered opacity (so it exists for any view).
-    ``encoder`` is a :class:`prob3d_plugins.disentangle.clip_model.ClipEncoder`."""
+    ``encoder`` is a :class:`prob3d_plugins.disentangle.clip_model.ClipEncoder`. Both images carry the evaluation
+    background colour where they are transparent, as rendered. ``view_dependent``: the colour field also takes the
+    view direction."""
     check_model(model)
     if not prompt.strip():
         raise ManipulationError("semantic editing needs a non-empty --prompt")
     gen = torch.Generator().manual_seed(seed)
-    colours = ColourField(model.scene_box.aabb).to(model.device)
+    colours = ColourField(model.scene_box.aabb, view_dependent=view_dependent).to(model.device)
+    background_colour = eval_background_colour(model)
     small = _rescaled(cameras, resolution)
     with torch.no_grad():
         text = encoder.encode_text([prompt]).to(model.device)
@@ -561,7 +604,7 @@ def semantic(
         rays = model.collider(bundle.flatten())
         with torch.no_grad():
             sv = sample_volumes(model, rays)
-        return semantic_objective(colours, sv, (h, w), encoder.encode_image, text)["total"]
+        return semantic_objective(colours, sv, (h, w), encoder.encode_image, text, background_colour)["total"]
 
     losses = optimise(colours, loss_fn, steps, lr, "semantic", progress)
 
@@ -574,13 +617,15 @@ def semantic_objective(
     shape: tuple[int, int],
     encode_image: Callable[[Tensor], Tensor],
     text: Tensor,
+    background_colour: Tensor,
 ) -> Dict[str, Tensor]:
     """Eqs 6.6-6.8 on the sampled rays of one image of ``shape`` (H, W): the recoloured composite x_hat, the
-    background x_hat_bg and the mask m = the foreground's opacity (clamped to [0, 1])."""
+    background x_hat_bg (both as rendered, ``background_colour`` ``[3]`` blended behind what each leaves
+    transparent) and the mask m = the foreground's opacity (clamped to [0, 1])."""
     h, w = shape
-    bg = sv.background.light.sum(dim=-2).detach()
+    bg = shown_background(sv, background_colour)
     mask = render_foreground(_frozen(sv).foreground)["accumulation"].clamp(0.0, 1.0)
-    comp = camouflage_colours(colours, sv)
+    comp = shown_composite(colours, sv, background_colour)
 
     def img(x: Tensor) -> Tensor:
         return x.reshape(h, w, -1).permute(2, 0, 1)[None]
