@@ -143,8 +143,11 @@ def test_ula_finetune_with_zero_prior_and_likelihood_weight_is_a_random_walk_of_
     e = 0.5 * delta * float(1 - prior.alphas_cumprod[t])
     one = langevin_finetune(prior, renderer, z, [obs], 1, torch.Generator(), 1e12, delta, t, max_drift=0.0)
     moved = (prior.normalise(one) - prior.normalise(z)).flatten()
-    drift = -e * prior(prior.normalise(z), t) / float(1 - prior.alphas_cumprod[t]) ** 0.5
+    x, ab = prior.normalise(z), prior.alphas_cumprod[t]
+    eps = ab.sqrt() * prior(x, t) + (1 - ab).sqrt() * x  # the noise implied by the v-prediction
+    drift = -e * eps / float(1 - ab) ** 0.5
     assert float((moved - drift.flatten()).std()) == pytest.approx((2 * e) ** 0.5, rel=0.05)
+    assert float((moved - drift.flatten()).mean().abs()) < 0.1 * (2 * e) ** 0.5
 
 
 def test_oracle_gaussian_samples_cover_their_nominal_intervals():

@@ -187,6 +187,21 @@ class LatentPrior(DiffusionPrior):
             return (x_t - (1 - ab).sqrt() * output) / ab.sqrt()
         return ab.sqrt() * x_t - (1 - ab).sqrt() * output
 
+    def predict_eps(self, x_t: Tensor, t: int, output: Tensor) -> Tensor:
+        """The noise implied by the network output at timestep ``t``: ``sqrt(ab) v + sqrt(1 - ab) x_t``
+        (v-prediction: from ``x_t = sqrt(ab) x0 + sqrt(1 - ab) eps`` and ``v = sqrt(ab) eps - sqrt(1 - ab) x0``) or the
+        output itself (epsilon)."""
+        if self.config.prediction_type == "epsilon":
+            return output
+        ab = self.alphas_cumprod[int(t)]
+        return ab.sqrt() * output + (1 - ab).sqrt() * x_t
+
+    def score(self, x_t: Tensor, t: int, output: Optional[Tensor] = None) -> Tensor:
+        """The prior's score at noise level ``t``, ``grad log p_t(x_t) = -eps(x_t, t) / sqrt(1 - ab_t)``, with the noise
+        of :meth:`predict_eps` (``output``: the network output at ``x_t`` if already computed)."""
+        out = self(x_t, t) if output is None else output
+        return -self.predict_eps(x_t, t, out) / (1 - self.alphas_cumprod[int(t)]).sqrt()
+
     def output_for_x0(self, x_t: Tensor, t: int, x0: Tensor) -> Tensor:
         """The network output that implies ``x0`` at ``x_t`` (inverse of :meth:`predict_x0` in the output); DDIM's
         implied noise is then ``(x_t - sqrt(ab) x0) / sqrt(1 - ab)``, as SSDNeRF recomputes it after guidance."""

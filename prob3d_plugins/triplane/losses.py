@@ -5,6 +5,8 @@ All are small pure functions of tensors returning a scalar (means, so weights do
 
 from __future__ import annotations
 
+from typing import Union
+
 from torch import Tensor
 
 
@@ -22,9 +24,10 @@ def latent_tv(latents: Tensor) -> Tensor:
     return dh.square().mean() + dw.square().mean()
 
 
-def gaussian_nll(pred: Tensor, target: Tensor, sigma: float) -> Tensor:
+def gaussian_nll(pred: Tensor, target: Tensor, sigma: Union[float, Tensor]) -> Tensor:
     """Per-observation Gaussian negative log-likelihood without its constant,
-    ``-log N(y; A(z), sigma^2 I) = ||y - A(z)||^2 / (2 sigma^2) + const``, averaged over observations (rows of
-    ``pred``/``target``; channels are summed). DPS (Chung et al. 2023) eq. 11 with ``A`` = rendering."""
-    residual = (pred - target).reshape(pred.shape[0], -1)
-    return residual.square().sum(-1).mean() / (2.0 * sigma * sigma)
+    ``-log N(y; A(z), diag(sigma^2)) = sum_c (y_c - A_c(z))^2 / (2 sigma_c^2) + const``, averaged over observations
+    (rows of ``pred``/``target``; channels are summed). ``sigma``: one std for every channel, or one per channel
+    (``[C]``, broadcast over the rows). DPS (Chung et al. 2023) eq. 11 with ``A`` = rendering."""
+    residual = ((pred - target) / sigma).reshape(pred.shape[0], -1)
+    return residual.square().sum(-1).mean() / 2.0

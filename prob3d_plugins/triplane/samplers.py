@@ -218,7 +218,8 @@ def langevin_finetune(
     """The fine-tune as an MCMC step (ours): ``steps`` unadjusted Langevin steps on the latents ``z [N, C, r, r]`` in
     the prior's space ``x = normalise(z)``, targeting ``p_t(x) p(y | x)^(1 / T)``:
 
-    ``x <- x + e (s_t(x) - grad NLL(x) / T) + sqrt(2 e) xi``, ``s_t(x) = -eps_theta(x, t) / sqrt(1 - ab_t)``,
+    ``x <- x + e (s_t(x) - grad NLL(x) / T) + sqrt(2 e) xi``, ``s_t(x) = -eps_theta(x, t) / sqrt(1 - ab_t)``
+    (:meth:`~.latent_prior.LatentPrior.score`: the noise implied by the network's v-prediction),
     ``e = delta (1 - ab_t) / 2`` (the step of SSDNeRF's corrector held at the small timestep ``t``, where the
     network's score is that of the barely smoothed prior ``p_t ~ p``); NLL is the exact likelihood (the sum over every
     observed ray, estimated from ``rays_per_step`` drawn rays). ``max_drift > 0`` clips each sample's drift
@@ -237,7 +238,7 @@ def langevin_finetune(
             nll = sum(observation_loss(renderer, zs[j], observations, subsets, 1, 1.0) for j in range(len(zs)))
             grad = torch.autograd.grad(nll, x)[0]
         with torch.no_grad():
-            drift = step * (-prior(x.detach(), int(timestep)) / math.sqrt(sigma2) - grad / temperature)
+            drift = step * (prior.score(x.detach(), int(timestep)) - grad / temperature)
             clipped = 0.0
             if max_drift > 0:
                 rms = drift.flatten(1).square().mean(1).sqrt().clamp_min(1e-20)
