@@ -4,7 +4,7 @@
 Regulariser weights are the paper's converted exactly to our mean normalisation (``prob3d_plugins/kplanes/
 losses.py``): plane TV x 12 x scales (NeRF-synthetic 1e-4 -> 3.6e-3, D-NeRF and Phototourism x48), time
 smoothness and L1-time x 3 x scales (D-NeRF 1e-2 -> 0.12, 1e-4 -> 1.2e-3), proposal TV x 24 and proposal time terms
-x 6 (the original sums over its two proposal networks).
+x 6 (the original sums over its two proposal networks). The ``-small`` presets run 2 scales and convert for 2.
 ``kplanes`` and ``kplanes-dynamic`` read Blender / D-NeRF data with ``kplanes-blender-data`` / ``kplanes-dnerf-data``
 (``prob3d_plugins/kplanes/dataparsers.py``): the reference's +-1.3 box and ``alpha_color=None``, so that they
 train on random backgrounds against the RGBA ground truth and evaluate on white, as the reference does (nerfstudio's
@@ -103,11 +103,23 @@ def _trainer(
     )
 
 
+FIELD_TERMS = ("plane_tv", "time_smoothness", "l1_time_planes")
+"""Regulariser weights of the field, which the conversion scales with the number of scales it sums."""
+
+
 def _small(model: KPlanesModelConfig) -> KPlanesModelConfig:
-    """Shrink a model for a 2-core CPU: coarser planes, fewer samples, short proposal warm-up."""
+    """Shrink a model for a 2-core CPU: coarser planes, fewer samples, short proposal warm-up, 2 scales.
+
+    The field's regulariser weights are re-converted for the 2 scales the preset runs, so that they equal the
+    original sums over those scales (``weight_from_original`` is linear in the number of scales)."""
+    scales_before = len(model.multiscale_res)
     model.grid_base_resolution = (32, 32, 32)
     model.grid_feature_dim = 16
     model.multiscale_res = (1, 2)
+    model.loss_coefficients = {
+        k: (w * len(model.multiscale_res) / scales_before if k in FIELD_TERMS else w)
+        for k, w in model.loss_coefficients.items()
+    }
     model.num_proposal_samples = (64, 32)
     model.num_samples = 24
     model.proposal_net_args_list = [

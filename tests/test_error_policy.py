@@ -90,8 +90,8 @@ ALLOWED: Sequence[Allowed] = (
         "laplace.methods rejects unsupported runs (UnsupportedRunError) before the Jacobians are taken",
     ),
     Allowed(
-        "prob3d_plugins/nerfbusters/model.py",
-        "NerfbustersModel.visibility_term",
+        "prob3d_plugins/nerfbusters/terms.py",
+        "NerfbustersTerms.visibility_term",
         "the visibility loss needs the training cameras",
         "NerfbustersPipeline, which every nerfbusters method uses, sets them",
     ),

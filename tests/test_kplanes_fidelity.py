@@ -95,6 +95,11 @@ def _model(method: str, times: int = 10):
         ("kplanes", "ORIGINAL_STATIC"),
         ("kplanes-dynamic", "ORIGINAL_DYNAMIC"),
         ("kplanes-appearance", "ORIGINAL_APPEARANCE"),
+        # the CPU presets run 2 scales: their weights must equal the original sums over those 2
+        ("kplanes-small", "ORIGINAL_STATIC"),
+        ("kplanes-dynamic-small", "ORIGINAL_DYNAMIC"),
+        ("kplanes-appearance-small", "ORIGINAL_APPEARANCE"),
+        ("nerfbusters-kplanes-small", "ORIGINAL_STATIC"),
     ],
 )
 def test_converted_regulariser_weights_equal_the_original_sums(method, original):

@@ -18,7 +18,7 @@ ALLOWED: dict[str, set[str]] = {
     "scenes": {"common"},
     "kplanes": {"common"},
     "protocol": {"common", "scenes"},
-    "nerfbusters": {"common", "scenes", "protocol"},
+    "nerfbusters": {"common", "scenes", "protocol", "kplanes"},
     "disentangle": {"common", "scenes", "kplanes"},
     "triplane": {"common", "scenes"},
     "laplace": {"common"},
@@ -64,7 +64,9 @@ def test_every_package_imports_only_what_it_builds_on() -> None:
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("pkg, dep", [("nerfbusters", "protocol"), ("disentangle", "kplanes")])
+@pytest.mark.parametrize(
+    "pkg, dep", [("nerfbusters", "protocol"), ("nerfbusters", "kplanes"), ("disentangle", "kplanes")]
+)
 def test_a_method_that_builds_on_another_says_so(pkg: str, dep: str) -> None:
     doc = ast.get_docstring(ast.parse((REPO / "prob3d_plugins" / pkg / "__init__.py").read_text())) or ""
     assert "Builds on" in doc and f"prob3d_plugins.{dep}" in doc

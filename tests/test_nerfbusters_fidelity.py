@@ -234,3 +234,86 @@ def test_regnerf_term_has_a_gradient(model):
     value.backward()
     grads = [p.grad for p in model.field.parameters() if p.grad is not None]
     assert grads and any(float(g.abs().sum()) > 0 for g in grads)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# D1: which networks the visibility loss trains (nerfstudio 1.1.5's ProposalNetworkSampler, read for the release)
+
+
+def _visibility_grads(model, bundle, step: int, since_update: int) -> tuple[float, list[float]]:
+    """|grad| of the field and of each proposal network after one visibility backward at sampler state (step,
+    steps since update), as the released code's second sampler call of a training step sees it."""
+    sampler = model.proposal_sampler
+    saved = (sampler._step, sampler._steps_since_update)
+    sampler._step, sampler._steps_since_update = step, since_update
+    try:
+        model.zero_grad(set_to_none=True)
+        model.visibility_term(bundle).backward()
+    finally:
+        sampler._step, sampler._steps_since_update = saved
+
+    def norm(module) -> float:
+        return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+    return norm(model.field), [norm(net) for net in model.proposal_networks]
+
+
+def test_released_visibility_gradient_reaches_the_field_and_not_the_proposals_after_warm_up(model):
+    """The release's visibility forward is the second sampler call of a step: after step 10 the sampler has just
+    reset ``_steps_since_update`` (or does not update this step), so it evaluates the proposal densities under
+    ``no_grad`` and only the field learns from the loss. In the first 10 steps every level does."""
+    assert model.config.visibility_gradient == "released"
+    bundle = _fixed_bundle(model)
+    field, proposals = _visibility_grads(model, bundle, step=20, since_update=0)
+    assert field > 0 and proposals == [0.0, 0.0]
+    field, proposals = _visibility_grads(model, bundle, step=3, since_update=0)
+    assert field > 0 and all(g > 0 for g in proposals)
+
+
+def test_thesis_visibility_gradient_trains_every_level(model, monkeypatch):
+    monkeypatch.setattr(model.config, "visibility_gradient", "thesis")
+    field, proposals = _visibility_grads(model, _fixed_bundle(model), step=20, since_update=0)
+    assert field > 0 and all(g > 0 for g in proposals)
+
+
+def test_visibility_values_do_not_depend_on_the_gradient_rule(model, monkeypatch):
+    bundle = _fixed_bundle(model)
+    torch.manual_seed(5)  # the sampler jitters its samples while training
+    released = _loss(model, bundle)
+    monkeypatch.setattr(model.config, "visibility_gradient", "thesis")
+    torch.manual_seed(5)
+    assert _loss(model, bundle) == pytest.approx(released, rel=1e-6)
+
+
+# D9: the weight scale reaches every term it names
+@pytest.mark.parametrize("regulariser", ["dsds", "sparsity-released", "tv-released", "sparsity", "tv", "regnerf"])
+def test_weight_scale_reaches_the_visibility_loss_and_the_regulariser(model, monkeypatch, regulariser):
+    monkeypatch.setattr(model, "visibility_term", lambda bundle=None: torch.tensor(1.0))
+    monkeypatch.setattr(model, "cube_term", lambda: torch.tensor(1.0))
+    monkeypatch.setattr(model.config, "cube_regulariser", regulariser)
+    outputs = {"ray_samples_list": [], "weights_list": []}
+    monkeypatch.setattr(model, "_loss_step", 1)  # not a grid-update step
+    key = f"{regulariser.replace('-', '_')}_loss"
+    values = {}
+    for scale in (1.0, 10.0):
+        monkeypatch.setattr(model.config, "regulariser_weight_scale", scale)
+        monkeypatch.setattr(model, "_loss_step", 1)
+        values[scale] = model.nerfbusters_losses(outputs)
+    assert float(values[1.0]["visibility_loss"]) == pytest.approx(1e-6)  # the released weight
+    assert float(values[10.0]["visibility_loss"]) == pytest.approx(1e-5)
+    assert float(values[10.0][key]) == pytest.approx(10 * float(values[1.0][key]))
+    assert float(values[1.0][key]) == pytest.approx(RELEASED_WEIGHTS_BY_NAME[regulariser])
+    # an explicit weight is used as given
+    monkeypatch.setattr(model.config, "visibility_loss_mult", 3e-6)
+    monkeypatch.setattr(model, "_loss_step", 1)
+    assert float(model.nerfbusters_losses(outputs)["visibility_loss"]) == pytest.approx(3e-6)
+
+
+RELEASED_WEIGHTS_BY_NAME = {
+    "dsds": 0.1,  # the released pipeline's weights, as read from ethanweber/nerfbusters
+    "sparsity-released": 1e-2,
+    "tv-released": 1e-7,
+    "regnerf": 1e-7,
+    "sparsity": 1e-2,  # ours (the released sparsity weight)
+    "tv": 1e-3,  # ours
+}

@@ -214,3 +214,50 @@ def test_dsds_gradient_pushes_floaters_down_and_leaves_the_surface():
     grad = density.grad[0]
     assert bool((grad[floaters] > 0).all())  # gradient descent lowers the floaters' density
     assert float((grad[surface] == 0).float().mean()) > 0.95  # the surface is left alone
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the K-Planes base: nerfbusters-kplanes fine-tunes a kplanes-small run as nerfbusters fine-tunes nerfacto
+KP = dict(dataparser=NerfbustersDataParserConfig(), rays=128)
+
+
+def test_fine_tune_loads_a_kplanes_run_and_logs_the_dsds_activity(toy, tmp_path, tiny_config):
+    base = tiny_config("kplanes-small", toy["scene"], tmp_path / "base", 2, **KP)
+    trainer = base.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    base.save_config()
+    config = tiny_config(
+        "nerfbusters-kplanes-small", toy["scene"], tmp_path, 3, **KP, prior_checkpoint=toy["prior"], num_cubes=2
+    )
+    config.pipeline.init_checkpoint = base.get_base_dir()
+    fine = config.setup(local_rank=0, world_size=1)
+    fine.setup()
+    pipeline = fine.pipeline
+    ckpt = torch.load(sorted((base.get_base_dir() / "nerfstudio_models").glob("*.ckpt"))[-1], map_location="cpu")
+    keys = [k for k in ckpt["pipeline"] if k.startswith(("_model.field.", "_model.proposal_networks."))]
+    assert keys and all(torch.equal(pipeline.state_dict()[k], ckpt["pipeline"][k]) for k in keys)
+    assert len(pipeline.model.training_cameras) == 6
+    bundle, batch = pipeline.datamanager.next_train(0)
+    outputs = pipeline.model(bundle)
+    metrics = pipeline.model.get_metrics_dict(outputs, batch)
+    losses = pipeline.model.get_loss_dict(outputs, batch, metrics)
+    assert {"rgb", "plane_tv", "visibility_loss", "dsds_loss"} <= set(losses)
+    assert all(torch.isfinite(v) for v in losses.values())
+    # the DSDS activity of the step: shares of the cube voxels, consistent with each other
+    activity = pipeline.model.dsds_activity[-1]
+    assert {"dsds_below_tau", "dsds_pushed_down", "dsds_occupied_deleted"} <= set(metrics)
+    assert 0 <= activity["dsds_occupied_deleted"] <= activity["dsds_pushed_down"] <= activity["dsds_predicted_empty"]
+    assert activity["dsds_occupied_deleted"] <= 1 - activity["dsds_below_tau"] + 1e-6
+    sum(losses.values()).backward()
+    field_grads = [p.grad for p in pipeline.model.field.parameters() if p.grad is not None]
+    assert field_grads and any(float(g.abs().sum()) > 0 for g in field_grads)
+    fine.train()
+    assert (config.get_checkpoint_dir() / "step-000000002.ckpt").is_file()
+
+
+def test_kplanes_fine_tune_refuses_a_nerfacto_run(toy, tmp_path, tiny_config):
+    config = tiny_config("nerfbusters-kplanes-small", toy["scene"], tmp_path, 1, **KP)
+    config.pipeline.init_checkpoint = toy["nerfacto"]
+    with pytest.raises(InitCheckpointError, match="a 'nerfacto' checkpoint; this Nerfbusters model fine-tunes kplanes"):
+        config.setup(local_rank=0, world_size=1).setup()

@@ -1,21 +1,8 @@
 """Nerfbusters (thesis sec. 5.6): nerfacto fine-tuned with a visibility loss and a local 3D diffusion prior.
 
-The model is nerfstudio's nerfacto plus two terms in ``get_loss_dict``:
-
-- **visibility loss** (eq 5.11, :func:`~prob3d_plugins.nerfbusters.losses.visibility_loss`): each step,
-  ``visibility_num_rays`` one-pixel cameras on a sphere of radius ``visibility_radius`` around a random point of the
-  cube box (the scene box x 1.5), all looking at it (nerfstudio's ``random_train_pose``, as released), shoot rays
-  through that point to the collider's far plane; each proposal network is penalised on its own samples and the
-  field on the final samples (nerfstudio 1.1.5's ``ProposalNetworkSampler`` returns the proposal levels only), by
-  the mean density of the samples that fewer than ``visibility_min_views`` training cameras see (frustum test,
-  :mod:`prob3d_plugins.protocol.visibility`);
-- **regulariser** ``cube_regulariser`` on ``num_cubes`` density cubes of ``cube_resolution``^3 (placement:
-  :mod:`prob3d_plugins.nerfbusters.cube_sampling`): ``dsds`` (eq 5.10 with the shipped cube prior, in the form
-  ``dsds_form``: ``released`` by default), the Table 5.3 baselines in the released code's forms
-  (``sparsity-released``: no gradient; ``tv-released``) or ours (``sparsity``, ``tv``), ``regnerf`` (RegNeRF's depth
-  smoothness on rendered patches of random unseen views; not a cube term, but it takes the regulariser's slot as in
-  Table 5.3), or ``none``. Cube densities come from the field (the fine level) only, as the reference. The density
-  queries are chunked (``cube_chunk`` cubes at a time) and the prior runs without gradients.
+The model is nerfstudio's nerfacto (the paper's base) plus the terms of :mod:`prob3d_plugins.nerfbusters.terms` in
+``get_loss_dict``: the visibility loss (eq 5.11) and a cube regulariser (DSDS, eq 5.10, or a Table 5.3 baseline). The
+same terms on a K-Planes base are :mod:`prob3d_plugins.nerfbusters.kplanes_model`.
 
 The ablation variants of Table 5.3 are switches: ``--pipeline.model.use-visibility-loss {True,False}`` and
 ``--pipeline.model.cube-regulariser {dsds,sparsity-released,tv-released,sparsity,tv,regnerf,none}``. Fine-tuning from a
@@ -24,59 +11,37 @@ nerfacto run is the pipeline's job (:mod:`prob3d_plugins.nerfbusters.pipeline`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Literal, Optional, Tuple, Type
+from typing import Type
 
-import torch
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
-from nerfstudio.cameras.rays import RayBundle
-from nerfstudio.data.datamanagers.random_cameras_datamanager import random_train_pose
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
-from prob3d_plugins.common.assets import CUBE_PRIOR, data_root
-from prob3d_plugins.common.errors import Prob3dError
-from prob3d_plugins.nerfbusters.cube_sampling import OccupancyGrid, cube_points, cube_sizes, sample_cube_centres
-from prob3d_plugins.nerfbusters.losses import (
-    DSDS_FORMS,
-    density_sparsity,
-    density_tv_3d,
-    dsds_loss,
-    dsds_targets,
-    regnerf_depth_smoothness,
-    released_sparsity,
-    released_tv,
-    visibility_loss,
+from prob3d_plugins.nerfbusters.terms import (
+    DEFAULT_PRIOR,
+    RELEASED_WEIGHTS,
+    NerfbustersTerms,
+    NerfbustersTermsConfig,
+    PriorMissingError,
+    Regulariser,
 )
-from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
-Regulariser = Literal["dsds", "sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"]
-"""The regulariser next to the visibility loss (Table 5.3's rows)."""
-RELEASED_WEIGHTS = {
-    "dsds": 0.1,
-    "sparsity-released": 1e-2,
-    "tv-released": 1e-7,
-    "regnerf": 1e-7,
-    "sparsity": 1e-2,
-    "tv": 1e-3,
-    "none": 0.0,
-}
-"""Default weight of each regulariser: the released pipeline's for dsds, sparsity-released, tv-released and regnerf;
-ours for our sparsity (the released sparsity weight) and our TV (1e-3: our TV is a mean norm, not a mean square)."""
+__all__ = [
+    "DEFAULT_PRIOR",
+    "RELEASED_WEIGHTS",
+    "NerfbustersModel",
+    "NerfbustersModelConfig",
+    "PriorMissingError",
+    "Regulariser",
+]
 
-DEFAULT_PRIOR = data_root() / CUBE_PRIOR
-"""Where the shipped cube prior is (``data/``, made by ``prob3d-train-cube-prior``; see ``data/README.md``). Configs
-keep ``prior_checkpoint=None`` for it, so a saved ``config.yml`` records no install path."""
-
-
-class PriorMissingError(Prob3dError, FileNotFoundError):
-    """The cube prior checkpoint is not there."""
+COMPATIBLE_NERFACTO = ("nerfacto", "nerfacto-big", "nerfacto-huge", "nerfbusters", "nerfbusters-small")
+"""Methods whose checkpoints hold a nerfacto model (what ``nerfbusters`` fine-tunes)."""
 
 
 @dataclass
-class NerfbustersModelConfig(NerfactoModelConfig):
+class NerfbustersModelConfig(NerfactoModelConfig, NerfbustersTermsConfig):
     """Config of :class:`NerfbustersModel` (nerfacto + visibility loss + cube regulariser)."""
 
     _target: Type = field(default_factory=lambda: NerfbustersModel)
@@ -85,261 +50,23 @@ class NerfbustersModelConfig(NerfactoModelConfig):
     """Predict normals (the reference's setting; the protocol scores normals)."""
     camera_optimizer: CameraOptimizerConfig = field(default_factory=lambda: CameraOptimizerConfig(mode="off"))
     """Poses are fixed while fine-tuning (the paper turns pose refinement off for evaluation)."""
-    use_visibility_loss: bool = True
-    """Add the visibility loss (eq 5.11)."""
-    visibility_loss_mult: float = 1e-6
-    """Weight of the visibility loss (the released code's)."""
-    visibility_num_rays: int = 10
-    """Rays per step from the sphere through a random scene point."""
-    visibility_radius: float = 1.5 * math.sqrt(3.0)
-    """Radius of that sphere (the released code's 1.5 sqrt(3))."""
-    visibility_min_views: int = 1
-    """Samples seen by fewer training cameras than this are penalised."""
-    cube_regulariser: Regulariser = "dsds"
-    """The regulariser: DSDS (Nerfbusters), a Table 5.3 baseline in the released form or ours, RegNeRF, or none."""
-    cube_loss_mult: Optional[float] = None
-    """Weight of the regulariser; None = :data:`RELEASED_WEIGHTS` (DSDS 0.1 as released) x ``regulariser_weight_scale``."""
-    regulariser_weight_scale: float = 1.0
-    """Multiplies the default weight of every regulariser (1 = the released weights; the CPU preset uses 10 because
-    its fine-tune is ~17x shorter than the released 5k steps)."""
-    num_cubes: int = 40
-    """Density cubes per step."""
-    cube_resolution: int = 32
-    """Voxels per cube side (the prior's resolution)."""
-    cube_chunk: int = 8
-    """Cubes per density query (bounds memory)."""
-    cube_scale_range: Tuple[float, float] = (0.01, 0.10)
-    """Cube side as a fraction of the cube box's extent."""
-    cube_box_scale: float = 1.5
-    """Cubes live in the scene box scaled by this (the released code's 1.5)."""
-    cube_importance_fraction: float = 0.5
-    """Fraction of cubes placed by the occupancy grid (the rest uniformly)."""
-    occupancy_grid_resolution: int = 20
-    """Occupancy grid cells per side (20 in the paper, 100 in the released code)."""
-    occupancy_grid_quantity: Literal["weights", "densities"] = "weights"
-    """What the grid accumulates: the training samples' weights, or their densities clamped to [0, 1]."""
-    occupancy_grid_update_every: int = 10
-    """Steps between grid updates."""
-    occupancy_grid_decay: float = 0.5
-    """EMA decay of the grid per update."""
-    dsds_form: Literal["released", "thesis", "noised"] = "released"
-    """DSDS: ``released`` (binarised cube as x_t at t, no noise, w = 0), ``thesis`` (the same with w = tau = 0.01), or
-    our ``noised`` variant (noised to a random t in ``dsds_noised_t_range`` first; measured to act almost like the
-    released form, see the losses module)."""
-    dsds_t: int = 10
-    """t of the released and thesis forms (released: 10; the thesis picks a small t in [10, 50])."""
-    dsds_noised_t_range: Tuple[int, int] = (10, 50)
-    """t range of the noised form (drawn per cube)."""
-    regnerf_num_patches: int = 10
-    """RegNeRF: depth patches rendered per step (the released 10)."""
-    regnerf_patch_resolution: int = 32
-    """RegNeRF: patch side in pixels (the released 32)."""
-    regnerf_depth: Literal["expected", "median"] = "expected"
-    """RegNeRF: which depth is smoothed. ``expected`` (RegNeRF's own; differentiable) or ``median`` (the released
-    code's ``depth`` output, which carries no gradient to the densities)."""
-    prior_checkpoint: Optional[Path] = None
-    """The cube prior: the ``final`` folder of a ``prob3d-train-cube-prior`` run (diffusers' format), or a single-file
-    prior of an earlier version; None: the prior shipped with prob3d
-    (:mod:`prob3d_plugins.common.assets`), found wherever the package is installed."""
 
 
-class NerfbustersModel(NerfactoModel):
-    """nerfacto + the Nerfbusters regularisers (see the module docstring)."""
+class NerfbustersModel(NerfbustersTerms, NerfactoModel):
+    """nerfacto + the Nerfbusters terms (see :mod:`prob3d_plugins.nerfbusters.terms`)."""
 
     config: NerfbustersModelConfig
+    compatible_methods = COMPATIBLE_NERFACTO
+    """Methods whose runs this model fine-tunes (``--pipeline.init-checkpoint``)."""
+    base_name = "nerfacto"
+    """The base model, as named in error messages."""
 
     def populate_modules(self) -> None:
         super().populate_modules()
-        box = self.scene_box.aabb.float()
-        centre, half = box.mean(dim=0), (box[1] - box[0]) / 2
-        cube_box = torch.stack([centre - half * self.config.cube_box_scale, centre + half * self.config.cube_box_scale])
-        self.occupancy_grid = OccupancyGrid(
-            cube_box, self.config.occupancy_grid_resolution, self.config.occupancy_grid_decay
-        )
-        self.training_cameras: Optional[FrustumCameras] = None
-        self._prior: list = []  # kept out of the state dict and the optimisers
-        self._loss_step = 0
-
-    # ------------------------------------------------------------------------------------------------------------
-    def set_training_cameras(self, cameras: FrustumCameras) -> None:
-        """The cameras that define visibility (the training video's)."""
-        self.training_cameras = cameras
-
-    def cube_prior(self):
-        """The cube prior, loaded on first use (a missing file names the command that makes one)."""
-        if not self._prior:
-            from prob3d_plugins.nerfbusters.cube_prior import CubePrior
-
-            given = self.config.prior_checkpoint
-            path = Path(given) if given is not None else data_root() / CUBE_PRIOR
-            if not path.exists():
-                raise PriorMissingError(
-                    f"{path}: no cube prior; make one with `prob3d-train-cube-prior --output-dir DIR` and pass "
-                    "--pipeline.model.prior-checkpoint DIR/final"
-                )
-            prior = CubePrior.load(path, map_location="cpu").eval()
-            for p in prior.parameters():
-                p.requires_grad_(False)
-            self._prior.append(prior)
-        prior = self._prior[0]
-        if prior.alphas_cumprod.device != self.device:
-            prior.to(self.device)
-        return prior
-
-    # ------------------------------------------------------------------------------------------------------------
-    def _update_grid(self, outputs: dict) -> None:
-        samples = outputs["ray_samples_list"][-1]
-        weights = outputs["weights_list"][-1].detach()
-        positions = samples.frustums.get_positions().detach()
-        if self.config.occupancy_grid_quantity == "weights":
-            values = weights
-        else:
-            density, _ = self.field.get_density(samples)
-            values = density.detach().clamp(0, 1)
-        self.occupancy_grid.update(positions.reshape(-1, 3), values.reshape(-1))
-
-    def _collide(self, bundle: RayBundle) -> RayBundle:
-        """Near and far from the model's collider (nerfacto's: 0.05 to 1000, "far off into the distance")."""
-        return self.collider(bundle) if self.collider is not None else bundle
-
-    def visibility_rays(self) -> RayBundle:
-        """Rays from a sphere of radius ``visibility_radius`` around a random point of the cube box, through that point
-        to the collider's far plane (sec. 5.6.4; the released ``random_train_pose`` call with one-pixel cameras).
-
-        The released code then asks for the rays of camera 0 ten times (``camera_indices=[0] * 10``), which in
-        nerfstudio's ``generate_rays`` repeats one ray; we take one ray from each camera, the "batches of rays" the
-        thesis describes.
-        """
-        box = self.occupancy_grid.aabb.to(self.device)
-        centre = box[0] + torch.rand(3).to(self.device) * (box[1] - box[0])
-        cameras, _, _ = random_train_pose(
-            size=self.config.visibility_num_rays,
-            resolution=1,
-            device=self.device,
-            radius_mean=self.config.visibility_radius,
-            radius_std=0.0,
-            central_rotation_range=(0, 360),
-            vertical_rotation_range=(-90, 90),
-            focal_range=(3.0, 3.0),
-            jitter_std=0.0,
-            center=tuple(float(c) for c in centre),
-        )
-        indices = torch.arange(self.config.visibility_num_rays, device=self.device)[:, None]
-        bundle = cameras.generate_rays(camera_indices=indices).flatten()
-        bundle.camera_indices = torch.zeros_like(bundle.camera_indices)  # appearance embedding 0, as released
-        return self._collide(bundle)
-
-    def level_densities(self, bundle: RayBundle) -> list[tuple[Tensor, Tensor]]:
-        """(positions, densities) of every sampling level of ``bundle``: each proposal network on its own samples,
-        then the field on the final samples (nerfstudio 1.1.5's sampler returns the proposal levels only)."""
-        final, _, proposal_samples = self.proposal_sampler(bundle, density_fns=self.density_fns)
-        levels = []
-        for level, samples in enumerate(proposal_samples):
-            positions = samples.frustums.get_positions()
-            levels.append((positions, self.density_fns[level](positions)))
-        density, _ = self.field.get_density(final)
-        levels.append((final.frustums.get_positions(), density))
-        return levels
-
-    def visibility_term(self, bundle: Optional[RayBundle] = None) -> Tensor:
-        """Eq 5.11 summed over the sampling levels of the visibility rays (``bundle``: given rays instead)."""
-        if self.training_cameras is None:
-            raise RuntimeError("the visibility loss needs the training cameras (NerfbustersPipeline sets them)")
-        bundle = self.visibility_rays() if bundle is None else bundle
-        total = torch.zeros((), device=self.device)
-        for positions, density in self.level_densities(bundle):
-            counts = frustum_visibility_counts(positions.detach(), self.training_cameras)
-            total = total + visibility_loss(density[..., 0], counts, self.config.visibility_min_views)
-        return total
-
-    def regnerf_term(self) -> Tensor:
-        """RegNeRF depth smoothness on ``regnerf_num_patches`` patches rendered from random poses (the released
-        ``random_train_pose`` call: radius 1.5 around the origin, elevations -90 to 20 degrees, focal 3, jitter 0.05)."""
-        p, s = self.config.regnerf_num_patches, self.config.regnerf_patch_resolution
-        cameras, _, _ = random_train_pose(
-            size=p,
-            resolution=s,
-            device=self.device,
-            radius_mean=self.config.cube_box_scale,
-            radius_std=0.0,
-            central_rotation_range=(-180, 180),
-            vertical_rotation_range=(-90, 20),
-            focal_range=(3.0, 3.0),
-            jitter_std=0.05,
-            center=tuple(float(c) for c in self.scene_box.aabb.float().mean(dim=0)),
-        )
-        bundle = cameras.generate_rays(camera_indices=torch.arange(p, device=self.device)[:, None]).flatten()
-        bundle.camera_indices = torch.zeros_like(bundle.camera_indices)
-        bundle = self._collide(bundle)
-        final, _, _ = self.proposal_sampler(bundle, density_fns=self.density_fns)
-        density, _ = self.field.get_density(final)
-        weights = final.get_weights(density)
-        if self.config.regnerf_depth == "expected":
-            depth = self.renderer_expected_depth(weights=weights, ray_samples=final)
-        else:
-            depth = self.renderer_depth(weights=weights, ray_samples=final)
-        # generate_rays gives (S, S, P) rays; patches are (P, S, S)
-        return regnerf_depth_smoothness(depth.reshape(s, s, p).permute(2, 0, 1))
-
-    def cube_densities(self) -> tuple[Tensor, Tensor]:
-        """(N, R, R, R) field densities of this step's cubes and their sizes as a fraction of the cube box."""
-        box = self.occupancy_grid.aabb
-        n, r = self.config.num_cubes, self.config.cube_resolution
-        centres = sample_cube_centres(self.occupancy_grid, box, n, self.config.cube_importance_fraction)
-        sizes = cube_sizes(box, n, self.config.cube_scale_range)
-        points = cube_points(centres, sizes, r, box)
-        chunks = []
-        for start in range(0, n, self.config.cube_chunk):
-            pts = points[start : start + self.config.cube_chunk].reshape(-1, 3)
-            chunks.append(self.field.density_fn(pts).reshape(-1, r, r, r))
-        return torch.cat(chunks, dim=0), sizes / float((box[1] - box[0]).max())
-
-    def dsds_settings(self) -> dict:
-        """Keyword arguments of :func:`~prob3d_plugins.nerfbusters.losses.dsds` for ``dsds_form``."""
-        form = dict(DSDS_FORMS[self.config.dsds_form])
-        if self.config.dsds_form == "noised":
-            form["t_range"] = tuple(self.config.dsds_noised_t_range)
-        else:
-            form["t_range"] = (self.config.dsds_t, self.config.dsds_t)
-        return form
-
-    def cube_term(self) -> Tensor:
-        """The regulariser on this step's cubes (or, for ``regnerf``, patches), unweighted."""
-        kind = self.config.cube_regulariser
-        if kind == "regnerf":
-            return self.regnerf_term()
-        density, scales = self.cube_densities()
-        if kind == "sparsity-released":
-            return released_sparsity(density)
-        if kind == "tv-released":
-            return released_tv(density)
-        if kind == "sparsity":
-            return density_sparsity(density)
-        if kind == "tv":
-            return density_tv_3d(density)
-        form = self.dsds_settings()
-        w = form.pop("w")
-        x0 = dsds_targets(self.cube_prior(), density, scale=scales, **form)
-        return dsds_loss(density, x0, w)
-
-    @property
-    def regulariser_weight(self) -> float:
-        """``cube_loss_mult``, or the default weight of the chosen regulariser."""
-        mult = self.config.cube_loss_mult
-        if mult is None:
-            return RELEASED_WEIGHTS[self.config.cube_regulariser] * self.config.regulariser_weight_scale
-        return float(mult)
+        self.setup_nerfbusters()
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
-        if not self.training:
-            return loss_dict
-        if self._loss_step % self.config.occupancy_grid_update_every == 0:
-            self._update_grid(outputs)
-        self._loss_step += 1
-        if self.config.use_visibility_loss:
-            loss_dict["visibility_loss"] = self.config.visibility_loss_mult * self.visibility_term()
-        kind = self.config.cube_regulariser
-        if kind == "regnerf" or (kind != "none" and self.config.num_cubes > 0):
-            loss_dict[f"{kind.replace('-', '_')}_loss"] = self.regulariser_weight * self.cube_term()
+        if self.training:
+            loss_dict.update(self.nerfbusters_losses(outputs, metrics_dict))
         return loss_dict

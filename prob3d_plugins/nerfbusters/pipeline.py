@@ -1,9 +1,10 @@
-"""The Nerfbusters pipeline: fine-tune a nerfstudio ``nerfacto`` run (sec. 5.6, "post-processing").
+"""The Nerfbusters pipeline: fine-tune a trained run (sec. 5.6, "post-processing"): nerfacto (the paper's base) or
+K-Planes.
 
-``--pipeline.init-checkpoint PATH`` (a ``step-*.ckpt`` of ``ns-train nerfacto``, or its run folder / config.yml)
-loads that run's model weights into the Nerfbusters model before training; the step, optimiser and scheduler
-start afresh (as the reference). A checkpoint of another method, or of nerfacto with other field settings, is a
-clear error. The pipeline also hands the model the training video's cameras for the visibility loss
+``--pipeline.init-checkpoint PATH`` (a ``step-*.ckpt`` of ``ns-train nerfacto`` for ``nerfbusters``, of ``ns-train
+kplanes(-small)`` for ``nerfbusters-kplanes(-small)``, or its run folder / config.yml) loads that run's model weights
+into the Nerfbusters model before training; the step, optimiser and scheduler start afresh (as the reference). A
+checkpoint of another method, or of the base with other field settings, is a clear error. The pipeline also hands the model the training video's cameras for the visibility loss
 (``training_video_mask`` of ``nerfbusters-data``; every training camera on other data parsers). ``ns-eval`` reports
 the two-video protocol (:class:`~prob3d_plugins.protocol.pipeline.ProtocolPipeline`).
 """
@@ -23,11 +24,11 @@ from prob3d_plugins.protocol.pipeline import ProtocolPipeline, ProtocolPipelineC
 from prob3d_plugins.protocol.visibility import FrustumCameras
 
 COMPATIBLE_METHODS = ("nerfacto", "nerfacto-big", "nerfacto-huge", "nerfbusters", "nerfbusters-small")
-"""Methods whose checkpoints hold a nerfacto model."""
+"""Methods whose checkpoints hold a nerfacto model (the default when the model names none)."""
 
 
 class InitCheckpointError(Prob3dError, ValueError):
-    """The fine-tuning checkpoint is missing or not a nerfacto run (one-line message)."""
+    """The fine-tuning checkpoint is missing or not a run of the model's base (one-line message)."""
 
 
 def resolve_checkpoint(path: Path) -> Path:
@@ -62,11 +63,12 @@ class NerfbustersPipelineConfig(ProtocolPipelineConfig):
     _target: Type = field(default_factory=lambda: NerfbustersPipeline)
     """Target class to instantiate."""
     init_checkpoint: Optional[Path] = None
-    """The nerfacto run to fine-tune (checkpoint, run folder or config.yml); None trains from scratch."""
+    """The run to fine-tune (checkpoint, run folder or config.yml; nerfacto for ``nerfbusters``, K-Planes for
+    ``nerfbusters-kplanes``); None trains from scratch."""
 
 
 class NerfbustersPipeline(ProtocolPipeline):
-    """ProtocolPipeline + nerfacto initialisation + the training cameras for the visibility loss."""
+    """ProtocolPipeline + initialisation from the base run + the training cameras for the visibility loss."""
 
     config: NerfbustersPipelineConfig
 
@@ -88,15 +90,18 @@ class NerfbustersPipeline(ProtocolPipeline):
                 cameras = cameras[torch.tensor(mask, dtype=torch.bool)]
             self.model.set_training_cameras(FrustumCameras.from_cameras(cameras).to(self.device))
         if test_mode == "val" and config.init_checkpoint is not None:
-            self.load_nerfacto(config.init_checkpoint)
+            self.load_base(config.init_checkpoint)
 
-    def load_nerfacto(self, path: Path) -> None:
-        """Load a nerfacto run's model weights (everything but our own buffers must match)."""
+    def load_base(self, path: Path) -> None:
+        """Load the base run's model weights (its field and proposal networks must match ours)."""
         ckpt_path = resolve_checkpoint(path)
         method = checkpoint_method(ckpt_path)
-        if method is not None and method not in COMPATIBLE_METHODS:
+        compatible = tuple(getattr(self.model, "compatible_methods", COMPATIBLE_METHODS))
+        base = getattr(self.model, "base_name", "nerfacto")
+        if method is not None and method not in compatible:
             raise InitCheckpointError(
-                f"{ckpt_path}: a '{method}' checkpoint; Nerfbusters fine-tunes nerfacto runs ({', '.join(COMPATIBLE_METHODS)})"
+                f"{ckpt_path}: a '{method}' checkpoint; this Nerfbusters model fine-tunes {base} runs "
+                f"({', '.join(compatible)})"
             )
         loaded = torch.load(ckpt_path, map_location="cpu")
         if not isinstance(loaded, dict) or "pipeline" not in loaded:
@@ -107,13 +112,13 @@ class NerfbustersPipeline(ProtocolPipeline):
         missing = [k for k in needed if k not in state]
         if missing:
             raise InitCheckpointError(
-                f"{ckpt_path}: not a nerfacto model (missing {len(missing)} field weights, e.g. {missing[0]})"
+                f"{ckpt_path}: not a {base} model (missing {len(missing)} field weights, e.g. {missing[0]})"
             )
         mismatched = [k for k in needed if tuple(state[k].shape) != tuple(own[k].shape)]
         if mismatched:
             k = mismatched[0]
             raise InitCheckpointError(
-                f"{ckpt_path}: nerfacto with other field settings ({k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)})"
+                f"{ckpt_path}: {base} with other field settings ({k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)})"
             )
         usable = {k: v for k, v in state.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
         self.load_state_dict(usable, strict=False)
