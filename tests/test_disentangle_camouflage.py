@@ -83,3 +83,47 @@ def test_camouflage_in_front_of_empty_space_takes_the_background_colour(fitted, 
     # with the object's shape kept: the foreground's weights are fixed, so its accumulation and depth are unchanged
     torch.testing.assert_close(camouflaged["accumulation"], unedited["accumulation"])
     torch.testing.assert_close(camouflaged["depth"], unedited["depth"])
+
+
+def test_the_camouflage_score_tells_camouflage_from_removal_and_the_identity(fitted):
+    """Colour match (in-mask PSNR against the background render) and shape kept (accumulation and depth against
+    the unedited foreground's) for camouflage, removal and the identity. Removal matches the background exactly
+    and keeps no shape; the identity keeps the shape and matches nothing; camouflage does both."""
+    from prob3d_plugins.disentangle.edit_scores import camouflage_score
+
+    rays, xs, ys = fitted["rays"], fitted["xs"], fitted["ys"]
+    model, result = fitted["runs"]["white"]
+    mask = _inside(xs, ys, r=0.2)
+    with torch.no_grad():
+        unedited = T.transform_renderer(model, T.Similarity.identity())(rays)
+        background = T.removal_renderer(model)(rays)
+        scores = {
+            "camouflage": camouflage_score(result.renderer(rays), unedited, background["rgb"], mask),
+            "removal": camouflage_score(background, unedited, background["rgb"], mask),
+            "identity": camouflage_score(unedited, unedited, background["rgb"], mask),
+        }
+    assert scores["camouflage"]["object_pixels"] > 20
+    assert scores["camouflage"]["colour_match"] > 25.0 and scores["camouflage"]["shape_kept"] > 0.95
+    assert scores["identity"]["colour_match"] < 10.0 and scores["identity"]["shape_kept"] > 0.95
+    assert scores["removal"]["colour_match"] > 60.0  # the background render itself
+    assert scores["removal"]["shape_kept"] < 0.05 and scores["removal"]["depth_error"] > 0.1
+    # in front of empty space removal keeps no accumulation, in front of the wall its depth is the wall's
+    sky = mask & (xs > 0.05)
+    removal_sky = camouflage_score(background, unedited, background["rgb"], sky)
+    assert removal_sky["accumulation_kept"] < 0.05
+
+
+def test_shape_kept_against_hand_made_values():
+    from prob3d_plugins.disentangle.edit_scores import shape_kept
+
+    acc_fg = torch.tensor([[1.0], [0.8], [0.2], [1.0]])
+    depth_fg = torch.tensor([[2.0], [2.0], [9.0], [4.0]])
+    mask = torch.tensor([True, True, True, False])
+    acc = torch.tensor([[1.0], [0.4], [1.0], [0.0]])
+    depth = torch.tensor([[2.05], [2.0], [1.0], [1.0]])
+    out = shape_kept(acc, depth, acc_fg, depth_fg, mask)
+    # pixel 3 is not opaque in the foreground and pixel 4 is off the mask: two pixels are scored
+    assert out["object_pixels"] == 2
+    assert out["shape_kept"] == pytest.approx(0.5)  # pixel 2 lost half its accumulation
+    assert out["accumulation_kept"] == pytest.approx((1.0 + 0.5) / 2)
+    assert out["depth_error"] == pytest.approx((0.025 + 0.0) / 2)

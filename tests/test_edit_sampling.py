@@ -19,7 +19,16 @@ from types import SimpleNamespace
 import pytest
 import torch
 from nerfstudio.model_components.renderers import DepthRenderer
-from test_disentangled_edits import RED, SPHERE_RADIUS, AnalyticScene, _grid, _inside, _sphere_box
+from test_disentangled_edits import (
+    GREY,
+    RED,
+    SPHERE_RADIUS,
+    AnalyticScene,
+    _grid,
+    _inside,
+    _sphere_box,
+    _wall_colour_split,
+)
 
 from prob3d_plugins.disentangle.model import DisentangledModel
 from prob3d_plugins.disentangle.tasks import (
@@ -57,9 +66,24 @@ def test_box_intervals_of_a_moved_box():
     assert float(t_in[2]) == pytest.approx(1.8, abs=1e-5) and float(t_out[2]) == pytest.approx(2.2, abs=1e-5)
 
 
+def _exact_move(xs, ys, centre=(0.6, 0.0), radius: float = SPHERE_RADIUS, rim: float = 0.03):
+    """The exact image of the edit, by ray casting the edited scene itself (rays along +z, everything opaque): the
+    moved sphere (red) where a ray meets it, else the split wall (light for x < 0, dark for x >= 0; the wall is back
+    at the sphere's old place). Returns the image ``[N, 3]`` and the pixels farther than ``rim`` from the moved
+    sphere's outline and from the wall's split (where a pixel's ray is not all one surface)."""
+    d = ((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2).sqrt()
+    wall = _wall_colour_split(torch.stack([xs, ys, torch.ones_like(xs)], dim=-1))
+    truth = torch.where((d < radius)[:, None], RED.expand(len(xs), 3), wall)
+    clear = ((d - radius).abs() > rim) & (xs.abs() > rim)
+    return truth, clear
+
+
 @pytest.mark.parametrize("scale", [1.0, 1.5])
-def test_rays_that_miss_the_moved_box_render_as_without_edit_sampling(scale):
-    scene = AnalyticScene()
+def test_the_moved_sphere_renders_as_the_exact_image_of_the_edit(scale):
+    """Every pixel, through the moved box or not, against the exact image of the edited scene (the sphere moved in
+    front of the split wall, the wall back at its old place), and the accumulation against the exact 1 (the wall is
+    opaque). Without edit sampling the moved sphere has holes; with eq 6.3's signed composite it is not red."""
+    scene = AnalyticScene(wall_colour=_wall_colour_split)
     model = _as_model(scene)
     move = Similarity.from_params(translation=(0.6, 0.0, 0.0), scale=scale)
     box = _sphere_box()
@@ -67,12 +91,14 @@ def test_rays_that_miss_the_moved_box_render_as_without_edit_sampling(scale):
     with torch.no_grad():
         on = transform_renderer(model, move, bounds=box)(rays)
         off = transform_renderer(model, move, bounds=box, edit_sampling=False)(rays)
-    t_in, t_out = box_intervals(rays, move, box)
-    hit = (t_out > t_in)[:, 0]
-    assert 0 < int(hit.sum()) < len(hit) // 2
-    assert set(on) == set(off)
-    for key in on:  # bit for bit: those rays are rendered on the unmoved scene's samples either way
-        assert torch.equal(on[key][~hit], off[key][~hit]), key
+        signed = transform_renderer(model, move, composite="signed", bounds=box)(rays)
+    truth, clear = _exact_move(xs, ys, radius=SPHERE_RADIUS * scale)
+    hit = crosses_box(rays, move, box)
+    assert 0 < int(hit.sum()) < len(hit) // 2 and int((clear & ~hit).sum()) > 100
+    torch.testing.assert_close(on["rgb"][clear], truth[clear], atol=0.03, rtol=0)
+    torch.testing.assert_close(on["accumulation"], torch.ones_like(on["accumulation"]), atol=0.02, rtol=0)
+    new_place = clear & _inside(xs, ys, (0.6, 0.0), SPHERE_RADIUS * scale)
+    assert float((signed["rgb"][new_place] - truth[new_place]).abs().max()) > 0.1  # a wrong composite fails
     # the moved sphere is whole with edit sampling and full of holes without it
     new_mask = _inside(xs, ys, (0.6, 0.0), 0.9 * SPHERE_RADIUS * scale)
     assert float(on["accumulation_foreground"][new_mask].min()) > 0.95
@@ -145,8 +171,17 @@ def test_the_confined_edit_moves_the_object_and_leaves_the_rest_as_the_full_rend
     floater_here = _inside(xs, ys, (-0.3, 0.3), 0.05)
     floater_moved = _inside(xs, ys, (0.3, 0.3), 0.05)
     assert bool(untouched[floater_here].all()) and bool(untouched[floater_moved].all())
-    # confined: every pixel off both boxes is the full render (the floater where it was, no copy of it)
-    torch.testing.assert_close(confined["rgb"][untouched], full[untouched], atol=1e-6, rtol=0)
+    # confined: every pixel against the exact image of the confined edit, by ray casting the edited scene (the
+    # sphere moved, the wall back at its old place, the floater where it was and no copy of it)
+    d_sphere = ((xs - 0.6) ** 2 + ys**2).sqrt()
+    d_floater = ((xs + 0.3) ** 2 + (ys - 0.3) ** 2).sqrt()
+    truth = torch.full((len(xs), 3), GREY)
+    truth[d_floater < FLOATER[1]] = GREEN
+    truth[d_sphere < SPHERE_RADIUS] = RED
+    clear = ((d_sphere - SPHERE_RADIUS).abs() > 0.03) & ((d_floater - FLOATER[1]).abs() > 0.03)
+    assert int((clear & untouched).sum()) > 100 and int((clear & ~untouched).sum()) > 100
+    torch.testing.assert_close(confined["rgb"][clear], truth[clear], atol=0.03, rtol=0)
+    torch.testing.assert_close(full[clear & untouched], truth[clear & untouched], atol=0.03, rtol=0)
     assert float(confined["accumulation_foreground"][untouched].abs().max()) == 0.0
     torch.testing.assert_close(
         confined["rgb"][floater_here], GREEN.expand(int(floater_here.sum()), 3), atol=0.03, rtol=0

@@ -85,10 +85,11 @@ def sample_volumes(
     return SampledVolumes(ray_samples, full, background, foreground_volume(full, background))
 
 
-def eval_background_colour(model: DisentangledModel) -> Tensor:
+def eval_background_colour(model: DisentangledModel, device: Optional[torch.device] = None) -> Tensor:
     """The evaluation background colour ``[3]`` (``eval_background_color``) that every renderer here blends behind
-    what is not opaque."""
-    return RGBRenderer.get_background_color(model.config.eval_background_color, (3,), model.device)
+    what is not opaque (on ``device``, default the model's)."""
+    where = model.device if device is None else device
+    return RGBRenderer.get_background_color(model.config.eval_background_color, (3,), where)
 
 
 def blend_background(light: Tensor, weights: Tensor, colour: Tensor) -> Tensor:
@@ -104,7 +105,7 @@ def _finish(model: DisentangledModel, rgb: Tensor, weights: Tensor, ray_samples:
     w = weights.clamp_min(0.0)
     acc = w.sum(dim=-2).clamp(0.0, 1.0)
     return {
-        "rgb": blend_background(rgb, weights, eval_background_colour(model)).clamp(0.0, 1.0),
+        "rgb": blend_background(rgb, weights, eval_background_colour(model, rgb.device)).clamp(0.0, 1.0),
         "accumulation": acc,
         "depth": model.renderer_depth(weights=w, ray_samples=ray_samples),
     }
