@@ -1,7 +1,7 @@
 """Volumetric disentanglement benchmarks on a toy ``object-removal`` scene (exact background ground truth).
 
 - ``evaluate``: the object-removal table. Trains ``disentangled-nerf-small`` (``ns-train``), inpaints every training
-  frame in 2D with ``cv2.inpaint`` (Telea and Navier-Stokes) and fits the same single-volume model
+  frame in 2D with ``cv2.inpaint`` (Telea and Navier-Stokes) and scikit-image's biharmonic inpainting, and fits the same single-volume model
   (``--pipeline.model.background-volume False``, same field, sampler and steps) to each inpainted set, so every
   method can be compared on novel views. Scores, against the exact background renders:
   (a) PSNR / SSIM (LPIPS when its backbone is on disk) inside the object's mask, on the training and on the novel
@@ -9,6 +9,12 @@
   their NeRF on both); (c) the reprojection error of the removed region between neighbouring views.
 - ``cost``: seconds per ``Trainer.train_iteration`` of the two-volume model against the single-volume one at the
   same rays per step, for the k-planes and the nerfacto field (iterations interleaved, so load hits all alike).
+- ``camouflage-score``: the two-part camouflage score (``prob3d_plugins/disentangle/edit_scores.py``) of the
+  identity, removal and camouflage with a position-only and a view-dependent colour field: colour match (in-mask
+  PSNR against the background render), in-mask PSNR against the exact background (removal's ground truth), and
+  shape kept (accumulation and depth against the unedited foreground's).
+- ``summary``: mean and spread (sample std) over scenes of the ``removal_table.json`` / ``camouflage_table.json``
+  files of several scenes.
 - ``render-time``: seconds per rendered frame of each ``prob3d-manipulate`` task on a trained run.
 - ``noisy-masks``: a copy of a scene whose training masks are dilated, eroded or jittered (train on it, then score
   its removal with ``edits``: removal against mask noise, thesis Fig. 6.9d).
@@ -145,8 +151,36 @@ class NoisyMasks:
     """Seed of the jitter."""
 
 
+@dataclass
+class CamouflageScore:
+    """The two-part camouflage score of the identity, removal and camouflage (position-only and view-dependent)."""
+
+    config: Path = Path()
+    """config.yml of a trained disentangled-nerf run on an object-removal scene."""
+    steps: int = 200
+    """Optimisation steps of each camouflage."""
+    rays: int = 1024
+    """Rays per camouflage step."""
+    train_stride: int = 4
+    """Score every N-th training camera (all evaluation cameras are scored)."""
+    out: Path = Path("/tmp/dn_camouflage")
+    """Where camouflage_table.md / .json go."""
+
+
+@dataclass
+class Summary:
+    """Mean and spread over scenes of the benchmark's JSON tables."""
+
+    tables: tuple[Path, ...] = ()
+    """``removal_table.json`` or ``camouflage_table.json`` files, one per scene (all of one kind)."""
+    out: Optional[Path] = None
+    """Also write the Markdown table here."""
+
+
 Command = Union[
     Annotated[NoisyMasks, tyro.conf.subcommand("noisy-masks")],
+    Annotated[CamouflageScore, tyro.conf.subcommand("camouflage-score")],
+    Annotated[Summary, tyro.conf.subcommand("summary")],
     Annotated[Evaluate, tyro.conf.subcommand("evaluate")],
     Annotated[Edits, tyro.conf.subcommand("edits")],
     Annotated[Cost, tyro.conf.subcommand("cost")],
@@ -217,7 +251,7 @@ def run_evaluate(cfg: Evaluate) -> str:
     ours = _train(scene, runs, "ours", cfg, [])
     timings["ours_train_s"] = time.time() - start
     baselines = {}
-    for method in ("telea", "ns"):
+    for method in ("telea", "ns", "biharmonic"):
         data = make_inpainted_scene(scene, out / f"inpainted_{method}", method)
         start = time.time()
         baselines[method] = (
@@ -244,12 +278,12 @@ def run_evaluate(cfg: Evaluate) -> str:
         "ours (background volume)": _render_split(ours, "background")
     }
     for method, (data, config) in baselines.items():
-        label = {"telea": "Telea", "ns": "Navier-Stokes"}[method]
+        label = {"telea": "cv2.inpaint Telea", "ns": "cv2.inpaint Navier-Stokes", "biharmonic": "skimage biharmonic"}
         inpainted = {
             n: read_rgb(data / f["file_path"]) for n, f in scene_frames(data).items() if f.get("split") == "train"
         }
-        results[f"cv2.inpaint {label} (2D, per frame)"] = {"train": inpainted, "eval": {}}
-        results[f"cv2.inpaint {label} + NeRF"] = _render_split(config, "full")
+        results[f"{label[method]} (2D, per frame)"] = {"train": inpainted, "eval": {}}
+        results[f"{label[method]} + NeRF"] = _render_split(config, "full")
     results["ground truth"] = {
         split: {n: gt(n)[0] for n, f in frames.items() if f.get("split") == split} for split in ("train", "eval")
     }
@@ -693,6 +727,135 @@ def run_edits(cfg: Edits) -> str:
     return table
 
 
+CAMOUFLAGE_KEYS = ("colour_match", "psnr_truth", "shape_kept", "accumulation_kept", "depth_error")
+
+
+def run_camouflage_score(cfg: CamouflageScore) -> str:
+    """Score the identity, removal and both camouflages on a run's training (every ``train_stride``-th) and
+    evaluation cameras; returns the Markdown table."""
+    import torch
+
+    from prob3d_plugins.common.runs import load_pipeline
+    from prob3d_plugins.disentangle import tasks as T
+    from prob3d_plugins.disentangle.edit_scores import camouflage_score
+    from prob3d_plugins.disentangle.removal_metrics import _load_mask, _load_rgb, region_metrics
+
+    pipeline = load_pipeline(cfg.config, "test")
+    model = pipeline.model
+    dm = pipeline.datamanager
+    train_cams = dm.train_dataset.cameras.to(model.device)
+    renderers: dict = {
+        "identity (no edit)": T.transform_renderer(model, T.Similarity.identity()),
+        "removal (background volume)": T.removal_renderer(model),
+    }
+    seconds: dict = {}
+    for view_dependent in (False, True):
+        label = f"camouflage, {'view-dependent' if view_dependent else 'position-only'} colours"
+        start = time.perf_counter()
+        res = T.camouflage(model, train_cams, cfg.steps, cfg.rays, progress=False, view_dependent=view_dependent)
+        seconds[label] = time.perf_counter() - start
+        renderers[label] = res.renderer
+    per: dict = {label: {"train": [], "eval": []} for label in renderers}
+    for split, ds, stride in (("train", dm.train_dataset, cfg.train_stride), ("eval", dm.eval_dataset, 1)):
+        md = ds._dataparser_outputs.metadata
+        cams = ds.cameras.to(model.device)
+        for i in range(0, len(cams), stride):
+            mask = torch.from_numpy(_load_mask(md["foreground_mask_filenames"][i]))
+            truth = _load_rgb(md["background_filenames"][i])
+            with torch.no_grad():
+                images = {
+                    k: {n: v.cpu() for n, v in T.render_image(r, model, cams, i).items()} for k, r in renderers.items()
+                }
+            unedited, background = images["identity (no edit)"], images["removal (background volume)"]["rgb"]
+            for label, img in images.items():
+                one = camouflage_score(img, unedited, background, mask)
+                one["psnr_truth"] = region_metrics(img["rgb"].numpy(), truth, mask.numpy())["psnr"]
+                per[label][split].append(one)
+    rows = []
+    for label, splits in per.items():
+        row: dict = {"task": label, "seconds": seconds.get(label)}
+        for split, scores in splits.items():
+            for key in CAMOUFLAGE_KEYS:
+                row[f"{split}_{key}"] = float(np.nanmean([sc[key] for sc in scores]))
+        rows.append(row)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / "camouflage_table.json").write_text(json.dumps({"config": str(cfg.config), "rows": rows}, indent=2))
+    table = _camouflage_markdown({r["task"]: {k: (v, None) for k, v in r.items() if k != "task"} for r in rows})
+    (cfg.out / "camouflage_table.md").write_text(table + "\n")
+    return table
+
+
+def _cell(mean: Optional[float], std: Optional[float], digits: int) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "-"
+    if mean >= 99.99 and digits == 2:
+        return "= background render"
+    return f"{mean:.{digits}f}" + ("" if std is None or math.isnan(std) else f" ± {std:.{digits}f}")
+
+
+def _camouflage_markdown(rows: dict) -> str:
+    head = ["task"]
+    for split in ("train", "novel"):
+        head += [
+            f"colour match (PSNR vs background render), {split}",
+            f"PSNR vs exact background, {split}",
+            f"shape kept, {split}",
+            f"depth error, {split}",
+        ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for task, vals in rows.items():
+        cells = [task]
+        for split in ("train", "eval"):
+            for key, digits in (("colour_match", 2), ("psnr_truth", 2), ("shape_kept", 3), ("depth_error", 3)):
+                cells.append(_cell(*vals.get(f"{split}_{key}", (None, None)), digits))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def run_summary(cfg: Summary) -> str:
+    """Mean ± sample std over the tables (one per scene) of every numeric column, rows matched by name."""
+    data = [json.loads(Path(t).read_text()) for t in cfg.tables]
+    if not data:
+        raise SystemExit("summary: pass --tables A.json B.json ...")
+    key = "task" if "task" in data[0]["rows"][0] else "method"
+    merged: dict = {}
+    for table in data:
+        for row in table["rows"]:
+            for col, value in row.items():
+                if col != key and isinstance(value, (int, float)) and value is not None:
+                    merged.setdefault(row[key], {}).setdefault(col, []).append(float(value))
+    stats = {
+        name: {
+            col: (statistics.fmean(v), statistics.stdev(v) if len(v) > 1 else float("nan")) for col, v in cols.items()
+        }
+        for name, cols in merged.items()
+    }
+    if key == "task":
+        table = _camouflage_markdown(stats)
+    else:
+        head = ["method", "PSNR in mask, train", "SSIM, train", "PSNR in mask, novel", "SSIM, novel"]
+        head += ["reproj. error, train", "reproj. error, novel"]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for name, cols in stats.items():
+            cells = [name]
+            for col, digits in (
+                ("train_psnr", 2),
+                ("train_ssim", 3),
+                ("eval_psnr", 2),
+                ("eval_ssim", 3),
+                ("train_reproj", 4),
+                ("eval_reproj", 4),
+            ):
+                cells.append(_cell(*cols.get(col, (None, None)), digits))
+            lines.append("| " + " | ".join(cells) + " |")
+        table = "\n".join(lines)
+    table += f"\n\n(mean ± sample std over {len(data)} scenes)"
+    if cfg.out is not None:
+        cfg.out.parent.mkdir(parents=True, exist_ok=True)
+        cfg.out.write_text(table + "\n")
+    return table
+
+
 def main(command: Optional[Command] = None) -> None:
     """Run one benchmark and print its result."""
     cfg = command if command is not None else tyro.cli(Command)  # type: ignore[arg-type]
@@ -702,6 +865,10 @@ def main(command: Optional[Command] = None) -> None:
         print(make_noisy_mask_scene(cfg.scene, cfg.out, cfg.kind, cfg.pixels, cfg.seed))
     elif isinstance(cfg, Edits):
         print(run_edits(cfg))
+    elif isinstance(cfg, CamouflageScore):
+        print(run_camouflage_score(cfg))
+    elif isinstance(cfg, Summary):
+        print(run_summary(cfg))
     elif isinstance(cfg, Cost):
         print(json.dumps(run_cost(cfg), indent=2))
     else:

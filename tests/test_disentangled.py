@@ -13,7 +13,7 @@ from nerfstudio.cameras.rays import Frustums, RaySamples
 from PIL import Image
 
 from prob3d_plugins.disentangle.dataparser import MaskedSceneDataParserConfig, MaskError
-from prob3d_plugins.disentangle.losses import masked_rgb_loss, semantic_loss
+from prob3d_plugins.disentangle.losses import masked_rgb_loss
 from prob3d_plugins.disentangle.volume_mixing import (
     Similarity,
     Volume,
@@ -272,27 +272,52 @@ def test_model_recombination_and_identity_transform_reproduce_the_full_render(tr
     assert float((moved - full).abs().max()) > 1e-3
 
 
-def test_camouflage_lowers_its_loss_and_keeps_foreground_depth(trained):
-    from prob3d_plugins.disentangle.tasks import camouflage, transform_renderer
+def _independent_recolour(model, rays, colours, background_colour):
+    """Eq 6.3 with the foreground's weights as trained and its object samples recoloured, written out from the
+    thesis and the module docstring of volume_mixing (not with our functions): on the shared samples,
+    ``sum w_bg c_bg + sum_{w_fg >= 0} w_fg cbar + sum_{w_fg < 0} (w_full c_full - w_bg c_bg)``, then the background
+    colour behind ``1 - clamp(sum w_full)``. Also returns the background render and the foreground's opacity."""
+    from nerfstudio.field_components.field_heads import FieldHeadNames as H
+
+    samples = model.sample(rays)[0]
+    full, bg = model.field(samples), model.bg_field(samples)
+    w_full, w_bg = samples.get_weights(full[H.DENSITY]), samples.get_weights(bg[H.DENSITY])
+    c_full, c_bg = full[H.RGB], bg[H.RGB]
+    w_fg = w_full - w_bg
+    cbar = colours(samples.frustums.get_positions(), samples.frustums.directions)
+    light = (w_bg * c_bg).sum(-2) + torch.where(w_fg >= 0, w_fg * cbar, w_full * c_full - w_bg * c_bg).sum(-2)
+    composite = light + background_colour * (1 - w_full.clamp_min(0).sum(-2).clamp(0, 1))
+    background = (w_bg * c_bg).sum(-2) + background_colour * (1 - w_bg.clamp_min(0).sum(-2).clamp(0, 1))
+    return composite, background, w_fg.clamp_min(0).sum(-2).clamp(0, 1)
+
+
+def test_camouflage_renders_eq_6_3_recoloured_and_keeps_the_foreground_depth(trained):
+    from prob3d_plugins.disentangle.tasks import camouflage, removal_renderer, transform_renderer
 
     model, cams = trained["model"], trained["cams"]
+    white = torch.ones(3)
+    assert model.config.eval_background_color == "white"
     params = [p.detach().clone() for p in model.parameters()]
     rays = _rays(model, cams, seed=3)
     with torch.no_grad():
         shown = transform_renderer(model, Similarity.from_params())(rays)
-    before = shown["depth_foreground"]
+        removed = removal_renderer(model)(rays)["rgb"]
     result = camouflage(model, cams, steps=25, num_rays=256, progress=False)
     assert np.mean(result.losses[-5:]) < np.mean(result.losses[:5])
     with torch.no_grad():
         after = result.renderer(rays)
-    torch.testing.assert_close(after["depth_foreground"], before)
+        expected, background, opacity = _independent_recolour(model, rays, result.field, white)
+    # the render is eq 6.3 recoloured, computed independently (a wrong composite would differ)
+    torch.testing.assert_close(after["rgb"], expected.clamp(0, 1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(removed, background.clamp(0, 1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(after["depth_foreground"], shown["depth_foreground"])
     assert all(torch.equal(a, b.detach()) for a, b in zip(params, model.parameters(), strict=True))
-    # the foreground output shows the new colours, not the trained ones
-    acc = shown["accumulation_foreground"][..., 0]
-    on_object = acc.topk(16).indices  # the short run's most opaque foreground rays
-    assert float(acc[on_object].min()) > 0.0
-    diff = (after["rgb_foreground"] - shown["rgb_foreground"]).abs()[on_object].mean(dim=-1)
-    assert float(diff.mean()) > 0.02 * float(acc[on_object].mean())  # the new colours, scaled by the opacity
+    # on the short run's most opaque foreground rays, the camouflaged render moved towards the background render
+    on_object = opacity[..., 0].topk(16).indices
+    assert float(opacity[on_object].min()) > 0.0
+    err_after = float((after["rgb"] - removed).abs()[on_object].mean())
+    err_before = float((shown["rgb"] - removed).abs()[on_object].mean())
+    assert err_after < err_before
 
 
 def test_non_negative_residual_only_adds_light(trained):
@@ -310,16 +335,47 @@ def test_non_negative_residual_only_adds_light(trained):
     assert float(density.min()) >= 0 and float(colour.min()) >= 0 and float(colour.max()) <= 1
 
 
-def test_semantic_editing_runs_a_step_with_the_tiny_encoder(trained):
-    from prob3d_plugins.disentangle.clip_model import tiny_clip
-    from prob3d_plugins.disentangle.tasks import semantic
+def test_semantic_objective_is_eqs_6_6_to_6_8_computed_independently(trained):
+    """The three terms of eqs 6.6-6.8 on one rendered view, against the terms written out from the thesis with the
+    independent composite of :func:`_independent_recolour` and the encoder called directly."""
+    import torch.nn.functional as F
 
+    from prob3d_plugins.disentangle.clip_model import tiny_clip
+    from prob3d_plugins.disentangle.edit_fields import ColourField
+    from prob3d_plugins.disentangle.tasks import _rescaled, sample_volumes, semantic, semantic_objective
+
+    model, cams = trained["model"], trained["cams"]
     encoder = tiny_clip()
-    result = semantic(trained["model"], trained["cams"], encoder, "a red apple", steps=2, resolution=16, progress=False)
+    text = encoder.encode_text(["a red apple"])
+    torch.manual_seed(0)
+    colours = ColourField(model.scene_box.aabb)
+    small = _rescaled(cams, 16)
+    bundle = small.generate_rays(camera_indices=0, keep_shape=True).to(model.device)
+    h, w = bundle.shape
+    rays = model.collider(bundle.flatten())
+    white = torch.ones(3)
+    with torch.no_grad():
+        terms = semantic_objective(colours, sample_volumes(model, rays), (h, w), encoder.encode_image, text, white)
+        comp, bg, m = _independent_recolour(model, rays, colours, white)
+
+    def img(x):
+        return x.reshape(h, w, -1).permute(2, 0, 1)[None]
+
+    comp, bg, m = img(comp), img(bg), img(m)
+    with torch.no_grad():
+        blended = encoder.encode_image(comp * m + bg * (1 - m))
+        expected = {
+            "text": 1 - F.cosine_similarity(blended, text, dim=-1).mean(),
+            "context": 1 - F.cosine_similarity(blended, encoder.encode_image(bg * (1 - m)), dim=-1).mean(),
+            "keep": ((comp * (1 - m) - bg * (1 - m)) ** 2).mean(),
+        }
+    assert float(m.max()) > 0.0 and float(m.min()) < 1.0  # the view holds object and background
+    assert float((comp - bg).abs().max()) > 1e-3  # the terms see a composite that is not the background
+    for key, value in expected.items():
+        torch.testing.assert_close(terms[key], value, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(terms["total"], sum(expected.values()), atol=1e-5, rtol=1e-4)
+    result = semantic(model, cams, encoder, "a red apple", steps=2, resolution=16, progress=False)
     assert len(result.losses) == 2 and all(np.isfinite(result.losses))
-    img = torch.rand(1, 3, 16, 16)
-    terms = semantic_loss(img, img, torch.zeros(1, 1, 16, 16), encoder.encode_image, encoder.encode_text(["x"]))
-    assert float(terms["keep"]) == 0.0 and float(terms["context"]) == pytest.approx(0.0, abs=1e-5)
 
 
 def test_clip_weights_missing_says_how_to_provide_them(monkeypatch, tmp_path):
@@ -374,8 +430,20 @@ def test_manipulate_cli_renders_every_task(trained, tmp_path, capsys, monkeypatc
         assert main(argv) == 0, task
         ev = json.loads((out / "manipulation.json").read_text())["evaluation"]
         assert ev["against"] == ("edited" if task == "transform" else "background")
-        assert len(ev["per_frame"]) == 2 and 0.0 < ev["psnr"] < 60.0 and -1.0 <= ev["ssim"] <= 1.0
-        assert all(f["region_pixels"] > 0 for f in ev["per_frame"])
+        assert len(ev["per_frame"]) == 2 and -1.0 <= ev["ssim"] <= 1.0
+        # every frame's score against an independent one: the written PNG, the scene's exact render and its masks
+        md = trained["trainer"].pipeline.datamanager.eval_dataset._dataparser_outputs.metadata
+        for i, frame in enumerate(ev["per_frame"]):
+            render = np.asarray(Image.open(out / "rgb" / f"{i:05d}.png").convert("RGB")) / 255.0
+            region = np.asarray(Image.open(md["foreground_mask_filenames"][i])) > 127
+            truth_key = "background_filenames"
+            if task == "transform":
+                region |= np.asarray(Image.open(md["edited_mask_filenames"][i])) > 127
+                truth_key = "edited_filenames"
+            truth = np.asarray(Image.open(md[truth_key][i]).convert("RGB")) / 255.0
+            mse = ((render[region] - truth[region]) ** 2).mean(axis=0)
+            assert frame["region_pixels"] == int(region.sum()) > 0
+            assert frame["psnr"] == pytest.approx(float(np.mean(-10 * np.log10(mse))), abs=0.05), (task, i)
     report = json.loads((tmp_path / "transform_eval" / "manipulation.json").read_text())
     assert report["composite"] == "occlusion" and report["edit_sampling"]
     assert (
@@ -456,9 +524,24 @@ def test_disentangled_nerf_with_the_nerfacto_field_trains_on_cpu(trained, tmp_pa
 
 
 def test_ns_eval_scores_the_removal_against_the_exact_background(trained):
-    metrics = trained["trainer"].pipeline.get_average_eval_image_metrics()
+    """``psnr_removal`` against an independent computation: the background volume's render of every evaluation
+    camera, inside the object's mask, against the exact background render (per-channel PSNR, averaged). Scoring
+    the full render instead (the object still there) would give another number."""
+    pipeline = trained["trainer"].pipeline
+    metrics = pipeline.get_average_eval_image_metrics()
+    pipeline.eval()  # nerfstudio's evaluation leaves the pipeline in training mode (random background colours)
     assert {"psnr", "psnr_removal", "ssim_removal"} <= set(metrics)
-    assert 5.0 < metrics["psnr_removal"] < 60.0
+    ours, with_object = [], []
+    with torch.no_grad():
+        for camera, batch in pipeline.datamanager.fixed_indices_eval_dataloader:
+            out = pipeline.model.get_outputs_for_camera(camera)
+            inside = batch["fg_mask"][..., 0].cpu().numpy() > 0.5
+            truth = batch["background_image"].cpu().numpy()
+            for key, acc in (("rgb_background", ours), ("rgb_full", with_object)):
+                mse = ((out[key].cpu().numpy()[inside] - truth[inside]) ** 2).mean(axis=0)
+                acc.append(float(np.mean(-10 * np.log10(mse))))
+    assert metrics["psnr_removal"] == pytest.approx(float(np.mean(ours)), abs=1e-3)
+    assert abs(float(np.mean(with_object)) - float(np.mean(ours))) > 0.1
 
 
 # ---- exact ground truth of edits, shadows, mask noise ----------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 - :func:`region_metrics`: PSNR / SSIM (/ LPIPS) of a result inside the object's mask, where the background must be
   invented (outside it every method just reproduces the photo).
-- :func:`inpaint_frames`: the per-frame 2D baseline, opencv's ``cv2.inpaint`` (Telea or Navier-Stokes).
+- :func:`inpaint_frames`: the per-frame 2D baselines, opencv's ``cv2.inpaint`` (Telea or Navier-Stokes) and
+  scikit-image's biharmonic inpainting.
 - :func:`reprojection_error`: multi-view consistency. The removed region of view i is lifted to 3D with the *exact*
   background depth, projected into a neighbouring view j, and compared with view j's result there (visible points
   only). A 3D-consistent result scores near the ground truth's own floor (shading and resampling); per-frame 2D
@@ -31,7 +32,7 @@ import torch
 from prob3d_plugins.common.errors import ConfigError, DataError
 from prob3d_plugins.common.image_metrics import masked_lpips, masked_psnr, masked_ssim, psnr
 
-InpaintMethod = Literal["telea", "ns"]
+InpaintMethod = Literal["telea", "ns", "biharmonic"]
 
 
 def region_metrics(
@@ -55,9 +56,13 @@ def inpaint_frames(
     radius: int = 3,
     dilate: int = 1,
 ) -> list[np.ndarray]:
-    """Per-frame 2D inpainting with ``cv2.inpaint`` (``telea``: Telea 2004; ``ns``: Navier-Stokes). Masks are
-    dilated by ``dilate`` pixels first, so anti-aliased object borders are filled too."""
-    flag = {"telea": cv2.INPAINT_TELEA, "ns": cv2.INPAINT_NS}[method]
+    """Per-frame 2D inpainting: ``cv2.inpaint`` (``telea``: Telea 2004; ``ns``: Navier-Stokes; ``radius`` is their
+    neighbourhood) or scikit-image's ``inpaint_biharmonic`` (``biharmonic``: the smooth fill that solves the
+    biharmonic equation inside the mask, per channel). Masks are dilated by ``dilate`` pixels first, so
+    anti-aliased object borders are filled too. Images are quantised to 8 bits first for every method, so all
+    start from the same pixels."""
+    if method not in ("telea", "ns", "biharmonic"):
+        raise ConfigError(f"unknown inpainting method {method!r}; choose telea, ns or biharmonic")
     kernel = np.ones((2 * dilate + 1, 2 * dilate + 1), np.uint8)
     out = []
     for img, m in zip(images, masks, strict=True):
@@ -65,7 +70,14 @@ def inpaint_frames(
         mk = m.astype(np.uint8) * 255
         if dilate > 0:
             mk = cv2.dilate(mk, kernel)
-        out.append(cv2.inpaint(u8, mk, radius, flag).astype(np.float32) / 255.0)
+        if method == "biharmonic":
+            from skimage.restoration import inpaint_biharmonic
+
+            filled = inpaint_biharmonic(u8.astype(np.float64) / 255.0, mk > 0, channel_axis=-1)
+            out.append(np.clip(filled, 0.0, 1.0).astype(np.float32))
+        else:
+            flag = {"telea": cv2.INPAINT_TELEA, "ns": cv2.INPAINT_NS}[method]
+            out.append(cv2.inpaint(u8, mk, radius, flag).astype(np.float32) / 255.0)
     return out
 
 
