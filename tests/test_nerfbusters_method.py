@@ -254,6 +254,14 @@ def test_fine_tune_loads_a_kplanes_run_and_logs_the_dsds_activity(toy, tmp_path,
     assert field_grads and any(float(g.abs().sum()) > 0 for g in field_grads)
     fine.train()
     assert (config.get_checkpoint_dir() / "step-000000002.ckpt").is_file()
+    # the 3D floater metrics of a trained pipeline (exact mesh of the toy scene)
+    from prob3d_plugins.protocol.floaters import floater_metrics_of_pipeline
+
+    pipeline.eval()
+    m = floater_metrics_of_pipeline(pipeline, grid=12, samples_per_ray=16, pixel_stride=6, surface_points=500)
+    for key in ("floater_weight_seen", "floater_weight_all", "surface_kept", "surface_kept_object"):
+        assert 0.0 <= m[key] <= 1.0, key
+    assert m["floater_weight_seen"] <= m["floater_weight_all"] + 1e-9 and m["floater_volume"] >= 0
 
 
 def test_kplanes_fine_tune_refuses_a_nerfacto_run(toy, tmp_path, tiny_config):

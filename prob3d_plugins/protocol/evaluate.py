@@ -436,6 +436,11 @@ class EvalProtocolArgs:
     ground_truth: Literal["config", "exact", "pseudo"] = "config"
     """Ground truth to score against: the run's own ``nerfbusters-data --ground-truth`` choice (``config``), the
     frames' exact depth/normals (``exact``), or the ``prob3d-pseudo-gt`` folder of the dataset (``pseudo``)."""
+    floaters: bool = False
+    """Also measure floaters in 3D against the scene's exact mesh (``prob3d-make-scene`` scenes only; see
+    :mod:`prob3d_plugins.protocol.floaters`): floater weight and volume, surface kept."""
+    floater_band: float = 0.1
+    """Distance from the true surface (dataset units) beyond which density counts as a floater."""
 
 
 def _ground_truth_callback(choice: str) -> Callable[[Any], Any]:
@@ -469,6 +474,10 @@ def evaluate_run(args: EvalProtocolArgs) -> dict:
         use_lpips=args.lpips,
         downscale_factor=args.downscale_factor,
     )
+    if args.floaters:
+        from prob3d_plugins.protocol.floaters import floater_metrics_of_pipeline
+
+        results.update(floater_metrics_of_pipeline(pipeline, band=args.floater_band))
     meta = pipeline.datamanager.eval_dataset.metadata["two_video_protocol"]
     extra = {
         "ground_truth": meta["source"],

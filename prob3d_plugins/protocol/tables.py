@@ -33,8 +33,13 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("normals_30", "% 30° ↑", "{:.3f}"),
     ("coverage", "Coverage ↑", "{:.3f}"),
     ("psnr_unmasked", "PSNR (unmasked) ↑", "{:.2f}"),
+    ("floater_weight_seen", "Floater wt. ↓", "{:.4f}"),
+    ("floater_volume", "Floater vol. ↓", "{:.4g}"),
+    ("surface_kept", "Surface kept ↑", "{:.3f}"),
+    ("surface_kept_object", "Object kept ↑", "{:.3f}"),
 )
-"""(key, header, format) of the table's columns, in Table 5.3's order."""
+"""(key, header, format) of the table's columns, in Table 5.3's order, then the 3D floater metrics of
+:mod:`prob3d_plugins.protocol.floaters` (``prob3d-eval-protocol --floaters``; exact-mesh scenes only)."""
 
 
 class TableError(Prob3dError, ValueError):
