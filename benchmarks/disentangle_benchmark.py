@@ -125,6 +125,9 @@ class Edits:
     """Score the transform variants only (no removal, camouflage)."""
     only_removal: bool = False
     """Score removal only (every run; e.g. runs trained on noisy masks)."""
+    only_composition: bool = False
+    """Score the composition ablation only (Fig. 6.9 c1-c4: eq 6.3, its alternatives and our occlusion
+    composite, all with added samples in the mask-hull box), for every run."""
     edit_samples: int = 32
     """Samples added across the moved box per ray (``prob3d-manipulate transform --edit-samples``)."""
     box_margins: tuple[float, ...] = ()
@@ -507,6 +510,7 @@ def run_edits(cfg: Edits) -> str:
         region_metrics,
         scene_edit_in_model_frame,
     )
+    from prob3d_plugins.disentangle.volume_mixing import ALTERNATIVES
 
     compat.apply()
     if not cfg.runs:
@@ -594,6 +598,26 @@ def run_edits(cfg: Edits) -> str:
         if cfg.truth_scene is not None:
             name += f" vs {cfg.truth_scene.name}"
         start = time.perf_counter()
+        if cfg.only_composition:
+            dp = dm.train_dataparser_outputs
+            edit = scene_edit_in_model_frame(dp)
+            hull_box = mask_hull_bounds(
+                dm.train_dataset.cameras, training_masks(dm.train_dataset, 1), model.scene_box.aabb.to(model.device)
+            )
+            variants = {
+                "c1: eq 6.3 (signed)": T.transform_renderer(model, edit, "signed", hull_box, True, cfg.edit_samples),
+                "occlusion (ours, default)": T.transform_renderer(
+                    model, edit, "occlusion", hull_box, True, cfg.edit_samples
+                ),
+            }
+            for kind in ALTERNATIVES:
+                variants[f"{kind.split('-')[0]}: {kind[3:].replace('-', ' ')}"] = T.composition_alternative_renderer(
+                    model, edit, kind, hull_box, cfg.edit_samples
+                )
+            for label, renderer in variants.items():
+                rows.append({"run": name, "task": f"composition, {label}", **score(model, renderer, "edited", cams)})
+                print(json.dumps(rows[-1]), flush=True)
+            continue
         if not cfg.only_transform:
             rows.append(
                 {

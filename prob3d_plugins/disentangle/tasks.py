@@ -28,10 +28,12 @@ from prob3d_plugins.disentangle.edit_fields import ColourField, ResidualField
 from prob3d_plugins.disentangle.losses import camouflage_loss, non_negative_loss, semantic_loss
 from prob3d_plugins.disentangle.model import DisentangledModel
 from prob3d_plugins.disentangle.volume_mixing import (
+    Alternative,
     Composite,
     Foreground,
     Similarity,
     Volume,
+    composition_alternative,
     default_composite,
     foreground_volume,
     recoloured_light,
@@ -293,6 +295,32 @@ def transform_renderer(
                     out[key] = out[key].clone()
                     out[key][hit] = value
         return out
+
+    return render
+
+
+def composition_alternative_renderer(
+    model: DisentangledModel,
+    transform: Similarity,
+    kind: Alternative,
+    bounds: Optional[Tensor] = None,
+    edit_samples: int = 32,
+) -> Renderer:
+    """A moved object composited by one of the thesis' alternatives to eq 6.3 (Fig. 6.9 c2-c4,
+    :func:`prob3d_plugins.disentangle.volume_mixing.composition_alternative`), on the edited samples when
+    ``bounds`` is given (as :func:`transform_renderer`); for the ablation only."""
+    check_model(model)
+
+    def render(ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        if bounds is not None and not transform.is_identity():
+            samples = edited_ray_samples(model, ray_bundle, transform, bounds, edit_samples)
+        else:
+            samples, _, _ = model.sample(ray_bundle)
+        _, background = model.volumes(samples)
+        full_m, bg_m = model.volumes(transform_ray_samples(samples, transform))
+        assert background is not None and bg_m is not None
+        light, weights = composition_alternative(background, full_m, bg_m, kind)
+        return _finish(model, light, weights, samples)
 
     return render
 

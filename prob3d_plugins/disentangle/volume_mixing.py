@@ -32,6 +32,10 @@ belong to the background behind the object's *old* place, so after a move they w
 brighten nothing; instead the moved object occludes what is behind its new place. ``prob3d_plugins/disentangle/
 tasks.py`` can also confine a move to the object's box (``transform_composite(confine=True)``, ``--confine``; our
 variant, off by default).
+
+**Ablation (Fig. 6.9 c2-c4).** :func:`composition_alternative` gives the thesis' alternatives to eq 6.3 for a
+moved object (the full volume's colours or weights in place of the foreground's, or the sum of weights times the
+sum of colours), for scoring against the exact edit only.
 """
 
 from __future__ import annotations
@@ -144,6 +148,35 @@ def recombine_weights(background_weights: Tensor, fg_weights: Tensor, composite:
     return background_weights * (1.0 - _accumulated_before(w_fg)) + w_fg * (
         1.0 - _accumulated_before(background_weights)
     )
+
+
+Alternative = Literal["c2-full-colour", "c3-full-weights", "c4-sum-product"]
+ALTERNATIVES: tuple = ("c2-full-colour", "c3-full-weights", "c4-sum-product")
+"""The alternatives to eq 6.3 of the thesis' composition ablation (Fig. 6.9 c2-c4); c1 is eq 6.3 itself."""
+
+
+def composition_alternative(
+    background: Volume, full_moved: Volume, background_moved: Volume, kind: Alternative, eps: float = 1e-6
+) -> tuple[Tensor, Tensor]:
+    """Fig. 6.9 (c2-c4), for the ablation only: alternatives to eq 6.3 for a moved foreground. ``background`` is the
+    unmoved background volume; ``full_moved`` and ``background_moved`` are both volumes evaluated at ``T^-1(p)``
+    (their difference is the moved foreground, ``w_fg``, ``c_fg = e_fg / w_fg`` in our premultiplied reading of
+    eq 6.2, 0 where ``|w_fg| < eps``). Returns the light ``[..., 3]`` and per-sample weights ``[..., S, 1]``:
+
+    - ``c2-full-colour``: ``sum_i w_bg c_bg + w_fg c_full`` (the full volume's colour instead of the foreground's);
+    - ``c3-full-weights``: ``sum_i w_bg c_bg + w_full c_fg`` (the full volume's weights instead of the foreground's);
+    - ``c4-sum-product``: ``sum_i (w_bg + w_fg) (c_bg + c_fg)``."""
+    fg = foreground_volume(full_moved, background_moved)
+    safe = torch.where(fg.weights.abs() < eps, torch.ones_like(fg.weights), fg.weights)
+    c_fg = torch.where(fg.weights.abs() < eps, torch.zeros_like(fg.light), fg.light / safe)
+    w_bg, c_bg = background.weights, background.colours
+    if kind == "c2-full-colour":
+        return (w_bg * c_bg + fg.weights * full_moved.colours).sum(dim=-2), w_bg + fg.weights
+    if kind == "c3-full-weights":
+        return (w_bg * c_bg + full_moved.weights * c_fg).sum(dim=-2), w_bg + full_moved.weights
+    if kind == "c4-sum-product":
+        return ((w_bg + fg.weights) * (c_bg + c_fg)).sum(dim=-2), w_bg + fg.weights
+    raise ConfigError(f"unknown composition alternative {kind!r}; choose {', '.join(ALTERNATIVES)}")
 
 
 def default_composite(transform: Similarity, atol: float = 1e-6) -> Composite:
