@@ -317,3 +317,44 @@ RELEASED_WEIGHTS_BY_NAME = {
     "sparsity": 1e-2,  # ours (the released sparsity weight)
     "tv": 1e-3,  # ours
 }
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Table 5.4's plain-SDS ablation, against a re-implementation of the released use_cube_loss path
+# (nerfbusters_pipeline.density_to_x, apply_cube_loss; lightning/dsds_loss.grad_sds_unconditional)
+
+
+@pytest.mark.parametrize("activation", ["sigmoid", "clamp"])
+def test_sds_gradient_on_the_densities_is_the_released_one(activation):
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior, prior_preset
+    from prob3d_plugins.nerfbusters.losses import density_to_x, sds_gradient, sds_surrogate
+
+    torch.manual_seed(0)
+    prior = CubePrior(prior_preset("tiny")).eval()
+    r = prior.resolution
+    base = torch.rand(2, r, r, r, generator=torch.Generator().manual_seed(1)) * 0.03
+    base[0, :4] = 150.0  # some occupied voxels, so both activations are in their sloped range somewhere
+
+    # released: x = density_to_x(density); t = randint(9, 10) = 9; noise; eps_pred; w = 1 - alphas_cumprod[t] ** 2
+    ref_density = base.clone().requires_grad_(True)
+    if activation == "sigmoid":
+        x = 2 * torch.sigmoid(1000.0 * (ref_density - 0.01)) - 1.0
+    else:
+        x = torch.clamp(0.01 * ref_density - 1, -1, 1)
+    x5 = x.reshape(2, 1, r, r, r)
+    gen = torch.Generator().manual_seed(7)
+    noise = torch.randn(x5.shape, generator=gen)
+    t = torch.tensor([9])
+    ab = prior.scheduler.alphas_cumprod[9]
+    noisy = ab.sqrt() * x5.detach() + (1 - ab).sqrt() * noise
+    with torch.no_grad():
+        eps_pred = prior.unet(noisy, t.expand(2), None)
+    grad = (1 - ab**2) * (eps_pred - noise)
+    x5.backward(gradient=grad * 0.1)
+
+    ours_density = base.clone().requires_grad_(True)
+    ours_x = density_to_x(ours_density, activation)
+    g = sds_gradient(prior, ours_x, 9, generator=torch.Generator().manual_seed(7))
+    (0.1 * sds_surrogate(ours_x, g)).backward()
+    assert torch.allclose(ours_density.grad, ref_density.grad, rtol=1e-4, atol=1e-9)
+    assert float(ours_density.grad.abs().sum()) > 0  # unlike the binarised DSDS input, SDS reaches the densities

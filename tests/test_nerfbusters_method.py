@@ -127,7 +127,9 @@ def test_fine_tune_loads_nerfacto_and_adds_both_losses(toy, tmp_path, tiny_confi
     assert not any("prior" in k for k in saved["pipeline"])
 
 
-@pytest.mark.parametrize("regulariser", ["sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"])
+@pytest.mark.parametrize(
+    "regulariser", ["sds", "sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"]
+)
 def test_ablation_switches(toy, tmp_path, tiny_config, regulariser):
     config = tiny_config(
         "nerfbusters-small", toy["scene"], tmp_path, 1, **NB, cube_regulariser=regulariser, num_cubes=1

@@ -27,6 +27,13 @@ voxels it calls empty. Three settings of :func:`dsds` (keyword dicts; ``w`` goes
 Only the diffusion model's *prediction* is used: it runs under ``no_grad`` and the gradient reaches the densities
 through eq 5.10 alone. The loss weight is the caller's.
 
+**Plain SDS** (Table 5.4's ablation, the released ``use_cube_loss`` path): the densities are mapped to [-1, 1] by a
+differentiable activation (:func:`density_to_x`: the released ``sigmoid`` or ``clamp``), noised to t = 9 (the released
+``cube_loss_trange=(9, 10)`` with an exclusive ``randint``), and the gradient ``(1 - alphabar_t^2) (eps_theta(x_t, t)
+- eps)`` is pushed into x (:func:`sds_gradient`; the released weight ``1 - alphabar_t ** 2`` squares alphabar, kept as
+released); :func:`sds_surrogate` is the scalar whose gradient w.r.t. x is that gradient (the release calls
+``x.backward(gradient=grad * 0.1)``: a sum over voxels, not a mean).
+
 **Visibility loss** (eq 5.11): :func:`visibility_loss`.
 
 **Baselines** of Table 5.3 on the same cubes:
@@ -58,6 +65,48 @@ NOISED_DSDS = {"tau": 0.01, "w": 0.01, "t_range": (10, 50), "noise": True, "occu
 """Our variant (not the paper's): the binary cube noised to a random t in [10, 50] per cube before the reverse step."""
 DSDS_FORMS = {"released": RELEASED_DSDS, "thesis": THESIS_DSDS, "noised": NOISED_DSDS}
 """The DSDS settings by name (``--pipeline.model.dsds-form``)."""
+
+
+SDS_ACTIVATIONS = ("sigmoid", "clamp")
+"""The released ``density_to_x_activation`` options compared with DSDS in Table 5.4."""
+
+
+def density_to_x(density: Tensor, activation: Literal["sigmoid", "clamp"], crossing: float = 0.01) -> Tensor:
+    """The released ``density_to_x``, differentiable: ``sigmoid``: ``2 sigmoid(1000 (sigma - crossing)) - 1``;
+    ``clamp``: ``clamp(crossing * sigma - 1, -1, 1)`` (as released: x reaches 1 at sigma = 2 / crossing)."""
+    if activation == "sigmoid":
+        return 2.0 * torch.sigmoid(1000.0 * (density - crossing)) - 1.0
+    if activation == "clamp":
+        return torch.clamp(crossing * density - 1.0, -1.0, 1.0)
+    raise ConfigError(f"unknown SDS activation {activation!r}; choose from {SDS_ACTIVATIONS}")
+
+
+def sds_gradient(
+    prior: torch.nn.Module,
+    x: Tensor,
+    t: int = 9,
+    generator: Optional[torch.Generator] = None,
+    scale: Optional[Tensor] = None,
+) -> Tensor:
+    """The released ``grad_sds_unconditional``: ``(1 - alphabar_t^2) (eps_theta(x_t, t) - eps)`` with
+    ``x_t = sqrt(alphabar_t) x + sqrt(1 - alphabar_t) eps`` (x: (N, R, R, R) or (N, 1, R, R, R) in [-1, 1]); no
+    gradient flows through the prior. Noise is drawn on the CPU from ``generator``."""
+    squeeze = x.dim() == 4
+    xc = (x.detach().unsqueeze(1) if squeeze else x.detach()).to(prior.alphas_cumprod.device, torch.float32)
+    tt = torch.full((xc.shape[0],), int(t), dtype=torch.long, device=xc.device)
+    noise = torch.randn(xc.shape, generator=generator).to(xc.device)
+    with torch.no_grad():
+        eps = prior(prior.add_noise(xc, noise, tt), tt, scale)
+    ab = prior.alphas_cumprod.to(xc.device)[int(t)]
+    grad = (1.0 - ab**2) * (eps - noise)
+    grad = grad.squeeze(1) if squeeze else grad
+    return grad.to(x.device, x.dtype)
+
+
+def sds_surrogate(x: Tensor, grad: Tensor) -> Tensor:
+    """``sum(grad * x)`` with ``grad`` detached: its gradient w.r.t. ``x`` is ``grad`` (the released
+    ``x.backward(gradient=grad)``), so its *value* means nothing."""
+    return (grad.detach() * x).sum()
 
 
 def density_to_cube(density: Tensor, tau: float = 0.01, occupied_at_tau: bool = False) -> Tensor:

@@ -5,7 +5,7 @@ The model is nerfstudio's nerfacto (the paper's base) plus the terms of :mod:`pr
 same terms on a K-Planes base are :mod:`prob3d_plugins.nerfbusters.kplanes_model`.
 
 The ablation variants of Table 5.3 are switches: ``--pipeline.model.use-visibility-loss {True,False}`` and
-``--pipeline.model.cube-regulariser {dsds,sparsity-released,tv-released,sparsity,tv,regnerf,none}``. Fine-tuning from a
+``--pipeline.model.cube-regulariser {dsds,sds,sparsity-released,tv-released,sparsity,tv,regnerf,none}``. Fine-tuning from a
 nerfacto run is the pipeline's job (:mod:`prob3d_plugins.nerfbusters.pipeline`).
 """
 

@@ -20,7 +20,9 @@ settings; a model config inherits it next to its base's config
   the field only; ``thesis`` trains every level's network with it (eq 5.11 read literally).
 - **regulariser** ``cube_regulariser`` on ``num_cubes`` density cubes of ``cube_resolution``^3 (placement:
   :mod:`prob3d_plugins.nerfbusters.cube_sampling`): ``dsds`` (eq 5.10 with the shipped cube prior, in the form
-  ``dsds_form``: ``released`` by default), the Table 5.3 baselines in the released code's forms
+  ``dsds_form``: ``released`` by default), plain SDS through a density activation (``sds``, Table 5.4's ablation,
+  as the released ``use_cube_loss`` path: ``sds_activation`` ``sigmoid`` or ``clamp``, t = ``sds_t``), the Table 5.3
+  baselines in the released code's forms
   (``sparsity-released``: no gradient; ``tv-released``) or ours (``sparsity``, ``tv``), ``regnerf`` (RegNeRF's depth
   smoothness on rendered patches of random unseen views; not a cube term, but it takes the regulariser's slot as in
   Table 5.3), or ``none``. Cube densities come from the field (the fine level) only, as the reference. The density
@@ -54,20 +56,24 @@ from prob3d_plugins.nerfbusters.cube_sampling import OccupancyGrid, cube_points,
 from prob3d_plugins.nerfbusters.losses import (
     DSDS_FORMS,
     density_sparsity,
+    density_to_x,
     density_tv_3d,
     dsds_loss,
     dsds_targets,
     regnerf_depth_smoothness,
     released_sparsity,
     released_tv,
+    sds_gradient,
+    sds_surrogate,
     visibility_loss,
 )
 from prob3d_plugins.protocol.visibility import FrustumCameras, frustum_visibility_counts
 
-Regulariser = Literal["dsds", "sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"]
-"""The regulariser next to the visibility loss (Table 5.3's rows)."""
+Regulariser = Literal["dsds", "sds", "sparsity-released", "tv-released", "sparsity", "tv", "regnerf", "none"]
+"""The regulariser next to the visibility loss (Table 5.3's rows; ``sds``: Table 5.4's plain-SDS ablation)."""
 RELEASED_WEIGHTS = {
     "dsds": 0.1,
+    "sds": 0.1,
     "sparsity-released": 1e-2,
     "tv-released": 1e-7,
     "regnerf": 1e-7,
@@ -75,7 +81,7 @@ RELEASED_WEIGHTS = {
     "tv": 1e-3,
     "none": 0.0,
 }
-"""Default weight of each regulariser: the released pipeline's for dsds, sparsity-released, tv-released and regnerf;
+"""Default weight of each regulariser: the released pipeline's for dsds, sds, sparsity-released, tv-released and regnerf;
 ours for our sparsity (the released sparsity weight) and our TV (1e-3: our TV is a mean norm, not a mean square)."""
 RELEASED_VISIBILITY_WEIGHT = 1e-6
 """The released weight of the visibility loss."""
@@ -141,6 +147,10 @@ class NerfbustersTermsConfig:
     """t of the released and thesis forms (released: 10; the thesis picks a small t in [10, 50])."""
     dsds_noised_t_range: Tuple[int, int] = (10, 50)
     """t range of the noised form (drawn per cube)."""
+    sds_activation: Literal["sigmoid", "clamp"] = "sigmoid"
+    """Plain SDS (``cube_regulariser=sds``): the released density activation into [-1, 1]."""
+    sds_t: int = 9
+    """Plain SDS: the noise level (the released ``cube_loss_trange=(9, 10)`` draws 9)."""
     regnerf_num_patches: int = 10
     """RegNeRF: depth patches rendered per step (the released 10)."""
     regnerf_patch_resolution: int = 32
@@ -347,6 +357,9 @@ class NerfbustersTerms:
             return density_sparsity(density)
         if kind == "tv":
             return density_tv_3d(density)
+        if kind == "sds":
+            x = density_to_x(density, self.config.sds_activation)
+            return sds_surrogate(x, sds_gradient(self.cube_prior(), x, self.config.sds_t, scale=scales))
         form = self.dsds_settings()
         w = form.pop("w")
         x0 = dsds_targets(self.cube_prior(), density, scale=scales, **form)
