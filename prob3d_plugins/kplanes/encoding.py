@@ -9,6 +9,9 @@ Planes of one scale with the same shape live in one tensor ``[P, C, H, W]`` and 
 ``grid_sample`` (bilinear, ``align_corners=True``, border padding) instead of one call per plane as in nerfstudio's
 ``KPlanesEncoding`` (``python benchmarks/kplanes_benchmark.py throughput`` compares the two). The plane for the axis pair (a, b) has
 ``W = res[a]`` and ``H = res[b]``, so on space-time planes time runs along H (dim -2) and space along W (dim -1).
+
+The one-call-per-plane form stays callable as :func:`_reference_plane_features`:
+``tests/test_throughput_equality.py`` checks that both give the same values and gradients.
 """
 
 from __future__ import annotations
@@ -23,6 +26,31 @@ from torch import Tensor, nn
 from prob3d_plugins.common.errors import ConfigError
 
 Reduce = Literal["product", "sum"]
+
+_FAST = True
+
+
+def set_fast_path(enabled: bool) -> None:
+    """Use the fast paths of issue 31 (True, the default) or the code they replaced (False: the k-planes inputs,
+    encoding and MLPs exactly as before the issue). For the equality test and the before/after benchmark."""
+    global _FAST
+    _FAST = bool(enabled)
+
+
+def fast_path() -> bool:
+    """Whether the fast paths are on (see :func:`set_fast_path`)."""
+    return _FAST
+
+
+def _reference_plane_features(planes: Tensor, pairs: Sequence[tuple[int, int]], x: Tensor) -> Tensor:
+    """Features ``[P, C, N]``: one bilinear ``grid_sample`` per plane ``planes[p]`` at the coordinates ``x[:, pairs[p]]``
+    (the form of nerfstudio's ``KPlanesEncoding``)."""
+    out = []
+    for p, (a, b) in enumerate(pairs):
+        grid = torch.stack([x[:, a], x[:, b]], dim=-1).view(1, 1, -1, 2)
+        feat = F.grid_sample(planes[p : p + 1], grid, mode="bilinear", padding_mode="border", align_corners=True)
+        out.append(feat.view(planes.shape[1], -1))
+    return torch.stack(out)
 
 
 class PlaneGroup(nn.Module):

@@ -38,7 +38,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor, nn
 
 from prob3d_plugins.common.errors import ConfigError
-from prob3d_plugins.kplanes.encoding import KPlanesEncoding, Reduce
+from prob3d_plugins.kplanes.encoding import KPlanesEncoding, Reduce, fast_path
 
 Decoder = Literal["explicit", "hybrid"]
 Implementation = Literal["tcnn", "torch"]
@@ -75,7 +75,26 @@ def decoder_mlp(
             layers.append(nn.ReLU())
     if out_activation is not None:
         layers.append(out_activation)
-    return nn.Sequential(*layers)
+    return BiasFreeMLP(*layers)
+
+
+class BiasFreeMLP(nn.Sequential):
+    """The torch MLP of :func:`decoder_mlp`: an ``nn.Sequential`` (same children, same state-dict keys) whose forward
+    applies each hidden ReLU in place on its linear layer's fresh output (one activation tensor fewer to allocate
+    and write per layer; a linear layer's backward does not need its output, so autograd allows it). Values and
+    gradients are those of the plain ``nn.Sequential`` (its forward runs while the fast path is off)."""
+
+    def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
+        if not fast_path():
+            return super().forward(x)
+        fresh = False  # whether h is a tensor this forward made (never modify the caller's input)
+        for layer in self:
+            if isinstance(layer, nn.ReLU) and fresh:
+                x = torch.relu_(x)
+            else:
+                x = layer(x)
+                fresh = isinstance(layer, nn.Linear)
+        return x
 
 
 def kplanes_inputs(
@@ -91,7 +110,10 @@ def kplanes_inputs(
         x = spatial_distortion(positions) / 2.0
     else:
         x = SceneBox.get_normalized_positions(positions, aabb) * 2.0 - 1.0
-    inside = ((x > -1.0) & (x < 1.0)).all(dim=-1, keepdim=True)
+    if fast_path():
+        inside = x.abs().amax(dim=-1, keepdim=True) < 1.0  # the same test in two passes over x instead of four
+    else:
+        inside = ((x > -1.0) & (x < 1.0)).all(dim=-1, keepdim=True)
     if dims == 4:
         if times is None:
             raise ConfigError("this k-planes field is dynamic (4D) but the samples carry no times")
