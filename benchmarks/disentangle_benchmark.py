@@ -13,6 +13,9 @@
   identity, removal and camouflage with a position-only and a view-dependent colour field: colour match (in-mask
   PSNR against the background render), in-mask PSNR against the exact background (removal's ground truth), and
   shape kept (accumulation and depth against the unedited foreground's).
+- ``foreground-only``: Fig. 6.9 (b), a NeRF trained on the masked foreground region alone (the background volume
+  of a run on the inverted-mask copy) beside ours, against the exact foreground (the photo inside the mask, nothing
+  outside it).
 - ``summary``: mean and spread (sample std) over scenes of the ``removal_table.json`` / ``camouflage_table.json``
   files of several scenes.
 - ``render-time``: seconds per rendered frame of each ``prob3d-manipulate`` task on a trained run.
@@ -171,6 +174,22 @@ class CamouflageScore:
 
 
 @dataclass
+class ForegroundOnly:
+    """Fig. 6.9 (b): a NeRF trained on the masked foreground region alone, beside ours (eq 6.2's foreground)."""
+
+    out: Path = Path("/tmp/dn_bench")
+    """The ``evaluate`` working folder of one scene (its scene and ``runs/ours`` are reused)."""
+    scene: Optional[Path] = None
+    """The object-removal scene (default: OUT/scene)."""
+    steps: int = 1000
+    """Training steps (as ``evaluate``'s)."""
+    rays: int = 1024
+    """Rays per step."""
+    threads: int = 2
+    """torch threads of the training process."""
+
+
+@dataclass
 class Summary:
     """Mean and spread over scenes of the benchmark's JSON tables."""
 
@@ -183,6 +202,7 @@ class Summary:
 Command = Union[
     Annotated[NoisyMasks, tyro.conf.subcommand("noisy-masks")],
     Annotated[CamouflageScore, tyro.conf.subcommand("camouflage-score")],
+    Annotated[ForegroundOnly, tyro.conf.subcommand("foreground-only")],
     Annotated[Summary, tyro.conf.subcommand("summary")],
     Annotated[Evaluate, tyro.conf.subcommand("evaluate")],
     Annotated[Edits, tyro.conf.subcommand("edits")],
@@ -751,6 +771,81 @@ def run_edits(cfg: Edits) -> str:
     return table
 
 
+def run_foreground_only(cfg: ForegroundOnly) -> str:
+    """Train ``disentangled-nerf-small`` on the inverted-mask copy (its background volume sees only the object's
+    pixels: the direct foreground NeRF) and score both foregrounds against the exact one, the photo inside the
+    object's mask and nothing outside it (accumulation = the mask), shown on white."""
+    import torch
+
+    from prob3d_plugins.common.runs import load_pipeline
+    from prob3d_plugins.disentangle.scene_copies import make_foreground_only_scene
+
+    out = cfg.out.resolve()
+    scene = cfg.scene.resolve() if cfg.scene is not None else out / "scene"
+    data = make_foreground_only_scene(scene, out / "foreground_only_scene")
+    ev = Evaluate(out=out, scene=scene, steps=cfg.steps, rays=cfg.rays, threads=cfg.threads)
+    direct = _train(data, out / "runs", "foreground_only", ev, [])
+    ours = out / "runs" / "ours" / "disentangled-nerf-small" / "run" / "config.yml"
+    frames = scene_frames(scene)
+    rows = []
+    for label, config, prefix in (
+        ("ours: eq 6.2 (full - background)", ours, "foreground"),
+        ("NeRF on the masked foreground region alone", direct, "background"),
+    ):
+        pipeline = load_pipeline(config, "test")
+        model = pipeline.model
+        row: dict = {"method": label}
+        for split, ds in (("train", pipeline.datamanager.train_dataset), ("eval", pipeline.datamanager.eval_dataset)):
+            cams = ds.cameras.to(model.device)
+            names = [p.name for p in ds._dataparser_outputs.image_filenames]
+            scores = []
+            for i, name in enumerate(names):
+                f = frames[name]
+                photo = read_rgb(scene / f["file_path"])
+                mask = read_mask(scene / f["foreground_mask_path"])
+                with torch.no_grad():
+                    o = model.get_outputs_for_camera(cams[i : i + 1])
+                acc = o[f"accumulation_{prefix}"].cpu().numpy()[..., 0].clip(0, 1)
+                rgb = o[f"rgb_{prefix}"].cpu().numpy()
+                if prefix == "foreground":  # premultiplied light: show it on white as the others are
+                    rgb = rgb + (1.0 - acc[..., None])
+                truth = np.where(mask[..., None], photo, 1.0)
+                err = (np.clip(rgb, 0, 1) - truth) ** 2
+                scores.append(
+                    {
+                        "psnr_image": float(np.mean([psnr_from_mse(float(err[..., c].mean())) for c in range(3)])),
+                        "psnr_mask": float(np.mean([psnr_from_mse(float(err[..., c][mask].mean())) for c in range(3)])),
+                        "accumulation_inside": float(acc[mask].mean()),
+                        "accumulation_outside": float(acc[~mask].mean()),
+                    }
+                )
+            for key in scores[0]:
+                row[f"{split}_{key}"] = float(np.mean([s_[key] for s_ in scores]))
+        rows.append(row)
+    (out / "foreground_only_table.json").write_text(json.dumps({"rows": rows}, indent=2))
+    return _foreground_markdown({r["method"]: {k: (v, None) for k, v in r.items() if k != "method"} for r in rows})
+
+
+def _foreground_markdown(rows: dict) -> str:
+    head = ["foreground"]
+    for split in ("train", "novel"):
+        head += [f"PSNR image, {split}", f"PSNR in mask, {split}", f"acc. in mask, {split}"]
+        head += [f"acc. outside mask, {split}"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, vals in rows.items():
+        cells = [name]
+        for split in ("train", "eval"):
+            for key, digits in (
+                ("psnr_image", 2),
+                ("psnr_mask", 2),
+                ("accumulation_inside", 3),
+                ("accumulation_outside", 3),
+            ):
+                cells.append(_cell(*vals.get(f"{split}_{key}", (None, None)), digits))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 CAMOUFLAGE_KEYS = ("colour_match", "psnr_truth", "shape_kept", "accumulation_kept", "depth_error")
 
 
@@ -836,12 +931,18 @@ def _camouflage_markdown(rows: dict) -> str:
     return "\n".join(lines)
 
 
+def _nanmean(values: list) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
 def run_summary(cfg: Summary) -> str:
     """Mean ± sample std over the tables (one per scene) of every numeric column, rows matched by name."""
     data = [json.loads(Path(t).read_text()) for t in cfg.tables]
     if not data:
         raise SystemExit("summary: pass --tables A.json B.json ...")
     key = "task" if "task" in data[0]["rows"][0] else "method"
+    foreground = "train_accumulation_outside" in data[0]["rows"][0]
     merged: dict = {}
     for table in data:
         for row in table["rows"]:
@@ -850,12 +951,15 @@ def run_summary(cfg: Summary) -> str:
                     merged.setdefault(row[key], {}).setdefault(col, []).append(float(value))
     stats = {
         name: {
-            col: (statistics.fmean(v), statistics.stdev(v) if len(v) > 1 else float("nan")) for col, v in cols.items()
+            col: (_nanmean(v), float(np.nanstd(v, ddof=1)) if np.isfinite(v).sum() > 1 else float("nan"))
+            for col, v in cols.items()
         }
         for name, cols in merged.items()
     }
     if key == "task":
         table = _camouflage_markdown(stats)
+    elif foreground:
+        table = _foreground_markdown(stats)
     else:
         head = ["method", "PSNR in mask, train", "SSIM, train", "PSNR in mask, novel", "SSIM, novel"]
         head += ["reproj. error, train", "reproj. error, novel"]
@@ -893,6 +997,8 @@ def main(command: Optional[Command] = None) -> None:
         print(run_camouflage_score(cfg))
     elif isinstance(cfg, Summary):
         print(run_summary(cfg))
+    elif isinstance(cfg, ForegroundOnly):
+        print(run_foreground_only(cfg))
     elif isinstance(cfg, Cost):
         print(json.dumps(run_cost(cfg), indent=2))
     else:

@@ -35,3 +35,27 @@ def test_unknown_inpainting_method_is_a_one_line_error():
     _, image, hole = _ramp()
     with pytest.raises(ValueError, match="unknown inpainting method 'lama'; choose telea, ns or biharmonic"):
         inpaint_frames([image], [hole], "lama")  # type: ignore[arg-type]
+
+
+def test_the_foreground_only_copy_inverts_the_training_masks_only(tmp_path):
+    """Fig. 6.9 (b): the copy's training masks are the complement of the scene's (so the background volume of a
+    run on it learns only the object's pixels); evaluation masks and images are the scene's."""
+    import json
+
+    from prob3d_plugins.disentangle.dataparser import MaskedSceneDataParserConfig, read_mask
+    from prob3d_plugins.disentangle.scene_copies import make_foreground_only_scene
+    from prob3d_plugins.scripts.make_scene import main as make_scene
+
+    scene = tmp_path / "scene"
+    argv = ["object-removal", "--output-dir", str(scene), "--resolution", "24", "--num-train", "3"]
+    assert make_scene([*argv, "--num-eval", "1", "--no-edit", "--no-progress"]) == 0
+    copy = make_foreground_only_scene(scene, tmp_path / "copy")
+    frames = json.loads((scene / "transforms.json").read_text())["frames"]
+    for f in frames:
+        before, after = read_mask(scene / f["foreground_mask_path"]), read_mask(copy / f["foreground_mask_path"])
+        assert before.any() and (~before).any()
+        expected = ~before if f["split"] == "train" else before
+        np.testing.assert_array_equal(after, expected)
+        assert (copy / f["file_path"]).read_bytes() == (scene / f["file_path"]).read_bytes()
+    outputs = MaskedSceneDataParserConfig(data=copy).setup().get_dataparser_outputs("train")
+    assert len(outputs.image_filenames) == 3

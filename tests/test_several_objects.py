@@ -293,30 +293,49 @@ def trained2(scene2, tmp_path_factory, one_torch_thread, tiny_config):
     return {"trainer": trainer, "model": model, "config": config.get_base_dir() / "config.yml", "root": root}
 
 
-def test_removing_object_k_changes_its_own_pixels(trained2):
-    """Removing object 1 and removing object 2 change different pixels: each removal changes the pixels inside its
-    own object's mask more than those inside the other object's."""
+def _psnr(pred: torch.Tensor, truth: torch.Tensor) -> float:
+    """Per-channel PSNR over the given pixels ``[N, 3]``, averaged over channels (written out here, not ours)."""
+    mse = ((pred - truth) ** 2).mean(dim=0)
+    return float((-10 * torch.log10(mse)).mean())
+
+
+def test_removing_object_k_approaches_the_exact_render_without_it(trained2):
+    """Against the scene's exact renders without object k: inside object k's mask the removal of k is closer to
+    them than the unedited render is (it invents what lies behind k), and inside the other object's mask, where
+    those renders are the photo, it is as close as the unedited render (object j stays). Removing with the wrong
+    object's background fails the first."""
     from prob3d_plugins.disentangle.tasks import recombination_renderer, removal_renderer, render_image
 
     model = trained2["model"]
     assert model.num_objects == 2
     ds = trained2["trainer"].pipeline.datamanager.train_dataset
     cams = ds.cameras.to(model.device)
-    change = {}
+    scores = {}
     with torch.no_grad():
         for k in (1, 2):
             model.set_active_object(k)
-            diffs = []
+            got: dict = {"removed": [[], []], "unedited": [[], []], "truth": [[], []]}
             for i in range(len(cams)):
-                full = render_image(recombination_renderer(model), model, cams, i)["rgb"]
-                removed = render_image(removal_renderer(model), model, cams, i)["rgb"]
-                diffs.append(((full - removed).abs().mean(-1), ds[i]["fg_mask"]))
-            change[k] = [
-                float(torch.cat([d[m[..., j] > 0.5] for d, m in diffs]).mean()) for j in range(2)
-            ]  # mean change inside object 1's and object 2's masks
+                item = ds[i]
+                without = ds.metadata["object_background_filenames"][i][k - 1]
+                truth = torch.from_numpy(np.asarray(Image.open(without).convert("RGB")) / 255.0).float()
+                images = {
+                    "removed": render_image(removal_renderer(model), model, cams, i)["rgb"].cpu(),
+                    "unedited": render_image(recombination_renderer(model), model, cams, i)["rgb"].cpu(),
+                    "truth": truth,
+                }
+                for j in (0, 1):
+                    inside = item["fg_mask"][..., j] > 0.5
+                    for key, image in images.items():
+                        got[key][j].append(image[inside])
+            cat = {key: [torch.cat(v) for v in vs] for key, vs in got.items()}
+            scores[k] = {key: [_psnr(cat[key][j], cat["truth"][j]) for j in (0, 1)] for key in ("removed", "unedited")}
     model.set_active_object(1)
-    assert change[1][0] > 2 * change[1][1], change
-    assert change[2][1] > 2 * change[2][0], change
+    print(scores)
+    for k in (1, 2):
+        own, other = k - 1, 2 - k
+        assert scores[k]["removed"][own] > scores[k]["unedited"][own] + 1.0, scores
+        assert scores[k]["removed"][other] > scores[k]["unedited"][other] - 1.0, scores
 
 
 def test_manipulate_object_option(trained2, tmp_path, capsys):
@@ -327,8 +346,16 @@ def test_manipulate_object_option(trained2, tmp_path, capsys):
     assert main([*argv, "--object", "2", "--evaluate"]) == 0
     report = json.loads((out / "manipulation.json").read_text())
     assert report["parameters"]["object"] == 2
-    assert report["evaluation"]["region"] == "the object's mask" and np.isfinite(report["evaluation"]["psnr"])
+    assert report["evaluation"]["region"] == "the object's mask"
     assert len(list((out / "rgb").glob("*.png"))) == 1
+    # the score against an independent one: the written PNG against the exact render without object 2, inside
+    # object 2's mask (the evaluation camera's dataset item)
+    item = trained2["trainer"].pipeline.datamanager.eval_dataset[0]
+    render = torch.from_numpy(np.asarray(Image.open(out / "rgb" / "00000.png").convert("RGB")) / 255.0).float()
+    inside = item["fg_mask"][..., 1] > 0.5
+    expected = _psnr(render[inside], item["object_background_image_2"][inside])
+    assert report["evaluation"]["per_frame"][0]["region_pixels"] == int(inside.sum()) > 0
+    assert report["evaluation"]["psnr"] == pytest.approx(expected, abs=0.05)
     capsys.readouterr()
     assert main([*argv, "--object", "3", "--overwrite"]) == 2
     err = capsys.readouterr().err
@@ -398,35 +425,45 @@ def test_a_moved_object_changes_only_the_pixels_through_its_boxes(trained2):
     model.set_active_object(1)
 
 
-def test_moving_one_object_leaves_the_other_in_place(trained2):
-    """Fig. 6.8: objects are edited separately. Moving object k (its foreground lifted by the occlusion composite)
-    changes the pixels of its old place more than those of the other object."""
-    from prob3d_plugins.disentangle.tasks import (
-        foreground_bounds,
-        recombination_renderer,
-        render_image,
-        transform_renderer,
-    )
-    from prob3d_plugins.disentangle.volume_mixing import Similarity
+def test_moving_object_2_approaches_the_exact_edit_and_leaves_object_1(trained2):
+    """Fig. 6.8: objects are edited separately. The scene's own edit of object 2 (its exact renders) scored inside
+    object 2's old and new masks: the move is closer to them than the unedited render; inside object 1's mask (off
+    object 2's new place), where those renders are the photo, it is as close as the unedited render."""
+    from prob3d_plugins.disentangle.bounds import object_bounds
+    from prob3d_plugins.disentangle.removal_metrics import scene_edit_in_model_frame
+    from prob3d_plugins.disentangle.tasks import recombination_renderer, render_image, transform_renderer
 
     model = trained2["model"]
-    ds = trained2["trainer"].pipeline.datamanager.train_dataset
+    dm = trained2["trainer"].pipeline.datamanager
+    ds = dm.train_dataset
     cams = ds.cameras.to(model.device)
-    change = {}
+    edit = scene_edit_in_model_frame(dm.train_dataparser_outputs)
+    assert edit is not None and not edit.is_identity()
+    model.set_active_object(2)
+    got: dict = {"moved": [[], []], "unedited": [[], []], "truth": [[], []]}
     with torch.no_grad():
-        for k in (1, 2):
-            model.set_active_object(k)
-            lift = Similarity.from_params(translation=(0.0, 0.0, 0.25))
-            renderer = transform_renderer(model, lift, bounds=foreground_bounds(model))
-            diffs = []
-            for i in range(len(cams)):
-                full = render_image(recombination_renderer(model), model, cams, i)["rgb"]
-                moved = render_image(renderer, model, cams, i)["rgb"]
-                diffs.append(((full - moved).abs().mean(-1), ds[i]["fg_mask"]))
-            change[k] = [float(torch.cat([d[m[..., j] > 0.5] for d, m in diffs]).mean()) for j in range(2)]
+        box, _ = object_bounds(model, ds, 2)
+        renderer = transform_renderer(model, edit, bounds=box)
+        for i in range(len(cams)):
+            item = ds[i]
+            new = torch.from_numpy(np.asarray(Image.open(ds.metadata["edited_mask_filenames"][i])) > 127)
+            regions = [(item["fg_mask"][..., 1] > 0.5) | new, (item["fg_mask"][..., 0] > 0.5) & ~new]
+            images = {
+                "moved": render_image(renderer, model, cams, i)["rgb"].cpu(),
+                "unedited": render_image(recombination_renderer(model), model, cams, i)["rgb"].cpu(),
+                "truth": torch.from_numpy(
+                    np.asarray(Image.open(ds.metadata["edited_filenames"][i]).convert("RGB")) / 255.0
+                ).float(),
+            }
+            for j, region in enumerate(regions):
+                for key, image in images.items():
+                    got[key][j].append(image[region])
     model.set_active_object(1)
-    assert change[1][0] > 1.5 * change[1][1], change
-    assert change[2][1] > 1.5 * change[2][0], change
+    cat = {key: [torch.cat(v) for v in vs] for key, vs in got.items()}
+    scores = {key: [_psnr(cat[key][j], cat["truth"][j]) for j in (0, 1)] for key in ("moved", "unedited")}
+    print(scores)
+    assert scores["moved"][0] > scores["unedited"][0] + 0.3, scores
+    assert scores["moved"][1] > scores["unedited"][1] - 0.5, scores
 
 
 def test_the_perturbation_reaches_every_background(one_torch_thread):

@@ -1,7 +1,8 @@
 """Copies of an ``object-removal`` scene with changed *training* data, for the removal benchmarks
 (``benchmarks/disentangle_benchmark.py``): 2D-inpainted training images (:func:`make_inpainted_scene`, the per-frame
-baseline) and dilated, eroded or jittered training masks (:func:`make_noisy_mask_scene`, removal against mask noise,
-thesis Fig. 6.9d). Evaluation frames and all ground truth stay as they are; a copy that exists is reused.
+baseline), dilated, eroded or jittered training masks (:func:`make_noisy_mask_scene`, removal against mask noise,
+thesis Fig. 6.9d) and inverted training masks (:func:`make_foreground_only_scene`, a NeRF of the masked foreground
+region alone, Fig. 6.9b). Evaluation frames and all ground truth stay as they are; a copy that exists is reused.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.common.files import atomic_folder, save_png
 from prob3d_plugins.disentangle.dataparser import read_mask
 from prob3d_plugins.disentangle.removal_metrics import inpaint_frames, noisy_mask
@@ -88,5 +90,25 @@ def make_noisy_mask_scene(scene: Path, out: Path, kind: str, pixels: int, seed: 
                 ys, xs = np.nonzero(read_mask(scene / f["foreground_mask_path"]))
                 m[ys[len(ys) // 2], xs[len(xs) // 2]] = True
             save_png(tmp / f["foreground_mask_path"], m.astype(np.uint8) * 255)
+        (tmp / "prob3d_scene.json").unlink(missing_ok=True)
+    return out
+
+
+def make_foreground_only_scene(scene: Path, out: Path) -> Path:
+    """A copy of a one-object ``scene`` whose *training* masks are inverted (evaluation masks and all ground truth
+    untouched), for the thesis' Fig. 6.9 (b): the background volume of a ``disentangled-nerf`` trained on it learns
+    only the pixels *inside* the object's masks (eq 6.1 with the inverted mask), so it is a NeRF trained on the
+    masked foreground region alone, beside the foreground that ours derives by eq 6.2."""
+    if (out / "transforms.json").exists():
+        return out
+    with atomic_folder(out) as tmp:
+        shutil.copytree(scene, tmp, dirs_exist_ok=True)
+        for f in scene_frames(scene).values():
+            if f.get("split") != "train":
+                continue
+            if f.get("object_mask_path"):
+                raise DataError(f"{scene}: the foreground-only copy is for one-object scenes (it has id masks)")
+            m = read_mask(scene / f["foreground_mask_path"])
+            save_png(tmp / f["foreground_mask_path"], (~m).astype(np.uint8) * 255)
         (tmp / "prob3d_scene.json").unlink(missing_ok=True)
     return out
