@@ -87,7 +87,7 @@ def test_camouflage_in_front_of_empty_space_takes_the_background_colour(fitted, 
 
 def test_the_camouflage_score_tells_camouflage_from_removal_and_the_identity(fitted):
     """Colour match (in-mask PSNR against the background render) and shape kept (accumulation and depth against
-    the unedited foreground's) for camouflage, removal and the identity. Removal matches the background exactly
+    the unedited scene's on the object's pixels) for camouflage, removal and the identity. Removal matches the background exactly
     and keeps no shape; the identity keeps the shape and matches nothing; camouflage does both."""
     from prob3d_plugins.disentangle.edit_scores import camouflage_score
 
@@ -116,13 +116,13 @@ def test_the_camouflage_score_tells_camouflage_from_removal_and_the_identity(fit
 def test_shape_kept_against_hand_made_values():
     from prob3d_plugins.disentangle.edit_scores import shape_kept
 
-    acc_fg = torch.tensor([[1.0], [0.8], [0.2], [1.0]])
-    depth_fg = torch.tensor([[2.0], [2.0], [9.0], [4.0]])
+    acc_fg = torch.tensor([[1.0], [0.8], [0.2], [1.0]])  # picks the object's pixels: 1 and 2 (4 is off the mask)
+    acc_ref = torch.tensor([[1.0], [0.8], [1.0], [1.0]])
+    depth_ref = torch.tensor([[2.0], [2.0], [9.0], [4.0]])
     mask = torch.tensor([True, True, True, False])
     acc = torch.tensor([[1.0], [0.4], [1.0], [0.0]])
     depth = torch.tensor([[2.05], [2.0], [1.0], [1.0]])
-    out = shape_kept(acc, depth, acc_fg, depth_fg, mask)
-    # pixel 3 is not opaque in the foreground and pixel 4 is off the mask: two pixels are scored
+    out = shape_kept(acc, depth, acc_ref, depth_ref, acc_fg, mask)
     assert out["object_pixels"] == 2
     assert out["shape_kept"] == pytest.approx(0.5)  # pixel 2 lost half its accumulation
     assert out["accumulation_kept"] == pytest.approx((1.0 + 0.5) / 2)
