@@ -13,7 +13,16 @@ import torch
 from prob3d_plugins.triplane.guidance import GuidanceConfig
 from prob3d_plugins.triplane.latent_prior import LatentPrior, LatentPriorConfig
 from prob3d_plugins.triplane.observations import Observation, ObservationSpec
-from prob3d_plugins.triplane.samplers import langevin_finetune, sample_posterior, sampler_guidance
+from prob3d_plugins.triplane.samplers import (
+    ChainConfig,
+    ancestral_moments,
+    chain_diagnostics,
+    ddpm,
+    langevin_finetune,
+    mala_steps,
+    sample_posterior,
+    sampler_guidance,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -113,3 +122,89 @@ def test_tweedie_ula_matches_the_closed_form_posterior():
     err_mean, err_cov = moment_errors(samples, mean, cov)
     tol_mean, tol_cov = tolerance(N)
     assert err_mean < tol_mean and err_cov < tol_cov, (err_mean, err_cov)
+
+
+def _run(sampler: str, n: int, steps: int, seed: int = 0, **chain) -> tuple[torch.Tensor, list, tuple]:
+    prior, renderer, obs, mean, cov = linear_gaussian_problem()
+    corrector_steps, zeta = chain.pop("corrector_steps", 2), chain.pop("zeta", 0.3)
+    cfg = sampler_guidance(sampler, GuidanceConfig(rays_per_step=10**6, corrector_steps=corrector_steps, scale=zeta))
+    z, history = sample_posterior(
+        prior, renderer, [obs], n, steps, cfg, torch.Generator().manual_seed(seed), sampler=sampler,
+        chain=ChainConfig(**chain),
+    )  # fmt: skip
+    return z, history, (prior, obs, mean, cov)
+
+
+def test_annealed_langevin_matches_the_closed_form_posterior_and_reports_its_acceptance():
+    """The predictor-corrector sampler with its Metropolis-adjusted last level samples the posterior; its diagnostics
+    say how: the kept steps' acceptance is near the 0.574 it adapts to, and the corrector accepted on the way."""
+    z, history, (_, _, mean, cov) = _run("annealed-langevin", N, 20, final_steps=60)
+    err_mean, err_cov = moment_errors(z, mean, cov)
+    tol_mean, tol_cov = tolerance(N)
+    assert err_mean < tol_mean and err_cov < tol_cov, (err_mean, err_cov)
+    diag = chain_diagnostics("annealed-langevin", history, N, z)
+    assert 0.4 < diag["langevin_acceptance"] < 0.75 and diag["langevin_step_size"] > 0
+    assert 0.0 < diag["corrector_acceptance"] <= 1.0
+    # the predictor alone (no corrector, no last level) is biased: the check above can fail
+    z0, _, _ = _run("annealed-langevin", N, 20, final_steps=0, corrector_steps=0)
+    assert max(a / b for a, b in zip(moment_errors(z0, mean, cov), (tol_mean, tol_cov), strict=True)) > 1
+
+
+def test_smc_matches_the_closed_form_posterior():
+    """SMC with the DPS twist, corrected by its weights. Resampling leaves fewer distinct particles than N, so the
+    tolerance is that of N / 2 independent samples. 100 DDPM steps: with 50 the prior chain's own error (the
+    ancestral step's fixed variance) is already about the tolerance."""
+    n = 1000
+    z, history, (_, _, mean, cov) = _run("smc", n, 100)
+    err_mean, err_cov = moment_errors(z, mean, cov)
+    tol_mean, tol_cov = tolerance(n // 2)
+    assert err_mean < tol_mean and err_cov < tol_cov, (err_mean, err_cov)
+    diag = chain_diagnostics("smc", history, n, z)
+    assert 0.0 < diag["smc_min_ess"] <= 1.0 and diag["smc_final_ess"] < 0.99 and 0.3 < diag["smc_distinct"] < 1.0
+
+
+def test_dps_reproduces_the_prior_at_zeta_zero_and_moves_towards_the_data():
+    """DPS is biased by construction (its step is a fixed ``zeta`` on the residual norm, not the posterior score),
+    so it is not held to the posterior's moments. It must: (1) at ``zeta = 0`` be the prior's own ancestral sampler,
+    reproducing the prior's mean and covariance; (2) at the paper's ``zeta`` (0.3) fit the data better than the prior
+    (the residual of the samples' mean) and be narrower than the prior along the observed directions ``A``."""
+    prior_z, _, (prior, obs, _, _) = _run("dps", N, 100, zeta=0.0)
+    m = LATENT_STD * prior.mu.reshape(-1).double().numpy()
+    p = np.diag(LATENT_STD**2 * prior.s2.reshape(-1).double().numpy())
+    err_mean, err_cov = moment_errors(prior_z, m, p)
+    tol_mean, tol_cov = tolerance(N)
+    assert err_mean < tol_mean and err_cov < tol_cov, (err_mean, err_cov)
+    z, _, _ = _run("dps", N, 100, zeta=0.3)
+    a, y = obs.rays.double().numpy(), obs.target[:, 0].double().numpy()
+    x = z.reshape(N, -1).double().numpy()
+    assert np.linalg.norm(a @ x.mean(0) - y) < 0.5 * np.linalg.norm(a @ m - y)
+    assert np.trace(a @ np.cov(x.T) @ a.T) < 0.5 * np.trace(a @ p @ a.T)
+
+
+def test_ancestral_moments_are_diffusers_ddpm_step():
+    """:func:`ancestral_moments` against ``DDPMScheduler.step`` (same noise drawn from the same generator seed)."""
+    prior, _, _, _, _ = linear_gaussian_problem()
+    sched = ddpm(prior, 10)
+    x = torch.randn(5, *SHAPE, generator=torch.Generator().manual_seed(3))
+    for t in (int(sched.timesteps[0]), int(sched.timesteps[5]), 0):
+        out = prior(x, t)
+        mean, var = ancestral_moments(prior, sched, x, t, out)
+        stepped = sched.step(out, t, x, generator=torch.Generator().manual_seed(4)).prev_sample
+        noise = torch.randn(x.shape, generator=torch.Generator().manual_seed(4)) if t > 0 else 0.0
+        assert torch.allclose(stepped, mean + var**0.5 * noise, atol=1e-5)
+        assert (var > 0) == (t > 0)
+
+
+def test_mala_leaves_a_gaussian_invariant_and_ula_does_not_at_a_large_step():
+    """:func:`mala_steps` on ``N(0, 1)`` in 8 dimensions at a step of 1.5 (far past ULA's stable range for this
+    target): the Metropolis test keeps the variance at 1, unadjusted Langevin inflates it (stationary variance
+    ``1 / (1 - e / 2)`` = 4)."""
+
+    def terms(x):
+        return -x, torch.zeros(len(x)), torch.zeros_like(x)
+
+    start = torch.randn(4000, 8, generator=torch.Generator().manual_seed(0))
+    kept, _ = mala_steps(start, terms, 40, 1.5, torch.Generator().manual_seed(1))
+    assert float(kept.var()) == pytest.approx(1.0, rel=0.06)
+    wild, _ = mala_steps(start, terms, 40, 1.5, torch.Generator().manual_seed(1), metropolis=False)
+    assert float(wild.var()) > 2.0

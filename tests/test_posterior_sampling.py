@@ -22,6 +22,8 @@ from prob3d_plugins.triplane.samplers import (
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
+    TEMPERATURE_ONE_SAMPLERS,
+    ChainConfig,
     ddim_sample,
     finetune_kind,
     langevin_corrector,
@@ -118,12 +120,19 @@ def test_tweedie_step_is_the_posterior_score_step(temperature):
 def test_every_sampler_runs_and_returns_latents_of_the_prior_shape(sampler):
     prior, renderer, obs = _guidance_problem(6)
     cfg = sampler_guidance(sampler, GuidanceConfig(rays_per_step=32, corrector_steps=1))
-    assert (cfg.step_rule == "tweedie") == sampler.startswith("tweedie")
-    assert cfg.corrector_steps == (1 if sampler == "tweedie-langevin" else 0)
-    z, history = sample_posterior(prior, renderer, [obs], 2, 3, cfg, torch.Generator().manual_seed(0))
+    assert (cfg.step_rule == "tweedie") == (sampler.startswith("tweedie") or sampler in ("annealed-langevin", "smc"))
+    assert cfg.corrector_steps == (1 if sampler in ("tweedie-langevin", "annealed-langevin") else 0)
+    if sampler in TEMPERATURE_ONE_SAMPLERS:
+        assert cfg.max_noise_change == 0.0  # no trust region
+    chain = ChainConfig(final_steps=4, likelihood_rays=16)
+    z, history = sample_posterior(
+        prior, renderer, [obs], 2, 3, cfg, torch.Generator().manual_seed(0), sampler=sampler, chain=chain
+    )
     assert z.shape == (2, *SHAPE) and torch.isfinite(z).all() and z.abs().max() <= 1.0
-    # one history entry per DDIM step, plus one per corrector step (not after the last DDIM step)
-    assert len(history) == 3 + (2 * cfg.corrector_steps if sampler == "tweedie-langevin" else 0)
+    # one history entry per diffusion step, plus one per corrector step (not after the last DDIM step); the
+    # predictor-corrector records its corrector and last-level steps only
+    expected = {"tweedie-langevin": 3 + 2 * cfg.corrector_steps, "annealed-langevin": 2 * cfg.corrector_steps + 4}
+    assert len(history) == expected.get(sampler, 3)
     if finetune_kind(sampler) == "ula":
         steps = []
         tuned = langevin_finetune(prior, renderer, z, [obs], 3, torch.Generator().manual_seed(1), history=steps)
@@ -376,7 +385,9 @@ def test_posterior_std_is_below_the_prior_std_on_the_observed_view(sampler):
     _, noise = initial_noise(prior, 6, torch.Generator().manual_seed(1))
     unconditional = prior.sample(6, steps=6, noise=noise)
     cfg = sampler_guidance(sampler, GuidanceConfig(corrector_steps=2))
-    latents, _ = sample_posterior(prior, renderer, [obs], 6, 6, cfg, torch.Generator().manual_seed(1))
+    latents, _ = sample_posterior(
+        prior, renderer, [obs], 6, 6, cfg, torch.Generator().manual_seed(1), sampler=sampler, chain=ChainConfig()
+    )
     if finetune_kind(sampler) == "adam":
         latents = torch.stack([finetune_latent(renderer, z, [obs], 20, 1e-2, prior) for z in latents])
     elif finetune_kind(sampler) == "ula":
@@ -421,7 +432,7 @@ def test_query_views_are_disjoint_from_the_observed_views(trained):
     assert result.metrics["temperature"] == DEFAULT_TEMPERATURE
 
 
-@pytest.mark.parametrize("sampler", ["tweedie-langevin", "tweedie-ula"])
+@pytest.mark.parametrize("sampler", ["tweedie-langevin", "tweedie-ula", "dps", "annealed-langevin", "smc"])
 def test_run_posterior_with_each_langevin_sampler(trained, sampler):
     from prob3d_plugins.triplane.observations import parse_observation
     from prob3d_plugins.triplane.posterior_run import PosteriorSettings, run_posterior
@@ -430,10 +441,20 @@ def test_run_posterior_with_each_langevin_sampler(trained, sampler):
     settings = PosteriorSettings(
         num_samples=2, steps=3, sampler=sampler, finetune_steps=2, baselines=(), progress=False, device="cpu"
     )
-    settings.corrector_steps = 1
+    settings.corrector_steps, settings.final_steps, settings.likelihood_rays = 1, 2, 64
     result = run_posterior(ad, prior, heldout, [parse_observation("views:k=1")], settings, query_views=1)
     assert result.latents.shape == (2, *ad.latents.shape[1:]) and result.renders["rgb"].shape[:2] == (2, 1)
     metrics = result.metrics
+    if sampler in TEMPERATURE_ONE_SAMPLERS:
+        assert metrics["max_noise_change"] == 0.0 and metrics["temperature"] == 1.0
+        assert metrics["step_rule"] == ("dps" if sampler == "dps" else "tweedie")
+        if sampler == "annealed-langevin":
+            assert 0.0 <= metrics["langevin_acceptance"] <= 1.0 and metrics["langevin_step_size"] > 0
+        if sampler == "smc":
+            assert 0.0 < metrics["smc_min_ess"] <= 1.0 and 0.0 < metrics["smc_distinct"] <= 1.0
+        if sampler != "dps":
+            assert metrics["likelihood_rays"] == 64
+        return
     assert metrics["sampler"] == sampler and metrics["step_rule"] == "tweedie"
     assert metrics["corrector_steps"] == (1 if sampler == "tweedie-langevin" else 0)
     assert metrics["finetune_steps"] == (2 if sampler == "tweedie-ula" else 0)

@@ -53,7 +53,9 @@ from prob3d_plugins.triplane.samplers import (
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
+    ChainConfig,
     SamplerName,
+    chain_diagnostics,
     finetune_kind,
     langevin_finetune,
     sample_posterior,
@@ -110,13 +112,17 @@ class PosteriorSettings:
     of each sample; the default, chosen on validation instances with the predictive noise:
     :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance step alone), ``tweedie``
     (the Tweedie-consistent step at ``temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector),
-    ``tweedie-ula`` (plus a Langevin fine-tune)."""
+    ``tweedie-ula`` (plus a Langevin fine-tune), and the three that target the posterior at temperature 1 with no
+    trust region: ``dps`` (DPS with its ancestral update), ``annealed-langevin`` (predictor-corrector with MALA
+    steps) and ``smc`` (sequential Monte Carlo with the DPS twist)."""
     temperature: float = DEFAULT_TEMPERATURE
-    """Likelihood temperature T of the ``tweedie*`` samplers: target p(Z) p(y | Z)^(1/T) (1: the posterior)."""
+    """Likelihood temperature T of the ``tweedie*``, ``annealed-langevin`` and ``smc`` samplers: target
+    p(Z) p(y | Z)^(1/T) (1: the posterior)."""
     corrector_steps: int = 2
-    """``tweedie-langevin``: Langevin corrector steps after each DDIM step."""
+    """``tweedie-langevin`` and ``annealed-langevin``: Langevin corrector steps after each DDIM step."""
     corrector_delta: float = 0.1
-    """``tweedie-langevin``: the corrector's delta (step delta (1 - alpha_bar) / 2; SSDNeRF's langevin_delta)."""
+    """``tweedie-langevin`` and ``annealed-langevin``: the corrector's delta (step delta (1 - alpha_bar) / 2;
+    SSDNeRF's langevin_delta; ``annealed-langevin`` adapts a factor on it)."""
     finetune_steps: int = 40
     """Fine-tune steps after sampling for the samplers that have one (``guided-finetune``: Adam steps per sample on
     the exact likelihood plus the diffusion loss; ``tweedie-ula``: Langevin steps; 0: none)."""
@@ -131,6 +137,23 @@ class PosteriorSettings:
     """``tweedie-ula``: the diffusion timestep whose network score stands for the prior's."""
     ula_max_drift: float = 1.0
     """``tweedie-ula``: clip each drift to this many times the noise's RMS (0: plain ULA)."""
+    dps_scale: float = 1.0
+    """``dps``: DPS's ``zeta``, the step on the whitened residual norm (Chung et al. use 0.3-1)."""
+    likelihood_rays: Optional[int] = 4096
+    """``annealed-langevin`` and ``smc``: condition on one fixed random subset of at most this many observed rays (the
+    target is the exact posterior given them; None: every observed ray) (:attr:`ChainConfig.likelihood_rays`)."""
+    final_steps: int = 60
+    """``annealed-langevin``: Metropolis-adjusted Langevin steps on the clean latents after the last DDIM step."""
+    score_timestep: int = 20
+    """``annealed-langevin``: the timestep whose network score stands for the clean prior's in those steps."""
+    metropolis: bool = True
+    """``annealed-langevin``: Metropolis-adjust its Langevin steps (MALA; ``--no-metropolis``: unadjusted)."""
+    target_accept: float = 0.574
+    """``annealed-langevin``: the acceptance rate its step size adapts to."""
+    smc_proposal_scale: float = 0.5
+    """``smc``: scale of the guidance shift in its proposal (0: the prior's step alone; the weights correct any)."""
+    ess_threshold: float = 0.5
+    """``smc``: resample when the effective sample size falls below this fraction of the particles."""
     baselines: Tuple[str, ...] = ("max-likelihood", "nerf", "prior")
     """Baselines to run (any of max-likelihood, nerf, prior; ``map`` is an alias of ``max-likelihood``; none:
     ``--baselines`` alone)."""
@@ -201,7 +224,7 @@ class PosteriorSettings:
     def guidance(self) -> GuidanceConfig:
         """The guidance step these options make (a new :class:`GuidanceConfig`; set the fields here, not on it)."""
         return GuidanceConfig(
-            self.guidance_scale,
+            self.dps_scale if self.sampler == "dps" else self.guidance_scale,
             self.rays_per_step,
             self.grad_through_unet,
             likelihood_power=self.likelihood_power,
@@ -211,6 +234,19 @@ class PosteriorSettings:
             temperature=self.temperature,
             corrector_steps=self.corrector_steps,
             corrector_delta=self.corrector_delta,
+        )
+
+    @property
+    def chain(self) -> ChainConfig:
+        """The settings of the temperature-1 samplers these options make (a new :class:`ChainConfig`)."""
+        return ChainConfig(
+            self.likelihood_rays,
+            self.final_steps,
+            self.score_timestep,
+            self.metropolis,
+            self.target_accept,
+            self.smc_proposal_scale,
+            self.ess_threshold,
         )
 
     def check(self) -> None:
@@ -228,6 +264,12 @@ class PosteriorSettings:
             raise ConfigError("--temperature, --corrector-delta and --ula-delta must be > 0")
         if self.corrector_steps < 0 or self.ula_max_drift < 0 or not 0 <= self.ula_timestep < 1000:
             raise ConfigError("--corrector-steps and --ula-max-drift must be >= 0 and --ula-timestep in [0, 1000)")
+        if self.final_steps < 0 or not 0 < self.target_accept < 1 or not 0 <= self.ess_threshold <= 1:
+            raise ConfigError("--final-steps must be >= 0, --target-accept in (0, 1) and --ess-threshold in [0, 1]")
+        if self.dps_scale < 0 or self.smc_proposal_scale < 0 or not 0 <= self.score_timestep < 1000:
+            raise ConfigError("--dps-scale and --smc-proposal-scale must be >= 0 and --score-timestep in [0, 1000)")
+        if self.likelihood_rays is not None and self.likelihood_rays < 1:
+            raise ConfigError("--likelihood-rays must be at least 1")
         resolve_device(self.device)
 
 
@@ -620,6 +662,8 @@ def run_posterior(
             guidance,
             sample_gen,
             callback=lambda i: bar.advance(sampling),
+            sampler=settings.sampler,
+            chain=settings.chain,
         )
         finetune_history: List[Dict[str, float]] = []
         if tune == "adam":
@@ -688,6 +732,10 @@ def run_posterior(
         observed_rays=sum(o.num_rays for o in observations),
         finetune_steps=settings.finetune_steps if tune else 0,
     )
+    metrics["max_noise_change"] = guidance.max_noise_change if guidance.step_rule != "dps" else 0.0
+    if settings.sampler in ("annealed-langevin", "smc"):
+        metrics["likelihood_rays"] = min(settings.likelihood_rays or 10**12, sum(o.num_rays for o in observations))
+    metrics.update(chain_diagnostics(settings.sampler, history, settings.num_samples, latents))
     clipped = [h["clipped"] for h in history if "clipped" in h]
     if clipped:
         metrics["guidance_clipped_fraction"] = float(np.mean(clipped))
