@@ -19,6 +19,13 @@ Checks (the JSON's ``checks`` entries):
 - ``posterior``: a tiny collection, a short auto-decoder run and a short latent prior, then one posterior sample with
   ``--posterior-steps`` DDIM steps: seconds per sample (as ``prob3d-posterior`` reports them).
 
+Besides the checks, ``presets`` (its own entry of the JSON; an error there is recorded per preset and does not fail
+the check) gives the training steps per second of every paper preset (``kplanes``, ``kplanes-dynamic``,
+``disentangled-nerf``, ``triplane-latent``, ``nerfbusters``; ``--quick``: their ``-small`` CPU presets) through
+nerfstudio's Trainer on a small generated scene of its kind (``prob3d_plugins.scenes.small``), ``--preset-steps``
+steps after a warm-up, and for ``kplanes`` the same steps with issue 31's fast paths off
+(``prob3d_plugins.kplanes.encoding.set_fast_path(False)``), in alternating blocks, so that a slower CUDA path would show.
+
 Usage::
 
     python benchmarks/gpu_check.py --out benchmarks/results/gpu_check_<date>.json            # CUDA
@@ -60,6 +67,8 @@ class GpuCheck:
     """Cubes of the DSDS step (the paper's 40; ``--quick``: 4)."""
     posterior_steps: int = 50
     """DDIM steps of the posterior sample (``--quick``: 3)."""
+    preset_steps: int = 30
+    """Timed training steps per paper preset in ``presets`` (``--quick``: 2); 0 skips them."""
     work_dir: Optional[Path] = None
     """Where scenes and runs go (default: a temporary folder, removed afterwards)."""
 
@@ -265,6 +274,64 @@ def check_posterior(opts: GpuCheck, device: torch.device, work: Path) -> dict:
     }
 
 
+PRESETS = ("kplanes", "kplanes-dynamic", "disentangled-nerf", "triplane-latent", "nerfbusters")
+"""The paper presets timed by :func:`preset_speeds` (``--quick``: their ``-small`` versions)."""
+
+
+def _timed_steps(trainer: Any, start: int, steps: int, device: torch.device) -> float:
+    """Seconds of ``steps`` training steps from ``start`` (callbacks included, as the Trainer's loop runs them)."""
+    from prob3d_plugins.common.step_profile import train_step
+
+    _sync(device)
+    t0 = time.perf_counter()
+    for step in range(start, start + steps):
+        train_step(trainer, step)
+    _sync(device)
+    return time.perf_counter() - t0
+
+
+def preset_speeds(opts: GpuCheck, device: torch.device, work: Path) -> dict:
+    """Steps per second of every paper preset (see the module docstring); one entry per preset."""
+    from prob3d_plugins.common.step_profile import SCENE_OF, method_config, set_up
+    from prob3d_plugins.kplanes import encoding
+    from prob3d_plugins.scenes.small import small_scene
+
+    out: dict = {}
+    warmup = 1 if opts.quick else 5
+    for preset in PRESETS:
+        name = f"{preset}-small" if opts.quick else preset
+        start = time.perf_counter()
+        try:
+            data = small_scene(SCENE_OF[preset], work / "preset_scenes", 64 if opts.quick else 128)
+            config = method_config(name, data, work / "preset_runs", device=device.type)
+            trainer = set_up(config)
+            _timed_steps(trainer, 0, warmup, device)
+            _reset_peak(device)
+            entry: dict = {"method": name, "rays_per_batch": config.pipeline.datamanager.train_num_rays_per_batch}
+            if preset == "kplanes":  # fast paths on and off in alternating blocks
+                seconds = {True: 0.0, False: 0.0}
+                step = warmup
+                for _ in range(2):
+                    for fast in (False, True):
+                        encoding.set_fast_path(fast)
+                        seconds[fast] += _timed_steps(trainer, step, opts.preset_steps, device)
+                        step += opts.preset_steps
+                encoding.set_fast_path(True)
+                entry["it_per_s"] = 2 * opts.preset_steps / seconds[True]
+                entry["it_per_s_fast_path_off"] = 2 * opts.preset_steps / seconds[False]
+            else:
+                entry["it_per_s"] = opts.preset_steps / _timed_steps(trainer, warmup, opts.preset_steps, device)
+            entry["peak_mb"] = _peak_mb(device)
+            entry["ok"] = True
+        except Exception as err:  # noqa: BLE001 - every preset reports on its own
+            encoding.set_fast_path(True)
+            entry = {"method": name, "ok": False, "error": f"{type(err).__name__}: {err}"}
+        entry["wall_s"] = round(time.perf_counter() - start, 2)
+        out[preset] = entry
+        print(f"gpu_check: preset {name}: {entry.get('it_per_s', 'FAILED')} it/s ({entry['wall_s']} s)", flush=True)
+    return out
+
+
 CHECKS: dict[str, Callable[[GpuCheck, torch.device, Path], dict]] = {
     "parity": check_parity,
     "kplanes": check_kplanes,
@@ -282,6 +349,7 @@ def run(opts: GpuCheck) -> dict:
     if opts.quick:
         opts.resolution, opts.kplanes_steps = min(opts.resolution, 64), min(opts.kplanes_steps, 3)
         opts.num_cubes, opts.posterior_steps = min(opts.num_cubes, 4), min(opts.posterior_steps, 3)
+        opts.preset_steps = min(opts.preset_steps, 2)
     try:
         device = resolve_device(opts.device)
     except DeviceError as err:
@@ -308,6 +376,8 @@ def run(opts: GpuCheck) -> dict:
             result["wall_s"] = round(time.perf_counter() - start, 2)
             doc["checks"][name] = result
             print(f"gpu_check: {name}: {'ok' if result.get('ok') else 'FAILED'} ({result['wall_s']} s)", flush=True)
+        if opts.preset_steps > 0:
+            doc["presets"] = preset_speeds(opts, device, work)
     doc["ok"] = all(c.get("ok") for c in doc["checks"].values())
     opts.out.parent.mkdir(parents=True, exist_ok=True)
     opts.out.write_text(json.dumps(doc, indent=2) + "\n")

@@ -16,7 +16,6 @@ same work from any weights. ``--old-path`` uses the pre-issue-31 plane sampling 
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import statistics
 import sys
@@ -25,111 +24,24 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-METHODS = (
-    "kplanes-small-hybrid",
-    "kplanes-small-explicit",
-    "kplanes-dynamic-small",
-    "disentangled-nerf-small",
-    "triplane-latent-small",
-    "nerfbusters-small",
+from prob3d_plugins.common.step_profile import (
+    METHODS,
+    SCENE_OF,
+    default_warmup,
+    markdown_fine,
+    markdown_shares,
+    method_config,
+    profile_steps,
+    set_up,
+    time_steps,
+    train_step,
 )
-BIG = 10**9
-
-
-def make_scene(kind: str, root: Path, resolution: int) -> Path:
-    """Generate (or reuse) the scene a method trains on: ``static``, ``dynamic``, ``object-removal``, ``collection``."""
-    from prob3d_plugins.scenes.generate import (
-        CollectionOptions,
-        DynamicOptions,
-        ObjectRemovalOptions,
-        StaticOptions,
-        generate,
-    )
-
-    out = root / f"{kind}_{resolution}"
-    common = dict(out=out, resolution=resolution, progress=False)
-    options = {
-        "static": lambda: StaticOptions(num_train=20, num_eval=4, **common),
-        "dynamic": lambda: DynamicOptions(num_train=20, num_eval=4, **common),
-        "object-removal": lambda: ObjectRemovalOptions(num_train=10, num_eval=4, **common),
-        "collection": lambda: CollectionOptions(num_instances=4, num_heldout=1, num_train=6, num_eval=2, **common),
-    }[kind]()
-    generate(options)
-    return out
-
-
-SCENE_OF = {
-    "kplanes-small-hybrid": "static",
-    "kplanes-small-explicit": "static",
-    "kplanes-dynamic-small": "dynamic",
-    "disentangled-nerf-small": "object-removal",
-    "triplane-latent-small": "collection",
-    "nerfbusters-small": "static",
-    "kplanes": "static",
-    "kplanes-dynamic": "dynamic",
-}
-"""The scene kind each method trains on."""
-
-
-def method_config(method: str, data: Path, out: Path, device: str = "cpu", rays: Optional[int] = None) -> Any:
-    """A deep copy of the registered preset of ``method`` (``kplanes-small-<decoder>`` picks the decoder), reading
-    ``data``, on ``device``, without saving, evaluation or mixed precision on the CPU."""
-    import prob3d_plugins.method_configs.kplanes  # noqa: F401  (compat: offline LPIPS, CPU defaults)
-    from nerfstudio.configs.method_configs import all_methods
-
-    name, decoder = method, None
-    if method.startswith("kplanes-small-"):
-        name, decoder = "kplanes-small", method.rsplit("-", 1)[1]
-    config = copy.deepcopy(all_methods[name])
-    if decoder is not None:
-        config.pipeline.model.decoder = decoder
-    dm = config.pipeline.datamanager
-    dm.data = data
-    if rays is not None:
-        dm.train_num_rays_per_batch = rays
-    if hasattr(dm, "dataparser") and name.startswith("kplanes") and "dynamic" in name:
-        dm.dataparser.data = data
-    config.machine.device_type = device
-    if device == "cpu":
-        config.mixed_precision = False
-    config.vis = "tensorboard"
-    config.output_dir = out / "runs"
-    config.experiment_name = method
-    config.max_num_iterations = BIG
-    config.steps_per_save = BIG
-    config.steps_per_eval_batch = BIG
-    config.steps_per_eval_image = BIG
-    config.steps_per_eval_all_images = BIG
-    config.logging.local_writer.enable = False
-    config.set_timestamp()
-    return config
-
-
-def default_warmup(method: str) -> int:
-    """Steps before timing: past the 200-step proposal warm-up of the K-Planes presets (after it the proposal
-    networks get gradients every 5th step only), else past the always-update first 10 steps."""
-    return 210 if method.startswith("kplanes") or method.startswith("disentangled") else 12
-
-
-def set_up(config: Any) -> Any:
-    """A set-up Trainer of ``config`` (training split)."""
-    import random
-
-    import numpy as np
-
-    random.seed(0)
-    np.random.seed(0)
-    torch.manual_seed(0)
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    return trainer
+from prob3d_plugins.scenes.small import small_scene
 
 
 def profile_method(method: str, args: argparse.Namespace) -> Any:
     """Warm up, time and profile one method; its :class:`StepProfile`."""
-    from prob3d_plugins.common.step_profile import profile_steps, time_steps, train_step
-
-    data = make_scene(SCENE_OF[method], Path(args.work) / "scenes", args.resolution)
+    data = small_scene(SCENE_OF[method], Path(args.work) / "scenes", args.resolution)
     trainer = set_up(method_config(method, data, Path(args.work), rays=args.rays))
     warmup = args.warmup if args.warmup is not None else default_warmup(method)
     for step in range(warmup):
@@ -155,7 +67,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--work", default="/tmp/profile_step", help="scenes and run folders")
     p.add_argument("--out", default=None, help="markdown file for the tables (and the .json beside it)")
     args = p.parse_args(argv)
-    from prob3d_plugins.common.step_profile import markdown_fine, markdown_shares
     from prob3d_plugins.kplanes import encoding
 
     if args.threads:

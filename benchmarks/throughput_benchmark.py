@@ -1,7 +1,7 @@
 """Training steps per second before and after issue 31, side by side in one run, per method.
 
 Each (method, variant, repeat) trains in a fresh child process (``run-one``) through nerfstudio's own ``Trainer`` on
-the small generated scene of ``benchmarks/profile_step.py``: ``--warmup`` steps (default: past the K-Planes
+the small generated scene of :func:`prob3d_plugins.scenes.small.small_scene`: ``--warmup`` steps (default: past the K-Planes
 presets' 200-step proposal warm-up), then ``--steps`` timed steps. The variants run interleaved (repeat 1 of every
 variant, then repeat 2, ...), so a changing machine load hits them alike; the table gives medians and, per repeat,
 the after/before ratio of the same repeat (median and min-max over repeats).
@@ -9,15 +9,15 @@ the after/before ratio of the same repeat (median and min-max over repeats).
 Variants (``--variants``):
 
 - ``before``: the code paths before issue 31 (``prob3d_plugins.kplanes.encoding.set_fast_path(False)``), glibc's
-  default allocator settings, the presets' optimisers, torch's default threads.
+  default allocator settings, the presets' optimisers.
 - ``after``: the fast paths, :func:`prob3d_plugins.common.cpu_tuning.keep_freed_memory`, fused Adam
-  (:class:`prob3d_plugins.common.optimizers.FastAdamOptimizerConfig`), ``--threads-after`` threads.
-- ``after-1t`` / ``after-2t``: ``after`` with one / two threads.
+  (:class:`prob3d_plugins.common.optimizers.FastAdamOptimizerConfig`).
 - ``nerfstudio-encoding``: ``after`` with nerfstudio's own ``KPlanesEncoding`` (one per scale, one ``grid_sample``
   per plane) in our field and proposal networks (K-Planes methods only).
 
-Besides wall time it reports CPU time per step (``time.process_time``: all threads, user + system; less sensitive to
-other jobs than wall time) and page faults per step. The training losses of every step are kept, so the numerics of
+Every variant of a run uses ``--threads`` torch threads (0: torch's default, one per core). Besides wall time it
+reports CPU time per step (``time.process_time``: all threads, user + system; with one thread less sensitive to other
+jobs than wall time) and page faults per step. The training losses of every step are kept, so the numerics of
 the variants can be compared step by step (same seed, same rays).
 
     python benchmarks/throughput_benchmark.py --repeats 3 --out benchmarks/results/throughput_cpu_2026-12-24.md
@@ -39,16 +39,9 @@ from typing import Any, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-HERE = Path(__file__).resolve().parent
-VARIANTS = ("before", "after", "after-1t", "after-2t", "nerfstudio-encoding")
-METHODS = (
-    "kplanes-small-hybrid",
-    "kplanes-small-explicit",
-    "kplanes-dynamic-small",
-    "disentangled-nerf-small",
-    "triplane-latent-small",
-    "nerfbusters-small",
-)
+from prob3d_plugins.common.step_profile import METHODS
+
+VARIANTS = ("before", "after", "nerfstudio-encoding")
 
 
 class NerfstudioKPlanes(nn.Module):
@@ -94,19 +87,18 @@ class NerfstudioKPlanes(nn.Module):
         return torch.cat([enc(x) for enc in self.scales], dim=-1)
 
 
-def apply_variant(variant: str, threads_after: int) -> None:
+def apply_variant(variant: str, threads: int) -> None:
     """Process-wide settings of a variant (before the trainer is built)."""
     from prob3d_plugins.common.cpu_tuning import keep_freed_memory
     from prob3d_plugins.kplanes import encoding
 
+    if threads:
+        torch.set_num_threads(threads)
     if variant == "before":
         encoding.set_fast_path(False)
         return
     encoding.set_fast_path(True)
     keep_freed_memory()
-    threads = {"after-1t": 1, "after-2t": 2}.get(variant, threads_after)
-    if threads:
-        torch.set_num_threads(threads)
     if variant == "nerfstudio-encoding":
         from prob3d_plugins.kplanes import field
 
@@ -129,18 +121,16 @@ def fused_optimizers(config: Any) -> None:
 
 def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Child: build, warm up and time one (method, variant); write the result JSON."""
-    sys.path.insert(0, str(HERE))
-    import profile_step as ps  # the scene and config builders of the profile (a sibling benchmark script)
+    from prob3d_plugins.common.step_profile import SCENE_OF, default_warmup, method_config, set_up, train_step
+    from prob3d_plugins.scenes.small import small_scene
 
-    from prob3d_plugins.common.step_profile import train_step
-
-    apply_variant(args.variant, args.threads_after)
-    data = ps.make_scene(ps.SCENE_OF[args.method], Path(args.work) / "scenes", args.resolution)
-    config = ps.method_config(args.method, data, Path(args.work) / "runs" / args.variant, device=args.device)
+    apply_variant(args.variant, args.threads)
+    data = small_scene(SCENE_OF[args.method], Path(args.work) / "scenes", args.resolution)
+    config = method_config(args.method, data, Path(args.work) / "runs" / args.variant, device=args.device)
     if args.variant != "before":
         fused_optimizers(config)
-    trainer = ps.set_up(config)
-    warmup = args.warmup if args.warmup is not None else ps.default_warmup(args.method)
+    trainer = set_up(config)
+    warmup = args.warmup if args.warmup is not None else default_warmup(args.method)
     losses = [train_step(trainer, s) for s in range(warmup)]
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else None
     wall = []
@@ -205,7 +195,7 @@ def table(rows: list[dict[str, Any]], variants: Sequence[str]) -> str:
                 if r["repeat"] in base
             ]
             lines.append(
-                f"| {m} | {v} (threads {rs[0]['threads']}) | {wall:.1f} | {1000 / wall:.1f} | {_ratio_cell(wr)} | "
+                f"| {m} | {v} ({rs[0]['threads']} thr.) | {wall:.1f} | {1000 / wall:.1f} | {_ratio_cell(wr)} | "
                 f"{cpu:.1f} | {_ratio_cell(cr)} | {pf:.0f} | {max(dl):.1e} |"
             )
     return "\n".join(lines)
@@ -219,7 +209,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         sp.add_argument("--resolution", type=int, default=64, help="scene image size in pixels")
         sp.add_argument("--warmup", type=int, default=None, help="steps before timing (default: see profile_step)")
         sp.add_argument("--steps", type=int, default=30, help="timed steps")
-        sp.add_argument("--threads-after", type=int, default=0, help="threads of the 'after' variant (0: torch's)")
+        sp.add_argument("--threads", type=int, default=0, help="torch threads of every variant (0: torch's default)")
         sp.add_argument("--device", default="cpu")
         sp.add_argument("--work", default="/tmp/throughput_benchmark", help="scenes, runs and child results")
     one.add_argument("--method", required=True)
@@ -245,7 +235,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 res = work / "results" / f"{method}_{variant}_{rep}.json"
                 cmd = [sys.executable, __file__, "run-one", "--method", method, "--variant", variant]
                 cmd += ["--repeat", str(rep), "--result", str(res), "--resolution", str(args.resolution)]
-                cmd += ["--steps", str(args.steps), "--threads-after", str(args.threads_after)]
+                cmd += ["--steps", str(args.steps), "--threads", str(args.threads)]
                 cmd += ["--device", args.device, "--work", str(work)]
                 if args.warmup is not None:
                     cmd += ["--warmup", str(args.warmup)]

@@ -208,3 +208,35 @@ def test_profile_attributes_backward_ops_to_their_forward_label() -> None:
     assert ms.get(("losses", "bwd"), 0.0) > 0.0
     assert share_of("field:mlp") == "MLPs" and share_of("proposal:planes") == "proposal networks"
     assert share_of("field:planes") == "plane sampling / grid encoding"
+
+
+@pytest.mark.parametrize("rows", [1000, 9001])  # 9001: three 4096-row chunks, the last one short
+def test_mlp_no_grad_forward_in_chunks_gives_the_old_values(rows: int) -> None:
+    torch.manual_seed(0)
+    mlp = field_mod.decoder_mlp(8, 3, 16, 3, torch.nn.Sigmoid())
+    x = torch.randn(rows, 8)
+    with torch.no_grad():
+        enc_mod.set_fast_path(False)
+        old = mlp(x)
+        enc_mod.set_fast_path(True)
+        new = mlp(x)
+    assert _close(old, new)
+    assert not _close(old, torch.roll(new, 1, dims=0))  # rows out of place would be seen
+
+
+def test_triplane_sampling_equals_the_old_form() -> None:
+    from prob3d_plugins.triplane.field import _reference_sample_planes, sample_planes
+
+    torch.manual_seed(0)
+    planes = torch.randn(3, 4, 10, 10, requires_grad=True)
+    points = (torch.rand(500, 3) * 2.2 - 1.1).requires_grad_()
+    new, old = sample_planes(planes, points), _reference_sample_planes(planes, points)
+    assert new.shape == old.shape == (3, 500, 4) and _close(new, old)
+    w = torch.randn_like(new)
+    for a, b in zip(
+        torch.autograd.grad((new * w).sum(), (planes, points)),
+        torch.autograd.grad((old * w).sum(), (planes, points)),
+        strict=True,
+    ):
+        assert _close(a, b)
+    assert not _close(new, _reference_sample_planes(planes.flip(0), points))  # planes in another order are seen

@@ -14,9 +14,11 @@ its innermost label. Backward ops are attributed to the label of the forward op 
 from __future__ import annotations
 
 import contextlib
+import copy
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
 import torch
@@ -37,6 +39,89 @@ SHARES = (
     "other",
 )
 """The shares of :func:`share_of`, in the order of the tables."""
+
+
+METHODS = (
+    "kplanes-small-hybrid",
+    "kplanes-small-explicit",
+    "kplanes-dynamic-small",
+    "disentangled-nerf-small",
+    "triplane-latent-small",
+    "nerfbusters-small",
+)
+"""The CPU presets profiled and timed (``kplanes-small-<decoder>`` is ``kplanes-small`` with that decoder)."""
+
+SCENE_OF = {
+    "kplanes-small-hybrid": "static",
+    "kplanes-small-explicit": "static",
+    "kplanes-dynamic-small": "dynamic",
+    "disentangled-nerf-small": "object-removal",
+    "triplane-latent-small": "collection",
+    "nerfbusters-small": "static",
+    "kplanes": "static",
+    "kplanes-dynamic": "dynamic",
+    "disentangled-nerf": "object-removal",
+    "triplane-latent": "collection",
+    "nerfbusters": "static",
+}
+"""The scene kind (:func:`prob3d_plugins.scenes.small.small_scene`) each method trains on with its own parser."""
+
+BIG = 10**9
+
+
+def method_config(method: str, data: Path, out: Path, device: str = "cpu", rays: Optional[int] = None) -> Any:
+    """A deep copy of the registered preset of ``method`` (``kplanes-small-<decoder>`` picks the decoder) that reads
+    ``data`` with the preset's own parser, on ``device``, without saving or evaluating (no mixed precision on the
+    CPU); ``rays`` overrides the preset's rays per batch."""
+    from nerfstudio.configs.method_configs import all_methods
+
+    from prob3d_plugins.common import compat
+
+    compat.apply()  # offline LPIPS, the CPU defaults (also applied by importing any method config)
+    name, decoder = method, None
+    if method.startswith("kplanes-small-"):
+        name, decoder = "kplanes-small", method.rsplit("-", 1)[1]
+    config = copy.deepcopy(all_methods[name])
+    if decoder is not None:
+        config.pipeline.model.decoder = decoder
+    dm = config.pipeline.datamanager
+    dm.data = data
+    if rays is not None:
+        dm.train_num_rays_per_batch = rays
+    config.machine.device_type = device
+    if device == "cpu":
+        config.mixed_precision = False
+    config.vis = "tensorboard"
+    config.output_dir = Path(out) / "runs"
+    config.experiment_name = method
+    config.max_num_iterations = BIG
+    config.steps_per_save = BIG
+    config.steps_per_eval_batch = BIG
+    config.steps_per_eval_image = BIG
+    config.steps_per_eval_all_images = BIG
+    config.logging.local_writer.enable = False
+    config.set_timestamp()
+    return config
+
+
+def default_warmup(method: str) -> int:
+    """Steps before timing: past the 200-step proposal warm-up of the K-Planes presets (after it the proposal
+    networks get gradients on every 5th step only), else past the always-update first 10 steps."""
+    return 210 if method.startswith("kplanes") or method.startswith("disentangled") else 12
+
+
+def set_up(config: Any, seed: int = 0) -> Any:
+    """A set-up Trainer of ``config`` (training split), every generator seeded with ``seed``."""
+    import random
+
+    import numpy as np
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
 
 
 def train_step(trainer: Any, step: int) -> float:

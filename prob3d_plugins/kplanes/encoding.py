@@ -24,22 +24,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from prob3d_plugins.common.errors import ConfigError
+from prob3d_plugins.common.fast_paths import fast_path, set_fast_path
 
 Reduce = Literal["product", "sum"]
 
-_FAST = True
-
-
-def set_fast_path(enabled: bool) -> None:
-    """Use the fast paths of issue 31 (True, the default) or the code they replaced (False: the k-planes inputs,
-    encoding and MLPs exactly as before the issue). For the equality test and the before/after benchmark."""
-    global _FAST
-    _FAST = bool(enabled)
-
-
-def fast_path() -> bool:
-    """Whether the fast paths are on (see :func:`set_fast_path`)."""
-    return _FAST
+__all__ = ["KPlanesEncoding", "PlaneGroup", "Reduce", "fast_path", "set_fast_path"]
 
 
 def _reference_plane_features(planes: Tensor, pairs: Sequence[tuple[int, int]], x: Tensor) -> Tensor:
@@ -77,7 +66,10 @@ class PlaneGroup(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """Features ``[P, C, N]`` of points ``x`` ``[N, d]`` in [-1, 1] on every plane of the group."""
         # A [P, 1, N, 2] sampling grid (x -> W, y -> H) is ~1.3x faster on CPU than [P, N, 1, 2].
-        coords = x[:, self.index].permute(1, 0, 2).unsqueeze(1)
+        if fast_path():  # index_select of the 2P columns: ~4x faster than advanced indexing on the CPU, same values
+            coords = x.index_select(1, self.index.flatten()).view(-1, len(self.pairs), 2).permute(1, 0, 2).unsqueeze(1)
+        else:
+            coords = x[:, self.index].permute(1, 0, 2).unsqueeze(1)
         feats = F.grid_sample(self.planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
         return feats.squeeze(2)
 

@@ -84,10 +84,27 @@ class BiasFreeMLP(nn.Sequential):
     and write per layer; a linear layer's backward does not need its output, so autograd allows it). Values and
     gradients are those of the plain ``nn.Sequential`` (its forward runs while the fast path is off)."""
 
+    chunk_rows: int = 4096
+    """Rows per chunk of a forward without autograd on the CPU (the hidden activations stay in cache: ~2.5x faster
+    for the proposal networks' 8 -> 64 -> 1 MLP at 64k points; each row's value is the same)."""
+
     def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
         if not fast_path():
             return super().forward(x)
-        fresh = False  # whether h is a tensor this forward made (never modify the caller's input)
+        no_grad = not torch.is_grad_enabled() or not (
+            x.requires_grad or any(p.requires_grad for p in self.parameters())
+        )
+        if no_grad and x.device.type == "cpu" and x.dim() == 2 and x.shape[0] > 2 * self.chunk_rows:
+            first = self._layers(x[: self.chunk_rows])
+            out = first.new_empty(x.shape[0], first.shape[1])
+            out[: self.chunk_rows] = first
+            for start in range(self.chunk_rows, x.shape[0], self.chunk_rows):
+                out[start : start + self.chunk_rows] = self._layers(x[start : start + self.chunk_rows])
+            return out
+        return self._layers(x)
+
+    def _layers(self, x: Tensor) -> Tensor:
+        fresh = False  # whether x is a tensor this forward made (never modify the caller's input)
         for layer in self:
             if isinstance(layer, nn.ReLU) and fresh:
                 x = torch.relu_(x)

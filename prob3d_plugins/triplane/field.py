@@ -28,6 +28,8 @@ import torch.nn.functional as F
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor, nn
 
+from prob3d_plugins.common.fast_paths import fast_path
+
 
 @dataclass
 class LatentDecoderConfig(InstantiateConfig):
@@ -88,8 +90,26 @@ PLANE_AXES: Tuple[Tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2))
 """Coordinate pairs of the xy, xz and yz planes."""
 
 
+_AXES_FLAT = torch.tensor([a for axes in PLANE_AXES for a in axes])
+
+
 def sample_planes(planes: Tensor, points: Tensor) -> Tensor:
-    """Bilinear features ``[3, N, F]`` of one triplane ``[3, F, R, R]`` at ``points [N, 3]`` in [-1, 1]^3."""
+    """Bilinear features ``[3, N, F]`` of one triplane ``[3, F, R, R]`` at ``points [N, 3]`` in [-1, 1]^3.
+
+    The three planes are sampled in one batched ``grid_sample`` on a ``[3, 1, N, 2]`` grid built with one
+    ``index_select`` (faster on the CPU than a ``[3, N, 1, 2]`` grid stacked from three column gathers, same values:
+    :func:`_reference_sample_planes`, ``tests/test_throughput_equality.py``)."""
+    if not fast_path():
+        return _reference_sample_planes(planes, points)
+    n = points.shape[0]
+    coords = points.index_select(1, _AXES_FLAT.to(points.device)).view(n, len(PLANE_AXES), 2)
+    grids = coords.permute(1, 0, 2).unsqueeze(1)  # [3, 1, N, 2]
+    feats = F.grid_sample(planes, grids, mode="bilinear", padding_mode="border", align_corners=False)
+    return feats[:, :, 0].permute(0, 2, 1)
+
+
+def _reference_sample_planes(planes: Tensor, points: Tensor) -> Tensor:
+    """:func:`sample_planes` as it was before issue 31 (kept for the equality test)."""
     grids = torch.stack([points[:, list(axes)] for axes in PLANE_AXES])[:, :, None, :]  # [3, N, 1, 2]
     feats = F.grid_sample(planes, grids, mode="bilinear", padding_mode="border", align_corners=False)
     return feats[..., 0].permute(0, 2, 1)
