@@ -3,9 +3,11 @@
 Runs: ``<runs>/<scene>/<method>/seed<k>/config.yml`` (``ns-train <method> --data <scene> --machine.seed k
 --output-dir <runs> --experiment-name <scene> --timestamp seed<k> nerfbusters-data``). For each scene and method:
 
-1. ``fit_laplace`` on seed 0 (``--resolution``, ``--num-batches`` training batches), the prior precision chosen on
-   the even-indexed evaluation images (held out: the run never saw the evaluation capture).
-2. Scored on the odd-indexed evaluation images (never used for the choice), on pixels with a GT surface: depth
+1. ``fit_posterior`` on seed 0 (``--resolution``; the curvature of the whole training set, estimated from
+   ``--num-batches`` random training batches scaled to it, or over every training ray with ``--num-batches 0``), the
+   prior precision chosen on held-out *training* views (about one in eight, left out of the curvature it is scored
+   with); the chosen lambda, whether it lies at an end of the widened grid, and the held-out scores are in the JSON.
+2. Scored on every evaluation image (none is used for the choice), on pixels with a GT surface: depth
    error ``|depth - gt|`` (ray distance, the model's own depth output) and RGB error (RMSE over channels), against
    - ours: ``depth_std`` (spatial std along the ray), ``depth_std_linearised``, ``depth_std_predictive`` and
      ``ours_mixture`` (the predictive mixture's ``depth_interval_50/90``; ordered by the 90% width); for RGB the
@@ -114,7 +116,7 @@ def _score(err, mean_pred, truth, stds: dict, others: dict, intervals: dict | No
 
 def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
     from prob3d_plugins.laplace.methods import load_pipeline
-    from prob3d_plugins.laplace.posterior import fit_laplace
+    from prob3d_plugins.laplace.posterior import fit_posterior
     from prob3d_plugins.laplace.render import render_uncertainty
     from prob3d_plugins.protocol.evaluate import ProtocolEvaluator
 
@@ -122,15 +124,16 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
     model = pipeline.model
     dataset = pipeline.datamanager.eval_dataset
     n_eval = len(dataset)
-    heldout, scored = tuple(range(0, n_eval, 2)), tuple(range(1, n_eval, 2))
+    scored = tuple(range(n_eval))
     start = time.perf_counter()
-    posterior = fit_laplace(pipeline, resolution, num_batches, None, heldout)
+    posterior = fit_posterior(pipeline, resolution, num_batches or None)
+    batch_size = pipeline.datamanager.config.train_num_rays_per_batch
     fit_seconds = time.perf_counter() - start
     evaluator = ProtocolEvaluator(dataset, "cpu", use_lpips=False)
     n_train = len(evaluator.training_cameras.w2c)
     costs = {
         "hessian_pass_s": posterior.info["hessian_seconds"],
-        "hessian_per_batch_s": posterior.info["hessian_seconds"] / num_batches,
+        "hessian_per_batch_s": posterior.info["hessian_seconds"] * batch_size / posterior.num_rays,
         "prior_selection_s": posterior.info["selection_seconds"],
         "fit_total_s": fit_seconds,
         "train_step_s": _train_step_seconds(pipeline),
@@ -229,7 +232,13 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         "prior_precision": posterior.prior_precision,
         "noise_var": posterior.noise_var,
         "num_rays": posterior.num_rays,
-        "heldout_images": heldout,
+        "prior_precision_at_edge": posterior.info["prior_precision_at_edge"],
+        "prior_candidates": posterior.info["candidates"],
+        "prior_heldout_scores": posterior.info["heldout_scores"],
+        "heldout_train_images": posterior.info["heldout_train_images"],
+        "curvature": posterior.info["curvature"],
+        "num_train_rays": posterior.info["num_train_rays"],
+        "h_median_relative_stderr": posterior.info["h_median_relative_stderr"],
         "scored_images": scored,
         "num_pixels": int(len(a["derr"])),
         "depth_rmse": float(np.sqrt(np.mean(a["derr"] ** 2))),
@@ -431,7 +440,7 @@ def cleanup_vs_dsds(
         if not laplace.is_file():
             record[fit_key] = _sh(
                 ["prob3d-uncertainty", "--load-config", str(base), "--output-path", str(laplace)]
-                + ["--num-batches", str(num_batches)]
+                + ["--num-batches", str(num_batches) if num_batches else "None"]
             )
         untouched = mine / "untouched.json"
         if not untouched.is_file():
@@ -602,7 +611,12 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["kplanes-small"])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--resolution", type=int, default=32)
-    parser.add_argument("--num-batches", type=int, default=20)
+    parser.add_argument(
+        "--num-batches",
+        type=int,
+        default=50,
+        help="random training batches whose curvature, scaled to the training set, estimates it (0: every ray)",
+    )
     parser.add_argument(
         "--figure-only",
         action="store_true",

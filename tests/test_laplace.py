@@ -10,8 +10,10 @@ import pytest
 import torch
 
 from prob3d_plugins.laplace.laplace import (
+    PriorAtEdgeWarning,
     diagonal_ggn,
     heldout_log_likelihood,
+    interior_prior_precision,
     linearised_variance,
     posterior_variance,
     select_prior_precision,
@@ -61,6 +63,26 @@ def test_one_parameter_laplace_variance_and_heldout_choice():
     assert heldout_log_likelihood(res, torch.full((n, 3), target_var, dtype=torch.float64), 0.1) == pytest.approx(
         scores[1]
     )
+
+
+def test_prior_precision_grid_is_widened_until_the_choice_is_interior_and_warns_in_one_line_at_an_edge():
+    """A score peaked at lambda = 10^9.3, beyond the grid 1e-2..1e6: the grid is widened upwards by its own log
+    step until the best value has a neighbour on both sides (no warning); a score rising without bound stays at the
+    end of the widened grid, which warns in one line and says so in the return value."""
+    import warnings
+
+    grid = list(np.logspace(-2, 6, 9))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        best, lams, scores, at_edge = interior_prior_precision(lambda lam: -((np.log10(lam) - 9.3) ** 2), grid)
+    assert not at_edge and best == pytest.approx(1e9) and lams == sorted(lams) and lams[-1] > best
+    assert scores[lams.index(best)] == max(scores) and len(lams) == len(scores) > len(grid)
+    for score, end in ((lambda lam: np.log10(lam), "upper"), (lambda lam: -np.log10(lam), "lower")):
+        with pytest.warns(PriorAtEdgeWarning) as record:
+            best, lams, scores, at_edge = interior_prior_precision(score, grid, max_extensions=2)
+        assert at_edge and best == (lams[-1] if end == "upper" else lams[0]) and len(lams) == 9 + 2 * 4
+        (message,) = [str(w.message) for w in record]
+        assert "\n" not in message and end in message
 
 
 def test_predictive_intervals_are_the_quantiles_of_the_weighted_gaussian_mixture():
@@ -167,6 +189,75 @@ def test_per_ray_jacobian_equals_brute_force_jacobian_wrt_the_grid(trained):
             (g,) = torch.autograd.grad(t[r], theta, retain_graph=True)
             torch.testing.assert_close(sparse[r, :, q], g.reshape(-1).double(), rtol=1e-4, atol=1e-7)
     assert sparse[..., :3].abs().sum() > 0 and sparse[..., 3].abs().sum() > 0
+
+
+def _vertex_std_and_stderr(posterior) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-vertex std ``sqrt(sum_a 1 / (h_a + lambda))`` and its Monte-Carlo standard error by the delta method from
+    the curvature's standard error (an independent re-derivation, not the library's)."""
+    h = posterior.h.reshape(-1, 3)
+    se = posterior.h_stderr.reshape(-1, 3)
+    std = (1.0 / (h + posterior.prior_precision)).sum(-1).sqrt()
+    dstd = 0.5 / std[:, None] * (h + posterior.prior_precision) ** -2  # |d std / d h_a|
+    return std, ((dstd * se) ** 2).sum(-1).sqrt()
+
+
+def test_posterior_does_not_depend_on_the_number_of_batches_beyond_its_monte_carlo_error(trained):
+    """Item 1 of issue 33: the curvature is the whole training set's (random batches scaled to it), so doubling
+    ``num_batches`` (8 -> 16 fresh batches) moves each data-constrained vertex's std by no more than the Monte-Carlo
+    error of the two estimates (z-scores: median about 0.67, few beyond 3). The raw sum over the batches (the
+    curvature before issue 33, rebuilt here from the same fits) fails the same check: its std shrinks like
+    1 / sqrt(batches)."""
+    from prob3d_plugins.laplace.posterior import fit_laplace
+
+    _, pipeline = trained
+    lam = 3.0
+    few = fit_laplace(pipeline, resolution=8, num_batches=8, prior_precision=lam)
+    many = fit_laplace(pipeline, resolution=8, num_batches=16, prior_precision=lam)
+    assert few.num_rays == 8 * 512 and many.num_rays == 16 * 512
+    assert few.info["num_train_rays"] == many.info["num_train_rays"] == 32 * 64 * 64  # the demo's training pixels
+
+    def zscores(a, b):
+        (sa, ea), (sb, eb) = _vertex_std_and_stderr(a), _vertex_std_and_stderr(b)
+        data = a.h.reshape(-1, 3).sum(-1) > 3 * lam  # vertices the data constrains (not prior-dominated)
+        assert int(data.sum()) > 100
+        return ((sb - sa) / (ea**2 + eb**2).sqrt())[data], (sb / sa)[data]
+
+    z, ratio = zscores(few, many)
+    assert float(z.abs().median()) < 1.5 and float((z.abs() > 3).float().mean()) < 0.1
+    assert abs(float(ratio.median()) - 1) < 0.05
+    raw = []
+    for post in (few, many):
+        scale = post.num_rays / post.info["num_train_rays"]  # back to the raw sum over the batches
+        raw.append(
+            type(post)(post.geometry, post.h * scale, post.noise_var, lam, post.num_rays, {}, post.h_stderr * scale)
+        )
+    z_raw, ratio_raw = zscores(*raw)
+    assert float(z_raw.abs().median()) > 3 and float(ratio_raw.median()) < 0.85
+
+
+def test_prior_precision_is_chosen_on_held_out_training_views_never_on_the_evaluation_views(trained, monkeypatch):
+    """Item 2 of issue 33: ``fit_posterior`` without a prior precision never reads the evaluation split; it holds out
+    about one training view in eight, reports them, the widened grid and its scores, and picks the best score, away
+    from the grid's ends on this run."""
+    from prob3d_plugins.laplace.posterior import default_heldout_views, fit_posterior
+
+    class NoEvalViews:
+        def __getattr__(self, name):
+            raise AssertionError(f"the evaluation split was read ({name})")
+
+        def __len__(self):
+            raise AssertionError("the evaluation split was read (len)")
+
+    _, pipeline = trained
+    monkeypatch.setattr(pipeline.datamanager, "eval_dataset", NoEvalViews())
+    posterior = fit_posterior(pipeline, resolution=8, num_batches=4)
+    info = posterior.info
+    assert info["heldout_train_images"] == list(default_heldout_views(32)) and len(info["heldout_train_images"]) == 4
+    lams, scores = info["candidates"], info["heldout_scores"]
+    best = scores.index(max(scores))
+    assert posterior.prior_precision == lams[best] and not info["prior_precision_at_edge"]
+    assert 0 < best < len(lams) - 1 and lams == sorted(lams)
+    assert info["heldout_rays"] == 4 * 4096
 
 
 def test_unseen_regions_get_higher_std_than_regions_every_camera_saw(trained, demo_protocol):

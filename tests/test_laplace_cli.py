@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +71,11 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     _, pipeline, _, _ = eval_setup(runs[method], test_mode="test")
     posterior = LaplacePosterior.load(laplace, pipeline.model)
     assert posterior.h.shape == (5**3 * 3,) and float(posterior.h.sum()) > 0
-    assert posterior.num_rays == 2 * 128 and posterior.info["heldout_indices"] == [0]
+    assert posterior.num_rays == 2 * 128 and posterior.info["heldout_train_images"] == [2]  # of 4 training views
+    summary = json.loads(laplace.with_suffix(".json").read_text())  # the chosen lambda, reported per run
+    assert summary["prior_precision"] == posterior.prior_precision and summary["heldout_train_images"] == [2]
+    assert summary["prior_precision"] in summary["candidates"] and isinstance(summary["prior_precision_at_edge"], bool)
+    assert summary["num_train_rays"] == 4 * 16 * 16 and summary["curvature"] == "random-subset"
     out = tmp_path / "renders"
     r_argv = ["--load-config", str(runs[method]), "--laplace", str(laplace), "--output-dir", str(out)]
     assert main_render([*r_argv, "--indices", "1"]) == 0
@@ -86,6 +91,36 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
 
     width, height = Image.open(out / "test_0001_depth_std.png").size
     assert width > height  # a 16 x 16 map with its colour bar beside it
+
+
+def test_every_ray_curvature_is_additive_over_views_and_the_random_estimate_is_unbiased(runs):
+    """Item 1 of issue 33 on a 4-view 16 x 16 run: with ``num_batches=None`` the curvature sums every training ray
+    once (1024 rays), so the curvature leaving out views A plus the one leaving out the other views is the full one;
+    the estimate from 24 random batches of 128 rays scaled to the 1024 agrees with it within its Monte-Carlo error
+    (per-parameter z-scores), and its reported error is not zero."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.laplace.curvature import accumulate_curvature
+    from prob3d_plugins.laplace.perturbation_grid import grid_geometry_for
+
+    _, pipeline, _, _ = eval_setup(runs["kplanes-small"], test_mode="test")
+    geometry = grid_geometry_for(pipeline.model, 4)
+    full = accumulate_curvature(pipeline, geometry, None)
+    assert full.mode == "every-ray" and full.num_rays == full.num_train_rays == 4 * 16 * 16
+    assert float(full.h_stderr.abs().max()) == 0 and float(full.h.sum()) > 0
+    views_a = accumulate_curvature(pipeline, geometry, None, heldout_images=(0, 3))
+    views_b = accumulate_curvature(pipeline, geometry, None, heldout_images=(1, 2))
+    torch.testing.assert_close(views_a.h, full.h)
+    scale = full.noise_var / views_a.noise_var
+    torch.testing.assert_close((views_a.h_fit + views_b.h_fit) * scale, full.h, rtol=1e-9, atol=1e-12)
+    assert float((views_a.h_fit - full.h).abs().max()) > 0
+    sampled = accumulate_curvature(pipeline, geometry, 24)
+    assert sampled.mode == "random-subset" and sampled.num_rays == 24 * 128 and sampled.num_train_rays == 1024
+    h_exact = full.h * full.noise_var / sampled.noise_var  # the same sum over the sampled noise variance
+    data = (h_exact > 0.01 * float(h_exact.max())) & (sampled.h_stderr > 0)
+    assert int(data.sum()) > 20
+    z = (sampled.h - h_exact)[data] / sampled.h_stderr[data]
+    assert float(z.abs().median()) < 1.5 and float((z.abs() > 3.5).float().mean()) < 0.1
 
 
 def test_unsupported_method_gives_one_line_error_naming_the_supported_ones(tmp_path, capsys):
@@ -114,5 +149,5 @@ def test_clean_without_a_laplace_file_fits_it_and_keeps_it_beside_the_cleaned_ru
 
     _, cleaned, _, _ = eval_setup(config, test_mode="test")
     posterior = LaplacePosterior.load(config.parent / "laplace.pt", cleaned.model.base)
-    assert posterior.num_rays == 50 * 128 and posterior.info["heldout_indices"] == [0]
+    assert posterior.num_rays == 50 * 128 and posterior.info["heldout_train_images"] == [2]
     torch.testing.assert_close(cleaned.model.relative_std.float(), posterior.relative_std().float())

@@ -22,9 +22,11 @@ Prior precision ``lambda``: the Laplace evidence (marginal likelihood)
 ``log Z(lambda) = log p(D | theta*) + (P/2) log lambda - lambda ||theta*||^2 / 2 - (1/2) sum_j log(h_j + lambda)``
 cannot choose it here: ``theta* = 0`` is the prior mean, so ``d log Z / d lambda = (1/2) sum_j h_j / (lambda (h_j +
 lambda)) > 0`` and the evidence grows without bound (MacKay's update ``lambda = gamma / ||theta*||^2`` diverges).
-We therefore choose ``lambda`` on a held-out split: the value on a log grid that maximises the Gaussian
-log-likelihood of held-out rays' colours under the linearised predictive (:func:`heldout_log_likelihood`,
-:func:`select_prior_precision`), or take it fixed from the user.
+We therefore choose ``lambda`` on a held-out split of the *training* views: the value on a log grid that maximises
+the Gaussian log-likelihood of held-out rays' colours under the linearised predictive (:func:`heldout_log_likelihood`,
+:func:`select_prior_precision`); the grid is widened while the best value lies at one of its ends, and a one-line
+:class:`PriorAtEdgeWarning` says so if it still does (:func:`interior_prior_precision`). Or ``lambda`` is fixed by the
+user.
 
 Libraries: ``laplace-torch`` (Daxberger et al. 2021), ``curvlinops`` and ``backpack`` compute GGN/Fisher/K-FAC blocks
 for ``nn.Module`` parameters from a model ``f(x)`` and a loss they know. None fits here: the parameters are not
@@ -39,10 +41,13 @@ and scatter it onto the grid sparsely (:mod:`prob3d_plugins.laplace.jacobians`).
 from __future__ import annotations
 
 import math
-from typing import Sequence
+import warnings
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
+
+from prob3d_plugins.common.errors import ConfigError
 
 
 def diagonal_ggn(jacobian_values: Tensor, param_index: Tensor, num_params: int, noise_var: float) -> Tensor:
@@ -97,3 +102,45 @@ def select_prior_precision(
         scores.append(heldout_log_likelihood(residuals, var, noise_var))
     best = max(range(len(scores)), key=lambda i: scores[i])
     return float(candidates[best]), scores
+
+
+class PriorAtEdgeWarning(UserWarning):
+    """The chosen prior precision lies at an end of the (widened) candidate grid: the held-out score is still rising
+    there, so the choice is a bound, not a maximum."""
+
+
+def interior_prior_precision(
+    score: Callable[[float], float],
+    candidates: Sequence[float],
+    max_extensions: int = 4,
+    points_per_extension: int = 4,
+) -> tuple[float, list[float], list[float], bool]:
+    """Maximise ``score(lambda)`` over the log grid ``candidates`` (sorted here), widening the grid by
+    ``points_per_extension`` more points of the same log spacing beyond whichever end holds the maximum, at most
+    ``max_extensions`` times. Returns (best lambda, every candidate scored (ascending), their scores, whether the best
+    is still at an end of the grid; then a one-line :class:`PriorAtEdgeWarning` is issued)."""
+    grid = sorted(float(c) for c in candidates)
+    if len(grid) < 3:
+        raise ConfigError("need at least 3 candidate prior precisions")
+    step = (math.log10(grid[-1]) - math.log10(grid[0])) / (len(grid) - 1)
+    scores = {lam: score(lam) for lam in grid}
+    for _extension in range(max_extensions):
+        lams = sorted(scores)
+        best = max(lams, key=lambda lam: scores[lam])
+        if best not in (lams[0], lams[-1]):
+            break
+        sign = 1 if best == lams[-1] else -1
+        for k in range(1, points_per_extension + 1):
+            lam = 10 ** (math.log10(best) + sign * k * step)
+            scores[lam] = score(lam)
+    lams = sorted(scores)
+    best = max(lams, key=lambda lam: scores[lam])
+    at_edge = best in (lams[0], lams[-1])
+    if at_edge:
+        warnings.warn(
+            f"prior precision {best:.3g} is at the {'upper' if best == lams[-1] else 'lower'} end of the grid "
+            f"[{lams[0]:.3g}, {lams[-1]:.3g}]: the held-out score still rises there",
+            PriorAtEdgeWarning,
+            stacklevel=2,
+        )
+    return best, lams, [scores[lam] for lam in lams], at_edge

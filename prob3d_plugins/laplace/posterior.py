@@ -1,13 +1,16 @@
 """Fit, save and load the post-hoc Laplace posterior of a trained nerfstudio pipeline over the perturbation grid.
 
-:func:`fit_laplace` walks ``num_batches`` batches of the pipeline's own training rays (``datamanager.next_train``,
-the rays and batch size it was trained with), takes each ray's colour Jacobian (:func:`ray_jacobians`) and
-accumulates the diagonal GGN (:func:`~prob3d_plugins.laplace.laplace.diagonal_ggn`); the noise variance is the
-mean squared colour residual of those rays; the prior precision is fixed or chosen on held-out images
-(:func:`~prob3d_plugins.laplace.laplace.select_prior_precision`). The model is in eval mode (its evaluation
-background colour, no training-only randomness) and its weights are not touched. :func:`fit_posterior` adds
-``prob3d-uncertainty``'s checks and defaults, and :func:`fit_to_file` (settings :class:`FitArgs`) is that command's
-work: load a run, fit, save.
+:func:`fit_laplace` takes the diagonal GGN of the whole training set's colour likelihood
+(:func:`~prob3d_plugins.laplace.curvature.accumulate_curvature`: every training ray, or ``num_batches`` random
+training batches scaled to the full set, with its Monte-Carlo error) and the noise variance (the rays' mean squared
+colour residual). The prior precision is fixed, or chosen on held-out *training* views: the training images
+``heldout_images`` (by default :func:`default_heldout_views`, about one in eight) are left out of a second curvature
+``h_fit``, and ``lambda`` maximises the held-out log-likelihood of those views' pixels under ``N(0, 1 / (h_fit +
+lambda))`` (:func:`~prob3d_plugins.laplace.laplace.interior_prior_precision`, on a log grid widened until the choice
+is interior; a one-line warning if it is not). The evaluation views are never used. The posterior then uses ``h``
+(every view) with that ``lambda``. :func:`fit_posterior` adds ``prob3d-uncertainty``'s checks and defaults, and
+:func:`fit_to_file` (settings :class:`FitArgs`) is that command's work: load a run, fit, save the posterior and a JSON
+summary (the chosen ``lambda``, the grid, the scores) beside it.
 """
 
 from __future__ import annotations
@@ -22,14 +25,21 @@ import torch
 from torch import Tensor, nn
 
 from prob3d_plugins.common.errors import ConfigError, DataError, MissingFileError, OutputExistsError
-from prob3d_plugins.common.files import atomic_save
+from prob3d_plugins.common.files import atomic_save, atomic_write_json
+from prob3d_plugins.laplace.curvature import accumulate_curvature, sampling_masks, training_rays
 from prob3d_plugins.laplace.jacobians import ray_jacobians
-from prob3d_plugins.laplace.laplace import posterior_variance, select_prior_precision
+from prob3d_plugins.laplace.laplace import (
+    heldout_log_likelihood,
+    interior_prior_precision,
+    linearised_variance,
+    posterior_variance,
+)
 from prob3d_plugins.laplace.methods import UnsupportedRunError, load_pipeline
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry, grid_geometry_for
 
-DEFAULT_PRIOR_PRECISIONS = tuple(float(x) for x in np.logspace(-2, 6, 17))
-"""Candidate prior precisions (per offset coordinate, in 1 / scene-unit^2) for the held-out choice."""
+DEFAULT_PRIOR_PRECISIONS = tuple(float(x) for x in np.logspace(-2, 8, 21))
+"""Candidate prior precisions (per offset coordinate, in 1 / scene-unit^2) for the held-out choice (widened
+automatically while the best one is at an end)."""
 
 
 @dataclass
@@ -39,15 +49,17 @@ class LaplacePosterior:
     geometry: GridGeometry
     """Where the grid lies."""
     h: Tensor
-    """[V * 3] diagonal GGN of the training rays' colour likelihood (already divided by ``noise_var``)."""
+    """[V * 3] diagonal GGN of the whole training set's colour likelihood (already divided by ``noise_var``)."""
     noise_var: float
     """Colour noise variance ``sigma_n^2``."""
     prior_precision: float
     """``lambda = sigma_prior^-2``."""
     num_rays: int = 0
-    """Training rays accumulated."""
+    """Training rays whose Jacobians were taken."""
     info: dict = field(default_factory=dict)
-    """How it was made (method, timings, the held-out scores)."""
+    """How it was made (method, timings, the held-out views and scores, the training set's ray count)."""
+    h_stderr: Optional[Tensor] = None
+    """[V * 3] Monte-Carlo standard error of ``h`` (zeros: every training ray was used; None: not recorded)."""
 
     @property
     def variance(self) -> Tensor:
@@ -83,6 +95,7 @@ class LaplacePosterior:
             "prior_precision": self.prior_precision,
             "num_rays": self.num_rays,
             "info": self.info,
+            "h_stderr": None if self.h_stderr is None else self.h_stderr.cpu(),
         }
         atomic_save(payload, path)
 
@@ -106,27 +119,43 @@ class LaplacePosterior:
             float(data["prior_precision"]),
             int(data["num_rays"]),
             dict(data["info"]),
+            None if data.get("h_stderr") is None else data["h_stderr"].double(),
         )
 
 
-def _chunks(ray_bundle, chunk: int):
-    n = len(ray_bundle)
-    for s in range(0, n, chunk):
-        yield s, ray_bundle[s : min(n, s + chunk)]
+def default_heldout_views(num_train_images: int) -> tuple[int, ...]:
+    """About one training image in eight (at least one), evenly spread and away from the ends of the capture: the
+    views held out of ``h_fit`` to choose the prior precision on."""
+    if num_train_images < 2:
+        raise UnsupportedRunError(
+            f"the run has {num_train_images} training image(s): choosing the prior precision needs at least 2 "
+            "(one held out); pass --prior-precision"
+        )
+    k = max(1, round(num_train_images / 8))
+    return tuple(sorted({int(round(x)) for x in np.linspace(0, num_train_images - 1, k + 2)[1:-1]}))
 
 
-def heldout_jacobians(pipeline, indices: Sequence[int], geometry: GridGeometry, chunk: int = 1024):
-    """Colour Jacobians and residuals of every pixel of the pipeline's eval images ``indices``."""
+def heldout_jacobians(
+    pipeline, indices: Sequence[int], geometry: GridGeometry, rays_per_image: Optional[int] = 4096, chunk: int = 1024
+):
+    """Colour Jacobians and residuals of the pixels of the pipeline's *training* images ``indices`` (inside their
+    sampling masks; at most ``rays_per_image`` of them per image, drawn without replacement with a fixed seed; None:
+    every pixel): ``(ray_index, param_index, values [M, 3], residuals [N, 3])``."""
     model = pipeline.model
-    dataset = pipeline.datamanager.eval_dataset
+    dataset = pipeline.datamanager.train_dataset
+    generator = torch.Generator().manual_seed(0)
     rays_all, params_all, vals_all, res_all = [], [], [], []
     offset = 0
     for i in indices:
-        cam = dataset.cameras[i : i + 1].to(model.device)
-        bundle = cam.generate_rays(camera_indices=0, keep_shape=True).flatten()
-        image = dataset.get_image_float32(i)
-        image = image.reshape(-1, image.shape[-1])[..., :3]
-        for s, sub in _chunks(bundle, chunk):
+        bundle = training_rays(dataset, int(i), model.device)
+        image = dataset.get_image_float32(int(i))[..., :3]
+        mask = sampling_masks(dataset, int(i))
+        pixels = torch.arange(image.shape[0] * image.shape[1]) if mask is None else mask.reshape(-1).nonzero()[:, 0]
+        if rays_per_image is not None and len(pixels) > rays_per_image:
+            pixels = pixels[torch.randperm(len(pixels), generator=generator)[:rays_per_image]].sort().values
+        bundle, image = bundle.flatten()[pixels.to(model.device)], image.reshape(-1, 3)[pixels]
+        for s in range(0, len(bundle), chunk):
+            sub = bundle[s : s + chunk]
             jac = ray_jacobians(model, sub, geometry, with_depth=False)
             rays_all.append(jac.ray_index + offset + s)
             params_all.append(jac.param_index)
@@ -139,48 +168,58 @@ def heldout_jacobians(pipeline, indices: Sequence[int], geometry: GridGeometry, 
 def fit_laplace(
     pipeline,
     resolution: int = 32,
-    num_batches: int = 50,
+    num_batches: Optional[int] = 50,
     prior_precision: Optional[float] = None,
-    heldout_indices: Sequence[int] = (),
+    heldout_images: Sequence[int] = (),
     candidates: Sequence[float] = DEFAULT_PRIOR_PRECISIONS,
     min_noise_var: float = 1e-4,
+    heldout_rays_per_image: Optional[int] = 4096,
 ) -> LaplacePosterior:
-    """The Laplace posterior of a loaded pipeline (module docstring). ``prior_precision=None`` chooses it on the
-    eval images ``heldout_indices`` (required then)."""
-    if prior_precision is None and not heldout_indices:
-        raise ConfigError("choose the prior precision: give a value or held-out images")
+    """The Laplace posterior of a loaded pipeline (module docstring). ``num_batches=None``: the curvature over every
+    training ray; else over that many random training batches scaled to the full set. ``prior_precision=None``
+    chooses it on the *training* images ``heldout_images`` (required then), which the curvature it is scored with
+    leaves out."""
+    if prior_precision is None and not heldout_images:
+        raise ConfigError("choose the prior precision: give a value or held-out training images")
     model = pipeline.model
     model.eval()
     geometry = grid_geometry_for(model, resolution)
-    num_params = geometry.num_vertices * 3
-    h_raw = torch.zeros(num_params, dtype=torch.float64, device=model.device)
-    sse, count, num_rays = 0.0, 0, 0
     start = time.perf_counter()
-    for step in range(num_batches):
-        ray_bundle, batch = pipeline.datamanager.next_train(step)
-        jac = ray_jacobians(model, ray_bundle, geometry, with_depth=False)
-        h_raw.index_add_(0, jac.param_index, (jac.values[:, :3] ** 2).sum(dim=-1))
-        image = batch["image"].to(jac.rgb)[..., :3]
-        sse += float(((jac.rgb - image) ** 2).sum())
-        count += image.numel()
-        num_rays += len(image)
+    held = tuple(int(i) for i in heldout_images) if prior_precision is None else ()
+    curv = accumulate_curvature(pipeline, geometry, num_batches, held, min_noise_var)
     hessian_seconds = time.perf_counter() - start
-    noise_var = max(sse / max(count, 1), min_noise_var)
-    h = h_raw / noise_var
-    info: dict = {"hessian_seconds": hessian_seconds, "num_batches": num_batches, "train_mse": sse / max(count, 1)}
+    seen = curv.h > 0
+    rel = (curv.h_stderr[seen] / curv.h[seen]).median() if bool(seen.any()) else torch.tensor(0.0)
+    info: dict = {
+        "hessian_seconds": hessian_seconds,
+        "num_batches": num_batches,
+        "curvature": curv.mode,
+        "num_train_rays": curv.num_train_rays,
+        "train_mse": curv.train_mse,
+        "h_median_relative_stderr": float(rel),
+    }
     if prior_precision is None:
         start = time.perf_counter()
-        r, p, v, res = heldout_jacobians(pipeline, heldout_indices, geometry)
-        prior_precision, scores = select_prior_precision(
-            candidates, h, v.to(h.device), r.to(h.device), p.to(h.device), res.to(h.device), noise_var
+        r, p, v, res = (
+            t.to(curv.h.device) for t in heldout_jacobians(pipeline, held, geometry, heldout_rays_per_image)
         )
+
+        def score(lam: float) -> float:
+            var = linearised_variance(v, r, p, posterior_variance(curv.h_fit, lam), len(res))
+            return heldout_log_likelihood(res, var, curv.noise_var)
+
+        prior_precision, grid, scores, at_edge = interior_prior_precision(score, candidates)
         info.update(
-            heldout_indices=list(heldout_indices),
-            candidates=list(candidates),
+            heldout_train_images=list(held),
+            heldout_rays=len(res),
+            candidates=grid,
             heldout_scores=scores,
+            prior_precision_at_edge=at_edge,
             selection_seconds=time.perf_counter() - start,
         )
-    return LaplacePosterior(geometry, h, noise_var, float(prior_precision), num_rays, info)
+    return LaplacePosterior(
+        geometry, curv.h, curv.noise_var, float(prior_precision), curv.num_rays, info, curv.h_stderr
+    )
 
 
 @dataclass
@@ -190,53 +229,86 @@ class FitArgs:
     load_config: Path
     """The ``config.yml`` of a trained run."""
     output_path: Path = Path("laplace.pt")
-    """Where to write the posterior (a torch file)."""
+    """Where to write the posterior (a torch file); a JSON summary (the chosen prior precision, its grid and held-out
+    scores, the curvature's Monte-Carlo error) goes beside it with the suffix ``.json``."""
     resolution: int = 32
     """Cells per axis of the perturbation grid."""
-    num_batches: int = 50
-    """Batches of the run's training rays (its own batch size) accumulated into the curvature."""
+    num_batches: Optional[int] = 50
+    """Random batches of the run's training rays (its own batch size) whose curvature, scaled to the whole training
+    set, estimates the full-data curvature; None: every training ray (exact, one epoch of Jacobians)."""
     prior_precision: Optional[float] = None
-    """Prior precision lambda (1 / scene-unit^2); None: choose it on held-out images (``--heldout-images``)."""
+    """Prior precision lambda (1 / scene-unit^2); None: choose it on held-out training images (``--heldout-images``)."""
     heldout_images: Optional[Tuple[int, ...]] = None
-    """Eval-split images used to choose the prior precision (default: the even-indexed ones)."""
+    """Training images held out of the curvature that the prior precision is scored with (default: about one in
+    eight, evenly spread). The evaluation images are never used."""
     overwrite: bool = False
-    """Replace an existing output file."""
+    """Replace existing output files."""
 
 
 def fit_posterior(
     pipeline,
     resolution: int = 32,
-    num_batches: int = 50,
+    num_batches: Optional[int] = 50,
     prior_precision: Optional[float] = None,
     heldout_images: Optional[Sequence[int]] = None,
 ):
     """:func:`fit_laplace` of a loaded pipeline with ``prob3d-uncertainty``'s checks and defaults (the prior
-    precision chosen on the even-indexed eval images unless given)."""
-    if resolution < 1 or num_batches < 1:
+    precision chosen on :func:`default_heldout_views` of the training images unless given)."""
+    if resolution < 1 or (num_batches is not None and num_batches < 1):
         raise UnsupportedRunError("--resolution and --num-batches must be positive")
     heldout: Sequence[int] = ()
     if prior_precision is None:
-        n = len(pipeline.datamanager.eval_dataset)
-        heldout = heldout_images if heldout_images is not None else tuple(range(0, n, 2))
-        if not heldout or max(heldout) >= n or min(heldout) < 0:
-            raise UnsupportedRunError(f"--heldout-images must index the {n} eval images")
+        n = len(pipeline.datamanager.train_dataset)
+        heldout = tuple(heldout_images) if heldout_images is not None else default_heldout_views(n)
+        if not heldout or max(heldout) >= n or min(heldout) < 0 or len(set(heldout)) >= n:
+            raise UnsupportedRunError(f"--heldout-images must index some, not all, of the {n} training images")
     start = time.perf_counter()
     posterior = fit_laplace(pipeline, resolution, num_batches, prior_precision, heldout)
     posterior.info["total_seconds"] = time.perf_counter() - start
     return posterior
 
 
+def summary(posterior: LaplacePosterior) -> dict:
+    """The JSON summary of a fit: the prior precision (and how it was chosen), noise, rays, Monte-Carlo error,
+    seconds."""
+    keys = (
+        "config",
+        "curvature",
+        "num_batches",
+        "num_train_rays",
+        "h_median_relative_stderr",
+        "heldout_train_images",
+        "heldout_rays",
+        "candidates",
+        "heldout_scores",
+        "prior_precision_at_edge",
+        "hessian_seconds",
+        "selection_seconds",
+        "total_seconds",
+    )
+    return {
+        "prior_precision": posterior.prior_precision,
+        "noise_var": posterior.noise_var,
+        "num_rays": posterior.num_rays,
+        "resolution": posterior.geometry.resolution,
+        **{k: posterior.info[k] for k in keys if k in posterior.info},
+    }
+
+
 def fit_to_file(args: FitArgs) -> dict:
-    """``prob3d-uncertainty``'s work: fit the posterior of ``args.load_config`` and save it to ``args.output_path``;
-    return a summary (prior precision, noise variance, rays, seconds)."""
-    if args.output_path.exists() and not args.overwrite:
-        raise UnsupportedRunError(f"{args.output_path} exists (pass --overwrite to replace it)")
-    if args.resolution < 1 or args.num_batches < 1:
+    """``prob3d-uncertainty``'s work: fit the posterior of ``args.load_config``, save it to ``args.output_path`` and
+    its :func:`summary` beside it (``.json``); return the short summary the command prints."""
+    json_path = args.output_path.with_suffix(".json")
+    for path in (args.output_path, json_path):
+        if path.exists() and not args.overwrite:
+            raise UnsupportedRunError(f"{path} exists (pass --overwrite to replace it)")
+    if args.resolution < 1 or (args.num_batches is not None and args.num_batches < 1):
         raise UnsupportedRunError("--resolution and --num-batches must be positive")
     _, pipeline, _ = load_pipeline(args.load_config)
     posterior = fit_posterior(pipeline, args.resolution, args.num_batches, args.prior_precision, args.heldout_images)
     posterior.info["config"] = str(args.load_config)
     posterior.save(args.output_path, overwrite=args.overwrite)
+    atomic_write_json(json_path, summary(posterior), indent=2)
     return {
         "prior_precision": posterior.prior_precision,
         "noise_var": posterior.noise_var,

@@ -1,8 +1,10 @@
 """Deduced uncertainty of a trained run (post-hoc Laplace over a spatial perturbation grid, thesis sec. 2.3).
 
 ``prob3d-uncertainty --load-config RUN/config.yml --output-path laplace.pt`` fits the posterior: the diagonal GGN of
-the training rays' colour likelihood with respect to the grid offsets, the noise variance, and the prior precision
-(``--prior-precision`` or, by default, chosen on the even-indexed images of the run's eval split).
+the whole training set's colour likelihood with respect to the grid offsets (estimated from ``--num-batches`` random
+training batches scaled to the training set, or summed over every training ray with ``--num-batches None``), the noise
+variance, and the prior precision (``--prior-precision`` or, by default, chosen on held-out training views, never on
+the eval split); ``laplace.json`` beside the posterior reports the chosen prior precision and its held-out scores.
 ``prob3d-uncertainty-render --load-config RUN/config.yml --laplace laplace.pt --output-dir DIR`` renders per-camera
 ``depth_std`` / ``rgb_std`` (npz, and PNG maps with a labelled colour bar). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
 disentangled-nerf(-small). See :mod:`prob3d_plugins.laplace`.

@@ -27,7 +27,8 @@ class CleanArgs:
     """The ``config.yml`` of the run the posterior was fitted for."""
     laplace: Optional[Path] = None
     """The file written by ``prob3d-uncertainty``; None: fit it here (``prob3d-uncertainty``'s defaults: a 32^3 grid,
-    50 training batches, the prior precision chosen on the even-indexed eval images), saved beside the cleaned run."""
+    the curvature from 50 training batches scaled to the training set, the prior precision chosen on held-out
+    training views), saved beside the cleaned run."""
     output_dir: Path = Path("outputs")
     """Root of the cleaned run (nerfstudio's layout below it)."""
     name: str = "cleaned"
