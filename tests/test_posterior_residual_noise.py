@@ -137,7 +137,7 @@ def test_benchmark_rescore_and_choice_with_the_residual_noise(run, prior_path, t
     residual (the residual key patched)."""
     import prob3d_plugins.triplane.posterior_run as R
 
-    common = dict(split="heldout", num_samples=2, steps=2, rays_per_step=64, baselines=())
+    common = dict(split="heldout", num_samples=2, steps=2, rays_per_step=64, baselines=(), decoder_noise=False)
 
     def sample() -> dict:
         return bench.main(

@@ -146,6 +146,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         run["config"],
         prior_path,
         split="heldout",
+        decoder_noise=False,  # the specs' fixed sigma: the plain candidate is the grid's 0.05
         candidates=("guided", "tweedie:T=4"),
         levels=("views:k=1",),
         num_samples=2,
@@ -458,7 +459,10 @@ def test_the_defaults_are_the_validation_choice():
         S.DEFAULT_DEPTH_PREDICTIVE_DOF,
         S.DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
     )
-    assert chosen == defaults
+    assert chosen == defaults  # the constants record the choice (the fitted kernel, kept as an option)
+    # the settings' defaults: the chosen sampler, and the predictive distribution is the samples plus the
+    # likelihood's own noise (issue 32: no kernel fitted for coverage)
+    likelihood_noise = (None, None, 0.0, None, None, None, 0.0)
     st = PosteriorSettings()
     assert (
         st.sampler,
@@ -470,13 +474,12 @@ def test_the_defaults_are_the_validation_choice():
         st.depth_predictive_noise,
         st.depth_predictive_dof,
         st.depth_predictive_std_gain,
-    ) == defaults
+    ) == defaults[:2] + likelihood_noise
     for args in (Posterior(Path("c"), Path("p"), "1").posterior, bench.Benchmark(Path("c"), Path("p"))):
         got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof, args.predictive_std_gain)
         got += (args.predictive_residual_scale,)
-        assert (
-            got + (args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain) == defaults
-        )
+        got += (args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)
+        assert got == defaults[:2] + likelihood_noise
     # the options reach the settings the sampling and scoring run with, under the same flags in both commands
     import tyro
 

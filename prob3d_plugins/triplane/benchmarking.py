@@ -30,6 +30,7 @@ from prob3d_plugins.common import compat
 from prob3d_plugins.common.errors import ConfigError
 from prob3d_plugins.triplane.autodecoder import load_autodecoder
 from prob3d_plugins.triplane.dataparser import load_instance_views, resolve_scene
+from prob3d_plugins.triplane.decoder_noise import DecoderNoise
 from prob3d_plugins.triplane.latent_prior import LatentPrior
 from prob3d_plugins.triplane.observations import build_observation, parse_observation
 from prob3d_plugins.triplane.posterior_run import (
@@ -43,13 +44,7 @@ from prob3d_plugins.triplane.posterior_run import (
     score_samples,
 )
 from prob3d_plugins.triplane.samplers import (
-    DEFAULT_DEPTH_PREDICTIVE_DOF,
-    DEFAULT_DEPTH_PREDICTIVE_NOISE,
-    DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
-    DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
-    DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
-    DEFAULT_PREDICTIVE_STD_GAIN,
     SAMPLERS,
     finetune_kind,
 )
@@ -940,15 +935,16 @@ class Rescore:
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
-    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
-    """RGB noise scale of a benchmark file's ``pred_*`` scores (None: each level's likelihood ``sigma``). This and
+    predictive_noise: Optional[float] = None
+    """RGB noise scale of a benchmark file's ``pred_*`` scores (None: each row's likelihood noise, the auto-decoder's
+    as the row recorded it, else the level's likelihood ``sigma``). This and
     the five options below do not apply to a ``choose-default`` file, whose plain candidates score the likelihood's
     own Gaussian noise; its noises are the grids."""
-    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
+    predictive_dof: Optional[float] = None
     """Its degrees of freedom (None: Gaussian)."""
-    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
-    """Depth noise scale of the rows' ``depth_pred_*`` scores (None: the depth likelihood's ``sigma``, 0.02)."""
-    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
+    depth_predictive_noise: Optional[float] = None
+    """Depth noise scale of the rows' ``depth_pred_*`` scores (None: as for RGB; 0.02 when nothing says)."""
+    depth_predictive_dof: Optional[float] = None
     """Its degrees of freedom (None: Gaussian)."""
     predictive_noise_grid: Tuple[float, ...] = ()
     """RGB noise levels scored per row (``choose-default`` ranks them)."""
@@ -956,13 +952,13 @@ class Rescore:
     """Student-t degrees of freedom scored at every level of both grids besides the Gaussian."""
     depth_noise_grid: Tuple[float, ...] = ()
     """Depth noise levels scored per row (``choose-default`` ranks them on the chosen sampler)."""
-    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
+    predictive_std_gain: float = 0.0
     """Growth of the rows' RGB noise scale with the samples' spread."""
-    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
+    depth_predictive_std_gain: float = 0.0
     """The same for depth."""
     predictive_gain_grid: Tuple[float, ...] = ()
     """Spread gains scored at every level and kernel of both grids besides 0."""
-    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
+    predictive_residual_scale: Optional[float] = None
     """Instance-adaptive RGB noise of a benchmark file's rows: with RGB observed, this times the samples' observed
     residual instead of ``--predictive-noise`` (None: one scale)."""
     predictive_residual_grid: Tuple[float, ...] = ()
@@ -980,6 +976,15 @@ def _level_observations(level: str) -> list:
     for spec in (parse_observation(s) for s in level.split("+")):
         out.append(SimpleNamespace(channel="z_depth" if spec.kind == "depth" else "rgb", sigma=spec.sigma))
     return out
+
+
+def row_noise(row: dict) -> Optional[DecoderNoise]:
+    """The auto-decoder noise a row was sampled with (its ``decoder_noise_rgb`` (RMS over the channels) and
+    ``decoder_noise_depth``), or None."""
+    if "decoder_noise_rgb" not in row:
+        return None
+    rgb = (float(row["decoder_noise_rgb"]),) * 3
+    return DecoderNoise(rgb, float(row.get("decoder_noise_depth", float("nan"))), rgb, 0, 0, 0, 0)  # type: ignore[arg-type]
 
 
 def row_residuals(ad, level: str, scene: str, latents: Tensor, seed: int = 0) -> Dict[str, float]:
@@ -1041,7 +1046,7 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
             saved["truth_rgb"],
             saved["z_depth"],
             saved["truth_depth"],
-            **predictive_arguments(_level_observations(level), row_settings, residuals),
+            **predictive_arguments(_level_observations(level), row_settings, residuals, row_noise(row)),
         )
         kept = {k: v for k, v in row.items() if "pred_" not in k and not k.startswith(("coverage_error", "depth_cov"))}
         out.append({**kept, **residuals, **scores})

@@ -130,7 +130,9 @@ def observation_nlls(
         rays = obs.rays[idx] if idx is not None else obs.rays
         target = obs.target[idx] if idx is not None else obs.target
         if len(target) > 0:
-            out.append((obs, gaussian_nll(renderer.render_planes(planes, rays)[obs.channel], target, obs.sigma)))
+            out.append(
+                (obs, gaussian_nll(renderer.render_planes(planes, rays)[obs.channel], target, obs.likelihood_sigma))
+            )
     return out
 
 

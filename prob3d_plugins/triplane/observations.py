@@ -16,21 +16,26 @@ kind         keys (defaults)                             observed
              ``sigma_lik`` (= ``sigma``)                 added to RGB (not clipped)
 ===========  ==========================================  =====================================================
 
-``sigma`` is the standard deviation of that observation's Gaussian likelihood (for ``noisy`` the noise level, which
-is also the likelihood's unless ``sigma_lik`` is given). Every bad value is an :class:`ObservationError` with a
-one-line message.
+``sigma`` is the standard deviation of that observation's Gaussian likelihood (for ``noisy`` the noise level added).
+A spec that gives none gets the auto-decoder's own noise when :func:`build_observation` is handed it
+(:mod:`~prob3d_plugins.triplane.decoder_noise`: per channel, estimated on the training instances; for ``noisy``
+the likelihood's std is then ``sqrt(sigma^2 + decoder^2)`` per channel unless ``sigma_lik`` is given), else the
+defaults in the table. Every bad value is an :class:`ObservationError` with a one-line message.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal, Optional
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal, Optional, Union
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
 
 from prob3d_plugins.common.errors import Prob3dError
 from prob3d_plugins.triplane.dataparser import InstanceViews
+
+if TYPE_CHECKING:
+    from prob3d_plugins.triplane.decoder_noise import DecoderNoise
 
 KINDS = ("views", "pixels", "depth", "noisy")
 """Observation kinds."""
@@ -62,9 +67,12 @@ class ObservationSpec:
     noise: float = 0.0
     """Std of the added image noise (noisy)."""
     sigma: float = 0.05
-    """Std of the Gaussian likelihood."""
+    """Std of the Gaussian likelihood (the kind's default when the spec gives none)."""
     text: str = ""
     """The spec as given."""
+    sigma_given: bool = field(default=False, compare=False)
+    """Whether the spec set the likelihood's std (``sigma=``; ``sigma_lik=`` for ``noisy``); if not,
+    :func:`build_observation` uses the auto-decoder's noise when it has it."""
 
     @property
     def label(self) -> str:
@@ -110,19 +118,25 @@ def parse_observation(text: str) -> ObservationSpec:
             raise ObservationError(f"observation {text!r}: {key} must be at least 1, got {values[key]}")
     if "frac" in values and not 0 < values["frac"] <= 1:
         raise ObservationError(f"observation {text!r}: frac must lie in (0, 1], got {values['frac']}")
+    given = "sigma_lik" in values if kind == "noisy" else "sigma" in values
     if kind == "views":
-        return ObservationSpec(kind, views=values.get("k", 1), sigma=values.get("sigma", 0.05), text=text)
+        return ObservationSpec(
+            kind, views=values.get("k", 1), sigma=values.get("sigma", 0.05), text=text, sigma_given=given
+        )
     if kind == "pixels":
         return ObservationSpec(
-            kind, views=values.get("views", 1), frac=values["frac"], sigma=values.get("sigma", 0.05), text=text
-        )
+            kind, views=values.get("views", 1), frac=values["frac"], sigma=values.get("sigma", 0.05), text=text,
+            sigma_given=given,
+        )  # fmt: skip
     if kind == "depth":
         return ObservationSpec(
-            kind, views=values.get("views", 1), n=values["n"], sigma=values.get("sigma", 0.02), text=text
-        )
+            kind, views=values.get("views", 1), n=values["n"], sigma=values.get("sigma", 0.02), text=text,
+            sigma_given=given,
+        )  # fmt: skip
     return ObservationSpec(
-        kind, views=values.get("k", 1), noise=values["sigma"], sigma=values.get("sigma_lik", values["sigma"]), text=text
-    )
+        kind, views=values.get("k", 1), noise=values["sigma"], sigma=values.get("sigma_lik", values["sigma"]), text=text,
+        sigma_given=given,
+    )  # fmt: skip
 
 
 @dataclass
@@ -138,13 +152,20 @@ class Observation:
     channel: Literal["rgb", "z_depth"]
     """Which render output the target is compared with."""
     sigma: float
-    """Likelihood std."""
+    """Likelihood std (one number: the RMS over the channels when they differ)."""
     view_indices: list[int]
     """Training-capture views used."""
     pixel_mask: torch.Tensor
     """``[V, H, W]`` bool: observed pixels of those views (for figures)."""
     image: Optional[torch.Tensor] = None
     """``[V, H, W, 3]`` the observed images (noisy for ``noisy``), if RGB."""
+    channel_sigma: Optional[torch.Tensor] = None
+    """``[C]`` per-channel likelihood std, when the channels differ (the auto-decoder's noise); None: ``sigma``."""
+
+    @property
+    def likelihood_sigma(self) -> Union[float, torch.Tensor]:
+        """The std the likelihood uses: ``channel_sigma`` if set, else ``sigma``."""
+        return self.channel_sigma if self.channel_sigma is not None else self.sigma
 
     @property
     def num_rays(self) -> int:
@@ -152,9 +173,12 @@ class Observation:
         return int(self.target.shape[0])
 
 
-def build_observation(spec: ObservationSpec, views: InstanceViews, generator: torch.Generator) -> Observation:
+def build_observation(
+    spec: ObservationSpec, views: InstanceViews, generator: torch.Generator, noise: Optional[DecoderNoise] = None
+) -> Observation:
     """Select the observed rays of ``spec`` from an instance's training capture (random choices from
-    ``generator``)."""
+    ``generator``). ``noise``: the auto-decoder's noise, the likelihood's std when the spec gives none (module
+    docstring)."""
     num = len(views.names)
     if spec.views > num:
         raise ObservationError(f"observation {spec.text!r} asks for {spec.views} views; the instance has {num}")
@@ -189,9 +213,17 @@ def build_observation(spec: ObservationSpec, views: InstanceViews, generator: to
     rays = cams.generate_rays(camera_indices=coords[:, :1], coords=pixel)
     if spec.kind == "depth":
         target = views.depths[idx][mask][:, None]
-        return Observation(spec, rays, target, "z_depth", spec.sigma, idx, mask)
+        sigma = spec.sigma if spec.sigma_given or noise is None or not noise.depth > 0 else noise.depth
+        return Observation(spec, rays, target, "z_depth", sigma, idx, mask)
     target = images[mask]
-    return Observation(spec, rays, target, "rgb", spec.sigma, idx, mask, image=images)
+    channel = None
+    if not spec.sigma_given and noise is not None:
+        channel = torch.tensor(noise.rgb, dtype=torch.float32)
+        if spec.kind == "noisy":  # the added noise and the decoder's, independent
+            channel = (channel.square() + spec.noise**2).sqrt()
+        channel = channel.to(target.device)
+    sigma = float(channel.square().mean().sqrt()) if channel is not None else spec.sigma
+    return Observation(spec, rays, target, "rgb", sigma, idx, mask, image=images, channel_sigma=channel)
 
 
 def observed_fraction(observations: list[Observation], views: InstanceViews) -> float:

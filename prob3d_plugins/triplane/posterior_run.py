@@ -31,6 +31,7 @@ from prob3d_plugins.common.files import save_png
 from prob3d_plugins.common.progress import progress_bar
 from prob3d_plugins.triplane.autodecoder import AutoDecoder, load_autodecoder
 from prob3d_plugins.triplane.dataparser import InstanceViews, load_instance_views, resolve_scene
+from prob3d_plugins.triplane.decoder_noise import DecoderNoise, decoder_noise
 from prob3d_plugins.triplane.field import TriplaneDecoder
 from prob3d_plugins.triplane.guidance import (
     GuidanceConfig,
@@ -43,13 +44,7 @@ from prob3d_plugins.triplane.latent_prior import LatentPrior
 from prob3d_plugins.triplane.model import LatentRenderer
 from prob3d_plugins.triplane.observations import Observation, ObservationSpec, build_observation, observed_fraction
 from prob3d_plugins.triplane.samplers import (
-    DEFAULT_DEPTH_PREDICTIVE_DOF,
-    DEFAULT_DEPTH_PREDICTIVE_NOISE,
-    DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
-    DEFAULT_PREDICTIVE_DOF,
     DEFAULT_PREDICTIVE_NOISE,
-    DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
-    DEFAULT_PREDICTIVE_STD_GAIN,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
     SAMPLERS,
@@ -165,35 +160,39 @@ class PosteriorSettings:
     """Torch device of the sampling and the baselines (None: CUDA when available, else the CPU)."""
     seed: int = 0
     """Seed of the observation's random choices, the noise and the baselines."""
+    decoder_noise: bool = True
+    """Use the auto-decoder's own noise (:mod:`~prob3d_plugins.triplane.decoder_noise`: the per-channel RMS of its
+    residuals on its training instances, saved as ``decoder_noise.json`` beside the run's config) as the likelihood
+    std of every observation spec that gives no ``sigma=`` and as the predictive noise (``--no-decoder-noise``: the
+    specs' fixed defaults, 0.05 RGB and 0.02 depth)."""
     progress: bool = True
     """Show progress bars over the DDIM steps, the fine-tunes and the baselines (``--no-progress`` for logs)."""
-    predictive_noise: Optional[float] = DEFAULT_PREDICTIVE_NOISE
+    predictive_noise: Optional[float] = None
     """Std of the RGB noise of the predictive distribution ``p(y | obs) = int N(y; render(z), s^2) p(z | obs) dz``
-    whose intervals the ``pred_*`` scores use (the samples convolved with this noise). Default: the level calibrated
-    on validation instances (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_NOISE`); None: the RGB
-    observations' own ``sigma`` (0.05, the specs' default, when only depth is observed)."""
-    predictive_dof: Optional[float] = DEFAULT_PREDICTIVE_DOF
-    """Degrees of freedom of the predictive RGB noise: None for a Gaussian, a number for Student's t of scale
-    ``predictive_noise`` (heavier tails, a sharper centre). Default: chosen with the noise on validation instances
-    (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_DOF`)."""
-    depth_predictive_noise: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_NOISE
-    """The same for z-depth (``depth_pred_*``). Default: chosen on validation instances
-    (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_DEPTH_PREDICTIVE_NOISE`); None: the depth observations'
-    ``sigma`` (0.02 when none)."""
-    depth_predictive_dof: Optional[float] = DEFAULT_DEPTH_PREDICTIVE_DOF
+    whose intervals the ``pred_*`` scores use (the samples convolved with this noise). None (default): the
+    likelihood's own noise, the auto-decoder's (RMS over the channels; without ``decoder_noise``, the RGB
+    observations' ``sigma``, 0.05 when only depth is observed)."""
+    predictive_dof: Optional[float] = None
+    """Degrees of freedom of the predictive RGB noise: None (default) for the likelihood's Gaussian, a number for
+    Student's t of scale ``predictive_noise`` (a kernel fitted for coverage, as
+    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_DOF`)."""
+    depth_predictive_noise: Optional[float] = None
+    """The same for z-depth (``depth_pred_*``). None (default): the auto-decoder's depth noise (without
+    ``decoder_noise``, the depth observations' ``sigma``, 0.02 when none)."""
+    depth_predictive_dof: Optional[float] = None
     """Degrees of freedom of the predictive depth noise (None: Gaussian)."""
-    predictive_std_gain: float = DEFAULT_PREDICTIVE_STD_GAIN
+    predictive_std_gain: float = 0.0
     """Growth of the predictive RGB noise with the samples' spread: each pixel and channel's scale is
-    ``sqrt(predictive_noise^2 + gain^2 Var_k(sample_k))`` (0: one scale everywhere). Default: chosen with the noise
-    on validation instances (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_STD_GAIN`)."""
-    depth_predictive_std_gain: float = DEFAULT_DEPTH_PREDICTIVE_STD_GAIN
+    ``sqrt(predictive_noise^2 + gain^2 Var_k(sample_k))`` (0, the default: the likelihood's noise alone, the
+    samples carry their own spread)."""
+    depth_predictive_std_gain: float = 0.0
     """The same for the depth noise."""
-    predictive_residual_scale: Optional[float] = DEFAULT_PREDICTIVE_RESIDUAL_SCALE
+    predictive_residual_scale: Optional[float] = None
     """Instance-adaptive RGB noise: when RGB is observed, the scale is this times the samples' RMS residual on the
     observed object rays beyond the observations' noise (``observed_rgb_object_excess``, :func:`observed_residuals`)
-    instead of ``predictive_noise`` (which stays the scale when only depth is observed): an instance the decoder
-    renders well where it was seen gets narrower intervals, a hard one wider (None: one scale for all). Default:
-    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_RESIDUAL_SCALE`."""
+    instead of ``predictive_noise`` (which stays the scale when only depth is observed). None (default): off. The
+    kernel fitted for coverage on validation instances is ``--predictive-noise 0.2 --predictive-dof 3
+    --predictive-std-gain 1 --predictive-residual-scale 0.7`` (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_NOISE`)."""
     residual_rays: int = 4096
     """Observed rays per observation (a seeded random subset) that :func:`observed_residuals` renders for every
     sample."""
@@ -296,13 +295,19 @@ class PosteriorResult:
 
 
 def predictive_noises(
-    observations: List[Observation], settings: PosteriorSettings, residuals: Optional[Dict[str, float]] = None
+    observations: List[Observation],
+    settings: PosteriorSettings,
+    residuals: Optional[Dict[str, float]] = None,
+    noise: Optional[DecoderNoise] = None,
 ) -> tuple[float, float]:
-    """(RGB, depth) noise scale of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`; with
+    """(RGB, depth) noise scale of the predictive distribution (:attr:`PosteriorSettings.predictive_noise`; None:
+    the auto-decoder's ``noise`` when given, else the observations' ``sigma``; with
     :attr:`PosteriorSettings.predictive_residual_scale` and an RGB residual in ``residuals``
     (:func:`observed_residuals`), that factor times the residual)."""
     rgb = [o.sigma for o in observations if o.channel == "rgb"]
     depth = [o.sigma for o in observations if o.channel == "z_depth"]
+    if noise is not None:
+        rgb, depth = [noise.rgb_rms], [noise.depth] if noise.depth > 0 else depth
     rgb_noise = settings.predictive_noise if settings.predictive_noise is not None else float(np.mean(rgb or [0.05]))
     scale, residual = settings.predictive_residual_scale, (residuals or {}).get(RESIDUAL_KEY)
     if scale is not None and residual is not None:
@@ -337,14 +342,18 @@ RESIDUAL_NAMES = (
 
 
 def predictive_arguments(
-    observations: List[Observation], settings: PosteriorSettings, residuals: Optional[Dict[str, float]] = None
+    observations: List[Observation],
+    settings: PosteriorSettings,
+    residuals: Optional[Dict[str, float]] = None,
+    noise: Optional[DecoderNoise] = None,
 ) -> dict:
     """The predictive-noise keyword arguments of :func:`score_samples` that ``settings`` asks for (``residuals``:
-    :func:`observed_residuals` of the samples, for the instance-adaptive noise and its grid)."""
+    :func:`observed_residuals` of the samples, for the instance-adaptive noise and its grid; ``noise``: the
+    auto-decoder's, :func:`predictive_noises`)."""
     residual = (residuals or {}).get(RESIDUAL_KEY)
     fallback = settings.predictive_noise if settings.predictive_noise is not None else DEFAULT_PREDICTIVE_NOISE
     return {
-        "noise": predictive_noises(observations, settings, residuals),
+        "noise": predictive_noises(observations, settings, residuals, noise),
         "rgb_grid": settings.predictive_noise_grid,
         "residual_grid": {
             a: (residual_noise(a, residual) if residual is not None else fallback)
@@ -453,6 +462,7 @@ def score_samples(
                 fg_spearman=U.spearman(std[fg], err[fg]),
                 fg_coverage50=U.sample_interval_coverage(rgb, truth, 0.5, fg[..., None]),
                 fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
+                fg_width90=sample_interval_width(rgb[:, fg], 0.9),
             )
     if noise is not None:
         kernel = {"dof": dof[0], "std_gain": gain[0]}
@@ -465,6 +475,8 @@ def score_samples(
             out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
             out["fg_pred_nll"] = U.gaussian_nll(fg_truth, mean[fg], var[fg].sqrt())
             out["fg_pred_mixture_nll"] = U.mixture_nll(fg_rgb, fg_truth, noise[0], **kernel)
+            if dof[0] is None and not gain[0]:
+                out["fg_pred_width90"] = predictive_interval_width(fg_rgb, noise[0], 0.9)
         for level, k, g in noise_grid(rgb_grid, dof_grid, gain_grid):
             sfx = grid_suffix(level, k, g)
             c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, level, dof=k, std_gain=g)
@@ -500,6 +512,27 @@ def score_samples(
             c50, c90 = U.mixture_interval_coverage(fg_depth, fg_truth_depth, level, dof=k, std_gain=g)
             out[f"depth_pred_coverage50{sfx}"], out[f"depth_pred_coverage90{sfx}"] = c50, c90
     return out
+
+
+def sample_interval_width(samples: Tensor, level: float) -> float:
+    """Mean width of the samples' own central ``level`` interval (empirical quantiles over the first axis of
+    ``samples [N, ...]``, as :func:`~prob3d_plugins.common.uncertainty_metrics.sample_interval_coverage`)."""
+    flat = samples.reshape(samples.shape[0], -1).double()
+    q = torch.quantile(flat, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64), dim=0)
+    return float((q[1] - q[0]).mean())
+
+
+def predictive_interval_width(samples: Tensor, noise: float, level: float, chunk: int = 65536) -> float:
+    """Mean width of the central ``level`` interval of the predictive mixture ``(1 / N) sum_k N(y; sample_k,
+    noise^2)`` of ``samples [N, ...]``, element by element
+    (:func:`~prob3d_plugins.common.uncertainty_metrics.gaussian_mixture_intervals`)."""
+    flat = samples.reshape(samples.shape[0], -1).T.double()  # [R, N]
+    widths = []
+    for j in range(0, len(flat), chunk):
+        c = flat[j : j + chunk]
+        intervals, _ = U.gaussian_mixture_intervals(c, torch.full_like(c, noise**2), torch.ones_like(c), (level,))
+        widths.append(intervals[:, 0, 1] - intervals[:, 0, 0])
+    return float(torch.cat(widths).mean()) if widths else float("nan")
 
 
 def observed_residuals(
@@ -584,7 +617,7 @@ def fit_single_scene_nerf(
         for k, obs in enumerate(observations):
             idx = subsets[k].to(device)
             out = single.render_planes(planes, obs.rays[idx])
-            loss = loss + gaussian_nll(out[obs.channel], obs.target[idx], obs.sigma)
+            loss = loss + gaussian_nll(out[obs.channel], obs.target[idx], obs.likelihood_sigma)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -611,7 +644,8 @@ def _device_of(module: torch.nn.Module) -> torch.device:
 
 def _observation_to(obs: Observation, device: torch.device) -> Observation:
     """The observation with its rays and targets on ``device`` (masks and images stay on the CPU for figures)."""
-    return dataclasses.replace(obs, rays=obs.rays.to(device), target=obs.target.to(device))
+    sigma = obs.channel_sigma.to(device) if obs.channel_sigma is not None else None
+    return dataclasses.replace(obs, rays=obs.rays.to(device), target=obs.target.to(device), channel_sigma=sigma)
 
 
 def render_cpu(renderer: LatentRenderer, z: Tensor, cameras) -> Dict[str, Tensor]:
@@ -642,7 +676,8 @@ def run_posterior(
         n = min(query_views, len(query.names))
         query = InstanceViews(query.cameras[:n], query.images[:n], query.alpha[:n], query.depths[:n], query.names[:n])
     gen = torch.Generator().manual_seed(settings.seed)
-    built = [build_observation(s, captured, gen) for s in specs]
+    noise = decoder_noise(ad) if settings.decoder_noise else None
+    built = [build_observation(s, captured, gen, noise) for s in specs]
     observations = [_observation_to(o, device) for o in built]
     renderer = ad.model.field.to(device)
     prior = prior.to(device)
@@ -711,9 +746,19 @@ def run_posterior(
         query.images,
         renders["z_depth"],
         query.depths,
-        **predictive_arguments(observations, settings, residuals),
+        **predictive_arguments(observations, settings, residuals, noise),
     )
     metrics.update(residuals)
+    rgb_noise, depth_noise = predictive_noises(observations, settings, residuals, noise)
+    metrics.update(predictive_rgb_noise=rgb_noise, predictive_depth_noise=depth_noise)
+    if noise is not None:
+        metrics.update(
+            likelihood_noise_rgb=list(noise.rgb),
+            decoder_noise_rgb=noise.rgb_rms,
+            decoder_noise_depth=noise.depth,
+            decoder_noise_object_rgb=list(noise.rgb_object),
+            decoder_noise_instances=noise.instances,
+        )
     with torch.no_grad():
         metrics["observation_nll"] = float(
             np.mean([float(observation_loss(renderer, z, observations)) for z in latents])
@@ -747,7 +792,7 @@ def run_posterior(
     with bar:
         baseline_task = bar.add_task(f"{name}: baselines", total=len(baselines_run))
         for base in baselines_run:
-            baselines[base] = _run_baseline(base, renderer, prior, observations, query, settings, gen)
+            baselines[base] = _run_baseline(base, renderer, prior, observations, query, settings, gen, noise)
             bar.advance(baseline_task)
     return PosteriorResult(name, built, query, latents.cpu(), renders, metrics, baselines, seconds)
 
@@ -760,6 +805,7 @@ def _run_baseline(
     query: InstanceViews,
     settings: PosteriorSettings,
     gen: torch.Generator,
+    noise: Optional[DecoderNoise] = None,
 ) -> Dict:
     """One baseline's renders of the query views and their scores (see the module docstring)."""
     tick = time.perf_counter()
@@ -789,7 +835,9 @@ def _run_baseline(
         per = [render_cpu(renderer, zi, query.cameras) for zi in z]
         rgb = torch.stack([p["rgb"] for p in per])
         depth = torch.stack([p["z_depth"] for p in per])
-        scores = score_samples(rgb, query.images, depth, query.depths, **predictive_arguments(observations, settings))
+        scores = score_samples(
+            rgb, query.images, depth, query.depths, **predictive_arguments(observations, settings, noise=noise)
+        )
     scores["seconds"] = time.perf_counter() - tick
     return {"metrics": scores, "rgb": rgb}
 
