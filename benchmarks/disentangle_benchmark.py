@@ -169,6 +169,8 @@ class CamouflageScore:
     """Rays per camouflage step."""
     train_stride: int = 4
     """Score every N-th training camera (all evaluation cameras are scored)."""
+    opacity: float = 0.5
+    """Shape kept scores the pixels of the mask where the unedited foreground's accumulation exceeds this."""
     out: Path = Path("/tmp/dn_camouflage")
     """Where camouflage_table.md / .json go."""
 
@@ -887,7 +889,7 @@ def run_camouflage_score(cfg: CamouflageScore) -> str:
                 }
             unedited, background = images["identity (no edit)"], images["removal (background volume)"]["rgb"]
             for label, img in images.items():
-                one = camouflage_score(img, unedited, background, mask)
+                one = camouflage_score(img, unedited, background, mask, cfg.opacity)
                 one["psnr_truth"] = region_metrics(img["rgb"].numpy(), truth, mask.numpy())["psnr"]
                 per[label][split].append(one)
     rows = []
@@ -898,7 +900,9 @@ def run_camouflage_score(cfg: CamouflageScore) -> str:
                 row[f"{split}_{key}"] = float(np.nanmean([sc[key] for sc in scores]))
         rows.append(row)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    (cfg.out / "camouflage_table.json").write_text(json.dumps({"config": str(cfg.config), "rows": rows}, indent=2))
+    (cfg.out / "camouflage_table.json").write_text(
+        json.dumps({"config": str(cfg.config), "opacity": cfg.opacity, "rows": rows}, indent=2)
+    )
     table = _camouflage_markdown({r["task"]: {k: (v, None) for k, v in r.items() if k != "task"} for r in rows})
     (cfg.out / "camouflage_table.md").write_text(table + "\n")
     return table
@@ -908,7 +912,7 @@ def _cell(mean: Optional[float], std: Optional[float], digits: int) -> str:
     if mean is None or (isinstance(mean, float) and math.isnan(mean)):
         return "-"
     if mean >= 99.99 and digits == 2:
-        return "= background render"
+        return "identical"
     return f"{mean:.{digits}f}" + ("" if std is None or math.isnan(std) else f" ± {std:.{digits}f}")
 
 
@@ -941,6 +945,7 @@ def run_summary(cfg: Summary) -> str:
     data = [json.loads(Path(t).read_text()) for t in cfg.tables]
     if not data:
         raise SystemExit("summary: pass --tables A.json B.json ...")
+    data = [{"rows": d} if isinstance(d, list) else d for d in data]  # edits_table.json is a list of rows
     key = "task" if "task" in data[0]["rows"][0] else "method"
     foreground = "train_accumulation_outside" in data[0]["rows"][0]
     merged: dict = {}
@@ -956,7 +961,18 @@ def run_summary(cfg: Summary) -> str:
         }
         for name, cols in merged.items()
     }
-    if key == "task":
+    if key == "task" and "train_colour_match" not in data[0]["rows"][0]:  # edits rows (the composition ablation)
+        head = ["task", "PSNR region, train", "SSIM, train", "PSNR image, train", "PSNR region, novel", "SSIM, novel"]
+        head += ["PSNR image, novel"]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for name, cols in stats.items():
+            cells = [name]
+            for split in ("train", "eval"):
+                for col, digits in (("psnr", 2), ("ssim", 3), ("psnr_image", 2)):
+                    cells.append(_cell(*cols.get(f"{split}_{col}", (None, None)), digits))
+            lines.append("| " + " | ".join(cells) + " |")
+        table = "\n".join(lines)
+    elif key == "task":
         table = _camouflage_markdown(stats)
     elif foreground:
         table = _foreground_markdown(stats)

@@ -72,11 +72,16 @@ def shape_kept(
 
 
 def camouflage_score(
-    edited: Dict[str, Tensor], unedited: Dict[str, Tensor], background_rgb: Tensor, mask: Tensor
+    edited: Dict[str, Tensor],
+    unedited: Dict[str, Tensor],
+    background_rgb: Tensor,
+    mask: Tensor,
+    opacity: float = 0.5,
 ) -> Dict[str, float]:
     """Both parts for one view: ``edited`` holds the edited render's ``rgb``, ``accumulation`` and ``depth``;
     ``unedited`` the unedited scene's ``accumulation``, ``depth`` and ``accumulation_foreground``;
-    ``background_rgb`` is the background render (removal); ``mask`` the object's mask."""
+    ``background_rgb`` is the background render (removal); ``mask`` the object's mask; ``opacity`` picks the
+    object's pixels (:func:`shape_kept`)."""
     out = {"colour_match": colour_match(edited["rgb"], background_rgb, mask)}
     out.update(
         shape_kept(
@@ -86,6 +91,7 @@ def camouflage_score(
             unedited["depth"],
             unedited["accumulation_foreground"],
             mask,
+            opacity,
         )
     )
     return out
