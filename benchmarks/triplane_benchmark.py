@@ -21,7 +21,7 @@ Levels (``--levels``) are observation specs; a level may combine specs with ``+`
 ...`` scores samplers on the **validation** instances only (it refuses the test split) by the object pixels'
 interval coverage error ``|coverage50 - 0.5| + |coverage90 - 0.9|`` averaged over levels and instances, and names
 the best; that result sets the ``--sampler`` / ``--temperature`` defaults of ``prob3d-posterior`` and this
-benchmark. ``--score predictive`` (the default since 2026-12-16) scores the predictive distribution's intervals (the
+benchmark. ``--score predictive`` (the default) scores the predictive distribution's intervals (the
 samples convolved with the likelihood noise, ``fg_pred_coverage*``), ``--score samples`` the samples' own.
 
 ``python benchmarks/triplane_benchmark.py instances-curve 25:AD25.json:TEST25.json 50:... 100:... --out MD``: the

@@ -111,7 +111,7 @@ information)."""
 @dataclass
 class Benchmark(PosteriorSettings):
     """Run the benchmark: the sampling options of :class:`~prob3d_plugins.triplane.posterior_run.PosteriorSettings`
-    (their benchmark defaults below) on every level and instance."""
+    (its fields and defaults, none declared again here) on every level and instance."""
 
     config: tyro.conf.Positional[Path]
     """``config.yml`` of the triplane-latent run."""
@@ -135,11 +135,6 @@ class Benchmark(PosteriorSettings):
     save_samples: Optional[Path] = None
     """Keep every row's sample renders and ground truth under this folder (``<level>/<scene>.pt``), so that
     ``rescore`` can score them again under other predictive noise models without sampling again."""
-    _: KW_ONLY
-    num_samples: int = 16
-    """Posterior samples per experiment."""
-    nerf_steps: int = 200
-    """Adam steps of the single-scene NeRF baseline."""
 
 
 RECORDED_SETTINGS = ("steps", "guidance_scale", "rays_per_step", "finetune_steps", "map_steps", "nerf_steps")
@@ -762,7 +757,7 @@ class ChooseDefault(Benchmark):
     score: Literal["samples", "predictive"] = "predictive"
     """Which intervals the coverage error scores: ``predictive`` (the samples convolved with the likelihood noise,
     ``fg_pred_coverage*``: the distribution of a pixel) or ``samples`` (the samples' own, ``fg_coverage*``: the
-    distribution of ``render(z)``; the criterion before 2026-12-16)."""
+    distribution of ``render(z)``)."""
     top: Optional[int] = 25
     """Rows of the ranking's markdown (None: all; the JSON has every candidate)."""
     _: KW_ONLY

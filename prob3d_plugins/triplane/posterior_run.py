@@ -77,18 +77,20 @@ class PosteriorSettings:
     (:class:`prob3d_plugins.scripts.posterior.Posterior`) nests them under ``posterior`` with unprefixed flags (its
     ``--help`` lists them in their own group); the benchmark (:class:`prob3d_plugins.triplane.benchmarking.Benchmark`)
     extends the class, so that its runs are built with flat keywords (the fields are keyword-only, so that a
-    subclass's own required fields stay positional; it changes a default below a ``KW_ONLY`` marker), and :meth:`of`
-    takes the settings back out of it. The guidance options make :attr:`guidance`."""
+    subclass's own required fields stay positional; it declares none of these again), and :meth:`of` takes the
+    settings back out of it. The defaults are the setting the benchmark runs (N = 16, 25 steps, 512 rays per guidance
+    step). The guidance options make :attr:`guidance`, the temperature-1 samplers' :attr:`chain`."""
 
-    num_samples: int = 4
+    num_samples: int = 16
     """Posterior samples N."""
-    steps: int = 50
-    """DDIM steps."""
+    steps: int = 25
+    """Diffusion steps (DDIM, or DDPM for ``dps`` and ``smc``)."""
     guidance_scale: float = 10.0
     """Guidance step scale (step size = scale * sqrt(1 - alpha_bar_t)); 0 gives unconditional samples
     (:attr:`GuidanceConfig.scale`)."""
-    rays_per_step: int = 1024
-    """Observed rays rendered per guidance step."""
+    rays_per_step: int = 512
+    """Observed rays rendered per guidance step (drawn anew at each step; the temperature-1 samplers
+    ``annealed-langevin`` and ``smc`` use ``likelihood_rays`` instead)."""
     grad_through_unet: bool = True
     """Differentiate the likelihood with respect to x_t through the U-Net (SSDNeRF) instead of x0 only."""
     likelihood_power: float = 1.0
@@ -104,8 +106,7 @@ class PosteriorSettings:
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     sampler: SamplerName = DEFAULT_SAMPLER
     """Sampler (:mod:`prob3d_plugins.triplane.samplers`): ``guided-finetune`` (ours: guidance then an Adam fine-tune
-    of each sample; the default, chosen on validation instances with the predictive noise:
-    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance step alone), ``tweedie``
+    of each sample; the default, :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance step alone), ``tweedie``
     (the Tweedie-consistent step at ``temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector),
     ``tweedie-ula`` (plus a Langevin fine-tune), and the three that target the posterior at temperature 1 with no
     trust region: ``dps`` (DPS with its ancestral update), ``annealed-langevin`` (predictor-corrector with MALA
@@ -154,7 +155,7 @@ class PosteriorSettings:
     ``--baselines`` alone)."""
     map_steps: int = 200
     """Adam steps of the maximum-likelihood baseline."""
-    nerf_steps: int = 300
+    nerf_steps: int = 200
     """Adam steps of the single-scene NeRF baseline."""
     device: Optional[str] = None
     """Torch device of the sampling and the baselines (None: CUDA when available, else the CPU)."""
