@@ -12,6 +12,12 @@ ray's output with respect to the grid offsets at ``theta = 0``.
 
 Depth: the Jacobian is taken of the expected ray distance ``sum_i w_i t_i / sum_i w_i`` computed from the field's
 densities (nerfacto renders the median depth, whose gradient is zero almost everywhere).
+
+Models that call ``model.field`` more than once per render (mip-NeRF's coarse and fine passes through one field)
+get zero leaves on every call, all scattered onto the grid; the *last* call is the one whose samples render the
+output (``rgb``, or mip-NeRF's ``rgb_fine``). Fields with an integrated positional encoding (mip-NeRF) read the
+samples as Gaussians (``Frustums.get_gaussian_blob``, which nerfstudio refuses to offset): within the context the
+Gaussians' means are moved by the offsets, their covariances kept.
 """
 
 from __future__ import annotations
@@ -73,10 +79,14 @@ class SamplePerturbation:
             else:
                 offsets = self.offsets_fn(positions)
             frustums.offsets = offsets if previous is None else previous + offsets
+            had_blob = "get_gaussian_blob" in frustums.__dict__
+            frustums.get_gaussian_blob = lambda: _offset_gaussian_blob(frustums)
             try:
                 out = original(ray_samples, *args, **kwargs)
             finally:
                 frustums.offsets = previous
+                if not had_blob:
+                    del frustums.get_gaussian_blob
             self.calls[k].append(FieldCall(ray_samples, positions, offsets, out))
             return out
 
@@ -95,6 +105,24 @@ class SamplePerturbation:
             else:
                 del field.forward
         self._saved.clear()
+
+
+def _offset_gaussian_blob(frustums):
+    """The conical frustums' Gaussians (nerfstudio's ``get_gaussian_blob``) with their means moved by ``offsets``."""
+    offsets = frustums.offsets
+    frustums.offsets = None
+    try:
+        blob = type(frustums).get_gaussian_blob(frustums)
+    finally:
+        frustums.offsets = offsets
+    if offsets is not None:
+        blob.mean = blob.mean + offsets
+    return blob
+
+
+def rendered(outputs: dict, name: str) -> Tensor:
+    """The model's ``name`` output (``rgb`` / ``depth``), or mip-NeRF's fine one (``rgb_fine`` / ``depth_fine``)."""
+    return outputs[name] if name in outputs else outputs[f"{name}_fine"]
 
 
 def expected_depth(call: FieldCall) -> tuple[Tensor, Tensor, Tensor]:
@@ -149,12 +177,13 @@ def ray_jacobians(
     with torch.enable_grad(), SamplePerturbation(model) as pert:
         outputs = model(ray_bundle)
     calls = pert.calls[0]
-    if len(calls) != 1:
-        raise RuntimeError(f"expected one call of the model's field per render, got {len(calls)}")
-    depth, wvar, acc = expected_depth(calls[0])
-    weights = calls[0].ray_samples.get_weights(calls[0].outputs[FieldHeadNames.DENSITY])[..., 0]
-    frustums = calls[0].ray_samples.frustums
-    rgb = outputs["rgb"][..., :3]
+    if not calls:
+        raise RuntimeError("the model's field was not called during the render")
+    last = calls[-1]  # the call whose samples render the output (module docstring)
+    depth, wvar, acc = expected_depth(last)
+    weights = last.ray_samples.get_weights(last.outputs[FieldHeadNames.DENSITY])[..., 0]
+    frustums = last.ray_samples.frustums
+    rgb = rendered(outputs, "rgb")[..., :3]
     num_rays = rgb.shape[0]
     targets = [rgb[:, 0], rgb[:, 1], rgb[:, 2]] + ([depth] if with_depth else [])
     all_calls = [c for calls_k in pert.calls for c in calls_k]
@@ -187,11 +216,11 @@ def ray_jacobians(
         param_index=param_index[keep],
         values=values[keep],
         rgb=rgb.detach(),
-        depth=outputs["depth"].detach().reshape(-1),
+        depth=rendered(outputs, "depth").detach().reshape(-1),
         expected_depth=depth.detach(),
         weight_variance=wvar.detach(),
         accumulation=acc.detach(),
-        sample_positions=calls[0].positions,
+        sample_positions=last.positions,
         sample_weights=weights.detach(),
         sample_distances=((frustums.starts + frustums.ends) / 2)[..., 0].detach(),
         sample_widths=(frustums.ends - frustums.starts)[..., 0].detach(),

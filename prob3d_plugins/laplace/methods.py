@@ -9,6 +9,9 @@ from prob3d_plugins.common.errors import Prob3dError
 
 SUPPORTED_METHODS = (
     "nerfacto",
+    "nerfacto-big",
+    "nerfacto-huge",
+    "mipnerf",
     "kplanes",
     "kplanes-small",
     "nerfbusters",
@@ -16,8 +19,17 @@ SUPPORTED_METHODS = (
     "disentangled-nerf",
     "disentangled-nerf-small",
 )
-"""Method names (``config.method_name``) whose model renders ``rgb``/``depth`` from one radiance field
-``model.field`` (plus ``model.bg_field`` for the disentangled model) on per-ray samples."""
+"""Method names (``config.method_name``) whose model renders ``rgb``/``depth`` (mip-NeRF: ``rgb_fine`` /
+``depth_fine``, its last pass) from one radiance field ``model.field`` (plus the disentangled model's background
+volumes) on per-ray samples ``[rays, samples]``."""
+
+REFUSED_METHODS = {
+    "instant-ngp": "its nerfacc sampler packs a varying number of samples per ray, while the per-ray Jacobians need "
+    "[rays, samples] (and nerfacc's occupancy-grid sampling has no CPU kernels)",
+    "instant-ngp-bounded": "its nerfacc sampler packs a varying number of samples per ray, while the per-ray "
+    "Jacobians need [rays, samples] (and nerfacc's occupancy-grid sampling has no CPU kernels)",
+}
+"""Methods refused with the reason (printed in the one-line error)."""
 
 
 class UnsupportedRunError(Prob3dError, ValueError):
@@ -39,6 +51,8 @@ def read_run_config(config_path: Path) -> Any:
     if method is None or not hasattr(config, "pipeline"):
         raise UnsupportedRunError(f"{config_path}: not a nerfstudio run config")
     base = getattr(getattr(config.pipeline, "model", None), "base", None)  # a cleaned run: its base model's method
+    if method in REFUSED_METHODS:
+        raise UnsupportedRunError(f"{config_path}: method {method!r} is not supported: {REFUSED_METHODS[method]}")
     if method not in SUPPORTED_METHODS:
         raise UnsupportedRunError(
             f"{config_path}: method {method!r} is not supported; supported: {', '.join(SUPPORTED_METHODS)}"

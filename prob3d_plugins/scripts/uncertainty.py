@@ -6,8 +6,8 @@ training batches scaled to the training set, or summed over every training ray w
 variance, and the prior precision (``--prior-precision`` or, by default, chosen on held-out training views, never on
 the eval split); ``laplace.json`` beside the posterior reports the chosen prior precision and its held-out scores.
 ``prob3d-uncertainty-render --load-config RUN/config.yml --laplace laplace.pt --output-dir DIR`` renders per-camera
-``depth_std`` / ``rgb_std`` (npz, and PNG maps with a labelled colour bar). Supported methods: nerfacto, kplanes(-small), nerfbusters(-small),
-disentangled-nerf(-small). See :mod:`prob3d_plugins.laplace`.
+``depth_std`` / ``rgb_std`` (npz, and PNG maps with a labelled colour bar). Supported methods: nerfacto(-big, -huge), mipnerf,
+kplanes(-small), nerfbusters(-small), disentangled-nerf(-small); instant-ngp is refused (its packed samples). See :mod:`prob3d_plugins.laplace`.
 """
 
 from __future__ import annotations
