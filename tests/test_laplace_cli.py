@@ -76,6 +76,7 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     assert summary["prior_precision"] == posterior.prior_precision and summary["heldout_train_images"] == [2]
     assert summary["prior_precision"] in summary["candidates"] and isinstance(summary["prior_precision_at_edge"], bool)
     assert summary["num_train_rays"] == 4 * 16 * 16 and summary["curvature"] == "random-subset"
+    assert summary["map_gradient_norm"] > 0 and summary["map_newton_step_in_stds_max"] >= 0  # the MAP check
     out = tmp_path / "renders"
     r_argv = ["--load-config", str(runs[method]), "--laplace", str(laplace), "--output-dir", str(out)]
     assert main_render([*r_argv, "--indices", "1"]) == 0
@@ -97,7 +98,7 @@ def test_every_ray_curvature_is_additive_over_views_and_the_random_estimate_is_u
     """Item 1 of issue 33 on a 4-view 16 x 16 run: with ``num_batches=None`` the curvature sums every training ray
     once (1024 rays), so the curvature leaving out views A plus the one leaving out the other views is the full one;
     the estimate from 24 random batches of 128 rays scaled to the 1024 agrees with it within its Monte-Carlo error
-    (per-parameter z-scores), and its reported error is not zero."""
+    (per-parameter z-scores), and its reported error is not zero. The MAP check's gradient is autograd's."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     from prob3d_plugins.laplace.curvature import accumulate_curvature
@@ -114,6 +115,21 @@ def test_every_ray_curvature_is_additive_over_views_and_the_random_estimate_is_u
     scale = full.noise_var / views_a.noise_var
     torch.testing.assert_close((views_a.h_fit + views_b.h_fit) * scale, full.h, rtol=1e-9, atol=1e-12)
     assert float((views_a.h_fit - full.h).abs().max()) > 0
+    # the MAP check's gradient: autograd of the colour loss sum_r ||c_r - f_r(theta)||^2 / (2 sigma_n^2) with respect
+    # to real grid parameters theta (offsets = trilinear(theta) at every sample), over every training ray
+    from prob3d_plugins.laplace.curvature import training_rays
+    from prob3d_plugins.laplace.jacobians import SamplePerturbation
+
+    theta = torch.zeros(geometry.num_vertices, 3, dtype=torch.float32, requires_grad=True)
+    dataset = pipeline.datamanager.train_dataset
+    loss = 0.0
+    for i in range(len(dataset)):
+        with SamplePerturbation(pipeline.model, offsets_fn=lambda p: geometry.interpolate(theta, p)):
+            rgb = pipeline.model(training_rays(dataset, i, "cpu").flatten())["rgb"]
+        loss = loss + ((rgb - dataset.get_image_float32(i)[..., :3].reshape(-1, 3)) ** 2).sum() / (2 * full.noise_var)
+    (grad,) = torch.autograd.grad(loss, theta)
+    torch.testing.assert_close(full.gradient, grad.reshape(-1).double(), rtol=1e-3, atol=1e-6 * float(grad.abs().max()))
+    assert float(grad.abs().max()) > 0
     sampled = accumulate_curvature(pipeline, geometry, 24)
     assert sampled.mode == "random-subset" and sampled.num_rays == 24 * 128 and sampled.num_train_rays == 1024
     h_exact = full.h * full.noise_var / sampled.noise_var  # the same sum over the sampled noise variance

@@ -21,6 +21,11 @@ Held-out training views (the prior precision's split, :mod:`prob3d_plugins.lapla
 returns ``h_fit``, the curvature of the training rays of the *other* views, scaled to those views' ray count, so
 that ``lambda`` can be scored on views the curvature did not see. The posterior itself uses ``h`` (every view).
 
+MAP check (issue 33): the Laplace approximation expands the loss around a minimum, where its gradient
+``g_j = sum_r sum_c (f_rc - c_rc) J_rcj / sigma_n^2`` is zero. The same pass estimates ``g`` (scaled like ``h``), so
+that :func:`~prob3d_plugins.laplace.laplace.map_check` can say how far the optimum of the quadratic model lies from
+the trained model, in posterior stds.
+
 The noise variance ``sigma_n^2`` is the mean squared colour residual of the rays seen (its maximum-likelihood value).
 The model is in eval mode (no training-only randomness) and its weights are not touched.
 """
@@ -76,6 +81,8 @@ class CurvatureEstimate:
     """[P] Monte-Carlo standard error of ``h`` (zeros when every ray was used)."""
     h_fit: Tensor
     """[P] curvature of the training rays outside the held-out views, scaled to those views (``h`` if none)."""
+    gradient: Tensor
+    """[P] gradient of the training set's colour loss at the trained model (``theta = 0``), divided by ``noise_var``."""
     noise_var: float
     """``sigma_n^2``: the rays' mean squared colour residual (at least ``min_noise_var``)."""
     train_mse: float
@@ -134,6 +141,7 @@ def accumulate_curvature(
     total = torch.zeros(num_params, dtype=torch.float64, device=dev)
     squares = torch.zeros_like(total)
     fit = torch.zeros_like(total)
+    grad = torch.zeros_like(total)
     sse, values, rays, fit_rays, batches = 0.0, 0, 0, 0, 0
     every = num_batches is None
     if every:
@@ -152,6 +160,9 @@ def accumulate_curvature(
         in_fit = ~held_dev[cams]
         keep = in_fit[jac.ray_index]
         fit.index_add_(0, jac.param_index[keep], g2[keep])
+        image = image.to(jac.rgb)
+        residual = (jac.rgb - image).double()  # f - c
+        grad.index_add_(0, jac.param_index, (jac.values[:, :3] * residual[jac.ray_index]).sum(dim=-1))
         n_b = len(ray_bundle)
         if every:
             total += batch_sum
@@ -159,8 +170,7 @@ def accumulate_curvature(
             scaled = batch_sum * (n_all / n_b)
             total += scaled
             squares += scaled**2
-        image = image.to(jac.rgb)
-        sse += float(((jac.rgb - image) ** 2).sum())
+        sse += float((residual**2).sum())
         values += image.numel()
         rays += n_b
         fit_rays += int(in_fit.sum())
@@ -173,12 +183,14 @@ def accumulate_curvature(
         var = (squares / batches - h_raw**2).clamp_min(0) * batches / max(batches - 1, 1)
         stderr = (var / batches).sqrt()
         h_fit_raw = fit * (n_fit / max(fit_rays, 1))
+    grad_scale = 1.0 if every else n_all / max(rays, 1)
     train_mse = sse / max(values, 1)
     noise_var = max(train_mse, min_noise_var)
     return CurvatureEstimate(
         h=h_raw / noise_var,
         h_stderr=stderr / noise_var,
         h_fit=h_fit_raw / noise_var if held.any() else h_raw / noise_var,
+        gradient=grad * grad_scale / noise_var,
         noise_var=noise_var,
         train_mse=train_mse,
         num_rays=rays,

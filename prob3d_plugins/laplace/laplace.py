@@ -144,3 +144,22 @@ def interior_prior_precision(
             stacklevel=2,
         )
     return best, lams, [scores[lam] for lam in lams], at_edge
+
+
+def map_check(gradient: Tensor, h: Tensor, prior_precision: float) -> dict:
+    """The MAP assumption at the trained model (issue 33): the Laplace posterior is centred on ``theta* = 0``, which
+    holds if the loss's gradient there is zero. With the diagonal curvature, one Newton step from 0 would move each
+    offset by ``delta_j = -g_j / (h_j + lambda)``; returned in units of the posterior std ``(h_j + lambda)^-1/2``
+    (``|g_j| / sqrt(h_j + lambda)``: below about 1, the optimum lies within the posterior's spread), over the
+    parameters the data touches (``h_j > 0``), and the gradient's norm."""
+    seen = h > 0
+    precision = h[seen] + prior_precision
+    in_stds = gradient[seen].abs() / precision.sqrt()
+    step = gradient[seen].abs() / precision
+    empty = not bool(seen.any())
+    return {
+        "map_gradient_norm": float(gradient.norm()),
+        "map_newton_step_rms": 0.0 if empty else float(step.pow(2).mean().sqrt()),
+        "map_newton_step_in_stds_median": 0.0 if empty else float(in_stds.median()),
+        "map_newton_step_in_stds_max": 0.0 if empty else float(in_stds.max()),
+    }

@@ -10,7 +10,8 @@ lambda))`` (:func:`~prob3d_plugins.laplace.laplace.interior_prior_precision`, on
 is interior; a one-line warning if it is not). The evaluation views are never used. The posterior then uses ``h``
 (every view) with that ``lambda``. :func:`fit_posterior` adds ``prob3d-uncertainty``'s checks and defaults, and
 :func:`fit_to_file` (settings :class:`FitArgs`) is that command's work: load a run, fit, save the posterior and a JSON
-summary (the chosen ``lambda``, the grid, the scores) beside it.
+summary (the chosen ``lambda``, the grid, the scores, the MAP check of
+:func:`~prob3d_plugins.laplace.laplace.map_check`) beside it.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from prob3d_plugins.laplace.laplace import (
     heldout_log_likelihood,
     interior_prior_precision,
     linearised_variance,
+    map_check,
     posterior_variance,
 )
 from prob3d_plugins.laplace.methods import UnsupportedRunError, load_pipeline
@@ -217,6 +219,7 @@ def fit_laplace(
             prior_precision_at_edge=at_edge,
             selection_seconds=time.perf_counter() - start,
         )
+    info.update(map_check(curv.gradient, curv.h, float(prior_precision)))
     return LaplacePosterior(
         geometry, curv.h, curv.noise_var, float(prior_precision), curv.num_rays, info, curv.h_stderr
     )
@@ -282,6 +285,10 @@ def summary(posterior: LaplacePosterior) -> dict:
         "candidates",
         "heldout_scores",
         "prior_precision_at_edge",
+        "map_gradient_norm",
+        "map_newton_step_rms",
+        "map_newton_step_in_stds_median",
+        "map_newton_step_in_stds_max",
         "hessian_seconds",
         "selection_seconds",
         "total_seconds",
