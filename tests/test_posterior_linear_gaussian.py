@@ -135,10 +135,12 @@ def _run(sampler: str, n: int, steps: int, seed: int = 0, **chain) -> tuple[torc
     return z, history, (prior, obs, mean, cov)
 
 
-def test_annealed_langevin_matches_the_closed_form_posterior_and_reports_its_acceptance():
-    """The predictor-corrector sampler with its Metropolis-adjusted last level samples the posterior; its diagnostics
-    say how: the kept steps' acceptance is near the 0.574 it adapts to, and the corrector accepted on the way."""
-    z, history, (_, _, mean, cov) = _run("annealed-langevin", N, 20, final_steps=60)
+@pytest.mark.parametrize("guided_predictor", [True, False])
+def test_annealed_langevin_matches_the_closed_form_posterior_and_reports_its_acceptance(guided_predictor):
+    """The predictor-corrector sampler with its Metropolis-adjusted last level samples the posterior, with the guided
+    predictor or the prior's; its diagnostics say how: the kept steps' acceptance is near the 0.574 it adapts to, and
+    the corrector accepted on the way."""
+    z, history, (_, _, mean, cov) = _run("annealed-langevin", N, 20, final_steps=60, guided_predictor=guided_predictor)
     err_mean, err_cov = moment_errors(z, mean, cov)
     tol_mean, tol_cov = tolerance(N)
     assert err_mean < tol_mean and err_cov < tol_cov, (err_mean, err_cov)
@@ -208,3 +210,16 @@ def test_mala_leaves_a_gaussian_invariant_and_ula_does_not_at_a_large_step():
     assert float(kept.var()) == pytest.approx(1.0, rel=0.06)
     wild, _ = mala_steps(start, terms, 40, 1.5, torch.Generator().manual_seed(1), metropolis=False)
     assert float(wild.var()) > 2.0
+
+
+def test_the_settings_make_the_chain_and_dps_scale():
+    """Every temperature-1 option of the one settings class reaches the sampler's configuration."""
+    from prob3d_plugins.triplane.posterior_run import PosteriorSettings
+
+    st = PosteriorSettings(
+        likelihood_rays=7, final_steps=3, score_timestep=5, metropolis=False, target_accept=0.3,
+        guided_predictor=False, smc_proposal_scale=0.2, ess_threshold=0.25, dps_scale=0.4, sampler="dps",
+    )  # fmt: skip
+    assert st.chain == ChainConfig(7, 3, 5, False, 0.3, False, 0.2, 0.25)
+    assert st.guidance.scale == 0.4 and PosteriorSettings(sampler="guided").guidance.scale == st.guidance_scale
+    assert sampler_guidance("dps", st.guidance).max_noise_change == 0.0

@@ -146,6 +146,9 @@ class PosteriorSettings:
     """``annealed-langevin``: Metropolis-adjust its Langevin steps (MALA; ``--no-metropolis``: unadjusted)."""
     target_accept: float = 0.574
     """``annealed-langevin``: the acceptance rate its step size adapts to."""
+    guided_predictor: bool = True
+    """``annealed-langevin``: its DDIM predictor takes the Tweedie-consistent likelihood step
+    (``--no-guided-predictor``: the prior's step; the likelihood acts through the Metropolis-adjusted steps alone)."""
     smc_proposal_scale: float = 0.5
     """``smc``: scale of the guidance shift in its proposal (0: the prior's step alone; the weights correct any)."""
     ess_threshold: float = 0.5
@@ -240,13 +243,14 @@ class PosteriorSettings:
     def chain(self) -> ChainConfig:
         """The settings of the temperature-1 samplers these options make (a new :class:`ChainConfig`)."""
         return ChainConfig(
-            self.likelihood_rays,
-            self.final_steps,
-            self.score_timestep,
-            self.metropolis,
-            self.target_accept,
-            self.smc_proposal_scale,
-            self.ess_threshold,
+            likelihood_rays=self.likelihood_rays,
+            final_steps=self.final_steps,
+            score_timestep=self.score_timestep,
+            metropolis=self.metropolis,
+            target_accept=self.target_accept,
+            guided_predictor=self.guided_predictor,
+            proposal_scale=self.smc_proposal_scale,
+            ess_threshold=self.ess_threshold,
         )
 
     def check(self) -> None:

@@ -240,6 +240,9 @@ class ChainConfig:
     """``annealed-langevin``: Metropolis-adjust the Langevin steps (MALA); off: unadjusted Langevin (ULA)."""
     target_accept: float = 0.574
     """``annealed-langevin``: the acceptance rate the step size is adapted to (MALA's optimum)."""
+    guided_predictor: bool = True
+    """``annealed-langevin``: the predictor takes the Tweedie-consistent likelihood step (off: the prior's DDIM
+    step; the likelihood acts through the Metropolis-adjusted steps alone)."""
     proposal_scale: float = 0.5
     """``smc``: scale of the guidance shift in the proposal (0: the prior's step alone, a bootstrap filter; 1:
     classifier guidance's shift). The weights correct any value; on the linear-Gaussian test 1 collapses the weights
@@ -284,7 +287,7 @@ def sample_posterior(
             z = annealed_langevin_sample(
                 prior, renderer, fixed, noise, steps, step_gen, config.temperature, config.corrector_steps,
                 chain.final_steps, chain.score_timestep, config.corrector_delta, chain.metropolis,
-                chain.target_accept, history, callback,
+                chain.target_accept, history, callback, chain.guided_predictor,
             )  # fmt: skip
         return z, history
     guidance = PosteriorGuidance(renderer, observations, config, ray_gen)
@@ -497,12 +500,15 @@ def annealed_langevin_sample(
     target_accept: float = 0.574,
     history: Optional[List[Dict[str, float]]] = None,
     callback: Optional[Callable[[int], None]] = None,
+    guided_predictor: bool = True,
 ) -> Tensor:
     """Predictor-corrector sampling of ``p(x) p(y | x)^(1 / T)`` (ours, after Song et al. 2021's predictor-corrector
     and annealed Langevin dynamics), with no trust region and no tempering:
 
     - predictor: DDIM (eta 0) with the Tweedie-consistent likelihood step (the ``tweedie`` step rule, DPS's
-      approximation ``p(y | x_t) ~ p(y | x0_hat(x_t))``);
+      approximation ``p(y | x_t) ~ p(y | x0_hat(x_t))``), or with the prior alone (``guided_predictor`` off: the
+      likelihood then acts only through the Metropolis-adjusted steps, which reject what a stiff likelihood's
+      unclipped step would throw away);
     - corrector: ``corrector_steps`` MALA steps (:func:`mala_steps`) at each next level on ``p_t(x) p~_t(y | x)``,
       the step ``e = f delta (1 - ab_t) / 2`` with one factor ``f`` adapted towards ``target_accept`` over all levels;
     - the last level: ``final_steps`` MALA steps on the clean latents, the target ``p(x) p(y | x)^(1 / T)`` itself
@@ -517,7 +523,12 @@ def annealed_langevin_sample(
     x = noise.to(prior.alphas_cumprod.device)
     factor = 1.0
     for i, t in enumerate(timesteps):
-        out, _, grad = denoised_likelihood(prior, renderer, observations, x, t, temperature)
+        if guided_predictor:
+            out, _, grad = denoised_likelihood(prior, renderer, observations, x, t, temperature)
+        else:
+            with torch.no_grad():
+                out = prior(x, t)
+            grad = torch.zeros_like(x)
         ab = prior.alphas_cumprod[t]
         # guided noise eps' = eps - sqrt(1 - ab) grad log p~(y | x_t): the posterior score's noise
         eps = prior.predict_eps(x, t, out) - (1 - ab).sqrt() * grad
