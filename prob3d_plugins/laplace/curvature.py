@@ -26,6 +26,10 @@ MAP check (issue 33): the Laplace approximation expands the loss around a minimu
 that :func:`~prob3d_plugins.laplace.laplace.map_check` can say how far the optimum of the quadratic model lies from
 the trained model, in posterior stds.
 
+Disentangled runs (``volume=k >= 1``): background volume ``k`` has offsets and a curvature of its own, from the
+likelihood it was trained with (eq 6.1): its render ``rgb_background`` on the training rays outside object ``k``'s
+mask (the batch's ``fg_mask``), each ray weighted by ``1 - fg_mask_k``, with a noise variance of its own.
+
 The noise variance ``sigma_n^2`` is the mean squared colour residual of the rays seen (its maximum-likelihood value).
 The model is in eval mode (no training-only randomness) and its weights are not touched.
 """
@@ -96,25 +100,27 @@ class CurvatureEstimate:
 
 
 def _every_ray_batches(pipeline, batch_size: int) -> Iterator[tuple]:
-    """(ray bundle, target colours) chunks covering every training ray once."""
+    """(ray bundle, target colours, foreground masks or None) chunks covering every training ray once."""
     dataset = pipeline.datamanager.train_dataset
     device = pipeline.model.device
     for i in range(len(dataset)):
         bundle = training_rays(dataset, int(i), device)
-        image = dataset.get_image_float32(i)[..., :3]
+        data = dataset.get_data(i)
+        image, fg = data["image"][..., :3], data.get("fg_mask")
         mask = sampling_masks(dataset, i)
         if mask is None:
             bundle, image = bundle.flatten(), image.reshape(-1, 3)
+            fg = None if fg is None else fg.reshape(-1, fg.shape[-1])
         else:
-            bundle, image = bundle[mask.to(device)], image[mask]
+            bundle, image, fg = bundle[mask.to(device)], image[mask], None if fg is None else fg[mask]
         for s in range(0, len(bundle), batch_size):
-            yield bundle[s : s + batch_size], image[s : s + batch_size]
+            yield bundle[s : s + batch_size], image[s : s + batch_size], None if fg is None else fg[s : s + batch_size]
 
 
 def _random_batches(pipeline, num_batches: int) -> Iterator[tuple]:
     for step in range(num_batches):
         ray_bundle, batch = pipeline.datamanager.next_train(step)
-        yield ray_bundle, batch["image"][..., :3]
+        yield ray_bundle, batch["image"][..., :3], batch.get("fg_mask")
 
 
 def accumulate_curvature(
@@ -123,10 +129,12 @@ def accumulate_curvature(
     num_batches: Optional[int] = 50,
     heldout_images: Sequence[int] = (),
     min_noise_var: float = 1e-4,
+    volume: int = 0,
 ) -> CurvatureEstimate:
     """The training set's diagonal GGN over ``geometry``'s offsets (module docstring): every training ray
     (``num_batches=None``) or ``num_batches`` random training batches scaled to the full set; ``h_fit`` leaves out
-    the rays of the training images ``heldout_images``."""
+    the rays of the training images ``heldout_images``; ``volume``: 0, the field, or a disentangled run's background
+    volume ``k`` (its masked likelihood)."""
     model = pipeline.model
     model.eval()
     dataset = pipeline.datamanager.train_dataset
@@ -142,7 +150,7 @@ def accumulate_curvature(
     squares = torch.zeros_like(total)
     fit = torch.zeros_like(total)
     grad = torch.zeros_like(total)
-    sse, values, rays, fit_rays, batches = 0.0, 0, 0, 0, 0
+    sse, values, rays, fit_rays, batches = 0.0, 0.0, 0, 0, 0
     every = num_batches is None
     if every:
         size = int(pipeline.datamanager.config.train_num_rays_per_batch)
@@ -152,18 +160,24 @@ def accumulate_curvature(
             raise ConfigError("the number of training batches must be positive")
         source = _random_batches(pipeline, num_batches)
     held_dev = held.to(dev)
-    for ray_bundle, image in source:
-        jac = ray_jacobians(model, ray_bundle, geometry, with_depth=False)
-        g2 = (jac.values[:, :3] ** 2).sum(dim=-1)
+    for ray_bundle, image, fg_mask in source:
+        jac = ray_jacobians(model, ray_bundle, geometry, with_depth=False, volume=volume)
+        n_b = len(ray_bundle)
+        if volume == 0:
+            weight = torch.ones(n_b, dtype=torch.float64, device=dev)
+        elif fg_mask is None:
+            raise ConfigError("a background volume's curvature needs the foreground masks (fg_mask) of its data")
+        else:
+            weight = 1.0 - fg_mask[..., volume - 1].reshape(-1).double().to(dev)
+        g2 = (jac.values[:, :3] ** 2).sum(dim=-1) * weight[jac.ray_index]
         batch_sum = torch.zeros_like(total).index_add_(0, jac.param_index, g2)
         cams = ray_bundle.camera_indices.reshape(-1).long().to(dev)
         in_fit = ~held_dev[cams]
         keep = in_fit[jac.ray_index]
         fit.index_add_(0, jac.param_index[keep], g2[keep])
         image = image.to(jac.rgb)
-        residual = (jac.rgb - image).double()  # f - c
+        residual = (jac.rgb - image).double() * weight[:, None]  # (f - c), zero on the rays out of the likelihood
         grad.index_add_(0, jac.param_index, (jac.values[:, :3] * residual[jac.ray_index]).sum(dim=-1))
-        n_b = len(ray_bundle)
         if every:
             total += batch_sum
         else:
@@ -171,7 +185,7 @@ def accumulate_curvature(
             total += scaled
             squares += scaled**2
         sse += float((residual**2).sum())
-        values += image.numel()
+        values += 3 * float(weight.sum())
         rays += n_b
         fit_rays += int(in_fit.sum())
         batches += 1

@@ -167,26 +167,36 @@ class RayJacobians:
     """[R, 3] unit ray directions."""
 
 
+def volume_output(volume: int, name: str) -> str:
+    """The output a volume renders: the model's ``name`` for volume 0 (the field), the disentangled model's
+    ``{name}_background`` (object 1) or ``{name}_background_k`` for background volume ``k``."""
+    return name if volume == 0 else f"{name}_background" + ("" if volume == 1 else f"_{volume}")
+
+
 def ray_jacobians(
-    model: nn.Module, ray_bundle: RayBundle, geometry: GridGeometry, with_depth: bool = True
+    model: nn.Module, ray_bundle: RayBundle, geometry: GridGeometry, with_depth: bool = True, volume: int = 0
 ) -> RayJacobians:
     """Render ``ray_bundle`` with zero perturbation leaves and return each ray's sparse Jacobian (module docstring).
 
     ``with_depth=False`` skips the expected depth's backward pass (3 instead of 4; the curvature and the prior
-    precision need the colour only)."""
+    precision need the colour only). ``volume``: which of :func:`perturbed_fields` is perturbed and rendered (0: the
+    field and the model's ``rgb``; ``k >= 1``: the disentangled model's background volume ``k`` and its
+    ``rgb_background`` render, each volume with offsets of its own)."""
     with torch.enable_grad(), SamplePerturbation(model) as pert:
         outputs = model(ray_bundle)
-    calls = pert.calls[0]
+    if not 0 <= volume < len(pert.calls):
+        raise ValueError(f"volume {volume} of a model with {len(pert.calls)} perturbed field(s)")
+    calls = pert.calls[volume]
     if not calls:
         raise RuntimeError("the model's field was not called during the render")
     last = calls[-1]  # the call whose samples render the output (module docstring)
     depth, wvar, acc = expected_depth(last)
     weights = last.ray_samples.get_weights(last.outputs[FieldHeadNames.DENSITY])[..., 0]
     frustums = last.ray_samples.frustums
-    rgb = rendered(outputs, "rgb")[..., :3]
+    rgb = (rendered(outputs, "rgb") if volume == 0 else outputs[volume_output(volume, "rgb")])[..., :3]
     num_rays = rgb.shape[0]
     targets = [rgb[:, 0], rgb[:, 1], rgb[:, 2]] + ([depth] if with_depth else [])
-    all_calls = [c for calls_k in pert.calls for c in calls_k]
+    all_calls = list(calls)
     leaves = [c.offsets for c in all_calls]
     per_output = [
         torch.autograd.grad(q.sum(), leaves, retain_graph=i < len(targets) - 1, allow_unused=True)
@@ -216,7 +226,9 @@ def ray_jacobians(
         param_index=param_index[keep],
         values=values[keep],
         rgb=rgb.detach(),
-        depth=rendered(outputs, "depth").detach().reshape(-1),
+        depth=(rendered(outputs, "depth") if volume == 0 else outputs[volume_output(volume, "depth")])
+        .detach()
+        .reshape(-1),
         expected_depth=depth.detach(),
         weight_variance=wvar.detach(),
         accumulation=acc.detach(),

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from prob3d_plugins.common.errors import ConfigError, DataError, MissingFileError, OutputExistsError
 from prob3d_plugins.common.files import atomic_save, atomic_write_json
 from prob3d_plugins.laplace.curvature import accumulate_curvature, sampling_masks, training_rays
-from prob3d_plugins.laplace.jacobians import ray_jacobians
+from prob3d_plugins.laplace.jacobians import perturbed_fields, ray_jacobians
 from prob3d_plugins.laplace.laplace import (
     heldout_log_likelihood,
     interior_prior_precision,
@@ -62,6 +62,17 @@ class LaplacePosterior:
     """How it was made (method, timings, the held-out views and scores, the training set's ray count)."""
     h_stderr: Optional[Tensor] = None
     """[V * 3] Monte-Carlo standard error of ``h`` (zeros: every training ray was used; None: not recorded)."""
+    backgrounds: list = field(default_factory=list)
+    """Disentangled runs: the posterior of each background volume (object 1 first) over offsets of its own, from
+    its masked likelihood (eq 6.1), with the same grid and prior precision; empty for other runs."""
+
+    def volume(self, k: int) -> LaplacePosterior:
+        """Volume ``k``'s posterior: this one for 0 (the field), background ``k`` for ``k >= 1``."""
+        if k == 0:
+            return self
+        if not 1 <= k <= len(self.backgrounds):
+            raise DataError(f"this posterior has {len(self.backgrounds)} background volume(s), not {k}")
+        return self.backgrounds[k - 1]
 
     @property
     def variance(self) -> Tensor:
@@ -98,6 +109,10 @@ class LaplacePosterior:
             "num_rays": self.num_rays,
             "info": self.info,
             "h_stderr": None if self.h_stderr is None else self.h_stderr.cpu(),
+            "backgrounds": [
+                {"h": b.h.cpu(), "h_stderr": b.h_stderr.cpu(), "noise_var": b.noise_var, "num_rays": b.num_rays}
+                for b in self.backgrounds
+            ],
         }
         atomic_save(payload, path)
 
@@ -114,14 +129,20 @@ class LaplacePosterior:
         if data["contracted"] != (geometry.spatial_distortion is not None):
             raise DataError(f"{path}: made for a model {'with' if data['contracted'] else 'without'} contraction")
         geometry.aabb = data["aabb"].float()
+        lam = float(data["prior_precision"])
+        backgrounds = [
+            cls(geometry, b["h"].double(), float(b["noise_var"]), lam, int(b["num_rays"]), {}, b["h_stderr"].double())
+            for b in data.get("backgrounds", [])
+        ]
         return cls(
             geometry,
             data["h"].double(),
             float(data["noise_var"]),
-            float(data["prior_precision"]),
+            lam,
             int(data["num_rays"]),
             dict(data["info"]),
             None if data.get("h_stderr") is None else data["h_stderr"].double(),
+            backgrounds,
         )
 
 
@@ -220,8 +241,15 @@ def fit_laplace(
             selection_seconds=time.perf_counter() - start,
         )
     info.update(map_check(curv.gradient, curv.h, float(prior_precision)))
+    backgrounds = []
+    for k in range(1, len(perturbed_fields(model))):  # a disentangled run's background volumes
+        bg = accumulate_curvature(pipeline, geometry, num_batches, (), min_noise_var, volume=k)
+        backgrounds.append(
+            LaplacePosterior(geometry, bg.h, bg.noise_var, float(prior_precision), bg.num_rays, {}, bg.h_stderr)
+        )
+        info[f"background_{k}_noise_var"] = bg.noise_var
     return LaplacePosterior(
-        geometry, curv.h, curv.noise_var, float(prior_precision), curv.num_rays, info, curv.h_stderr
+        geometry, curv.h, curv.noise_var, float(prior_precision), curv.num_rays, info, curv.h_stderr, backgrounds
     )
 
 

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.common.progress import track
 from prob3d_plugins.common.uncertainty_metrics import gaussian_mixture_intervals
 from prob3d_plugins.laplace.jacobians import ray_jacobians
@@ -63,8 +64,11 @@ INTERVAL_LEVELS = (0.5, 0.9)
 """Levels of the central intervals :func:`render_uncertainty` returns (``depth_interval_50``, ``depth_interval_90``)."""
 
 
-def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 1024) -> Dict[str, Tensor]:
-    """Render one camera (a ``Cameras`` of one camera, on the model's device) with its uncertainty.
+def render_uncertainty(
+    model, camera, posterior: LaplacePosterior, chunk: int = 1024, volume: int = 0
+) -> Dict[str, Tensor]:
+    """Render one camera (a ``Cameras`` of one camera, on the model's device) with its uncertainty; ``volume``: a
+    disentangled run's background volume ``k`` (its render and its own posterior) instead of the field (0).
 
     Returns ``[H, W, C]`` CPU tensors: ``rgb``, ``depth`` (the model's), ``expected_depth``, ``depth_std``,
     ``depth_std_linearised`` (of the expected ray distance), ``depth_std_predictive``, ``depth_std_mixture``,
@@ -75,6 +79,7 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
     bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
     height, width = bundle.shape[:2]
     flat = bundle.flatten()
+    posterior = posterior.volume(volume)
     variance = posterior.variance.to(model.device)
     names = ("rgb", "depth", "expected_depth", "depth_var", "depth_var_lin", "rgb_var", "wvar", "acc", "iv", "mstd")
     parts: Dict[str, list] = {k: [] for k in names}
@@ -82,7 +87,7 @@ def render_uncertainty(model, camera, posterior: LaplacePosterior, chunk: int = 
     start = time.perf_counter()
     for s in range(0, len(flat), chunk):
         sub = flat[s : min(len(flat), s + chunk)]
-        jac = ray_jacobians(model, sub, posterior.geometry)
+        jac = ray_jacobians(model, sub, posterior.geometry, volume=volume)
         var = linearised_variance(jac.values, jac.ray_index, jac.param_index, variance, len(sub)).float().cpu()
         parts["rgb"].append(jac.rgb.cpu())
         parts["depth"].append(jac.depth.cpu())
@@ -142,6 +147,9 @@ class RenderArgs:
     """Rays per forward/backward chunk."""
     progress: bool = True
     """Show a progress bar of the rendered cameras (``--no-progress`` for logs)."""
+    volume: int = 0
+    """Disentangled runs: render background volume ``k``'s uncertainty (its render, its own posterior); 0: the full
+    volume's."""
 
 
 def render_to_folder(args: RenderArgs) -> list[Path]:
@@ -164,7 +172,11 @@ def render_to_folder(args: RenderArgs) -> list[Path]:
     written = []
     seconds = 0.0
     for i in track(indices, f"uncertainty ({args.split} cameras)", enabled=args.progress):
-        out = render_uncertainty(model, dataset.cameras[i : i + 1].to(model.device), posterior, chunk=args.chunk)
+        camera = dataset.cameras[i : i + 1].to(model.device)
+        try:
+            out = render_uncertainty(model, camera, posterior, chunk=args.chunk, volume=args.volume)
+        except (ValueError, DataError) as err:
+            raise UnsupportedRunError(f"--volume {args.volume}: {err}") from err
         arrays = {k: v.numpy() for k, v in out.items()}
         path = args.output_dir / f"{args.split}_{i:04d}.npz"
         np.savez_compressed(path, **arrays)
