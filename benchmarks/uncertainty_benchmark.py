@@ -9,9 +9,11 @@ Runs: ``<runs>/<scene>/<method>/seed<k>/config.yml`` (``ns-train <method> --data
    with); the chosen lambda, whether it lies at an end of the widened grid, and the held-out scores are in the JSON.
 2. Scored on every evaluation image (none is used for the choice), on pixels with a GT surface: depth
    error ``|depth - gt|`` (ray distance, the model's own depth output) and RGB error (RMSE over channels), against
-   - ours: ``depth_std`` (spatial std along the ray), ``depth_std_linearised``, ``depth_std_predictive`` and
-     ``ours_mixture`` (the predictive mixture's ``depth_interval_50/90``; ordered by the 90% width); for RGB the
-     linearised ``rgb_std``;
+   - ours: ``depth_std`` (spatial std along the ray: the Laplace term alone, no ray-termination term),
+     ``depth_std_linearised``, ``depth_std_predictive`` and ``ours_mixture`` (the predictive mixture's
+     ``depth_interval_50/90``; ordered by the 90% width); for RGB the linearised ``rgb_std``;
+   - ablations: ``mixture_no_laplace`` (the same mixture without the Laplace term), ``bayes_rays`` (Bayes' Rays' own
+     render of the curvature, a clipped log10 std: ranking only), ``random`` (a random ranking, seed 0);
    - baselines: the std of the sample distances under the rendering weights, ``1 - accumulation``, and the std over
      an ensemble of the seeds' renders (seed 0 and whichever of seeds 1, 2 have a checkpoint; ``ensembleN`` in the
      table) - the error is always that of seed 0.
@@ -175,6 +177,12 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
             "hi50",
             "lo90",
             "hi90",
+            "lo50n",
+            "hi50n",
+            "lo90n",
+            "hi90n",
+            "mix_nolap",
+            "br",
             "wstd",
             "acc",
             "ens",
@@ -197,6 +205,12 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         for level in (50, 90):
             cols[f"lo{level}"].append(r[f"depth_interval_{level}"][..., 0][surface])
             cols[f"hi{level}"].append(r[f"depth_interval_{level}"][..., 1][surface])
+            iv = r[f"depth_interval_{level}_no_laplace"]
+            cols[f"lo{level}n"].append(iv[..., 0][surface])
+            cols[f"hi{level}n"].append(iv[..., 1][surface])
+        nolap = r["depth_interval_90_no_laplace"]
+        cols["mix_nolap"].append(((nolap[..., 1] - nolap[..., 0]) / 3.29)[surface])
+        cols["br"].append(r["bayes_rays_log_std"][..., 0][surface])
         # std-equivalent width of the mixture's 90% interval (a Gaussian's is 2 * 1.645 std)
         cols["ours_mix"].append(((r["depth_interval_90"][..., 1] - r["depth_interval_90"][..., 0]) / 3.29)[surface])
         cols["wstd"].append(r["weight_std"][..., 0][surface])
@@ -215,11 +229,17 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         "ours_mixture": a["ours_mix"],
         "weight_std": a["wstd"],
     }
-    mixture_intervals = {"ours_mixture": {0.5: (a["lo50"], a["hi50"]), 0.9: (a["lo90"], a["hi90"])}}
+    depth_stds["mixture_no_laplace"] = a["mix_nolap"]  # ablation: the mixture without the Laplace term
+    mixture_intervals = {
+        "ours_mixture": {0.5: (a["lo50"], a["hi50"]), 0.9: (a["lo90"], a["hi90"])},
+        "mixture_no_laplace": {0.5: (a["lo50n"], a["hi50n"]), 0.9: (a["lo90n"], a["hi90n"])},
+    }
+    random_u = np.random.default_rng(0).uniform(size=len(a["derr"]))  # baseline: a random ranking
     ens_name = f"ensemble{len(ensemble) + 1}"
     if "ens" in a:
         depth_stds[ens_name] = a["ens"]
-    depth_scores = _score(a["derr"], a["depth"], a["gt"], depth_stds, {"one_minus_acc": a["acc"]}, mixture_intervals)
+    others = {"one_minus_acc": a["acc"], "random": random_u, "bayes_rays": a["br"]}
+    depth_scores = _score(a["derr"], a["depth"], a["gt"], depth_stds, others, mixture_intervals)
     rgb_u = {"ours": a["rgb_std"], "weight_std": a["wstd"], "one_minus_acc": a["acc"]}
     if "ens_rgb" in a:
         rgb_u[ens_name] = a["ens_rgb"]
@@ -239,6 +259,7 @@ def evaluate(run_dir: Path, resolution: int, num_batches: int) -> dict:
         "curvature": posterior.info["curvature"],
         "num_train_rays": posterior.info["num_train_rays"],
         "h_median_relative_stderr": posterior.info["h_median_relative_stderr"],
+        **{k: v for k, v in posterior.info.items() if k.startswith("map_")},  # the MAP check
         "scored_images": scored,
         "num_pixels": int(len(a["derr"])),
         "depth_rmse": float(np.sqrt(np.mean(a["derr"] ** 2))),

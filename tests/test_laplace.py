@@ -85,6 +85,34 @@ def test_prior_precision_grid_is_widened_until_the_choice_is_interior_and_warns_
         assert "\n" not in message and end in message
 
 
+def test_bayes_rays_render_is_the_released_formula():
+    """Against an explicit re-implementation of the release's formulas: vertex variance ``1 / (H / N + 1e-4 / R^3)``
+    (``H`` summed over the axes, ours times sigma_n^2), point std ``sqrt(sum a_c^2 var_c / sum a_c^2)`` corner by
+    corner, and the render ``sum w log10 sigma + (1 - acc) (-3)`` clipped to [-3, 6]."""
+    from prob3d_plugins.laplace import bayes_rays
+
+    rng = np.random.default_rng(0)
+    h = rng.uniform(0, 1e6, size=(27, 3)) * (rng.uniform(size=(27, 1)) > 0.3)
+    noise_var, n_rays, r = 0.01, 5000, 2
+    var = bayes_rays.vertex_variance(torch.from_numpy(h.sum(-1)), noise_var, n_rays, r).numpy()
+    for v in range(27):
+        assert var[v] == pytest.approx(1.0 / (h[v].sum() * noise_var / n_rays + 1e-4 / 8), rel=1e-12)
+    geo = GridGeometry(resolution=r, aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    pts = torch.rand(12, 3, dtype=torch.float64) * 2 - 1
+    idx, a = geo.corners(pts)
+    std = bayes_rays.point_std(torch.from_numpy(var), idx, a.double()).numpy()
+    for n in range(12):
+        num = sum(float(a[n, c]) ** 2 * var[int(idx[n, c])] for c in range(8))
+        den = sum(float(a[n, c]) ** 2 for c in range(8))
+        assert std[n] == pytest.approx(np.sqrt(num / den), rel=1e-9)
+    w = rng.dirichlet(np.ones(5), size=4) * rng.uniform(0.2, 1, size=(4, 1))
+    log_std = rng.uniform(-6, 9, size=(4, 5))
+    u = bayes_rays.render_log_std(torch.from_numpy(w), torch.from_numpy(log_std)).numpy()
+    for i in range(4):
+        expect = min(6.0, max(-3.0, float((w[i] * log_std[i]).sum() + (1 - w[i].sum()) * -3)))
+        assert u[i] == pytest.approx(expect, rel=1e-12)
+
+
 def test_predictive_intervals_are_the_quantiles_of_the_weighted_gaussian_mixture():
     """Against scipy: each end of an interval solves ``sum_i w_i Phi((t - c_i) / s_i) = p`` (brentq on scipy's normal
     CDF), the std is the mixture's; a surface with a small floater in front gets a tight 50% interval on the surface

@@ -87,6 +87,10 @@ def test_fit_and_render_on_every_supported_method(runs, method, tmp_path):
     assert i50.shape == i90.shape == (16, 16, 2) and np.isfinite(i90).all()
     assert (i90[..., 0] <= i50[..., 0] + 1e-6).all() and (i50[..., 0] <= i50[..., 1]).all()
     assert (i50[..., 1] <= i90[..., 1] + 1e-6).all()  # the 50% interval lies inside the 90% one
+    plain = arrays["depth_interval_90_no_laplace"]  # the ablation: the mixture without the Laplace term
+    assert plain.shape == (16, 16, 2) and np.isfinite(plain).all() and (plain[..., 0] <= plain[..., 1]).all()
+    br = arrays["bayes_rays_log_std"]
+    assert br.shape == (16, 16, 1) and np.isfinite(br).all() and br.min() >= -3 and br.max() <= 6
     assert (out / "test_0001_depth_std.png").is_file() and (out / "test_0001_depth_interval90.png").is_file()
     from PIL import Image
 

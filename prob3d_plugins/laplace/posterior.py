@@ -110,7 +110,13 @@ class LaplacePosterior:
             "info": self.info,
             "h_stderr": None if self.h_stderr is None else self.h_stderr.cpu(),
             "backgrounds": [
-                {"h": b.h.cpu(), "h_stderr": b.h_stderr.cpu(), "noise_var": b.noise_var, "num_rays": b.num_rays}
+                {
+                    "h": b.h.cpu(),
+                    "h_stderr": b.h_stderr.cpu(),
+                    "noise_var": b.noise_var,
+                    "num_rays": b.num_rays,
+                    "info": b.info,
+                }
                 for b in self.backgrounds
             ],
         }
@@ -131,7 +137,15 @@ class LaplacePosterior:
         geometry.aabb = data["aabb"].float()
         lam = float(data["prior_precision"])
         backgrounds = [
-            cls(geometry, b["h"].double(), float(b["noise_var"]), lam, int(b["num_rays"]), {}, b["h_stderr"].double())
+            cls(
+                geometry,
+                b["h"].double(),
+                float(b["noise_var"]),
+                lam,
+                int(b["num_rays"]),
+                dict(b.get("info", {})),
+                b["h_stderr"].double(),
+            )
             for b in data.get("backgrounds", [])
         ]
         return cls(
@@ -245,7 +259,15 @@ def fit_laplace(
     for k in range(1, len(perturbed_fields(model))):  # a disentangled run's background volumes
         bg = accumulate_curvature(pipeline, geometry, num_batches, (), min_noise_var, volume=k)
         backgrounds.append(
-            LaplacePosterior(geometry, bg.h, bg.noise_var, float(prior_precision), bg.num_rays, {}, bg.h_stderr)
+            LaplacePosterior(
+                geometry,
+                bg.h,
+                bg.noise_var,
+                float(prior_precision),
+                bg.num_rays,
+                {"num_train_rays": bg.num_train_rays},
+                bg.h_stderr,
+            )
         )
         info[f"background_{k}_noise_var"] = bg.noise_var
     return LaplacePosterior(

@@ -25,6 +25,10 @@ ray by the posterior offset. A ray whose weights put most mass on the surface an
 both. These intervals are the default depth uncertainty (chosen on validation scenes:
 ``benchmarks/results/uncertainty/selection.json``). ``depth_std_mixture`` is that mixture's std.
 
+``depth_interval_50_no_laplace`` / ``depth_interval_90_no_laplace``: the same mixture without the Laplace term
+(``delta_i^2 / 12`` alone; the ablation "mixture without the Laplace term"). ``bayes_rays_log_std``: Bayes' Rays'
+own render of the same curvature with its prior (:mod:`prob3d_plugins.laplace.bayes_rays`; a clipped ``log10`` std).
+
 ``rgb_std``: linearised, ``sqrt(sum_j (d c_r / d theta_j)^2 / (h_j + lambda))`` per channel (the model part; the
 likelihood noise ``sigma_n`` is ``LaplacePosterior.noise_var``). Cost per image: one forward and four backward passes
 of the model per ray chunk (r, g, b, expected depth), a sparse scatter and one grid look-up per sample; no sampling.
@@ -47,6 +51,7 @@ from torch import Tensor
 from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.common.progress import track
 from prob3d_plugins.common.uncertainty_metrics import gaussian_mixture_intervals
+from prob3d_plugins.laplace import bayes_rays
 from prob3d_plugins.laplace.jacobians import ray_jacobians
 from prob3d_plugins.laplace.laplace import linearised_variance
 from prob3d_plugins.laplace.methods import UnsupportedRunError, load_pipeline
@@ -82,6 +87,11 @@ def render_uncertainty(
     posterior = posterior.volume(volume)
     variance = posterior.variance.to(model.device)
     names = ("rgb", "depth", "expected_depth", "depth_var", "depth_var_lin", "rgb_var", "wvar", "acc", "iv", "mstd")
+    names = (*names, "iv_nolap", "br")
+    num_train_rays = int(posterior.info.get("num_train_rays", posterior.num_rays) or 1)
+    br_var = bayes_rays.vertex_variance(
+        posterior.h.reshape(-1, 3).sum(-1), posterior.noise_var, num_train_rays, posterior.geometry.resolution
+    ).to(model.device)
     parts: Dict[str, list] = {k: [] for k in names}
     axis_var = variance.reshape(-1, 3).float()
     start = time.perf_counter()
@@ -102,6 +112,11 @@ def render_uncertainty(
             jac.sample_distances, jac.sample_widths**2 / 12 + along, w, INTERVAL_LEVELS
         )
         parts["iv"].append(intervals.reshape(len(sub), -1).cpu())
+        no_laplace, _ = gaussian_mixture_intervals(jac.sample_distances, jac.sample_widths**2 / 12, w, INTERVAL_LEVELS)
+        parts["iv_nolap"].append(no_laplace.reshape(len(sub), -1).cpu())
+        idx, cw = posterior.geometry.corners(jac.sample_positions)
+        log_std = bayes_rays.point_std(br_var, idx, cw).reshape(w.shape).log10()
+        parts["br"].append(bayes_rays.render_log_std(w.double(), log_std).float().cpu())
         parts["mstd"].append(mixture_std.cpu())
         parts["rgb_var"].append(var[:, :3])
         parts["wvar"].append(jac.weight_variance.cpu())
@@ -120,6 +135,11 @@ def render_uncertainty(
             f"depth_interval_{round(100 * lv)}": cat["iv"][..., 2 * k : 2 * k + 2]
             for k, lv in enumerate(INTERVAL_LEVELS)
         },
+        **{
+            f"depth_interval_{round(100 * lv)}_no_laplace": cat["iv_nolap"][..., 2 * k : 2 * k + 2]
+            for k, lv in enumerate(INTERVAL_LEVELS)
+        },
+        "bayes_rays_log_std": cat["br"],
         "rgb_std": cat["rgb_var"].clamp_min(0).sqrt(),
         "weight_std": cat["wvar"].clamp_min(0).sqrt(),
         "accumulation": cat["acc"],
