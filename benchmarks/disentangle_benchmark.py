@@ -848,6 +848,27 @@ def _foreground_markdown(rows: dict) -> str:
     return "\n".join(lines)
 
 
+def _camouflage_without_background(model, train_cams, steps: int, rays: int):
+    """Camouflage fitted with the objective before issue 34 (for comparison only): eq 6.4 on the light alone, i.e.
+    with a black background colour in the objective, rendered as every renderer does (evaluation colour)."""
+    import torch
+
+    from prob3d_plugins.disentangle import tasks as T
+
+    colours = T.ColourField(model.scene_box.aabb).to(model.device)
+    gen = torch.Generator().manual_seed(0)
+    black = torch.zeros(3, device=model.device)
+
+    def loss_fn(step: int):
+        bundle = model.collider(T.random_rays(train_cams, rays, gen, model.device))
+        with torch.no_grad():
+            sv = T.sample_volumes(model, bundle)
+        return T.camouflage_objective(colours, sv, black)
+
+    T.optimise(colours, loss_fn, steps, 1e-2)
+    return T.recoloured_renderer(model, colours)
+
+
 CAMOUFLAGE_KEYS = ("colour_match", "psnr_truth", "shape_kept", "accumulation_kept", "depth_error")
 
 
@@ -876,6 +897,10 @@ def run_camouflage_score(cfg: CamouflageScore) -> str:
         res = T.camouflage(model, train_cams, cfg.steps, cfg.rays, progress=False, view_dependent=view_dependent)
         seconds[label] = time.perf_counter() - start
         renderers[label] = res.renderer
+    start = time.perf_counter()
+    before = "camouflage, position-only colours, objective without the background colour (before issue 34)"
+    renderers[before] = _camouflage_without_background(model, train_cams, cfg.steps, cfg.rays)
+    seconds[before] = time.perf_counter() - start
     per: dict = {label: {"train": [], "eval": []} for label in renderers}
     for split, ds, stride in (("train", dm.train_dataset, cfg.train_stride), ("eval", dm.eval_dataset, 1)):
         md = ds._dataparser_outputs.metadata
