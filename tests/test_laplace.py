@@ -229,7 +229,7 @@ def _vertex_std_and_stderr(posterior) -> tuple[torch.Tensor, torch.Tensor]:
     return std, ((dstd * se) ** 2).sum(-1).sqrt()
 
 
-def test_posterior_does_not_depend_on_the_number_of_batches_beyond_its_monte_carlo_error(trained):
+def test_posterior_does_not_depend_on_the_number_of_batches_beyond_its_monte_carlo_error(trained, tmp_path):
     """Item 1 of issue 33: the curvature is the whole training set's (random batches scaled to it), so doubling
     ``num_batches`` (8 -> 16 fresh batches) moves each data-constrained vertex's std by no more than the Monte-Carlo
     error of the two estimates (z-scores: median about 0.67, few beyond 3). The raw sum over the batches (the
@@ -250,6 +250,12 @@ def test_posterior_does_not_depend_on_the_number_of_batches_beyond_its_monte_car
         assert int(data.sum()) > 100
         return ((sb - sa) / (ea**2 + eb**2).sqrt())[data], (sb / sa)[data]
 
+    path = tmp_path / "few.pt"  # the file holds the touched parameters only, and loads back exactly
+    few.save(path)
+    stored = torch.load(path, weights_only=False)["h"]
+    assert stored["size"] == len(few.h) and len(stored["index"]) == int((few.h != 0).sum()) < len(few.h)
+    loaded = type(few).load(path, pipeline.model)
+    assert torch.equal(loaded.h, few.h) and torch.equal(loaded.h_stderr, few.h_stderr)
     z, ratio = zscores(few, many)
     assert float(z.abs().median()) < 1.5 and float((z.abs() > 3).float().mean()) < 0.1
     assert abs(float(ratio.median()) - 1) < 0.05

@@ -31,7 +31,9 @@ likelihood it was trained with (eq 6.1): its render ``rgb_background`` on the tr
 mask (the batch's ``fg_mask``), each ray weighted by ``1 - fg_mask_k``, with a noise variance of its own.
 
 The noise variance ``sigma_n^2`` is the mean squared colour residual of the rays seen (its maximum-likelihood value).
-The model is in eval mode (no training-only randomness) and its weights are not touched.
+The model is in eval mode (no training-only randomness) and its weights are not touched. Each batch is accumulated
+over the parameters it touches only (no dense temporary per batch), so a 256^3 grid (Bayes' Rays' resolution: 257^3
+x 3 parameters, 0.4 GB per float64 vector, four of them) fits in a few GB.
 """
 
 from __future__ import annotations
@@ -170,7 +172,8 @@ def accumulate_curvature(
         else:
             weight = 1.0 - fg_mask[..., volume - 1].reshape(-1).double().to(dev)
         g2 = (jac.values[:, :3] ** 2).sum(dim=-1) * weight[jac.ray_index]
-        batch_sum = torch.zeros_like(total).index_add_(0, jac.param_index, g2)
+        touched, where = torch.unique(jac.param_index, return_inverse=True)  # the batch's parameters only
+        batch_sum = torch.zeros(len(touched), dtype=total.dtype, device=dev).index_add_(0, where, g2)
         cams = ray_bundle.camera_indices.reshape(-1).long().to(dev)
         in_fit = ~held_dev[cams]
         keep = in_fit[jac.ray_index]
@@ -179,11 +182,11 @@ def accumulate_curvature(
         residual = (jac.rgb - image).double() * weight[:, None]  # (f - c), zero on the rays out of the likelihood
         grad.index_add_(0, jac.param_index, (jac.values[:, :3] * residual[jac.ray_index]).sum(dim=-1))
         if every:
-            total += batch_sum
+            total.index_add_(0, touched, batch_sum)
         else:
             scaled = batch_sum * (n_all / n_b)
-            total += scaled
-            squares += scaled**2
+            total.index_add_(0, touched, scaled)
+            squares.index_add_(0, touched, scaled**2)
         sse += float((residual**2).sum())
         values += 3 * float(weight.sum())
         rays += n_b

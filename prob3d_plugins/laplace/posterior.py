@@ -93,7 +93,8 @@ class LaplacePosterior:
         return self.geometry.interpolate(v.to(positions.device, positions.dtype), positions).clamp_min(0).sqrt()
 
     def save(self, path: Path, overwrite: bool = False) -> None:
-        """Atomic write of a torch file (refuses to replace an existing file unless ``overwrite``)."""
+        """Atomic write of a torch file (refuses to replace an existing file unless ``overwrite``); the curvature
+        vectors are stored as their non-zero entries (the touched vertices: a 256^3 grid's file stays small)."""
         path = Path(path)
         if path.exists() and not overwrite:
             raise OutputExistsError(f"{path} exists (pass --overwrite to replace it)")
@@ -103,16 +104,16 @@ class LaplacePosterior:
             "resolution": self.geometry.resolution,
             "aabb": self.geometry.aabb.cpu(),
             "contracted": self.geometry.spatial_distortion is not None,
-            "h": self.h.cpu(),
+            "h": _sparse(self.h),
             "noise_var": self.noise_var,
             "prior_precision": self.prior_precision,
             "num_rays": self.num_rays,
             "info": self.info,
-            "h_stderr": None if self.h_stderr is None else self.h_stderr.cpu(),
+            "h_stderr": None if self.h_stderr is None else _sparse(self.h_stderr),
             "backgrounds": [
                 {
-                    "h": b.h.cpu(),
-                    "h_stderr": b.h_stderr.cpu(),
+                    "h": _sparse(b.h),
+                    "h_stderr": _sparse(b.h_stderr),
                     "noise_var": b.noise_var,
                     "num_rays": b.num_rays,
                     "info": b.info,
@@ -136,28 +137,47 @@ class LaplacePosterior:
             raise DataError(f"{path}: made for a model {'with' if data['contracted'] else 'without'} contraction")
         geometry.aabb = data["aabb"].float()
         lam = float(data["prior_precision"])
+        size = geometry.num_vertices * 3
         backgrounds = [
             cls(
                 geometry,
-                b["h"].double(),
+                _dense(b["h"], size),
                 float(b["noise_var"]),
                 lam,
                 int(b["num_rays"]),
                 dict(b.get("info", {})),
-                b["h_stderr"].double(),
+                _dense(b["h_stderr"], size),
             )
             for b in data.get("backgrounds", [])
         ]
         return cls(
             geometry,
-            data["h"].double(),
+            _dense(data["h"], size),
             float(data["noise_var"]),
             lam,
             int(data["num_rays"]),
             dict(data["info"]),
-            None if data.get("h_stderr") is None else data["h_stderr"].double(),
+            None if data.get("h_stderr") is None else _dense(data["h_stderr"], size),
             backgrounds,
         )
+
+
+def _sparse(values: Tensor) -> dict:
+    """A mostly-zero vector as its non-zero entries (the touched vertices of a fine grid): ``{"size", "index",
+    "values"}``."""
+    index = values.nonzero()[:, 0]
+    return {"size": len(values), "index": index.cpu(), "values": values[index].double().cpu()}
+
+
+def _dense(stored, size: int) -> Tensor:
+    """The float64 vector of :func:`_sparse` (or a dense tensor, as files before issue 33 hold it)."""
+    if isinstance(stored, Tensor):
+        return stored.double()
+    if int(stored["size"]) != size:
+        raise DataError(f"the posterior file holds {stored['size']} parameters, the grid has {size}")
+    out = torch.zeros(size, dtype=torch.float64)
+    out[stored["index"]] = stored["values"].double()
+    return out
 
 
 def default_heldout_views(num_train_images: int) -> tuple[int, ...]:
