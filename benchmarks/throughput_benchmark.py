@@ -1,9 +1,9 @@
 """Training steps per second before and after issue 31, side by side in one run, per method.
 
 Each (method, variant, repeat) trains in a fresh child process (``run-one``) through nerfstudio's own ``Trainer`` on
-the small generated scene of :func:`prob3d_plugins.scenes.small.small_scene`: ``--warmup`` steps (default: past the K-Planes
-presets' 200-step proposal warm-up), then ``--steps`` timed steps. The variants run interleaved (repeat 1 of every
-variant, then repeat 2, ...), so a changing machine load hits them alike; the table gives medians and, per repeat,
+the small generated scene of :func:`prob3d_plugins.scenes.small.small_scene`: ``--warmup`` untimed steps from the
+step index of ``step_profile.default_start`` (the K-Planes presets' steady state after their 200-step proposal
+warm-up), then ``--steps`` timed steps. The variants run interleaved (repeat 1 of every variant, then repeat 2, ...), so a changing machine load hits them alike; the table gives medians and, per repeat,
 the after/before ratio of the same repeat (median and min-max over repeats).
 
 Variants (``--variants``):
@@ -105,38 +105,33 @@ def apply_variant(variant: str, threads: int) -> None:
         field.KPlanesEncoding = NerfstudioKPlanes  # type: ignore[misc,assignment]
 
 
-def fused_optimizers(config: Any) -> None:
-    """Every Adam of ``config`` as :class:`FastAdamOptimizerConfig` with ``fused=True`` (same lr, eps, schedule)."""
-    from nerfstudio.engine.optimizers import AdamOptimizerConfig
-
-    from prob3d_plugins.common.optimizers import FastAdamOptimizerConfig
-
-    for group in config.optimizers.values():
-        opt = group["optimizer"]
-        if type(opt) is AdamOptimizerConfig:
-            group["optimizer"] = FastAdamOptimizerConfig(
-                lr=opt.lr, eps=opt.eps, max_norm=opt.max_norm, weight_decay=opt.weight_decay, fused=True
-            )
-
-
 def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Child: build, warm up and time one (method, variant); write the result JSON."""
-    from prob3d_plugins.common.step_profile import SCENE_OF, default_warmup, method_config, set_up, train_step
+    from prob3d_plugins.common.optimizers import use_fused_adam
+    from prob3d_plugins.common.step_profile import (
+        SCENE_OF,
+        default_start,
+        default_warmup,
+        method_config,
+        set_up,
+        train_step,
+    )
     from prob3d_plugins.scenes.small import small_scene
 
     apply_variant(args.variant, args.threads)
     data = small_scene(SCENE_OF[args.method], Path(args.work) / "scenes", args.resolution)
     config = method_config(args.method, data, Path(args.work) / "runs" / args.variant, device=args.device)
     if args.variant != "before":
-        fused_optimizers(config)
+        use_fused_adam(config)
     trainer = set_up(config)
     warmup = args.warmup if args.warmup is not None else default_warmup(args.method)
-    losses = [train_step(trainer, s) for s in range(warmup)]
+    first = default_start(args.method)
+    losses = [train_step(trainer, s) for s in range(first, first + warmup)]
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else None
     wall = []
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     c0 = time.process_time()
-    for s in range(warmup, warmup + args.steps):
+    for s in range(first + warmup, first + warmup + args.steps):
         t0 = time.perf_counter()
         losses.append(train_step(trainer, s))
         if sync is not None:

@@ -104,10 +104,16 @@ def method_config(method: str, data: Path, out: Path, device: str = "cpu", rays:
     return config
 
 
+def default_start(method: str) -> int:
+    """The step index timing runs start at: 200 for the K-Planes presets, whose proposal networks get gradients on
+    every step of their 200-step warm-up and on every 5th step after it (the sampler follows the step index the
+    callbacks are given, so starting there times the steady state without training 200 steps first), else 0."""
+    return 200 if method.startswith("kplanes") or method.startswith("disentangled") else 0
+
+
 def default_warmup(method: str) -> int:
-    """Steps before timing: past the 200-step proposal warm-up of the K-Planes presets (after it the proposal
-    networks get gradients on every 5th step only), else past the always-update first 10 steps."""
-    return 210 if method.startswith("kplanes") or method.startswith("disentangled") else 12
+    """Untimed steps before timing (lazy set-up, the first batches, the always-update first 10 sampler calls)."""
+    return 12
 
 
 def set_up(config: Any, seed: int = 0) -> Any:
