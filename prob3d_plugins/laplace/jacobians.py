@@ -30,6 +30,7 @@ from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from torch import Tensor, nn
 
+from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.laplace.perturbation_grid import GridGeometry
 
 OUTPUT_NAMES = ("r", "g", "b", "depth")
@@ -185,10 +186,10 @@ def ray_jacobians(
     with torch.enable_grad(), SamplePerturbation(model) as pert:
         outputs = model(ray_bundle)
     if not 0 <= volume < len(pert.calls):
-        raise ValueError(f"volume {volume} of a model with {len(pert.calls)} perturbed field(s)")
+        raise DataError(f"volume {volume} of a model with {len(pert.calls)} perturbed field(s)")
     calls = pert.calls[volume]
     if not calls:
-        raise RuntimeError("the model's field was not called during the render")
+        raise RuntimeError("expected one call of the model's field per render or more, got none")
     last = calls[-1]  # the call whose samples render the output (module docstring)
     depth, wvar, acc = expected_depth(last)
     weights = last.ray_samples.get_weights(last.outputs[FieldHeadNames.DENSITY])[..., 0]

@@ -195,7 +195,7 @@ def render_to_folder(args: RenderArgs) -> list[Path]:
         camera = dataset.cameras[i : i + 1].to(model.device)
         try:
             out = render_uncertainty(model, camera, posterior, chunk=args.chunk, volume=args.volume)
-        except (ValueError, DataError) as err:
+        except DataError as err:
             raise UnsupportedRunError(f"--volume {args.volume}: {err}") from err
         arrays = {k: v.numpy() for k, v in out.items()}
         path = args.output_dir / f"{args.split}_{i:04d}.npz"
