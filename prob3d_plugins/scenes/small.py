@@ -20,9 +20,12 @@ KINDS = ("static", "dynamic", "object-removal", "collection")
 
 def small_scene(kind: str, root: Path, resolution: int) -> Path:
     """Generate (or reuse) ``root/<kind>_<resolution>``: static and dynamic scenes of 20 training and 4 evaluation
-    views, an object-removal scene of 10 + 4, a collection of 4 instances (1 held out) of 6 + 2 views."""
+        views, an object-removal scene of 10 + 4, a collection of 4 instances (1 held out) of 6 + 2 views. A folder that
+    holds a finished scene (its ``prob3d_scene.json``) is reused as it is."""
     out = Path(root) / f"{kind}_{resolution}"
-    common = dict(out=out, resolution=resolution, progress=False)
+    if (out / "prob3d_scene.json").is_file():
+        return out  # made by an earlier call (generate's own check would compare tuple options with their JSON lists)
+    common = dict(out=out, resolution=resolution, progress=False, overwrite=True)
     options: SceneOptions
     if kind == "static":
         options = StaticOptions(num_train=20, num_eval=4, **common)
