@@ -275,6 +275,8 @@ def fit_laplace(
             selection_seconds=time.perf_counter() - start,
         )
     info.update(map_check(curv.gradient, curv.h, float(prior_precision)))
+    # a random subset's gradient estimate is noisy even at an exact minimum: about sqrt(N / n) posterior stds
+    info["map_noise_floor_in_stds"] = 0.0 if curv.mode == "every-ray" else (curv.num_train_rays / curv.num_rays) ** 0.5
     backgrounds = []
     for k in range(1, len(perturbed_fields(model))):  # a disentangled run's background volumes
         bg = accumulate_curvature(pipeline, geometry, num_batches, (), min_noise_var, volume=k)
@@ -359,6 +361,7 @@ def summary(posterior: LaplacePosterior) -> dict:
         "map_newton_step_rms",
         "map_newton_step_in_stds_median",
         "map_newton_step_in_stds_max",
+        "map_noise_floor_in_stds",
         "hessian_seconds",
         "selection_seconds",
         "total_seconds",
