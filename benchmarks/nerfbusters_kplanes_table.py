@@ -190,8 +190,8 @@ def run(args: Args) -> str:
                         args.threads,
                     )
                     timings[f"{mesh}/{stamp}_s"] = time.time() - start
-                if not (run_dir / "config.yml").exists():
-                    continue
+                if not list((run_dir / "nerfstudio_models").glob("*.ckpt")):
+                    continue  # not trained (or cut short)
                 results[(name, mesh, seed)] = _evaluate(run_dir / "config.yml", out / mesh / f"{stamp}.json", args)
                 events = _events(run_dir)
                 activity[(name, mesh, seed)] = {
