@@ -1,7 +1,7 @@
 """One prepared device check: CUDA parity of the components, K-Planes training speed, a 40-cube DSDS step and a
 50-step posterior sample, written as one JSON file.
 
-Run it through ``benchmarks/gpu_check.sh`` on a machine with one CUDA GPU (under 8 minutes), or with
+Run it through ``benchmarks/gpu_check.sh`` on a machine with one CUDA GPU (about 8-12 minutes with the presets), or with
 ``--device cpu --quick`` anywhere (what CI runs, so the script keeps working). Every check runs on its own; a
 failing check records its error and the others still run, and the JSON always gets written.
 
