@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from prob3d_plugins.scenes.errors import SceneError
 from prob3d_plugins.scenes.generate import (
     CollectionOptions,
     DynamicOptions,
@@ -36,6 +37,6 @@ def small_scene(kind: str, root: Path, resolution: int) -> Path:
     elif kind == "collection":
         options = CollectionOptions(num_instances=4, num_heldout=1, num_train=6, num_eval=2, **common)
     else:
-        raise ValueError(f"unknown scene kind {kind!r}; one of {KINDS}")
+        raise SceneError(f"unknown scene kind {kind!r}; one of {KINDS}")
     generate(options)
     return out
