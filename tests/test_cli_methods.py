@@ -39,6 +39,8 @@ LAYOUTS = {
     "kplanes-appearance-small": ("static", ["prob3d-scene"]),
     "nerfbusters": ("static", ["prob3d-scene"]),
     "nerfbusters-small": ("static", ["prob3d-scene"]),
+    "nerfbusters-kplanes": ("static", ["prob3d-scene"]),
+    "nerfbusters-kplanes-small": ("static", ["prob3d-scene"]),
     "disentangled-nerf": ("static", []),
     "disentangled-nerf-small": ("static", []),
     "triplane-latent": ("collection", []),
@@ -48,6 +50,9 @@ LAYOUTS = {
 FASTER = {
     "nerfbusters": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
     "nerfbusters-small": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
+    "nerfbusters-kplanes": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"]
+    + ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
+    "nerfbusters-kplanes-small": ["--pipeline.model.num-cubes", "1", "--pipeline.model.cube-chunk", "1"],
     "kplanes": ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
     "kplanes-dynamic": ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
     "kplanes-appearance": ["--pipeline.model.grid-base-resolution", "16", "16", "16"],
