@@ -31,6 +31,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 import trimesh
+from nerfstudio.utils.math import intersect_aabb
 from scipy.spatial import cKDTree
 from torch import Tensor
 
@@ -152,15 +153,6 @@ def _density(fn: DensityFn, points: Tensor, chunk: int) -> Tensor:
     return torch.cat(out) if out else torch.zeros(0)
 
 
-def _box_segment(origins: Tensor, dirs: Tensor, aabb: Tensor) -> tuple[Tensor, Tensor]:
-    """Entry and exit distances of rays through the box (exit <= entry: missed)."""
-    inv = 1.0 / torch.where(dirs.abs() < 1e-12, torch.full_like(dirs, 1e-12), dirs)
-    t0, t1 = (aabb[0] - origins) * inv, (aabb[1] - origins) * inv
-    near = torch.minimum(t0, t1).amax(-1).clamp_min(0.0)
-    far = torch.maximum(t0, t1).amin(-1)
-    return near, far
-
-
 def floater_weights(
     density_fn: DensityFn,
     truth: SceneTruth,
@@ -180,7 +172,7 @@ def floater_weights(
         bundle = eval_cameras[i : i + 1].generate_rays(camera_indices=0)
         origins = bundle.origins[::pixel_stride, ::pixel_stride].reshape(-1, 3).float()
         dirs = bundle.directions[::pixel_stride, ::pixel_stride].reshape(-1, 3).float()
-        near, far = _box_segment(origins, dirs, aabb.float())
+        near, far = intersect_aabb(origins, dirs, aabb.float().reshape(6))  # misses: near == far
         hit = far > near
         origins, dirs, near, far = origins[hit], dirs[hit], near[hit], far[hit]
         steps = (torch.arange(samples_per_ray, dtype=torch.float32) + 0.5) / samples_per_ray
