@@ -50,6 +50,16 @@ with ``prob3d-eval-protocol`` (``--downscale-factor`` as the reproduce table), a
 
 ``python benchmarks/uncertainty_benchmark.py --cleanup-runs runs/nb --meshes bunny cow airplane --out DIR``
 
+The fair race (issue 33 item 5, :func:`race`): on converged K-Planes bases with floaters and their 1000-step
+``+vis+DSDS`` fine-tunes (``nerfbusters_kplanes_table.py --rows +vis+DSDS --seeds 0 --finetune-steps 1000``, one
+folder of validation meshes, one of test meshes), the clean-up threshold matched to the fine-tune's coverage and the
+best-PSNR one are chosen on the validation meshes; the test meshes are then scored once at those and the default,
+with the 3D floater mass and surface kept, and the wall time of each row's commands::
+
+    python benchmarks/uncertainty_benchmark.py --race-validation runs/race/val --validation-meshes bone cube \
+        --race-test runs/race/test --meshes bunny cow airplane \
+        --thresholds 0.05 0.1 0.2 0.3 0.5 0.7 0.9 0.95 --out DIR
+
 ``--side-by-side THRESHOLD`` (with ``--cleanup-runs``) times, back to back per scene, the ``+vis+DSDS`` fine-tune and
 one ``prob3d-uncertainty-clean`` process that fits the posterior itself (:func:`side_by_side`).
 
@@ -625,6 +635,178 @@ def validated_cleanup(
     return text
 
 
+RACE_METRICS: tuple[tuple[str, str, str], ...] = (
+    ("psnr", "PSNR (masked)", "{:.2f}"),
+    ("psnr_unmasked", "PSNR (all)", "{:.2f}"),
+    ("depth_mse", "Depth MSE", "{:.4f}"),
+    ("coverage", "Coverage", "{:.3f}"),
+    ("floater_weight_seen", "Floater wt.", "{:.4f}"),
+    ("floater_volume", "Floater vol.", "{:.3f}"),
+    ("surface_kept", "Surface kept", "{:.3f}"),
+    ("seconds", "s per scene", "{:.0f}"),
+)
+"""(result key, header, format) of the race's columns; ``seconds`` is the wall time of the command(s) that made the
+row from the base (the fine-tune's ``ns-train``; the clean-up's ``prob3d-uncertainty`` fit plus its
+``prob3d-uncertainty-clean``)."""
+RACE_DIFFS = ("psnr", "psnr_unmasked", "coverage", "floater_weight_seen", "floater_volume", "surface_kept")
+RACE_FINETUNE = "plus_visplus_DSDS_s0"  # nerfbusters_kplanes_table._stamp("+vis+DSDS") + "_s0"
+
+
+def _race_eval(config: Path, metrics: Path, band: float) -> dict:
+    """``prob3d-eval-protocol`` with the exact GT and the 3D floater metrics, as ``nerfbusters_kplanes_table.py``."""
+    if not metrics.is_file():
+        _sh(["prob3d-eval-protocol", "--load-config", str(config), "--output-path", str(metrics)]
+            + ["--ground-truth", "exact", "--floaters", "--floater-band", f"{band:g}", "--no-lpips"])  # fmt: skip
+    return json.loads(metrics.read_text())["results"]
+
+
+def _race_scene(table_dir: Path, mesh: str, out: Path, thresholds: list[float], band: float, record: dict) -> dict:
+    """One scene of the race: the base, its +vis+DSDS fine-tune and the Laplace clean-up at each threshold.
+
+    Returns ``{row: results}`` with ``seconds`` added to each made row; fits and cleans only what is missing."""
+    base = table_dir / mesh / "runs" / "toy" / "kplanes-small" / "base"
+    finetune = table_dir / mesh / "runs" / "toy" / "nerfbusters-kplanes-small" / RACE_FINETUNE
+    if not (base / "config.yml").is_file() or not list((finetune / "nerfstudio_models").glob("*.ckpt")):
+        raise Prob3dError(f"{table_dir / mesh}: no kplanes-small base or no +vis+DSDS seed-0 fine-tune; run "
+                          "nerfbusters_kplanes_table.py --rows +vis+DSDS --seeds 0 there first")  # fmt: skip
+    mine = out / mesh
+    mine.mkdir(parents=True, exist_ok=True)
+    rows = {"base": _race_eval(base / "config.yml", mine / "base.json", band)}
+    timings_path = table_dir / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+    ft = dict(_race_eval(finetune / "config.yml", mine / "finetune.json", band))
+    key = f"{mesh}/{RACE_FINETUNE}_s"
+    if key in timings:
+        record[f"{mesh}/finetune_s"] = timings[key]
+    ft["seconds"] = record.get(f"{mesh}/finetune_s", float("nan"))
+    rows["finetune"] = ft
+    laplace = mine / "laplace.pt"
+    if not laplace.is_file():
+        record[f"{mesh}/fit_s"] = _sh(["prob3d-uncertainty", "--load-config", str(base / "config.yml"),
+                                       "--output-path", str(laplace)])  # fmt: skip
+    for thr in thresholds:
+        name = f"cleaned_t{thr:g}"
+        found = list((mine / "runs").rglob(f"{name}/config.yml"))
+        if not found:
+            record[f"{mesh}/{name}_s"] = _sh(
+                ["prob3d-uncertainty-clean", "--load-config", str(base / "config.yml"), "--laplace", str(laplace)]
+                + ["--output-dir", str(mine / "runs"), "--name", name, "--threshold", f"{thr:g}"]
+            )
+            found = list((mine / "runs").rglob(f"{name}/config.yml"))
+        config = found[0]
+        row = dict(_race_eval(config, mine / f"{name}.json", band))
+        row["seconds"] = record.get(f"{mesh}/fit_s", float("nan")) + record.get(f"{mesh}/{name}_s", float("nan"))
+        rows[f"clean {thr:g}"] = row
+    return rows
+
+
+def _race_table(per_scene: dict[str, dict[str, dict]], rows: list[tuple[str, str]], refs: list[tuple[str, str]]) -> str:
+    """Means over scenes and paired differences (same scene) with 95% t-intervals, for ``rows`` = [(key, label)]."""
+    from prob3d_plugins.common.stats import format_interval, mean_interval, paired_difference
+
+    scenes = list(per_scene)
+    lines = [
+        "| Row | n | " + " | ".join(h for _, h, _ in RACE_METRICS) + " |",
+        "|---|---|" + "---|" * len(RACE_METRICS),
+    ]
+    for key, label in rows:
+        runs = [per_scene[s][key] for s in scenes if key in per_scene[s]]
+        cells = []
+        for metric, _, fmt in RACE_METRICS:
+            mean, _ = mean_interval([r.get(metric) for r in runs])
+            cells.append("n/a" if mean != mean else fmt.format(mean))
+        lines.append(f"| {label} | {len(runs)} | " + " | ".join(cells) + " |")
+    for ref, ref_label in refs:
+        lines += ["", f"Paired differences against {ref_label} (same scene), mean [95% t-interval]:", ""]
+        lines += ["| Row | pairs | " + " | ".join(RACE_DIFFS) + " |", "|---|---|" + "---|" * len(RACE_DIFFS)]
+        for key, label in rows:
+            if key == ref:
+                continue
+            pairs = [(per_scene[s][key], per_scene[s][ref]) for s in scenes if key in per_scene[s]]
+            cells, n = [], 0
+            for metric in RACE_DIFFS:
+                mean, half, k = paired_difference([a.get(metric) for a, _ in pairs], [b.get(metric) for _, b in pairs])
+                n = max(n, k)
+                cells.append(format_interval(mean, half, "{:+.4f}" if "floater" in metric else "{:+.3f}"))
+            lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def race(
+    val_dir: Path,
+    val_meshes: list[str],
+    test_dir: Path,
+    test_meshes: list[str],
+    out: Path,
+    thresholds: list[float],
+    default_threshold: float,
+    band: float,
+) -> str:
+    """The fair clean-up race of issue 33 item 5, on converged K-Planes bases with floaters (issue 30's scenes).
+
+    ``val_dir`` / ``test_dir``: ``nerfbusters_kplanes_table.py --rows +vis+DSDS --seeds 0 --finetune-steps 1000``
+    folders (a ``kplanes-small`` base per mesh and its Nerfbusters fine-tune). On the validation meshes every
+    ``thresholds`` value is run; the *matched* threshold is the one whose mean coverage is nearest the fine-tunes'
+    mean coverage there, and the *best-PSNR* one the highest mean unmasked PSNR (the rule that chose the default on
+    nerfacto). Only then are the test meshes run, at the default, matched and best-PSNR thresholds, beside their base
+    and fine-tune; every row scored with the exact GT, the floater mass and the surface kept. Writes
+    ``<out>/race.{md,json}``."""
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    record_path = out / "race.json"
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    val: dict[str, dict[str, dict]] = {}
+    for mesh in val_meshes:
+        val[mesh] = _race_scene(val_dir.resolve(), mesh, out / "validation", thresholds, band, record)
+        record_path.write_text(json.dumps(record, indent=2))
+    target = float(np.mean([val[m]["finetune"]["coverage"] for m in val_meshes]))
+    coverage = {t: float(np.mean([val[m][f"clean {t:g}"]["coverage"] for m in val_meshes])) for t in thresholds}
+    unmasked = {t: float(np.mean([val[m][f"clean {t:g}"]["psnr_unmasked"] for m in val_meshes])) for t in thresholds}
+    matched = min(thresholds, key=lambda t: (abs(coverage[t] - target), -t))
+    best = max(thresholds, key=lambda t: (unmasked[t], t))
+    chosen = sorted({default_threshold, matched, best})
+    test: dict[str, dict[str, dict]] = {}
+    for mesh in test_meshes:
+        test[mesh] = _race_scene(test_dir.resolve(), mesh, out / "test", chosen, band, record)
+        record_path.write_text(json.dumps(record, indent=2))
+
+    def label(t: float) -> str:
+        tags = [
+            n for n, v in (("default", default_threshold), ("matched coverage", matched), ("best PSNR", best)) if v == t
+        ]
+        return f"Laplace clean-up, threshold {t:g} ({', '.join(tags)})"
+
+    rows = [("base", "kplanes-small base"), ("finetune", "+vis+DSDS fine-tune")]
+    rows += [(f"clean {t:g}", label(t)) for t in chosen]
+    val_rows = rows[:2] + [(f"clean {t:g}", f"Laplace clean-up, threshold {t:g}") for t in thresholds]
+    lines = [
+        f"Validation ({', '.join(val_meshes)}): fine-tune coverage {target:.3f}; per threshold the mean coverage / "
+        "unmasked PSNR:",
+        "",
+        "| threshold | " + " | ".join(f"{t:g}" for t in thresholds) + " |",
+        "|---|" + "---|" * len(thresholds),
+        "| coverage | " + " | ".join(f"{coverage[t]:.3f}" for t in thresholds) + " |",
+        "| PSNR (all) | " + " | ".join(f"{unmasked[t]:.2f}" for t in thresholds) + " |",
+        "",
+        f"Matched coverage: **{matched:g}**; best unmasked PSNR: **{best:g}**; default: {default_threshold:g}.",
+        "",
+        _race_table(val, val_rows, [("base", "the base")]),
+        "",
+        f"## Test ({', '.join(test_meshes)}), scored once after the thresholds were fixed",
+        "",
+        _race_table(test, rows, [("base", "the base"), ("finetune", "the +vis+DSDS fine-tune")]),
+        "",
+    ]
+    text = "\n".join(lines)
+    record.update(matched=matched, best_psnr=best, default=default_threshold, target_coverage=target,
+                  validation_coverage={f"{t:g}": v for t, v in coverage.items()},
+                  validation_psnr_unmasked={f"{t:g}": v for t, v in unmasked.items()},
+                  test={m: {k: {q: r.get(q) for q, _, _ in RACE_METRICS} for k, r in rs.items()} for m, rs in test.items()})  # fmt: skip
+    record_path.write_text(json.dumps(record, indent=2, default=float))
+    (out / "race.md").write_text(text)
+    return text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=Path)
@@ -666,7 +848,17 @@ def main() -> None:
         help="with --cleanup-runs: time the one-process clean-up at THRESHOLD and the DSDS fine-tune back to back",
     )
     parser.add_argument("--finetune-steps", type=int, default=30, help="DSDS fine-tune iterations (--side-by-side)")
+    parser.add_argument(
+        "--race-validation", type=Path, help="race: nerfbusters_kplanes_table.py folder of the validation meshes"
+    )
+    parser.add_argument("--race-test", type=Path, help="race: nerfbusters_kplanes_table.py folder of the test meshes")
+    parser.add_argument("--default-threshold", type=float, default=0.1, help="race: prob3d-uncertainty-clean's default")
+    parser.add_argument("--floater-band", type=float, default=0.1, help="race: floater band (world units)")
     args = parser.parse_args()
+    if args.race_validation is not None and args.race_test is not None:
+        print(race(args.race_validation, args.validation_meshes, args.race_test, args.meshes, args.out,
+                   args.thresholds, args.default_threshold, args.floater_band))  # fmt: skip
+        return
     if args.cleanup_runs is not None and args.side_by_side is not None:
         print(side_by_side(args.cleanup_runs, args.meshes, args.out, args.side_by_side, args.finetune_steps,
                            args.downscale_factor))  # fmt: skip
