@@ -366,6 +366,19 @@ def test_existing_output_rules(tmp_path, capsys):
     assert (other / "notes.txt").read_text() == "mine"
 
 
+def test_a_stored_manifest_with_tuple_options_is_the_same_dataset(tmp_path):
+    """Options held as tuples (an object-removal scene's, a collection's) are stored as JSON lists; the same dataset
+    asked for again is reused, not refused as a different one."""
+    from prob3d_plugins.scenes.writer import MANIFEST, check_output
+
+    manifest = {"kind": "object-removal", "params": {"object_offset": (0.1, 0.0, 0.2), "seed": 0}}
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    assert check_output(tmp_path, manifest, overwrite=False) is True
+    other = {"kind": "object-removal", "params": {"object_offset": (0.1, 0.0, 0.3), "seed": 0}}
+    with pytest.raises(Exception, match="already holds a different dataset"):
+        check_output(tmp_path, other, overwrite=False)
+
+
 def test_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
     from prob3d_plugins.scenes import writer
 

@@ -25,7 +25,7 @@ def small_scene(kind: str, root: Path, resolution: int) -> Path:
     holds a finished scene (its ``prob3d_scene.json``) is reused as it is."""
     out = Path(root) / f"{kind}_{resolution}"
     if (out / "prob3d_scene.json").is_file():
-        return out  # made by an earlier call (generate's own check would compare tuple options with their JSON lists)
+        return out  # made by an earlier call: reused without building the options
     common = dict(out=out, resolution=resolution, progress=False, overwrite=True)
     options: SceneOptions
     if kind == "static":

@@ -77,7 +77,7 @@ def check_output(out: Path, manifest: dict, overwrite: bool) -> bool:
             old = json.loads(existing.read_text())
         except (OSError, json.JSONDecodeError):
             old = None
-        if old == manifest:
+        if old == json.loads(json.dumps(manifest)):  # as stored: tuples are JSON lists
             return True
         if not overwrite:
             kind = old.get("kind") if isinstance(old, dict) else "unknown"
