@@ -87,7 +87,8 @@ ALLOWED: Sequence[Allowed] = (
         "prob3d_plugins/laplace/jacobians.py",
         "ray_jacobians",
         "expected one call of the model's field per render",
-        "laplace.methods rejects unsupported runs (UnsupportedRunError) before the Jacobians are taken",
+        "an internal invariant: every model laplace.methods accepts calls its perturbed field at least once per "
+        "render (the others are refused with UnsupportedRunError before the Jacobians are taken)",
     ),
     Allowed(
         "prob3d_plugins/nerfbusters/terms.py",
