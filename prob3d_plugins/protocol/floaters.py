@@ -31,6 +31,8 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 import trimesh
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.model_components.ray_samplers import UniformSampler
 from nerfstudio.utils.math import intersect_aabb
 from scipy.spatial import cKDTree
 from torch import Tensor
@@ -168,6 +170,7 @@ def floater_weights(
     """``floater_weight_seen`` / ``floater_weight_all`` (see the module docstring) over the evaluation rays."""
     band_m = band * truth.scale
     off_seen = off_all = total = 0.0
+    sampler = UniformSampler(num_samples=samples_per_ray, train_stratified=False)
     for i in range(len(eval_cameras)):
         bundle = eval_cameras[i : i + 1].generate_rays(camera_indices=0)
         origins = bundle.origins[::pixel_stride, ::pixel_stride].reshape(-1, 3).float()
@@ -175,15 +178,12 @@ def floater_weights(
         near, far = intersect_aabb(origins, dirs, aabb.float().reshape(6))  # misses: near == far
         hit = far > near
         origins, dirs, near, far = origins[hit], dirs[hit], near[hit], far[hit]
-        steps = (torch.arange(samples_per_ray, dtype=torch.float32) + 0.5) / samples_per_ray
-        t = near[:, None] + (far - near)[:, None] * steps[None]
-        delta = ((far - near) / samples_per_ray)[:, None].expand_as(t)
-        points = origins[:, None] + dirs[:, None] * t[..., None]
+        rays = RayBundle(origins, dirs, torch.ones_like(near[:, None]), nears=near[:, None], fars=far[:, None])
+        samples = sampler(rays)  # bins of equal length between near and far, evaluated at their midpoints
+        points = samples.frustums.get_positions()
         flat = points.reshape(-1, 3)
-        sigma = _density(density_fn, flat, chunk).reshape(t.shape).clamp_min(0.0)
-        alpha = 1.0 - torch.exp(-sigma * delta)
-        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha[:, :-1] + 1e-10], dim=1), dim=1)
-        weights = (alpha * trans).reshape(-1)
+        sigma = _density(density_fn, flat, chunk).reshape(*points.shape[:-1], 1).clamp_min(0.0)
+        weights = samples.get_weights(sigma).reshape(-1)
         keep = weights > 1e-6  # distances only where weight is
         idx = torch.nonzero(keep).reshape(-1)
         d = distance(flat[idx].double().numpy(), upper=2 * band_m)
