@@ -14,6 +14,9 @@ Variants (``--variants``):
   (:class:`prob3d_plugins.common.optimizers.FastAdamOptimizerConfig`).
 - ``nerfstudio-encoding``: ``after`` with nerfstudio's own ``KPlanesEncoding`` (one per scale, one ``grid_sample``
   per plane) in our field and proposal networks (K-Planes methods only).
+- ``compiled``: ``after`` with ``torch.compile`` (inductor) of the k-planes encoding's forward and the decoder MLPs'
+  layers (a probe of issue 31's ``torch.compile`` item; compiling ``KPlanesDensityField.density_at`` whole stops
+  in dynamo's guard builder on torch 2.14). Needs ``before`` in ``--variants`` for the ratio columns.
 
 Every variant of a run uses ``--threads`` torch threads (0: torch's default, one per core). Besides wall time it
 reports CPU time per step (``time.process_time``: all threads, user + system; with one thread less sensitive to other
@@ -41,7 +44,7 @@ from torch import Tensor, nn
 
 from prob3d_plugins.common.step_profile import METHODS
 
-VARIANTS = ("before", "after", "nerfstudio-encoding")
+VARIANTS = ("before", "after", "nerfstudio-encoding", "compiled")
 
 
 class NerfstudioKPlanes(nn.Module):
@@ -103,6 +106,11 @@ def apply_variant(variant: str, threads: int) -> None:
         from prob3d_plugins.kplanes import field
 
         field.KPlanesEncoding = NerfstudioKPlanes  # type: ignore[misc,assignment]
+    if variant == "compiled":
+        from prob3d_plugins.kplanes import field
+
+        encoding.KPlanesEncoding.forward = torch.compile(encoding.KPlanesEncoding.forward)  # type: ignore[method-assign]
+        field.BiasFreeMLP._layers = torch.compile(field.BiasFreeMLP._layers)  # type: ignore[method-assign]
 
 
 def run_one(args: argparse.Namespace) -> dict[str, Any]:
