@@ -17,6 +17,10 @@
 - ``compare-priors``: cube priors side by side on held-out cubes: one-step denoising IoU at t = 10 and 50, and one
   released DSDS step on cubes with isolated floaters (floaters deleted, surface kept); the test a retrained prior
   must pass before it replaces the shipped one.
+- ``prior-on-floaters``: what one released DSDS step of each of several priors would do to a trained run's own
+  density cubes (a ``prob3d-make-scene`` scene, so the exact mesh is known): of the occupied voxels farther than a
+  band from the true surface (floaters), the share the prior calls empty, and of those near it, the share it keeps.
+  Answers whether a prior, e.g. one trained longer, would make DSDS act on that run.
 - ``figure``: Table 5.3's bars (masked PSNR, SSIM, depth MSE, mean normal error, coverage; one bar per row) from a
   table that ``reproduce`` / ``prob3d-eval-table`` wrote (``.md``, e.g. one in ``benchmarks/results/``, or ``.csv``).
 
@@ -27,6 +31,7 @@ Examples::
     python benchmarks/nerfbusters_benchmark.py reproduce --out runs/nerfbusters_toy --pseudo-gt-steps 600 --eval-only
     python benchmarks/nerfbusters_benchmark.py prior-activity --load-config runs/nerfbusters_toy/bunny/runs/toy/nerfacto/baseline/config.yml
     python benchmarks/nerfbusters_benchmark.py compare-priors --priors prob3d_plugins/data/cube_prior runs/prior/final
+    python benchmarks/nerfbusters_benchmark.py prior-on-floaters --load-config RUN/config.yml --priors data/cube_prior runs/prior/final
     python benchmarks/nerfbusters_benchmark.py figure --table benchmarks/results/nerfbusters_cpu_2026-12-12.md
 """
 
@@ -172,6 +177,27 @@ class ComparePriors:
 
 
 @dataclass
+class PriorOnFloaters:
+    """One released DSDS step of each prior on a trained run's density cubes, scored against the exact mesh."""
+
+    load_config: Path = Path("runs/nb_kplanes/bunny/runs/toy/kplanes-small/base/config.yml")
+    """A run on a ``prob3d-make-scene`` static scene (any model with ``field.density_fn``)."""
+    priors: tuple[Path, ...] = (Path("data/cube_prior"),)
+    """Prior folders to compare (``final/`` of ``prob3d-train-cube-prior``, or the shipped ``data/cube_prior``)."""
+    num_cubes: int = 64
+    """Cubes: half centred by the run's density (clamped to [0, 1], over uniform candidates; the occupancy grid's
+    ``density`` rule), half uniform in the cube box (``NerfbustersTermsConfig``'s box and sizes)."""
+    band: float = 0.1
+    """Floater band in world units (as ``prob3d-eval-protocol --floater-band``)."""
+    seed: int = 0
+    """Seed of the cube placement (and of the ``noised`` form's noise)."""
+    forms: tuple[str, ...] = ("released", "noised")
+    """DSDS forms (``DSDS_FORMS``: ``released``, ``thesis``, ``noised``); the binarisation is the released one."""
+    output_path: Optional[Path] = None
+    """Also write the results as JSON here."""
+
+
+@dataclass
 class Figure:
     """Table 5.3's bars from a table written by ``reproduce`` / ``prob3d-eval-table``."""
 
@@ -190,6 +216,7 @@ Command = Union[
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
     Annotated[PriorActivity, tyro.conf.subcommand("prior-activity")],
     Annotated[ComparePriors, tyro.conf.subcommand("compare-priors")],
+    Annotated[PriorOnFloaters, tyro.conf.subcommand("prior-on-floaters")],
     Annotated[Figure, tyro.conf.subcommand("figure")],
 ]
 
@@ -480,6 +507,91 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
     return out
 
 
+def run_prior_on_floaters(cfg: PriorOnFloaters) -> dict:
+    """Per prior, on the same cubes of the run's densities (binarised as the released DSDS, tau = 0.01): the occupied
+    voxels split by their distance to the true surface (floaters: farther than ``band``), and the share of each that
+    the prior's one-step x0 calls empty (``floaters_deleted``, ``surface_deleted``); also the share of the empty voxels
+    it calls occupied."""
+    import torch
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from prob3d_plugins.common import compat
+    from prob3d_plugins.nerfbusters.cube_prior import CubePrior
+    from prob3d_plugins.nerfbusters.cube_sampling import cube_points, cube_sizes, uniform_points
+    from prob3d_plugins.nerfbusters.losses import DSDS_FORMS, RELEASED_DSDS, density_to_cube, dsds_targets
+    from prob3d_plugins.nerfbusters.terms import NerfbustersTermsConfig
+    from prob3d_plugins.protocol.floaters import SurfaceDistance, truth_of_pipeline
+
+    compat.apply()
+    _, pipeline, _, _ = eval_setup(cfg.load_config, test_mode="inference")
+    model = pipeline.model
+    truth = truth_of_pipeline(pipeline)
+    terms = NerfbustersTermsConfig()
+    box = model.scene_box.aabb.float().cpu()
+    centre, half = box.mean(dim=0), (box[1] - box[0]) / 2
+    cube_box = torch.stack([centre - half * terms.cube_box_scale, centre + half * terms.cube_box_scale])
+    gen = torch.Generator().manual_seed(cfg.seed)
+    density_fn = model.field.density_fn
+    with torch.no_grad():
+        candidates = uniform_points(cube_box, 20_000, gen)
+        weight = density_fn(candidates.to(model.device)).reshape(-1).float().cpu().clamp(0, 1)
+        n_imp = cfg.num_cubes // 2
+        picked = candidates[torch.multinomial(weight + 1e-12, n_imp, replacement=True, generator=gen)]
+        centres = torch.cat([picked, uniform_points(cube_box, cfg.num_cubes - n_imp, gen)])
+        sizes = cube_sizes(cube_box, cfg.num_cubes, terms.cube_scale_range, gen)
+        r = terms.cube_resolution
+        points = cube_points(centres, sizes, r, cube_box)
+        density = torch.cat([density_fn(p.reshape(-1, 3).to(model.device)).reshape(1, r, r, r).float().cpu()
+                             for p in points])  # fmt: skip
+    x = density_to_cube(density, RELEASED_DSDS["tau"], RELEASED_DSDS["occupied_at_tau"])
+    occupied = x > 0
+    band_m = cfg.band * truth.scale
+    distance = SurfaceDistance(truth.mesh, spacing=band_m / 4)
+    far = torch.zeros_like(occupied)
+    idx = torch.nonzero(occupied.reshape(-1)).reshape(-1)
+    if len(idx):
+        d = distance(points.reshape(-1, 3)[idx].double().numpy(), upper=2 * band_m)
+        far.view(-1)[idx] = torch.from_numpy(d > band_m)
+    floaters, surface = occupied & far, occupied & ~far
+    out: dict = {
+        "load_config": str(cfg.load_config),
+        "cubes": cfg.num_cubes,
+        "band": cfg.band,
+        "occupied_fraction": float(occupied.float().mean()),
+        "floater_share_of_occupied": float(floaters.sum() / occupied.sum().clamp_min(1)),
+        "priors": {},
+    }
+    scales = sizes / float((cube_box[1] - cube_box[0]).max())
+    for path in cfg.priors:
+        prior, meta = CubePrior.from_pretrained(path)
+        prior.eval()
+        row: dict = {
+            "step": meta.get("step"),
+            "cubes_seen": (meta.get("step") or 0) * (meta.get("batch_size") or 8) * (meta.get("world_size") or 1),
+        }
+        for form in cfg.forms:
+            kwargs = {k: v for k, v in DSDS_FORMS[form].items() if k != "w"}
+            with torch.no_grad():
+                x0 = torch.cat(
+                    [
+                        dsds_targets(prior, density[i : i + 16], generator=torch.Generator().manual_seed(cfg.seed),
+                                     scale=scales[i : i + 16], **kwargs)
+                        for i in range(0, cfg.num_cubes, 16)
+                    ]
+                ).reshape(density.shape)  # fmt: skip
+            empty = x0 < 0
+            row[form] = {
+                "floaters_deleted": float(empty[floaters].float().mean()) if bool(floaters.any()) else float("nan"),
+                "surface_deleted": float(empty[surface].float().mean()) if bool(surface.any()) else float("nan"),
+                "empty_filled": float((~empty[~occupied]).float().mean()),
+            }
+        out["priors"][str(path)] = row
+    if cfg.output_path is not None:
+        cfg.output_path.parent.mkdir(parents=True, exist_ok=True)
+        cfg.output_path.write_text(json.dumps(out, indent=2))
+    return out
+
+
 def run_figure(cfg: Figure) -> Path:
     """Draw :func:`table53_figure` from ``cfg.table``."""
     rows, heading = table_rows(cfg.table, cfg.index)
@@ -496,6 +608,8 @@ def main(command: Optional[Command] = None) -> None:
         print(json.dumps(run_prior_activity(cfg), indent=2))
     elif isinstance(cfg, ComparePriors):
         print(json.dumps(run_compare_priors(cfg), indent=2))
+    elif isinstance(cfg, PriorOnFloaters):
+        print(json.dumps(run_prior_on_floaters(cfg), indent=2))
     elif isinstance(cfg, Figure):
         print(f"wrote {run_figure(cfg)}")
     else:
