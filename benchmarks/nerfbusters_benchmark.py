@@ -172,6 +172,9 @@ class ComparePriors:
     already exact, so 50 and 200 tell priors apart)."""
     floater_fraction: float = 0.01
     """Fraction of each cube's empty voxels turned into isolated floaters for the DSDS test."""
+    blob_radius: float = 5.0
+    """Radius (voxels) of the one solid ball of floater per cube in the second DSDS test (``blob_*`` scores): a
+    connected floater, like the haze of a NeRF, against the isolated voxels of the first."""
     output_path: Optional[Path] = None
     """Also write the results as JSON here."""
 
@@ -458,6 +461,21 @@ def _with_floaters(cubes, seed: int, fraction: float):
     return clean, floaters, torch.where(clean | floaters, 1.0, 0.0)
 
 
+def _with_blob(cubes, seed: int, radius: float):
+    """``(clean, floaters, held)`` as :func:`_with_floaters`, the floater being one solid ball of ``radius`` voxels
+    per cube, centred on a random voxel (its occupied voxels stay surface)."""
+    import torch
+
+    clean = cubes[:, 0] > 0
+    n, r = clean.shape[0], clean.shape[-1]
+    gen = torch.Generator().manual_seed(seed)
+    centres = torch.randint(0, r, (n, 3), generator=gen).float()
+    grid = torch.stack(torch.meshgrid(*[torch.arange(r, dtype=torch.float32)] * 3, indexing="ij"), dim=-1)
+    inside = ((grid[None] - centres[:, None, None, None]) ** 2).sum(-1) <= radius**2
+    floaters = inside & ~clean
+    return clean, floaters, torch.where(clean | floaters, 1.0, 0.0)
+
+
 def _floater_scores(x0, clean, floaters) -> dict[str, float]:
     """What one DSDS step's ``x0`` does to :func:`_with_floaters` cubes: voxels whose occupancy it flips, floaters it
     calls empty, surface voxels it keeps."""
@@ -471,7 +489,7 @@ def _floater_scores(x0, clean, floaters) -> dict[str, float]:
 def run_compare_priors(cfg: ComparePriors) -> dict:
     """Per prior, on the same held-out cubes: one-step denoising IoU/F1 at each t (and the noisy input's), and one
     released DSDS step (un-noised binary cube at t = 10) on the cubes with isolated floaters added: floaters deleted,
-    surface voxels kept, voxels flipped."""
+    surface voxels kept, voxels flipped; the same with one solid ball of floater per cube (``blob_*``)."""
     import torch
 
     from prob3d_plugins.nerfbusters.cube_data import evaluation_cubes
@@ -481,6 +499,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
 
     cubes, scales = evaluation_cubes(cfg.cubes, seed=cfg.seed)
     clean, floaters, held = _with_floaters(cubes, cfg.seed, cfg.floater_fraction)
+    _, blobs, held_blob = _with_blob(cubes, cfg.seed, cfg.blob_radius)
     kwargs = {k: v for k, v in RELEASED_DSDS.items() if k != "w"}
     out: dict = {"cubes": cfg.cubes, "seed": cfg.seed, "floaters": int(floaters.sum()), "priors": {}}
     for path in cfg.priors:
@@ -488,18 +507,22 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
         prior.eval()
         with torch.no_grad():
             scores, _ = validate(prior, cubes, scales, cfg.timesteps, cfg.seed)
-            x0 = torch.cat(
-                [
-                    dsds_targets(prior, held[i : i + 16], generator=torch.Generator().manual_seed(cfg.seed),
-                                 scale=scales[i : i + 16], **kwargs)
-                    for i in range(0, len(held), 16)
-                ]
+            x0, x0_blob = (
+                torch.cat(
+                    [
+                        dsds_targets(prior, cubes_in[i : i + 16], generator=torch.Generator().manual_seed(cfg.seed),
+                                     scale=scales[i : i + 16], **kwargs)
+                        for i in range(0, len(cubes_in), 16)
+                    ]
+                )
+                for cubes_in in (held, held_blob)
             )  # fmt: skip
         out["priors"][str(path)] = {
             "step": meta.get("step"),
             "cubes_seen": (meta.get("step") or 0) * (meta.get("batch_size") or 8) * (meta.get("world_size") or 1),
             **scores,
             **_floater_scores(x0, clean, floaters),
+            **{f"blob_{k}": v for k, v in _floater_scores(x0_blob, clean, blobs).items()},
         }
     if cfg.output_path is not None:
         cfg.output_path.parent.mkdir(parents=True, exist_ok=True)
