@@ -582,6 +582,12 @@ def run_prior_on_floaters(cfg: PriorOnFloaters) -> dict:
         "band": cfg.band,
         "occupied_fraction": float(occupied.float().mean()),
         "floater_share_of_occupied": float(floaters.sum() / occupied.sum().clamp_min(1)),
+        "density_quantiles_10_50_90": {
+            name: [float(q) for q in torch.quantile(density[mask][:1_000_000], torch.tensor([0.1, 0.5, 0.9]))]
+            if bool(mask.any())
+            else []
+            for name, mask in (("floaters", floaters), ("surface", surface))
+        },
         "priors": {},
     }
     scales = sizes / float((cube_box[1] - cube_box[0]).max())
