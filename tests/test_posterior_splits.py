@@ -70,6 +70,44 @@ def test_a_family_stratified_split_balances_validation_and_test_and_keeps_the_tr
         CollectionOptions(num_instances=10, num_heldout=4, stratify_heldout=True).validate()
 
 
+def test_a_heldout_seed_gives_new_heldout_instances_and_the_same_training_ones(tmp_path):
+    """--heldout-seed (a fresh test split, issue 32 item 5): the training instances are byte-identical to the
+    collection's without it, so a model trained there applies; the held-out ones are new, with the same roles and
+    stratified families."""
+    args = ["collection", "--num-instances", "10", "--num-heldout", "6", "--num-validation", "3", *TINY]
+    args += ["--families", "mesh", "primitive", "composed", "--meshes", "bunny", "--stratify-heldout"]
+    assert make_scene([*args, "--output-dir", str(tmp_path / "old")]) == 0
+    assert make_scene([*args, "--output-dir", str(tmp_path / "new"), "--heldout-seed", "1"]) == 0
+    old = json.loads((tmp_path / "old" / "collection.json").read_text())["instances"]
+    new = json.loads((tmp_path / "new" / "collection.json").read_text())["instances"]
+    assert old[:4] == new[:4]
+    for k in range(4):
+        for name in ("transforms_train.json", "train/frame_train_00000.png"):
+            a = (tmp_path / "old" / f"instance_{k:05d}" / name).read_bytes()
+            assert a == (tmp_path / "new" / f"instance_{k:05d}" / name).read_bytes()
+    assert [(e.get("role"), e["family"]) for e in new[4:]] == [(e.get("role"), e["family"]) for e in old[4:]]
+    assert all(a != b for a, b in zip(old[4:], new[4:], strict=True))  # every held-out instance is another object
+    for k in range(4, 10):
+        a = (tmp_path / "old" / f"instance_{k:05d}" / "train/frame_train_00000.png").read_bytes()
+        assert a != (tmp_path / "new" / f"instance_{k:05d}" / "train/frame_train_00000.png").read_bytes()
+    manifest = json.loads((tmp_path / "new" / "prob3d_scene.json").read_text())
+    assert manifest["params"]["heldout_seed"] == 1
+    assert "heldout_seed" not in json.loads((tmp_path / "old" / "prob3d_scene.json").read_text())["params"]
+    # the benchmark's --heldout-collection takes the new one for a run trained on the old one, and no other
+    from dataclasses import dataclass
+
+    from prob3d_plugins.triplane.benchmarking import BenchmarkError, with_heldout_collection
+
+    @dataclass
+    class Run:
+        collection: Path
+
+    assert with_heldout_collection(Run(tmp_path / "old"), tmp_path / "new").collection == tmp_path / "new"
+    assert make_scene([*args, "--output-dir", str(tmp_path / "other"), "--seed", "2"]) == 0
+    with pytest.raises(BenchmarkError, match="its training instances are not those"):
+        with_heldout_collection(Run(tmp_path / "old"), tmp_path / "other")
+
+
 def test_every_shape_fits_the_collection_box_and_is_seen(families):
     """Objects of every family stand inside SCENE_BOUND (the auto-decoder's box) and cover part of every image."""
     import imageio.v3 as iio

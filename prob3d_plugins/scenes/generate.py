@@ -214,6 +214,10 @@ class CollectionOptions(SceneOptions):
     equally as their sizes allow, so that a setting chosen on validation meets the same mix of shapes on test. The
     training instances are drawn exactly as without it (the same shapes, colours and views); only the held-out ones
     differ. Needs --families and --num-validation."""
+    heldout_seed: Optional[int] = None
+    """Draw the held-out instances from a stream of their own, seeded by --seed and this: the training instances
+    stay exactly those of the collection without it (a model trained there applies unchanged) and the held-out
+    ones are new: a fresh test split for a model whose settings were chosen on the old one."""
 
     kind = "collection"
 
@@ -227,6 +231,8 @@ class CollectionOptions(SceneOptions):
             doc["params"].pop("num_validation")
         if not doc["params"]["stratify_heldout"]:
             doc["params"].pop("stratify_heldout")
+        if doc["params"]["heldout_seed"] is None:
+            doc["params"].pop("heldout_seed")
         return doc
 
     def validate(self) -> None:
@@ -262,6 +268,7 @@ class CollectionOptions(SceneOptions):
             tuple(self.families),
             self.num_validation,
             self.stratify_heldout,
+            self.heldout_seed,
         )
 
 

@@ -350,6 +350,7 @@ def collection_scene(
     families: tuple[str, ...] = (),
     num_validation: int = 0,
     stratify_heldout: bool = False,
+    heldout_seed: Optional[int] = None,
 ) -> list[DatasetSpec]:
     """SRN style: ``num_instances`` objects (mesh, scale, yaw, colour and pattern variations), each in its own Blender
     folder with ``num_train`` + ``num_eval`` views on a sphere of radius 2.6 around it. The last ``num_heldout``
@@ -363,7 +364,11 @@ def collection_scene(
     three primitives stacked or side by side), each with a random solid, checker or procedural material.
 
     ``stratify_heldout`` gives the held-out instances their family by :func:`stratified_family` instead of the draw
-    (the draw is still made, so the random stream, and every training instance, is the same as without it)."""
+    (the draw is still made, so the random stream, and every training instance, is the same as without it).
+
+    ``heldout_seed`` draws the held-out instances from a stream of their own (seeded ``(seed, heldout_seed)``):
+    the training instances are those of the collection without it, byte for byte, and the held-out ones are new. A
+    multi-scene model trained on that collection is then scored on instances nobody has looked at."""
     if stratify_heldout and not (families and num_validation):
         raise SceneError("stratify_heldout needs families and num_validation > 0")
     for family in families:
@@ -375,6 +380,8 @@ def collection_scene(
     )
     specs = []
     for k in range(num_instances):
+        if heldout_seed is not None and k == num_instances - num_heldout:
+            rng = np.random.default_rng([seed, heldout_seed])
         family = families[int(rng.integers(len(families)))] if families else "mesh"
         if stratify_heldout and k >= num_instances - num_heldout:
             family = stratified_family(k, num_instances, num_heldout, num_validation, families)

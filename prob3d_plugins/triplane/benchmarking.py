@@ -135,6 +135,10 @@ class Benchmark(PosteriorSettings):
     save_samples: Optional[Path] = None
     """Keep every row's sample renders and ground truth under this folder (``<level>/<scene>.pt``), so that
     ``rescore`` can score them again under other predictive noise models without sampling again."""
+    heldout_collection: Optional[Path] = None
+    """Score the held-out instances of this collection instead of the run's own: one made from the run's collection
+    with ``prob3d-make-scene collection ... --heldout-seed K`` (same options otherwise), whose training instances are
+    the run's (checked) and whose held-out ones nobody has looked at (a fresh test split)."""
 
 
 RECORDED_SETTINGS = ("steps", "guidance_scale", "rays_per_step", "finetune_steps", "map_steps", "nerf_steps")
@@ -161,6 +165,26 @@ def summarise(rows: List[dict]) -> dict:
         out["min"][k] = float(np.min(vals)) if vals else float("nan")
         out["max"][k] = float(np.max(vals)) if vals else float("nan")
     return out
+
+
+def with_heldout_collection(ad, collection: Path):
+    """``ad`` reading its held-out instances from ``collection``, whose training instances must be ``ad``'s own
+    (:class:`BenchmarkError` otherwise: the run would be scored against instances of another collection)."""
+    from prob3d_plugins.triplane.dataparser import CollectionError, read_collection
+
+    def training(root: Path) -> list:
+        return [i for i in read_collection(root)["instances"] if i.get("split", "train") == "train"]
+
+    try:
+        theirs = training(Path(collection))
+    except CollectionError as err:
+        raise BenchmarkError(f"--heldout-collection: {err}") from None
+    if theirs != training(ad.collection):
+        raise BenchmarkError(
+            f"--heldout-collection {collection}: its training instances are not those of the run's collection "
+            f"{ad.collection}; make it with the run's prob3d-make-scene options plus --heldout-seed K"
+        )
+    return dataclasses.replace(ad, collection=Path(collection))
 
 
 def resolve_scenes(ad, split: HeldoutSplit, scenes: Optional[Tuple[str, ...]]) -> List[str]:
@@ -232,6 +256,8 @@ def main(args: Benchmark) -> dict:
     compat.apply()
     torch.set_num_threads(1)
     ad = load_autodecoder(args.config)
+    if args.heldout_collection is not None:
+        ad = with_heldout_collection(ad, args.heldout_collection)
     prior = LatentPrior.load(args.prior, expected_shape=tuple(ad.latents.shape[1:]))
     scenes = resolve_scenes(ad, args.split, args.scenes)
     settings = PosteriorSettings.of(args)
@@ -239,6 +265,7 @@ def main(args: Benchmark) -> dict:
         "config": str(args.config),
         "prior": str(args.prior),
         "split": args.split,
+        "collection": str(ad.collection),
         "scenes": scenes,
         "num_samples": args.num_samples,
         "sampler": args.sampler,
