@@ -60,6 +60,9 @@ STATIC_RUNS = ("kplanes-explicit", "kplanes-hybrid", "tensorf", "nerfacto")
 ABLATION_RUNS = ("kplanes-explicit-product", "kplanes-explicit-sum", "kplanes-hybrid-product", "kplanes-hybrid-sum")
 DYNAMIC_RUNS = ("kplanes-dynamic", "dnerf")
 ALIASES = {"kplanes-explicit-product": "kplanes-explicit", "kplanes-hybrid-product": "kplanes-hybrid"}
+BEFORE_RUNS = ("kplanes-explicit@before", "kplanes-hybrid@before")
+"""The k-planes runs on the code paths before issue 31 (``set_fast_path(False)``): the suite's before/after PSNR
+against wall time (``suite --methods kplanes-hybrid@before kplanes-hybrid``)."""
 BIG = 10**9
 
 
@@ -385,7 +388,12 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     rss0 = psutil.Process().memory_info().rss
     load_before = os.getloadavg()[0]
-    config = build_config(args.run, data, args.rays, args.device, out, getattr(args, "layout", "blender"))
+    run_name, _, code = args.run.partition("@")
+    if code == "before":
+        from prob3d_plugins.common.fast_paths import set_fast_path
+
+        set_fast_path(False)
+    config = build_config(run_name, data, args.rays, args.device, out, getattr(args, "layout", "blender"))
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup(test_mode="test")  # eval dataset = the test split (transforms_test.json)
     config.save_config()
@@ -783,7 +791,10 @@ def parser() -> argparse.ArgumentParser:
         sp.add_argument("--split", default="test", choices=["test", "validation", "all"], help="which suite scenes")
         sp.add_argument("--scenes", nargs="*", default=None, help="only these suite scenes (names from SUITE)")
         sp.add_argument(
-            "--methods", nargs="+", default=list(STATIC_RUNS), choices=sorted({*STATIC_RUNS, *ABLATION_RUNS})
+            "--methods",
+            nargs="+",
+            default=list(STATIC_RUNS),
+            choices=sorted({*STATIC_RUNS, *ABLATION_RUNS, *BEFORE_RUNS}),
         )
         sp.add_argument("--curve-points", type=int, default=3, help="evaluations per run for the PSNR-vs-time curve")
 
@@ -812,7 +823,9 @@ def parser() -> argparse.ArgumentParser:
     fig.set_defaults(func=cmd_figure)
     one = sub.add_parser("run-one", help="(internal) train and evaluate one run in this process")
     common(one)
-    one.add_argument("--run", required=True, choices=sorted({*STATIC_RUNS, *ABLATION_RUNS, *DYNAMIC_RUNS}))
+    one.add_argument(
+        "--run", required=True, choices=sorted({*STATIC_RUNS, *ABLATION_RUNS, *DYNAMIC_RUNS, *BEFORE_RUNS})
+    )
     one.add_argument("--scene", required=True)
     one.add_argument("--result", required=True)
     one.add_argument("--budget-s", type=float, default=120.0)
