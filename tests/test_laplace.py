@@ -377,3 +377,8 @@ def test_cleaned_run_loads_in_ns_eval_and_removes_only_uncertain_density(trained
         assert float(before[removed].min()) > 0
         torch.testing.assert_close(after_surface, base_field.density_fn(surface)[..., 0])
         torch.testing.assert_close(after[~uncertain], before[~uncertain])
+        # the protocol's 3D floater metrics read the density the cleaned run renders with, not its base field's
+        from prob3d_plugins.protocol.floaters import scene_density_fn
+
+        torch.testing.assert_close(scene_density_fn(model)(probe)[..., 0], after)
+        torch.testing.assert_close(scene_density_fn(pipeline.model)(probe)[..., 0], before)

@@ -151,6 +151,13 @@ class CleanedModel(Model):
         keep_of = {id(f): (lambda p, k=k: self.keep(p, k)) for k, f in enumerate(fields)}
         return DensityMask(self.base, self.keep_any, keep_of)
 
+    @torch.no_grad()
+    def scene_density(self, positions: Tensor) -> Tensor:
+        """The field's density as this model renders it (masked by :meth:`keep`): what the protocol's 3D floater
+        metrics read (:func:`prob3d_plugins.protocol.floaters.scene_density_fn`)."""
+        with self.mask():
+            return self.base.field.density_fn(positions)
+
     def forward(self, ray_bundle):
         with self.mask():
             return self.base.forward(ray_bundle)

@@ -293,9 +293,17 @@ def floater_metrics(
     return out
 
 
+def scene_density_fn(model) -> DensityFn:
+    """The density a model renders with, at model-frame points: its own ``scene_density`` where it defines one (a
+    model that changes its field's density while it renders, such as ``prob3d-uncertainty-clean``'s masked runs),
+    else its field's ``density_fn``."""
+    own = getattr(model, "scene_density", None)
+    return own if callable(own) else model.field.density_fn
+
+
 def floater_metrics_of_pipeline(pipeline, band: float = 0.1, **kwargs) -> dict[str, float]:
-    """:func:`floater_metrics` of a loaded two-video pipeline: its field's density, its training-video cameras, its
-    evaluation split's cameras and its scene box."""
+    """:func:`floater_metrics` of a loaded two-video pipeline: the density it renders with
+    (:func:`scene_density_fn`), its training-video cameras, its evaluation split's cameras and its scene box."""
     model = pipeline.model
     train = pipeline.datamanager.train_dataset
     cameras = train.cameras
@@ -303,9 +311,10 @@ def floater_metrics_of_pipeline(pipeline, band: float = 0.1, **kwargs) -> dict[s
     if mask is not None:
         cameras = cameras[torch.tensor(mask, dtype=torch.bool)]
     device = model.device
+    fn = scene_density_fn(model)
 
     def density_fn(points: Tensor) -> Tensor:
-        return model.field.density_fn(points.to(device)).detach()
+        return fn(points.to(device)).detach()
 
     truth = truth_of_pipeline(pipeline)
     return floater_metrics(
