@@ -357,6 +357,12 @@ def test_cleaned_run_loads_in_ns_eval_and_removes_only_uncertain_density(trained
     argv = ["--load-config", str(config_path), "--laplace", str(laplace), "--output-dir", str(tmp_path / "out")]
     assert clean_main([*argv, "--threshold", str(threshold)]) == 0
     assert clean_main([*argv, "--threshold", str(threshold)]) == 2  # refuses to overwrite
+    from prob3d_plugins.laplace.cleanup import CleanupRemovesEverythingWarning
+
+    smallest = float(posterior.relative_std().min())
+    with pytest.warns(CleanupRemovesEverythingWarning, match="renders \\(nearly\\) nothing"):
+        empty = ["--load-config", str(config_path), "--laplace", str(laplace), "--output-dir", str(tmp_path / "empty")]
+        assert clean_main([*empty, "--threshold", f"{smallest / 2:g}"]) == 0
     cleaned_config = next((tmp_path / "out").rglob("config.yml"))
     ComputePSNR(load_config=cleaned_config, output_path=tmp_path / "eval.json").main()
     assert (tmp_path / "eval.json").is_file()

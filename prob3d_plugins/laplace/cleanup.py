@@ -27,6 +27,7 @@ run.
 from __future__ import annotations
 
 import copy
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Type
@@ -289,6 +290,12 @@ def write_cleaned_run(
     return config_path
 
 
+class CleanupRemovesEverythingWarning(UserWarning):
+    """The clean-up's threshold lies below the relative std of (nearly) every grid vertex: the cleaned run renders
+    (nearly) nothing. The relative std's scale depends on the run (its captures, its model, the chosen prior
+    precision), so a threshold chosen on one kind of run can empty another."""
+
+
 def clean_run(
     load_config: Path,
     laplace: Optional[Path],
@@ -312,7 +319,18 @@ def clean_run(
             posterior = LaplacePosterior.load(laplace, pipeline.model)
         except (FileNotFoundError, ValueError) as err:
             raise UnsupportedRunError(str(err)) from err
-    removed = float((posterior.relative_std() >= threshold).float().mean())
+    relative = posterior.relative_std()
+    removed = float((relative >= threshold).float().mean())
+    if removed >= 0.999:
+        smallest = float(relative.min())
+        warnings.warn(
+            f"--threshold {threshold:g} removes {100 * removed:.2f}% of the grid vertices (the smallest relative std "
+            f"is {smallest:.3g}): the cleaned run renders (nearly) nothing; choose a threshold above {smallest:.3g} "
+            "(on kplanes-small bases of one-sided captures 0.999 was chosen on validation scenes: "
+            "benchmarks/results/uncertainty_race_cpu_2026-12-24.md)",
+            CleanupRemovesEverythingWarning,
+            stacklevel=2,
+        )
     hidden = None
     if posterior.backgrounds:
         hidden = torch.stack(
