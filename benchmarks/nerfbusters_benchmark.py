@@ -486,6 +486,22 @@ def _floater_scores(x0, clean, floaters) -> dict[str, float]:
     }
 
 
+def _dsds_x0(prior, cubes, scales, seed: int, kwargs: dict, chunk: int = 16):
+    """``dsds_targets`` of ``cubes`` ``(N, R, R, R)`` in chunks of ``chunk`` cubes, each chunk's noise from a
+    generator seeded ``seed``."""
+    import torch
+
+    from prob3d_plugins.nerfbusters.losses import dsds_targets
+
+    return torch.cat(
+        [
+            dsds_targets(prior, cubes[i : i + chunk], generator=torch.Generator().manual_seed(seed),
+                         scale=scales[i : i + chunk], **kwargs)
+            for i in range(0, len(cubes), chunk)
+        ]
+    )  # fmt: skip
+
+
 def run_compare_priors(cfg: ComparePriors) -> dict:
     """Per prior, on the same held-out cubes: one-step denoising IoU/F1 at each t (and the noisy input's), and one
     released DSDS step (un-noised binary cube at t = 10) on the cubes with isolated floaters added: floaters deleted,
@@ -494,7 +510,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
 
     from prob3d_plugins.nerfbusters.cube_data import evaluation_cubes
     from prob3d_plugins.nerfbusters.cube_prior import CubePrior
-    from prob3d_plugins.nerfbusters.losses import RELEASED_DSDS, dsds_targets
+    from prob3d_plugins.nerfbusters.losses import RELEASED_DSDS
     from prob3d_plugins.nerfbusters.prior_training import validate
 
     cubes, scales = evaluation_cubes(cfg.cubes, seed=cfg.seed)
@@ -507,16 +523,7 @@ def run_compare_priors(cfg: ComparePriors) -> dict:
         prior.eval()
         with torch.no_grad():
             scores, _ = validate(prior, cubes, scales, cfg.timesteps, cfg.seed)
-            x0, x0_blob = (
-                torch.cat(
-                    [
-                        dsds_targets(prior, cubes_in[i : i + 16], generator=torch.Generator().manual_seed(cfg.seed),
-                                     scale=scales[i : i + 16], **kwargs)
-                        for i in range(0, len(cubes_in), 16)
-                    ]
-                )
-                for cubes_in in (held, held_blob)
-            )  # fmt: skip
+            x0, x0_blob = (_dsds_x0(prior, cubes_in, scales, cfg.seed, kwargs) for cubes_in in (held, held_blob))
         out["priors"][str(path)] = {
             "step": meta.get("step"),
             "cubes_seen": (meta.get("step") or 0) * (meta.get("batch_size") or 8) * (meta.get("world_size") or 1),
@@ -541,7 +548,7 @@ def run_prior_on_floaters(cfg: PriorOnFloaters) -> dict:
     from prob3d_plugins.common import compat
     from prob3d_plugins.nerfbusters.cube_prior import CubePrior
     from prob3d_plugins.nerfbusters.cube_sampling import cube_points, cube_sizes, uniform_points
-    from prob3d_plugins.nerfbusters.losses import DSDS_FORMS, RELEASED_DSDS, density_to_cube, dsds_targets
+    from prob3d_plugins.nerfbusters.losses import DSDS_FORMS, RELEASED_DSDS, density_to_cube
     from prob3d_plugins.nerfbusters.terms import NerfbustersTermsConfig
     from prob3d_plugins.protocol.floaters import SurfaceDistance, truth_of_pipeline
 
@@ -601,13 +608,7 @@ def run_prior_on_floaters(cfg: PriorOnFloaters) -> dict:
         for form in cfg.forms:
             kwargs = {k: v for k, v in DSDS_FORMS[form].items() if k != "w"}
             with torch.no_grad():
-                x0 = torch.cat(
-                    [
-                        dsds_targets(prior, density[i : i + 16], generator=torch.Generator().manual_seed(cfg.seed),
-                                     scale=scales[i : i + 16], **kwargs)
-                        for i in range(0, cfg.num_cubes, 16)
-                    ]
-                ).reshape(density.shape)  # fmt: skip
+                x0 = _dsds_x0(prior, density, scales, cfg.seed, kwargs).reshape(density.shape)
             empty = x0 < 0
             row[form] = {
                 "floaters_deleted": float(empty[floaters].float().mean()) if bool(floaters.any()) else float("nan"),
