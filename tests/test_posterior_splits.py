@@ -528,3 +528,52 @@ def test_the_defaults_are_the_validation_choice():
         assert type(st) is PosteriorSettings
         assert (st.predictive_dof, st.depth_predictive_noise, st.predictive_residual_scale) == (3.0, 0.05, None)
     assert PosteriorSettings.of(benchmark).num_samples == 16  # the benchmark's own default
+
+
+def test_the_choice_markdown_reports_each_samplers_own_diagnostics():
+    """The ranking's markdown ends with the plain candidates' own and predictive coverage and the chains'
+    diagnostics (MALA acceptance, SMC effective sample size, trust-region binds); a grid entry and a column no
+    sampler reports are left out."""
+    level = "views:k=1"
+
+    def cand(**mean):
+        return {
+            "coverage_error": 0.1,
+            "coverage_error_std": 0.0,
+            "worst_level_coverage_error": 0.1,
+            "psnr_mean": 20.0,
+            "seconds_per_sample": 1.0,
+            "levels": {
+                level: {
+                    "mean": {
+                        "fg_coverage50": 0.4,
+                        "fg_coverage90": 0.8,
+                        "fg_pred_coverage50": 0.45,
+                        "fg_pred_coverage90": 0.85,
+                        **mean,
+                    }
+                }
+            },
+        }
+
+    doc = {
+        "levels": [level],
+        "score": "fg_",
+        "split": "validation",
+        "scenes": ["a"],
+        "num_samples": 4,
+        "steps": 2,
+        "ranking": ["annealed-langevin", "smc", "guided@noise=0.1"],
+        "candidates": {
+            "annealed-langevin": cand(langevin_acceptance=0.55),
+            "smc": cand(smc_min_ess=0.25),
+            "guided@noise=0.1": cand(guidance_clipped_fraction=0.9),
+        },
+    }
+    text = bench.choice_markdown(doc)
+    table = text.split("Samplers' own diagnostics")[1]
+    assert "MALA acceptance" in table and "SMC min ESS" in table and "trust region" not in table
+    rows = [r for r in table.splitlines() if r.startswith("| `")]
+    assert [r.split("|")[1].strip() for r in rows] == ["`annealed-langevin`", "`smc`"]
+    assert "0.55" in rows[0] and "0.25" in rows[1] and rows[1].count(" - ") == 1
+    assert bench.diagnostics_markdown({**doc, "ranking": ["guided@noise=0.1"]}) == ""

@@ -918,7 +918,52 @@ def choice_markdown(doc: dict, top: Optional[int] = None) -> str:
                 f"{c['worst_level_coverage_error']:.3f} | " + " | ".join(cells(c, "depth_pred_")) + " |"
             )
         text += "\n".join(lines) + f"\n\n- Chosen depth noise: `{doc['depth_ranking'][0]}`.\n"
-    return text
+    return text + diagnostics_markdown(doc)
+
+
+DIAGNOSTICS = (
+    ("fg_coverage50", "samples' own object cov. 50%", 2),
+    ("fg_coverage90", "own 90%", 2),
+    ("fg_pred_coverage50", "predictive (samples + likelihood noise) 50%", 2),
+    ("fg_pred_coverage90", "pred. 90%", 2),
+    ("fg_mean_std", "object std", 3),
+    ("fg_width90", "own 90% width", 3),
+    ("langevin_acceptance", "MALA acceptance (last level)", 2),
+    ("langevin_step_size", "MALA step", 4),
+    ("corrector_acceptance", "corrector acceptance", 2),
+    ("smc_min_ess", "SMC min ESS / N", 2),
+    ("smc_resamples", "SMC resamplings", 1),
+    ("smc_distinct", "SMC distinct / N", 2),
+    ("guidance_clipped_fraction", "trust region binds (guidance)", 2),
+    ("finetune_clipped_fraction", "drift clipped (fine-tune)", 2),
+)
+"""Columns of :func:`diagnostics_markdown`: key of the rows, header, digits."""
+
+
+def diagnostics_markdown(doc: dict) -> str:
+    """Per plain candidate of a ``choose-default`` document (its samples, no grid noise), by level: the samples'
+    own and the predictive object coverage, the spread, and the sampler's own diagnostics (MALA acceptance and
+    step, SMC effective sample size and resamplings, how often a trust region or drift clip bound), each the mean
+    over the level's instances; a column no candidate reports is left out. Empty when no plain candidate is there."""
+    plain = [n for n in doc["ranking"] if "@" not in n and "levels" in doc["candidates"][n]]
+    means = {
+        (n, lv): doc["candidates"][n]["levels"][lv].get("mean", {})
+        for n in plain
+        for lv in doc["candidates"][n]["levels"]
+    }
+    cols = [c for c in DIAGNOSTICS if any(np.isfinite(m.get(c[0], float("nan"))) for m in means.values())]
+    if not plain or not cols:
+        return ""
+    lines = [
+        "\nSamplers' own diagnostics (mean over the level's instances; `-`: not reported by that sampler):\n",
+        "| candidate | level | " + " | ".join(h for _, h, _ in cols) + " |",
+        "|" + "---|" * (len(cols) + 2),
+    ]
+    for (name, lv), m in means.items():
+        vals = [m.get(k, float("nan")) for k, _, _ in cols]
+        cells = [f"{v:.{d}f}" if np.isfinite(v) else "-" for v, (_, _, d) in zip(vals, cols, strict=True)]
+        lines.append(f"| `{name}` | `{lv}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 @dataclass
