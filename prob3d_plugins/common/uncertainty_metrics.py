@@ -132,9 +132,11 @@ def _kernel_cdf(x: np.ndarray, dof: Optional[float]) -> np.ndarray:
     return stdtr(dof, x)
 
 
-def _check_kernel(noise_std: float, dof: Optional[float], std_gain: float = 0.0) -> None:
-    if not noise_std > 0:
-        raise ConfigError(f"noise_std must be positive, got {noise_std}")
+def _check_kernel(noise_std, dof: Optional[float], std_gain: float = 0.0) -> None:
+    if not bool(np.all(_np(noise_std) > 0)):
+        raise ConfigError(
+            f"noise_std must be positive, got {noise_std if np.ndim(_np(noise_std)) == 0 else 'an array'}"
+        )
     if dof is not None and not dof > 0:
         raise ConfigError(f"dof must be positive (or None for a Gaussian), got {dof}")
     if not std_gain >= 0:
@@ -152,32 +154,37 @@ def _flat_masked(samples, truth, mask) -> tuple[np.ndarray, np.ndarray]:
     return flat, t
 
 
-def _scales(flat: np.ndarray, noise_std: float, std_gain: float) -> np.ndarray:
-    """Each element's kernel scale ``sqrt(noise_std^2 + std_gain^2 Var_k(sample_k))`` as ``[elements, 1]``."""
+def _scales(flat: np.ndarray, noise_std, std_gain: float, truth=None, mask=None) -> np.ndarray:
+    """Each element's kernel scale ``sqrt(noise_std^2 + std_gain^2 Var_k(sample_k))``: ``[elements, 1]`` for one
+    ``noise_std``, ``[elements, N]`` for a ``noise_std`` of the samples' shape (one std per sample and element,
+    flattened like them with ``truth`` and ``mask``)."""
+    if np.ndim(_np(noise_std)) == 0:
+        noise = np.full((flat.shape[0], 1), float(_np(noise_std)))
+    else:
+        noise, _ = _flat_masked(noise_std, truth, mask)
     if std_gain == 0:
-        return np.full((flat.shape[0], 1), noise_std)
-    return np.sqrt(noise_std**2 + std_gain**2 * flat.var(axis=1, keepdims=True))
+        return noise
+    return np.sqrt(noise**2 + std_gain**2 * flat.var(axis=1, keepdims=True))
 
 
-def mixture_pit(
-    samples, truth, noise_std: float, dof: Optional[float] = None, mask=None, std_gain: float = 0.0
-) -> np.ndarray:
+def mixture_pit(samples, truth, noise_std, dof: Optional[float] = None, mask=None, std_gain: float = 0.0) -> np.ndarray:
     """Probability integral transform of ``truth`` under the predictive mixture of the samples ``[N, ...]``
     convolved with the noise kernel, ``F(y) = (1 / N) sum_k K((y - sample_k) / s)``, element by element (``K``: the
     normal CDF, or Student's t with ``dof`` degrees of freedom, the Gaussian noise whose variance is itself
     uncertain, inverse-gamma distributed). The scale is ``s = noise_std``, or with ``std_gain`` g > 0 each element's
-    ``s = sqrt(noise_std^2 + g^2 Var_k(sample_k))``: the noise grows where the samples disagree. Calibrated
+    ``s = sqrt(noise_std^2 + g^2 Var_k(sample_k))``: the noise grows where the samples disagree. ``noise_std`` may
+    also be an array of the samples' shape, one std per sample and element (a heteroscedastic noise). Calibrated
     predictives give uniform values; ``mask`` as :func:`sample_interval_coverage`. Returns the flat array of the kept
     elements."""
     _check_kernel(noise_std, dof, std_gain)
     flat, t = _flat_masked(samples, truth, mask)
-    return _kernel_cdf((t[:, None] - flat) / _scales(flat, noise_std, std_gain), dof).mean(axis=1)
+    return _kernel_cdf((t[:, None] - flat) / _scales(flat, noise_std, std_gain, truth, mask), dof).mean(axis=1)
 
 
 def mixture_interval_coverage(
     samples,
     truth,
-    noise_std: float,
+    noise_std,
     levels: Sequence[float] = (0.5, 0.9),
     mask=None,
     dof: Optional[float] = None,
@@ -199,9 +206,7 @@ def mixture_interval_coverage(
     return tuple(float(np.mean(np.abs(u - 0.5) <= lv / 2)) for lv in levels)
 
 
-def mixture_nll(
-    samples, truth, noise_std: float, dof: Optional[float] = None, mask=None, std_gain: float = 0.0
-) -> float:
+def mixture_nll(samples, truth, noise_std, dof: Optional[float] = None, mask=None, std_gain: float = 0.0) -> float:
     """Mean negative log density of ``truth`` under the predictive mixture of :func:`mixture_pit`,
     ``-log((1 / N) sum_k k((y - sample_k) / s) / s)`` with ``k`` the normal or Student-t density (a proper score:
     it rewards sharp and calibrated predictives together; NaN for an empty ``mask``)."""
@@ -213,10 +218,10 @@ def mixture_nll(
     flat, t = _flat_masked(samples, truth, mask)
     if t.size == 0:
         return float("nan")
-    scale = _scales(flat, noise_std, std_gain)
+    scale = _scales(flat, noise_std, std_gain, truth, mask)
     x = (t[:, None] - flat) / scale
-    logk = norm.logpdf(x) if dof is None else student_t.logpdf(x, dof)
-    logp = logsumexp(logk, axis=1) - np.log(flat.shape[1]) - np.log(scale[:, 0])
+    logk = (norm.logpdf(x) if dof is None else student_t.logpdf(x, dof)) - np.log(scale)
+    logp = logsumexp(logk, axis=1) - np.log(flat.shape[1])
     return float(-np.mean(logp))
 
 

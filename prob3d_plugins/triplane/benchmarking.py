@@ -201,7 +201,7 @@ def sample_file(folder: Path, level: str, scene: str) -> Path:
 
 
 def save_row_samples(path: Path, res) -> None:
-    """One row's sample renders (``rgb [N, V, H, W, 3]``, ``z_depth [N, V, H, W]``), the query views' truth
+    """One row's sample renders (``rgb [N, V, H, W, 3]``, ``z_depth [N, V, H, W]``, ``accumulation``), the query views' truth
     (``truth_rgb``, ``truth_depth``) and the samples themselves (``latents [N, C, r, r]``, to render other views
     later), for :func:`rescore` (float32; a few MB per row)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -209,6 +209,7 @@ def save_row_samples(path: Path, res) -> None:
         {
             "rgb": res.renders["rgb"].float(),
             "z_depth": res.renders["z_depth"].float(),
+            "accumulation": res.renders["accumulation"].float(),
             "truth_rgb": res.query.images.float(),
             "truth_depth": res.query.depths.float(),
             "latents": res.latents.float(),

@@ -10,7 +10,15 @@ further-trained run gets a new one) and is the default likelihood sigma of every
 ``sigma=`` and the noise of the predictive distribution (:mod:`~prob3d_plugins.triplane.posterior_run`).
 
 The object pixels' RMS (true alpha > 0.5) is saved too, for information: it is larger than the all-pixel noise,
-since the white background is easy to render; the likelihood and the predictive use the all-pixel noise.
+since the white background is easy to render.
+
+**Opacity-dependent noise** (``noise_model = "opacity"`` of the posterior settings): one std for every pixel is too
+small on the object and too large on the background, so the variance is also modelled as a function of the opacity
+``a`` the decoder *renders* at a pixel (its accumulation, known for any latent, so usable on held-out instances):
+``sigma_c^2(a) = (1 - a) v0_c + a v1_c``, the variance of a pixel that is a mixture of background and surface. ``v0``
+and ``v1`` are the least-squares fit of the squared residuals ``(render_c(z_s) - y_c)^2`` on ``[1 - a, a]`` over the
+same training pixels (a moment estimate: unbiased when the mean squared residual is linear in ``a``), each at least
+:data:`MIN_VARIANCE`. Saved as ``rgb_background`` (``sqrt(v0)``) and ``rgb_opaque`` (``sqrt(v1)``).
 """
 
 from __future__ import annotations
@@ -28,6 +36,10 @@ from prob3d_plugins.triplane.dataparser import load_instance_views
 
 NOISE_FILE = "decoder_noise.json"
 """File name of the saved estimate, beside the run's ``config.yml``."""
+MIN_VARIANCE = 1e-6
+"""Floor of the opacity-dependent variances ``v0``, ``v1`` (a fit may go negative where a bin is nearly exact)."""
+ESTIMATE_VERSION = 2
+"""Version of the saved estimate's fields (2: the opacity-dependent noise added); older files are re-estimated."""
 
 
 @dataclass(frozen=True)
@@ -48,11 +60,61 @@ class DecoderNoise:
     """Seed of the pixel choice."""
     step: int
     """Checkpoint step of the auto-decoder it was estimated from."""
+    rgb_background: Tuple[float, float, float] = (float("nan"),) * 3
+    """Per-channel std of the opacity-dependent noise at rendered opacity 0 (``sqrt(v0)``, module docstring)."""
+    rgb_opaque: Tuple[float, float, float] = (float("nan"),) * 3
+    """Per-channel std of the opacity-dependent noise at rendered opacity 1 (``sqrt(v1)``)."""
+
+    @property
+    def has_opacity_noise(self) -> bool:
+        """Whether the opacity-dependent noise was estimated."""
+        return all(math.isfinite(v) for v in (*self.rgb_background, *self.rgb_opaque))
+
+    def opacity_variances(self) -> torch.Tensor:
+        """``[2, 3]`` the variances ``(v0, v1)`` per channel of the opacity-dependent noise."""
+        if not self.has_opacity_noise:
+            raise ValueError("this decoder-noise estimate has no opacity-dependent noise; re-estimate it")
+        return torch.tensor([self.rgb_background, self.rgb_opaque], dtype=torch.float32).square()
+
+    def rgb_variance(self, accumulation: torch.Tensor) -> torch.Tensor:
+        """``[..., 3]`` the opacity-dependent RGB variance ``(1 - a) v0 + a v1`` at rendered opacities
+        ``accumulation [...]``."""
+        return opacity_variance(accumulation, self.opacity_variances().to(accumulation.device))
 
     @property
     def rgb_rms(self) -> float:
         """One RGB std: the RMS over the channels (the predictive noise of a pixel's channels)."""
         return math.sqrt(sum(v * v for v in self.rgb) / 3)
+
+
+def opacity_variance(accumulation: torch.Tensor, variances: torch.Tensor) -> torch.Tensor:
+    """``[..., C]`` the variance ``(1 - a) v0 + a v1`` of the opacity-dependent noise at opacities
+    ``accumulation [...]`` (clamped to [0, 1]); ``variances [2, C]`` holds ``(v0, v1)``."""
+    a = accumulation.clamp(0.0, 1.0)[..., None]
+    return (1.0 - a) * variances[0] + a * variances[1]
+
+
+def fit_opacity_variances(accumulation: torch.Tensor, squared: torch.Tensor) -> torch.Tensor:
+    """``[2, C]`` the least-squares ``(v0, v1)`` of ``squared [R, C] ~ (1 - a) v0 + a v1`` (``accumulation [R]``),
+    each at least :data:`MIN_VARIANCE`. Solved per channel from the 2 x 2 normal equations; when they are singular
+    (every pixel at one opacity), both get the mean squared residual."""
+    a = accumulation.double().clamp(0.0, 1.0)
+    design = torch.stack([1.0 - a, a], -1)  # [R, 2]
+    gram = design.T @ design
+    rhs = design.T @ squared.double()  # [2, C]
+    if float(torch.linalg.det(gram)) <= 1e-12 * float(gram.trace()) ** 2:
+        return squared.double().mean(0).clamp_min(MIN_VARIANCE).expand(2, -1).float().clone()
+    fit = torch.linalg.solve(gram, rhs)
+    v0, v1, floor = fit[0], fit[1], MIN_VARIANCE
+    # a negative end point: that one at the floor, the other refitted alone (the constrained least squares)
+    v1_given_floor = (rhs[1] - gram[1, 0] * floor) / gram[1, 1]
+    v0_given_floor = (rhs[0] - gram[0, 1] * floor) / gram[0, 0]
+    low0, low1 = v0 < floor, v1 < floor
+    fit = torch.stack(
+        [torch.where(low0, floor, torch.where(low1, v0_given_floor, v0)), torch.where(low0, v1_given_floor, v1)]
+    )
+    fit[1] = torch.where(low1 & ~low0, torch.full_like(v1, floor), fit[1])
+    return fit.clamp_min(MIN_VARIANCE).float()
 
 
 def estimate_decoder_noise(
@@ -66,6 +128,7 @@ def estimate_decoder_noise(
     names = ad.scene_names[:max_instances] if max_instances is not None else ad.scene_names
     sums = {"rgb": torch.zeros(3, dtype=torch.float64), "obj": torch.zeros(3, dtype=torch.float64), "depth": 0.0}
     counts = {"rgb": 0, "obj": 0, "depth": 0}
+    accumulations, squares = [], []
     with torch.no_grad():
         for s, name in enumerate(names):
             views = load_instance_views(ad.collection, name, "train")
@@ -78,8 +141,10 @@ def estimate_decoder_noise(
             parts = [renderer.render_planes(planes, rays[j : j + 4096]) for j in range(0, len(flat), 4096)]
             rgb = torch.cat([p["rgb"] for p in parts]).cpu().double()
             depth = torch.cat([p["z_depth"] for p in parts]).cpu().double()[:, 0]
+            accumulations.append(torch.cat([p["accumulation"] for p in parts]).cpu().double()[:, 0])
             idx = (coords[:, 0], coords[:, 1], coords[:, 2])
             sq = (rgb - views.images[idx].double()).square()
+            squares.append(sq)
             sums["rgb"] += sq.sum(0)
             counts["rgb"] += len(sq)
             obj = views.alpha[idx] > 0.5
@@ -97,6 +162,7 @@ def estimate_decoder_noise(
             return (math.sqrt(total / counts[key]),)
         return tuple(float(v) for v in (total / counts[key]).sqrt())
 
+    variances = fit_opacity_variances(torch.cat(accumulations), torch.cat(squares)).double().sqrt()
     return DecoderNoise(
         rgb=rms("rgb"),  # type: ignore[arg-type]
         depth=rms("depth")[0],
@@ -105,6 +171,8 @@ def estimate_decoder_noise(
         rays=counts["rgb"],
         seed=seed,
         step=ad.step,
+        rgb_background=tuple(float(v) for v in variances[0]),  # type: ignore[arg-type]
+        rgb_opaque=tuple(float(v) for v in variances[1]),  # type: ignore[arg-type]
     )
 
 
@@ -123,9 +191,11 @@ def decoder_noise(ad: AutoDecoder, rays_per_instance: int = 1024, seed: int = 0)
             data.get("step") == ad.step
             and data.get("seed") == seed
             and data.get("rays_per_instance") == rays_per_instance
+            and data.get("version") == ESTIMATE_VERSION
         ):
             data.pop("rays_per_instance")
+            data.pop("version")
             return DecoderNoise(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
     noise = estimate_decoder_noise(ad, rays_per_instance, seed)
-    atomic_write_json(path, {**asdict(noise), "rays_per_instance": rays_per_instance})
+    atomic_write_json(path, {**asdict(noise), "rays_per_instance": rays_per_instance, "version": ESTIMATE_VERSION})
     return noise

@@ -5,7 +5,8 @@ term is a DPS / SSDNeRF guidance step on the predicted clean latent. At each DDI
 normalised space, ``ab = alphas_cumprod[t]``):
 
 1. ``out = net(x_t, t)``, ``x0 = sqrt(ab) x_t - sqrt(1 - ab) out`` (v-prediction; eps analogous);
-2. ``L = sum_k w_k NLL_k`` with ``NLL_k = mean_i ||y_ki - A_ki(Z(x0))||^2 / (2 sigma_k^2)`` (:func:`gaussian_nll`)
+2. ``L = sum_k w_k NLL_k`` with ``NLL_k = mean_i ||y_ki - A_ki(Z(x0))||^2 / (2 sigma_k^2)`` (:func:`~prob3d_plugins.triplane.losses.gaussian_nll`; with the opacity-dependent noise
+   :func:`~prob3d_plugins.triplane.losses.heteroscedastic_gaussian_nll`, :meth:`Observation.nll`)
    and ``w_k = (M_k / reference_rays) ** p`` (``M_k`` observed rays, in units of one 64^2 view: more information
    guides more strongly; ``p = 1``, the default, is the exact product likelihood),
    ``A`` = volume rendering of ``Z = denormalise(x0)`` at ``rays_per_step`` random rays drawn from all observed rays
@@ -60,7 +61,6 @@ from nerfstudio.cameras.rays import RayBundle
 from torch import Tensor
 
 from prob3d_plugins.triplane.latent_prior import LatentPrior
-from prob3d_plugins.triplane.losses import gaussian_nll
 from prob3d_plugins.triplane.model import LatentRenderer
 from prob3d_plugins.triplane.observations import Observation
 
@@ -130,9 +130,7 @@ def observation_nlls(
         rays = obs.rays[idx] if idx is not None else obs.rays
         target = obs.target[idx] if idx is not None else obs.target
         if len(target) > 0:
-            out.append(
-                (obs, gaussian_nll(renderer.render_planes(planes, rays)[obs.channel], target, obs.likelihood_sigma))
-            )
+            out.append((obs, obs.nll(renderer.render_planes(planes, rays), target)))
     return out
 
 

@@ -31,3 +31,15 @@ def gaussian_nll(pred: Tensor, target: Tensor, sigma: Union[float, Tensor]) -> T
     (``[C]``, broadcast over the rows). DPS (Chung et al. 2023) eq. 11 with ``A`` = rendering."""
     residual = ((pred - target) / sigma).reshape(pred.shape[0], -1)
     return residual.square().sum(-1).mean() / 2.0
+
+
+def heteroscedastic_gaussian_nll(pred: Tensor, target: Tensor, variance: Tensor) -> Tensor:
+    """Per-observation Gaussian negative log-likelihood with a variance per observation and channel,
+    ``sum_c [(y_c - A_c(z))^2 / (2 v_c) + log(v_c) / 2] + const``, averaged over observations (rows; ``variance``
+    broadcast to ``pred``). The log term stays because ``v`` depends on the latent (the opacity-dependent noise of
+    :mod:`~prob3d_plugins.triplane.decoder_noise`, ``v = (1 - a(z)) v0 + a(z) v1``): without it the likelihood
+    would not be normalised in ``y`` for every ``z``. For a constant ``v`` it equals :func:`gaussian_nll` plus a
+    constant."""
+    variance = variance.expand_as(pred)
+    terms = (pred - target).square() / (2.0 * variance) + 0.5 * variance.log()
+    return terms.reshape(pred.shape[0], -1).sum(-1).mean()

@@ -26,7 +26,7 @@ defaults in the table. Every bad value is an :class:`ObservationError` with a on
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal, Optional, Union
+from typing import TYPE_CHECKING, Dict, Literal, Optional, Union
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
@@ -161,11 +161,29 @@ class Observation:
     """``[V, H, W, 3]`` the observed images (noisy for ``noisy``), if RGB."""
     channel_sigma: Optional[torch.Tensor] = None
     """``[C]`` per-channel likelihood std, when the channels differ (the auto-decoder's noise); None: ``sigma``."""
+    opacity_variances: Optional[torch.Tensor] = None
+    """``[2, C]`` the opacity-dependent likelihood variances ``(v0, v1)`` (the auto-decoder's, plus ``noisy``'s
+    added noise, :mod:`~prob3d_plugins.triplane.decoder_noise`): a ray's variance is ``(1 - a) v0 + a v1`` at the
+    opacity ``a`` the latent renders there. None: the fixed ``likelihood_sigma``."""
 
     @property
     def likelihood_sigma(self) -> Union[float, torch.Tensor]:
         """The std the likelihood uses: ``channel_sigma`` if set, else ``sigma``."""
         return self.channel_sigma if self.channel_sigma is not None else self.sigma
+
+    def nll(self, rendered: Dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:
+        """The observation's mean negative log-likelihood of the ``target`` rays given their ``rendered`` outputs
+        (:meth:`LatentRenderer.render_planes`): :func:`~prob3d_plugins.triplane.losses.gaussian_nll` with the fixed
+        std, or :func:`~prob3d_plugins.triplane.losses.heteroscedastic_gaussian_nll` with the opacity-dependent
+        variance."""
+        from prob3d_plugins.triplane.decoder_noise import opacity_variance
+        from prob3d_plugins.triplane.losses import gaussian_nll, heteroscedastic_gaussian_nll
+
+        pred = rendered[self.channel]
+        if self.opacity_variances is None:
+            return gaussian_nll(pred, target, self.likelihood_sigma)
+        variance = opacity_variance(rendered["accumulation"][..., 0], self.opacity_variances.to(pred.device))
+        return heteroscedastic_gaussian_nll(pred, target, variance)
 
     @property
     def num_rays(self) -> int:
@@ -173,12 +191,23 @@ class Observation:
         return int(self.target.shape[0])
 
 
+NOISE_MODELS = ("channel", "opacity")
+"""Likelihood noise models of RGB observations that give no ``sigma=``: the auto-decoder's per-channel std
+(``channel``) or its opacity-dependent variance (``opacity``, :mod:`~prob3d_plugins.triplane.decoder_noise`)."""
+
+
 def build_observation(
-    spec: ObservationSpec, views: InstanceViews, generator: torch.Generator, noise: Optional[DecoderNoise] = None
+    spec: ObservationSpec,
+    views: InstanceViews,
+    generator: torch.Generator,
+    noise: Optional[DecoderNoise] = None,
+    noise_model: str = "channel",
 ) -> Observation:
     """Select the observed rays of ``spec`` from an instance's training capture (random choices from
     ``generator``). ``noise``: the auto-decoder's noise, the likelihood's std when the spec gives none (module
-    docstring)."""
+    docstring); ``noise_model`` (:data:`NOISE_MODELS`): which of its RGB noises."""
+    if noise_model not in NOISE_MODELS:
+        raise ObservationError(f"unknown noise model {noise_model!r}; choose from {', '.join(NOISE_MODELS)}")
     num = len(views.names)
     if spec.views > num:
         raise ObservationError(f"observation {spec.text!r} asks for {spec.views} views; the instance has {num}")
@@ -223,7 +252,13 @@ def build_observation(
             channel = (channel.square() + spec.noise**2).sqrt()
         channel = channel.to(target.device)
     sigma = float(channel.square().mean().sqrt()) if channel is not None else spec.sigma
-    return Observation(spec, rays, target, "rgb", sigma, idx, mask, image=images, channel_sigma=channel)
+    opacity = None
+    if noise_model == "opacity" and not spec.sigma_given and noise is not None:
+        opacity = noise.opacity_variances() + (spec.noise**2 if spec.kind == "noisy" else 0.0)
+        opacity = opacity.to(target.device)
+    return Observation(
+        spec, rays, target, "rgb", sigma, idx, mask, image=images, channel_sigma=channel, opacity_variances=opacity
+    )
 
 
 def observed_fraction(observations: list[Observation], views: InstanceViews) -> float:

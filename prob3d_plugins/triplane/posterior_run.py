@@ -18,7 +18,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Sequence, Tuple
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -42,7 +42,13 @@ from prob3d_plugins.triplane.guidance import (
 )
 from prob3d_plugins.triplane.latent_prior import LatentPrior
 from prob3d_plugins.triplane.model import LatentRenderer
-from prob3d_plugins.triplane.observations import Observation, ObservationSpec, build_observation, observed_fraction
+from prob3d_plugins.triplane.observations import (
+    NOISE_MODELS,
+    Observation,
+    ObservationSpec,
+    build_observation,
+    observed_fraction,
+)
 from prob3d_plugins.triplane.samplers import (
     DEFAULT_PREDICTIVE_NOISE,
     DEFAULT_SAMPLER,
@@ -169,6 +175,12 @@ class PosteriorSettings:
     residuals on its training instances, saved as ``decoder_noise.json`` beside the run's config) as the likelihood
     std of every observation spec that gives no ``sigma=`` and as the predictive noise (``--no-decoder-noise``: the
     specs' fixed defaults, 0.05 RGB and 0.02 depth)."""
+    noise_model: Literal["channel", "opacity"] = "channel"
+    """Which of the auto-decoder's RGB noises (with ``decoder_noise``) is the likelihood's and the predictive's:
+    ``channel``, one std per channel for every pixel; ``opacity``, a variance per pixel that grows with the opacity
+    the latent renders there, ``(1 - a) v0 + a v1`` (:mod:`~prob3d_plugins.triplane.decoder_noise`), in the
+    likelihood of every RGB observation that gives no ``sigma=`` and, per sample and pixel, in the predictive
+    (when ``predictive_noise`` and ``predictive_residual_scale`` are None)."""
     progress: bool = True
     """Show progress bars over the DDIM steps, the fine-tunes and the baselines (``--no-progress`` for logs)."""
     predictive_noise: Optional[float] = None
@@ -274,6 +286,10 @@ class PosteriorSettings:
             raise ConfigError("--dps-scale and --smc-proposal-scale must be >= 0 and --score-timestep in [0, 1000)")
         if self.likelihood_rays is not None and self.likelihood_rays < 1:
             raise ConfigError("--likelihood-rays must be at least 1")
+        if self.noise_model not in NOISE_MODELS:
+            raise ConfigError(f"unknown --noise-model {self.noise_model!r}; choose from {', '.join(NOISE_MODELS)}")
+        if self.noise_model == "opacity" and not self.decoder_noise:
+            raise ConfigError("--noise-model opacity is the auto-decoder's noise: it needs --decoder-noise")
         resolve_device(self.device)
 
 
@@ -319,6 +335,20 @@ def predictive_noises(
         rgb_noise = residual_noise(scale, residual)
     depth_noise = settings.depth_predictive_noise
     return rgb_noise, depth_noise if depth_noise is not None else float(np.mean(depth or [0.02]))
+
+
+def opacity_noise_map(
+    settings: PosteriorSettings, noise: Optional[DecoderNoise], accumulation: Tensor
+) -> Optional[Tensor]:
+    """``[N, V, H, W, 3]`` the predictive RGB std of every sample, pixel and channel under the opacity-dependent
+    noise (``sqrt((1 - a_k) v0 + a_k v1)`` at sample ``k``'s rendered opacity ``accumulation [N, V, H, W]``) when
+    ``settings`` asks for it (``noise_model = "opacity"``, no fixed ``predictive_noise`` and no residual scale) and
+    ``noise`` has it; else None (the one std of :func:`predictive_noises`)."""
+    if settings.noise_model != "opacity" or noise is None or not noise.has_opacity_noise:
+        return None
+    if settings.predictive_noise is not None or settings.predictive_residual_scale is not None:
+        return None
+    return noise.rgb_variance(accumulation.float()).sqrt()
 
 
 MIN_RESIDUAL_NOISE = 1e-3
@@ -475,13 +505,18 @@ def score_samples(
     if has_fg:
         fg_rgb, fg_truth = rgb[:, fg], truth[fg]  # [N, P, 3], [P, 3]: the object's pixels, selected once
         if noise is not None:
-            var = rgb.var(0, unbiased=False) + noise[0] ** 2
-            c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, noise[0], **kernel)
+            per_sample = isinstance(noise[0], Tensor)  # one std per sample, pixel and channel
+            fg_noise = noise[0][:, fg] if per_sample else noise[0]
+            noise_var = noise[0].square().mean(0) if per_sample else noise[0] ** 2
+            var = rgb.var(0, unbiased=False) + noise_var
+            c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, fg_noise, **kernel)
             out.update(fg_pred_coverage50=c50, fg_pred_coverage90=c90)
             out["fg_pred_nll"] = U.gaussian_nll(fg_truth, mean[fg], var[fg].sqrt())
-            out["fg_pred_mixture_nll"] = U.mixture_nll(fg_rgb, fg_truth, noise[0], **kernel)
+            out["fg_pred_mixture_nll"] = U.mixture_nll(fg_rgb, fg_truth, fg_noise, **kernel)
+            if per_sample:
+                out["fg_pred_noise_mean"] = float(fg_noise.square().mean().sqrt())
             if dof[0] is None and not gain[0]:
-                out["fg_pred_width90"] = predictive_interval_width(fg_rgb, noise[0], 0.9)
+                out["fg_pred_width90"] = predictive_interval_width(fg_rgb, fg_noise, 0.9)
         for level, k, g in noise_grid(rgb_grid, dof_grid, gain_grid):
             sfx = grid_suffix(level, k, g)
             c50, c90 = U.mixture_interval_coverage(fg_rgb, fg_truth, level, dof=k, std_gain=g)
@@ -527,15 +562,21 @@ def sample_interval_width(samples: Tensor, level: float) -> float:
     return float((q[1] - q[0]).mean())
 
 
-def predictive_interval_width(samples: Tensor, noise: float, level: float, chunk: int = 65536) -> float:
+def predictive_interval_width(samples: Tensor, noise: Union[float, Tensor], level: float, chunk: int = 65536) -> float:
     """Mean width of the central ``level`` interval of the predictive mixture ``(1 / N) sum_k N(y; sample_k,
     noise^2)`` of ``samples [N, ...]``, element by element
-    (:func:`~prob3d_plugins.common.uncertainty_metrics.gaussian_mixture_intervals`)."""
+    (:func:`~prob3d_plugins.common.uncertainty_metrics.gaussian_mixture_intervals`; ``noise``: one std, or one per
+    sample and element, of the samples' shape)."""
     flat = samples.reshape(samples.shape[0], -1).T.double()  # [R, N]
+    var = (
+        noise.reshape(samples.shape[0], -1).T.double().square()
+        if isinstance(noise, Tensor)
+        else torch.full_like(flat, noise**2)
+    )
     widths = []
     for j in range(0, len(flat), chunk):
         c = flat[j : j + chunk]
-        intervals, _ = U.gaussian_mixture_intervals(c, torch.full_like(c, noise**2), torch.ones_like(c), (level,))
+        intervals, _ = U.gaussian_mixture_intervals(c, var[j : j + chunk], torch.ones_like(c), (level,))
         widths.append(intervals[:, 0, 1] - intervals[:, 0, 0])
     return float(torch.cat(widths).mean()) if widths else float("nan")
 
@@ -605,7 +646,6 @@ def fit_single_scene_nerf(
     """The ``nerf`` baseline: free planes (shape of D1's output) and a new D2, fitted to the observations only.
     Returns (planes ``[1, 3, F, R, R]``, its renderer)."""
     from prob3d_plugins.triplane.guidance import _subsets
-    from prob3d_plugins.triplane.losses import gaussian_nll
 
     device = _device_of(renderer)
     with torch.no_grad():
@@ -622,7 +662,7 @@ def fit_single_scene_nerf(
         for k, obs in enumerate(observations):
             idx = subsets[k].to(device)
             out = single.render_planes(planes, obs.rays[idx])
-            loss = loss + gaussian_nll(out[obs.channel], obs.target[idx], obs.likelihood_sigma)
+            loss = loss + obs.nll(out, obs.target[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -650,7 +690,10 @@ def _device_of(module: torch.nn.Module) -> torch.device:
 def _observation_to(obs: Observation, device: torch.device) -> Observation:
     """The observation with its rays and targets on ``device`` (masks and images stay on the CPU for figures)."""
     sigma = obs.channel_sigma.to(device) if obs.channel_sigma is not None else None
-    return dataclasses.replace(obs, rays=obs.rays.to(device), target=obs.target.to(device), channel_sigma=sigma)
+    opacity = obs.opacity_variances.to(device) if obs.opacity_variances is not None else None
+    return dataclasses.replace(
+        obs, rays=obs.rays.to(device), target=obs.target.to(device), channel_sigma=sigma, opacity_variances=opacity
+    )
 
 
 def render_cpu(renderer: LatentRenderer, z: Tensor, cameras) -> Dict[str, Tensor]:
@@ -682,7 +725,7 @@ def run_posterior(
         query = InstanceViews(query.cameras[:n], query.images[:n], query.alpha[:n], query.depths[:n], query.names[:n])
     gen = torch.Generator().manual_seed(settings.seed)
     noise = decoder_noise(ad) if settings.decoder_noise else None
-    built = [build_observation(s, captured, gen, noise) for s in specs]
+    built = [build_observation(s, captured, gen, noise, settings.noise_model) for s in specs]
     observations = [_observation_to(o, device) for o in built]
     renderer = ad.model.field.to(device)
     prior = prior.to(device)
@@ -746,13 +789,11 @@ def run_posterior(
     per = [render_cpu(renderer, z, query.cameras) for z in latents]
     renders = {k: torch.stack([p[k] for p in per]) for k in per[0]}
     residuals = observed_residuals(renderer, latents, observations, settings.residual_rays)
-    metrics = score_samples(
-        renders["rgb"],
-        query.images,
-        renders["z_depth"],
-        query.depths,
-        **predictive_arguments(observations, settings, residuals, noise),
-    )
+    arguments = predictive_arguments(observations, settings, residuals, noise)
+    noise_map = opacity_noise_map(settings, noise, renders["accumulation"])
+    if noise_map is not None:
+        arguments["noise"] = (noise_map, arguments["noise"][1])
+    metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths, **arguments)
     metrics.update(residuals)
     rgb_noise, depth_noise = predictive_noises(observations, settings, residuals, noise)
     metrics.update(predictive_rgb_noise=rgb_noise, predictive_depth_noise=depth_noise)
