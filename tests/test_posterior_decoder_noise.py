@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from test_triplane_pipeline import prior_path, run  # noqa: F401  (the tiny trained collection: module fixtures)
@@ -53,6 +54,19 @@ def test_estimate_is_the_per_channel_rms_of_the_training_renders(ad, monkeypatch
     rms = (rend["rgb"] - views.images).double().square().mean(dim=(0, 1, 2)).sqrt()
     assert noise.rgb == pytest.approx(tuple(rms.tolist()), rel=1e-3, abs=1e-6)
     assert noise.rays == pixels and noise.instances == 1
+    # the opacity-dependent noise is the fit of these pixels' squared residuals at the opacity the instance's own
+    # latent renders (the fit itself is checked against known variances in test_posterior_opacity_noise.py; where
+    # the design is well conditioned and no end point is negative, it is also numpy's least squares)
+    a = rend["accumulation"].reshape(-1).double().clamp(0, 1)
+    sq = (rend["rgb"] - views.images).double().square().reshape(-1, 3)
+    expected = D.fit_opacity_variances(a, sq).double().sqrt()
+    assert noise.rgb_background == pytest.approx(tuple(expected[0].tolist()), rel=1e-3)
+    assert noise.rgb_opaque == pytest.approx(tuple(expected[1].tolist()), rel=1e-3)
+    design = np.stack([1 - a.numpy(), a.numpy()], -1)
+    fit, *_ = np.linalg.lstsq(design, sq.numpy(), rcond=None)
+    if np.linalg.cond(design) < 1e6 and (fit > D.MIN_VARIANCE).all():
+        assert noise.rgb_background == pytest.approx(tuple(np.sqrt(fit[0])), rel=1e-3)
+    assert noise.has_opacity_noise
     surface = views.depths > 0
     # (depth is the expected distance over the accumulated weight: where the undertrained tiny decoder renders empty
     # space it is float noise, so it is compared only where the render is solid)

@@ -91,6 +91,8 @@ COLUMNS = (
     ("fg_pred_coverage50", "object pred. cov. 50%"),
     ("fg_pred_coverage90", "object pred. cov. 90%"),
     ("fg_pred_mixture_nll", "object pred. NLL"),
+    ("fg_width90", "object own 90% width"),
+    ("fg_pred_width90", "object pred. 90% width"),
     ("depth_mean_std", "depth std"),
     ("depth_coverage50", "depth cov. 50%"),
     ("depth_coverage90", "depth cov. 90%"),
