@@ -157,3 +157,42 @@ def test_the_opacity_noise_map_only_when_asked():
     assert std[1, 0, 0, 0, 0] == pytest.approx(math.sqrt(0.5 * 0.02**2 + 0.5 * 0.2**2), rel=1e-5)
     assert opacity_noise_map(PosteriorSettings(), noise, acc) is None
     assert opacity_noise_map(PosteriorSettings(noise_model="opacity", predictive_noise=0.1), noise, acc) is None
+
+
+class _Renderer:
+    """A stand-in renderer: the 'planes' are the latent, a ray renders its colour and opacity from them."""
+
+    def planes(self, z):
+        return z
+
+    def render_planes(self, planes, rays):
+        flat = planes.reshape(-1)
+        return {"rgb": torch.sigmoid(flat[:12]).reshape(4, 3), "accumulation": torch.sigmoid(flat[12:16])[:, None]}
+
+
+def test_the_dps_step_with_the_opacity_noise_is_the_nll_gradient_over_the_whitened_norm():
+    """With a variance that depends on the latent, DPS's objective keeps the log term (the norm alone would raise
+    the opacity wherever the fit is poor) and stays finite where the NLL is negative (small variances: the NaN of a
+    square root of a negative NLL)."""
+    from prob3d_plugins.triplane.guidance import residual_norm
+
+    z = torch.linspace(-1, 1, 16).reshape(1, 4, 4).requires_grad_(True)
+    small = torch.tensor([[1e-4] * 3, [4e-4] * 3])  # log terms dominate: the NLL is negative
+    obs = _observation(small)
+    out = _Renderer().render_planes(z, None)
+    target = out["rgb"].detach() + 0.005  # a close fit
+    obs.target, obs.rays = target, torch.zeros(4)
+    value = residual_norm(_Renderer(), z, [obs])
+    (grad,) = torch.autograd.grad(value, z)
+    var = (1 - out["accumulation"]) * small[0] + out["accumulation"] * small[1]
+    nll = ((out["rgb"] - target).square() / (2 * var) + 0.5 * var.log()).sum(-1).mean()
+    whitened = ((out["rgb"] - target).square() / var).sum(-1).mean()
+    assert float(nll) < 0
+    (expected,) = torch.autograd.grad(4 * nll / (4 * whitened).detach().sqrt(), z, retain_graph=True)
+    assert torch.isfinite(grad).all() and torch.allclose(grad, expected, rtol=1e-4, atol=1e-8)
+    # a fixed std: the whitened residual norm itself, as before
+    plain = _observation()
+    plain.target, plain.rays = torch.full((4, 3), 0.5), torch.zeros(4)
+    norm = residual_norm(_Renderer(), z, [plain])
+    expected_norm = ((out["rgb"] - 0.5) / 0.1).square().sum().sqrt()
+    assert float(norm.detach()) == pytest.approx(float(expected_norm.detach()), rel=1e-5)

@@ -118,11 +118,12 @@ class GuidanceConfig:
     ``rays_per_step`` rays (no U-Net) per trial."""
 
 
-def observation_nlls(
+def observation_terms(
     renderer: LatentRenderer, z: Tensor, observations: List[Observation], subsets: Optional[List[Tensor]] = None
-) -> List[tuple[Observation, Tensor]]:
-    """``(observation k, NLL_k)`` of one latent ``z [C, r, r]`` for every observation with rays (optionally only
-    its rays ``subsets[k]``); the one place that renders the observed rays."""
+) -> List[tuple[Observation, Tensor, Tensor]]:
+    """``(observation k, NLL_k, W_k)`` of one latent ``z [C, r, r]`` for every observation with rays (optionally
+    only its rays ``subsets[k]``; ``W_k`` the mean squared whitened residual, :meth:`Observation.nll_and_whitened`);
+    the one place that renders the observed rays."""
     planes = renderer.planes(z[None])
     out = []
     for k, obs in enumerate(observations):
@@ -130,8 +131,15 @@ def observation_nlls(
         rays = obs.rays[idx] if idx is not None else obs.rays
         target = obs.target[idx] if idx is not None else obs.target
         if len(target) > 0:
-            out.append((obs, obs.nll(renderer.render_planes(planes, rays), target)))
+            out.append((obs, *obs.nll_and_whitened(renderer.render_planes(planes, rays), target)))
     return out
+
+
+def observation_nlls(
+    renderer: LatentRenderer, z: Tensor, observations: List[Observation], subsets: Optional[List[Tensor]] = None
+) -> List[tuple[Observation, Tensor]]:
+    """``(observation k, NLL_k)`` of :func:`observation_terms`."""
+    return [(obs, nll) for obs, nll, _ in observation_terms(renderer, z, observations, subsets)]
 
 
 def observation_loss(
@@ -155,11 +163,21 @@ def residual_norm(
 ) -> Tensor:
     """``||(y - A(z)) / sigma||`` over every observed ray of every observation, estimated from the rays
     ``subsets[k]`` (``sqrt(sum_k 2 M_k NLL_k)``: the subset mean scaled to all ``M_k`` rays); the objective of the
-    ``residual-norm`` and ``dps`` step rules."""
-    total = z.new_zeros(())
-    for obs, nll in observation_nlls(renderer, z, observations, subsets):
-        total = total + 2.0 * obs.num_rays * nll
-    return (total + 1e-12).sqrt()
+    ``residual-norm`` and ``dps`` step rules.
+
+    With an opacity-dependent noise (a variance that depends on ``z``) it is ``sum_k M_k NLL_k / ||(y - A(z)) /
+    sigma||`` with the norm held fixed: its gradient is DPS's step, the negative log-likelihood's gradient over the
+    whitened residual norm, which is the gradient of the norm itself when ``sigma`` is fixed. (The norm alone would
+    lose the variance's log term, and its gradient would raise the opacity wherever the fit is poor.)"""
+    terms = observation_terms(renderer, z, observations, subsets)
+    if all(obs.opacity_variances is None for obs, _, _ in terms):
+        total = z.new_zeros(())
+        for obs, nll, _ in terms:
+            total = total + 2.0 * obs.num_rays * nll
+        return (total + 1e-12).sqrt()
+    nll = sum((obs.num_rays * n for obs, n, _ in terms), z.new_zeros(()))
+    norm = sum((obs.num_rays * w for obs, _, w in terms), z.new_zeros(())).detach()
+    return nll / (norm + 1e-12).sqrt()
 
 
 def _subsets(observations: List[Observation], budget: int, generator: torch.Generator) -> List[Tensor]:

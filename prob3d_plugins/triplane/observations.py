@@ -176,14 +176,24 @@ class Observation:
         (:meth:`LatentRenderer.render_planes`): :func:`~prob3d_plugins.triplane.losses.gaussian_nll` with the fixed
         std, or :func:`~prob3d_plugins.triplane.losses.heteroscedastic_gaussian_nll` with the opacity-dependent
         variance."""
+        return self.nll_and_whitened(rendered, target)[0]
+
+    def nll_and_whitened(
+        self, rendered: Dict[str, torch.Tensor], target: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(:meth:`nll`, the mean squared whitened residual ``sum_c (y_c - A_c)^2 / v_c`` per ray): the second is
+        ``2 nll`` for a fixed std, and without the variance's log term otherwise (DPS normalises its step by its
+        root, :func:`~prob3d_plugins.triplane.guidance.residual_norm`)."""
         from prob3d_plugins.triplane.decoder_noise import opacity_variance
         from prob3d_plugins.triplane.losses import gaussian_nll, heteroscedastic_gaussian_nll
 
         pred = rendered[self.channel]
         if self.opacity_variances is None:
-            return gaussian_nll(pred, target, self.likelihood_sigma)
+            nll = gaussian_nll(pred, target, self.likelihood_sigma)
+            return nll, 2.0 * nll
         variance = opacity_variance(rendered["accumulation"][..., 0], self.opacity_variances.to(pred.device))
-        return heteroscedastic_gaussian_nll(pred, target, variance)
+        whitened = ((pred - target).square() / variance).reshape(pred.shape[0], -1).sum(-1).mean()
+        return heteroscedastic_gaussian_nll(pred, target, variance), whitened
 
     @property
     def num_rays(self) -> int:
