@@ -83,6 +83,12 @@ def test_the_opacity_likelihood_depends_on_the_rendered_opacity():
     assert float(nll.detach()) == pytest.approx(float(direct), rel=1e-5)
     (grad,) = torch.autograd.grad(nll, acc)
     assert bool((grad != 0).all())  # the opacity is part of the likelihood
+    # the plug-in variant: the same value, no gradient through the variance
+    plugin = _observation(variances)
+    plugin.opacity_plugin = True
+    value = plugin.nll({"rgb": rgb, "accumulation": acc}, plugin.target)
+    assert float(value.detach()) == pytest.approx(float(direct), rel=1e-5)
+    assert not value.requires_grad
     # without the variances: the fixed std, no opacity needed
     plain = _observation()
     assert float(plain.nll({"rgb": rgb}, plain.target)) == pytest.approx(float(gaussian_nll(rgb, plain.target, 0.1)))

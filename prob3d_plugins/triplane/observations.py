@@ -165,6 +165,8 @@ class Observation:
     """``[2, C]`` the opacity-dependent likelihood variances ``(v0, v1)`` (the auto-decoder's, plus ``noisy``'s
     added noise, :mod:`~prob3d_plugins.triplane.decoder_noise`): a ray's variance is ``(1 - a) v0 + a v1`` at the
     opacity ``a`` the latent renders there. None: the fixed ``likelihood_sigma``."""
+    opacity_plugin: bool = False
+    """Hold the opacity-dependent variance fixed in the gradient (``noise_model = "opacity-plugin"``)."""
 
     @property
     def likelihood_sigma(self) -> Union[float, torch.Tensor]:
@@ -191,7 +193,10 @@ class Observation:
         if self.opacity_variances is None:
             nll = gaussian_nll(pred, target, self.likelihood_sigma)
             return nll, 2.0 * nll
-        variance = opacity_variance(rendered["accumulation"][..., 0], self.opacity_variances.to(pred.device))
+        opacity = rendered["accumulation"][..., 0]
+        if self.opacity_plugin:
+            opacity = opacity.detach()
+        variance = opacity_variance(opacity, self.opacity_variances.to(pred.device))
         whitened = ((pred - target).square() / variance).reshape(pred.shape[0], -1).sum(-1).mean()
         return heteroscedastic_gaussian_nll(pred, target, variance), whitened
 
@@ -201,9 +206,11 @@ class Observation:
         return int(self.target.shape[0])
 
 
-NOISE_MODELS = ("channel", "opacity")
+NOISE_MODELS = ("channel", "opacity", "opacity-plugin")
 """Likelihood noise models of RGB observations that give no ``sigma=``: the auto-decoder's per-channel std
-(``channel``) or its opacity-dependent variance (``opacity``, :mod:`~prob3d_plugins.triplane.decoder_noise`)."""
+(``channel``) or its opacity-dependent variance (``opacity``, :mod:`~prob3d_plugins.triplane.decoder_noise`), or that
+variance as a plug-in (``opacity-plugin``: evaluated at the latent's current opacity but held fixed in the gradient,
+as in iteratively reweighted least squares; not the gradient of one likelihood, so an approximation)."""
 
 
 def build_observation(
@@ -263,12 +270,13 @@ def build_observation(
         channel = channel.to(target.device)
     sigma = float(channel.square().mean().sqrt()) if channel is not None else spec.sigma
     opacity = None
-    if noise_model == "opacity" and not spec.sigma_given and noise is not None:
+    if noise_model != "channel" and not spec.sigma_given and noise is not None:
         opacity = noise.opacity_variances() + (spec.noise**2 if spec.kind == "noisy" else 0.0)
         opacity = opacity.to(target.device)
     return Observation(
-        spec, rays, target, "rgb", sigma, idx, mask, image=images, channel_sigma=channel, opacity_variances=opacity
-    )
+        spec, rays, target, "rgb", sigma, idx, mask, image=images, channel_sigma=channel, opacity_variances=opacity,
+        opacity_plugin=opacity is not None and noise_model == "opacity-plugin",
+    )  # fmt: skip
 
 
 def observed_fraction(observations: list[Observation], views: InstanceViews) -> float:

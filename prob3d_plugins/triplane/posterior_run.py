@@ -175,12 +175,13 @@ class PosteriorSettings:
     residuals on its training instances, saved as ``decoder_noise.json`` beside the run's config) as the likelihood
     std of every observation spec that gives no ``sigma=`` and as the predictive noise (``--no-decoder-noise``: the
     specs' fixed defaults, 0.05 RGB and 0.02 depth)."""
-    noise_model: Literal["channel", "opacity"] = "channel"
+    noise_model: Literal["channel", "opacity", "opacity-plugin"] = "channel"
     """Which of the auto-decoder's RGB noises (with ``decoder_noise``) is the likelihood's and the predictive's:
     ``channel``, one std per channel for every pixel; ``opacity``, a variance per pixel that grows with the opacity
     the latent renders there, ``(1 - a) v0 + a v1`` (:mod:`~prob3d_plugins.triplane.decoder_noise`), in the
     likelihood of every RGB observation that gives no ``sigma=`` and, per sample and pixel, in the predictive
-    (when ``predictive_noise`` and ``predictive_residual_scale`` are None)."""
+    (when ``predictive_noise`` and ``predictive_residual_scale`` are None); ``opacity-plugin``, the same variance held
+    fixed in the likelihood's gradient (:data:`~prob3d_plugins.triplane.observations.NOISE_MODELS`)."""
     progress: bool = True
     """Show progress bars over the DDIM steps, the fine-tunes and the baselines (``--no-progress`` for logs)."""
     predictive_noise: Optional[float] = None
@@ -288,8 +289,8 @@ class PosteriorSettings:
             raise ConfigError("--likelihood-rays must be at least 1")
         if self.noise_model not in NOISE_MODELS:
             raise ConfigError(f"unknown --noise-model {self.noise_model!r}; choose from {', '.join(NOISE_MODELS)}")
-        if self.noise_model == "opacity" and not self.decoder_noise:
-            raise ConfigError("--noise-model opacity is the auto-decoder's noise: it needs --decoder-noise")
+        if self.noise_model != "channel" and not self.decoder_noise:
+            raise ConfigError(f"--noise-model {self.noise_model} is the auto-decoder's noise: it needs --decoder-noise")
         resolve_device(self.device)
 
 
@@ -344,7 +345,7 @@ def opacity_noise_map(
     noise (``sqrt((1 - a_k) v0 + a_k v1)`` at sample ``k``'s rendered opacity ``accumulation [N, V, H, W]``) when
     ``settings`` asks for it (``noise_model = "opacity"``, no fixed ``predictive_noise`` and no residual scale) and
     ``noise`` has it; else None (the one std of :func:`predictive_noises`)."""
-    if settings.noise_model != "opacity" or noise is None or not noise.has_opacity_noise:
+    if settings.noise_model == "channel" or noise is None or not noise.has_opacity_noise:
         return None
     if settings.predictive_noise is not None or settings.predictive_residual_scale is not None:
         return None
