@@ -55,6 +55,25 @@ class Args:
     """Write the markdown here too."""
     names: List[str] = field(default_factory=list)
     """Row names of the files (default: each file's stem)."""
+    samples: List[Path] = field(default_factory=list)
+    """The files' ``--save-samples`` folders of the sampler (``<folder>/<level>/<scene>.pt``), in the files' order:
+    adds the mean rendered opacity of the samples on the true object pixels and on the background."""
+
+
+def opacity_means(folder: Path, level: str) -> tuple[float, float]:
+    """Mean rendered opacity (accumulation) of the saved samples of ``level`` on the true object pixels (true depth
+    > 0) and on the others, averaged over the instances (NaN when the renders hold no accumulation)."""
+    import torch
+
+    obj, bg = [], []
+    for f in sorted((folder / level.replace("/", "_").replace("+", "_")).glob("*.pt")):
+        data = torch.load(f)
+        if "accumulation" not in data:
+            continue
+        fg = data["truth_depth"] > 0
+        obj.append(float(data["accumulation"][:, fg].mean()))
+        bg.append(float(data["accumulation"][:, ~fg].mean()))
+    return (float(np.mean(obj)), float(np.mean(bg))) if obj else (float("nan"), float("nan"))
 
 
 def _cell(value: Optional[float], digits: int) -> str:
@@ -68,16 +87,22 @@ def table(args: Args) -> str:
     for doc in docs:
         levels += [lv for lv in doc["levels"] if lv not in levels]
     used = [c for c in COLUMNS if any(c[0] in d["levels"][lv]["mean"] for d in docs for lv in d["levels"])]
+    folders = list(args.samples) + [None] * (len(docs) - len(args.samples))
+    extra = ["object opacity", "background opacity"] if args.samples else []
     lines = []
     for level in levels:
-        lines += [f"### `{level}`", "", "| run | n | " + " | ".join(h for _, h, _ in used) + " |"]
-        lines.append("|---|---|" + "---|" * len(used))
-        for name, doc in zip(names, docs, strict=True):
+        header = [h for _, h, _ in used] + extra
+        lines += [f"### `{level}`", "", "| run | n | " + " | ".join(header) + " |"]
+        lines.append("|---|---|" + "---|" * len(header))
+        for name, doc, folder in zip(names, docs, folders, strict=True):
             if level not in doc["levels"]:
                 continue
             mean = doc["levels"][level]["mean"]
             n = len(doc["levels"][level]["per_scene"])
-            lines.append(f"| {name} | {n} | " + " | ".join(_cell(mean.get(k), d) for k, _, d in used) + " |")
+            cells = [_cell(mean.get(k), d) for k, _, d in used]
+            if extra:
+                cells += [_cell(v, 3) for v in (opacity_means(folder, level) if folder else (None, None))]
+            lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
         lines.append("")
     if len(args.pair) == 2:
         a, b = (json.loads(p.read_text()) for p in args.pair)
