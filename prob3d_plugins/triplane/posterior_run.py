@@ -796,6 +796,10 @@ def run_posterior(
         arguments["noise"] = (noise_map, arguments["noise"][1])
     metrics = score_samples(renders["rgb"], query.images, renders["z_depth"], query.depths, **arguments)
     metrics.update(residuals)
+    surface = query.depths > 0  # the samples' mean rendered opacity on the true object and on the background
+    if bool(surface.any()) and bool((~surface).any()):
+        metrics["object_opacity"] = float(renders["accumulation"][:, surface].mean())
+        metrics["background_opacity"] = float(renders["accumulation"][:, ~surface].mean())
     rgb_noise, depth_noise = predictive_noises(observations, settings, residuals, noise)
     metrics.update(predictive_rgb_noise=rgb_noise, predictive_depth_noise=depth_noise)
     if noise is not None:
