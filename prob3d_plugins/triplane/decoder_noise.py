@@ -30,6 +30,7 @@ from typing import Optional, Tuple
 
 import torch
 
+from prob3d_plugins.common.errors import DataError
 from prob3d_plugins.common.files import atomic_write_json, read_json
 from prob3d_plugins.triplane.autodecoder import AutoDecoder
 from prob3d_plugins.triplane.dataparser import load_instance_views
@@ -73,7 +74,7 @@ class DecoderNoise:
     def opacity_variances(self) -> torch.Tensor:
         """``[2, 3]`` the variances ``(v0, v1)`` per channel of the opacity-dependent noise."""
         if not self.has_opacity_noise:
-            raise ValueError("this decoder-noise estimate has no opacity-dependent noise; re-estimate it")
+            raise DataError("this decoder-noise estimate has no opacity-dependent noise; re-estimate it")
         return torch.tensor([self.rgb_background, self.rgb_opaque], dtype=torch.float32).square()
 
     def rgb_variance(self, accumulation: torch.Tensor) -> torch.Tensor:
