@@ -202,3 +202,13 @@ def test_the_dps_step_with_the_opacity_noise_is_the_nll_gradient_over_the_whiten
     norm = residual_norm(_Renderer(), z, [plain])
     expected_norm = ((out["rgb"] - 0.5) / 0.1).square().sum().sqrt()
     assert float(norm.detach()) == pytest.approx(float(expected_norm.detach()), rel=1e-5)
+
+
+def test_rescore_refuses_rows_scored_with_the_opacity_noise(tmp_path):
+    """rescore rebuilds one std per row; a row scored with one std per sample (its ``fg_pred_noise_mean``) would be
+    rescored with another predictive without a word, so it is refused."""
+    from prob3d_plugins.triplane.benchmarking import BenchmarkError, Rescore, rescore_rows
+
+    args = Rescore(tmp_path / "r.json", tmp_path)
+    with pytest.raises(BenchmarkError, match="opacity-dependent noise"):
+        rescore_rows([{"scene": "instance_00100", "fg_pred_noise_mean": 0.2}], tmp_path, "views:k=1", args)

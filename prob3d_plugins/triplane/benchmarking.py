@@ -1096,6 +1096,11 @@ def rescore_rows(rows: List[dict], folder: Path, level: str, args: Rescore, plai
     out = []
     for row in rows:
         path = sample_file(folder, level, row["scene"])
+        if "fg_pred_noise_mean" in row:  # scored with one std per sample (the opacity-dependent noise)
+            raise BenchmarkError(
+                f"rescore: {row['scene']} at {level} was scored with the opacity-dependent noise (--noise-model "
+                "opacity*), which rescore does not rebuild; run the benchmark again"
+            )
         if not path.is_file():
             raise BenchmarkError(f"rescore: no saved samples {path} (run the benchmark with --save-samples)")
         saved = torch.load(path, weights_only=True)
