@@ -162,9 +162,13 @@ def test_benchmark_spread_candidates_and_score():
     assert summary["mean"]["x"] == 2.0 and summary["std"]["x"] == pytest.approx(np.sqrt(2.0))
     assert (summary["min"]["x"], summary["max"]["x"]) == (1.0, 3.0)
     assert summary["mean"]["y"] == 2.0 and summary["std"]["y"] == 0.0  # one finite value: no spread
-    assert bench.parse_candidate("tweedie:T=4") == ("tweedie", 4.0)
-    assert bench.parse_candidate("guided") == ("guided", 1.0)
-    for bad, message in (("annealed", "unknown sampler"), ("tweedie:T=0", "positive"), ("tweedie:x=1", "T=")):
+    assert bench.parse_candidate("tweedie:T=4") == ("tweedie", 4.0, None)
+    assert bench.parse_candidate("guided") == ("guided", 1.0, None)
+    assert bench.parse_candidate("dps:noise=opacity-plugin") == ("dps", 1.0, "opacity-plugin")
+    assert bench.parse_candidate("smc:T=2,noise=channel") == ("smc", 2.0, "channel")
+    bad_ones = (("annealed", "unknown sampler"), ("tweedie:T=0", "positive"), ("tweedie:x=1", "T="))
+    bad_ones += (("dps:noise=pixel", "noise must be one of"),)
+    for bad, message in bad_ones:
         with pytest.raises(BenchmarkError, match=message):
             bench.parse_candidate(bad)
     assert bench.coverage_error({"fg_coverage50": 0.5, "fg_coverage90": 0.9}) == 0.0

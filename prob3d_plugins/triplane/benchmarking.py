@@ -18,7 +18,7 @@ import re
 import time
 from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Literal, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from prob3d_plugins.triplane.autodecoder import load_autodecoder
 from prob3d_plugins.triplane.dataparser import load_instance_views, resolve_scene
 from prob3d_plugins.triplane.decoder_noise import DecoderNoise
 from prob3d_plugins.triplane.latent_prior import LatentPrior
-from prob3d_plugins.triplane.observations import build_observation, parse_observation
+from prob3d_plugins.triplane.observations import NOISE_MODELS, build_observation, parse_observation
 from prob3d_plugins.triplane.posterior_run import (
     RESIDUAL_NAMES,
     PosteriorSettings,
@@ -575,21 +575,39 @@ RESIDUAL_GRID = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2)
 """The predictive-noise grids of the 2026-12-17 choice (RGB scales, Student-t dof, spread gains, depth scales)."""
 
 
-def parse_candidate(text: str) -> Tuple[str, float]:
-    """``sampler`` or ``sampler:T=temperature`` -> (sampler, temperature); :class:`BenchmarkError` with a one-line message."""
+class Candidate(NamedTuple):
+    """A ``choose-default`` candidate: the sampler, its likelihood temperature, and the RGB noise model of its
+    likelihood and predictive (None: the command's ``--noise-model``)."""
+
+    sampler: str
+    temperature: float = 1.0
+    noise_model: Optional[str] = None
+
+
+def parse_candidate(text: str) -> Candidate:
+    """``sampler`` or ``sampler:key=value[,key=value]`` with keys ``T`` (the temperature, positive) and ``noise``
+    (a :data:`~prob3d_plugins.triplane.observations.NOISE_MODELS` entry) -> :class:`Candidate`;
+    :class:`BenchmarkError` with a one-line message."""
     name, _, rest = text.partition(":")
     if name not in SAMPLERS:
         raise BenchmarkError(f"unknown sampler {name!r} in candidate {text!r}; choose from {', '.join(SAMPLERS)}")
-    if not rest:
-        return name, 1.0
-    key, _, value = rest.partition("=")
-    try:
-        temperature = float(value)
-    except ValueError:
-        temperature = float("nan")
-    if key != "T" or not temperature > 0:
-        raise BenchmarkError(f"candidate {text!r}: write sampler:T=<positive temperature>, e.g. tweedie:T=4")
-    return name, temperature
+    temperature, noise_model = 1.0, None
+    for item in rest.split(",") if rest else []:
+        key, _, value = item.partition("=")
+        if key == "T":
+            try:
+                temperature = float(value)
+            except ValueError:
+                temperature = float("nan")
+            if not temperature > 0:
+                raise BenchmarkError(f"candidate {text!r}: T must be a positive temperature, e.g. tweedie:T=4")
+        elif key == "noise":
+            if value not in NOISE_MODELS:
+                raise BenchmarkError(f"candidate {text!r}: noise must be one of {', '.join(NOISE_MODELS)}")
+            noise_model = value
+        else:
+            raise BenchmarkError(f"candidate {text!r}: write sampler:T=<temperature>,noise=<model>, e.g. dps:T=1")
+    return Candidate(name, temperature, noise_model)
 
 
 def coverage_error(metrics: dict, prefix: str = "fg_", suffix: str = "") -> float:
@@ -634,6 +652,7 @@ def _candidate(
     error_key: str = "coverage_error",
     gain: float = 0.0,
     residual: Optional[float] = None,
+    noise_model: Optional[str] = None,
 ) -> dict:
     """A ranked entry of :func:`choose_default`: the rows' ``<error_key><suffix>`` summarised over levels and
     instances (``suffix`` ``_s<level>[_t<dof>]``: the same samples' predictive with that noise, :func:`grid_suffix`;
@@ -653,6 +672,7 @@ def _candidate(
     return {
         "sampler": sampler,
         "temperature": temperature,
+        "noise_model": noise_model,
         "predictive_noise": noise,
         "predictive_dof": dof,
         "predictive_std_gain": gain,
@@ -719,7 +739,14 @@ def rank_candidates(doc: dict) -> None:
         candidates[text] = c
         for noise, dof, gain in noise_grid(doc["noise_grid"], dofs, gains):
             candidates[candidate_name(text, noise, dof, gain)] = _candidate(
-                c["sampler"], c["temperature"], noise, c["levels"], grid_suffix(noise, dof, gain), dof, gain=gain
+                c["sampler"],
+                c["temperature"],
+                noise,
+                c["levels"],
+                grid_suffix(noise, dof, gain),
+                dof,
+                gain=gain,
+                noise_model=c.get("noise_model"),
             )
         observed = rgb_observed_levels(c["levels"])
         fallbacks = {  # one per kernel and gain, whatever the residual factor
@@ -733,7 +760,15 @@ def rank_candidates(doc: dict) -> None:
                 suffix.update({lv: grid_suffix(fallback, dof, gain) for lv in c["levels"] if lv not in observed})
             noise = fallback if fallback is not None else DEFAULT_PREDICTIVE_NOISE
             entry = _candidate(
-                c["sampler"], c["temperature"], noise, c["levels"], suffix, dof, gain=gain, residual=scale
+                c["sampler"],
+                c["temperature"],
+                noise,
+                c["levels"],
+                suffix,
+                dof,
+                gain=gain,
+                residual=scale,
+                noise_model=c.get("noise_model"),
             )
             if np.isfinite(entry["coverage_error"]):  # not when the candidate's samples had no latents
                 candidates[candidate_name(text, scale, dof, gain, residual=True, fallback=fallback)] = entry
@@ -743,6 +778,7 @@ def rank_candidates(doc: dict) -> None:
     keys = (
         "sampler",
         "temperature",
+        "noise_model",
         "predictive_noise",
         "predictive_dof",
         "predictive_std_gain",
@@ -779,7 +815,8 @@ class ChooseDefault(Benchmark):
     split: HeldoutSplit = "validation"
     """Must be ``validation`` (or ``heldout`` for a collection without roles, saying so); never ``test``."""
     candidates: Tuple[str, ...] = SELECTION_CANDIDATES
-    """Samplers to compare, ``name`` or ``name:T=temperature`` (:data:`DEFAULT_CANDIDATES` has more)."""
+    """Samplers to compare, ``name`` or ``name:T=temperature,noise=model`` (``noise``: the candidate's RGB noise
+    model instead of ``--noise-model``; :data:`DEFAULT_CANDIDATES` has more)."""
     levels: Tuple[str, ...] = SELECTION_LEVELS
     """Observation levels the score is averaged over."""
     out: Path = Path("benchmarks/results/triplane_choose_default.json")
@@ -829,6 +866,7 @@ def choose_default(args: ChooseDefault) -> dict:
         "levels": list(args.levels),
         "num_samples": args.num_samples,
         "steps": args.steps,
+        "noise_model": args.noise_model,
         "score": "mean over levels and instances of |{0}coverage50 - 0.5| + |{0}coverage90 - 0.9|".format(
             "fg_pred_" if args.score == "predictive" else "fg_"
         ),
@@ -842,16 +880,24 @@ def choose_default(args: ChooseDefault) -> dict:
     if args.keep_existing and args.out.is_file():  # candidates already scored with the same instances and sizes
         previous = json.loads(args.out.read_text())
         same = ("split", "scenes", "levels", "num_samples", "steps", "score", "noise_grid")
-        if any(previous.get(k) != doc[k] for k in same) or any(
-            previous.get(k, []) != doc[k] for k in ("dof_grid", "gain_grid", "depth_noise_grid", "residual_grid")
+        if (
+            any(previous.get(k) != doc[k] for k in same)
+            or previous.get("noise_model", "channel") != doc["noise_model"]
+            or any(
+                previous.get(k, []) != doc[k] for k in ("dof_grid", "gain_grid", "depth_noise_grid", "residual_grid")
+            )
         ):
             raise BenchmarkError(f"--keep-existing: {args.out} was run with other {', '.join(same)} or grids")
         doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
     started = time.perf_counter()
-    for text, (sampler, temperature) in zip(args.candidates, candidates, strict=True):
+    for text, (sampler, temperature, noise_model) in zip(args.candidates, candidates, strict=True):
         if text in doc["candidates"]:
             continue
-        settings = dataclasses.replace(PosteriorSettings.of(args), sampler=sampler, temperature=temperature)
+        noise_model = noise_model or args.noise_model
+        settings = dataclasses.replace(
+            PosteriorSettings.of(args), sampler=sampler, temperature=temperature, noise_model=noise_model
+        )
+        settings.check()
         per_level = {}
         for level_name in args.levels:
             save = args.save_samples / text if args.save_samples is not None else None
@@ -859,7 +905,7 @@ def choose_default(args: ChooseDefault) -> dict:
             for row in rows:
                 add_coverage_errors(row, args.score, doc)
             per_level[level_name] = {"per_scene": rows, **summarise(rows)}
-        doc["candidates"][text] = _candidate(sampler, temperature, None, per_level)
+        doc["candidates"][text] = _candidate(sampler, temperature, None, per_level, noise_model=noise_model)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2))
     doc["candidates"] = {c: doc["candidates"][c] for c in args.candidates if c in doc["candidates"]}
