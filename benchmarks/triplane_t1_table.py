@@ -35,6 +35,8 @@ COLUMNS = (
     ("depth_pred_coverage50", "depth pred. 50%", 2),
     ("depth_pred_coverage90", "depth pred. 90%", 2),
     ("psnr_mean", "PSNR", 2),
+    ("max-likelihood", "max-lik. PSNR", 2),
+    ("nerf", "NeRF PSNR", 2),
     ("seconds_per_sample", "s/sample", 1),
     ("langevin_acceptance", "MALA acc.", 2),
     ("smc_min_ess", "SMC min ESS / N", 2),

@@ -264,6 +264,23 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert len(merged["candidates"]["guided"]["levels"]["views:k=1"]["per_scene"]) == 2
     for name in merged["ranking"]:
         assert merged["candidates"][name]["coverage_error"] == pytest.approx(doc["candidates"][name]["coverage_error"])
+    # --keep-scores merges and ranks again with the files' own grids, reading no samples (rows scored with the
+    # opacity-dependent noise, which rescore cannot rebuild)
+    kept_merge = bench.rescore(
+        bench.Rescore(
+            args.out,
+            tmp_path / "nothing",
+            out=tmp_path / "kept_merge.json",
+            merge=(tmp_path / "twin.json",),
+            keep_scores=True,
+        )
+    )
+    assert kept_merge["ranking"] == doc["ranking"] and kept_merge["chosen"] == doc["chosen"]
+    assert len(kept_merge["candidates"]["guided"]["levels"]["views:k=1"]["per_scene"]) == 2
+    for name in doc["ranking"]:
+        assert kept_merge["candidates"][name]["coverage_error"] == pytest.approx(
+            doc["candidates"][name]["coverage_error"]
+        )
     # one file per candidate on the same instances joins into the same ranking
     for keep in names:
         part = json.loads(args.out.read_text())
@@ -452,8 +469,6 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         bench.Rescore(tmp_path / "h8.json", tmp_path / "no_samples", out=tmp_path / "h9.json", keep_scores=True)
     )
     assert again["rescored_levels"] == joined["rescored_levels"]  # a joined file's records carry over as they are
-    with pytest.raises(BenchmarkError, match="--keep-scores: .* is a choose-default file"):
-        bench.rescore(bench.Rescore(args.out, tmp_path / "hs", out=tmp_path / "x.json", keep_scores=True))
     with pytest.raises(BenchmarkError, match="repeats levels"):
         bench.rescore(
             bench.Rescore(tmp_path / "h.json", tmp_path / "hs", out=tmp_path / "x.json", merge=(tmp_path / "h.json",))

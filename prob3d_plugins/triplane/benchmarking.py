@@ -1045,9 +1045,11 @@ class Rescore:
     must have one). The baselines depend on the observations and the seed, not on the samples, so a run without
     ``--baselines`` can show those of another sampler's run on the same instances; the table says so."""
     keep_scores: bool = False
-    """Benchmark files: keep every row's scores as written (no samples are read, ``samples`` is not used): only
-    ``--merge`` and ``--baselines-from`` apply. For joining levels of which some have no saved samples (e.g. an
-    interrupted run continued with ``--keep-existing``); the rows must already be scored with the same noise."""
+    """Keep every row's scores as written (no samples are read, ``samples`` is not used): only ``--merge`` and
+    ``--baselines-from`` apply (``choose-default`` files are ranked again over the merged rows, with their own
+    grids). For joining levels or instances of which some have no saved samples (e.g. an interrupted run continued
+    with ``--keep-existing``), or rows scored with the opacity-dependent noise; the rows must already be scored with
+    the same noise."""
     compact: bool = False
     """``choose-default``: leave the per-row and per-level scores of every grid entry out of the written file (the
     ranking, the choice and every candidate's summary and per-level coverage are kept): a file to commit."""
@@ -1281,28 +1283,30 @@ def rescore(args: Rescore) -> dict:
         return loaded[0]
 
     if "candidates" in doc:  # choose-default
-        if args.keep_scores:
-            raise BenchmarkError(
-                f"rescore --keep-scores: {args.results} is a choose-default file; it keeps benchmark files' scores"
+        if not args.keep_scores:  # the grids are the ones given here; with --keep-scores the files' own
+            doc.update(
+                residual_grid=list(args.predictive_residual_grid),
+                noise_grid=list(args.predictive_noise_grid),
+                dof_grid=list(args.predictive_dof_grid),
+                gain_grid=list(args.predictive_gain_grid),
+                depth_noise_grid=list(args.depth_noise_grid),
             )
-        doc.update(
-            residual_grid=list(args.predictive_residual_grid),
-            noise_grid=list(args.predictive_noise_grid),
-            dof_grid=list(args.predictive_dof_grid),
-            gain_grid=list(args.predictive_gain_grid),
-            depth_noise_grid=list(args.depth_noise_grid),
-        )
         score = "predictive" if "fg_pred_" in doc["score"] else "samples"
         plain = {k: v for k, v in doc["candidates"].items() if "@" not in k}
         for text, c in plain.items():
             for level, data in c["levels"].items():
-                rows = rescore_rows(data["per_scene"], args.samples / text, level, args, plain=True, ad=ad)
+                rows = data["per_scene"]
+                if not args.keep_scores:
+                    rows = rescore_rows(rows, args.samples / text, level, args, plain=True, ad=ad)
                 for row in rows:
                     add_coverage_errors(row, score, doc)
                 c["levels"][level] = {"per_scene": rows, **summarise(rows)}
-            plain[text] = _candidate(c["sampler"], c["temperature"], None, c["levels"])
+            plain[text] = _candidate(
+                c["sampler"], c["temperature"], None, c["levels"], noise_model=c.get("noise_model")
+            )
         doc["candidates"] = plain
-        doc["rescored"] = {"samples": str(args.samples), **noise}
+        if not args.keep_scores:
+            doc["rescored"] = {"samples": str(args.samples), **noise}
         rank_candidates(doc)
         text = choice_markdown(doc, args.top)
         if args.compact:
