@@ -159,6 +159,7 @@ def test_benchmark_rows_carry_the_noise_and_rescore_reuses_it(run, prior_path, t
             steps=2,
             rays_per_step=64,
             baselines=(),
+            noise_model="channel",  # the per-channel noise (the opacity-dependent one is not rebuilt by rescore)
             out=tmp_path / "t.json",
             save_samples=tmp_path / "s",
         )

@@ -128,8 +128,12 @@ def test_the_observations_take_the_opacity_variances(monkeypatch):
     assert build("depth:n=2").opacity_variances is None
     with pytest.raises(ObservationError, match="noise model"):
         build("views:k=1", "pixel")
-    with pytest.raises(ConfigError, match="needs --decoder-noise"):
-        PosteriorSettings(noise_model="opacity", decoder_noise=False).check()
+    # --no-decoder-noise: the specs' fixed sigma, whatever the noise model (the default one is not an error)
+    PosteriorSettings(noise_model="opacity", decoder_noise=False).check()
+    fixed = build_observation(
+        parse_observation("views:k=1"), Views(), torch.Generator().manual_seed(0), None, "opacity"
+    )
+    assert fixed.opacity_variances is None and fixed.sigma == pytest.approx(0.05)
 
 
 def test_the_predictive_with_one_std_per_sample_is_the_mixture_cdf():
@@ -161,7 +165,7 @@ def test_the_opacity_noise_map_only_when_asked():
     assert std.shape == (3, 1, 2, 2, 3)
     assert std[2, 0, 0, 0].tolist() == pytest.approx([0.2, 0.25, 0.3], rel=1e-5)
     assert std[1, 0, 0, 0, 0] == pytest.approx(math.sqrt(0.5 * 0.02**2 + 0.5 * 0.2**2), rel=1e-5)
-    assert opacity_noise_map(PosteriorSettings(), noise, acc) is None
+    assert opacity_noise_map(PosteriorSettings(noise_model="channel"), noise, acc) is None
     assert opacity_noise_map(PosteriorSettings(noise_model="opacity", predictive_noise=0.1), noise, acc) is None
 
 

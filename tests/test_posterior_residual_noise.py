@@ -27,7 +27,7 @@ from prob3d_plugins.triplane.posterior_run import (
     predictive_noises,
     score_samples,
 )
-from prob3d_plugins.triplane.samplers import DEFAULT_PREDICTIVE_NOISE
+from prob3d_plugins.triplane.samplers import KERNEL_PREDICTIVE_NOISE
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -116,7 +116,7 @@ def test_residual_scale_and_its_fallback():
     assert predictive_noises(rgb, replace(settings, predictive_residual_scale=None), residuals)[0] == 0.2
     assert predictive_arguments(rgb, settings, residuals)["residual_grid"] == {0.5: pytest.approx(0.125)}
     fallback = predictive_arguments(depth, replace(settings, predictive_noise=None), {})["residual_grid"]
-    assert fallback == {0.5: DEFAULT_PREDICTIVE_NOISE}
+    assert fallback == {0.5: KERNEL_PREDICTIVE_NOISE}
     # the noise explains the whole residual: the scale is the smallest positive one, and the scores still come out
     explained = {RESIDUAL_KEY: 0.0}
     assert predictive_noises(rgb, settings, explained)[0] == MIN_RESIDUAL_NOISE > 0

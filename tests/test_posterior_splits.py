@@ -339,6 +339,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
             steps=2,
             rays_per_step=64,
             baselines=(),
+            noise_model="channel",  # one std per channel: what rescore rebuilds
             out=tmp_path / "h.json",
             save_samples=tmp_path / "hs",
         )
@@ -358,6 +359,7 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert table["predictive"]["predictive_noise"] == bench.Benchmark(Path("c"), Path("p")).predictive_noise
     shutil.copy(tmp_path / "h3.json", tmp_path / "k.json")
     kept_args = dict(split="heldout", levels=("views:k=1",), num_samples=2, steps=2, rays_per_step=64, baselines=())
+    kept_args.update(noise_model="channel")
     kept_args.update(out=tmp_path / "k.json", markdown=tmp_path / "k.md", keep_existing=True)
     with pytest.raises(BenchmarkError, match="scored with other predictive noise"):
         bench.main(bench.Benchmark(run["config"], prior_path, **kept_args))
@@ -485,14 +487,17 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
         )
 
 
-CHOICE_FILE = REPO / "benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.json"
+CHOICE_FILE = REPO / "benchmarks/results/triplane_col112s_choose_default_t1_2026-12-25.json"
 """The committed validation choice the defaults come from."""
+KERNEL_CHOICE_FILE = REPO / "benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.json"
+"""The earlier choice the fitted predictive kernel (an option now) comes from."""
 
 
 def test_the_defaults_are_the_validation_choice():
     """prob3d-posterior, the library settings and the benchmark share one default, the one the committed
-    choose-default run on the validation instances picked: sampler, temperature, and the predictive noise of RGB
-    and of depth (scale and kernel)."""
+    choose-default run on the validation instances picked: sampler, temperature and likelihood noise model, with the
+    predictive the samples plus the likelihood's own noise (issue 32: no kernel fitted for coverage). The fitted
+    kernel's constants are the earlier choice's."""
     from prob3d_plugins.scripts.posterior import Posterior
     from prob3d_plugins.triplane import samplers as S
     from prob3d_plugins.triplane.posterior_run import PosteriorSettings
@@ -501,42 +506,35 @@ def test_the_defaults_are_the_validation_choice():
     assert choice["split"] == "validation" and choice["num_samples"] >= 16 and "fg_pred_" in choice["score"]
     assert len(choice["scenes"]) == 6  # every validation instance of the collection
     assert len(choice["levels"]) == len(bench.DEFAULT_LEVELS)  # chosen at every level the test table reports
-    keys = ("sampler", "temperature", "predictive_noise", "predictive_dof", "predictive_std_gain")
-    keys += ("predictive_residual_scale",)
+    assert not any(choice[k] for k in ("noise_grid", "dof_grid", "gain_grid", "depth_noise_grid", "residual_grid"))
+    assert len(choice["ranking"]) >= 3 and all("@" not in name for name in choice["ranking"])  # samplers only
+    likelihood_noise = (None, None, 0.0, None, None, None, 0.0)
+    keys = ("predictive_noise", "predictive_dof", "predictive_std_gain", "predictive_residual_scale")
     keys += ("depth_predictive_noise", "depth_predictive_dof", "depth_predictive_std_gain")
-    chosen = tuple(choice["chosen"][k] for k in keys)
-    defaults = (
+    chosen = choice["chosen"]
+    assert (chosen["sampler"], chosen["temperature"], chosen["noise_model"]) == (
         S.DEFAULT_SAMPLER,
         S.DEFAULT_TEMPERATURE,
-        S.DEFAULT_PREDICTIVE_NOISE,
-        S.DEFAULT_PREDICTIVE_DOF,
-        S.DEFAULT_PREDICTIVE_STD_GAIN,
-        S.DEFAULT_PREDICTIVE_RESIDUAL_SCALE,
-        S.DEFAULT_DEPTH_PREDICTIVE_NOISE,
-        S.DEFAULT_DEPTH_PREDICTIVE_DOF,
-        S.DEFAULT_DEPTH_PREDICTIVE_STD_GAIN,
+        S.DEFAULT_NOISE_MODEL,
     )
-    assert chosen == defaults  # the constants record the choice (the fitted kernel, kept as an option)
-    # the settings' defaults: the chosen sampler, and the predictive distribution is the samples plus the
-    # likelihood's own noise (issue 32: no kernel fitted for coverage)
-    likelihood_noise = (None, None, 0.0, None, None, None, 0.0)
+    assert tuple(chosen[k] for k in keys) == likelihood_noise
+    assert S.DEFAULT_SAMPLER in S.TEMPERATURE_ONE_SAMPLERS and S.DEFAULT_TEMPERATURE == 1.0
+    kernel = json.loads(KERNEL_CHOICE_FILE.read_text())["chosen"]
+    assert tuple(kernel[k] for k in keys) == (
+        S.KERNEL_PREDICTIVE_NOISE,
+        S.KERNEL_PREDICTIVE_DOF,
+        S.KERNEL_PREDICTIVE_STD_GAIN,
+        S.KERNEL_PREDICTIVE_RESIDUAL_SCALE,
+        S.KERNEL_DEPTH_PREDICTIVE_NOISE,
+        S.KERNEL_DEPTH_PREDICTIVE_DOF,
+        S.KERNEL_DEPTH_PREDICTIVE_STD_GAIN,
+    )
+    defaults = (S.DEFAULT_SAMPLER, S.DEFAULT_TEMPERATURE, S.DEFAULT_NOISE_MODEL) + likelihood_noise
     st = PosteriorSettings()
-    assert (
-        st.sampler,
-        st.guidance.temperature,
-        st.predictive_noise,
-        st.predictive_dof,
-        st.predictive_std_gain,
-        st.predictive_residual_scale,
-        st.depth_predictive_noise,
-        st.depth_predictive_dof,
-        st.depth_predictive_std_gain,
-    ) == defaults[:2] + likelihood_noise
+    got = (st.sampler, st.guidance.temperature, st.noise_model) + tuple(getattr(st, k) for k in keys)
+    assert got == defaults
     for args in (Posterior(Path("c"), Path("p"), "1").posterior, bench.Benchmark(Path("c"), Path("p"))):
-        got = (args.sampler, args.temperature, args.predictive_noise, args.predictive_dof, args.predictive_std_gain)
-        got += (args.predictive_residual_scale,)
-        got += (args.depth_predictive_noise, args.depth_predictive_dof, args.depth_predictive_std_gain)
-        assert got == defaults[:2] + likelihood_noise
+        assert (args.sampler, args.temperature, args.noise_model) + tuple(getattr(args, k) for k in keys) == defaults
     # the options reach the settings the sampling and scoring run with, under the same flags in both commands
     import tyro
 

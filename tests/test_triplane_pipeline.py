@@ -211,7 +211,8 @@ def test_posterior_cli_every_observation_kind(run, prior_path, tmp_path, observe
     assert std_png.shape[1] > std_png.shape[0] and std_png.shape[0] > render.shape[0]  # a figure with a colour bar
 
 
-def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeypatch):
+@pytest.mark.parametrize("sampler", ["guided-finetune", "dps"])
+def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeypatch, sampler):
     from prob3d_plugins.triplane import samplers
     from prob3d_plugins.triplane.autodecoder import load_autodecoder
     from prob3d_plugins.triplane.latent_prior import LatentPrior as Prior
@@ -221,7 +222,7 @@ def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeyp
     ad = load_autodecoder(run["config"])
     prior = Prior.load(prior_path, expected_shape=tuple(ad.latents.shape[1:]))
     seen = []
-    original_sample, original_ddim = Prior.sample, samplers.ddim_sample
+    original_sample, original_ddim, original_dps = Prior.sample, samplers.ddim_sample, samplers.dps_sample
 
     def recording(self, n, steps=50, generator=None, guidance=None, noise=None, callback=None):
         seen.append(("prior", guidance is not None, noise.clone()))
@@ -231,9 +232,16 @@ def test_prior_baseline_starts_from_the_posterior_noise(run, prior_path, monkeyp
         seen.append(("posterior", guidance is not None, noise.clone()))
         return original_ddim(prior, noise, steps, guidance, generator, callback)
 
+    def recording_dps(prior, noise, steps, guidance, generator, callback=None):
+        seen.append(("posterior", guidance is not None, noise.clone()))
+        return original_dps(prior, noise, steps, guidance, generator, callback)
+
     monkeypatch.setattr(Prior, "sample", recording)
     monkeypatch.setattr(samplers, "ddim_sample", recording_ddim)
-    settings = PosteriorSettings(num_samples=2, steps=2, finetune_steps=0, baselines=("prior",), progress=False)
+    monkeypatch.setattr(samplers, "dps_sample", recording_dps)
+    settings = PosteriorSettings(
+        sampler=sampler, num_samples=2, steps=2, finetune_steps=0, baselines=("prior",), progress=False
+    )
     heldout = instance_names(run["data"], "heldout")[0]
     run_posterior(ad, prior, heldout, [parse_observation("views:k=1")], settings, query_views=1)
     (kind, guided, posterior_noise), (base, unguided, prior_noise) = seen

@@ -44,7 +44,7 @@ from prob3d_plugins.triplane.posterior_run import (
     score_samples,
 )
 from prob3d_plugins.triplane.samplers import (
-    DEFAULT_PREDICTIVE_NOISE,
+    KERNEL_PREDICTIVE_NOISE,
     SAMPLERS,
     finetune_kind,
 )
@@ -758,7 +758,7 @@ def rank_candidates(doc: dict) -> None:
             suffix = {lv: grid_suffix(scale, dof, gain, residual=True) for lv in c["levels"]}
             if fallback is not None:  # depth alone: the fallback scale's predictive
                 suffix.update({lv: grid_suffix(fallback, dof, gain) for lv in c["levels"] if lv not in observed})
-            noise = fallback if fallback is not None else DEFAULT_PREDICTIVE_NOISE
+            noise = fallback if fallback is not None else KERNEL_PREDICTIVE_NOISE
             entry = _candidate(
                 c["sampler"],
                 c["temperature"],

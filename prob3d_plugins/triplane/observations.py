@@ -206,6 +206,8 @@ class Observation:
         return int(self.target.shape[0])
 
 
+NoiseModelName = Literal["channel", "opacity", "opacity-plugin"]
+"""Type of a noise model name."""
 NOISE_MODELS = ("channel", "opacity", "opacity-plugin")
 """Likelihood noise models of RGB observations that give no ``sigma=``: the auto-decoder's per-channel std
 (``channel``) or its opacity-dependent variance (``opacity``, :mod:`~prob3d_plugins.triplane.decoder_noise`), or that

@@ -44,15 +44,17 @@ from prob3d_plugins.triplane.latent_prior import LatentPrior
 from prob3d_plugins.triplane.model import LatentRenderer
 from prob3d_plugins.triplane.observations import (
     NOISE_MODELS,
+    NoiseModelName,
     Observation,
     ObservationSpec,
     build_observation,
     observed_fraction,
 )
 from prob3d_plugins.triplane.samplers import (
-    DEFAULT_PREDICTIVE_NOISE,
+    DEFAULT_NOISE_MODEL,
     DEFAULT_SAMPLER,
     DEFAULT_TEMPERATURE,
+    KERNEL_PREDICTIVE_NOISE,
     SAMPLERS,
     ChainConfig,
     SamplerName,
@@ -111,12 +113,13 @@ class PosteriorSettings:
     max_noise_change: float = 0.5
     """Trust region: clip each guidance step so the implied DDIM noise changes by at most this RMS (0: off)."""
     sampler: SamplerName = DEFAULT_SAMPLER
-    """Sampler (:mod:`prob3d_plugins.triplane.samplers`): ``guided-finetune`` (ours: guidance then an Adam fine-tune
-    of each sample; the default, :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``guided`` (the guidance step alone), ``tweedie``
-    (the Tweedie-consistent step at ``temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector),
-    ``tweedie-ula`` (plus a Langevin fine-tune), and the three that target the posterior at temperature 1 with no
-    trust region: ``dps`` (DPS with its ancestral update), ``annealed-langevin`` (predictor-corrector with MALA
-    steps) and ``smc`` (sequential Monte Carlo with the DPS twist)."""
+    """Sampler (:mod:`prob3d_plugins.triplane.samplers`). Three target the posterior at temperature 1 with no trust
+    region: ``dps`` (DPS with its ancestral update; the default,
+    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_SAMPLER`), ``annealed-langevin`` (predictor-corrector with MALA
+    steps) and ``smc`` (sequential Monte Carlo with the DPS twist). The others: ``guided-finetune`` (ours: guidance
+    then an Adam fine-tune of each sample), ``guided`` (the guidance step alone), ``tweedie`` (the
+    Tweedie-consistent step at ``temperature``), ``tweedie-langevin`` (plus SSDNeRF's Langevin corrector) and
+    ``tweedie-ula`` (plus a Langevin fine-tune)."""
     temperature: float = DEFAULT_TEMPERATURE
     """Likelihood temperature T of the ``tweedie*``, ``annealed-langevin`` and ``smc`` samplers: target
     p(Z) p(y | Z)^(1/T) (1: the posterior)."""
@@ -175,13 +178,15 @@ class PosteriorSettings:
     residuals on its training instances, saved as ``decoder_noise.json`` beside the run's config) as the likelihood
     std of every observation spec that gives no ``sigma=`` and as the predictive noise (``--no-decoder-noise``: the
     specs' fixed defaults, 0.05 RGB and 0.02 depth)."""
-    noise_model: Literal["channel", "opacity", "opacity-plugin"] = "channel"
+    noise_model: NoiseModelName = DEFAULT_NOISE_MODEL
     """Which of the auto-decoder's RGB noises (with ``decoder_noise``) is the likelihood's and the predictive's:
     ``channel``, one std per channel for every pixel; ``opacity``, a variance per pixel that grows with the opacity
     the latent renders there, ``(1 - a) v0 + a v1`` (:mod:`~prob3d_plugins.triplane.decoder_noise`), in the
     likelihood of every RGB observation that gives no ``sigma=`` and, per sample and pixel, in the predictive
     (when ``predictive_noise`` and ``predictive_residual_scale`` are None); ``opacity-plugin``, the same variance held
-    fixed in the likelihood's gradient (:data:`~prob3d_plugins.triplane.observations.NOISE_MODELS`)."""
+    fixed in the likelihood's gradient (the default,
+    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_NOISE_MODEL`;
+    :data:`~prob3d_plugins.triplane.observations.NOISE_MODELS`). Not used with ``--no-decoder-noise``."""
     progress: bool = True
     """Show progress bars over the DDIM steps, the fine-tunes and the baselines (``--no-progress`` for logs)."""
     predictive_noise: Optional[float] = None
@@ -192,7 +197,7 @@ class PosteriorSettings:
     predictive_dof: Optional[float] = None
     """Degrees of freedom of the predictive RGB noise: None (default) for the likelihood's Gaussian, a number for
     Student's t of scale ``predictive_noise`` (a kernel fitted for coverage, as
-    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_DOF`)."""
+    :data:`~prob3d_plugins.triplane.samplers.KERNEL_PREDICTIVE_DOF`)."""
     depth_predictive_noise: Optional[float] = None
     """The same for z-depth (``depth_pred_*``). None (default): the auto-decoder's depth noise (without
     ``decoder_noise``, the depth observations' ``sigma``, 0.02 when none)."""
@@ -209,7 +214,7 @@ class PosteriorSettings:
     observed object rays beyond the observations' noise (``observed_rgb_object_excess``, :func:`observed_residuals`)
     instead of ``predictive_noise`` (which stays the scale when only depth is observed). None (default): off. The
     kernel fitted for coverage on validation instances is ``--predictive-noise 0.2 --predictive-dof 3
-    --predictive-std-gain 1 --predictive-residual-scale 0.7`` (:data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_NOISE`)."""
+    --predictive-std-gain 1 --predictive-residual-scale 0.7`` (:data:`~prob3d_plugins.triplane.samplers.KERNEL_PREDICTIVE_NOISE`)."""
     residual_rays: int = 4096
     """Observed rays per observation (a seeded random subset) that :func:`observed_residuals` renders for every
     sample."""
@@ -226,7 +231,7 @@ class PosteriorSettings:
     predictive_residual_grid: Tuple[float, ...] = ()
     """Residual factors ``a`` scored like the noise grid (``fg_pred_coverage50_r<a>...``, the RGB scale ``a`` times
     the observed residual; rows without RGB observations score ``predictive_noise``, or
-    :data:`~prob3d_plugins.triplane.samplers.DEFAULT_PREDICTIVE_NOISE` when that is None)."""
+    :data:`~prob3d_plugins.triplane.samplers.KERNEL_PREDICTIVE_NOISE` when that is None)."""
     std_vmax: float = 0.25
     """Top of the std maps' colour scale (``std_<view>.png``): one fixed scale, so that maps of different runs and
     observation levels compare by eye."""
@@ -289,8 +294,6 @@ class PosteriorSettings:
             raise ConfigError("--likelihood-rays must be at least 1")
         if self.noise_model not in NOISE_MODELS:
             raise ConfigError(f"unknown --noise-model {self.noise_model!r}; choose from {', '.join(NOISE_MODELS)}")
-        if self.noise_model != "channel" and not self.decoder_noise:
-            raise ConfigError(f"--noise-model {self.noise_model} is the auto-decoder's noise: it needs --decoder-noise")
         resolve_device(self.device)
 
 
@@ -387,7 +390,7 @@ def predictive_arguments(
     :func:`observed_residuals` of the samples, for the instance-adaptive noise and its grid; ``noise``: the
     auto-decoder's, :func:`predictive_noises`)."""
     residual = (residuals or {}).get(RESIDUAL_KEY)
-    fallback = settings.predictive_noise if settings.predictive_noise is not None else DEFAULT_PREDICTIVE_NOISE
+    fallback = settings.predictive_noise if settings.predictive_noise is not None else KERNEL_PREDICTIVE_NOISE
     return {
         "noise": predictive_noises(observations, settings, residuals, noise),
         "rgb_grid": settings.predictive_noise_grid,

@@ -4,15 +4,12 @@ corrector after each DDIM step or a Langevin fine-tune after the last one.
 ========================  =========================================================================================
 sampler                   what it does
 ========================  =========================================================================================
-``guided-finetune``       (ours; the default, with the predictive noise: :data:`DEFAULT_SAMPLER`; chosen among the three
-                          samplers on the family-stratified collection's 6 validation instances) DDIM
-                          with the ``step_rule`` given (``nll`` by default: a tempered step whose size ``scale``
+``guided-finetune``       (ours) DDIM with the ``step_rule`` given (``nll`` by default: a tempered step whose size ``scale``
                           sets), then ``finetune_steps`` Adam steps per sample on the exact likelihood plus the
                           diffusion loss (SSDNeRF's ``guide_optim``-style fine-tune). The fine-tune is an optimiser:
                           with dense observations it is a per-sample maximum-likelihood fit, so the spread of its
                           samples is not a posterior spread (the predictive noise is what is calibrated).
-``guided``                (ours; second on validation and faster: 0.7 against 6.3 s per sample there) the guidance
-                          without the fine-tune.
+``guided``                (ours) the guidance without the fine-tune.
 ``tweedie``               DDIM with the ``tweedie`` step rule: the likelihood step that DPS's approximation
                           ``p(y | x_t) ~ p(y | x0_hat(x_t))`` implies for the posterior score at temperature ``T``
                           (``GuidanceConfig.temperature``, 1: the exact posterior under that approximation).
@@ -25,7 +22,8 @@ sampler                   what it does
                           temperature ``T`` (:func:`langevin_finetune`): the fine-tune as an MCMC step with the
                           target's noise instead of an optimiser (the prior score from the v-prediction's noise,
                           :meth:`~.latent_prior.LatentPrior.score`).
-``dps``                   DPS (Chung et al. 2023) with its own ancestral update: the prior's DDPM step, then
+``dps``                   (the default, :data:`DEFAULT_SAMPLER`) DPS (Chung et al. 2023) with its own ancestral
+                          update: the prior's DDPM step, then
                           ``x_{t-1} -= zeta d||(y - A(x0_hat)) / sigma|| / dx_t`` (``zeta``: ``dps_scale`` of the
                           settings), no trust region (:func:`dps_sample`).
 ``annealed-langevin``     (temperature 1) DDIM with the Tweedie-consistent step as predictor, ``corrector_steps``
@@ -67,7 +65,7 @@ from prob3d_plugins.triplane.guidance import (
 )
 from prob3d_plugins.triplane.latent_prior import LatentPrior
 from prob3d_plugins.triplane.model import LatentRenderer
-from prob3d_plugins.triplane.observations import Observation
+from prob3d_plugins.triplane.observations import NoiseModelName, Observation
 
 SAMPLERS = (
     "guided-finetune",
@@ -88,41 +86,34 @@ TEMPERATURE_ONE_SAMPLERS = ("dps", "annealed-langevin", "smc")
 """The samplers written to target ``p(z | y)`` itself (temperature 1, no trust region, no tempered step): DPS with
 its own ancestral update (biased by its approximation), the Metropolis-adjusted predictor-corrector and SMC
 (asymptotically exact); ``tweedie-ula`` at ``T = 1`` with enough steps too (the linear-Gaussian test)."""
-DEFAULT_SAMPLER: SamplerName = "guided-finetune"
+DEFAULT_SAMPLER: SamplerName = "dps"
 DEFAULT_TEMPERATURE = 1.0
-DEFAULT_PREDICTIVE_NOISE = 0.2
-DEFAULT_PREDICTIVE_DOF: Optional[float] = 3.0
-DEFAULT_PREDICTIVE_STD_GAIN = 1.0
-"""The default sampler and temperature of ``prob3d-posterior`` and the benchmark, and the predictive RGB noise the
-samples are convolved with: per pixel and channel a Student t of 3 dof whose scale is ``sqrt(s^2 + 1^2 Var_k)``
-(``Var_k``: the samples' variance there; ``s``: :data:`DEFAULT_PREDICTIVE_RESIDUAL_SCALE` times the observed
-residual when RGB is observed, else this 0.2). Chosen on the 6 validation instances (100-105) of the
-family-stratified 112-instance collection (``prob3d-make-scene collection --stratify-heldout``: two meshes, two
-primitives and two composed shapes, the test instances the same mix) at all ten benchmark levels (N = 16, 25 DDIM
-steps), among the three samplers ``guided-finetune``, ``guided`` and ``tweedie-langevin`` (T = 1000) x 13 scales
-(0.05-0.5) x 5 kernels (Gaussian, Student t with 2, 3, 5, 10 dof) x 4 spread gains (0-3), with and without the
-residual scale (7 factors 0.5-1.2), 1203 candidates, by the object pixels' coverage error of the predictive 50% /
-90% intervals (``benchmarks/triplane_benchmark.py choose-default`` then ``rescore``:
-``benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.md``): 0.150 +- 0.097 (0 is
-calibrated; posterior-mean PSNR 19.29 dB, 6.3 s per sample on one CPU thread); ``guided``'s best 0.163 +- 0.091
-(18.80 dB, 0.7 s: pass ``--sampler guided`` for the fast sampler), ``tweedie-langevin``'s best 0.182 +- 0.088
-(18.85 dB, 2.0 s). ``guided-finetune`` also ranks first on each half of the validation instances (0.136 on
-100-102, 0.142 on 103-105). The noise is a calibrated stand-in for what the auto-decoder cannot render; the
-gain widens it where the samples disagree. How these defaults changed: ``CHANGELOG.md``. The library's own :class:`~.guidance.GuidanceConfig` keeps ``temperature = 1``."""
-DEFAULT_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.7
-"""The default instance-adaptive RGB noise: when RGB is observed, the scale ``0.2`` above becomes ``0.7 r``, with
-``r`` the samples' RMS residual on the observed object rays beyond the observations' own noise
-(``observed_rgb_object_excess``, :func:`~prob3d_plugins.triplane.posterior_run.observed_residuals`); with depth alone it
-stays 0.2 (the fallback, chosen with it on the levels without RGB). The gain and kernel are as above: a t of 3
-dof and scale ``sqrt((0.7 r)^2 + Var_k)``. Chosen with the sampler and kernel above (same instances, same
-ranking; ``guided``'s own choice was ``0.6 r``). None: one scale for every instance."""
-DEFAULT_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.075
-DEFAULT_DEPTH_PREDICTIVE_DOF: Optional[float] = None
-DEFAULT_DEPTH_PREDICTIVE_STD_GAIN = 1.0
-"""The default predictive z-depth noise: a Gaussian of scale ``sqrt(0.075^2 + Var_k)`` (scene units; the box is 2
-wide), chosen the same way on the chosen sampler's validation samples among 9 scales (0.005-0.2) x the same kernels
-and gains (``guided-finetune``'s samples: coverage error 0.182 +- 0.193; on ``guided``'s the same choice, 0.179 +-
-0.136; a t of 2 dof and scale 0.05: 0.232 on ``guided``'s; the depth likelihood's sigma 0.02: 0.691)."""
+DEFAULT_NOISE_MODEL: NoiseModelName = "opacity-plugin"
+"""The default sampler, temperature and likelihood noise model of ``prob3d-posterior`` and the benchmark: DPS at
+temperature 1 under the auto-decoder's opacity-dependent noise held fixed in the gradient. The predictive of a pixel
+is the samples plus that noise (no kernel fitted for coverage). Chosen on the 6 validation instances (100-105) of
+the family-stratified 112-instance collection at all ten benchmark levels (N = 16, 25 steps, 512 rays), among
+``dps`` under the per-channel and the opacity-dependent noise and ``guided-finetune`` under the latter, by the object pixels' coverage error of the predictive 50% / 90% intervals
+(``benchmarks/triplane_choose_default_t1.sh``:
+``benchmarks/results/triplane_col112s_choose_default_t1_2026-12-25.md``): coverage error 0.263 +- 0.166 (0 is calibrated;
+posterior-mean PSNR 18.62 dB, 0.8 s per sample on one CPU thread), ``guided-finetune`` 0.272 +- 0.171 (18.50 dB,
+4.3 s; first on instances 103-105, where ``dps`` is second), ``dps`` under the per-channel noise 0.320 +- 0.288
+(18.66 dB). The samples' own intervals are narrower than nominal; the predictive is what is calibrated."""
+KERNEL_PREDICTIVE_NOISE = 0.2
+KERNEL_PREDICTIVE_DOF: Optional[float] = 3.0
+KERNEL_PREDICTIVE_STD_GAIN = 1.0
+KERNEL_PREDICTIVE_RESIDUAL_SCALE: Optional[float] = 0.7
+KERNEL_DEPTH_PREDICTIVE_NOISE: Optional[float] = 0.075
+KERNEL_DEPTH_PREDICTIVE_DOF: Optional[float] = None
+KERNEL_DEPTH_PREDICTIVE_STD_GAIN = 1.0
+"""A predictive kernel fitted for coverage, an option (``--predictive-noise 0.2 --predictive-dof 3
+--predictive-std-gain 1 --predictive-residual-scale 0.7 --depth-predictive-noise 0.075
+--depth-predictive-std-gain 1``): per pixel and channel a Student t of 3 dof and scale ``sqrt(s^2 + Var_k)``
+(``Var_k``: the samples' variance; ``s``: 0.7 times the samples' RMS residual on the observed object rays when RGB is
+observed, else 0.2); z-depth a Gaussian of scale ``sqrt(0.075^2 + Var_k)``. It was chosen for ``guided-finetune``
+among 1203 candidates on the validation instances
+(``benchmarks/results/triplane_col112s_choose_default_3samplers_2026-12-17.md``). It calibrates by the samples'
+misfit, not by their spread."""
 
 
 def sampler_guidance(sampler: str, guidance: GuidanceConfig) -> GuidanceConfig:
