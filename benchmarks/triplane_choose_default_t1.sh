@@ -3,7 +3,8 @@
 # (N = 16, 25 steps, 512 rays, every level of the test table, the predictive = the samples plus the likelihood's own
 # noise: every kernel grid empty). One process per half of the instances; merge the halves with
 #   python benchmarks/triplane_benchmark.py rescore WORK/choose_t1_a.json WORK/choose_t1_samples \
-#       --merge WORK/choose_t1_b.json --out OUT.json --markdown OUT.md --compact
+#       --merge WORK/choose_t1_b.json --keep-scores --compact --out OUT.json --markdown OUT.md
+# (--keep-scores: rows scored with the opacity-dependent noise are joined as written, not rebuilt)
 # Usage: bash benchmarks/triplane_choose_default_t1.sh WORK a|b   (WORK: the collection run's folder, runs/col112s)
 set -euo pipefail
 cd "$(dirname "$0")/.."

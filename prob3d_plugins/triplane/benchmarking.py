@@ -32,7 +32,7 @@ from prob3d_plugins.triplane.autodecoder import load_autodecoder
 from prob3d_plugins.triplane.dataparser import load_instance_views, resolve_scene
 from prob3d_plugins.triplane.decoder_noise import DecoderNoise
 from prob3d_plugins.triplane.latent_prior import LatentPrior
-from prob3d_plugins.triplane.observations import NOISE_MODELS, build_observation, parse_observation
+from prob3d_plugins.triplane.observations import NOISE_MODELS, NoiseModelName, build_observation, parse_observation
 from prob3d_plugins.triplane.posterior_run import (
     RESIDUAL_NAMES,
     PosteriorSettings,
@@ -581,7 +581,7 @@ class Candidate(NamedTuple):
 
     sampler: str
     temperature: float = 1.0
-    noise_model: Optional[str] = None
+    noise_model: Optional[NoiseModelName] = None
 
 
 def parse_candidate(text: str) -> Candidate:
@@ -887,7 +887,9 @@ def choose_default(args: ChooseDefault) -> dict:
                 previous.get(k, []) != doc[k] for k in ("dof_grid", "gain_grid", "depth_noise_grid", "residual_grid")
             )
         ):
-            raise BenchmarkError(f"--keep-existing: {args.out} was run with other {', '.join(same)} or grids")
+            raise BenchmarkError(
+                f"--keep-existing: {args.out} was run with other {', '.join(same)}, noise_model or grids"
+            )
         doc["candidates"] = {k: v for k, v in previous["candidates"].items() if k in args.candidates}
     started = time.perf_counter()
     for text, (sampler, temperature, noise_model) in zip(args.candidates, candidates, strict=True):

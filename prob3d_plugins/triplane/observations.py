@@ -26,7 +26,7 @@ defaults in the table. Every bad value is an :class:`ObservationError` with a on
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Dict, Literal, Optional, Union
+from typing import TYPE_CHECKING, Dict, Literal, Optional, Tuple, Union, get_args
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
@@ -208,7 +208,7 @@ class Observation:
 
 NoiseModelName = Literal["channel", "opacity", "opacity-plugin"]
 """Type of a noise model name."""
-NOISE_MODELS = ("channel", "opacity", "opacity-plugin")
+NOISE_MODELS: Tuple[str, ...] = get_args(NoiseModelName)
 """Likelihood noise models of RGB observations that give no ``sigma=``: the auto-decoder's per-channel std
 (``channel``) or its opacity-dependent variance (``opacity``, :mod:`~prob3d_plugins.triplane.decoder_noise`), or that
 variance as a plug-in (``opacity-plugin``: evaluated at the latent's current opacity but held fixed in the gradient,
