@@ -26,6 +26,8 @@ from prob3d_plugins.common.stats import format_interval, paired_difference
 COLUMNS = (
     ("fg_coverage50", "own 50%", 2),
     ("fg_coverage90", "own 90%", 2),
+    ("fg_rank_coverage50", "own rank 50%", 2),
+    ("fg_rank_coverage90", "own rank 90%", 2),
     ("fg_pred_coverage50", "pred. 50%", 2),
     ("fg_pred_coverage90", "pred. 90%", 2),
     ("fg_width90", "own 90% width", 3),

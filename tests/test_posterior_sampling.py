@@ -186,6 +186,38 @@ def test_oracle_gaussian_samples_cover_their_nominal_intervals():
         U.sample_interval_coverage(samples, truth, 1.0)
 
 
+def test_rank_coverage_of_calibrated_samples_is_nominal_at_any_n():
+    """With few samples the empirical-quantile interval of calibrated samples covers only about
+    ``level (N - 1) / (N + 1)`` (0.54 at 90% with N = 4); the randomised rank's coverage is ``level`` at every N, is
+    lower for too narrow samples, splits ties (a repeated sample equal to the truth) uniformly and scores samples that
+    all miss the truth 0 at 50% (at 90% a truth beyond all N samples still has a chance, 1 - 0.05 (N + 1))."""
+    rng = np.random.default_rng(3)
+    pixels = 60000
+    truth = rng.standard_normal(pixels)
+    for n in (4, 16):
+        samples = rng.standard_normal((n, pixels))
+        for level in (0.5, 0.9):
+            # the standard error of a coverage over 60000 values is < 0.003
+            assert U.sample_rank_coverage(samples, truth, level) == pytest.approx(level, abs=0.01)
+            expected = level * (n - 1) / (n + 1)
+            assert U.sample_interval_coverage(samples, truth, level) == pytest.approx(expected, abs=0.02)
+        narrow = samples / 3
+        # a truth beyond every sample has u in [0, 1 / (N + 1)]: covered at 90% with probability 0.75 (N = 4) or 0.15
+        # (N = 16; 0.52 over all), so the rank coverage resolves narrowness well only with many samples
+        assert U.sample_rank_coverage(narrow, truth, 0.9) < (0.85 if n == 4 else 0.6)
+    point = np.broadcast_to(truth, (4, pixels))  # every sample equals the truth: ranks tie, u uniform
+    assert U.sample_rank_coverage(point, truth, 0.5) == pytest.approx(0.5, abs=0.01)
+    assert U.sample_rank_coverage(point + 1.0, truth, 0.5) == 0.0
+    assert U.sample_rank_coverage(point + 1.0, truth, 0.9) == pytest.approx(0.75, abs=0.01)
+    mask = np.zeros(pixels, dtype=bool)
+    mask[: pixels // 2] = True
+    mixed = np.where(mask[None], point + 1.0, rng.standard_normal((4, pixels)))
+    assert U.sample_rank_coverage(mixed, truth, 0.5, mask) == 0.0
+    assert U.sample_rank_coverage(mixed, truth, 0.5, ~mask) == pytest.approx(0.5, abs=0.015)
+    with pytest.raises(ValueError, match="level"):
+        U.sample_rank_coverage(samples, truth, 0.0)
+
+
 def test_predictive_mixture_coverage_of_an_oracle_is_nominal():
     """Samples that all sit at the mean, convolved with the true noise, are the exact predictive N(mu, s^2): its
     intervals cover draws of the truth at the nominal rate; the samples alone (zero width) cover nothing, and a

@@ -27,6 +27,7 @@ __all__ = [
     "mixture_interval_coverage",
     "mixture_nll",
     "mixture_pit",
+    "sample_rank_coverage",
     "interval_coverage",
     "psnr",
     "sample_interval_coverage",
@@ -267,13 +268,41 @@ def sparsification_curves(error, uncertainties: dict, num_fractions: int = 20) -
     return out
 
 
+def sample_rank_coverage(samples, truth, level: float, mask=None, seed: int = 0) -> float:
+    """Fraction of ``truth`` whose randomised rank among ``samples [N, ...]`` (over the first axis, element by
+    element) falls in the central ``level`` part: the randomised PIT ``u = (#{s < t} + V (#{s = t} + 1)) / (N + 1)``,
+    ``V ~ U(0, 1)`` (the rank histogram's PIT, Gneiting et al. 2007), inside ``[(1 - level) / 2, (1 + level) / 2]``.
+
+    For samples exchangeable with the truth (calibrated), the rank is uniform on ``0..N`` whatever N, so ``u`` is
+    exactly uniform and the coverage is ``level`` at any N; :func:`sample_interval_coverage`'s empirical-quantile
+    interval gives only about ``level (N - 1) / (N + 1)`` there (0.79 at 90% with N = 16, 0.54 with N = 4). Ties
+    (repeated samples, a white background) are split uniformly by ``V``. ``mask`` as for
+    :func:`sample_interval_coverage`; ``seed`` draws ``V``."""
+    if not 0 < level < 1:
+        raise ConfigError(f"level must lie in (0, 1), got {level}")
+    s = _np(samples).astype(np.float64)
+    t = _np(truth).astype(np.float64)
+    below = (s < t[None]).sum(0)
+    ties = (s == t[None]).sum(0)
+    v = np.random.default_rng(seed).random(t.shape)
+    u = (below + v * (ties + 1)) / (s.shape[0] + 1)
+    inside = (u >= (1 - level) / 2) & (u <= (1 + level) / 2)
+    if mask is not None:
+        keep = np.broadcast_to(_np(mask).astype(bool), inside.shape)
+        if not keep.any():
+            return float("nan")
+        return float(inside[keep].mean())
+    return float(inside.mean())
+
+
 def sample_interval_coverage(samples, truth, level: float, mask=None) -> float:
     """Fraction of ``truth`` inside the samples' central ``level`` interval: between the empirical
     ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles (numpy's linear interpolation) of ``samples [N, ...]``
     over the first axis, element by element (e.g. per pixel and channel). ``mask`` (broadcastable to ``truth``, e.g.
     ``[V, H, W, 1]`` for RGB) restricts it to some elements (the object's pixels). Calibrated samples give about
     ``level``; too narrow samples less, too wide more. With N samples the interval cannot be wider than their range,
-    so the coverage of even perfectly calibrated samples is at most about ``(N - 1) / (N + 1)``."""
+    so the coverage of even perfectly calibrated samples is at most about ``(N - 1) / (N + 1)``, and on average about
+    ``level (N - 1) / (N + 1)`` (:func:`sample_rank_coverage` has no such bias)."""
     if not 0 < level < 1:
         raise ConfigError(f"level must lie in (0, 1), got {level}")
     s = _np(samples).astype(np.float64)

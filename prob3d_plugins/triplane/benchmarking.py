@@ -88,6 +88,8 @@ COLUMNS = (
     ("fg_spearman", "object Spearman"),
     ("fg_coverage50", "object cov. 50%"),
     ("fg_coverage90", "object cov. 90%"),
+    ("fg_rank_coverage50", "object rank cov. 50%"),
+    ("fg_rank_coverage90", "object rank cov. 90%"),
     ("fg_pred_coverage50", "object pred. cov. 50%"),
     ("fg_pred_coverage90", "object pred. cov. 90%"),
     ("fg_pred_mixture_nll", "object pred. NLL"),

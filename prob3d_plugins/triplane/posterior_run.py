@@ -448,9 +448,12 @@ def score_samples(
       RMSE of the mean: AUSE (RMSE; ``ause_rmse_norm`` normalised as Ilg et al.), Spearman, NLL of the truth under
       ``N(mean, std^2)`` per channel (no floor: :func:`~prob3d_plugins.common.uncertainty_metrics.gaussian_nll`), and
       calibration: ``coverage50`` / ``coverage90``, the fraction of true values (per pixel and channel) inside the
-      samples' central 50% / 90% intervals (empirical quantiles; nominal 0.5 / 0.9);
+      samples' central 50% / 90% intervals (empirical quantiles; nominal 0.5 / 0.9, but calibrated samples score
+      only about ``level (N - 1) / (N + 1)`` of it);
     - ``fg_*``: the same on the object's pixels alone (true depth > 0), where the background (white and certain in
-      every sample) cannot dominate;
+      every sample) cannot dominate; ``fg_rank_coverage50/90``: the randomised rank's coverage
+      (:func:`~prob3d_plugins.common.uncertainty_metrics.sample_rank_coverage`), nominal for calibrated samples at any
+      N;
     - ``depth_*``: the z-depth of the samples on the object's pixels (RMSE of the mean, std, AUSE, NLL, Spearman,
       50% / 90% coverage);
     - with ``noise = (rgb_std, depth_std)``, ``pred_coverage50/90``, ``fg_pred_coverage50/90``,
@@ -501,6 +504,8 @@ def score_samples(
                 fg_spearman=U.spearman(std[fg], err[fg]),
                 fg_coverage50=U.sample_interval_coverage(rgb, truth, 0.5, fg[..., None]),
                 fg_coverage90=U.sample_interval_coverage(rgb, truth, 0.9, fg[..., None]),
+                fg_rank_coverage50=U.sample_rank_coverage(rgb, truth, 0.5, fg[..., None]),
+                fg_rank_coverage90=U.sample_rank_coverage(rgb, truth, 0.9, fg[..., None]),
                 fg_width90=sample_interval_width(rgb[:, fg], 0.9),
             )
     if noise is not None:
