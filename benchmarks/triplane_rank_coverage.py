@@ -22,7 +22,7 @@ import tyro
 
 from prob3d_plugins.common import uncertainty_metrics as U
 from prob3d_plugins.common.errors import ConfigError, MissingFileError
-from prob3d_plugins.triplane.benchmarking import DEFAULT_LEVELS
+from prob3d_plugins.triplane.benchmarking import level_order
 
 
 @dataclass
@@ -46,11 +46,6 @@ def scores(path: Path) -> Dict[str, float]:
         out[f"quantile{pct}"] = U.sample_interval_coverage(rgb, truth, level, fg)
         out[f"rank{pct}"] = U.sample_rank_coverage(rgb, truth, level, fg)
     return out
-
-
-def level_order(levels: List[str]) -> List[str]:
-    known = [lv for lv in DEFAULT_LEVELS if lv in levels]
-    return known + sorted(lv for lv in levels if lv not in known)
 
 
 def main(args: Args) -> str:

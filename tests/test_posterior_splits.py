@@ -370,6 +370,13 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert continued["rescored_levels"][0]["predictive_noise"] == 2.0
     assert "Levels views:k=1: predictive scores recomputed" in (tmp_path / "k.md").read_text()
     assert "as the run wrote them" not in (tmp_path / "k.md").read_text()  # no level was scored by the run
+    # a level in the file that this run does not ask for is kept, not dropped (no sampling: views:k=1 is done)
+    extra = json.loads((tmp_path / "k.json").read_text())
+    extra["levels"] = {"views:k=3": extra["levels"]["views:k=1"], **extra["levels"]}
+    (tmp_path / "k.json").write_text(json.dumps(extra))
+    kept = bench.main(bench.Benchmark(run["config"], prior_path, predictive_noise=2.0, **kept_args))
+    assert list(kept["levels"]) == ["views:k=1", "views:k=3"]  # in the table's order
+    assert list(json.loads((tmp_path / "k.json").read_text())["levels"]) == ["views:k=1", "views:k=3"]
     saved = torch.load(bench.sample_file(tmp_path / "hs", "views:k=1", row["scene"]), weights_only=True)
     assert saved["latents"].shape[0] == 2 and saved["rgb"].shape[0] == 2
     # a benchmark file on other instances merges into the table; a choose-default file or other sizes do not

@@ -18,7 +18,7 @@ import re
 import time
 from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Dict, Iterable, List, Literal, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -135,7 +135,8 @@ class Benchmark(PosteriorSettings):
     extra: List[str] = field(default_factory=list)
     """Notes appended to the markdown."""
     keep_existing: bool = False
-    """Keep the levels already in ``--out`` (from an interrupted run) and run only the others."""
+    """Keep the levels already in ``--out`` (from an interrupted run, or one run with other ``--levels``: levels not
+    asked for are kept too) and run only the missing ones."""
     save_samples: Optional[Path] = None
     """Keep every row's sample renders and ground truth under this folder (``<level>/<scene>.pt``), so that
     ``rescore`` can score them again under other predictive noise models without sampling again."""
@@ -283,7 +284,7 @@ def main(args: Benchmark) -> dict:
         previous = json.loads(args.out.read_text())
         if previous.get("split", "heldout") != args.split or previous.get("scenes") != scenes:
             raise BenchmarkError(f"--keep-existing: {args.out} holds other instances ({previous.get('split')})")
-        results["levels"] = {k: v for k, v in previous["levels"].items() if k in args.levels}
+        results["levels"] = dict(previous["levels"])  # every level, also those not asked for this time
         earlier = [  # the kept levels' earlier rescoring, restricted to them
             {**r, "levels": [lv for lv in r["levels"] if lv in results["levels"]]} for r in earlier_rescoring(previous)
         ]
@@ -307,12 +308,22 @@ def main(args: Benchmark) -> dict:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))
     results["total_seconds"] = time.perf_counter() - started + results.get("previous_seconds", 0.0)
-    results["levels"] = {k: results["levels"][k] for k in args.levels if k in results["levels"]}
+    results["levels"] = {k: results["levels"][k] for k in level_order(results["levels"], args.levels)}
     args.out.write_text(json.dumps(results, indent=2))
     if args.markdown:
         args.markdown.write_text(markdown(results, args))
     figure(results["levels"], args.out.with_suffix(".png"))
     return results
+
+
+def level_order(levels: Iterable[str], asked: Sequence[str] = ()) -> List[str]:
+    """``levels`` in the table's order: those of :data:`DEFAULT_LEVELS` first, in its order, then the others as
+    ``asked``, then the rest as given."""
+    levels = list(levels)
+    rank: Dict[str, int] = {}
+    for i, lv in enumerate([*DEFAULT_LEVELS, *asked, *levels]):
+        rank.setdefault(lv, i)
+    return sorted(set(levels), key=rank.__getitem__)
 
 
 KIND_AXES = {
