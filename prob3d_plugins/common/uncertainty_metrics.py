@@ -268,6 +268,14 @@ def sparsification_curves(error, uncertainties: dict, num_fractions: int = 20) -
     return out
 
 
+def _masked_mean(inside: np.ndarray, mask=None) -> float:
+    """Mean of the boolean ``inside`` over the elements ``mask`` (broadcastable) keeps; NaN when it keeps none."""
+    if mask is None:
+        return float(inside.mean())
+    keep = np.broadcast_to(_np(mask).astype(bool), inside.shape)
+    return float(inside[keep].mean()) if keep.any() else float("nan")
+
+
 def sample_rank_coverage(samples, truth, level: float, mask=None, seed: int = 0) -> float:
     """Fraction of ``truth`` whose randomised rank among ``samples [N, ...]`` (over the first axis, element by
     element) falls in the central ``level`` part: the randomised PIT ``u = (#{s < t} + V (#{s = t} + 1)) / (N + 1)``,
@@ -287,12 +295,7 @@ def sample_rank_coverage(samples, truth, level: float, mask=None, seed: int = 0)
     v = np.random.default_rng(seed).random(t.shape)
     u = (below + v * (ties + 1)) / (s.shape[0] + 1)
     inside = (u >= (1 - level) / 2) & (u <= (1 + level) / 2)
-    if mask is not None:
-        keep = np.broadcast_to(_np(mask).astype(bool), inside.shape)
-        if not keep.any():
-            return float("nan")
-        return float(inside[keep].mean())
-    return float(inside.mean())
+    return _masked_mean(inside, mask)
 
 
 def sample_interval_coverage(samples, truth, level: float, mask=None) -> float:
@@ -309,9 +312,4 @@ def sample_interval_coverage(samples, truth, level: float, mask=None) -> float:
     t = _np(truth).astype(np.float64)
     lo, hi = np.quantile(s, [(1 - level) / 2, (1 + level) / 2], axis=0)
     inside = (t >= lo) & (t <= hi)
-    if mask is not None:
-        keep = np.broadcast_to(_np(mask).astype(bool), inside.shape)
-        if not keep.any():
-            return float("nan")
-        return float(inside[keep].mean())
-    return float(inside.mean())
+    return _masked_mean(inside, mask)
