@@ -37,7 +37,7 @@ class Args:
 
 def scores(path: Path) -> Dict[str, float]:
     """One instance's object-pixel coverages (quantile and rank, 50% / 90%) and its number of samples."""
-    saved = torch.load(path, map_location="cpu", weights_only=False)
+    saved = torch.load(path, map_location="cpu", weights_only=True)
     rgb, truth = saved["rgb"], saved["truth_rgb"]
     fg = (saved["truth_depth"] > 0)[..., None]
     out = {"n": float(rgb.shape[0])}

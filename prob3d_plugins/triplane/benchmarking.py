@@ -285,9 +285,7 @@ def main(args: Benchmark) -> dict:
         if previous.get("split", "heldout") != args.split or previous.get("scenes") != scenes:
             raise BenchmarkError(f"--keep-existing: {args.out} holds other instances ({previous.get('split')})")
         results["levels"] = dict(previous["levels"])  # every level, also those not asked for this time
-        earlier = [  # the kept levels' earlier rescoring, restricted to them
-            {**r, "levels": [lv for lv in r["levels"] if lv in results["levels"]]} for r in earlier_rescoring(previous)
-        ]
+        earlier = earlier_rescoring(previous)  # every level is kept, so every record of its rescoring too
         kept_noise = [{k: r.get(k) for k in results["predictive"]} for r in earlier if r["levels"]]
         kept_noise += [previous["predictive"]] if "predictive" in previous and "rescored" not in previous else []
         other = next((n for n in kept_noise if n != results["predictive"]), None)
