@@ -394,6 +394,21 @@ def test_choose_default_and_benchmark_on_the_tiny_collection(run, prior_path, tm
     assert [r["scene"] for r in level["per_scene"]] == [row["scene"], "twin"]
     assert level["mean"]["fg_pred_coverage50"] == pytest.approx(row2["fg_pred_coverage50"])
     assert level["std"]["fg_pred_coverage50"] == pytest.approx(0.0, abs=1e-12)
+    # another level of the same instances, merged into a file of a later level, comes first (the table's order)
+    later = json.loads((tmp_path / "h.json").read_text())
+    later["levels"] = {"views:k=3": later["levels"]["views:k=1"]}
+    (tmp_path / "h_later.json").write_text(json.dumps(later))
+    ordered = bench.rescore(
+        bench.Rescore(
+            tmp_path / "h_later.json",
+            tmp_path / "hs",
+            out=tmp_path / "h5.json",
+            merge=(tmp_path / "h.json",),
+            keep_scores=True,
+        )
+    )
+    assert list(ordered["levels"]) == ["views:k=1", "views:k=3"]
+    assert list(json.loads((tmp_path / "h5.json").read_text())["levels"]) == ["views:k=1", "views:k=3"]
     # another run's baseline columns (same level and instance) replace the row's; the prior's predictive scores do not
     source = json.loads((tmp_path / "h.json").read_text())
     source["levels"]["views:k=1"]["per_scene"][0].update(

@@ -1286,6 +1286,8 @@ def rescore(args: Rescore) -> dict:
         other = json.loads(path.read_text())
         earlier_records += earlier_rescoring(other)
         merge_into(doc, other, f"rescore --merge: {path}", str(args.results))
+    if "candidates" not in doc:  # a benchmark file: merged levels in the table's order
+        doc["levels"] = {lv: doc["levels"][lv] for lv in level_order(doc["levels"])}
     noise = noise_settings(args)
     loaded: list = []
 
