@@ -36,10 +36,11 @@ def _cell(row: dict | None) -> str:
     return " / ".join(parts)
 
 
-def _row(depth: dict, key: str) -> dict | None:
+def _row(scores: dict, key: str) -> dict | None:
+    """``scores[key]``; ``ensemble`` finds the ensemble's row whatever its size (``ensemble3``)."""
     if key == "ensemble":
-        return next((v for k, v in depth.items() if k.startswith("ensemble")), None)
-    return depth.get(key)
+        return next((v for k, v in scores.items() if k.startswith("ensemble")), None)
+    return scores.get(key)
 
 
 def wide_tables(results: dict, validation: list[str]) -> str:
@@ -76,9 +77,7 @@ def wide_tables(results: dict, validation: list[str]) -> str:
         "| --- | --- | --- | --- | --- |",
     ]
     for key, r in {**test, **val}.items():
-        rgb = r["rgb"]
-        ens = next((v for k, v in rgb.items() if k.startswith("ensemble")), None)
-        cells = [rgb.get("ours"), rgb.get("weight_std"), rgb.get("one_minus_acc"), ens]
+        cells = [_row(r["rgb"], k) for k in ("ours", "weight_std", "one_minus_acc", "ensemble")]
         out.append(
             f"| {key} | "
             + " | ".join("-" if c is None else f"{c['ause']:.4f} ({c['spearman']:.2f})" for c in cells)
